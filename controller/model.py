@@ -1,0 +1,183 @@
+"""QuadrotorModel: the nonlinear quadrotor of the paper's section 2 in CasADi, its hover
+linearisation and exact zero-order-hold discretisation (eq. 2).
+
+Written from the Euler-Lagrange equations (J(eta) eta_dd + C(eta, eta_d) eta_d = W^T tau with
+C from the Lagrangian by symbolic differentiation), independently of the C plant, so that the
+tests comparing the two check both. Parameters come from the FMU's modelDescription."""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields, replace
+from typing import Mapping
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import expm
+
+N_STATES = 12
+N_INPUTS = 4
+N_DISTURBANCES = 6
+STATE_NAMES = ("x", "x_dot", "y", "y_dot", "z", "z_dot",
+               "phi", "phi_dot", "theta", "theta_dot", "psi", "psi_dot")
+
+
+@dataclass(frozen=True)
+class QuadrotorParameters:
+    """Physical parameters (SI). Defaults are never used silently: build from the FMU."""
+    m: float
+    l: float
+    b: float
+    d: float
+    Ixx: float
+    Iyy: float
+    Izz: float
+    Jr: float
+    g: float
+    A_x: float = 0.0
+    A_y: float = 0.0
+    A_z: float = 0.0
+    omega_max: float = 250.0
+
+    @classmethod
+    def from_fmu(cls, path: str | os.PathLike, overrides: Mapping[str, float] | None = None
+                 ) -> "QuadrotorParameters":
+        """Start values of the FMU's parameters: the one source of truth for the plant."""
+        from fmpy import read_model_description
+
+        md = read_model_description(str(path))
+        start = {v.name: float(v.start) for v in md.modelVariables
+                 if v.causality == "parameter" and v.start is not None}
+        names = [f.name for f in fields(cls)]
+        missing = [n for n in names if n not in start]
+        if missing:
+            raise ValueError(f"{path}: modelDescription has no parameter {missing[0]!r}")
+        p = cls(**{n: start[n] for n in names})
+        return p.with_overrides(overrides or {})
+
+    def with_overrides(self, overrides: Mapping[str, float]) -> "QuadrotorParameters":
+        names = {f.name for f in fields(self)}
+        for k in overrides:
+            if k not in names:
+                raise ValueError(f"unknown plant parameter {k!r} (known: {', '.join(sorted(names))})")
+        p = replace(self, **{k: float(v) for k, v in overrides.items()})
+        for k in ("m", "l", "b", "Ixx", "Iyy", "Izz", "omega_max"):
+            if not getattr(p, k) > 0:
+                raise ValueError(f"parameter {k} = {getattr(p, k)} must be > 0")
+        return p
+
+    @property
+    def omega_hover(self) -> float:
+        """Rotor speed at which the four thrusts b w^2 carry the weight m g."""
+        return float(np.sqrt(self.m * self.g / (4.0 * self.b)))
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """Discrete model xi(k+1) = A xi(k) + B u(k) in deviations from (x_eq, u_eq), eq. (2)."""
+    A: np.ndarray
+    B: np.ndarray
+    x_eq: np.ndarray
+    u_eq: np.ndarray
+    tau_s: float
+    Ac: np.ndarray
+    Bc: np.ndarray
+    params: QuadrotorParameters
+
+
+def _dynamics(p: QuadrotorParameters) -> ca.Function:
+    x = ca.SX.sym("xi", N_STATES)
+    w = ca.SX.sym("omega", N_INPUTS)
+    dist = ca.SX.sym("dist", N_DISTURBANCES)
+    phi, theta, psi = x[6], x[8], x[10]
+    eta = ca.vertcat(phi, theta, psi)
+    eta_d = ca.vertcat(x[7], x[9], x[11])
+    w2 = w ** 2
+    T = p.b * ca.sum1(w2)
+    tau = ca.vertcat(p.l * p.b * (w2[3] - w2[1]),
+                     p.l * p.b * (w2[2] - w2[0]),
+                     p.d * (-w2[0] + w2[1] - w2[2] + w2[3])) + dist[3:6]
+    sph, cph, sth, cth = ca.sin(phi), ca.cos(phi), ca.sin(theta), ca.cos(theta)
+    sps, cps = ca.sin(psi), ca.cos(psi)
+    # translation, inertial frame
+    acc = ca.vertcat(T * (cph * sth * cps + sph * sps) - p.A_x * x[1],
+                     T * (cph * sth * sps - sph * cps) - p.A_y * x[3],
+                     T * cph * cth - p.A_z * x[5]) / p.m + dist[0:3] / p.m - ca.vertcat(0, 0, p.g)
+    # rotation: Lagrangian of T_rot = 1/2 eta_d^T J eta_d, J = W^T I W
+    W = ca.vertcat(ca.horzcat(1, 0, -sth),
+                   ca.horzcat(0, cph, sph * cth),
+                   ca.horzcat(0, -sph, cph * cth))
+    I = ca.diag(ca.vertcat(p.Ixx, p.Iyy, p.Izz))
+    J = W.T @ I @ W
+    # C(eta, eta_d) eta_d = J_dot eta_d - 1/2 d(eta_d^T J eta_d)/d eta
+    C_eta_d = ca.jacobian(J @ eta_d, eta) @ eta_d - 0.5 * ca.gradient(eta_d.T @ J @ eta_d, eta)
+    nu = W @ eta_d
+    Om = w[0] - w[1] + w[2] - w[3]
+    tau_gyro = ca.vertcat(-p.Jr * Om * nu[1], p.Jr * Om * nu[0], 0)
+    eta_dd = ca.solve(J, W.T @ (tau + tau_gyro) - C_eta_d)
+    xdot = ca.vertcat(x[1], acc[0], x[3], acc[1], x[5], acc[2],
+                      x[7], eta_dd[0], x[9], eta_dd[1], x[11], eta_dd[2])
+    return ca.Function("f", [x, w, dist], [xdot], ["xi", "omega", "dist"], ["xi_dot"])
+
+
+class QuadrotorModel:
+    """The nonlinear model xi_dot = f(xi, u) of eq. (1), with linearisation and discretisation."""
+
+    def __init__(self, params: QuadrotorParameters):
+        self.params = params
+        self.f = _dynamics(params)
+        x, u = ca.SX.sym("x", N_STATES), ca.SX.sym("u", N_INPUTS)
+        d0 = ca.DM.zeros(N_DISTURBANCES)
+        fx = self.f(x, u, d0)
+        self._jac = ca.Function("f_jacobians", [x, u], [ca.jacobian(fx, x), ca.jacobian(fx, u)])
+
+    @classmethod
+    def from_fmu(cls, path: str | os.PathLike, overrides: Mapping[str, float] | None = None
+                 ) -> "QuadrotorModel":
+        """Build the model from the plant FMU's parameters (optionally overridden)."""
+        return cls(QuadrotorParameters.from_fmu(path, overrides))
+
+    def derivatives(self, xi: np.ndarray, u: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+        """f(xi, u, dist) as numpy; xi (12,) or (n, 12) with u (4,) or (n, 4)."""
+        xi, u = np.asarray(xi, float), np.asarray(u, float)
+        d = np.zeros(N_DISTURBANCES) if dist is None else np.asarray(dist, float)
+        if xi.ndim == 1:
+            return np.asarray(self.f(xi, u, d)).ravel()
+        n = xi.shape[0]
+        fm = self.f.map(n)
+        return np.asarray(fm(xi.T, u.T, np.tile(d.reshape(-1, 1), (1, n)))).T
+
+    def equilibrium(self, z: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+        """Hover at altitude z (the paper's operating point): all other states 0, rotors at omega_hover."""
+        x_eq = np.zeros(N_STATES)
+        x_eq[4] = z
+        return x_eq, np.full(N_INPUTS, self.params.omega_hover)
+
+    def linearize(self, x_eq: np.ndarray | None = None, u_eq: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Continuous Jacobians (df/dxi, df/du) at (x_eq, u_eq), hover by default."""
+        if x_eq is None or u_eq is None:
+            xe, ue = self.equilibrium()
+            x_eq = xe if x_eq is None else x_eq
+            u_eq = ue if u_eq is None else u_eq
+        A, B = self._jac(np.asarray(x_eq, float), np.asarray(u_eq, float))
+        return np.asarray(A), np.asarray(B)
+
+    def discretize(self, tau_s: float, x_eq: np.ndarray | None = None,
+                   u_eq: np.ndarray | None = None) -> LinearModel:
+        """Exact zero-order hold of the linearisation at (x_eq, u_eq) with sampling time tau_s (eq. 2)."""
+        if not (np.isfinite(tau_s) and tau_s > 0):
+            raise ValueError(f"tau_s = {tau_s} must be > 0 s")
+        xe, ue = self.equilibrium()
+        x_eq = xe if x_eq is None else np.asarray(x_eq, float)
+        u_eq = ue if u_eq is None else np.asarray(u_eq, float)
+        f0 = self.derivatives(x_eq, u_eq)
+        if np.max(np.abs(f0)) > 1e-9:
+            raise ValueError(f"(x_eq, u_eq) is not an equilibrium: |f(x_eq, u_eq)| = {np.max(np.abs(f0)):.3g}; "
+                             "the prediction model of eq. (2) needs f = 0 there")
+        Ac, Bc = self.linearize(x_eq, u_eq)
+        n, m = Bc.shape
+        M = np.zeros((n + m, n + m))
+        M[:n, :n], M[:n, n:] = Ac, Bc
+        E = expm(M * tau_s)
+        return LinearModel(A=E[:n, :n], B=E[:n, n:], x_eq=x_eq, u_eq=u_eq, tau_s=float(tau_s),
+                           Ac=Ac, Bc=Bc, params=self.params)

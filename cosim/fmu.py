@@ -1,0 +1,309 @@
+"""Build and validate the quadrotor plant FMU, and a lean fmpy slave for the master loop.
+
+The FMU is compiled from ``fmu_src/`` against the FMI 2.0 headers that the installed fmpy
+ships, and carries its sources so that ``fmpy compile`` can rebuild it elsewhere.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+SOURCE_FILES = ("model.c", "fmi2Functions.c")
+HEADER_FILES = ("model.h",)
+MODEL_IDENTIFIER = "Quadrotor"
+CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC", "-fvisibility=hidden")
+STATE_NAMES = ("x", "x_dot", "y", "y_dot", "z", "z_dot",
+               "phi", "phi_dot", "theta", "theta_dot", "psi", "psi_dot")
+INPUT_NAMES = ("omega1", "omega2", "omega3", "omega4")
+DISTURBANCE_NAMES = ("F_ext_x", "F_ext_y", "F_ext_z", "tau_ext_phi", "tau_ext_theta", "tau_ext_psi")
+
+
+class FMUBuildError(RuntimeError):
+    """The C compiler or the packaging of the FMU failed."""
+
+
+class PlantError(RuntimeError):
+    """An FMI call on the plant returned an error status (its log says why)."""
+
+
+def source_dir() -> Path:
+    """The directory holding the plant's C sources and modelDescription.xml."""
+    import fmu_src  # a data package: the C sources installed with the project
+
+    return Path(list(fmu_src.__path__)[0])
+
+
+def fmi_headers_dir() -> Path:
+    """FMI 2.0 headers shipped by the installed fmpy (fmpy/c-code)."""
+    import fmpy
+
+    d = Path(fmpy.__file__).parent / "c-code"
+    if not (d / "fmi2Functions.h").is_file():
+        raise FMUBuildError(f"fmpy at {d.parent} ships no FMI 2.0 headers in c-code/")
+    return d
+
+
+def sources_digest() -> str:
+    """Hash of the sources and build flags: names the cached FMU, so edits force a rebuild."""
+    h = hashlib.sha256()
+    src = source_dir()
+    for name in (*SOURCE_FILES, *HEADER_FILES, "modelDescription.xml"):
+        h.update(name.encode())
+        h.update((src / name).read_bytes())
+    h.update(" ".join(CFLAGS).encode())
+    return h.hexdigest()[:16]
+
+
+def platform_dir() -> str:
+    import fmpy
+
+    return fmpy.platform
+
+
+def build_fmu(output: str | os.PathLike, cc: str | None = None) -> Path:
+    """Compile the plant and write a co-simulation + model-exchange FMU with its sources."""
+    output = Path(output)
+    src = source_dir()
+    cc = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise FMUBuildError("no C compiler found: install gcc or set CC")
+    with tempfile.TemporaryDirectory() as tmp:
+        lib = Path(tmp) / f"{MODEL_IDENTIFIER}.so"
+        cmd = [cc, *CFLAGS, "-shared", "-I", str(src), "-I", str(fmi_headers_dir()),
+               *(str(src / f) for f in SOURCE_FILES), "-o", str(lib), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise FMUBuildError(f"compiling the plant failed:\n{' '.join(cmd)}\n{proc.stderr}")
+        output.parent.mkdir(parents=True, exist_ok=True)
+        partial = output.with_name(output.name + ".part")
+        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+            z.write(src / "modelDescription.xml", "modelDescription.xml")
+            z.write(lib, f"binaries/{platform_dir()}/{MODEL_IDENTIFIER}.so")
+            for f in (*SOURCE_FILES, *HEADER_FILES):
+                z.write(src / f, f"sources/{f}")
+        partial.replace(output)  # atomic: a concurrent reader never sees half an FMU
+    return output
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
+
+
+def default_fmu_path() -> Path:
+    """Where the FMU for the installed sources lives once built (keyed by their hash)."""
+    return cache_dir() / f"{MODEL_IDENTIFIER}-{sources_digest()}.fmu"
+
+
+def ensure_fmu(path: str | os.PathLike | None = None) -> Path:
+    """The given FMU, or the cached build of the installed sources, built on first use."""
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"FMU not found: {p}")
+        return p
+    p = default_fmu_path()
+    if not p.is_file():
+        build_fmu(p)
+    return p
+
+
+def validate(path: str | os.PathLike, hover_seconds: float = 2.0) -> list[str]:
+    """fmpy's validation of the model description plus a short hover simulation.
+
+    Returns the problems found; an empty list means the FMU is usable."""
+    from fmpy.validation import validate_fmu
+
+    problems = [str(p) for p in validate_fmu(str(path))]
+    if problems:
+        return problems
+    try:
+        with Plant(path) as plant:
+            x0 = plant.state().copy()
+            hover = plant.get_real(["omega_hover"])[0]
+            u = np.full(4, hover)
+            for _ in range(int(round(hover_seconds / 0.05))):
+                plant.step(u, 0.05)
+            drift = float(np.max(np.abs(plant.state() - x0)))
+            if drift > 1e-9:
+                problems.append(f"hover at omega_hover drifts by {drift:.3g} in {hover_seconds} s")
+    except Exception as exc:  # any failure to load or step is a problem to report
+        problems.append(f"hover simulation failed: {exc}")
+    return problems
+
+
+@dataclass
+class LogRecord:
+    status: int
+    category: str
+    message: str
+
+
+class Plant:
+    """The FMU as a co-simulation slave, with the per-step calls made through preallocated
+    ctypes arrays (fmpy's convenience calls cost about twice as much per step).
+
+    Messages the FMU logs are kept in ``log``; an error status raises ``PlantError`` with
+    the FMU's last message."""
+
+    def __init__(self, path: str | os.PathLike, parameters: Mapping[str, float] | None = None,
+                 initial_state: Sequence[float] | Mapping[str, float] | None = None,
+                 start_time: float = 0.0, instance_name: str = "plant"):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+        from fmpy.fmi2 import calloc, free
+
+        self.path = Path(path)
+        self.md = read_model_description(str(self.path))
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.variables = {v.name: v for v in self.md.modelVariables}
+        self.log: list[LogRecord] = []
+        self._unzipdir = extract(str(self.path))
+
+        def _logger(env, instance, status, category, message):
+            self.log.append(LogRecord(int(status), (category or b"").decode(errors="replace"),
+                                      (message or b"").decode(errors="replace")))
+
+        self._callbacks = fmi2CallbackFunctions()
+        self._callbacks.logger = fmi2CallbackLoggerTYPE(_logger)
+        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzipdir,
+                                modelIdentifier=self.md.coSimulation.modelIdentifier,
+                                instanceName=instance_name)
+        self._freed = False
+        try:
+            self._slave.instantiate(callbacks=self._callbacks)
+        except Exception as exc:
+            self._slave.freeLibrary()
+            shutil.rmtree(self._unzipdir, ignore_errors=True)
+            self._freed = True
+            raise PlantError(f"cannot instantiate {self.path}: {exc}; {self.last_message()}") from None
+        self._c = self._slave.component
+        dll = self._slave.dll
+        self._setReal = dll["fmi2SetReal"]
+        self._getReal = dll["fmi2GetReal"]
+        self._doStep = dll["fmi2DoStep"]
+        vrp, dp = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double)
+        self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
+        self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
+        self._doStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+        for f in (self._setReal, self._getReal, self._doStep):
+            f.restype = ctypes.c_int
+        self._vr_u = (ctypes.c_uint * 4)(*[self.vr[n] for n in INPUT_NAMES])
+        self._vr_d = (ctypes.c_uint * 6)(*[self.vr[n] for n in DISTURBANCE_NAMES])
+        self._vr_x = (ctypes.c_uint * 12)(*[self.vr[n] for n in STATE_NAMES])
+        self._u = np.zeros(4)
+        self._dist = np.zeros(6)
+        self._x = np.zeros(12)
+        self._u_p = self._u.ctypes.data_as(dp)
+        self._d_p = self._dist.ctypes.data_as(dp)
+        self._x_p = self._x.ctypes.data_as(dp)
+        self.time = start_time
+        try:
+            self._check(self._raw("fmi2SetupExperiment", start_time), "fmi2SetupExperiment")
+            if parameters:
+                self.set_real(dict(parameters))
+            if initial_state is not None:
+                if isinstance(initial_state, Mapping):
+                    self.set_real(dict(initial_state))
+                else:
+                    x0 = np.asarray(initial_state, dtype=float)
+                    if x0.shape != (12,):
+                        raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
+                                         f"got shape {x0.shape}")
+                    self.set_real(dict(zip(STATE_NAMES, x0)))
+            self._check(self._raw("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+            self._check(self._raw("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
+        except BaseException:
+            self.close()
+            raise
+
+    def _raw(self, name: str, *args) -> int:
+        f = self._slave.dll[name]
+        if name == "fmi2SetupExperiment":
+            f.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_double,
+                          ctypes.c_int, ctypes.c_double]
+            args = (0, 0.0, args[0], 0, 0.0)
+        else:
+            f.argtypes = [ctypes.c_void_p]
+        f.restype = ctypes.c_int
+        return f(self._c, *args)
+
+    def last_message(self) -> str:
+        errs = [r.message for r in self.log if r.status >= 3]
+        return errs[-1] if errs else (self.log[-1].message if self.log else "no message logged")
+
+    def _check(self, status: int, call: str) -> None:
+        if status > 1:  # discard, error or fatal
+            raise PlantError(f"{call} returned status {status} at t = {self.time:g} s: {self.last_message()}")
+
+    def set_real(self, values: Mapping[str, float]) -> None:
+        """Set variables by name (parameters and initial state before initialisation)."""
+        unknown = [k for k in values if k not in self.vr]
+        if unknown:
+            raise KeyError(f"the FMU has no variable {unknown[0]!r}")
+        n = len(values)
+        vrs = (ctypes.c_uint * n)(*[self.vr[k] for k in values])
+        vals = (ctypes.c_double * n)(*[float(v) for v in values.values()])
+        self._check(self._setReal(self._c, vrs, n, vals), "fmi2SetReal")
+
+    def get_real(self, names: Iterable[str]) -> np.ndarray:
+        names = list(names)
+        n = len(names)
+        vrs = (ctypes.c_uint * n)(*[self.vr[k] for k in names])
+        vals = (ctypes.c_double * n)()
+        self._check(self._getReal(self._c, vrs, n, vals), "fmi2GetReal")
+        return np.array(vals[:])
+
+    def parameters(self) -> dict[str, float]:
+        names = [v.name for v in self.md.modelVariables if v.causality in ("parameter", "calculatedParameter")]
+        return dict(zip(names, self.get_real(names)))
+
+    def state(self) -> np.ndarray:
+        """The 12 states in the paper's order (a view refreshed by each call)."""
+        self._check(self._getReal(self._c, self._vr_x, 12, self._x_p), "fmi2GetReal")
+        return self._x
+
+    def set_disturbance(self, d: np.ndarray) -> None:
+        self._dist[:] = d
+        self._check(self._setReal(self._c, self._vr_d, 6, self._d_p), "fmi2SetReal")
+
+    def step(self, u: np.ndarray, h: float) -> None:
+        """Hold the rotor commands u over [t, t + h] and advance the plant."""
+        self._u[:] = u
+        self._check(self._setReal(self._c, self._vr_u, 4, self._u_p), "fmi2SetReal")
+        self._check(self._doStep(self._c, self.time, h, 1), "fmi2DoStep")
+        self.time += h
+
+    def close(self) -> None:
+        if self._freed:
+            return
+        self._freed = True
+        try:
+            self._slave.fmi2FreeInstance(self._c)
+        finally:
+            self._slave.freeLibrary()
+            shutil.rmtree(self._unzipdir, ignore_errors=True)
+
+    def __enter__(self) -> "Plant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -1,0 +1,19 @@
+"""Shared fixtures: one FMU built from the sources per test session."""
+from __future__ import annotations
+
+import pytest
+
+from cosim import fmu as fmu_mod
+
+
+@pytest.fixture(scope="session")
+def fmu_path(tmp_path_factory):
+    """A fresh build of fmu_src/ (tests exercise the build itself as well as the plant)."""
+    return fmu_mod.build_fmu(tmp_path_factory.mktemp("fmu") / "Quadrotor.fmu")
+
+
+@pytest.fixture(scope="session")
+def model(fmu_path):
+    from controller import QuadrotorModel
+
+    return QuadrotorModel.from_fmu(fmu_path)
