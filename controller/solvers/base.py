@@ -1,0 +1,39 @@
+"""The one small interface every QP back-end implements."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.qp import QPData
+
+BIG = 1e20  # stands for an infinite bound in back-ends that want finite numbers
+
+
+@dataclass
+class QPResult:
+    z: np.ndarray | None
+    ok: bool
+    status: str
+    iterations: int
+    objective: float
+    solve_time: float  # seconds spent inside the solver call
+
+
+class QPSolver:
+    """Set up once with the constant H, A and variable bounds; solve per step with new f, lo, hi."""
+
+    name = "base"
+
+    def setup(self, qp: QPData) -> None:
+        raise NotImplementedError
+
+    def solve(self, f: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPResult:
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Forget warm-start information (the next solve is cold)."""
+
+
+def finite(b: np.ndarray) -> np.ndarray:
+    return np.clip(b, -BIG, BIG)

@@ -1,0 +1,60 @@
+"""QP solvers carried by CasADi's conic interface: qpOASES (the paper's solver), HPIPM,
+proxQP, HiGHS. The conic object is built once; qpOASES hot-starts between calls unless
+``cold=True``, which rebuilds it every step (the paper's setting, for its comparison)."""
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+
+from controller.qp import QPData
+from controller.solvers.base import QPResult, QPSolver, finite
+
+PLUGIN_OPTIONS = {
+    "qpoases": {"printLevel": "none", "error_on_fail": False, "sparse": False},
+    "hpipm": {"error_on_fail": False},
+    "proxqp": {"error_on_fail": False},
+    "highs": {"error_on_fail": False, "highs": {"output_flag": False}},
+}
+
+
+class CasadiConicSolver(QPSolver):
+    def __init__(self, plugin: str = "qpoases", cold: bool = False, **options):
+        self.plugin = plugin
+        self.name = plugin + ("_cold" if cold else "")
+        self.cold = cold
+        self.options = {**PLUGIN_OPTIONS.get(plugin, {"error_on_fail": False}), **options}
+
+    def setup(self, qp: QPData) -> None:
+        self.qp = qp
+        self.H = ca.DM(qp.H)
+        self.A = ca.DM(qp.A)
+        self.lbx = ca.DM(finite(qp.z_lb))
+        self.ubx = ca.DM(finite(qp.z_ub))
+        self._solver = None
+        self._last = None
+
+    def _make(self):
+        return ca.conic("mpc_qp", self.plugin, {"h": self.H.sparsity(), "a": self.A.sparsity()}, self.options)
+
+    def solve(self, f, lo, hi) -> QPResult:
+        t0 = time.perf_counter()
+        if self._solver is None or self.cold:
+            self._solver = self._make()
+        args = dict(h=self.H, g=f, a=self.A, lba=finite(lo), uba=finite(hi), lbx=self.lbx, ubx=self.ubx)
+        if self._last is not None and not self.cold:
+            args.update(x0=self._last["x"], lam_x0=self._last["lam_x"], lam_a0=self._last["lam_a"])
+        sol = self._solver(**args)
+        dt = time.perf_counter() - t0
+        stats = self._solver.stats()
+        ok = bool(stats.get("success", False))
+        self._last = sol if ok else None
+        iters = stats.get("iter_count", stats.get("n_iter", 0)) or 0
+        return QPResult(np.array(sol["x"]).ravel() if ok else None, ok,
+                        "optimal" if ok else str(stats.get("return_status", "failed")), int(iters),
+                        float(sol["cost"]) if ok else np.nan, dt)
+
+    def reset(self) -> None:
+        self._solver = None
+        self._last = None

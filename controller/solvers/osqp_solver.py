@@ -1,0 +1,130 @@
+"""OSQP (ADMM) on a rescaled problem, matrices set up once, warm-started and polished.
+
+Unscaled, this QP defeats OSQP (rotor deviations in rad/s, positions in m, a weak input
+weight): at default tolerances it stops at the iteration limit or off the exact solvers by
+up to 20 rad/s. Two changes make it usable:
+- a change of variables z = L^-T w with H = L L' turns the Hessian into the identity, and the
+  constraint rows are then normalised to unit length;
+- the exact-penalty slack (linear weight ~1e7) is as hard for ADMM, so OSQP solves the hard
+  QP (no slack columns) and only when that is infeasible the soft one.
+Measured over 200 closed-loop QPs of the paper's steps: the parametrized QP agrees with DAQP
+within 1e-3 rad/s (polishing finds the active set); the full QP at eps 1e-5 stays up to
+0.08 rad/s away on 23 of 200 (eps 1e-6 does not converge on all within 50,000 iterations).
+The cost: dense rows after the change of variables, and thousands of ADMM iterations where an
+active-set method needs a handful: ~4 ms (parametrized) and ~120 ms (full) median per solve."""
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import cholesky, solve_triangular
+
+from controller.qp import QPData
+from controller.solvers.base import BIG, QPResult, QPSolver
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """OSQP's C code prints 'Polishing not needed ...' even with verbose=False."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+class _Scaled:
+    """min 1/2 z'Hz + f'z, l <= [I; A] z <= u, solved by OSQP in w = L' z with unit rows."""
+
+    def __init__(self, H, A, z_lb, z_ub, settings):
+        import osqp
+
+        n = H.shape[0]
+        L = cholesky(H, lower=True)
+        self.M = solve_triangular(L, np.eye(n), lower=True).T          # z = M w
+        Aw = np.vstack([np.eye(n), A]) @ self.M
+        self.rn = np.linalg.norm(Aw, axis=1)
+        self.rn[self.rn == 0] = 1.0
+        self.A = sp.csc_matrix(Aw / self.rn[:, None])
+        self.n, self.settings, self._osqp = n, settings, osqp
+        self.l = np.concatenate([z_lb, np.zeros(A.shape[0])])
+        self.u = np.concatenate([z_ub, np.zeros(A.shape[0])])
+        self.solver = None
+
+    def solve(self, f, lo, hi):
+        n = self.n
+        self.l[n:], self.u[n:] = lo, hi
+        l = np.clip(self.l, -BIG, BIG) / self.rn
+        u = np.clip(self.u, -BIG, BIG) / self.rn
+        q = self.M.T @ f
+        if self.solver is None:
+            self.solver = self._osqp.OSQP()
+            self.solver.setup(sp.eye(n, format="csc"), q, self.A, l, u, **self.settings)
+        else:
+            self.solver.update(q=q, l=l, u=u)
+        with _quiet_stdout():
+            res = self.solver.solve()
+        status = str(res.info.status).lower()
+        ok = status.startswith("solved") and "inaccurate" not in status
+        return (self.M @ res.x if ok else None), ok, status, int(res.info.iter)
+
+
+class OsqpSolver(QPSolver):
+    name = "osqp"
+    # eps 1e-6 leaves some full (202-variable) QPs at the iteration limit; 1e-5 converges on all
+    DEFAULTS = dict(eps_abs=1e-5, eps_rel=1e-5, polishing=True, max_iter=50000, verbose=False,
+                    warm_starting=True)
+
+    def __init__(self, **settings):
+        self.settings = {**self.DEFAULTS, **settings}
+
+    def setup(self, qp: QPData) -> None:
+        self.qp = qp
+        self.ns = qp.n_slack
+        self.nv = qp.H.shape[0] - self.ns
+        self._soft = None
+        if self.ns:
+            # the soft QP stacks [upper angle rows (-s); lower angle rows (+s); the rest]
+            self.n_ang = (qp.angle_rows.stop - qp.angle_rows.start) // 2
+            A_hard = np.vstack([qp.A[:self.n_ang, :self.nv], qp.A[2 * self.n_ang:, :self.nv]])
+        else:
+            A_hard = qp.A
+        self._hard = _Scaled(qp.H[:self.nv, :self.nv], A_hard, qp.z_lb[:self.nv], qp.z_ub[:self.nv],
+                             self.settings)
+
+    def solve(self, f, lo, hi) -> QPResult:
+        qp, na = self.qp, getattr(self, "n_ang", 0)
+        t0 = time.perf_counter()
+        if self.ns:
+            lo_h = np.concatenate([lo[na:2 * na], lo[2 * na:]])
+            hi_h = np.concatenate([hi[:na], hi[2 * na:]])
+            v, ok, status, iters = self._hard.solve(f[:self.nv], lo_h, hi_h)
+            z = None if v is None else np.concatenate([v, np.zeros(self.ns)])
+            if not ok and "infeasible" in status:
+                if self._soft is None:
+                    self._soft = _Scaled(qp.H, qp.A, qp.z_lb, qp.z_ub, self.settings)
+                z, ok, status, it2 = self._soft.solve(f, lo, hi)
+                iters += it2
+        else:
+            z, ok, status, iters = self._hard.solve(f, lo, hi)
+        dt = time.perf_counter() - t0
+        return QPResult(z, ok, status, iters, float(0.5 * z @ qp.H @ z + f @ z) if ok else np.nan, dt)
+
+    def reset(self) -> None:
+        self._hard.solver = None
+        if self._soft is not None:
+            self._soft.solver = None

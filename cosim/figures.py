@@ -1,0 +1,90 @@
+"""The paper's Figures 2-5 from result CSVs: full MPC red, parametrized blue, references dotted."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cosim.results import Table, read_csv  # noqa: E402
+
+COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
+LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
+
+
+def _load(out: Path) -> dict[str, Table]:
+    runs = {c: read_csv(out / f"{c}.csv") for c in ("full", "parametrized") if (out / f"{c}.csv").is_file()}
+    if not runs:
+        raise FileNotFoundError(f"{out}: no full.csv or parametrized.csv to plot")
+    return runs
+
+
+def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref=True):
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.6 * len(names)), sharex=True)
+    axes = np.atleast_1d(axes)
+    for ax, name, ylab, scale in zip(axes, names, ylabels, scales):
+        first = next(iter(runs.values()))
+        if ref and f"{name}_ref" in first:
+            ax.plot(first["time"], first[f"{name}_ref"] * scale, "k:", lw=1.5, label="reference")
+        for c, tab in runs.items():
+            ax.plot(tab["time"], tab[name] * scale, color=COLORS[c], lw=1.2, label=LABELS[c])
+        if limits is not None:
+            for lim in limits:
+                ax.axhline(lim, color="k", ls="--", lw=1)
+        ax.set_ylabel(ylab)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float = 250.0) -> list[Path]:
+    """Write fig2a_xy.png, fig2b_z_psi.png, fig3_angles.png, fig4_solve_time.png, fig5_rotors.png."""
+    out = Path(out)
+    runs = _load(out)
+    files = [
+        _pair(runs, ["x", "y"], ["x [m]", "y [m]"], "Fig. 2a: positions x and y", out / "fig2a_xy.png"),
+        _pair(runs, ["z", "psi"], ["z [m]", "psi [deg]"], "Fig. 2b: altitude z and yaw psi",
+              out / "fig2b_z_psi.png", scales=(1.0, 180 / np.pi)),
+        _pair(runs, ["phi", "theta"], ["phi [deg]", "theta [deg]"],
+              f"Fig. 3: roll and pitch, limits +-{angle_limit_deg:g} deg dashed", out / "fig3_angles.png",
+              scales=(180 / np.pi, 180 / np.pi), limits=(-angle_limit_deg, angle_limit_deg), ref=False),
+    ]
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for c, tab in runs.items():
+        ax.semilogy(tab["time"], np.maximum(tab["step_time"], 1e-7) * 1e3, color=COLORS[c], lw=0.8,
+                    label=f"{LABELS[c]} (median {np.median(tab['step_time']) * 1e3:.3g} ms)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("controller time per iteration [ms]")
+    ax.set_title("Fig. 4: computation time of each MPC iteration")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "fig4_solve_time.png", dpi=110)
+    plt.close(fig)
+    files.append(out / "fig4_solve_time.png")
+
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+    for i, ax in enumerate(axes.ravel()):
+        for c, tab in runs.items():
+            ax.plot(tab["time"], tab[f"omega{i + 1}"], color=COLORS[c], lw=1.0, label=LABELS[c])
+        for lim in (0.0, omega_max):
+            ax.axhline(lim, color="k", ls="--", lw=1)
+        ax.set_ylabel(f"omega{i + 1} [rad/s]")
+        ax.grid(True, alpha=0.3)
+        if i >= 2:
+            ax.set_xlabel("time [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"Fig. 5: rotor speed commands, limits 0 and {omega_max:g} rad/s dashed")
+    fig.tight_layout()
+    fig.savefig(out / "fig5_rotors.png", dpi=110)
+    plt.close(fig)
+    files.append(out / "fig5_rotors.png")
+    return files

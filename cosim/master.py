@@ -1,0 +1,122 @@
+"""The fixed-step master algorithm: at each tau_s read the plant's 12 states, ask the MPC for
+rotor speeds, hold them over the step, doStep the FMU. Records everything into preallocated
+arrays; a failure or Ctrl-C part-way keeps what was recorded and says when and why."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from controller import MPC, QuadrotorModel
+from cosim.fmu import Plant, PlantError
+from cosim.scenario import Scenario
+
+CONTROLLERS = ("full", "parametrized")
+
+
+@dataclass
+class RunResult:
+    """One controller's closed loop: row k holds t_k, the references, the state at t_k, the
+    command applied over [t_k, t_k + tau_s) and what the controller reported."""
+    controller: str
+    scenario: Scenario
+    solver: str
+    t: np.ndarray
+    ref: np.ndarray          # (n, 4) x, y, z [m], psi [rad]
+    x: np.ndarray            # (n, 12)
+    u: np.ndarray            # (n, 4) [rad/s]
+    step_time: np.ndarray    # controller wall time per step [s]
+    solve_time: np.ndarray   # of which inside the QP solver [s]
+    plant_time: np.ndarray   # FMU set + doStep + get [s]
+    iterations: np.ndarray
+    status: list
+    slack: np.ndarray        # [rad]
+    fallback: np.ndarray     # bool
+    completed: bool = True
+    stop_reason: str = "completed"
+    stop_time: float | None = None
+    wall_time: float = 0.0
+    n_variables: int = 0
+    config: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+class MasterAlgorithm:
+    """Co-simulate one scenario with one controller ('full' or 'parametrized') on the FMU."""
+
+    def __init__(self, fmu_path: str | Path, scenario: Scenario, controller: str, solver: str | None = None,
+                 progress: Callable[[int, int], None] | None = None):
+        if controller not in CONTROLLERS:
+            raise ValueError(f"controller = {controller!r}: allowed {', '.join(CONTROLLERS)}")
+        self.fmu_path = Path(fmu_path)
+        self.scenario = scenario
+        self.controller = controller
+        self.config = scenario.mpc_config(controller, solver)
+        self.progress = progress
+        # the controller's model: the FMU's parameters plus the scenario's [model] overrides;
+        # the plant gets [plant] overrides, so a mismatch is one line of the scenario
+        self.model = QuadrotorModel.from_fmu(self.fmu_path, scenario.model)
+        self.lin = self.model.discretize(scenario.tau_s)
+        self.mpc = MPC(self.lin, self.config)
+
+    def run(self) -> RunResult:
+        sc, mpc = self.scenario, self.mpc
+        n, tau = sc.n_steps, sc.tau_s
+        t = sc.times()
+        ref = sc.reference_array(t)
+        N = mpc.N
+        if sc.preview:  # the reference over the horizon: rows k+1..k+N, held at the end
+            t_prev = (np.arange(n)[:, None] + np.arange(1, N + 1)[None, :]) * tau
+            ref_prev = sc.reference_array(t_prev.ravel()).reshape(n, N, 4)
+        dist = sc.disturbance_array(t)
+        # set the FMU's disturbance inputs only when they change
+        dist_changes = np.r_[np.any(dist[0] != 0), np.any(dist[1:] != dist[:-1], axis=1)]
+        X, U = np.full((n, 12), np.nan), np.full((n, 4), np.nan)
+        step_t, solve_t, plant_t = np.zeros(n), np.zeros(n), np.zeros(n)
+        iters, slack, fb = np.zeros(n, dtype=int), np.zeros(n), np.zeros(n, dtype=bool)
+        status = [""] * n
+        reason, completed = "completed", True
+        every = max(1, n // 100)
+        wall0 = time.perf_counter()
+        perf = time.perf_counter_ns
+        try:
+            with Plant(self.fmu_path, parameters=sc.plant, initial_state=sc.initial_state) as plant:
+                for k in range(n):
+                    X[k] = plant.state()
+                    u = mpc.step(X[k], ref_prev[k] if sc.preview else ref[k])
+                    info = mpc.last
+                    U[k] = u
+                    step_t[k], solve_t[k], iters[k] = info.step_time, info.solve_time, info.iterations
+                    slack[k], fb[k], status[k] = info.slack, info.fallback, info.status
+                    p0 = perf()
+                    if dist_changes[k]:
+                        plant.set_disturbance(dist[k])
+                    plant.step(u, tau)
+                    plant_t[k] = (perf() - p0) * 1e-9
+                    if self.progress and k % every == 0:
+                        self.progress(k, n)
+        except PlantError as exc:
+            completed, reason = False, f"plant error: {exc}"
+        except KeyboardInterrupt:
+            completed, reason = False, "interrupted (Ctrl-C)"
+        except Exception as exc:  # keep what was recorded, say why it stopped
+            completed, reason = False, f"{type(exc).__name__}: {exc}"
+        wall = time.perf_counter() - wall0
+        m = int(np.count_nonzero(~np.isnan(U[:, 0])))  # rows with a state and the command applied from it
+        if self.progress and completed:
+            self.progress(n, n)
+        cfg = {f: getattr(self.config, f) for f in self.config.__dataclass_fields__}
+        cfg["parametrization"] = (None if self.config.parametrization is None
+                                  else {f: getattr(self.config.parametrization, f)
+                                        for f in self.config.parametrization.__dataclass_fields__})
+        cfg["delta_min"], cfg["delta_max"], cfg["u_max"] = mpc.delta_min, mpc.delta_max, mpc.u_max
+        return RunResult(controller=self.controller, scenario=sc, solver=self.config.solver, t=t[:m], ref=ref[:m],
+                         x=X[:m], u=U[:m], step_time=step_t[:m], solve_time=solve_t[:m], plant_time=plant_t[:m],
+                         iterations=iters[:m], status=status[:m], slack=slack[:m], fallback=fb[:m],
+                         completed=completed, stop_reason=reason, stop_time=None if completed else float(m * tau),
+                         wall_time=wall, n_variables=mpc.n_variables, config=cfg)

@@ -1,0 +1,362 @@
+"""Scenario files (TOML): schema, validation, reference and disturbance signals.
+
+Everything is checked before anything runs; a problem raises ScenarioError naming the file,
+the key and the allowed range."""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller import ExponentialBasis, MPCConfig
+from controller.model import STATE_NAMES, QuadrotorParameters
+
+CHANNELS = ("x", "y", "z", "psi")
+UNITS = {"x": "m", "y": "m", "z": "m", "psi": "rad"}
+FORCE_AXES = ("x", "y", "z")
+TORQUE_AXES = ("phi", "theta", "psi")
+PARAMETER_NAMES = tuple(QuadrotorParameters.__dataclass_fields__)
+PLANT_ONLY = ("tau_rotor", "max_step")  # FMU parameters the controller's model does not have
+
+
+class ScenarioError(ValueError):
+    """A scenario file is unusable; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Reference:
+    """One regulated output's reference: steps, ramps or waypoints (all piecewise linear in t)."""
+    kind: str
+    initial: float
+    points: tuple  # steps: ((t, value), ...); ramps: ((t0, t1, value), ...); waypoints: ((t, value), ...)
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        y = np.full(t.shape, self.initial)
+        if self.kind == "steps":
+            for ts, v in self.points:
+                y = np.where(t >= ts - 1e-9, v, y)
+        elif self.kind == "ramps":
+            current = self.initial
+            for t0, t1, v in self.points:
+                frac = np.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+                y = np.where(t >= t0, current + frac * (v - current), y)
+                current = v
+        else:  # waypoints
+            ts = np.array([p[0] for p in self.points])
+            vs = np.array([p[1] for p in self.points])
+            y = np.where(t < ts[0], self.initial, np.interp(t, ts, vs))
+        return y
+
+    def step_events(self) -> list[tuple[float, float, float]]:
+        """(time, from, to) of each step, for rise and settling times."""
+        if self.kind != "steps":
+            return []
+        out, prev = [], self.initial
+        for ts, v in self.points:
+            if v != prev:
+                out.append((ts, prev, v))
+            prev = v
+        return out
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    kind: str      # force | torque
+    axis: str
+    shape: str     # step | gust (1 - cos)
+    start: float
+    duration: float
+    amplitude: float
+
+    @property
+    def index(self) -> int:
+        """Position in the FMU's disturbance vector (F_ext_x..z, tau_ext_phi..psi)."""
+        return (FORCE_AXES.index(self.axis) if self.kind == "force" else 3 + TORQUE_AXES.index(self.axis))
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        s = (t - self.start) / self.duration if math.isfinite(self.duration) else np.zeros_like(t)
+        inside = (t >= self.start - 1e-9) & (s < 1.0)
+        if self.shape == "step":
+            return np.where(inside, self.amplitude, 0.0)
+        return np.where(inside, 0.5 * self.amplitude * (1 - np.cos(2 * np.pi * s)), 0.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    duration: float
+    tau_s: float
+    references: dict
+    initial_state: np.ndarray
+    plant: dict
+    model: dict
+    disturbances: tuple
+    controller: dict          # MPCConfig fields common to both controllers
+    parametrization: dict     # ExponentialBasis fields
+    full_overrides: dict
+    parametrized_overrides: dict
+    preview: bool = False
+    source: str = ""
+    raw: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.tau_s))
+
+    def times(self) -> np.ndarray:
+        return np.arange(self.n_steps) * self.tau_s
+
+    def reference_array(self, t: np.ndarray) -> np.ndarray:
+        """(len(t), 4) references of x, y, z, psi."""
+        return np.stack([self.references[c](t) for c in CHANNELS], axis=1)
+
+    def disturbance_array(self, t: np.ndarray) -> np.ndarray:
+        """(len(t), 6): F_ext_x, F_ext_y, F_ext_z [N], tau_ext_phi, tau_ext_theta, tau_ext_psi [N m]."""
+        d = np.zeros((len(t), 6))
+        for dist in self.disturbances:
+            d[:, dist.index] += dist(t)
+        return d
+
+    def mpc_config(self, kind: str, solver: str | None = None) -> MPCConfig:
+        """The MPCConfig of the 'full' or 'parametrized' controller."""
+        fields_ = dict(self.controller)
+        fields_.update(self.full_overrides if kind == "full" else self.parametrized_overrides)
+        if solver:
+            fields_["solver"] = solver
+        par = ExponentialBasis(**self.parametrization) if kind == "parametrized" else None
+        try:
+            return MPCConfig(parametrization=par, **fields_).validated()
+        except ValueError as exc:
+            raise ScenarioError(f"{self.source}: [controller] {exc}") from None
+
+
+# ---------------------------------------------------------------- parsing and validation
+
+_TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller"}
+_SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
+_CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
+               "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
+               "soft_constraints": bool, "slack_weight": float}
+_BASIS = {"n_e": (int, list), "alpha": (float, list), "beta": float}
+
+
+class _Checker:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, msg: str):
+        raise ScenarioError(f"{self.source}: {key}: {msg}")
+
+    def table(self, value, key: str) -> dict:
+        if not isinstance(value, dict):
+            self.fail(key, f"must be a table, got {type(value).__name__}")
+        return value
+
+    def keys(self, table: dict, allowed, key: str):
+        for k in table:
+            if k not in allowed:
+                self.fail(f"{key}.{k}" if key else k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+    def number(self, value, key: str, lo=-math.inf, hi=math.inf, lo_open=False, integer=False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
+            self.fail(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
+        v = float(value)
+        if not math.isfinite(v) or v < lo or v > hi or (lo_open and v <= lo):
+            rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+            self.fail(key, f"= {value!r} is out of range {rng}")
+        return int(value) if integer else v
+
+    def typed(self, value, typ, key: str):
+        if typ is float:
+            return self.number(value, key)
+        if typ is int:
+            return self.number(value, key, integer=True)
+        if typ is bool and not isinstance(value, bool):
+            self.fail(key, f"must be true or false, got {value!r}")
+        if typ is str and not isinstance(value, str):
+            self.fail(key, f"must be a string, got {value!r}")
+        if typ is list and not isinstance(value, list):
+            self.fail(key, f"must be an array, got {value!r}")
+        return value
+
+
+def _reference(c: _Checker, tab: Any, ch: str, duration: float) -> Reference:
+    key = f"reference.{ch}"
+    tab = c.table(tab, key)
+    c.keys(tab, {"type", "initial", "steps", "ramps", "waypoints"}, key)
+    kind = tab.get("type", "steps")
+    if kind not in ("steps", "ramps", "waypoints"):
+        c.fail(f"{key}.type", f"= {kind!r}: allowed steps, ramps, waypoints")
+    lim = (-1e4, 1e4) if ch != "psi" else (-2 * math.pi, 2 * math.pi)
+    initial = c.number(tab.get("initial", 10.0 if ch == "z" else 0.0), f"{key}.initial", *lim)
+    for other in ("steps", "ramps", "waypoints"):
+        if other != kind and other in tab:
+            c.fail(f"{key}.{other}", f"does not go with type = {kind!r}")
+    raw = tab.get(kind, [])
+    if not isinstance(raw, list):
+        c.fail(f"{key}.{kind}", "must be an array of arrays")
+    width = 3 if kind == "ramps" else 2
+    points, last_t = [], -math.inf
+    for i, p in enumerate(raw):
+        k = f"{key}.{kind}[{i}]"
+        if not isinstance(p, list) or len(p) != width:
+            c.fail(k, f"must be [{'t_start, t_end, value' if width == 3 else 't, value'}]")
+        t0 = c.number(p[0], f"{k} time", 0.0, duration)
+        if t0 < last_t:
+            c.fail(k, f"times must not decrease (previous {last_t:g} s)")
+        if width == 3:
+            t1 = c.number(p[1], f"{k} end time", t0, duration)
+            if t1 <= t0:
+                c.fail(k, "end time must be after the start time")
+            points.append((t0, t1, c.number(p[2], f"{k} value", *lim)))
+            last_t = t1
+        else:
+            points.append((t0, c.number(p[1], f"{k} value", *lim)))
+            last_t = t0
+    if kind == "waypoints" and not points:
+        c.fail(f"{key}.waypoints", "needs at least one [t, value]")
+    return Reference(kind, initial, tuple(points))
+
+
+def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
+    """Validate a parsed TOML document and build the Scenario."""
+    c = _Checker(source)
+    c.keys(data, _TOP, "")
+    sc = c.table(data.get("scenario", {}), "scenario")
+    c.keys(sc, _SCENARIO, "scenario")
+    for k in ("duration",):
+        if k not in sc:
+            c.fail(f"scenario.{k}", "is required")
+    duration = c.number(sc["duration"], "scenario.duration", 0.0, 86400.0, lo_open=True)
+    tau_s = c.number(sc.get("tau_s", 0.05), "scenario.tau_s", 0.0, 1.0, lo_open=True)
+    if tau_s > duration:
+        c.fail("scenario.tau_s", f"= {tau_s} is longer than scenario.duration = {duration}")
+    if abs(duration / tau_s - round(duration / tau_s)) > 1e-9 * duration / tau_s:
+        c.fail("scenario.duration", f"= {duration} is not a whole number of tau_s = {tau_s} steps")
+    name = c.typed(sc.get("name", Path(source).stem), str, "scenario.name")
+    desc = c.typed(sc.get("description", ""), str, "scenario.description")
+    preview = c.typed(sc.get("preview", False), bool, "scenario.preview")
+
+    x0 = np.zeros(12)
+    x0[4] = 10.0
+    init = c.table(data.get("initial_state", {}), "initial_state")
+    c.keys(init, STATE_NAMES, "initial_state")
+    for k, v in init.items():
+        lim = 80.0 * math.pi / 180 if k in ("phi", "theta") else 1e4
+        x0[STATE_NAMES.index(k)] = c.number(v, f"initial_state.{k}", -lim, lim)
+
+    def params(section: str, allowed) -> dict:
+        tab = c.table(data.get(section, {}), section)
+        c.keys(tab, allowed, section)
+        out = {}
+        for k, v in tab.items():
+            lo_open = k in ("m", "l", "b", "Ixx", "Iyy", "Izz", "omega_max", "max_step")
+            out[k] = c.number(v, f"{section}.{k}", 0.0 if k != "g" else -100.0, 1e6, lo_open=lo_open)
+        return out
+
+    plant = params("plant", (*PARAMETER_NAMES, *PLANT_ONLY))
+    model = params("model", PARAMETER_NAMES)
+
+    refs_tab = c.table(data.get("reference", {}), "reference")
+    c.keys(refs_tab, CHANNELS, "reference")
+    refs = {ch: _reference(c, refs_tab.get(ch, {}), ch, duration) for ch in CHANNELS}
+
+    dists = []
+    raw_d = data.get("disturbance", [])
+    if not isinstance(raw_d, list):
+        c.fail("disturbance", "must be an array of tables ([[disturbance]])")
+    for i, d in enumerate(raw_d):
+        key = f"disturbance[{i}]"
+        d = c.table(d, key)
+        c.keys(d, {"kind", "axis", "shape", "start", "duration", "amplitude"}, key)
+        kind = d.get("kind")
+        if kind not in ("force", "torque"):
+            c.fail(f"{key}.kind", f"= {kind!r}: allowed force (inertial frame, N), torque (body frame, N m)")
+        axes = FORCE_AXES if kind == "force" else TORQUE_AXES
+        axis = d.get("axis")
+        if axis not in axes:
+            c.fail(f"{key}.axis", f"= {axis!r}: allowed {', '.join(axes)} for a {kind}")
+        shape = d.get("shape", "step")
+        if shape not in ("step", "gust"):
+            c.fail(f"{key}.shape", f"= {shape!r}: allowed step, gust")
+        start = c.number(d.get("start", 0.0), f"{key}.start", 0.0, duration)
+        if shape == "gust" and "duration" not in d:
+            c.fail(f"{key}.duration", "is required for a gust")
+        dur = c.number(d.get("duration", math.inf), f"{key}.duration", 0.0, math.inf, lo_open=True) \
+            if "duration" in d else math.inf
+        amp_lim = 20.0 if kind == "force" else 1.0
+        amp = c.number(d.get("amplitude", 0.0), f"{key}.amplitude", -amp_lim, amp_lim)
+        dists.append(Disturbance(kind, axis, shape, start, dur, amp))
+
+    ctl = c.table(data.get("controller", {}), "controller")
+    c.keys(ctl, {*_CONTROLLER, "parametrization", "full", "parametrized"}, "controller")
+
+    def ctl_fields(tab: dict, key: str) -> dict:
+        out = {}
+        for k, v in tab.items():
+            if k not in _CONTROLLER:
+                c.fail(f"{key}.{k}", f"unknown key (allowed: {', '.join(sorted(_CONTROLLER))})")
+            v = c.typed(v, _CONTROLLER[k], f"{key}.{k}")
+            if k in ("Q_y", "Q_u"):
+                if len(v) != 4:
+                    c.fail(f"{key}.{k}", f"needs 4 weights, got {len(v)}")
+                v = tuple(c.number(q, f"{key}.{k}[{j}]", 0.0, 1e9) for j, q in enumerate(v))
+            if k == "horizon":
+                c.number(v, f"{key}.horizon", 1, 1000, integer=True)
+            out[k] = v
+        return out
+
+    common = ctl_fields({k: v for k, v in ctl.items() if k not in ("parametrization", "full", "parametrized")},
+                        "controller")
+    full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
+    par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
+    basis = c.table(ctl.get("parametrization", {}), "controller.parametrization")
+    c.keys(basis, _BASIS, "controller.parametrization")
+    for k, v in basis.items():
+        if k == "beta":
+            c.number(v, "controller.parametrization.beta", 1.0, 1e3, lo_open=True)
+        elif k == "alpha":
+            for j, a in enumerate(v if isinstance(v, list) else [v]):
+                c.number(a, f"controller.parametrization.alpha[{j}]", 0.0, 100.0, lo_open=True)
+        elif k == "n_e":
+            for j, n in enumerate(v if isinstance(v, list) else [v]):
+                c.number(n, f"controller.parametrization.n_e[{j}]", 1, 20, integer=True)
+    basis = {k: (tuple(v) if isinstance(v, list) else v) for k, v in basis.items()}
+    s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
+                 initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
+                 parametrization=basis, full_overrides=full_o, parametrized_overrides=par_o,
+                 preview=preview, source=source, raw=data)
+    for kind in ("full", "parametrized"):
+        s.mpc_config(kind)  # every controller field checked before anything runs
+    return s
+
+
+def packaged_scenarios() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("cosim.scenarios").iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A packaged scenario by name ('paper') or a TOML file by path."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml" and not p.exists():
+        res = resources.files("cosim.scenarios") / f"{name_or_path}.toml"
+        if not res.is_file():
+            raise ScenarioError(f"no scenario {str(name_or_path)!r}: give a .toml file or one of "
+                                f"{', '.join(packaged_scenarios())}")
+        text, source = res.read_text(), f"{name_or_path}.toml"
+    else:
+        if not p.is_file():
+            raise ScenarioError(f"{p}: no such scenario file")
+        text, source = p.read_text(), str(p)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return parse_scenario(data, source)

@@ -1,0 +1,351 @@
+"""The MPC library: model against the FMU, prediction, QP, parametrization, solvers, errors."""
+from __future__ import annotations
+
+import ctypes
+import shutil
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Model
+
+from controller import MPC, ExponentialBasis, MPCConfig, QuadrotorModel, prediction_matrices, rotor_rate_limits
+from controller.qp import build_qp, selection
+from cosim.fmu import Plant
+
+DEG = np.pi / 180
+
+
+@pytest.fixture(scope="module")
+def lin(model):
+    return model.discretize(0.05)
+
+
+# ---------------------------------------------------------------- model against the FMU
+
+def test_casadi_dynamics_equal_fmu_model_exchange_derivatives(fmu_path, model):
+    md = read_model_description(str(fmu_path))
+    d = extract(str(fmu_path))
+    fmu = FMU2Model(guid=md.guid, unzipDirectory=d, modelIdentifier="Quadrotor")
+    fmu.instantiate()
+    fmu.setupExperiment(startTime=0)
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
+    fmu.enterContinuousTimeMode()
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (1000, 12)) * np.r_[[5, 2] * 3, [1.2, 5] * 3]
+    U = rng.uniform(0, 250, (1000, 4))
+    F = model.derivatives(X, U)
+    P = ctypes.POINTER(ctypes.c_double)
+    worst = 0.0
+    dx = np.zeros(12)
+    for x, u, f in zip(X, U, F):
+        xc = np.ascontiguousarray(x)
+        fmu.setReal([vr[f"omega{i}"] for i in range(1, 5)], list(u))
+        fmu.setContinuousStates(xc.ctypes.data_as(P), 12)
+        fmu.getDerivatives(dx.ctypes.data_as(P), 12)
+        worst = max(worst, float(np.max(np.abs(dx - f) / np.maximum(1.0, np.abs(f)))))
+    fmu.terminate()
+    fmu.freeInstance()
+    shutil.rmtree(d, ignore_errors=True)
+    assert worst < 1e-9, worst
+
+
+def test_parameters_come_from_the_model_description(fmu_path, model):
+    md = read_model_description(str(fmu_path))
+    start = {v.name: float(v.start) for v in md.modelVariables if v.causality == "parameter"}
+    assert model.params.m == start["m"] and model.params.Jr == start["Jr"]
+    heavy = QuadrotorModel.from_fmu(fmu_path, {"m": 0.6})
+    assert heavy.params.m == 0.6 and heavy.params.omega_hover > model.params.omega_hover
+    with pytest.raises(ValueError, match="unknown plant parameter 'mass'"):
+        QuadrotorModel.from_fmu(fmu_path, {"mass": 1.0})
+
+
+def test_hover_is_an_equilibrium_and_linearisation_has_the_papers_chains(model):
+    x_eq, u_eq = model.equilibrium()
+    assert np.max(np.abs(model.derivatives(x_eq, u_eq))) < 1e-12
+    Ac, Bc = model.linearize()
+    g = model.params.g
+    assert Ac[1, 8] == pytest.approx(g) and Ac[3, 6] == pytest.approx(-g)  # x <- theta, y <- -phi
+    assert np.all(Bc[5] > 0)                                               # z <- thrust
+    assert Bc[7, 3] > 0 > Bc[7, 1] and Bc[9, 2] > 0 > Bc[9, 0]             # roll, pitch torques
+
+
+def test_discrete_model_matches_finite_differences_of_fmu_do_step(fmu_path, model, lin):
+    """Central differences of one 50 ms doStep of the nonlinear FMU about hover."""
+    def step(x0, u):
+        with Plant(fmu_path, initial_state=x0) as p:
+            p.step(u, 0.05)
+            return p.state().copy()
+
+    A_fd = np.zeros((12, 12))
+    B_fd = np.zeros((12, 4))
+    for i in range(12):
+        h = 1e-4
+        e = np.zeros(12)
+        e[i] = h
+        A_fd[:, i] = (step(lin.x_eq + e, lin.u_eq) - step(lin.x_eq - e, lin.u_eq)) / (2 * h)
+    for j in range(4):
+        h = 1e-2
+        e = np.zeros(4)
+        e[j] = h
+        B_fd[:, j] = (step(lin.x_eq, lin.u_eq + e) - step(lin.x_eq, lin.u_eq - e)) / (2 * h)
+    assert np.max(np.abs(A_fd - lin.A)) < 1e-6
+    assert np.max(np.abs(B_fd - lin.B)) < 1e-6 * max(1.0, np.abs(lin.B).max())
+
+
+def test_discretize_refuses_a_non_equilibrium(model):
+    x = np.zeros(12)
+    x[8] = 0.1
+    with pytest.raises(ValueError, match="not an equilibrium"):
+        model.discretize(0.05, x_eq=x)
+    with pytest.raises(ValueError, match="tau_s"):
+        model.discretize(0.0)
+
+
+# ---------------------------------------------------------------- prediction and QP
+
+def test_prediction_equals_step_by_step_simulation(lin):
+    N = 50
+    Phi, Psi = prediction_matrices(lin.A, lin.B, N)
+    rng = np.random.default_rng(2)
+    x0, U = rng.normal(size=12), rng.normal(size=(N, 4))
+    pred = (Phi @ x0 + Psi @ U.ravel()).reshape(N, 12)
+    x, sim = x0, []
+    for u in U:
+        x = lin.A @ x + lin.B @ u
+        sim.append(x)
+    np.testing.assert_allclose(pred, np.array(sim), rtol=1e-10, atol=1e-10)
+
+
+def test_hessian_symmetric_positive_definite(lin):
+    for par in (None, ExponentialBasis()):
+        H = MPC(lin, MPCConfig(parametrization=par)).qp.H
+        assert np.array_equal(H, H.T)
+        assert np.linalg.eigvalsh(H).min() > 0
+
+
+def test_cost_matrices_reproduce_the_cost_function(lin):
+    """1/2 v'Hv + F'v + const equals sum ||C_r xi - y_d||_Qy^2 + ||u - u_eq||_Qu^2 (eqs. 7-13)."""
+    N = 10
+    mpc = MPC(lin, MPCConfig(horizon=N, parametrization=None, soft_constraints=False))
+    rng = np.random.default_rng(5)
+    xi = lin.x_eq + rng.normal(size=12) * 0.1
+    yd = rng.normal(size=(N, 4)) + [0, 0, 10, 0]
+    Phi, Psi = prediction_matrices(lin.A, lin.B, N)
+    Qy, Qu = np.diag([50, 50, 100, 100.0]), np.eye(4)
+
+    def J(v):
+        X = (Phi @ (xi - lin.x_eq) + Psi @ v).reshape(N, 12) + lin.x_eq
+        e = X[:, [0, 2, 4, 10]] - yd
+        return np.einsum("ij,jk,ik->", e, Qy, e) + np.einsum("ij,jk,ik->", v.reshape(N, 4), Qu, v.reshape(N, 4))
+
+    f = mpc.qp.Fd @ np.r_[xi - lin.x_eq, yd.ravel()] + mpc.qp.f_c
+    v1, v2 = rng.normal(size=4 * N), rng.normal(size=4 * N)
+    q = lambda v: 0.5 * v @ mpc.qp.H @ v + f @ v  # noqa: E731
+    assert (q(v1) - q(v2)) == pytest.approx(J(v1) - J(v2), rel=1e-9)
+
+
+def test_basis_matrix_follows_eq_22():
+    b = ExponentialBasis(n_e=2, alpha=0.1, beta=5)
+    lam = b.rates(4)[0]
+    assert lam == pytest.approx([-20.0, -2 / (0.1 * 6)])
+    P = b.matrix(50, 4, 0.05)
+    assert P.shape == (200, 8)
+    assert P[0:4].sum(axis=1) == pytest.approx(np.full(4, 2.0))          # i = 0: u(k) = sum p
+    assert P[4 * 3 + 2, 4] == pytest.approx(np.exp(-20 * 3 * 0.05))        # rotor 3, mode 1, i = 3
+    assert np.count_nonzero(P[:, :2][1::4]) == 0                           # rotor 1's columns only on rotor 1
+    with pytest.raises(ValueError, match="beta"):
+        ExponentialBasis(beta=1.0)
+    with pytest.raises(ValueError, match="alpha"):
+        ExponentialBasis(alpha=0)
+    with pytest.raises(ValueError, match="n_e"):
+        ExponentialBasis(n_e=0)
+
+
+def _closed_loop_states(fmu_path, lin, n=200, par=None):
+    """States visited by a closed loop through the paper's x/y/z steps (for solver comparisons)."""
+    mpc = MPC(lin, MPCConfig(parametrization=par))
+    refs, states, prevs = [], [], []
+    with Plant(fmu_path) as p:
+        for k in range(n):
+            t = k * 0.05
+            r = np.array([10.0 if t >= 0.5 else 0.0, 10.0 if t >= 3 else 0.0, 10.0 if t < 6 else 0.0, 0.0])
+            x = p.state().copy()
+            states.append(x)
+            refs.append(r)
+            prevs.append(mpc.u_prev.copy())
+            p.step(mpc.step(x, r), 0.05)
+    return states, refs, prevs
+
+
+@pytest.fixture(scope="module")
+def loop_full(fmu_path, lin):
+    return _closed_loop_states(fmu_path, lin)
+
+
+def _u0_sequence(lin, cfg, loop):
+    mpc = MPC(lin, cfg)
+    out = []
+    for x, r, up in zip(*loop):
+        mpc.u_prev = up
+        out.append(mpc.step(x, r))
+        assert mpc.last.ok, mpc.last.status
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def u0_full_daqp(lin, loop_full):
+    return _u0_sequence(lin, MPCConfig(parametrization=None, solver="daqp"), loop_full)
+
+
+@pytest.mark.parametrize("solver", ["qpoases", "proxqp"])
+def test_full_qp_back_ends_agree_on_u0(lin, loop_full, u0_full_daqp, solver):
+    other = _u0_sequence(lin, MPCConfig(parametrization=None, solver=solver), loop_full)
+    assert np.max(np.abs(u0_full_daqp - other)) < 1e-3
+
+
+def test_full_qp_osqp_is_close_but_not_exact(lin, loop_full, u0_full_daqp):
+    """ADMM on the 202-variable QP: measured up to 0.08 rad/s off at eps 1e-5 (see osqp_solver)."""
+    other = _u0_sequence(lin, MPCConfig(parametrization=None, solver="osqp"), loop_full)
+    d = np.max(np.abs(u0_full_daqp - other), axis=1)
+    assert d.max() < 0.2 and np.median(d) < 1e-3
+
+
+@pytest.mark.parametrize("solver", ["osqp", "qpoases", "proxqp"])
+def test_parametrized_qp_back_ends_agree_on_u0(lin, loop_full, solver):
+    par = ExponentialBasis()
+    ref = _u0_sequence(lin, MPCConfig(parametrization=par, solver="daqp"), loop_full)
+    other = _u0_sequence(lin, MPCConfig(parametrization=par, solver=solver), loop_full)
+    assert np.max(np.abs(ref - other)) < 1e-3
+
+
+def test_parametrized_optimum_is_the_full_qp_restricted_to_span_P(lin):
+    """Solve min over v = P p of the full QP by hand (unconstrained: a linear solve) and with
+    constraints inactive, compare with the reduced QP (eq. 25)."""
+    par = ExponentialBasis()
+    full = MPC(lin, MPCConfig(parametrization=None, soft_constraints=False))
+    red = MPC(lin, MPCConfig(parametrization=par, soft_constraints=False))
+    xi = lin.x_eq.copy()
+    r = np.array([0.05, -0.05, 10.02, 0.01])  # small move: no constraint active
+    u = red.step(xi, r)
+    P = red.P
+    f = full.qp.Fd @ np.r_[xi - lin.x_eq, np.tile(r, 50)] + full.qp.f_c
+    p = np.linalg.solve(P.T @ full.qp.H @ P, -P.T @ f)
+    np.testing.assert_allclose(u, lin.u_eq + (P @ p)[:4], atol=1e-8)
+
+
+def test_hard_constraints_hold_on_the_prediction(lin, loop_full):
+    for par in (None, ExponentialBasis()):
+        mpc = MPC(lin, MPCConfig(parametrization=par, soft_constraints=False))
+        for x, r, up in list(zip(*loop_full))[::10]:
+            mpc.u_prev = up
+            u = mpc.step(x, r)
+            if not mpc.last.ok:
+                continue  # the nonlinear plant may leave the box by a hair: the hard QP is then infeasible
+            ang = mpc.predict(x)[:, [6, 8]]
+            assert np.abs(ang).max() <= 5 * DEG + 1e-7
+            U = lin.u_eq + mpc.plan.reshape(50, 4)
+            assert U.min() >= -1e-7 and U.max() <= 250 + 1e-7
+            rates = np.diff(np.vstack([up, U]), axis=0)
+            assert rates.min() >= mpc.delta_min - 1e-7 and rates.max() <= mpc.delta_max + 1e-7
+
+
+def test_soft_constraints_are_exact_where_the_hard_qp_is_feasible(lin, loop_full):
+    for par in (None, ExponentialBasis()):
+        hard = MPC(lin, MPCConfig(parametrization=par, soft_constraints=False))
+        soft = MPC(lin, MPCConfig(parametrization=par, soft_constraints=True))
+        compared = 0
+        for x, r, up in zip(*loop_full):
+            hard.u_prev = soft.u_prev = up
+            uh, us = hard.step(x, r), soft.step(x, r)
+            if hard.last.ok:
+                compared += 1
+                assert np.max(np.abs(uh - us)) < 1e-6
+                assert soft.last.slack < 1e-9
+        assert compared > 150
+
+
+def test_soft_constraints_keep_flying_when_hard_is_infeasible(lin):
+    x = lin.x_eq.copy()
+    x[8] = 6 * DEG  # already outside the box: no hard solution exists
+    hard = MPC(lin, MPCConfig(soft_constraints=False))
+    hard.step(x, [0, 0, 10, 0])
+    assert not hard.last.ok and hard.last.fallback
+    soft = MPC(lin, MPCConfig())
+    u = soft.step(x, [0, 0, 10, 0])
+    assert soft.last.ok and not soft.last.fallback and soft.last.slack > 0
+    assert u[2] < u[0]  # pitches back: rotor 3 slower than rotor 1
+
+
+def test_fallback_applies_the_shifted_previous_plan(lin):
+    mpc = MPC(lin, MPCConfig(soft_constraints=False))
+    mpc.step(lin.x_eq, [1, 0, 10, 0])
+    plan = mpc.plan.copy()
+    x = lin.x_eq.copy()
+    x[6] = 10 * DEG
+    u = mpc.step(x, [1, 0, 10, 0])
+    assert mpc.last.fallback
+    np.testing.assert_allclose(u, np.clip(lin.u_eq + plan[4:8], 0, 250))
+
+
+def test_preview_reference(lin):
+    mpc = MPC(lin, MPCConfig())
+    const = mpc.step(lin.x_eq, [1, 0, 10, 0])
+    mpc.reset()
+    prev = mpc.step(lin.x_eq, np.tile([1, 0, 10, 0], (50, 1)))
+    np.testing.assert_allclose(const, prev)
+    mpc.reset()
+    late = np.tile([0, 0, 10, 0.0], (50, 1))
+    late[30:, 0] = 1.0
+    u_late = mpc.step(lin.x_eq, late)
+    assert abs(u_late[2] - u_late[0]) < abs(const[2] - const[0])  # a step seen later moves less now
+
+
+def test_rate_limits_from_rotor_physics(model):
+    lo, hi = rotor_rate_limits(model.params, 0.05)
+    p = model.params
+    assert hi == pytest.approx(p.d * (250 ** 2 - p.omega_hover ** 2) / p.Jr * 0.05)
+    assert lo == pytest.approx(-p.d * p.omega_hover ** 2 / p.Jr * 0.05)
+    assert -23 < lo < -22 and 12 < hi < 13.5
+
+
+# ---------------------------------------------------------------- invalid configuration
+
+@pytest.mark.parametrize("field,value,match", [
+    ("horizon", 0, "horizon"), ("horizon", 2.5, "horizon"), ("Q_y", (1, 2, 3), "Q_y"),
+    ("Q_u", (1, 1, 0, 1), "Q_u"), ("Q_u", np.diag([1, 1, 1, -1.0]), "Q_u"), ("Q_y", (1, -1, 1, 1), "Q_y"),
+    ("u_max", -1.0, "u_max"), ("u_min", -5.0, "u_min"), ("angle_limit_deg", 0, "angle_limit_deg"),
+    ("delta_max", 0.0, "delta_max"), ("delta_min", 1.0, "delta_min"), ("solver", "gurobi", "solver"),
+    ("parametrization", "exp", "parametrization"),
+])
+def test_invalid_configuration_names_the_field(lin, field, value, match):
+    with pytest.raises(ValueError, match=match):
+        MPC(lin, MPCConfig(**{field: value}))
+
+
+def test_u_bounds_must_contain_hover(lin):
+    with pytest.raises(ValueError, match="hover command"):
+        MPC(lin, MPCConfig(u_max=150.0))
+
+
+def test_invalid_step_arguments(lin):
+    mpc = MPC(lin, MPCConfig())
+    with pytest.raises(ValueError, match="xi has shape"):
+        mpc.step(np.zeros(11), [0, 0, 10, 0])
+    x = lin.x_eq.copy()
+    x[3] = np.nan
+    with pytest.raises(ValueError, match=r"xi\[3\] = nan"):
+        mpc.step(x, [0, 0, 10, 0])
+    with pytest.raises(ValueError, match="y_ref has shape"):
+        mpc.step(lin.x_eq, np.zeros((49, 4)))
+    with pytest.raises(ValueError, match="tau_s"):
+        QuadrotorModel(lin.params).discretize(-1)
+
+
+def test_selection_matrices_are_the_corrected_C_r_and_C_c():
+    C_r, C_c = selection((0, 2, 4, 10), 12), selection((6, 8), 12)
+    assert C_r.shape == (4, 12) and C_c.shape == (2, 12)
+    assert list(np.argmax(C_r, axis=1)) == [0, 2, 4, 10] and list(np.argmax(C_c, axis=1)) == [6, 8]
+    assert build_qp is not None
