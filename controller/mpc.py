@@ -1,6 +1,7 @@
 """MPCConfig, MPC.step and SolveInfo: the paper's controller (sections 3-5) around one QP back-end."""
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Sequence
@@ -11,6 +12,7 @@ from controller.basis import ExponentialBasis
 from controller.model import LinearModel, QuadrotorParameters
 from controller.qp import QPData, build_qp, selection
 from controller.solvers import SOLVERS, make_solver
+from controller.solvers.base import BIG
 
 REGULATED = (0, 2, 4, 10)   # x, y, z, psi: C_r (13 printed columns, erratum: 12 states)
 CONSTRAINED = (6, 8)        # phi, theta: C_c
@@ -144,8 +146,20 @@ class MPC:
             slack_linear=cfg.slack_weight)
         self.solver = make_solver(cfg.solver, **cfg.solver_options)
         self.solver.setup(self.qp)
-        self._fd = np.empty(n + N * 4)     # [dxi; y_ref_flat]
-        self._gd = np.empty(n + m)         # [dxi; du_prev]
+        # preallocated per-step buffers: the hot path allocates almost nothing
+        self._fd = np.empty(n + N * 4)                 # [dxi; y_ref_flat]
+        self._yref = self._fd[n:].reshape(N, 4)
+        self._gd = np.empty(n + m)                     # [dxi; du_prev]
+        self._f = np.empty(self.qp.H.shape[0])
+        # only the leading rows of B_ineq(k) (angles, first rate block) depend on xi and u(k-1)
+        nz = np.flatnonzero(np.any(self.qp.G != 0, axis=1))
+        self._n_dyn = int(nz[-1]) + 1 if len(nz) else 0
+        self._G_dyn = np.ascontiguousarray(self.qp.G[:self._n_dyn])
+        self._g = np.empty(self._n_dyn)
+        self._c_lo = np.clip(self.qp.c_lo, -BIG, BIG)  # finite stand-ins for the infinite sides
+        self._c_hi = np.clip(self.qp.c_hi, -BIG, BIG)
+        self._lo, self._hi = self._c_lo.copy(), self._c_hi.copy()
+        self._first = np.ascontiguousarray(self.qp.to_moves[:m])  # u(k) - u_eq = first rows of v
         self.last = SolveInfo()
         self.reset()
 
@@ -153,55 +167,65 @@ class MPC:
     def n_variables(self) -> int:
         return self.qp.H.shape[0]
 
+    @property
+    def plan(self) -> np.ndarray:
+        """The planned deviations v = u~ - u_eq (N n_u) from the last solution, shifted by the
+        steps applied since (eq. 25: v = P p); computed on demand, off the hot path."""
+        v = self.qp.to_moves @ self._z if self._z is not None else np.zeros(self.N * self.m)
+        k = min(self._shift, self.N - 1) * self.m
+        return np.concatenate([v[k:], np.tile(v[-self.m:], k // self.m)]) if k else v
+
     def reset(self) -> None:
         """Back to hover: previous command u_eq, no plan, cold solver."""
         self.u_prev = self.lin.u_eq.copy()
-        self.plan = np.zeros(self.N * self.m)  # planned deviations v = u~ - u_eq
+        self._z = None
+        self._shift = 0
         self.solver.reset()
-
-    def _reference(self, y_ref) -> np.ndarray:
-        y = np.asarray(y_ref, dtype=float)
-        if y.shape == (4,):
-            return np.tile(y, self.N)          # constant over the horizon
-        if y.shape == (self.N, 4):
-            return y.ravel()                   # preview
-        raise ValueError(f"y_ref has shape {y.shape}: expected (4,) or (horizon={self.N}, 4) "
-                         "for x [m], y [m], z [m], psi [rad]")
 
     def step(self, xi, y_ref) -> np.ndarray:
         """One MPC iteration: measured state xi (12,), reference y_ref; returns u(k) [rad/s]."""
         t0 = time.perf_counter()
         xi = np.asarray(xi, dtype=float)
-        if xi.shape != (self.n,):
-            raise ValueError(f"xi has shape {xi.shape}: expected ({self.n},) in the order "
+        y = np.asarray(y_ref, dtype=float)
+        n, m, N = self.n, self.m, self.N
+        if xi.shape != (n,):
+            raise ValueError(f"xi has shape {xi.shape}: expected ({n},) in the order "
                              "x, x_dot, y, y_dot, z, z_dot, phi, phi_dot, theta, theta_dot, psi, psi_dot")
-        if not np.all(np.isfinite(xi)):
+        if not math.isfinite(xi.sum()):
             bad = int(np.flatnonzero(~np.isfinite(xi))[0])
             raise ValueError(f"xi[{bad}] = {xi[bad]} is not finite")
-        yr = self._reference(y_ref)
-        if not np.all(np.isfinite(yr)):
+        if y.shape == (4,):
+            self._yref[:] = y          # constant over the horizon (what the paper's setting implies)
+        elif y.shape == (N, 4):
+            self._yref[:] = y          # preview
+        else:
+            raise ValueError(f"y_ref has shape {y.shape}: expected (4,) or (horizon={N}, 4) "
+                             "for x [m], y [m], z [m], psi [rad]")
+        if not math.isfinite(y.sum()):
             raise ValueError("y_ref contains a non-finite value")
-        n, m = self.n, self.m
         qp = self.qp
-        dxi = xi - self.lin.x_eq
-        self._fd[:n] = dxi
-        self._fd[n:] = yr
-        self._gd[:n] = dxi
-        self._gd[n:] = self.u_prev - self.lin.u_eq
-        f = qp.Fd @ self._fd + qp.f_c                  # eq. 9 (reduced: eq. 25)
-        g = qp.G @ self._gd                            # eq. 17
-        res = self.solver.solve(f, qp.c_lo + g, qp.c_hi + g)
+        np.subtract(xi, self.lin.x_eq, out=self._fd[:n])
+        self._gd[:n] = self._fd[:n]
+        np.subtract(self.u_prev, self.lin.u_eq, out=self._gd[n:])
+        np.dot(qp.Fd, self._fd, out=self._f)
+        self._f += qp.f_c                                   # F(k), eq. 9 (reduced: F_r, eq. 25)
+        d = self._n_dyn
+        np.dot(self._G_dyn, self._gd, out=self._g)          # G1 xi(k) + G2 u(k-1), eq. 17
+        np.add(self._c_lo[:d], self._g, out=self._lo[:d])
+        np.add(self._c_hi[:d], self._g, out=self._hi[:d])
+        res = self.solver.solve(self._f, self._lo, self._hi)
         info = SolveInfo(status=res.status, ok=res.ok, iterations=res.iterations, solve_time=res.solve_time,
                          objective=res.objective)
         if res.ok:
-            self.plan = qp.to_moves @ res.z
+            self._z, self._shift = res.z, 0
+            u = self.lin.u_eq + self._first @ res.z
             if qp.n_slack:
                 info.slack = float(max(0.0, res.z[-qp.n_slack:].max()))
         else:
             # never fail mid-flight: apply the previous plan shifted by one step
-            self.plan = np.concatenate([self.plan[m:], self.plan[-m:]])
+            self._shift += 1
             info.fallback = True
-        u = np.clip(self.lin.u_eq + self.plan[:m], self.u_min, self.u_max)
+            u = np.clip(self.lin.u_eq + self.plan[:m], self.u_min, self.u_max)
         self.u_prev = u
         info.step_time = time.perf_counter() - t0
         self.last = info

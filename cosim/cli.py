@@ -110,6 +110,87 @@ def _cmd_plot(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from cosim.compare import CompareError, compare_runs, compare_summaries, overlay_figure, update_baseline
+
+    a, b = Path(args.a), Path(args.b)
+    if args.update_baseline:
+        if not a.is_dir():
+            raise UsageError(f"--update-baseline: {a} must be a result directory (from quadmpc run)")
+        for p in update_baseline(a, b):
+            print(f"baseline written: {p}")
+        return 0
+    per = {}
+    for item in args.tol or []:
+        name, _, val = item.partition("=")
+        try:
+            per[name] = float(val)
+        except ValueError:
+            raise UsageError(f"--tol {item!r}: expected SIGNAL=VALUE, e.g. x=1e-6") from None
+    try:
+        diffs = compare_runs(a, b, atol=args.atol, rtol=args.rtol, per_signal=per)
+    except CompareError as exc:
+        print(f"quadmpc compare: unusable input: {exc}", file=sys.stderr)
+        return 2
+    bad = [d for d in diffs if not d.ok]
+    shown = diffs if args.verbose else (bad or sorted(diffs, key=lambda d: -d.max_abs)[:8])
+    print(f"{'run':<13} {'signal':<12} {'max |A-B|':>12} {'at t [s]':>9} {'tolerance':>10}")
+    for d in shown:
+        print(f"{d.run:<13} {d.signal:<12} {d.max_abs:>12.3g} {d.at_time:>9.2f} {d.tolerance:>10.3g}"
+              f"{'  DIFFERS' if not d.ok else ''}")
+    if a.is_dir() and b.is_dir():
+        metrics = compare_summaries(a, b)
+        changed = {k: v for k, v in metrics.items() if abs(v[2]) > 0 and "time" not in k and "versions" not in k}
+        if changed:
+            print(f"summary metrics that differ ({len(changed)}):")
+            for k, (va, vb, dv) in list(changed.items())[: (None if args.verbose else 12)]:
+                print(f"  {k}: {va:.6g} vs {vb:.6g} (A - B = {dv:.3g})")
+    if args.figure:
+        print(f"figure: {overlay_figure(a, b, Path(args.figure))}")
+    print("A and B agree within tolerance" if not bad else
+          f"A and B differ: {len(bad)} signal(s) beyond tolerance, first {bad[0].signal} in {bad[0].run} "
+          f"by {bad[0].max_abs:.3g} at t = {bad[0].at_time:.2f} s")
+    return 1 if bad else 0
+
+
+def _cmd_bench(args) -> int:
+    from cosim import fmu
+    from cosim.bench import run_bench, table, write_report
+
+    solvers = tuple(s.strip() for s in args.solvers.split(","))
+    from controller.solvers import SOLVERS
+
+    for s in solvers:
+        if s not in SOLVERS:
+            raise UsageError(f"--solvers: {s!r} is not known (choose from {', '.join(SOLVERS)})")
+    if "daqp" not in solvers:
+        raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
+    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers,
+                       log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)))
+    print(table(report))
+    out = Path(args.out)
+    for p in write_report(report, out):
+        print(f"wrote {p}")
+    return 0
+
+
+def _cmd_fmu_replay(args) -> int:
+    from cosim import fmu
+    from cosim.compare import CompareError, replay_with_fmpy
+
+    run = Path(args.run_csv)
+    if not run.is_file():
+        raise UsageError(f"{run}: no such result CSV")
+    try:
+        worst = replay_with_fmpy(run, fmu.ensure_fmu(args.fmu), Path(args.work))
+    except CompareError as exc:
+        raise UsageError(str(exc)) from None
+    ok = worst <= args.atol
+    print(f"fmpy simulate replay of {run}: largest state difference {worst:.3g} "
+          f"({'within' if ok else 'beyond'} {args.atol:g})")
+    return 0 if ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="quadmpc", description=__doc__)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -127,6 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Run fmpy's model-description validation and a 2 s hover; exit 1 on any problem.")
     v.add_argument("path", nargs="?", help="the FMU (default: the cached build of the installed sources)")
     v.set_defaults(func=_cmd_fmu_validate)
+    rp = fsub.add_parser("replay", help="replay a run's rotor commands through `fmpy simulate` and compare states",
+                         description="Write RUN_CSV's commands as an fmpy input file, simulate the FMU with the "
+                                     "fmpy command line (another master) and compare the 12 states with the run's.")
+    rp.add_argument("run_csv", help="full.csv or parametrized.csv written by quadmpc run")
+    rp.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
+    rp.add_argument("--work", default="replay", help="directory for the input and output files (default: %(default)s)")
+    rp.add_argument("--atol", type=float, default=1e-9, help="allowed state difference (default: %(default)g)")
+    rp.set_defaults(func=_cmd_fmu_replay)
 
     r = sub.add_parser("run", help="co-simulate a scenario with the full and/or parametrized MPC",
                        description="Run a scenario (a packaged name such as 'paper', or a TOML file) on the "
@@ -134,8 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario", help="packaged scenario name (e.g. paper) or path to a .toml file")
     r.add_argument("--controller", choices=("full", "parametrized", "both"), default="both",
                    help="which MPC to run (default: %(default)s)")
-    r.add_argument("--solver", help="QP back-end, overriding the scenario: daqp, osqp, qpoases, qpoases_cold, "
-                                    "hpipm, proxqp, highs")
+    r.add_argument("--solver", help="QP back-end, overriding the scenario: daqp, osqp, qpoases, qpoases_cold")
     r.add_argument("--out", help="result directory (default: out/<scenario name>)")
     r.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
     r.add_argument("--no-figures", action="store_true", help="write the CSV and JSON files only")
@@ -146,6 +234,33 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Redraw Figs. 2a, 2b, 3, 4 and 5 from the CSV files in DIR.")
     pl.add_argument("dir", help="a directory written by quadmpc run")
     pl.set_defaults(func=_cmd_plot)
+
+    c = sub.add_parser("compare", help="compare two result directories or CSVs (exit 0 agree, 1 differ, 2 unusable)",
+                       description="Per signal the largest |A - B| and when it occurs, the differences of the "
+                                   "summary metrics, optionally a figure overlaying both. Timing columns are not "
+                                   "compared. Exit status: 0 within tolerance, 1 differ, 2 unusable input.")
+    c.add_argument("a", help="result directory or CSV (A)")
+    c.add_argument("b", help="result directory or CSV (B); with --update-baseline, the baseline directory")
+    c.add_argument("--atol", type=float, default=1e-9, help="absolute tolerance (default: %(default)g)")
+    c.add_argument("--rtol", type=float, default=0.0, help="relative tolerance, times max |B| (default: %(default)g)")
+    c.add_argument("--tol", action="append", metavar="SIGNAL=VALUE", help="absolute tolerance for one signal "
+                   "(repeatable), e.g. --tol omega1=1e-6")
+    c.add_argument("--figure", help="write a PNG overlaying A and B")
+    c.add_argument("--verbose", "-v", action="store_true", help="list every signal and metric")
+    c.add_argument("--update-baseline", action="store_true",
+                   help="store run A's physical signals as the baseline B (e.g. tests/baselines/paper)")
+    c.set_defaults(func=_cmd_compare)
+
+    be = sub.add_parser("bench", help="benchmark full vs parametrized MPC x back-ends against the paper",
+                        description="Closed-loop per-iteration controller time (median, p99, max, mean, first) on "
+                                    "the paper scenario for full and parametrized MPC with each back-end, qpOASES "
+                                    "cold-started, CVXPY (optional extra 'bench'), the paper's figures and ratios.")
+    be.add_argument("--quick", action="store_true", help="a short run (first 14 s of the scenario, few replays)")
+    be.add_argument("--solvers", default="daqp,qpoases,osqp", help="back-ends to run (default: %(default)s)")
+    be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
+    be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
+    be.add_argument("--quiet", "-q", action="store_true", help="no progress messages")
+    be.set_defaults(func=_cmd_bench)
     return p
 
 

@@ -1,10 +1,14 @@
-"""QP back-ends, selected by name: daqp (default), osqp, qpoases (CasADi), qpoases_cold,
-hpipm, proxqp, highs (all three through CasADi's conic interface)."""
+"""QP back-ends, selected by name: daqp (default), osqp, qpoases and qpoases_cold (CasADi).
+
+Tried and left out, measured on 120 closed-loop QPs of the paper's steps: CasADi's hpipm
+(its conic interface wants the OCP block structure of a sparse formulation and rejects this
+dense one), highs (2 failures, u0 up to 0.64 rad/s off DAQP) and proxqp (88 reported
+infeasible, u0 up to 10 rad/s off)."""
 from __future__ import annotations
 
 from controller.solvers.base import QPResult, QPSolver
 
-SOLVERS = ("daqp", "osqp", "qpoases", "qpoases_cold", "hpipm", "proxqp", "highs")
+SOLVERS = ("daqp", "osqp", "qpoases", "qpoases_cold")
 
 
 def make_solver(name: str, **options) -> QPSolver:
@@ -17,11 +21,10 @@ def make_solver(name: str, **options) -> QPSolver:
         from controller.solvers.osqp_solver import OsqpSolver
 
         return OsqpSolver(**options)
-    if name in ("qpoases", "qpoases_cold", "hpipm", "proxqp", "highs"):
+    if name in ("qpoases", "qpoases_cold"):
         from controller.solvers.casadi_solver import CasadiConicSolver
 
-        plugin = name.replace("_cold", "")
-        return CasadiConicSolver(plugin, cold=name.endswith("_cold"), **options)
+        return CasadiConicSolver("qpoases", cold=name.endswith("_cold"), **options)
     raise ValueError(f"solver = {name!r} is not known (choose one of: {', '.join(SOLVERS)})")
 
 

@@ -1,5 +1,4 @@
-"""QP solvers carried by CasADi's conic interface: qpOASES (the paper's solver), HPIPM,
-proxQP, HiGHS. The conic object is built once; qpOASES hot-starts between calls unless
+"""qpOASES (the paper's solver) through CasADi's conic interface. The conic object is built once; qpOASES hot-starts between calls unless
 ``cold=True``, which rebuilds it every step (the paper's setting, for its comparison)."""
 from __future__ import annotations
 
@@ -9,13 +8,10 @@ import casadi as ca
 import numpy as np
 
 from controller.qp import QPData
-from controller.solvers.base import QPResult, QPSolver, finite
+from controller.solvers.base import QPResult, QPSolver
 
 PLUGIN_OPTIONS = {
     "qpoases": {"printLevel": "none", "error_on_fail": False, "sparse": False},
-    "hpipm": {"error_on_fail": False},
-    "proxqp": {"error_on_fail": False},
-    "highs": {"error_on_fail": False, "highs": {"output_flag": False}},
 }
 
 
@@ -30,8 +26,8 @@ class CasadiConicSolver(QPSolver):
         self.qp = qp
         self.H = ca.DM(qp.H)
         self.A = ca.DM(qp.A)
-        self.lbx = ca.DM(finite(qp.z_lb))
-        self.ubx = ca.DM(finite(qp.z_ub))
+        self.lbx = ca.DM(qp.z_lb)   # CasADi maps +-inf to each plugin's own infinity
+        self.ubx = ca.DM(qp.z_ub)
         self._solver = None
         self._last = None
 
@@ -42,7 +38,7 @@ class CasadiConicSolver(QPSolver):
         t0 = time.perf_counter()
         if self._solver is None or self.cold:
             self._solver = self._make()
-        args = dict(h=self.H, g=f, a=self.A, lba=finite(lo), uba=finite(hi), lbx=self.lbx, ubx=self.ubx)
+        args = dict(h=self.H, g=f, a=self.A, lba=lo, uba=hi, lbx=self.lbx, ubx=self.ubx)
         if self._last is not None and not self.cold:
             args.update(x0=self._last["x"], lam_x0=self._last["lam_x"], lam_a0=self._last["lam_a"])
         sol = self._solver(**args)

@@ -37,8 +37,8 @@ class DaqpSolver(QPSolver):
 
     def solve(self, f, lo, hi) -> QPResult:
         n = self.n
-        self._bu[n:] = finite(hi)
-        self._bl[n:] = finite(lo)
+        self._bu[n:] = hi   # the MPC passes finite bounds (infinite sides as +-BIG)
+        self._bl[n:] = lo
         t0 = time.perf_counter()
         if self._model is None:
             self._model = self._build(f, lo, hi)

@@ -85,15 +85,18 @@ class _Scaled:
 
 class OsqpSolver(QPSolver):
     name = "osqp"
-    # eps 1e-6 leaves some full (202-variable) QPs at the iteration limit; 1e-5 converges on all
-    DEFAULTS = dict(eps_abs=1e-5, eps_rel=1e-5, polishing=True, max_iter=50000, verbose=False,
-                    warm_starting=True)
+    DEFAULTS = dict(polishing=True, max_iter=50000, verbose=False, warm_starting=True)
+    # measured: eps 1e-6 is needed for 1e-3 rad/s on the small (parametrized) QP; on the full
+    # 202-variable QP it leaves some at the iteration limit, where 1e-5 converges on all
+    EPS_SMALL, EPS_LARGE, LARGE = 1e-6, 1e-5, 50
 
     def __init__(self, **settings):
-        self.settings = {**self.DEFAULTS, **settings}
+        self.user_settings = settings
 
     def setup(self, qp: QPData) -> None:
         self.qp = qp
+        eps = self.EPS_LARGE if qp.H.shape[0] > self.LARGE else self.EPS_SMALL
+        self.settings = {**self.DEFAULTS, "eps_abs": eps, "eps_rel": eps, **self.user_settings}
         self.ns = qp.n_slack
         self.nv = qp.H.shape[0] - self.ns
         self._soft = None

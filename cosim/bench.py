@@ -1,0 +1,239 @@
+"""Benchmarks: per-iteration controller time of full and parametrized MPC x each back-end in
+closed loop on the FMU, side by side with the paper's figures, qpOASES cold-started (the
+paper's setting), and the full QP as a typical CVXPY user writes it; all as ratios too.
+
+Timings are medians, p99 and max of many iterations; nothing here is a pass/fail test."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from controller import MPC
+from cosim.master import MasterAlgorithm, RunResult
+from cosim.results import versions
+from cosim.scenario import Scenario, load_scenario
+
+PAPER = [  # section 5 and the conclusion: Simulink + qpOASES on an Intel i7 2.4 GHz, Matlab 2014a
+    {"case": "paper: full MPC (Simulink, qpOASES)", "controller": "full", "mean_s": 1.3, "max_s": 7.5},
+    {"case": "paper: parametrized MPC (Simulink, qpOASES)", "controller": "parametrized", "mean_s": 3.7e-3,
+     "max_s": 15e-3},
+]
+
+
+def machine() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "system": platform.system(),
+            "machine": platform.machine()}
+
+
+def _stats(v: np.ndarray) -> dict:
+    return {"median_s": float(np.median(v)), "p99_s": float(np.percentile(v, 99)), "max_s": float(np.max(v)),
+            "mean_s": float(np.mean(v)), "first_s": float(v[0]), "n": int(len(v))}
+
+
+def closed_loop_row(res: RunResult, case: str) -> dict:
+    row = {"case": case, "controller": res.controller, "solver": res.solver, "mode": "closed loop",
+           "n_variables": res.n_variables, **_stats(res.step_time),
+           "solver_median_s": float(np.median(res.solve_time)), "iterations_mean": float(np.mean(res.iterations)),
+           "iterations_max": int(np.max(res.iterations)), "wall_s": res.wall_time,
+           "real_time_factor": float(len(res) * res.scenario.tau_s / res.wall_time),
+           "plant_median_s": float(np.median(res.plant_time)),
+           "controller_share": float(np.sum(res.step_time) / res.wall_time),
+           "fallbacks": int(np.count_nonzero(res.fallback)), "completed": res.completed}
+    return row
+
+
+def replay_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray, case: str, controller: str) -> dict:
+    """Re-solve the QPs at states the reference run visited (for back-ends too slow to fly the
+    whole scenario); also the largest |u0 - u0_reference|."""
+    times, diffs, iters, fails = [], [], [], 0
+    for k in idx:
+        mpc.u_prev = ref_run.u[k - 1] if k > 0 else mpc.lin.u_eq
+        u = mpc.step(ref_run.x[k], ref_run.ref[k])
+        times.append(mpc.last.step_time)
+        iters.append(mpc.last.iterations)
+        fails += not mpc.last.ok
+        diffs.append(float(np.max(np.abs(u - ref_run.u[k]))))
+    return {"case": case, "controller": controller, "solver": mpc.config.solver, "mode": f"{len(idx)} replayed QPs",
+            "n_variables": mpc.n_variables, **_stats(np.array(times)), "iterations_mean": float(np.mean(iters)),
+            "iterations_max": int(np.max(iters)), "fallbacks": fails, "max_u0_diff": float(np.max(diffs))}
+
+
+class CvxpyFullMPC:
+    """The full QP the way a typical Python user writes it: CVXPY with Parameters, states as
+    variables, solved by OSQP, warm-started. Same cost and constraints (hard angles)."""
+
+    def __init__(self, mpc: MPC):
+        import cvxpy as cp
+
+        lin, N = mpc.lin, mpc.N
+        self.lin, self.mpc = lin, mpc
+        self.x0 = cp.Parameter(12)
+        self.yr = cp.Parameter(4)
+        self.up = cp.Parameter(4)
+        X = cp.Variable((N + 1, 12))
+        V = cp.Variable((N, 4))
+        Qy = np.diag(mpc.config.Q_y)
+        Qu = np.diag(mpc.config.Q_u)
+        lim = np.radians(mpc.config.angle_limit_deg - mpc.config.angle_backoff_deg)
+        cons = [X[0] == self.x0]
+        cost = 0
+        for i in range(N):
+            cons.append(X[i + 1] == lin.A @ X[i] + lin.B @ V[i])
+            cost += cp.quad_form(X[i + 1][[0, 2, 4, 10]] - self.yr, Qy) + cp.quad_form(V[i], Qu)
+        cons += [cp.abs(X[1:, 6]) <= lim, cp.abs(X[1:, 8]) <= lim,
+                 V >= mpc.u_min - lin.u_eq[0], V <= mpc.u_max - lin.u_eq[0],
+                 V[0] - self.up <= mpc.delta_max, V[0] - self.up >= mpc.delta_min,
+                 V[1:] - V[:-1] <= mpc.delta_max, V[1:] - V[:-1] >= mpc.delta_min]
+        self.V = V
+        self.prob = cp.Problem(cp.Minimize(cost), cons)
+        self.cp = cp
+
+    def step(self, xi, y_ref, u_prev) -> tuple[np.ndarray, float, bool]:
+        t0 = time.perf_counter()
+        self.x0.value = np.asarray(xi) - self.lin.x_eq
+        self.yr.value = np.asarray(y_ref) - self.lin.x_eq[[0, 2, 4, 10]]
+        self.up.value = np.asarray(u_prev) - self.lin.u_eq
+        self.prob.solve(solver=self.cp.OSQP, warm_start=True, eps_abs=1e-5, eps_rel=1e-5, max_iter=50000)
+        dt = time.perf_counter() - t0
+        ok = self.prob.status in ("optimal", "optimal_inaccurate") and self.V.value is not None
+        u = self.lin.u_eq + (self.V.value[0] if ok else 0.0)
+        return u, dt, ok
+
+
+def cvxpy_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray) -> dict:
+    try:
+        import cvxpy  # noqa: F401
+    except ImportError:
+        return {"case": "CVXPY + OSQP, full QP (typical formulation)", "controller": "full", "solver": "cvxpy/osqp",
+                "mode": "not run: pip install 'quadmpc[bench]'"}
+    c = CvxpyFullMPC(mpc)
+    times, diffs, fails = [], [], 0
+    for k in idx:
+        up = ref_run.u[k - 1] if k > 0 else mpc.lin.u_eq
+        u, dt, ok = c.step(ref_run.x[k], ref_run.ref[k], up)
+        times.append(dt)
+        fails += not ok
+        diffs.append(float(np.max(np.abs(u - ref_run.u[k]))))
+    return {"case": "CVXPY + OSQP, full QP (typical formulation)", "controller": "full", "solver": "cvxpy/osqp",
+            "mode": f"{len(idx)} replayed QPs", "n_variables": int(c.prob.size_metrics.num_scalar_variables),
+            **_stats(np.array(times)), "fallbacks": fails, "max_u0_diff": float(np.max(diffs))}
+
+
+def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "osqp"),
+              log: Callable[[str], None] = print, scenario: Scenario | None = None) -> dict:
+    sc = scenario or load_scenario("paper")
+    if quick:  # the first x step only, a few seconds of work
+        sc = dataclasses.replace(sc, duration=14.0)
+    n_replay = 12 if quick else 60
+    rows: list[dict] = []
+    ref_runs = {}
+    plan = [("parametrized", s) for s in solvers] + [("full", s) for s in solvers if s != "osqp"]
+    for kind, solver in plan:
+        log(f"closed loop: {kind} MPC with {solver} ...")
+        res = MasterAlgorithm(fmu_path, sc, kind, solver=solver).run()
+        rows.append(closed_loop_row(res, f"ours: {kind} MPC, {solver}"))
+        if solver == "daqp":
+            ref_runs[kind] = res
+    # steps spread over the run, the transients after each reference step included
+    for kind in ("full", "parametrized"):
+        ref = ref_runs[kind]
+        idx = np.unique(np.linspace(0, len(ref) - 1, n_replay).astype(int))
+        extra = [("qpoases_cold", "qpOASES cold start every step (the paper's setting)")]
+        if kind == "full" and "osqp" in solvers:
+            extra.append(("osqp", "OSQP (rescaled), full QP"))
+        for solver, label in extra:
+            log(f"replayed QPs: {kind} MPC with {solver} ...")
+            m = MasterAlgorithm(fmu_path, sc, kind, solver=solver).mpc
+            rows.append(replay_row(m, ref, idx, f"ours: {kind} MPC, {label}", kind))
+    log("replayed QPs: CVXPY full QP ...")
+    m_full = MasterAlgorithm(fmu_path, sc, "full").mpc
+    idx = np.unique(np.linspace(0, len(ref_runs["full"]) - 1, max(6, n_replay // 3)).astype(int))
+    rows.append(cvxpy_row(m_full, ref_runs["full"], idx))
+
+    def mean_of(case):
+        return next((r["mean_s"] for r in rows if r["case"] == case and "mean_s" in r), None)
+
+    par, full = mean_of("ours: parametrized MPC, daqp"), mean_of("ours: full MPC, daqp")
+    cvx = next((r.get("mean_s") for r in rows if r["solver"] == "cvxpy/osqp"), None)
+    cold_full = mean_of("ours: full MPC, qpOASES cold start every step (the paper's setting)")
+    cold_par = mean_of("ours: parametrized MPC, qpOASES cold start every step (the paper's setting)")
+    ratios = {
+        "full_over_parametrized (daqp, mean)": full / par,
+        "paper_full_over_ours_full (daqp)": PAPER[0]["mean_s"] / full,
+        "paper_parametrized_over_ours_parametrized (daqp)": PAPER[1]["mean_s"] / par,
+        "paper_full_over_parametrized": PAPER[0]["mean_s"] / PAPER[1]["mean_s"],
+        "qpoases_cold_full_over_parametrized": (cold_full / cold_par) if cold_full and cold_par else None,
+        "cvxpy_full_over_ours_full (daqp)": (cvx / full) if cvx else None,
+    }
+    return {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
+            "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios}
+
+
+def _fmt(v, unit="s"):
+    if v is None:
+        return "-"
+    if unit == "s":
+        return f"{v * 1e6:.1f} us" if v < 1e-3 else (f"{v * 1e3:.2f} ms" if v < 1 else f"{v:.2f} s")
+    return f"{v:.3g}"
+
+
+def table(report: dict) -> str:
+    head = f"{'case':<70} {'vars':>5} {'median':>10} {'p99':>10} {'max':>10} {'mean':>10} {'first':>10} {'RTF':>7}"
+    lines = [head, "-" * len(head)]
+    for p in report["paper"]:
+        lines.append(f"{p['case']:<70} {'':>5} {'-':>10} {'-':>10} {_fmt(p['max_s']):>10} {_fmt(p['mean_s']):>10} "
+                     f"{'-':>10} {'-':>7}")
+    for r in report["rows"]:
+        if "median_s" not in r:
+            lines.append(f"{r['case']:<70} {r['mode']}")
+            continue
+        rtf = f"{r['real_time_factor']:.0f}x" if "real_time_factor" in r else "-"
+        name = r["case"] + ("" if r["mode"] == "closed loop" else f" [{r['mode']}]")
+        lines.append(f"{name[:70]:<70} {r['n_variables']:>5} {_fmt(r['median_s']):>10} {_fmt(r['p99_s']):>10} "
+                     f"{_fmt(r['max_s']):>10} {_fmt(r['mean_s']):>10} {_fmt(r['first_s']):>10} {rtf:>7}")
+    lines.append("")
+    for k, v in report["ratios"].items():
+        lines.append(f"ratio {k}: {_fmt(v, '')}")
+    pl = [r for r in report["rows"] if r.get("case") == "ours: parametrized MPC, daqp"]
+    if pl:
+        r = pl[0]
+        lines.append(f"plant (fmpy ctypes doStep) median {_fmt(r['plant_median_s'])} per step; controller share of the "
+                     f"loop {100 * r['controller_share']:.0f} % (parametrized, daqp)")
+    m = report["machine"]
+    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
+    return "\n".join(lines)
+
+
+def write_report(report: dict, out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "bench.json", "w") as f:
+        json.dump(report, f, indent=2)
+    keys = ["case", "controller", "solver", "mode", "n_variables", "median_s", "p99_s", "max_s", "mean_s", "first_s",
+            "n", "iterations_mean", "iterations_max", "wall_s", "real_time_factor", "plant_median_s",
+            "controller_share", "fallbacks", "max_u0_diff"]
+    with open(out / "bench.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([k + (" [s]" if k.endswith("_s") else "") for k in keys])
+        for p in report["paper"]:
+            w.writerow([p["case"], p["controller"], "qpOASES (Simulink)", "paper", "", "", "", p["max_s"], p["mean_s"]]
+                       + [""] * (len(keys) - 9))
+        for r in report["rows"]:
+            w.writerow([r.get(k, "") for k in keys])
+    return [out / "bench.json", out / "bench.csv"]

@@ -1,0 +1,206 @@
+"""Regression comparison of two runs, baselines, and the cross-tool replay of a run's commands
+through `fmpy simulate` (the FMU must behave the same under another master)."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from controller.model import STATE_NAMES
+from cosim.results import COLUMNS, INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, Table, read_csv
+
+TIMING = ("step_time", "solve_time", "plant_time", "iterations")   # machine-dependent: not compared
+BASELINE_COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, "slack [rad]", "fallback [-]")
+
+
+class CompareError(Exception):
+    """The inputs cannot be compared (missing files, different signals or time bases): exit 2."""
+
+
+@dataclass
+class SignalDiff:
+    run: str
+    signal: str
+    unit: str
+    max_abs: float
+    at_time: float
+    tolerance: float
+
+    @property
+    def ok(self) -> bool:
+        return self.max_abs <= self.tolerance
+
+
+def _pairs(a: Path, b: Path) -> list[tuple[str, Path, Path]]:
+    if a.is_file() and b.is_file():
+        return [(a.stem, a, b)]
+    if a.is_dir() and b.is_dir():
+        names = sorted({p.name for p in a.glob("*.csv")} & {p.name for p in b.glob("*.csv")})
+        only = sorted({p.name for p in a.glob("*.csv")} ^ {p.name for p in b.glob("*.csv")})
+        if not names:
+            raise CompareError(f"{a} and {b} have no result CSV in common")
+        if only:
+            raise CompareError(f"result files present on one side only: {', '.join(only)}")
+        return [(Path(n).stem, a / n, b / n) for n in names]
+    for p in (a, b):
+        if not p.exists():
+            raise CompareError(f"{p}: no such file or directory")
+    raise CompareError(f"compare two directories or two CSV files, not {a} and {b}")
+
+
+def _read(p: Path) -> Table:
+    try:
+        t = read_csv(p)
+    except (OSError, ValueError, IndexError) as exc:
+        raise CompareError(f"{p}: not a result CSV ({exc})") from None
+    if "time" not in t:
+        raise CompareError(f"{p}: no 'time [s]' column")
+    return t
+
+
+def compare_runs(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float = 0.0,
+                 per_signal: dict | None = None) -> list[SignalDiff]:
+    """Per run and signal: the largest |A - B| and when it occurs, against atol + rtol |B|."""
+    per_signal = per_signal or {}
+    out = []
+    for run, pa, pb in _pairs(Path(a), Path(b)):
+        ta, tb = _read(pa), _read(pb)
+        sig_a = [n for n in ta.names if n not in TIMING and ta[n].dtype != object]
+        sig_b = [n for n in tb.names if n not in TIMING and tb[n].dtype != object]
+        if set(sig_a) != set(sig_b):
+            diff = sorted(set(sig_a) ^ set(sig_b))
+            raise CompareError(f"{run}: the signals differ ({', '.join(diff)} on one side only)")
+        if len(ta) != len(tb) or not np.allclose(ta["time"], tb["time"], rtol=0, atol=1e-9):
+            raise CompareError(f"{run}: different time bases ({len(ta)} rows from {ta['time'][0]:g} s against "
+                               f"{len(tb)} rows from {tb['time'][0]:g} s)")
+        for n in sig_a:
+            if n == "time":
+                continue
+            d = np.abs(ta[n] - tb[n])
+            d = np.where(np.isnan(ta[n]) & np.isnan(tb[n]), 0.0, d)
+            d = np.where(np.isnan(d), np.inf, d)
+            k = int(np.argmax(d))
+            tol = per_signal.get(n, atol + rtol * float(np.max(np.abs(tb[n])) if len(tb) else 0.0))
+            out.append(SignalDiff(run, n, ta.units.get(n, ""), float(d[k]), float(ta["time"][k]), tol))
+    return out
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+    elif isinstance(d, list):
+        for i, v in enumerate(d):
+            out.update(_flatten(v, f"{prefix}{i}."))
+    elif isinstance(d, (int, float)) and not isinstance(d, bool):
+        out[prefix[:-1]] = float(d)
+    return out
+
+
+def compare_summaries(a: Path, b: Path) -> dict[str, tuple[float, float, float]]:
+    """Every numeric summary metric: (A, B, A - B), timing and version entries included as information."""
+    fa, fb = Path(a) / "summary.json", Path(b) / "summary.json"
+    if not (fa.is_file() and fb.is_file()):
+        return {}
+    sa, sb = _flatten(json.loads(fa.read_text())), _flatten(json.loads(fb.read_text()))
+    return {k: (sa[k], sb[k], sa[k] - sb[k]) for k in sorted(set(sa) & set(sb)) if ".config." not in k}
+
+
+def overlay_figure(a: Path, b: Path, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = _pairs(Path(a), Path(b))
+    sig = [("x", "x [m]", 1), ("y", "y [m]", 1), ("z", "z [m]", 1), ("phi", "phi [deg]", 180 / math.pi),
+           ("theta", "theta [deg]", 180 / math.pi), ("omega1", "omega1 [rad/s]", 1)]
+    fig, axes = plt.subplots(len(sig), 1, figsize=(9, 1.9 * len(sig)), sharex=True)
+    for run, pa, pb in pairs:
+        ta, tb = _read(pa), _read(pb)
+        for ax, (n, lab, s) in zip(axes, sig):
+            ax.plot(ta["time"], ta[n] * s, lw=1.2, label=f"A {run}")
+            ax.plot(tb["time"], tb[n] * s, lw=1.0, ls="--", label=f"B {run}")
+            ax.set_ylabel(lab)
+            ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].set_title(f"A = {a}   B = {b}")
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def update_baseline(run_dir: Path, baseline_dir: Path) -> list[Path]:
+    """Store a run's physical signals (no timing) as the baseline, at 12 significant digits."""
+    baseline_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for src in sorted(Path(run_dir).glob("*.csv")):
+        t = _read(src)
+        keep = [c for c in BASELINE_COLUMNS if c.partition(" [")[0] in t]
+        with open(baseline_dir / src.name, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(keep)
+            cols = [t[c.partition(" [")[0]] for c in keep]
+            for row in zip(*cols):
+                w.writerow([f"{v:.12g}" for v in row])
+        written.append(baseline_dir / src.name)
+    if (Path(run_dir) / "summary.json").is_file():
+        shutil.copy(Path(run_dir) / "summary.json", baseline_dir / "summary.json")
+    return written
+
+
+# ---------------------------------------------------------------- cross-tool replay
+
+def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
+    """The run's rotor commands (and disturbances, none recorded here) as an fmpy input CSV:
+    one row per communication point, so a co-simulation step of tau_s applies exactly u_k."""
+    t = _read(run_csv)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time", "omega1", "omega2", "omega3", "omega4"])
+        for k in range(len(t)):
+            w.writerow([repr(float(t["time"][k]))] + [repr(float(t[f"omega{i}"][k])) for i in range(1, 5)])
+    tau = float(t["time"][1] - t["time"][0]) if len(t) > 1 else 0.05
+    return tau, float(t["time"][-1] + tau)
+
+
+def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
+    """Replay through the `fmpy simulate` command line; the largest state difference from the run."""
+    work.mkdir(parents=True, exist_ok=True)
+    inp, outp = work / "replay_input.csv", work / "replay_output.csv"
+    tau, stop = write_replay_input(run_csv, inp)
+    t = _read(run_csv)
+    start = []
+    for n in STATE_NAMES:
+        start += [n, repr(float(t[n][0]))]
+    fmpy_cli = Path(sys.executable).with_name("fmpy")
+    cmd = [str(fmpy_cli) if fmpy_cli.exists() else "fmpy", "simulate", str(fmu_path),
+           "--interface-type", "CoSimulation", "--input-file", str(inp), "--step-size", repr(tau),
+           "--output-interval", repr(tau), "--stop-time", repr(stop), "--output-file", str(outp),
+           "--start-values", *start]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise CompareError(f"fmpy simulate failed: {proc.stderr.strip()[-500:]}")
+    with open(outp) as f:
+        rows = list(csv.reader(f))
+    head = [h.strip('"') for h in rows[0]]
+    data = np.array([[float(v) for v in r] for r in rows[1:]])
+    worst = 0.0
+    for n in STATE_NAMES:
+        col = data[:len(t), head.index(n)]
+        worst = max(worst, float(np.max(np.abs(col - t[n][:len(col)]))))
+    return worst
+
+
+__all__ = ["COLUMNS", "CompareError", "SignalDiff", "compare_runs", "compare_summaries", "overlay_figure",
+           "replay_with_fmpy", "update_baseline", "write_replay_input"]
