@@ -89,14 +89,14 @@ class CvxpyFullMPC:
         self.up = cp.Parameter(4)
         X = cp.Variable((N + 1, 12))
         V = cp.Variable((N, 4))
-        Qy = np.diag(mpc.config.Q_y)
-        Qu = np.diag(mpc.config.Q_u)
+        Wy = np.diag(np.sqrt(mpc.config.Q_y))   # ||W e||^2 = e' Q e, and DPP-compliant
+        Wu = np.diag(np.sqrt(mpc.config.Q_u))
         lim = np.radians(mpc.config.angle_limit_deg - mpc.config.angle_backoff_deg)
         cons = [X[0] == self.x0]
         cost = 0
         for i in range(N):
             cons.append(X[i + 1] == lin.A @ X[i] + lin.B @ V[i])
-            cost += cp.quad_form(X[i + 1][[0, 2, 4, 10]] - self.yr, Qy) + cp.quad_form(V[i], Qu)
+            cost += cp.sum_squares(Wy @ (X[i + 1][[0, 2, 4, 10]] - self.yr)) + cp.sum_squares(Wu @ V[i])
         cons += [cp.abs(X[1:, 6]) <= lim, cp.abs(X[1:, 8]) <= lim,
                  V >= mpc.u_min - lin.u_eq[0], V <= mpc.u_max - lin.u_eq[0],
                  V[0] - self.up <= mpc.delta_max, V[0] - self.up >= mpc.delta_min,

@@ -162,14 +162,19 @@ def update_baseline(run_dir: Path, baseline_dir: Path) -> list[Path]:
 # ---------------------------------------------------------------- cross-tool replay
 
 def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
-    """The run's rotor commands (and disturbances, none recorded here) as an fmpy input CSV:
-    one row per communication point, so a co-simulation step of tau_s applies exactly u_k."""
+    """The run's rotor commands as an fmpy input CSV holding each u_k over [t_k, t_k+1): a
+    zero-order hold written as two rows at every switching time (fmpy applies the value after
+    such an event), so no interpolation blends neighbouring commands."""
     t = _read(run_csv)
+    U = np.column_stack([t[f"omega{i}"] for i in range(1, 5)]).tolist()
+    times = t["time"].tolist()
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["time", "omega1", "omega2", "omega3", "omega4"])
-        for k in range(len(t)):
-            w.writerow([repr(float(t["time"][k]))] + [repr(float(t[f"omega{i}"][k])) for i in range(1, 5)])
+        for k, tk in enumerate(times):
+            if k:
+                w.writerow([repr(tk), *map(repr, U[k - 1])])
+            w.writerow([repr(tk), *map(repr, U[k])])
     tau = float(t["time"][1] - t["time"][0]) if len(t) > 1 else 0.05
     return tau, float(t["time"][-1] + tau)
 

@@ -281,10 +281,16 @@ class Plant:
 
     def step(self, u: np.ndarray, h: float) -> None:
         """Hold the rotor commands u over [t, t + h] and advance the plant."""
+        self.step_to(u, self.time + h)
+
+    def step_to(self, u: np.ndarray, t_next: float) -> None:
+        """Hold u from the current time to the communication point t_next (a grid time k tau_s:
+        stepping to absolute points keeps the time base free of accumulated rounding, and is
+        what fmpy's own master does, so both give the FMU the very same step sizes)."""
         self._u[:] = u
         self._check(self._setReal(self._c, self._vr_u, 4, self._u_p), "fmi2SetReal")
-        self._check(self._doStep(self._c, self.time, h, 1), "fmi2DoStep")
-        self.time += h
+        self._check(self._doStep(self._c, self.time, t_next - self.time, 1), "fmi2DoStep")
+        self.time = t_next
 
     def close(self) -> None:
         if self._freed:

@@ -96,7 +96,7 @@ class MasterAlgorithm:
                     p0 = perf()
                     if dist_changes[k]:
                         plant.set_disturbance(dist[k])
-                    plant.step(u, tau)
+                    plant.step_to(u, (k + 1) * tau)
                     plant_t[k] = (perf() - p0) * 1e-9
                     if self.progress and k % every == 0:
                         self.progress(k, n)

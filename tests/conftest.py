@@ -17,3 +17,18 @@ def model(fmu_path):
     from controller import QuadrotorModel
 
     return QuadrotorModel.from_fmu(fmu_path)
+
+
+@pytest.fixture(scope="session")
+def paper():
+    from cosim.scenario import load_scenario
+
+    return load_scenario("paper")
+
+
+@pytest.fixture(scope="session")
+def paper_runs(fmu_path, paper):
+    """The paper scenario flown once per session by each controller (DAQP)."""
+    from cosim.master import MasterAlgorithm
+
+    return {k: MasterAlgorithm(fmu_path, paper, k).run() for k in ("full", "parametrized")}

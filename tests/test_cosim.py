@@ -17,16 +17,6 @@ from cosim.scenario import Disturbance, ScenarioError, load_scenario
 LIMIT = 5.05  # deg: the 5 deg box plus the project's tolerance for the nonlinear plant
 
 
-@pytest.fixture(scope="session")
-def paper():
-    return load_scenario("paper")
-
-
-@pytest.fixture(scope="session")
-def paper_runs(fmu_path, paper):
-    return {k: MasterAlgorithm(fmu_path, paper, k).run() for k in ("full", "parametrized")}
-
-
 @pytest.mark.parametrize("kind", ["full", "parametrized"])
 def test_paper_scenario_meets_the_constraints_and_tracks(paper_runs, kind):
     r = paper_runs[kind]

@@ -1,0 +1,124 @@
+"""quadmpc compare (exit codes, baselines), the fmpy replay cross-check, quadmpc bench --quick."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim import cli
+from cosim.compare import compare_runs, replay_with_fmpy
+from cosim.results import read_csv, write_results
+
+BASELINE = Path(__file__).parent / "baselines" / "paper"
+
+
+@pytest.fixture(scope="module")
+def paper_dir(paper_runs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    write_results(list(paper_runs.values()), out)
+    return out
+
+
+def test_paper_scenario_reproduces_the_stored_baseline(paper_dir):
+    """A change that alters the closed loop fails here, naming the signal and the time.
+
+    Refresh on purpose: quadmpc run paper --out out/paper &&
+    quadmpc compare out/paper tests/baselines/paper --update-baseline"""
+    diffs = compare_runs(paper_dir, BASELINE, atol=1e-6)
+    moved = [f"{d.run}: {d.signal} moved by {d.max_abs:.3g} {d.unit} at t = {d.at_time:.2f} s"
+             for d in diffs if not d.ok]
+    assert not moved, "closed loop differs from tests/baselines/paper:\n" + "\n".join(moved)
+    assert len(diffs) >= 2 * 20
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_compare_identical_runs_exit_0(paper_dir, capsys):
+    assert cli.main(["compare", str(paper_dir), str(paper_dir)]) == 0
+    assert "agree within tolerance" in capsys.readouterr().out
+
+
+def test_compare_slightly_different_runs_exit_1_and_say_where(paper_dir, tmp_path, capsys):
+    b = _copy(paper_dir, tmp_path / "b")
+    lines = (b / "parametrized.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    col = header.index("theta [rad]")
+    row = 1 + 600  # t = 30 s
+    cells = lines[row].split(",")
+    cells[col] = repr(float(cells[col]) + 1e-4)
+    lines[row] = ",".join(cells)
+    (b / "parametrized.csv").write_text("\n".join(lines) + "\n")
+    fig = tmp_path / "overlay.png"
+    assert cli.main(["compare", str(paper_dir), str(b), "--figure", str(fig)]) == 1
+    out = capsys.readouterr().out
+    assert "first theta in parametrized by 0.0001 at t = 30.00 s" in out
+    assert fig.is_file() and fig.stat().st_size > 10000
+    # a tolerance for that signal makes them agree
+    assert cli.main(["compare", str(paper_dir), str(b), "--tol", "theta=2e-4"]) == 0
+    assert cli.main(["compare", str(paper_dir), str(b), "--atol", "1e-3"]) == 0
+
+
+def test_compare_two_csv_files(paper_dir):
+    assert cli.main(["compare", str(paper_dir / "full.csv"), str(paper_dir / "full.csv")]) == 0
+    assert cli.main(["compare", str(paper_dir / "full.csv"), str(paper_dir / "parametrized.csv")]) == 1
+
+
+@pytest.mark.parametrize("damage", ["missing", "time_base", "signals", "garbage", "one_side"])
+def test_compare_unusable_input_exit_2(paper_dir, tmp_path, damage, capsys):
+    b = _copy(paper_dir, tmp_path / "b")
+    p = b / "full.csv"
+    lines = p.read_text().splitlines()
+    if damage == "missing":
+        b = tmp_path / "does_not_exist"
+    elif damage == "time_base":
+        p.write_text("\n".join(lines[:500]) + "\n")
+    elif damage == "signals":
+        p.write_text("\n".join(",".join(line.split(",")[:-3]) for line in lines) + "\n")
+    elif damage == "garbage":
+        p.write_text("not,a\nresult")
+    else:
+        (b / "parametrized.csv").unlink()
+    assert cli.main(["compare", str(paper_dir), str(b)]) == 2
+    assert "unusable input" in capsys.readouterr().err
+
+
+def test_replay_through_fmpy_simulate_reproduces_the_run(paper_dir, fmu_path, tmp_path, capsys):
+    worst = replay_with_fmpy(paper_dir / "parametrized.csv", fmu_path, tmp_path / "replay")
+    assert worst < 1e-12, worst  # measured: exactly 0 (same step sizes, same held commands)
+    assert cli.main(["fmu", "replay", str(paper_dir / "full.csv"), "--fmu", str(fmu_path),
+                     "--work", str(tmp_path / "r2")]) == 0
+    assert "within 1e-09" in capsys.readouterr().out
+
+
+def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert cli.main(["bench", "--quick", "--solvers", "daqp,qpoases", "--out", str(out), "--fmu", str(fmu_path),
+                     "--quiet"]) == 0
+    report = json.loads((out / "bench.json").read_text())
+    cases = {r["case"] for r in report["rows"]}
+    assert {"ours: parametrized MPC, daqp", "ours: full MPC, daqp", "ours: parametrized MPC, qpoases"} <= cases
+    for r in report["rows"]:
+        if "median_s" in r:
+            assert 0 < r["median_s"] <= r["p99_s"] <= r["max_s"]
+    assert report["ratios"]["full_over_parametrized (daqp, mean)"] > 1
+    assert report["paper"][0]["mean_s"] == 1.3 and report["paper"][1]["mean_s"] == 3.7e-3
+    assert read_csv(out / "bench.csv")["median_s"].shape[0] == len(report["rows"]) + 2
+    text = capsys.readouterr().out
+    assert "paper: full MPC" in text and "ratio full_over_parametrized" in text
+
+
+def test_quadmpc_console_script_runs(tmp_path):
+    exe = Path(sys.executable).with_name("quadmpc")
+    if not exe.exists():
+        pytest.skip("console script not installed in this environment")
+    out = subprocess.run([str(exe), "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "bench" in out.stdout and "compare" in out.stdout
+    np.testing.assert_equal(out.stderr, "")
