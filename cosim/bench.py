@@ -11,6 +11,7 @@ import json
 import os
 import platform
 import time
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -110,9 +111,11 @@ class CvxpyFullMPC:
         self.x0.value = np.asarray(xi) - self.lin.x_eq
         self.yr.value = np.asarray(y_ref) - self.lin.x_eq[[0, 2, 4, 10]]
         self.up.value = np.asarray(u_prev) - self.lin.u_eq
-        self.prob.solve(solver=self.cp.OSQP, warm_start=True, eps_abs=1e-5, eps_rel=1e-5, max_iter=50000)
+        with warnings.catch_warnings():  # "solution may be inaccurate" is counted, not printed
+            warnings.simplefilter("ignore")
+            self.prob.solve(solver=self.cp.OSQP, warm_start=True)  # as a typical user calls it: defaults
         dt = time.perf_counter() - t0
-        ok = self.prob.status in ("optimal", "optimal_inaccurate") and self.V.value is not None
+        ok = self.prob.status == "optimal" and self.V.value is not None
         u = self.lin.u_eq + (self.V.value[0] if ok else 0.0)
         return u, dt, ok
 
@@ -195,7 +198,8 @@ def _fmt(v, unit="s"):
 
 
 def table(report: dict) -> str:
-    head = f"{'case':<70} {'vars':>5} {'median':>10} {'p99':>10} {'max':>10} {'mean':>10} {'first':>10} {'RTF':>7}"
+    head = (f"{'case':<70} {'vars':>5} {'median':>10} {'p99':>10} {'max':>10} {'mean':>10} {'first':>10} {'RTF':>7} "
+            f"{'fails':>5} {'max|du0|':>9}")
     lines = [head, "-" * len(head)]
     for p in report["paper"]:
         lines.append(f"{p['case']:<70} {'':>5} {'-':>10} {'-':>10} {_fmt(p['max_s']):>10} {_fmt(p['mean_s']):>10} "
@@ -206,8 +210,12 @@ def table(report: dict) -> str:
             continue
         rtf = f"{r['real_time_factor']:.0f}x" if "real_time_factor" in r else "-"
         name = r["case"] + ("" if r["mode"] == "closed loop" else f" [{r['mode']}]")
+        du = f"{r['max_u0_diff']:.2g}" if "max_u0_diff" in r else "-"
         lines.append(f"{name[:70]:<70} {r['n_variables']:>5} {_fmt(r['median_s']):>10} {_fmt(r['p99_s']):>10} "
-                     f"{_fmt(r['max_s']):>10} {_fmt(r['mean_s']):>10} {_fmt(r['first_s']):>10} {rtf:>7}")
+                     f"{_fmt(r['max_s']):>10} {_fmt(r['mean_s']):>10} {_fmt(r['first_s']):>10} {rtf:>7} "
+                     f"{r.get('fallbacks', 0):>5} {du:>9}")
+    lines.append("fails: QPs the back-end did not solve (the MPC then applies its shifted plan); max|du0|: "
+                 "largest difference of u(k) from DAQP's on replayed QPs [rad/s]")
     lines.append("")
     for k, v in report["ratios"].items():
         lines.append(f"ratio {k}: {_fmt(v, '')}")

@@ -1,6 +1,9 @@
 """The one small interface every QP back-end implements."""
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,3 +40,34 @@ class QPSolver:
 
 def finite(b: np.ndarray) -> np.ndarray:
     return np.clip(b, -BIG, BIG)
+
+
+def _libc_fflush() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence C libraries that print to the process's stdout regardless of their options
+    (qpOASES' banner, OSQP's polishing notice). Off the hot path: a few dup2 calls."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        _libc_fflush()  # what the library buffered must go to /dev/null, not after the restore
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)

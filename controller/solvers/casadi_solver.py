@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 
 from controller.qp import QPData
-from controller.solvers.base import QPResult, QPSolver
+from controller.solvers.base import QPResult, QPSolver, quiet_stdout
 
 PLUGIN_OPTIONS = {
     "qpoases": {"printLevel": "none", "error_on_fail": False, "sparse": False},
@@ -36,12 +36,18 @@ class CasadiConicSolver(QPSolver):
 
     def solve(self, f, lo, hi) -> QPResult:
         t0 = time.perf_counter()
-        if self._solver is None or self.cold:
-            self._solver = self._make()
+        fresh = self._solver is None or self.cold
+        if fresh:
+            with quiet_stdout():
+                self._solver = self._make()
         args = dict(h=self.H, g=f, a=self.A, lba=lo, uba=hi, lbx=self.lbx, ubx=self.ubx)
         if self._last is not None and not self.cold:
             args.update(x0=self._last["x"], lam_x0=self._last["lam_x"], lam_a0=self._last["lam_a"])
-        sol = self._solver(**args)
+        if fresh:  # qpOASES prints its banner when a new problem is first solved
+            with quiet_stdout():
+                sol = self._solver(**args)
+        else:
+            sol = self._solver(**args)
         dt = time.perf_counter() - t0
         stats = self._solver.stats()
         ok = bool(stats.get("success", False))

@@ -14,9 +14,6 @@ The cost: dense rows after the change of variables, and thousands of ADMM iterat
 active-set method needs a handful: ~4 ms (parametrized) and ~120 ms (full) median per solve."""
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 import time
 
 import numpy as np
@@ -24,27 +21,7 @@ import scipy.sparse as sp
 from scipy.linalg import cholesky, solve_triangular
 
 from controller.qp import QPData
-from controller.solvers.base import BIG, QPResult, QPSolver
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """OSQP's C code prints 'Polishing not needed ...' even with verbose=False."""
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, ValueError, OSError):
-        yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
-        yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
+from controller.solvers.base import BIG, QPResult, QPSolver, quiet_stdout
 
 
 class _Scaled:
@@ -76,8 +53,8 @@ class _Scaled:
             self.solver.setup(sp.eye(n, format="csc"), q, self.A, l, u, **self.settings)
         else:
             self.solver.update(q=q, l=l, u=u)
-        with _quiet_stdout():
-            res = self.solver.solve()
+        with quiet_stdout():  # OSQP's C code prints 'Polishing not needed' even with verbose=False
+            res = self.solver.solve(raise_error=False)
         status = str(res.info.status).lower()
         ok = status.startswith("solved") and "inaccurate" not in status
         return (self.M @ res.x if ok else None), ok, status, int(res.info.iter)
