@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -240,6 +240,3 @@ class MPC:
         Phi, Psi = self._PhiPsi
         dx = Phi @ (np.asarray(xi, float) - self.lin.x_eq) + Psi @ self.plan
         return dx.reshape(self.N, self.n) + self.lin.x_eq
-
-    def with_config(self, **changes) -> "MPC":
-        return MPC(self.lin, replace(self.config, **changes))

@@ -49,7 +49,7 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
              soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2) -> QPData:
     """Assemble the constant matrices of the condensed QP (full when P is None)."""
     n, m = B.shape
-    n_r, n_c = C_r.shape[0], C_c.shape[0]
+    n_c = C_c.shape[0]
     Phi, Psi = prediction_matrices(A, B, N)                  # eqs. 3-5
     I_N = np.eye(N)
     Cr_bar = np.kron(I_N, C_r)                               # C_r applied at every step

@@ -139,6 +139,71 @@ def cvxpy_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray) -> dict:
             **_stats(np.array(times)), "fallbacks": fails, "max_u0_diff": float(np.max(diffs))}
 
 
+def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
+    """Per 50 ms doStep: the C plant alone (the C host program, where a compiler is found),
+    through fmpy's FMU2Slave convenience calls, and through the lean ctypes Plant."""
+    import shutil
+    import subprocess
+    import tempfile
+    import zipfile
+
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    from cosim import fmu as fmu_mod
+
+    out: dict = {}
+    md = read_model_description(str(fmu_path))
+    host_src = Path(__file__).resolve().parents[1] / "tests" / "host" / "fmu_host.c"
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc and host_src.is_file():
+        with tempfile.TemporaryDirectory() as tmp:
+            with zipfile.ZipFile(fmu_path) as z:
+                z.extractall(tmp)
+            exe = Path(tmp) / "fmu_host"
+            subprocess.run([cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-I", str(fmu_mod.fmi_headers_dir()),
+                            str(host_src), "-o", str(exe), "-ldl"], check=True, capture_output=True)
+            so = Path(tmp) / "binaries" / fmu_mod.platform_dir() / "Quadrotor.so"
+            res = subprocess.run([str(exe), str(so), md.guid, str(max(1, steps // 20)), "--time"],
+                                 capture_output=True, text=True, check=True)
+            us = float(res.stdout.split("doStep:")[1].split("us")[0])
+            out["c_host_per_step_s"] = us * 1e-6
+    d = extract(str(fmu_path))
+    try:
+        s = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier)
+        vr = {v.name: v.valueReference for v in md.modelVariables}
+        s.instantiate()
+        s.setupExperiment(startTime=0)
+        s.enterInitializationMode()
+        s.exitInitializationMode()
+        us_, xs = [vr[f"omega{i}"] for i in range(1, 5)], [vr[n] for n in fmu_mod.STATE_NAMES]
+        h = [float(v.start) for v in md.modelVariables if v.name.startswith("omega") and v.causality == "input"]
+        ts = np.empty(steps)
+        for k in range(steps):
+            t0 = time.perf_counter_ns()
+            s.setReal(us_, h)
+            s.doStep(k * 0.05, (k + 1) * 0.05 - k * 0.05)
+            s.getReal(xs)
+            ts[k] = time.perf_counter_ns() - t0
+        s.terminate()
+        s.freeInstance()
+        out["fmpy_fmu2slave_per_step_s"] = float(np.median(ts)) * 1e-9
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+    from cosim.fmu import Plant
+
+    with Plant(fmu_path) as p:
+        u = np.full(4, p.get_real(["omega_hover"])[0])
+        ts = np.empty(steps)
+        for k in range(steps):
+            t0 = time.perf_counter_ns()
+            p.step_to(u, (k + 1) * 0.05)
+            p.state()
+            ts[k] = time.perf_counter_ns() - t0
+    out["lean_plant_per_step_s"] = float(np.median(ts)) * 1e-9
+    return out
+
+
 def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "osqp"),
               log: Callable[[str], None] = print, scenario: Scenario | None = None) -> dict:
     sc = scenario or load_scenario("paper")
@@ -185,8 +250,10 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         "qpoases_cold_full_over_parametrized": (cold_full / cold_par) if cold_full and cold_par else None,
         "cvxpy_full_over_ours_full (daqp)": (cvx / full) if cvx else None,
     }
+    log("plant cost per step ...")
     return {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
-            "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios}
+            "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios,
+            "plant_cost": plant_cost(fmu_path, steps=600 if quick else 3000)}
 
 
 def _fmt(v, unit="s"):
@@ -224,6 +291,10 @@ def table(report: dict) -> str:
         r = pl[0]
         lines.append(f"plant (fmpy ctypes doStep) median {_fmt(r['plant_median_s'])} per step; controller share of the "
                      f"loop {100 * r['controller_share']:.0f} % (parametrized, daqp)")
+    pc = report.get("plant_cost", {})
+    if pc:
+        lines.append("plant per 50 ms step (median): "
+                     + ", ".join(f"{k.replace('_per_step_s', '').replace('_', ' ')} {_fmt(v)}" for k, v in pc.items()))
     m = report["machine"]
     lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
     return "\n".join(lines)

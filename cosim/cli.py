@@ -80,10 +80,8 @@ def _cmd_run(args) -> int:
             print(f"quadmpc: {kind} run stopped at t = {res.stop_time:g} s: {res.stop_reason}", file=sys.stderr)
             break
     summary = write_results(results, out, fmu_path)
-    files = []
     if not args.no_figures and any(len(r) for r in results):
-        files = plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"],
-                             omega_max=results[0].config["u_max"])
+        plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"], omega_max=results[0].config["u_max"])
     for kind, s in summary["controllers"].items():
         if s.get("steps", 0) == 0:
             continue
@@ -92,7 +90,6 @@ def _cmd_run(args) -> int:
               f"rotors {s['min_rotor_speed']:.1f}..{s['max_rotor_speed']:.1f} rad/s, step time median "
               f"{st['median'] * 1e6:.1f} us, p99 {st['p99'] * 1e6:.1f} us, max {st['max'] * 1e6:.1f} us")
     print(f"wrote {out}/ ({', '.join(sorted(p.name for p in out.iterdir()))})")
-    del files
     return 1 if failed else 0
 
 

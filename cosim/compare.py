@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.model import STATE_NAMES
-from cosim.results import COLUMNS, INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, Table, read_csv
+from cosim.results import INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, Table, read_csv
 
 TIMING = ("step_time", "solve_time", "plant_time", "iterations")   # machine-dependent: not compared
 BASELINE_COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, "slack [rad]", "fallback [-]")
@@ -207,5 +207,5 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
     return worst
 
 
-__all__ = ["COLUMNS", "CompareError", "SignalDiff", "compare_runs", "compare_summaries", "overlay_figure",
+__all__ = ["CompareError", "SignalDiff", "compare_runs", "compare_summaries", "overlay_figure",
            "replay_with_fmpy", "update_baseline", "write_replay_input"]

@@ -110,6 +110,8 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
             assert 0 < r["median_s"] <= r["p99_s"] <= r["max_s"]
     assert report["ratios"]["full_over_parametrized (daqp, mean)"] > 1
     assert report["paper"][0]["mean_s"] == 1.3 and report["paper"][1]["mean_s"] == 3.7e-3
+    pc = report["plant_cost"]
+    assert all(pc[k] > 0 for k in ("c_host_per_step_s", "fmpy_fmu2slave_per_step_s", "lean_plant_per_step_s"))
     assert read_csv(out / "bench.csv")["median_s"].shape[0] == len(report["rows"]) + 2
     text = capsys.readouterr().out
     assert "paper: full MPC" in text and "ratio full_over_parametrized" in text

@@ -261,7 +261,7 @@ def test_hard_constraints_hold_on_the_prediction(lin, loop_full):
         mpc = MPC(lin, MPCConfig(parametrization=par, soft_constraints=False))
         for x, r, up in list(zip(*loop_full))[::10]:
             mpc.u_prev = up
-            u = mpc.step(x, r)
+            mpc.step(x, r)
             if not mpc.last.ok:
                 continue  # the nonlinear plant may leave the box by a hair: the hard QP is then infeasible
             ang = mpc.predict(x)[:, [6, 8]]

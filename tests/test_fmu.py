@@ -228,6 +228,7 @@ def test_rk4_matches_dop853_of_the_same_equations(fmu_path, model):
             p.step(u, 0.05)
             worst = max(worst, float(np.max(np.abs(p.state() - x))))
             max_angle = max(max_angle, float(np.max(np.abs(x[[6, 8]]))))
+    print(f"RK4 vs DOP853 over 5 s (attitude up to {math.degrees(max_angle):.1f} deg): max state diff {worst:.2e}")
     assert max_angle > math.radians(25), "the input sequence must be aggressive"
     assert worst < 1e-6, worst
 
@@ -247,6 +248,7 @@ def test_co_simulation_and_model_exchange_agree(fmu_path):
     me_x = np.stack([me[n] for n in fmu_mod.STATE_NAMES], axis=1)
     assert me_x.shape == cs.shape
     assert np.max(np.abs(cs[:, 8])) > 0.05  # the vehicle really moved
+    print(f"CS (RK4) vs ME + CVODE over 2 s: max state diff {np.max(np.abs(me_x - cs)):.2e}")
     assert np.max(np.abs(me_x - cs)) < 1e-6
 
 
