@@ -19,7 +19,7 @@ import numpy as np
 
 from controller import MPC
 from cosim.master import MasterAlgorithm, RunResult
-from cosim.results import versions
+from cosim.results import timing_stats, versions
 from cosim.scenario import Scenario, load_scenario
 
 PAPER = [  # section 5 and the conclusion: Simulink + qpOASES on an Intel i7 2.4 GHz, Matlab 2014a
@@ -44,8 +44,8 @@ def machine() -> dict:
 
 
 def _stats(v: np.ndarray) -> dict:
-    return {"median_s": float(np.median(v)), "p99_s": float(np.percentile(v, 99)), "max_s": float(np.max(v)),
-            "mean_s": float(np.mean(v)), "first_s": float(v[0]), "n": int(len(v))}
+    """results.timing_stats with an _s suffix, plus the first (cold) iteration and the count."""
+    return {**{f"{k}_s": x for k, x in timing_stats(v).items()}, "first_s": float(v[0]), "n": int(len(v))}
 
 
 def closed_loop_row(res: RunResult, case: str) -> dict:
@@ -145,7 +145,6 @@ def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
     import shutil
     import subprocess
     import tempfile
-    import zipfile
 
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
@@ -154,20 +153,14 @@ def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
 
     out: dict = {}
     md = read_model_description(str(fmu_path))
-    host_src = Path(__file__).resolve().parents[1] / "tests" / "host" / "fmu_host.c"
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc and host_src.is_file():
+    try:
         with tempfile.TemporaryDirectory() as tmp:
-            with zipfile.ZipFile(fmu_path) as z:
-                z.extractall(tmp)
-            exe = Path(tmp) / "fmu_host"
-            subprocess.run([cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-I", str(fmu_mod.fmi_headers_dir()),
-                            str(host_src), "-o", str(exe), "-ldl"], check=True, capture_output=True)
-            so = Path(tmp) / "binaries" / fmu_mod.platform_dir() / "Quadrotor.so"
-            res = subprocess.run([str(exe), str(so), md.guid, str(max(1, steps // 20)), "--time"],
+            exe, so, guid = fmu_mod.build_c_host(fmu_path, tmp)
+            res = subprocess.run([str(exe), str(so), guid, str(max(1, steps // 20)), "--time"],
                                  capture_output=True, text=True, check=True)
-            us = float(res.stdout.split("doStep:")[1].split("us")[0])
-            out["c_host_per_step_s"] = us * 1e-6
+            out["c_host_per_step_s"] = float(res.stdout.split("doStep:")[1].split("us")[0]) * 1e-6
+    except fmu_mod.FMUBuildError:
+        pass  # no C compiler: the other two still say what the loop costs
     d = extract(str(fmu_path))
     try:
         s = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier)

@@ -18,12 +18,12 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from controller.model import STATE_NAMES  # the paper's state order: one definition
+
 SOURCE_FILES = ("model.c", "fmi2Functions.c")
 HEADER_FILES = ("model.h",)
 MODEL_IDENTIFIER = "Quadrotor"
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC", "-fvisibility=hidden")
-STATE_NAMES = ("x", "x_dot", "y", "y_dot", "z", "z_dot",
-               "phi", "phi_dot", "theta", "theta_dot", "psi", "psi_dot")
 INPUT_NAMES = ("omega1", "omega2", "omega3", "omega4")
 DISTURBANCE_NAMES = ("F_ext_x", "F_ext_y", "F_ext_z", "tau_ext_phi", "tau_ext_theta", "tau_ext_psi")
 
@@ -93,6 +93,28 @@ def build_fmu(output: str | os.PathLike, cc: str | None = None) -> Path:
                 z.write(src / f, f"sources/{f}")
         partial.replace(output)  # atomic: a concurrent reader never sees half an FMU
     return output
+
+
+def build_c_host(fmu_path: str | os.PathLike, workdir: str | os.PathLike) -> tuple[Path, Path, str]:
+    """Compile the small C importer (cosim/host/fmu_host.c: dlopen + FMI 2 calls, no Python)
+    and unpack the FMU next to it. Returns (executable, shared library, GUID)."""
+    from fmpy import read_model_description
+
+    workdir = Path(workdir)
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise FMUBuildError("no C compiler found: install gcc or set CC")
+    with zipfile.ZipFile(fmu_path) as z:
+        z.extractall(workdir)
+    exe = workdir / "fmu_host"
+    src = Path(__file__).parent / "host" / "fmu_host.c"
+    cmd = [cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra", "-Werror",
+           "-I", str(fmi_headers_dir()), str(src), "-o", str(exe), "-ldl"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise FMUBuildError(f"compiling the C host failed:\n{' '.join(cmd)}\n{proc.stderr}")
+    so = workdir / "binaries" / platform_dir() / f"{MODEL_IDENTIFIER}.so"
+    return exe, so, read_model_description(str(fmu_path)).guid
 
 
 def cache_dir() -> Path:

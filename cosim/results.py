@@ -104,7 +104,8 @@ def _step_metrics(t, y, events, end_time):
     return out
 
 
-def _stats(v: np.ndarray) -> dict:
+def timing_stats(v: np.ndarray) -> dict:
+    """mean, median, p99 and max of per-iteration times (None for an empty run)."""
     if len(v) == 0:
         return {"mean": None, "median": None, "p99": None, "max": None}
     return {"mean": float(np.mean(v)), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
@@ -136,9 +137,9 @@ def summarize(res: RunResult) -> dict:
     du = np.diff(res.u, axis=0)
     out["max_rate_per_step"] = float(np.abs(du).max()) if len(du) else 0.0
     out["final_position"] = {"x": float(res.x[-1, 0]), "y": float(res.x[-1, 2]), "z": float(res.x[-1, 4])}
-    out["step_time_s"] = _stats(res.step_time)
-    out["solve_time_s"] = _stats(res.solve_time)
-    out["plant_time_s"] = _stats(res.plant_time)
+    out["step_time_s"] = timing_stats(res.step_time)
+    out["solve_time_s"] = timing_stats(res.solve_time)
+    out["plant_time_s"] = timing_stats(res.plant_time)
     out["first_step_time_s"] = float(res.step_time[0])
     out["soft_constraint_steps"] = int(np.count_nonzero(res.slack > 1e-9))
     out["fallback_steps"] = int(np.count_nonzero(res.fallback))

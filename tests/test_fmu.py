@@ -324,15 +324,7 @@ def test_two_instances_are_independent(fmu_path):
 
 @pytest.fixture(scope="module")
 def c_host(fmu_path, tmp_path_factory):
-    d = tmp_path_factory.mktemp("host")
-    with zipfile.ZipFile(fmu_path) as z:
-        z.extractall(d)
-    exe = d / "fmu_host"
-    src = Path(__file__).parent / "host" / "fmu_host.c"
-    subprocess.run([shutil.which("cc") or "gcc", "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra",
-                    "-Werror", "-I", str(fmu_mod.fmi_headers_dir()), str(src), "-o", str(exe), "-ldl"], check=True)
-    guid = read_model_description(str(fmu_path)).guid
-    return exe, d / "binaries" / fmu_mod.platform_dir() / "Quadrotor.so", guid
+    return fmu_mod.build_c_host(fmu_path, tmp_path_factory.mktemp("host"))
 
 
 def test_c_host_program_flies_the_fmu(c_host):
