@@ -198,47 +198,23 @@ def _u0_sequence(lin, cfg, loop, require_ok=True):
     return np.array(out) if require_ok else (np.array(out), np.array(ok))
 
 
-def _hard_feasible(lin, cfg, loop):
-    return _u0_sequence(lin, cfg, loop, require_ok=False)[1]
-
-
 @pytest.fixture(scope="module")
 def u0_full_daqp(lin, loop_full):
     return _u0_sequence(lin, MPCConfig(parametrization=None, solver="daqp"), loop_full)
 
 
-def test_full_qp_qpoases_agrees_with_daqp_on_u0(lin, loop_full, u0_full_daqp):
-    other = _u0_sequence(lin, MPCConfig(parametrization=None, solver="qpoases"), loop_full)
+@pytest.mark.parametrize("solver", ["qpoases", "osqp"])
+def test_full_qp_back_ends_agree_with_daqp_on_u0(lin, loop_full, u0_full_daqp, solver):
+    other = _u0_sequence(lin, MPCConfig(parametrization=None, solver=solver), loop_full)
     assert np.max(np.abs(u0_full_daqp - other)) < 1e-3
 
 
-def test_parametrized_qp_qpoases_agrees_with_daqp_on_u0(lin, loop_full):
+@pytest.mark.parametrize("solver", ["qpoases", "osqp"])
+def test_parametrized_qp_back_ends_agree_with_daqp_on_u0(lin, loop_full, solver):
     par = ExponentialBasis()
     ref = _u0_sequence(lin, MPCConfig(parametrization=par, solver="daqp"), loop_full)
-    other = _u0_sequence(lin, MPCConfig(parametrization=par, solver="qpoases"), loop_full)
+    other = _u0_sequence(lin, MPCConfig(parametrization=par, solver=solver), loop_full)
     assert np.max(np.abs(ref - other)) < 1e-3
-
-
-def test_full_qp_osqp_is_close_but_not_exact(lin, loop_full, u0_full_daqp):
-    """ADMM on the 202-variable QP: measured up to 0.08 rad/s off at eps 1e-5 (see osqp_solver)."""
-    other, ok = _u0_sequence(lin, MPCConfig(parametrization=None, solver="osqp"), loop_full, require_ok=False)
-    assert ok.mean() >= 0.95
-    d = np.max(np.abs(u0_full_daqp - other), axis=1)[ok]
-    assert d.max() < 0.2 and np.median(d) < 1e-3
-
-
-def test_parametrized_qp_osqp_mostly_agrees(lin, loop_full):
-    """OSQP solves the hard QP (the soft one only where that is infeasible) and on a few QPs
-    stops at its iteration limit: where it converges and the hard QP is feasible, it agrees."""
-    par = ExponentialBasis()
-    ref = _u0_sequence(lin, MPCConfig(parametrization=par, solver="daqp"), loop_full)
-    other, ok = _u0_sequence(lin, MPCConfig(parametrization=par, solver="osqp"), loop_full, require_ok=False)
-    feasible = _hard_feasible(lin, MPCConfig(parametrization=par, soft_constraints=False), loop_full)
-    print(f"osqp parametrized: solved {ok.sum()}/{len(ok)}, hard-feasible {feasible.sum()}")
-    assert ok.mean() >= 0.95 and feasible.sum() > 150
-    d = np.max(np.abs(ref - other), axis=1)[ok & feasible]
-    print(f"osqp parametrized: |du0| <= 1e-3 on {np.mean(d < 1e-3):.3f}, max {d.max():.3g}, median {np.median(d):.3g}")
-    assert np.mean(d < 1e-3) >= 0.95 and np.median(d) < 1e-4
 
 
 def test_parametrized_optimum_is_the_full_qp_restricted_to_span_P(lin):

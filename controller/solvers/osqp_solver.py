@@ -2,16 +2,16 @@
 
 Unscaled, this QP defeats OSQP (rotor deviations in rad/s, positions in m, a weak input
 weight): at default tolerances it stops at the iteration limit or off the exact solvers by
-up to 20 rad/s. Two changes make it usable:
+up to 20 rad/s. What makes it agree with DAQP within 1e-3 rad/s on every one of 200
+closed-loop QPs of the paper's steps (measured: 5.1e-4 full, 7.5e-4 parametrized):
 - a change of variables z = L^-T w with H = L L' turns the Hessian into the identity, and the
   constraint rows are then normalised to unit length;
 - the exact-penalty slack (linear weight ~1e7) is as hard for ADMM, so OSQP solves the hard
-  QP (no slack columns) and only when that is infeasible the soft one.
-Measured over 200 closed-loop QPs of the paper's steps: the parametrized QP agrees with DAQP
-within 1e-3 rad/s (polishing finds the active set); the full QP at eps 1e-5 stays up to
-0.08 rad/s away on 23 of 200 (eps 1e-6 does not converge on all within 50,000 iterations).
-The cost: dense rows after the change of variables, and thousands of ADMM iterations where an
-active-set method needs a handful: ~4 ms (parametrized) and ~120 ms (full) median per solve."""
+  QP (no slack columns) and only when that is infeasible the soft one;
+- eps 1e-7, rho adapted every 25 iterations, up to 200,000 iterations, 10 polish refinements
+  (eps 1e-5 left the full QP 0.08 rad/s off; 1e-6, 4 of 200 QPs beyond 1e-3).
+The cost: thousands of ADMM iterations where an active-set method needs a handful, on dense
+rows: about 80 ms (parametrized) and 600 ms (full) median per QP, 2 s and 12 s at worst."""
 from __future__ import annotations
 
 import time
@@ -62,18 +62,14 @@ class _Scaled:
 
 class OsqpSolver(QPSolver):
     name = "osqp"
-    DEFAULTS = dict(polishing=True, max_iter=50000, verbose=False, warm_starting=True)
-    # measured: eps 1e-6 is needed for 1e-3 rad/s on the small (parametrized) QP; on the full
-    # 202-variable QP it leaves some at the iteration limit, where 1e-5 converges on all
-    EPS_SMALL, EPS_LARGE, LARGE = 1e-6, 1e-5, 50
+    DEFAULTS = dict(eps_abs=1e-7, eps_rel=1e-7, max_iter=200000, adaptive_rho_interval=25, polishing=True,
+                    polish_refine_iter=10, verbose=False, warm_starting=True)
 
     def __init__(self, **settings):
-        self.user_settings = settings
+        self.settings = {**self.DEFAULTS, **settings}
 
     def setup(self, qp: QPData) -> None:
         self.qp = qp
-        eps = self.EPS_LARGE if qp.H.shape[0] > self.LARGE else self.EPS_SMALL
-        self.settings = {**self.DEFAULTS, "eps_abs": eps, "eps_rel": eps, **self.user_settings}
         self.ns = qp.n_slack
         self.nv = qp.H.shape[0] - self.ns
         self._soft = None
