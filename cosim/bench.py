@@ -293,8 +293,51 @@ def table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def markdown_table(report: dict) -> str:
+    """The table of README.md ("Computation time against the paper"), as bench.md."""
+    def f(v):
+        if v is None:
+            return "–"
+        return f"{v * 1e6:.1f} µs" if v < 1e-3 else (f"{v * 1e3:.2f} ms" if v < 1 else f"{v:.2f} s")
+
+    bold = ("ours: parametrized MPC, daqp", "ours: full MPC, daqp")
+    lines = ["| case | QP variables | median | p99 | max | mean | real-time factor | failed QPs |",
+             "|---|---|---|---|---|---|---|---|"]
+    for p in report["paper"]:
+        nv = "200" if p["controller"] == "full" else "8"
+        lines.append(f"| {p['case']} | {nv} | – | – | {f(p['max_s'])} | **{f(p['mean_s'])}** | – | – |")
+    for r in report["rows"]:
+        if "median_s" not in r:
+            lines.append(f"| {r['case']} | – | – | – | – | – | – | {r['mode']} |")
+            continue
+        mode = "" if r["mode"] == "closed loop" else f" ({r['mode']})"
+        rtf = f"{r['real_time_factor']:.0f}×" if "real_time_factor" in r else "–"
+        du = f", u0 within {r['max_u0_diff']:.2g} rad/s of DAQP" if r.get("max_u0_diff") is not None else ""
+        mean = f"**{f(r['mean_s'])}**" if r["case"] in bold else f(r["mean_s"])
+        lines.append(f"| {r['case'].replace('ours: ', '')}{mode} | {r['n_variables']} | {f(r['median_s'])} | "
+                     f"{f(r['p99_s'])} | {f(r['max_s'])} | {mean} | {rtf} | {r.get('fallbacks', 0)}{du} |")
+    ra, pc, m = report["ratios"], report.get("plant_cost", {}), report["machine"]
+
+    def x(k):
+        return f"{ra[k]:.0f}×" if ra.get(k) else "–"
+
+    lines += ["", f"Ratios: full / parametrized (DAQP, mean) **{ra['full_over_parametrized (daqp, mean)']:.1f}×**; "
+              f"paper / ours: full **{x('paper_full_over_ours_full (daqp)')}**, parametrized "
+              f"**{x('paper_parametrized_over_ours_parametrized (daqp)')}**; full / parametrized with qpOASES "
+              f"cold-started **{x('qpoases_cold_full_over_parametrized')}** (paper: {x('paper_full_over_parametrized')}); "
+              f"CVXPY / ours (full QP) **{x('cvxpy_full_over_ours_full (daqp)')}**."]
+    if pc:
+        lines.append(f"Plant per 50 ms step (median): {f(pc.get('c_host_per_step_s'))} in the C host, "
+                     f"{f(pc.get('lean_plant_per_step_s'))} through the lean ctypes slave, "
+                     f"{f(pc.get('fmpy_fmu2slave_per_step_s'))} through fmpy's FMU2Slave calls.")
+    lines.append(f"Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; "
+                 f"{'quick run' if report['quick'] else 'full run'} of the {report['scenario']} scenario.")
+    return "\n".join(lines) + "\n"
+
+
 def write_report(report: dict, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
+    (out / "bench.md").write_text(markdown_table(report))
     with open(out / "bench.json", "w") as f:
         json.dump(report, f, indent=2)
     keys = ["case", "controller", "solver", "mode", "n_variables", "median_s", "p99_s", "max_s", "mean_s", "first_s",
@@ -308,4 +351,4 @@ def write_report(report: dict, out: Path) -> list[Path]:
                        + [""] * (len(keys) - 9))
         for r in report["rows"]:
             w.writerow([r.get(k, "") for k in keys])
-    return [out / "bench.json", out / "bench.csv"]
+    return [out / "bench.json", out / "bench.csv", out / "bench.md"]

@@ -113,6 +113,8 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     pc = report["plant_cost"]
     assert all(pc[k] > 0 for k in ("c_host_per_step_s", "fmpy_fmu2slave_per_step_s", "lean_plant_per_step_s"))
     assert read_csv(out / "bench.csv")["median_s"].shape[0] == len(report["rows"]) + 2
+    md = (out / "bench.md").read_text()
+    assert md.startswith("| case | QP variables |") and "parametrized MPC, daqp" in md
     text = capsys.readouterr().out
     assert "paper: full MPC" in text and "ratio full_over_parametrized" in text
 
