@@ -233,10 +233,5 @@ class MPC:
 
     def predict(self, xi) -> np.ndarray:
         """Predicted states xi(k+1..k+N) (N, 12) of the current plan from xi (eq. 3)."""
-        from controller.prediction import prediction_matrices
-
-        if not hasattr(self, "_PhiPsi"):
-            self._PhiPsi = prediction_matrices(self.lin.A, self.lin.B, self.N)
-        Phi, Psi = self._PhiPsi
-        dx = Phi @ (np.asarray(xi, float) - self.lin.x_eq) + Psi @ self.plan
+        dx = self.qp.Phi @ (np.asarray(xi, float) - self.lin.x_eq) + self.qp.Psi @ self.plan
         return dx.reshape(self.N, self.n) + self.lin.x_eq

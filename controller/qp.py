@@ -33,6 +33,8 @@ class QPData:
     to_moves: np.ndarray  # v = to_moves @ z: the N n_u planned deviations
     n_slack: int
     angle_rows: slice     # rows of A that hold the angle constraints (both sides)
+    Phi: np.ndarray       # prediction matrices of eqs. 3-5, kept for MPC.predict
+    Psi: np.ndarray
 
 
 def selection(indices, n: int) -> np.ndarray:
@@ -125,4 +127,4 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     to_moves = np.hstack([T, np.zeros((N * m, n_s))])
     Hz = 0.5 * (Hz + Hz.T)
     return QPData(H=Hz, Fd=Fz, f_c=fz_c, A=A_all, G=G_all, c_lo=c_lo, c_hi=c_hi, z_lb=z_lb, z_ub=z_ub,
-                  to_moves=to_moves, n_slack=n_s, angle_rows=angle_rows)
+                  to_moves=to_moves, n_slack=n_s, angle_rows=angle_rows, Phi=Phi, Psi=Psi)

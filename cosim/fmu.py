@@ -233,7 +233,7 @@ class Plant:
         self._x_p = self._x.ctypes.data_as(dp)
         self.time = start_time
         try:
-            self._check(self._raw("fmi2SetupExperiment", start_time), "fmi2SetupExperiment")
+            self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
             if parameters:
                 self.set_real(dict(parameters))
             if initial_state is not None:
@@ -245,22 +245,24 @@ class Plant:
                         raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
                                          f"got shape {x0.shape}")
                     self.set_real(dict(zip(STATE_NAMES, x0)))
-            self._check(self._raw("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
-            self._check(self._raw("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
+            self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+            self._check(self._call("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
         except BaseException:
             self.close()
             raise
 
-    def _raw(self, name: str, *args) -> int:
-        f = self._slave.dll[name]
-        if name == "fmi2SetupExperiment":
-            f.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_double,
-                          ctypes.c_int, ctypes.c_double]
-            args = (0, 0.0, args[0], 0, 0.0)
-        else:
-            f.argtypes = [ctypes.c_void_p]
+    def _setup_experiment(self, start_time: float) -> int:
+        f = self._slave.dll["fmi2SetupExperiment"]
+        f.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_double]
         f.restype = ctypes.c_int
-        return f(self._c, *args)
+        return f(self._c, 0, 0.0, start_time, 0, 0.0)
+
+    def _call(self, name: str) -> int:
+        """A call that takes only the instance (enter/exit initialisation mode)."""
+        f = self._slave.dll[name]
+        f.argtypes = [ctypes.c_void_p]
+        f.restype = ctypes.c_int
+        return f(self._c)
 
     def last_message(self) -> str:
         errs = [r.message for r in self.log if r.status >= 3]

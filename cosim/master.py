@@ -3,6 +3,7 @@ rotor speeds, hold them over the step, doStep the FMU. Records everything into p
 arrays; a failure or Ctrl-C part-way keeps what was recorded and says when and why."""
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -110,10 +111,7 @@ class MasterAlgorithm:
         m = int(np.count_nonzero(~np.isnan(U[:, 0])))  # rows with a state and the command applied from it
         if self.progress and completed:
             self.progress(n, n)
-        cfg = {f: getattr(self.config, f) for f in self.config.__dataclass_fields__}
-        cfg["parametrization"] = (None if self.config.parametrization is None
-                                  else {f: getattr(self.config.parametrization, f)
-                                        for f in self.config.parametrization.__dataclass_fields__})
+        cfg = dataclasses.asdict(self.config)  # the parametrization becomes a dict too
         cfg["delta_min"], cfg["delta_max"], cfg["u_max"] = mpc.delta_min, mpc.delta_max, mpc.u_max
         return RunResult(controller=self.controller, scenario=sc, solver=self.config.solver, t=t[:m], ref=ref[:m],
                          x=X[:m], u=U[:m], step_time=step_t[:m], solve_time=solve_t[:m], plant_time=plant_t[:m],
