@@ -118,8 +118,10 @@ def _diag_or_matrix(q) -> np.ndarray:
 class MPC:
     """Linear MPC of the quadrotor about the hover of `lin` (full or exponentially parametrized).
 
-    `step(xi, y_ref)` returns absolute rotor speeds; the previous applied command, needed by
-    the rate constraints, is kept here (`reset()` returns to hover)."""
+    `step(xi, y_ref, u_prev)` returns absolute rotor speeds. The rate constraints need the
+    previous applied command u(k-1): pass it as `u_prev` when something else decided it (a
+    replay, a fallback outside), or leave it out to use the command this MPC returned last
+    (`previous_command`; `reset()` returns it to hover)."""
 
     def __init__(self, lin: LinearModel, config: MPCConfig | None = None):
         self.config = cfg = (config or MPCConfig()).validated()
@@ -177,13 +179,19 @@ class MPC:
 
     def reset(self) -> None:
         """Back to hover: previous command u_eq, no plan, cold solver."""
-        self.u_prev = self.lin.u_eq.copy()
+        self._u_prev = self.lin.u_eq.copy()
         self._z = None
         self._shift = 0
         self.solver.reset()
 
-    def step(self, xi, y_ref) -> np.ndarray:
-        """One MPC iteration: measured state xi (12,), reference y_ref; returns u(k) [rad/s]."""
+    @property
+    def previous_command(self) -> np.ndarray:
+        """u(k-1) the next `step` uses in the rate constraints when no `u_prev` is given [rad/s]."""
+        return self._u_prev.copy()
+
+    def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
+        """One MPC iteration: measured state xi (12,), reference y_ref (4,) or (N, 4), optional
+        previous applied command u_prev (4,) [rad/s]; returns u(k) [rad/s]."""
         t0 = time.perf_counter()
         xi = np.asarray(xi, dtype=float)
         y = np.asarray(y_ref, dtype=float)
@@ -203,10 +211,15 @@ class MPC:
                              "for x [m], y [m], z [m], psi [rad]")
         if not math.isfinite(y.sum()):
             raise ValueError("y_ref contains a non-finite value")
+        if u_prev is not None:
+            up = np.asarray(u_prev, dtype=float)
+            if up.shape != (m,) or not math.isfinite(up.sum()):
+                raise ValueError(f"u_prev = {u_prev!r}: expected {m} finite rotor speeds [rad/s]")
+            self._u_prev[:] = up
         qp = self.qp
         np.subtract(xi, self.lin.x_eq, out=self._fd[:n])
         self._gd[:n] = self._fd[:n]
-        np.subtract(self.u_prev, self.lin.u_eq, out=self._gd[n:])
+        np.subtract(self._u_prev, self.lin.u_eq, out=self._gd[n:])
         np.dot(qp.Fd, self._fd, out=self._f)
         self._f += qp.f_c                                   # F(k), eq. 9 (reduced: F_r, eq. 25)
         d = self._n_dyn
@@ -226,7 +239,7 @@ class MPC:
             self._shift += 1
             info.fallback = True
             u = np.clip(self.lin.u_eq + self.plan[:m], self.u_min, self.u_max)
-        self.u_prev = u
+        self._u_prev = u
         info.step_time = time.perf_counter() - t0
         self.last = info
         return u

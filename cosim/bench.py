@@ -18,7 +18,8 @@ from typing import Callable
 import numpy as np
 
 from controller import MPC
-from cosim.master import MasterAlgorithm, RunResult
+from cosim.build import build_controller, run_scenario
+from cosim.master import RunResult
 from cosim.results import timing_stats, versions
 from cosim.scenario import Scenario, load_scenario
 
@@ -65,8 +66,7 @@ def replay_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray, case: str, control
     whole scenario); also the largest |u0 - u0_reference|."""
     times, diffs, iters, fails = [], [], [], 0
     for k in idx:
-        mpc.u_prev = ref_run.u[k - 1] if k > 0 else mpc.lin.u_eq
-        u = mpc.step(ref_run.x[k], ref_run.ref[k])
+        u = mpc.step(ref_run.x[k], ref_run.ref[k], u_prev=ref_run.u[k - 1] if k > 0 else mpc.lin.u_eq)
         times.append(mpc.last.step_time)
         iters.append(mpc.last.iterations)
         fails += not mpc.last.ok
@@ -208,7 +208,7 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
     plan = [("parametrized", s) for s in solvers] + [("full", s) for s in solvers if s != "osqp"]
     for kind, solver in plan:
         log(f"closed loop: {kind} MPC with {solver} ...")
-        res = MasterAlgorithm(fmu_path, sc, kind, solver=solver).run()
+        res = run_scenario(fmu_path, sc, kind, solver=solver)
         rows.append(closed_loop_row(res, f"ours: {kind} MPC, {solver}"))
         if solver == "daqp":
             ref_runs[kind] = res
@@ -221,10 +221,10 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
             extra.append(("osqp", "OSQP (rescaled), full QP"))
         for solver, label in extra:
             log(f"replayed QPs: {kind} MPC with {solver} ...")
-            m = MasterAlgorithm(fmu_path, sc, kind, solver=solver).mpc
+            m = build_controller(sc, kind, fmu_path, solver).mpc
             rows.append(replay_row(m, ref, idx, f"ours: {kind} MPC, {label}", kind))
     log("replayed QPs: CVXPY full QP ...")
-    m_full = MasterAlgorithm(fmu_path, sc, "full").mpc
+    m_full = build_controller(sc, "full", fmu_path).mpc
     idx = np.unique(np.linspace(0, len(ref_runs["full"]) - 1, max(6, n_replay // 3)).astype(int))
     rows.append(cvxpy_row(m_full, ref_runs["full"], idx))
 

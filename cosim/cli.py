@@ -53,7 +53,7 @@ class Progress:
 def _cmd_run(args) -> int:
     from cosim import fmu
     from cosim.figures import plot_results
-    from cosim.master import MasterAlgorithm
+    from cosim.build import run_scenario
     from cosim.results import write_results
     from cosim.scenario import ScenarioError, load_scenario
 
@@ -71,9 +71,8 @@ def _cmd_run(args) -> int:
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
     results, failed = [], False
     for kind in kinds:
-        master = MasterAlgorithm(fmu_path, sc, kind, solver=args.solver,
-                                 progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
-        res = master.run()
+        res = run_scenario(fmu_path, sc, kind, solver=args.solver,
+                           progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
         results.append(res)
         if not res.completed:
             failed = True

@@ -11,11 +11,9 @@ from typing import Callable
 
 import numpy as np
 
-from controller import MPC, QuadrotorModel
+from controller import MPC
 from cosim.fmu import Plant, PlantError
 from cosim.scenario import Scenario
-
-CONTROLLERS = ("full", "parametrized")
 
 
 @dataclass
@@ -48,25 +46,19 @@ class RunResult:
 
 
 class MasterAlgorithm:
-    """Co-simulate one scenario with one controller ('full' or 'parametrized') on the FMU."""
+    """Co-simulate one scenario: every tau_s read the plant's states, ask the controller for
+    rotor speeds, hold them over the step. Only the loop: the plant (an initialised instance,
+    closed by its owner), the controller and the estimator are passed in (cosim.build makes them)."""
 
-    def __init__(self, fmu_path: str | Path, scenario: Scenario, controller: str, solver: str | None = None,
-                 progress: Callable[[int, int], None] | None = None):
-        if controller not in CONTROLLERS:
-            raise ValueError(f"controller = {controller!r}: allowed {', '.join(CONTROLLERS)}")
-        self.fmu_path = Path(fmu_path)
-        self.scenario = scenario
-        self.controller = controller
-        self.config = scenario.mpc_config(controller, solver)
-        self.progress = progress
-        # the controller's model: the FMU's parameters plus the scenario's [model] overrides;
-        # the plant gets [plant] overrides, so a mismatch is one line of the scenario
-        self.model = QuadrotorModel.from_fmu(self.fmu_path, scenario.model)
-        self.lin = self.model.discretize(scenario.tau_s)
-        self.mpc = MPC(self.lin, self.config)
+    def __init__(self, plant: Plant, controller: MPC, scenario: Scenario, name: str = "mpc",
+                 estimator=None, progress: Callable[[int, int], None] | None = None):
+        if estimator is not None:
+            raise NotImplementedError("state estimation is not implemented yet")
+        self.plant, self.mpc, self.scenario = plant, controller, scenario
+        self.name, self.estimator, self.progress = name, estimator, progress
 
     def run(self) -> RunResult:
-        sc, mpc = self.scenario, self.mpc
+        sc, mpc, plant = self.scenario, self.mpc, self.plant
         n, tau = sc.n_steps, sc.tau_s
         t = sc.times()
         ref = sc.reference_array(t)
@@ -86,21 +78,21 @@ class MasterAlgorithm:
         wall0 = time.perf_counter()
         perf = time.perf_counter_ns
         try:
-            with Plant(self.fmu_path, parameters=sc.plant, initial_state=sc.initial_state) as plant:
-                for k in range(n):
-                    X[k] = plant.state()
-                    u = mpc.step(X[k], ref_prev[k] if sc.preview else ref[k])
-                    info = mpc.last
-                    U[k] = u
-                    step_t[k], solve_t[k], iters[k] = info.step_time, info.solve_time, info.iterations
-                    slack[k], fb[k], status[k] = info.slack, info.fallback, info.status
-                    p0 = perf()
-                    if dist_changes[k]:
-                        plant.set_disturbance(dist[k])
-                    plant.step_to(u, (k + 1) * tau)
-                    plant_t[k] = (perf() - p0) * 1e-9
-                    if self.progress and k % every == 0:
-                        self.progress(k, n)
+            mpc.reset()
+            for k in range(n):
+                X[k] = plant.state()
+                u = mpc.step(X[k], ref_prev[k] if sc.preview else ref[k])
+                info = mpc.last
+                U[k] = u
+                step_t[k], solve_t[k], iters[k] = info.step_time, info.solve_time, info.iterations
+                slack[k], fb[k], status[k] = info.slack, info.fallback, info.status
+                p0 = perf()
+                if dist_changes[k]:
+                    plant.set_disturbance(dist[k])
+                plant.step_to(u, (k + 1) * tau)
+                plant_t[k] = (perf() - p0) * 1e-9
+                if self.progress and k % every == 0:
+                    self.progress(k, n)
         except PlantError as exc:
             completed, reason = False, f"plant error: {exc}"
         except KeyboardInterrupt:
@@ -111,9 +103,9 @@ class MasterAlgorithm:
         m = int(np.count_nonzero(~np.isnan(U[:, 0])))  # rows with a state and the command applied from it
         if self.progress and completed:
             self.progress(n, n)
-        cfg = dataclasses.asdict(self.config)  # the parametrization becomes a dict too
+        cfg = dataclasses.asdict(mpc.config)  # the parametrization becomes a dict too
         cfg["delta_min"], cfg["delta_max"], cfg["u_max"] = mpc.delta_min, mpc.delta_max, mpc.u_max
-        return RunResult(controller=self.controller, scenario=sc, solver=self.config.solver, t=t[:m], ref=ref[:m],
+        return RunResult(controller=self.name, scenario=sc, solver=mpc.config.solver, t=t[:m], ref=ref[:m],
                          x=X[:m], u=U[:m], step_time=step_t[:m], solve_time=solve_t[:m], plant_time=plant_t[:m],
                          iterations=iters[:m], status=status[:m], slack=slack[:m], fallback=fb[:m],
                          completed=completed, stop_reason=reason, stop_time=None if completed else float(m * tau),

@@ -29,6 +29,6 @@ def paper():
 @pytest.fixture(scope="session")
 def paper_runs(fmu_path, paper):
     """The paper scenario flown once per session by each controller (DAQP)."""
-    from cosim.master import MasterAlgorithm
+    from cosim.build import run_scenario
 
-    return {k: MasterAlgorithm(fmu_path, paper, k).run() for k in ("full", "parametrized")}
+    return {k: run_scenario(fmu_path, paper, k) for k in ("full", "parametrized")}

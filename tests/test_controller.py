@@ -175,7 +175,7 @@ def _closed_loop_states(fmu_path, lin, n=200, par=None):
             x = p.state().copy()
             states.append(x)
             refs.append(r)
-            prevs.append(mpc.u_prev.copy())
+            prevs.append(mpc.previous_command)
             p.step(mpc.step(x, r), 0.05)
     return states, refs, prevs
 
@@ -190,8 +190,7 @@ def _u0_sequence(lin, cfg, loop, require_ok=True):
     mpc = MPC(lin, cfg)
     out, ok = [], []
     for x, r, up in zip(*loop):
-        mpc.u_prev = up
-        out.append(mpc.step(x, r))
+        out.append(mpc.step(x, r, u_prev=up))
         ok.append(mpc.last.ok)
         if require_ok:
             assert mpc.last.ok, mpc.last.status
@@ -236,8 +235,7 @@ def test_hard_constraints_hold_on_the_prediction(lin, loop_full):
     for par in (None, ExponentialBasis()):
         mpc = MPC(lin, MPCConfig(parametrization=par, soft_constraints=False))
         for x, r, up in list(zip(*loop_full))[::10]:
-            mpc.u_prev = up
-            mpc.step(x, r)
+            mpc.step(x, r, u_prev=up)
             if not mpc.last.ok:
                 continue  # the nonlinear plant may leave the box by a hair: the hard QP is then infeasible
             ang = mpc.predict(x)[:, [6, 8]]
@@ -254,8 +252,7 @@ def test_soft_constraints_are_exact_where_the_hard_qp_is_feasible(lin, loop_full
         soft = MPC(lin, MPCConfig(parametrization=par, soft_constraints=True))
         compared = 0
         for x, r, up in zip(*loop_full):
-            hard.u_prev = soft.u_prev = up
-            uh, us = hard.step(x, r), soft.step(x, r)
+            uh, us = hard.step(x, r, u_prev=up), soft.step(x, r, u_prev=up)
             if hard.last.ok:
                 compared += 1
                 assert np.max(np.abs(uh - us)) < 1e-3   # within solver tolerance: up to 3.1e-4 rad/s seen

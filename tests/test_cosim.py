@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cosim import cli
-from cosim.master import MasterAlgorithm
+from cosim.build import build_controller, run_scenario
 from cosim.results import read_csv, read_summary, summarize, write_results
 from cosim.scenario import Disturbance, ScenarioError, load_scenario
 
@@ -65,7 +65,7 @@ def test_heavier_plant_and_wind_step_keep_the_constraints(fmu_path, paper, tmp_p
     sc = _variant(paper, duration=30.0, plant={"m": 0.486 * 1.2},
                   disturbances=(Disturbance("force", "x", "step", 15.0, float("inf"), 0.3),
                                 Disturbance("force", "y", "gust", 22.0, 2.0, -0.5)))
-    runs = [MasterAlgorithm(fmu_path, sc, k).run() for k in ("full", "parametrized")]
+    runs = [run_scenario(fmu_path, sc, k) for k in ("full", "parametrized")]
     summary = write_results(runs, tmp_path)
     for r in runs:
         s = summary["controllers"][r.controller]
@@ -78,7 +78,7 @@ def test_heavier_plant_and_wind_step_keep_the_constraints(fmu_path, paper, tmp_p
 
 
 def test_controller_model_mismatch_is_one_line(fmu_path, paper):
-    m = MasterAlgorithm(fmu_path, _variant(paper, model={"m": 0.6}), "parametrized")
+    m = build_controller(_variant(paper, model={"m": 0.6}), "parametrized", fmu_path)
     assert m.model.params.m == 0.6 and m.lin.u_eq[0] > 210
 
 
@@ -155,7 +155,7 @@ def test_interrupted_run_leaves_readable_partial_results(fmu_path, paper, tmp_pa
         if k >= 200:
             raise KeyboardInterrupt
 
-    r = MasterAlgorithm(fmu_path, _variant(paper, duration=20.0), "parametrized", progress=interrupt).run()
+    r = run_scenario(fmu_path, _variant(paper, duration=20.0), "parametrized", progress=interrupt)
     assert not r.completed and "interrupted" in r.stop_reason
     assert 200 <= len(r) < 400 and r.stop_time == pytest.approx(len(r) * 0.05)
     write_results([r], tmp_path)

@@ -1,0 +1,49 @@
+"""The one place that turns a scenario into the loop's collaborators: the controller (and,
+once there is one, its estimator), and the composition of plant + controller + master that the
+CLI, the benchmarks, sweeps and tests all call."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from controller import MPC, LinearModel, QuadrotorModel
+from cosim.scenario import Scenario
+
+CONTROLLERS = ("full", "parametrized")
+
+
+@dataclass
+class ControllerSetup:
+    """What `build_controller` made: the controller's model of the plant, its linearisation
+    and the MPC around it (the estimator joins here)."""
+    kind: str
+    model: QuadrotorModel
+    lin: LinearModel
+    mpc: MPC
+    estimator: object | None = None
+
+
+def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver: str | None = None
+                     ) -> ControllerSetup:
+    """The 'full' or 'parametrized' MPC of `scenario`: the FMU's parameters with the scenario's
+    [model] overrides (a mismatch against [plant] is one line of the scenario), linearised at
+    hover and discretised at tau_s."""
+    if kind not in CONTROLLERS:
+        raise ValueError(f"controller = {kind!r}: allowed {', '.join(CONTROLLERS)}")
+    config = scenario.mpc_config(kind, solver)
+    model = QuadrotorModel.from_fmu(fmu_path, scenario.model)
+    lin = model.discretize(scenario.tau_s)
+    return ControllerSetup(kind=kind, model=model, lin=lin, mpc=MPC(lin, config))
+
+
+def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: str | None = None,
+                 progress: Callable[[int, int], None] | None = None):
+    """Fly `scenario` with one controller on a fresh plant instance; returns the RunResult."""
+    from cosim.fmu import Plant
+    from cosim.master import MasterAlgorithm
+
+    setup = build_controller(scenario, kind, fmu_path, solver)
+    with Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+        return MasterAlgorithm(plant, setup.mpc, scenario, name=kind, estimator=setup.estimator,
+                               progress=progress).run()
