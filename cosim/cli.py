@@ -107,9 +107,12 @@ def _cmd_plot(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from cosim.compare import CompareError, compare_runs, compare_summaries, overlay_figure, update_baseline
+    from cosim.compare import CompareError, compare_runs, compare_summaries, is_sweep_table, overlay_figure
+    from cosim.compare import update_baseline
 
     a, b = Path(args.a), Path(args.b)
+    if not args.update_baseline and is_sweep_table(a) and is_sweep_table(b):
+        return _compare_sweep_tables(a, b, args)
     if args.update_baseline:
         if not a.is_dir():
             raise UsageError(f"--update-baseline: {a} must be a result directory (from quadmpc run)")
@@ -147,6 +150,98 @@ def _cmd_compare(args) -> int:
           f"A and B differ: {len(bad)} signal(s) beyond tolerance, first {bad[0].signal} in {bad[0].run} "
           f"by {bad[0].max_abs:.3g} at t = {bad[0].at_time:.2f} s")
     return 1 if bad else 0
+
+
+def _cmd_sweep(args) -> int:
+    import os
+    import shlex
+
+    from cosim import fmu
+    from cosim.sweep import Progress, run_many, write_plan
+    from cosim.sweepfile import SweepError, load_sweep
+    from cosim.sweeptable import TableError, read_rows
+
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: must be at least 1")
+    if args.timeout is not None and not args.timeout > 0:
+        raise UsageError(f"--timeout {args.timeout}: must be > 0 s")
+    try:
+        sw = load_sweep(args.file)
+    except SweepError as exc:
+        raise UsageError(str(exc)) from None
+    if args.dask and args.dask != "local" and ":" not in args.dask:
+        raise UsageError(f"--dask {args.dask!r}: give 'local' or a scheduler address such as tcp://10.0.0.5:8786")
+    workers = args.workers or (2 if args.dask == "local" else min(os.cpu_count() or 1, len(sw.points)))
+    fmu_path = fmu.ensure_fmu(args.fmu)   # built once, here: workers get its path
+    out = Path(args.out) if args.out else Path("out") / "sweeps" / sw.name
+    table = out / "sweep.csv"
+    timeout = args.timeout or sw.timeout
+    write_plan(sw, out, fmu_path)
+    quiet = args.quiet or not sys.stderr.isatty()
+    try:
+        stats = run_many(sw.points, fmu_path, out, sw.axis_keys, workers=workers, dask=args.dask, timeout=timeout,
+                         keep_runs=args.keep_runs, progress=Progress(len(sw.points), enabled=not quiet))
+    except TableError as exc:
+        raise UsageError(str(exc)) from None
+    except RuntimeError as exc:
+        print(f"quadmpc sweep: {exc}", file=sys.stderr)
+        return 2
+    if stats.skipped and not args.quiet:
+        print(f"skipped {stats.skipped} of {stats.total} points already in {table}")
+    _, rows = read_rows(table) if table.is_file() else ([], [])
+    mine = {p.id for p in sw.points}
+    rows = [r for r in rows if r["id"] in mine]
+    by = {}
+    for r in rows:
+        by[r["status"]] = by.get(r["status"], 0) + 1
+    if stats.interrupted:
+        again = ["quadmpc", "sweep", args.file, "--out", str(out)]
+        for flag, val in (("--workers", args.workers), ("--dask", args.dask), ("--timeout", args.timeout),
+                          ("--fmu", args.fmu)):
+            again += [flag, str(val)] if val is not None else []
+        cmd = shlex.join(again + (["--keep-runs"] if args.keep_runs else []))
+        print(f"quadmpc sweep: interrupted: {len(rows)} of {stats.total} points are in {table}; "
+              f"resume with: {cmd}", file=sys.stderr)
+        return 130
+    figs = []
+    if not args.no_figures and rows:
+        from cosim.sweepfigures import plot_sweep
+
+        figs = plot_sweep(out)
+    print(f"{sw.name}: {len(rows)} of {stats.total} points in {table} ("
+          + ", ".join(f"{v} {k}" for k, v in sorted(by.items())) + ")")
+    for r in rows:
+        if r["status"] != "completed":
+            print(f"  point {r['index']} ({r['id']}): {r['status']}: {r['stop_reason']}")
+    if figs:
+        print("figures: " + ", ".join(str(f) for f in figs))
+    return 0 if by.get("completed", 0) == len(rows) == stats.total else 1
+
+
+def _compare_sweep_tables(a: Path, b: Path, args) -> int:
+    """`quadmpc compare` on two sweep tables: which points changed and by how much."""
+    from cosim.compare import CompareError, compare_sweeps
+
+    try:
+        changes, only_a, only_b = compare_sweeps(a, b, atol=args.atol, rtol=args.rtol)
+    except CompareError as exc:
+        print(f"quadmpc compare: unusable input: {exc}", file=sys.stderr)
+        return 2
+    for c in changes[: None if args.verbose else 20]:
+        status = "" if c.status[0] == c.status[1] else f" status {c.status[0]} -> {c.status[1]};"
+        print(f"point {c.id} ({c.settings}):{status}")
+        for name, va, vb, d in c.metrics[: None if args.verbose else 6]:
+            print(f"    {name}: {va:.6g} vs {vb:.6g} (A - B = {d:.3g})")
+    if len(changes) > 20 and not args.verbose:
+        print(f"... {len(changes) - 20} more changed points (--verbose lists all)")
+    for side, ids in (("A", only_a), ("B", only_b)):
+        if ids:
+            print(f"{len(ids)} point(s) only in {side}: {', '.join(ids[:8])}{' ...' if len(ids) > 8 else ''}")
+    if not changes and not only_a and not only_b:
+        print("A and B agree within tolerance on every point")
+        return 0
+    print(f"A and B differ: {len(changes)} changed point(s), {len(only_a)} only in A, {len(only_b)} only in B")
+    return 1
 
 
 def _cmd_bench(args) -> int:
@@ -231,10 +326,11 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("dir", help="a directory written by quadmpc run")
     pl.set_defaults(func=_cmd_plot)
 
-    c = sub.add_parser("compare", help="compare two result directories or CSVs (exit 0 agree, 1 differ, 2 unusable)",
+    c = sub.add_parser("compare", help="compare two result directories, CSVs or sweep tables (exit 0 agree, 1 differ, 2 unusable)",
                        description="Per signal the largest |A - B| and when it occurs, the differences of the "
-                                   "summary metrics, optionally a figure overlaying both. Timing columns are not "
-                                   "compared. Exit status: 0 within tolerance, 1 differ, 2 unusable input.")
+                                   "summary metrics, optionally a figure overlaying both. Two sweep tables "
+                                   "(sweep.csv or their directories) are matched point by point by id: changed "
+                                   "status or metrics. Timing columns are not compared. Exit status: 0 within tolerance, 1 differ, 2 unusable input.")
     c.add_argument("a", help="result directory or CSV (A)")
     c.add_argument("b", help="result directory or CSV (B); with --update-baseline, the baseline directory")
     c.add_argument("--atol", type=float, default=1e-9, help="absolute tolerance (default: %(default)g)")
@@ -246,6 +342,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--update-baseline", action="store_true",
                    help="store run A's physical signals as the baseline B (e.g. tests/baselines/paper)")
     c.set_defaults(func=_cmd_compare)
+
+    sw = sub.add_parser("sweep", help="run a parameter study: many scenario variants in parallel",
+                        description="Run every point of a sweep file (a base scenario and axes over any scenario "
+                                    "key) on a local process pool or a Dask cluster. Each finished point is appended "
+                                    "to OUT/sweep.csv at once; rerunning the same command skips finished points. "
+                                    "Exit status: 0 all points completed, 1 some did not, 2 bad input, 130 "
+                                    "interrupted (the table keeps every finished point).")
+    sw.add_argument("file", help="sweep file (.toml) or a packaged example name (e.g. mass_wind)")
+    sw.add_argument("--workers", "-j", type=int, help="worker processes (default: the number of cores; "
+                    "with --dask local: 2)")
+    sw.add_argument("--dask", metavar="ADDRESS|local", help="run on a Dask cluster: 'local' starts a LocalCluster "
+                    "on 127.0.0.1, an address (tcp://host:8786) joins a running scheduler (extra 'dask')")
+    sw.add_argument("--out", help="result directory (default: out/sweeps/<sweep name>)")
+    sw.add_argument("--keep-runs", action="store_true", help="also write each point's CSV and summary.json "
+                    "under OUT/runs/<id>/")
+    sw.add_argument("--timeout", type=float, metavar="S", help="seconds per point before it is cut "
+                    "(default: the sweep file's sweep.timeout, else none)")
+    sw.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
+    sw.add_argument("--no-figures", action="store_true", help="write the table only")
+    sw.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    sw.set_defaults(func=_cmd_sweep)
 
     be = sub.add_parser("bench", help="benchmark full vs parametrized MPC x back-ends against the paper",
                         description="Closed-loop per-iteration controller time (median, p99, max, mean, first) on "

@@ -207,5 +207,73 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
     return worst
 
 
+
+
+# ---------------------------------------------------------------- sweep tables
+
+@dataclass
+class PointChange:
+    """One point whose result differs between two sweep tables."""
+    id: str
+    settings: str
+    status: tuple              # (A, B)
+    metrics: list              # (name, A, B, A - B) beyond tolerance
+
+
+def is_sweep_table(p: str | Path) -> bool:
+    """A sweep table (sweep.csv, or a directory holding one) rather than a run's results."""
+    from cosim.sweeptable import TableError, read_rows
+
+    p = Path(p)
+    if p.is_dir():
+        p = p / "sweep.csv"
+    if not p.is_file():
+        return False
+    try:
+        read_rows(p)
+    except TableError:
+        return False
+    return True
+
+
+def compare_sweeps(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float = 0.0
+                   ) -> tuple[list[PointChange], list[str], list[str]]:
+    """Points of two sweep tables matched by id (the hash of their settings): those whose
+    status or any metric (timing excluded) differs beyond atol + rtol |B|, and the ids found
+    on one side only. No point in common: CompareError."""
+    from cosim.sweeptable import METRIC_NAMES, TableError, as_float, read_rows
+
+    def load(p):
+        p = Path(p)
+        try:
+            return read_rows(p / "sweep.csv" if p.is_dir() else p)
+        except TableError as exc:
+            raise CompareError(str(exc)) from None
+
+    (na, ra), (nb, rb) = load(a), load(b)
+    da, db = {r["id"]: r for r in ra}, {r["id"]: r for r in rb}
+    common = [i for i in da if i in db]
+    if not common:
+        raise CompareError(f"{a} and {b} have no point in common (different sweeps or settings)")
+    axes = na[3:na.index("status")]
+    metrics = [m for m in ("stop_time", "steps", *METRIC_NAMES) if m in na and m in nb]
+    changes = []
+    for i in common:
+        pa, pb = da[i], db[i]
+        bad = []
+        for m in metrics:
+            va, vb = as_float(pa[m]), as_float(pb[m])
+            if math.isnan(va) and math.isnan(vb):
+                continue
+            d = va - vb
+            if math.isnan(d) or abs(d) > atol + rtol * abs(vb):
+                bad.append((m, va, vb, d))
+        if bad or pa["status"] != pb["status"]:
+            settings = ", ".join(f"{k} = {pa[k]}" for k in ("controller", *axes))
+            changes.append(PointChange(i, settings, (pa["status"], pb["status"]), bad))
+    return changes, [i for i in da if i not in db], [i for i in db if i not in da]
+
+
 __all__ = ["CompareError", "SignalDiff", "compare_runs", "compare_summaries", "overlay_figure",
-           "replay_with_fmpy", "update_baseline", "write_replay_input"]
+           "replay_with_fmpy", "update_baseline", "write_replay_input", "PointChange", "compare_sweeps",
+           "is_sweep_table"]

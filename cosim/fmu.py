@@ -316,6 +316,22 @@ class Plant:
         self._check(self._doStep(self._c, self.time, t_next - self.time, 1), "fmi2DoStep")
         self.time = t_next
 
+    def reset(self, parameters: Mapping[str, float] | None = None,
+              initial_state: Sequence[float] | None = None, start_time: float = 0.0) -> None:
+        """A new experiment on the loaded instance (sweeps): fmi2Reset back to the start values,
+        then set up, set `parameters` and the 12-state `initial_state`, and initialise again."""
+        self._check(self._call("fmi2Reset"), "fmi2Reset")
+        self.time = start_time
+        self._dist[:] = 0.0  # the start values again: no external force or torque
+        self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
+        values = dict(parameters or {})
+        if initial_state is not None:
+            values.update(zip(STATE_NAMES, np.asarray(initial_state, dtype=float)))
+        if values:
+            self.set_real(values)
+        self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+        self._check(self._call("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
+
     def close(self) -> None:
         if self._freed:
             return

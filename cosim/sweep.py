@@ -1,0 +1,308 @@
+"""Run the points of a sweep: `run_many` on a local process pool (default) or a Dask cluster,
+each finished point appended to DIR/sweep.csv at once; a rerun skips finished points.
+
+The local pool is managed here rather than by concurrent.futures: the parent knows which
+point each worker runs, so a worker that dies loses only its point (recorded as crashed and
+tried again by a rerun), and a point that hangs past its timeout is cut by killing its worker
+(a hang inside the FMU's C code cannot be interrupted any other way)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import deque
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import Callable, Iterable
+
+from cosim.sweepfile import Point, Sweep
+from cosim.sweeptable import TableWriter, finished_ids
+from cosim.sweepworker import one_thread_env
+
+GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
+
+
+def hard_limit(timeout: float) -> float:
+    """When a hung point's worker is killed: the timeout plus a grace of at most GRACE."""
+    return timeout + min(GRACE, max(1.0, 0.5 * timeout))
+
+
+@dataclass
+class SweepStats:
+    """What a run_many call did: counts by status, the points it skipped, and its timing."""
+    total: int = 0
+    skipped: int = 0
+    counts: dict = field(default_factory=dict)
+    startup_s: float = 0.0      # until every worker was ready
+    run_s: float = 0.0          # from then to the last row written
+    interrupted: bool = False
+
+    @property
+    def done(self) -> int:
+        return sum(self.counts.values())
+
+    @property
+    def failed(self) -> int:
+        return sum(v for k, v in self.counts.items() if k != "completed")
+
+
+def _task(p: Point, fmu_path: Path, timeout: float | None, keep_dir: Path | None) -> dict:
+    return {"id": p.id, "index": p.index, "controller": p.controller, "settings": dict(p.settings), "data": p.data,
+            "fmu": str(fmu_path), "timeout": timeout, "keep_dir": str(keep_dir) if keep_dir else None}
+
+
+def _lost_row(task: dict, status: str, reason: str) -> dict:
+    return {"id": task["id"], "index": task["index"], "controller": task["controller"], **task["settings"],
+            "status": status, "stop_reason": reason}
+
+
+@contextmanager
+def _child_env(extra: dict[str, str]):
+    """Environment for processes started inside the block (the parent's own libraries are
+    already loaded and keep their settings); SIGINT ignored there, so Ctrl-C reaches only the
+    parent, which stops the workers itself."""
+    old = {k: os.environ.get(k) for k in extra}
+    os.environ.update(extra)
+    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+    try:
+        yield
+    finally:
+        if old_int is not None:
+            signal.signal(signal.SIGINT, old_int)
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+class LocalPool:
+    """N worker processes (`python -m cosim.sweepworker`, each in its own session so a
+    terminal's Ctrl-C reaches only the parent), one point each at a time, replaced when they
+    die or hang. A fresh interpreter per worker: no inherited threads, FMU handles or
+    re-import of the caller's main script."""
+
+    def __init__(self, workers: int):
+        if workers < 1:
+            raise ValueError(f"workers = {workers}: need at least 1")
+        self.n = workers
+        self.slots: list[dict] = []
+
+    def _start(self) -> dict:
+        ours, theirs = socket.socketpair()
+        env = {**os.environ, **one_thread_env()}   # before numpy loads in the worker
+        proc = subprocess.Popen([sys.executable, "-m", "cosim.sweepworker", str(theirs.fileno())],
+                                pass_fds=(theirs.fileno(),), env=env, start_new_session=True)
+        theirs.close()
+        return {"proc": proc, "conn": Connection(ours.detach()), "task": None, "started": 0.0, "ready": False}
+
+    def _stop(self, slot: dict, kill: bool = False) -> None:
+        proc = slot["proc"]
+        if not kill:
+            try:
+                slot["conn"].send(None)
+                proc.wait(2.0)
+            except (BrokenPipeError, OSError, subprocess.TimeoutExpired):
+                kill = True
+        if kill and proc.poll() is None:
+            proc.kill()
+        try:
+            proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        slot["conn"].close()
+
+    def run(self, tasks: list[dict], on_row: Callable[[dict], None], stats: SweepStats) -> None:
+        t0 = time.perf_counter()
+        pending = deque(tasks)
+        self.slots = [self._start() for _ in range(min(self.n, max(1, len(tasks))))]
+        ready_at = None
+        try:
+            while pending or any(s["task"] for s in self.slots):
+                for s in self.slots:
+                    if s["ready"] and s["task"] is None and pending:
+                        s["task"], s["started"] = pending.popleft(), time.perf_counter()
+                        s["conn"].send(s["task"])
+                now = time.perf_counter()
+                deadlines = [s["started"] + hard_limit(s["task"]["timeout"]) - now
+                             for s in self.slots if s["task"] and s["task"]["timeout"]]
+                ready = wait([s["conn"] for s in self.slots], timeout=max(0.0, min(deadlines)) if deadlines else None)
+                for i, s in enumerate(self.slots):
+                    kind = None
+                    if s["conn"] in ready:
+                        try:
+                            kind, payload = s["conn"].recv()
+                        except (EOFError, OSError):
+                            kind, payload = "dead", None
+                        if kind == "ready":
+                            s["ready"] = True
+                            if ready_at is None and all(x["ready"] for x in self.slots):
+                                ready_at = time.perf_counter()
+                                stats.startup_s = ready_at - t0
+                            continue
+                        if kind == "row":
+                            s["task"] = None
+                            on_row(payload)
+                            continue
+                    if kind == "dead":  # end of file on its socket: the worker is gone
+                        try:
+                            code = s["proc"].wait(5.0)
+                        except subprocess.TimeoutExpired:
+                            s["proc"].kill()
+                            code = s["proc"].wait()
+                        if s["task"] is not None:
+                            why = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+                            on_row(_lost_row(s["task"], "crashed", f"worker process died ({why}) while running "
+                                                                   "this point; a rerun tries it again"))
+                        elif not s["ready"]:
+                            raise RuntimeError(f"a sweep worker failed to start (exit status {code})")
+                        s["conn"].close()
+                        self.slots[i] = self._start()
+                        continue
+                    if s["task"] and s["task"]["timeout"]:
+                        over = time.perf_counter() - s["started"]
+                        if over > hard_limit(s["task"]["timeout"]):
+                            task = s["task"]
+                            self._stop(s, kill=True)
+                            on_row(_lost_row(task, "timeout", f"timeout: no result {over:.0f} s after the start "
+                                                              f"(limit {task['timeout']:g} s); worker killed"))
+                            self.slots[i] = self._start()
+        finally:
+            for s in self.slots:
+                self._stop(s, kill=bool(s["task"]))
+            self.slots = []
+            stats.run_s = time.perf_counter() - (ready_at or t0)
+
+
+class DaskRunner:
+    """The same tasks on a Dask distributed cluster: 'local' starts a LocalCluster on 127.0.0.1
+    (N worker processes, one thread each); an address joins an existing scheduler. The FMU path
+    must be readable by the workers (shared file system) on a remote cluster. A point's timeout
+    is enforced inside its co-simulation loop (a hang inside one C call blocks that Dask worker)."""
+
+    def __init__(self, address: str, workers: int):
+        self.address, self.n = address, workers
+
+    def run(self, tasks: list[dict], on_row: Callable[[dict], None], stats: SweepStats) -> None:
+        try:
+            from distributed import Client, LocalCluster, as_completed
+        except ImportError:
+            raise RuntimeError("--dask needs the optional extra: pip install -e \".[dask]\"") from None
+        from cosim import sweepworker
+
+        t0 = time.perf_counter()
+        cluster = None
+        with _child_env(one_thread_env()):
+            if self.address == "local":
+                cluster = LocalCluster(n_workers=self.n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                       dashboard_address=None, env=one_thread_env())
+                client = Client(cluster)
+            else:
+                client = Client(self.address, timeout="10s")
+        try:
+            if cluster is not None:
+                client.wait_for_workers(self.n)
+            stats.startup_s = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            futs = {client.submit(sweepworker.dask_point, t, key=f"quadmpc-point-{t['id']}", pure=False): t
+                    for t in tasks}
+            try:
+                for fut in as_completed(futs):
+                    task = futs[fut]
+                    try:
+                        on_row(fut.result())
+                    except Exception as exc:  # KilledWorker and the like: the point is lost, not the sweep
+                        on_row(_lost_row(task, "crashed", f"dask: {type(exc).__name__}: {exc}"))
+            finally:
+                client.cancel(list(futs))
+            stats.run_s = time.perf_counter() - t1
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+
+class Progress:
+    """done / failed / remaining and an ETA on one line of stderr when it is a terminal."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled = total, enabled
+        self.t0 = time.perf_counter()
+        self.done = self.failed = 0
+
+    def __call__(self, row: dict) -> None:
+        self.done += 1
+        self.failed += row.get("status") != "completed"
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        left = self.total - self.done
+        eta = el / self.done * left if self.done else 0.0
+        frac = self.done / max(self.total, 1)
+        sys.stderr.write(f"\rsweep [{'#' * int(30 * frac):<30}] {self.done}/{self.total} done, {self.failed} failed, "
+                         f"{left} left, ETA {eta:5.0f} s{chr(10) if left == 0 else ''}")
+        sys.stderr.flush()
+
+
+def _terminate_as_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axis_keys: list[str],
+             workers: int = 1, dask: str | None = None, timeout: float | None = None, keep_runs: bool = False,
+             progress: Callable[[dict], None] | None = None) -> SweepStats:
+    """Fly every point not yet in OUT/sweep.csv and append its row there as it finishes.
+    The FMU is built or located once by the caller: workers receive its path. Ctrl-C or
+    SIGTERM stops the workers and returns with stats.interrupted set; the table keeps every
+    finished point and a rerun of the same call resumes."""
+    out = Path(out)
+    points = list(points)
+    table = out / "sweep.csv"
+    done = finished_ids(table)
+    todo = [p for p in points if p.id not in done]
+    stats = SweepStats(total=len(points), skipped=len(points) - len(todo))
+    if not todo:
+        return stats
+    keep_dir = out / "runs" if keep_runs else None
+    tasks = [_task(p, Path(fmu_path).resolve(), timeout, keep_dir) for p in todo]
+    runner = DaskRunner(dask, workers) if dask else LocalPool(workers)
+    old_term = signal.signal(signal.SIGTERM, _terminate_as_interrupt) if _main_thread() else None
+    try:
+        with TableWriter(table, axis_keys) as writer:
+            def on_row(row: dict) -> None:
+                writer.append(row)
+                stats.counts[row["status"]] = stats.counts.get(row["status"], 0) + 1
+                if progress:
+                    progress(row)
+            try:
+                runner.run(tasks, on_row, stats)
+            except KeyboardInterrupt:
+                stats.interrupted = True
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+    return stats
+
+
+def write_plan(sweep: Sweep, out: Path, fmu_path: Path) -> Path:
+    """OUT/sweep.json: the sweep file, its axes and every point's id and settings."""
+    out.mkdir(parents=True, exist_ok=True)
+    plan = {"name": sweep.name, "description": sweep.description, "source": sweep.source, "fmu": str(fmu_path),
+            "axes": [{"key": a.key, "values": list(a.values), "group": a.group} for a in sweep.axes],
+            "points": [{"index": p.index, "id": p.id, "controller": p.controller, "settings": p.settings}
+                       for p in sweep.points]}
+    path = out / "sweep.json"
+    path.write_text(json.dumps(plan, indent=1))
+    return path

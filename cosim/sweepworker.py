@@ -1,0 +1,189 @@
+"""What a sweep worker does with one point: keep its plant FMU instance (fmi2Reset between
+points), reuse a controller whose settings did not change, fly the point, return its table row.
+
+This module imports nothing numeric at the top, so a pool worker can pin the BLAS/OpenMP
+thread pools to one thread before numpy loads (two workers on two cores must not each start
+a pool of threads).
+
+Test-only hooks, read by the worker only and never set in normal use:
+QUADMPC_SWEEP_TEST_HANG=<point id> makes that point sleep for an hour (a hang the timeout
+must cut); QUADMPC_SWEEP_TEST_KILL=<point id> makes the worker SIGKILL itself on that point."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from collections import OrderedDict
+
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+HANG_ENV, KILL_ENV = "QUADMPC_SWEEP_TEST_HANG", "QUADMPC_SWEEP_TEST_KILL"
+CONTROLLER_CACHE = 4   # controllers kept per worker (least recently used dropped)
+
+
+def one_thread_env() -> dict[str, str]:
+    return {k: "1" for k in THREAD_ENV}
+
+
+class PointTimeout(Exception):
+    """The point ran past its timeout (raised inside the master loop, which records it)."""
+
+
+class _Worker:
+    """Per-process state: one plant instance per FMU path and a small controller cache."""
+
+    def __init__(self):
+        self.plants: dict = {}
+        self.controllers: OrderedDict = OrderedDict()
+
+    def controller(self, scenario, kind: str, fmu_path: str):
+        """The cached controller for these settings, or a new one (the QP build is the costly part)."""
+        from cosim.build import build_controller
+
+        cfg = scenario.mpc_config(kind)
+        key = json.dumps({"kind": kind, "fmu": fmu_path, "tau_s": scenario.tau_s, "model": scenario.model,
+                          "config": repr(cfg)}, sort_keys=True)
+        if key in self.controllers:
+            self.controllers.move_to_end(key)
+            return self.controllers[key], True
+        setup = build_controller(scenario, kind, fmu_path)
+        self.controllers[key] = setup
+        while len(self.controllers) > CONTROLLER_CACHE:
+            self.controllers.popitem(last=False)
+        return setup, False
+
+    def plant(self, scenario, fmu_path: str):
+        """The loaded plant, reset to the point's parameters and initial state."""
+        from cosim.fmu import Plant
+
+        p = self.plants.get(fmu_path)
+        if p is not None:
+            try:
+                p.reset(scenario.plant, scenario.initial_state)
+                return p
+            except Exception:  # an instance that cannot be reset is replaced
+                p.close()
+                del self.plants[fmu_path]
+        p = Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state)
+        self.plants[fmu_path] = p
+        return p
+
+
+_STATE = _Worker()
+
+
+def _test_hooks(point_id: str) -> None:
+    if os.environ.get(KILL_ENV) == point_id:
+        os.kill(os.getpid(), signal.SIGKILL)
+    if os.environ.get(HANG_ENV) == point_id:
+        time.sleep(3600)
+
+
+def _metrics(res) -> dict:
+    """The summary metrics of one run as flat table cells."""
+    import numpy as np
+
+    from cosim.results import summarize
+    from cosim.sweeptable import STEADY_WINDOW
+
+    s = summarize(res)
+    row = {"steps": s["steps"], "stop_time": s["stop_time"], "wall_time": s["wall_time_s"]}
+    if not len(res):
+        return row
+    for k in ("max_abs_phi_deg", "max_abs_theta_deg", "max_angle_violation_deg", "constraints_held",
+              "min_rotor_speed", "max_rotor_speed", "max_rate_per_step", "soft_constraint_steps", "fallback_steps"):
+        row[k] = s[k]
+    for c, v in s["rms_error"].items():
+        row[f"rms_error_{c}"] = v
+    last = res.t >= res.t[-1] - STEADY_WINDOW + 1e-9
+    for i, c in ((0, "x"), (2, "y"), (4, "z")):
+        row[f"steady_error_{c}"] = float(np.mean(res.x[last, i] - res.ref[last, "xyz".index(c)]))
+        steps = s["steps_response"][c]
+        if steps:
+            st = [e["settling_time"] for e in steps]
+            row[f"settling_time_{c}"] = float("nan") if any(v != v for v in st) else max(st)
+            row[f"overshoot_{c}"] = max(e["overshoot"] for e in steps)
+    row["step_time_median"] = s["step_time_s"]["median"]
+    row["step_time_p99"] = s["step_time_s"]["p99"]
+    row["step_time_max"] = s["step_time_s"]["max"]
+    row["solve_time_median"] = s["solve_time_s"]["median"]
+    return row
+
+
+def run_point(task: dict) -> dict:
+    """Fly one point (task: id, index, controller, settings, data, fmu, timeout, keep_dir) and
+    return its row; every failure becomes a status and a reason, never an exception."""
+    t0 = time.perf_counter()
+    row = {"id": task["id"], "index": task["index"], "controller": task["controller"], **task["settings"],
+           "worker": f"{os.uname().nodename}:{os.getpid()}"}
+    try:
+        _test_hooks(task["id"])
+        from cosim.master import MasterAlgorithm
+        from cosim.scenario import parse_scenario
+
+        sc = parse_scenario(task["data"], f"point {task['id']}")
+        setup, _ = _STATE.controller(sc, task["controller"], task["fmu"])
+        plant = _STATE.plant(sc, task["fmu"])
+        timeout = task.get("timeout")
+        progress = None
+        if timeout:
+            deadline = t0 + timeout
+
+            def progress(k, n):
+                if time.perf_counter() > deadline:
+                    raise PointTimeout(f"still running after {timeout:g} s (at step {k} of {n})")
+        res = MasterAlgorithm(plant, setup.mpc, sc, name=task["controller"], progress=progress).run()
+        row.update(_metrics(res))
+        if res.completed:
+            row["status"], row["stop_reason"] = "completed", "completed"
+        elif res.stop_reason.startswith(PointTimeout.__name__):
+            row["status"], row["stop_reason"] = "timeout", f"timeout: {res.stop_reason.split(': ', 1)[1]}"
+        else:
+            row["status"], row["stop_reason"] = "stopped", res.stop_reason
+        if task.get("keep_dir"):
+            from pathlib import Path
+
+            from cosim.results import write_results
+
+            write_results([res], Path(task["keep_dir"]) / task["id"], Path(task["fmu"]))
+    except Exception as exc:
+        row["status"], row["stop_reason"] = "error", f"{type(exc).__name__}: {exc}"
+    row["point_time"] = time.perf_counter() - t0
+    return row
+
+
+def pool_main(conn) -> None:
+    """A process-pool worker: one thread per BLAS, Ctrl-C left to the parent; run each task
+    received on `conn` and send its row back; None ends the worker."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ.update(one_thread_env())  # also set by the parent: before numpy is imported here
+    try:
+        import cosim.build, cosim.master, cosim.results  # noqa: F401, E401  (imports before "ready")
+
+        conn.send(("ready", os.getpid()))
+        while True:
+            task = conn.recv()
+            if task is None:
+                break
+            conn.send(("row", run_point(task)))
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        pass
+    finally:
+        for p in _STATE.plants.values():
+            p.close()
+        sys.stdout.flush()
+
+
+def dask_point(task: dict) -> dict:
+    """The same point as a Dask task (the worker process keeps the module state between tasks)."""
+    return run_point(task)
+
+
+if __name__ == "__main__":  # started by cosim.sweep.LocalPool with the socket's descriptor
+    from multiprocessing.connection import Connection
+
+    from cosim.sweepworker import pool_main as _pool_main  # the importable module's state, not __main__'s
+
+    _pool_main(Connection(int(sys.argv[1])))
