@@ -197,6 +197,79 @@ def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
     return out
 
 
+def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Points per minute of `quadmpc sweep` on the paper scenario (parametrized MPC, plant mass
+    varied) with 1 and 2 local workers and a 2-worker Dask LocalCluster, measured side by side;
+    and the per-point overhead beyond the co-simulation loop itself (1 worker)."""
+    import tempfile
+
+    from cosim.sweep import run_many
+    from cosim.sweepfile import parse_sweep
+    from cosim.sweeptable import as_float, read_rows
+
+    k = 8 if quick else 24
+    sw = parse_sweep({"sweep": {"name": "throughput", "scenario": "paper", "controller": "parametrized"},
+                      "axis": [{"key": "plant.m", "start": 0.47, "stop": 0.50, "num": k}]})
+    configs = [("local pool, 1 worker", 1, None), ("local pool, 2 workers", 2, None),
+               ("Dask LocalCluster, 2 workers", 2, "local")]
+    rows, one = [], None
+    for label, n, dask in configs:
+        log(f"sweep throughput: {k} points, {label} ...")
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                st = run_many(sw.points, fmu_path, tmp, sw.axis_keys, workers=n, dask=dask)
+            except RuntimeError as exc:  # e.g. Dask not installed
+                rows.append({"case": label, "workers": n, "note": str(exc)})
+                continue
+            _, table = read_rows(Path(tmp) / "sweep.csv")
+        loop = np.array([as_float(r["wall_time"]) for r in table])
+        point = np.array([as_float(r["point_time"]) for r in table])
+        rows.append({"case": label, "workers": n, "points": k, "completed": st.counts.get("completed", 0),
+                     "startup_s": st.startup_s, "run_s": st.run_s, "points_per_minute": 60.0 * k / st.run_s,
+                     "loop_mean_s": float(loop.mean())})
+        if n == 1 and dask is None:
+            extra = point - loop   # parse, reset, controller from the cache (built once), summary
+            one = {"loop_mean_s": float(loop.mean()),
+                   "in_worker_median_s": float(np.median(extra)),
+                   "dispatch_and_recording_per_point_s": max(0.0, (st.run_s - point.sum()) / k),
+                   "controller_build_s": float(extra.max() - np.median(extra)),
+                   "all_in_per_point_s": (st.run_s - loop.sum()) / k}
+            # steady state: what each further point costs beyond its co-simulation loop
+            one["overhead_per_point_s"] = one["in_worker_median_s"] + one["dispatch_and_recording_per_point_s"]
+            one["overhead_fraction"] = one["overhead_per_point_s"] / one["loop_mean_s"]
+            one["all_in_fraction"] = one["all_in_per_point_s"] / one["loop_mean_s"]
+    ppm = {r["case"]: r.get("points_per_minute") for r in rows}
+    p1, p2, d2 = (ppm.get(c[0]) for c in configs)
+    return {"points": k, "scenario": "paper (60 s), parametrized MPC, plant.m from 0.47 to 0.50 kg", "rows": rows,
+            "overhead": one, "ratios": {"2 workers / 1 worker": p2 / p1 if p1 and p2 else None,
+                                        "Dask 2 workers / local pool 2 workers": d2 / p2 if d2 and p2 else None}}
+
+
+def sweep_lines(report: dict) -> list[str]:
+    """The sweep-throughput section of the text table."""
+    sw = report.get("sweep")
+    if not sw:
+        return []
+    lines = ["", f"sweep throughput ({sw['points']} points: {sw['scenario']}):"]
+    for r in sw["rows"]:
+        if "points_per_minute" not in r:
+            lines.append(f"  {r['case']:<30} not run: {r['note']}")
+            continue
+        lines.append(f"  {r['case']:<30} {r['points_per_minute']:8.0f} points/min  (start-up {r['startup_s']:.2f} s, "
+                     f"{r['run_s']:.2f} s for the points, loop {r['loop_mean_s'] * 1e3:.0f} ms each)")
+    for k, v in sw["ratios"].items():
+        lines.append(f"  ratio {k}: {_fmt(v, '')}")
+    o = sw.get("overhead")
+    if o:
+        lines.append(f"  per-point overhead beyond the loop (1 worker): {o['overhead_per_point_s'] * 1e3:.1f} ms = "
+                     f"{100 * o['overhead_fraction']:.1f} % of a {o['loop_mean_s'] * 1e3:.0f} ms paper run (in the "
+                     f"worker: median {o['in_worker_median_s'] * 1e3:.1f} ms; dispatch and recording "
+                     f"{o['dispatch_and_recording_per_point_s'] * 1e3:.1f} ms); with the one controller build "
+                     f"({o['controller_build_s'] * 1e3:.0f} ms) spread over the {sw['points']} points: "
+                     f"{100 * o['all_in_fraction']:.1f} %")
+    return lines
+
+
 def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "osqp"),
               log: Callable[[str], None] = print, scenario: Scenario | None = None) -> dict:
     sc = scenario or load_scenario("paper")
@@ -288,6 +361,7 @@ def table(report: dict) -> str:
     if pc:
         lines.append("plant per 50 ms step (median): "
                      + ", ".join(f"{k.replace('_per_step_s', '').replace('_', ' ')} {_fmt(v)}" for k, v in pc.items()))
+    lines += sweep_lines(report)
     m = report["machine"]
     lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
     return "\n".join(lines)

@@ -256,8 +256,24 @@ def _cmd_bench(args) -> int:
             raise UsageError(f"--solvers: {s!r} is not known (choose from {', '.join(SOLVERS)})")
     if "daqp" not in solvers:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
-    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers,
-                       log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)))
+    log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
+    if args.sweep_only:
+        import json
+
+        from cosim.bench import machine, sweep_lines, sweep_throughput
+
+        report = {"sweep": sweep_throughput(fmu.ensure_fmu(args.fmu), quick=args.quick, log=log), "machine": machine()}
+        print("\n".join(sweep_lines(report)[1:]))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep_throughput.json").write_text(json.dumps(report, indent=2))
+        print(f"wrote {out / 'sweep_throughput.json'}")
+        return 0
+    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers, log=log)
+    if not args.no_sweep:
+        from cosim.bench import sweep_throughput
+
+        report["sweep"] = sweep_throughput(fmu.ensure_fmu(args.fmu), quick=args.quick, log=log)
     print(table(report))
     out = Path(args.out)
     for p in write_report(report, out):
@@ -373,6 +389,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
     be.add_argument("--quiet", "-q", action="store_true", help="no progress messages")
+    be.add_argument("--no-sweep", action="store_true", help="leave out the sweep throughput (points per minute with "
+                    "1 and 2 local workers and a 2-worker Dask LocalCluster)")
+    be.add_argument("--sweep-only", action="store_true", help="only the sweep throughput (writes "
+                    "OUT/sweep_throughput.json)")
     be.set_defaults(func=_cmd_bench)
     return p
 

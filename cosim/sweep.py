@@ -28,6 +28,9 @@ from cosim.sweepworker import one_thread_env
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
 
 
+PREFETCH = 2  # tasks queued at each pool worker: the running one and the next
+
+
 def hard_limit(timeout: float) -> float:
     """When a hung point's worker is killed: the timeout plus a grace of at most GRACE."""
     return timeout + min(GRACE, max(1.0, 0.5 * timeout))
@@ -106,7 +109,8 @@ class LocalPool:
         proc = subprocess.Popen([sys.executable, "-m", "cosim.sweepworker", str(theirs.fileno())],
                                 pass_fds=(theirs.fileno(),), env=env, start_new_session=True)
         theirs.close()
-        return {"proc": proc, "conn": Connection(ours.detach()), "task": None, "started": 0.0, "ready": False}
+        return {"proc": proc, "conn": Connection(ours.detach()), "sent": deque(), "running": False, "started": 0.0,
+                "ready": False}
 
     def _stop(self, slot: dict, kill: bool = False) -> None:
         proc = slot["proc"]
@@ -125,19 +129,22 @@ class LocalPool:
         slot["conn"].close()
 
     def run(self, tasks: list[dict], on_row: Callable[[dict], None], stats: SweepStats) -> None:
+        """Keep PREFETCH tasks queued at each worker (so it never waits for the parent between
+        points); the worker reports when it starts one, so the parent always knows which point
+        is running where, for the timeout and for a crash."""
         t0 = time.perf_counter()
         pending = deque(tasks)
         self.slots = [self._start() for _ in range(min(self.n, max(1, len(tasks))))]
         ready_at = None
         try:
-            while pending or any(s["task"] for s in self.slots):
+            while pending or any(s["sent"] for s in self.slots):
                 for s in self.slots:
-                    if s["ready"] and s["task"] is None and pending:
-                        s["task"], s["started"] = pending.popleft(), time.perf_counter()
-                        s["conn"].send(s["task"])
+                    while s["ready"] and len(s["sent"]) < PREFETCH and pending:
+                        s["sent"].append(pending.popleft())
+                        s["conn"].send(s["sent"][-1])
                 now = time.perf_counter()
-                deadlines = [s["started"] + hard_limit(s["task"]["timeout"]) - now
-                             for s in self.slots if s["task"] and s["task"]["timeout"]]
+                deadlines = [s["started"] + hard_limit(s["sent"][0]["timeout"]) - now
+                             for s in self.slots if s["running"] and s["sent"][0]["timeout"]]
                 ready = wait([s["conn"] for s in self.slots], timeout=max(0.0, min(deadlines)) if deadlines else None)
                 for i, s in enumerate(self.slots):
                     kind = None
@@ -152,8 +159,12 @@ class LocalPool:
                                 ready_at = time.perf_counter()
                                 stats.startup_s = ready_at - t0
                             continue
+                        if kind == "start":
+                            s["running"], s["started"] = True, time.perf_counter()
+                            continue
                         if kind == "row":
-                            s["task"] = None
+                            s["sent"].popleft()
+                            s["running"] = False
                             on_row(payload)
                             continue
                     if kind == "dead":  # end of file on its socket: the worker is gone
@@ -162,28 +173,30 @@ class LocalPool:
                         except subprocess.TimeoutExpired:
                             s["proc"].kill()
                             code = s["proc"].wait()
-                        if s["task"] is not None:
+                        if s["running"]:
                             why = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
-                            on_row(_lost_row(s["task"], "crashed", f"worker process died ({why}) while running "
-                                                                   "this point; a rerun tries it again"))
+                            on_row(_lost_row(s["sent"].popleft(), "crashed", f"worker process died ({why}) while "
+                                                                              "running this point; a rerun tries it again"))
                         elif not s["ready"]:
                             raise RuntimeError(f"a sweep worker failed to start (exit status {code})")
+                        pending.extendleft(reversed(s["sent"]))   # queued there, never started
                         s["conn"].close()
                         self.slots[i] = self._start()
                         continue
-                    if s["task"] and s["task"]["timeout"]:
+                    if s["running"] and s["sent"][0]["timeout"]:
                         over = time.perf_counter() - s["started"]
-                        if over > hard_limit(s["task"]["timeout"]):
-                            task = s["task"]
+                        if over > hard_limit(s["sent"][0]["timeout"]):
+                            task = s["sent"].popleft()
                             self._stop(s, kill=True)
                             on_row(_lost_row(task, "timeout", f"timeout: no result {over:.0f} s after the start "
                                                               f"(limit {task['timeout']:g} s); worker killed"))
+                            pending.extendleft(reversed(s["sent"]))
                             self.slots[i] = self._start()
         finally:
+            stats.run_s = time.perf_counter() - (ready_at or t0)   # to the last row, not the workers' exit
             for s in self.slots:
-                self._stop(s, kill=bool(s["task"]))
+                self._stop(s, kill=bool(s["sent"]))
             self.slots = []
-            stats.run_s = time.perf_counter() - (ready_at or t0)
 
 
 class DaskRunner:

@@ -167,6 +167,7 @@ def pool_main(conn) -> None:
             task = conn.recv()
             if task is None:
                 break
+            conn.send(("start", task["id"]))
             conn.send(("row", run_point(task)))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         pass

@@ -1,0 +1,307 @@
+"""Parameter sweeps: sweep files, workers that reuse plant and controller, the local pool and
+Dask giving the same table, nothing lost when a worker dies, hangs or the sweep is interrupted."""
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim import sweepworker
+from cosim.compare import compare_sweeps
+from cosim.sweep import run_many
+from cosim.sweepfile import SweepError, load_sweep, parse_sweep
+from cosim.sweeptable import TableWriter, read_rows
+
+SHORT = """
+[sweep]
+name = "short"
+timeout = 120.0
+
+[base.scenario]
+duration = 3.0
+[base.reference.x]
+steps = [[0.5, 1.0]]
+[base.controller]
+horizon = 20
+[[base.disturbance]]
+kind = "force"
+axis = "x"
+amplitude = 0.0
+"""
+
+
+def sweep_file(tmp_path: Path, axes: str, head: str = SHORT, name: str = "s.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(head + axes)
+    return p
+
+
+MASS_CTL = """
+[[axis]]
+key = "plant.m"
+values = [0.46, 0.52]
+[[axis]]
+key = "controller"
+values = ["full", "parametrized"]
+"""
+
+
+def raw_rows(table: Path) -> list[dict]:
+    with open(table, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ---------------------------------------------------------------- sweep files
+
+@pytest.mark.parametrize("axes, expected", [
+    ('[[axis]]\nkey = "plant.mass"\nvalues = [0.5]\n', "plant.mass: unknown key"),
+    ('[[axis]]\nkey = "plant.m"\nvalues = [0.5, -1.0]\n', "axis plant.m = -1.0: plant.m: = -1.0 is out of range"),
+    ('[[axis]]\nkey = "disturbance.3.amplitude"\nvalues = [0.1]\n', "axis disturbance.3.amplitude = 0.1: "
+                                                                      "disturbance has 1 element(s): no index 3"),
+    ('[[axis]]\nkey = "disturbance.0.amplitude"\nvalues = [0.1, 99.0]\n',
+     "axis disturbance.0.amplitude = 99.0: disturbance[0].amplitude: = 99.0 is out of range [-20, 20]"),
+    ('[[axis]]\nkey = "controller.horizon"\nvalues = [20, 2.5]\n', "axis controller.horizon = 2.5"),
+    ('[[axis]]\nkey = "controller"\nvalues = ["full", "fast"]\n', "value 'fast': allowed full, parametrized"),
+    ('[[axis]]\nkey = "plant.m"\nvalues = [0.5]\nstart = 0.4\n', "give exactly one of values"),
+    ('[[axis]]\nkey = "plant.m"\nstart = 0.4\nstop = 0.5\nnum = 0\n', "axis[0] (plant.m).num: must be an integer"),
+    ('[[axis]]\nkey = "plant.m"\nsample = "lhs"\nlow = 0.5\nhigh = 0.4\nnum = 3\n', "low = 0.5 must be below high"),
+    ('[[axis]]\nkey = "plant.m"\nvalues = [0.4, 0.5]\ngroup = "g"\n[[axis]]\nkey = "plant.Ixx"\n'
+     'values = [0.004]\ngroup = "g"\n', "zipped axes need the same number of values (plant.m has 2, plant.Ixx has 1)"),
+    ('[[axis]]\nkey = "plant.m"\nvalues = [0.5, 0.5]\n', "repeats point 0"),
+    ('[[axis]]\nkey = "scenario.duration.x"\nvalues = [1.0]\n', "scenario.duration = 3.0 is a value"),
+    ('[[axis]]\nkey = "plant.m"\nvalue = [0.5]\n', "axis[0].value: unknown key"),
+    ("", "give at least one [[axis]]"),
+    ("[[axis]\n", "not valid TOML"),
+])
+def test_bad_sweep_files_name_the_axis_and_value(tmp_path, axes, expected):
+    with pytest.raises(SweepError) as err:
+        load_sweep(sweep_file(tmp_path, axes))
+    assert expected in str(err.value)
+    assert str(err.value).startswith(str(tmp_path / "s.toml"))
+
+
+def test_bad_sweep_file_on_the_command_line_is_one_line_and_exit_2(tmp_path, capsys):
+    from cosim.cli import main
+
+    f = sweep_file(tmp_path, '[[axis]]\nkey = "plant.m"\nvalues = [0.5, 0.0]\n')
+    assert main(["sweep", str(f), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "axis plant.m = 0.0" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()   # nothing ran, nothing written
+    assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
+    assert main(["sweep", str(f), "--workers", "0"]) == 2
+
+
+def test_axes_expand_as_grid_zip_ranges_and_latin_hypercube():
+    doc = {"sweep": {"name": "x", "seed": 7},
+           "base": {"scenario": {"duration": 1.0}, "disturbance": [{"kind": "force", "axis": "y", "amplitude": 0.0}]},
+           "axis": [{"key": "plant.m", "values": [0.45, 0.5, 0.55]},
+                    {"key": "controller.horizon", "start": 10, "stop": 30, "num": 3},
+                    {"key": "controller", "values": ["full", "parametrized"]}]}
+    sw = parse_sweep(doc)
+    assert len(sw.points) == 18
+    assert {p.settings["controller.horizon"] for p in sw.points} == {10, 20, 30}   # integers stay integers
+    p = next(p for p in sw.points if p.settings == {"plant.m": 0.55, "controller.horizon": 30, "controller": "full"})
+    assert p.data["plant"]["m"] == 0.55 and p.data["controller"]["horizon"] == 30 and p.controller == "full"
+    assert len({q.id for q in sw.points}) == 18
+    assert [q.id for q in parse_sweep(doc).points] == [q.id for q in sw.points]   # stable ids
+    # zipped: side by side
+    doc["sweep"]["combine"] = "zip"
+    doc["axis"] = [{"key": "plant.m", "values": [0.45, 0.5]}, {"key": "disturbance.0.amplitude", "values": [0.1, 0.2]}]
+    sw = parse_sweep(doc)
+    assert [(q.settings["plant.m"], q.data["disturbance"][0]["amplitude"]) for q in sw.points] == [(0.45, 0.1),
+                                                                                                   (0.5, 0.2)]
+    # Latin hypercube: each axis's range cut into num strata, one sample in each; reproducible by seed
+    del doc["sweep"]["combine"]
+    doc["axis"] = [{"key": "plant.m", "sample": "lhs", "low": 0.4, "high": 0.6, "num": 8},
+                   {"key": "controller.parametrization.beta", "sample": "lhs", "low": 2.0, "high": 10.0, "num": 8},
+                   {"key": "controller", "values": ["full", "parametrized"]}]
+    sw = parse_sweep(doc)
+    assert len(sw.points) == 16
+    m = np.array([q.settings["plant.m"] for q in sw.points if q.controller == "full"])
+    beta = np.array([q.settings["controller.parametrization.beta"] for q in sw.points if q.controller == "full"])
+    assert sorted(np.floor((m - 0.4) / 0.2 * 8).astype(int)) == list(range(8))
+    assert sorted(np.floor((beta - 2.0) / 8.0 * 8).astype(int)) == list(range(8))
+    again = parse_sweep(doc)
+    assert [q.settings for q in again.points] == [q.settings for q in sw.points]
+    doc["sweep"]["seed"] = 8
+    assert [q.settings for q in parse_sweep(doc).points] != [q.settings for q in sw.points]
+
+
+def test_shipped_example_is_3_by_3_by_2():
+    sw = load_sweep("mass_wind")
+    assert [len(a.values) for a in sw.axes] == [3, 3, 2] and len(sw.points) == 18
+    assert {p.data["disturbance"][0]["amplitude"] for p in sw.points} == {0.0, 0.1, 0.2}
+
+
+# ---------------------------------------------------------------- workers
+
+def test_reused_plant_and_controller_give_the_fresh_run(fmu_path, tmp_path):
+    """A worker's second visit of a point, after another mass and controller ran on the same
+    plant instance and cached controllers, reproduces a fresh run_scenario exactly."""
+    from cosim.build import run_scenario
+    from cosim.scenario import parse_scenario
+
+    sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
+    tasks = [{"id": p.id, "index": p.index, "controller": p.controller, "settings": p.settings, "data": p.data,
+              "fmu": str(fmu_path), "timeout": None, "keep_dir": None} for p in sw.points]
+    first = sweepworker.run_point(tasks[3])
+    for t in tasks[:3]:
+        sweepworker.run_point(t)
+    again = sweepworker.run_point(tasks[3])
+    fresh = run_scenario(fmu_path, parse_scenario(sw.points[3].data), sw.points[3].controller)
+    ref = sweepworker._metrics(fresh)
+    assert first["status"] == again["status"] == "completed" and first["steps"] == 60
+    for k in ("rms_error_x", "rms_error_z", "max_abs_theta_deg", "steady_error_z", "max_rotor_speed"):
+        assert again[k] == first[k] == ref[k], k
+    # the heavier plant sags below the reference: the plant really got its mass
+    rows = {t["settings"]["plant.m"]: sweepworker.run_point(t) for t in tasks if t["controller"] == "parametrized"}
+    assert rows[0.52]["steady_error_z"] < rows[0.46]["steady_error_z"] - 0.05
+
+
+def test_dask_local_cluster_gives_the_pool_table(fmu_path, tmp_path):
+    sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
+    pool = run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys, workers=2)
+    dask = run_many(sw.points, fmu_path, tmp_path / "dask", sw.axis_keys, workers=2, dask="local")
+    assert pool.counts == dask.counts == {"completed": 4}
+    changes, only_a, only_b = compare_sweeps(tmp_path / "pool", tmp_path / "dask", atol=0.0)
+    assert changes == [] and only_a == only_b == []
+    _, rows = read_rows(tmp_path / "dask" / "sweep.csv")
+    assert len({r["worker"] for r in rows}) == 2     # both Dask workers took points
+    assert sorted(int(r["index"]) for r in rows) == [0, 1, 2, 3]
+
+
+def test_killed_worker_loses_only_its_point_and_a_rerun_completes(fmu_path, tmp_path, monkeypatch):
+    axes = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.49, 0.52]")
+    sw = load_sweep(sweep_file(tmp_path, axes))
+    victim = sw.points[2].id
+    monkeypatch.setenv(sweepworker.KILL_ENV, victim)
+    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=2)
+    assert st.counts == {"completed": 5, "crashed": 1}
+    rows = raw_rows(tmp_path / "o" / "sweep.csv")
+    crashed = [r for r in rows if r["status"] == "crashed"]
+    assert [r["id"] for r in crashed] == [victim] and "signal 9" in crashed[0]["stop_reason"]
+    monkeypatch.delenv(sweepworker.KILL_ENV)
+    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=2)
+    assert st.skipped == 5 and st.counts == {"completed": 1}
+    rows = raw_rows(tmp_path / "o" / "sweep.csv")
+    completed = [r["id"] for r in rows if r["status"] == "completed"]
+    assert sorted(completed) == sorted(p.id for p in sw.points)   # every point once, none run twice
+    _, last = read_rows(tmp_path / "o" / "sweep.csv")
+    assert len(last) == 6 and {r["status"] for r in last} == {"completed"}
+
+
+def test_hanging_point_is_cut_by_its_timeout(fmu_path, tmp_path, monkeypatch):
+    sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
+    hung = sw.points[1].id
+    monkeypatch.setenv(sweepworker.HANG_ENV, hung)
+    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=1, timeout=1.0)
+    assert st.counts == {"completed": 3, "timeout": 1}
+    _, rows = read_rows(tmp_path / "o" / "sweep.csv")
+    bad = [r for r in rows if r["status"] != "completed"]
+    assert [r["id"] for r in bad] == [hung] and "worker killed" in bad[0]["stop_reason"]
+    assert run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys).skipped == 4   # a result: not rerun
+
+
+def test_ctrl_c_keeps_the_table_and_the_rerun_resumes(fmu_path, tmp_path):
+    axes = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.49, 0.52]")
+    f = sweep_file(tmp_path, axes)
+    sw = load_sweep(f)
+    out = tmp_path / "o"
+    table = out / "sweep.csv"
+    cmd = [sys.executable, "-m", "cosim.cli", "sweep", str(f), "--out", str(out), "--workers", "1", "--fmu",
+           str(fmu_path), "--no-figures"]
+    env = {**os.environ, sweepworker.HANG_ENV: sw.points[2].id}  # holds the sweep at its third point
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(600):
+            if table.is_file() and len(raw_rows(table)) >= 2:
+                break
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130
+    assert "resume with: quadmpc sweep" in err and str(out) in err and "Traceback" not in err
+    assert [r["status"] for r in raw_rows(table)] == ["completed", "completed"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "skipped 2 of 6 points" in res.stdout
+    ids = [r["id"] for r in raw_rows(table)]
+    assert sorted(ids) == sorted(p.id for p in sw.points)      # each point exactly once
+
+
+# ---------------------------------------------------------------- tables, compare, figures
+
+def _table(path: Path, rows: list[dict]) -> Path:
+    with TableWriter(path, ["plant.m", "disturbance.0.amplitude", "controller"]) as w:
+        for r in rows:
+            w.append(r)
+    return path
+
+
+def _rows(shift=0.0, fail=None):
+    out = []
+    for i, (m, d, c) in enumerate([(m, d, c) for m in (0.45, 0.5) for d in (0.0, 0.1) for c in ("full", "parametrized")]):
+        ok = i != fail
+        out.append({"id": f"p{i}", "index": i, "controller": c, "plant.m": m, "disturbance.0.amplitude": d,
+                    "status": "completed" if ok else "stopped", "stop_reason": "completed" if ok else "plant error",
+                    "steps": 60, "steady_error_x": (d * 1.5 + (shift if i == 3 else 0.0)) if ok else None,
+                    "steady_error_z": 10 * (0.486 - m), "max_abs_theta_deg": 4.9 + d, "wall_time": 0.1 * i})
+    return out
+
+
+def test_compare_two_sweep_tables(tmp_path):
+    from cosim.cli import main
+
+    a = _table(tmp_path / "a" / "sweep.csv", _rows())
+    b = _table(tmp_path / "b" / "sweep.csv", _rows(shift=0.01))
+    c = _table(tmp_path / "c" / "sweep.csv", _rows(fail=5))
+    changes, only_a, only_b = compare_sweeps(a, b)
+    assert [(ch.id, [m[0] for m in ch.metrics]) for ch in changes] == [("p3", ["steady_error_x"])]
+    assert abs(changes[0].metrics[0][3] + 0.01) < 1e-12
+    assert main(["compare", str(a), str(a)]) == 0
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 1
+    assert main(["compare", str(a), str(b), "--atol", "0.02"]) == 0
+    changes, _, _ = compare_sweeps(a, c)
+    assert [(ch.id, ch.status) for ch in changes] == [("p5", ("completed", "stopped"))]
+    other = _table(tmp_path / "d" / "sweep.csv", [dict(r, id="q" + r["id"]) for r in _rows()])
+    assert main(["compare", str(a), str(other)]) == 2
+
+
+def test_table_survives_a_half_written_line(tmp_path):
+    t = _table(tmp_path / "sweep.csv", _rows()[:2])
+    with open(t, "a") as f:
+        f.write("p9,9,full,0.5")          # a writer killed mid-line
+    _table(t, _rows()[2:4])
+    _, rows = read_rows(t)
+    assert [r["id"] for r in rows] == ["p0", "p1", "p2", "p3"]
+
+
+def test_figures_mark_the_failed_points(tmp_path):
+    from cosim.sweepfigures import plot_sweep
+
+    _table(tmp_path / "sweep.csv", _rows(fail=2))
+    files = plot_sweep(tmp_path)
+    assert [f.name for f in files] == ["metrics_vs_axes.png", "map_steady_error_x.png", "map_steady_error_z.png",
+                                       "map_max_abs_theta_deg.png"]
+    assert all(f.stat().st_size > 10000 for f in files)
+
+
+def test_failures_become_rows_with_their_reason(fmu_path, tmp_path):
+    sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
+    p = sw.points[1]
+    task = {"id": p.id, "index": p.index, "controller": p.controller, "settings": p.settings, "data": p.data,
+            "fmu": str(fmu_path), "timeout": 1e-9, "keep_dir": None}
+    row = sweepworker.run_point(task)      # the loop cuts itself at its first check
+    assert row["status"] == "timeout" and row["stop_reason"].startswith("timeout: still running after")
+    row = sweepworker.run_point({**task, "timeout": None, "fmu": str(tmp_path / "no.fmu")})
+    assert row["status"] == "error" and "no.fmu" in row["stop_reason"]
