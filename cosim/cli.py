@@ -159,7 +159,7 @@ def _cmd_sweep(args) -> int:
     from cosim import fmu
     from cosim.sweep import Progress, run_many, write_plan
     from cosim.sweepfile import SweepError, load_sweep
-    from cosim.sweeptable import TableError, read_rows
+    from cosim.sweeptable import TableError, check_table, finished_ids, read_rows
 
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be at least 1")
@@ -176,11 +176,16 @@ def _cmd_sweep(args) -> int:
     out = Path(args.out) if args.out else Path("out") / "sweeps" / sw.name
     table = out / "sweep.csv"
     timeout = args.timeout or sw.timeout
+    try:
+        check_table(table, sw.axis_keys)
+    except TableError as exc:
+        raise UsageError(str(exc)) from None
     write_plan(sw, out, fmu_path)
     quiet = args.quiet or not sys.stderr.isatty()
     try:
+        already = len(finished_ids(table) & {p.id for p in sw.points})
         stats = run_many(sw.points, fmu_path, out, sw.axis_keys, workers=workers, dask=args.dask, timeout=timeout,
-                         keep_runs=args.keep_runs, progress=Progress(len(sw.points), enabled=not quiet))
+                         keep_runs=args.keep_runs, progress=Progress(len(sw.points), not quiet, already))
     except TableError as exc:
         raise UsageError(str(exc)) from None
     except RuntimeError as exc:

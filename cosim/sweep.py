@@ -250,10 +250,10 @@ class DaskRunner:
 class Progress:
     """done / failed / remaining and an ETA on one line of stderr when it is a terminal."""
 
-    def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled = total, enabled
+    def __init__(self, total: int, enabled: bool, already: int = 0):
+        self.total, self.enabled, self.already = total, enabled, already
         self.t0 = time.perf_counter()
-        self.done = self.failed = 0
+        self.done, self.failed = already, 0
 
     def __call__(self, row: dict) -> None:
         self.done += 1
@@ -262,7 +262,7 @@ class Progress:
             return
         el = time.perf_counter() - self.t0
         left = self.total - self.done
-        eta = el / self.done * left if self.done else 0.0
+        eta = el / (self.done - self.already) * left
         frac = self.done / max(self.total, 1)
         sys.stderr.write(f"\rsweep [{'#' * int(30 * frac):<30}] {self.done}/{self.total} done, {self.failed} failed, "
                          f"{left} left, ETA {eta:5.0f} s{chr(10) if left == 0 else ''}")

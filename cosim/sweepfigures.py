@@ -3,6 +3,7 @@ two numeric axes, one panel (or colour) per value of the other axes such as the 
 points that did not complete are marked with a red x."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -46,6 +47,10 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=MAP_METRI
 
     out = Path(out)
     names, rows = read_rows(out / "sweep.csv")
+    plan = out / "sweep.json"
+    if plan.is_file():  # the current sweep's points only, should the table hold others too
+        ids = {p["id"] for p in json.loads(plan.read_text())["points"]}
+        rows = [r for r in rows if r["id"] in ids]
     axes = _axes_of(names)
     num = [a for a in axes if _numeric(rows, a)]
     cats = ["controller"] + [a for a in axes if a not in num]

@@ -50,6 +50,16 @@ def name_of(label: str) -> str:
     return label.partition(" [")[0]
 
 
+def check_table(path: Path, axis_keys: list[str]) -> None:
+    """Raise TableError if PATH exists and was written by a sweep with other columns."""
+    path = Path(path)
+    if path.is_file() and path.stat().st_size:
+        with open(path, newline="") as f:
+            head = next(csv.reader(f), [])
+        if head != columns(axis_keys):
+            raise TableError(f"{path} holds another sweep's table (its columns differ): choose another --out")
+
+
 class TableWriter:
     """Appends rows to DIR/sweep.csv, one flushed line per finished point."""
 
@@ -60,10 +70,7 @@ class TableWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fresh = not self.path.is_file() or self.path.stat().st_size == 0
         if not fresh:
-            with open(self.path, newline="") as f:
-                head = next(csv.reader(f), [])
-            if head != self.header:
-                raise TableError(f"{self.path} holds another sweep's table (its columns differ): choose another --out")
+            check_table(self.path, axis_keys)
             _drop_partial_line(self.path)
         self._f = open(self.path, "a", newline="")
         self._w = csv.writer(self._f)
