@@ -212,32 +212,39 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
                       "axis": [{"key": "plant.m", "start": 0.47, "stop": 0.50, "num": k}]})
     configs = [("local pool, 1 worker", 1, None), ("local pool, 2 workers", 2, None),
                ("Dask LocalCluster, 2 workers", 2, "local")]
-    rows, one = [], None
-    for label, n, dask in configs:
-        log(f"sweep throughput: {k} points, {label} ...")
-        with tempfile.TemporaryDirectory() as tmp:
-            try:
-                st = run_many(sw.points, fmu_path, tmp, sw.axis_keys, workers=n, dask=dask)
-            except RuntimeError as exc:  # e.g. Dask not installed
-                rows.append({"case": label, "workers": n, "note": str(exc)})
+    best: dict = {}
+    one = None
+    for rep in range(1 if quick else 3):   # interleaved, best of the repeats: load on a shared host only slows
+        for label, n, dask in configs:
+            log(f"sweep throughput: {k} points, {label} ({rep + 1}) ...")
+            with tempfile.TemporaryDirectory() as tmp:
+                try:
+                    st = run_many(sw.points, fmu_path, tmp, sw.axis_keys, workers=n, dask=dask)
+                except RuntimeError as exc:  # e.g. Dask not installed
+                    best[label] = {"case": label, "workers": n, "note": str(exc)}
+                    continue
+                _, table = read_rows(Path(tmp) / "sweep.csv")
+            loop = np.array([as_float(r["wall_time"]) for r in table])
+            point = np.array([as_float(r["point_time"]) for r in table])
+            row = {"case": label, "workers": n, "points": k, "completed": st.counts.get("completed", 0),
+                   "startup_s": st.startup_s, "run_s": st.run_s, "points_per_minute": 60.0 * k / st.run_s,
+                   "loop_mean_s": float(loop.mean()), "repeats": rep + 1}
+            if label in best and best[label].get("points_per_minute", 0) >= row["points_per_minute"]:
+                best[label]["repeats"] = rep + 1
                 continue
-            _, table = read_rows(Path(tmp) / "sweep.csv")
-        loop = np.array([as_float(r["wall_time"]) for r in table])
-        point = np.array([as_float(r["point_time"]) for r in table])
-        rows.append({"case": label, "workers": n, "points": k, "completed": st.counts.get("completed", 0),
-                     "startup_s": st.startup_s, "run_s": st.run_s, "points_per_minute": 60.0 * k / st.run_s,
-                     "loop_mean_s": float(loop.mean())})
-        if n == 1 and dask is None:
-            extra = point - loop   # parse, reset, controller from the cache (built once), summary
-            one = {"loop_mean_s": float(loop.mean()),
-                   "in_worker_median_s": float(np.median(extra)),
-                   "dispatch_and_recording_per_point_s": max(0.0, (st.run_s - point.sum()) / k),
-                   "controller_build_s": float(extra.max() - np.median(extra)),
-                   "all_in_per_point_s": (st.run_s - loop.sum()) / k}
-            # steady state: what each further point costs beyond its co-simulation loop
-            one["overhead_per_point_s"] = one["in_worker_median_s"] + one["dispatch_and_recording_per_point_s"]
-            one["overhead_fraction"] = one["overhead_per_point_s"] / one["loop_mean_s"]
-            one["all_in_fraction"] = one["all_in_per_point_s"] / one["loop_mean_s"]
+            best[label] = row
+            if n == 1 and dask is None:
+                extra = point - loop   # parse, reset, controller from the cache (built once), summary
+                one = {"loop_mean_s": float(loop.mean()),
+                       "in_worker_median_s": float(np.median(extra)),
+                       "dispatch_and_recording_per_point_s": max(0.0, (st.run_s - point.sum()) / k),
+                       "controller_build_s": float(extra.max() - np.median(extra)),
+                       "all_in_per_point_s": (st.run_s - loop.sum()) / k}
+                # steady state: what each further point costs beyond its co-simulation loop
+                one["overhead_per_point_s"] = one["in_worker_median_s"] + one["dispatch_and_recording_per_point_s"]
+                one["overhead_fraction"] = one["overhead_per_point_s"] / one["loop_mean_s"]
+                one["all_in_fraction"] = one["all_in_per_point_s"] / one["loop_mean_s"]
+    rows = [best[c[0]] for c in configs if c[0] in best]
     ppm = {r["case"]: r.get("points_per_minute") for r in rows}
     p1, p2, d2 = (ppm.get(c[0]) for c in configs)
     return {"points": k, "scenario": "paper (60 s), parametrized MPC, plant.m from 0.47 to 0.50 kg", "rows": rows,
@@ -250,7 +257,8 @@ def sweep_lines(report: dict) -> list[str]:
     sw = report.get("sweep")
     if not sw:
         return []
-    lines = ["", f"sweep throughput ({sw['points']} points: {sw['scenario']}):"]
+    lines = ["", f"sweep throughput ({sw['points']} points: {sw['scenario']}; best of "
+                 f"{max((r.get('repeats', 1) for r in sw['rows']), default=1)} interleaved runs):"]
     for r in sw["rows"]:
         if "points_per_minute" not in r:
             lines.append(f"  {r['case']:<30} not run: {r['note']}")

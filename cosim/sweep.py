@@ -45,6 +45,7 @@ class SweepStats:
     startup_s: float = 0.0      # until every worker was ready
     run_s: float = 0.0          # from then to the last row written
     interrupted: bool = False
+    where: list = field(default_factory=list)   # Dask: the scheduler's and the workers' addresses
 
     @property
     def done(self) -> int:
@@ -217,16 +218,20 @@ class DaskRunner:
 
         t0 = time.perf_counter()
         cluster = None
-        with _child_env(one_thread_env()):
+        import dask
+
+        # no statistical profiler in the workers: it samples the running point's stack every 10 ms
+        with _child_env(one_thread_env()), dask.config.set({"distributed.worker.profile.enabled": False}):
             if self.address == "local":
                 cluster = LocalCluster(n_workers=self.n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                       dashboard_address=None, env=one_thread_env())
+                                       dashboard_address="127.0.0.1:0", env=one_thread_env())
                 client = Client(cluster)
             else:
                 client = Client(self.address, timeout="10s")
         try:
             if cluster is not None:
                 client.wait_for_workers(self.n)
+            stats.where = [client.scheduler.address, *client.scheduler_info()["workers"]]
             stats.startup_s = time.perf_counter() - t0
             t1 = time.perf_counter()
             futs = {client.submit(sweepworker.dask_point, t, key=f"quadmpc-point-{t['id']}", pure=False): t

@@ -42,9 +42,7 @@ class _Worker:
         """The cached controller for these settings, or a new one (the QP build is the costly part)."""
         from cosim.build import build_controller
 
-        cfg = scenario.mpc_config(kind)
-        key = json.dumps({"kind": kind, "fmu": fmu_path, "tau_s": scenario.tau_s, "model": scenario.model,
-                          "config": repr(cfg)}, sort_keys=True)
+        key = controller_key(scenario.raw, kind, fmu_path)
         if key in self.controllers:
             self.controllers.move_to_end(key)
             return self.controllers[key], True
@@ -72,6 +70,20 @@ class _Worker:
 
 
 _STATE = _Worker()
+
+# What the plant, the references and the run length read; everything else in a scenario
+# (controller, model, tau_s, and sections added later such as an estimator) keys the cache,
+# so a new section can cost a rebuild but never a wrongly reused controller.
+PLANT_SIDE = ("plant", "initial_state", "disturbance", "reference")
+RUN_SIDE = ("name", "description", "duration", "preview")
+
+
+def controller_key(data: dict, kind: str, fmu_path: str) -> str:
+    """The controller-relevant settings of a scenario's TOML data, as canonical JSON."""
+    rest = {k: v for k, v in data.items() if k not in PLANT_SIDE}
+    if isinstance(rest.get("scenario"), dict):
+        rest["scenario"] = {k: v for k, v in rest["scenario"].items() if k not in RUN_SIDE}
+    return json.dumps({"kind": kind, "fmu": fmu_path, "scenario": rest}, sort_keys=True)
 
 
 def _test_hooks(point_id: str) -> None:
@@ -134,7 +146,8 @@ def run_point(task: dict) -> dict:
             def progress(k, n):
                 if time.perf_counter() > deadline:
                     raise PointTimeout(f"still running after {timeout:g} s (at step {k} of {n})")
-        res = MasterAlgorithm(plant, setup.mpc, sc, name=task["controller"], progress=progress).run()
+        res = MasterAlgorithm(plant, setup.mpc, sc, name=task["controller"], estimator=setup.estimator,
+                              progress=progress).run()
         row.update(_metrics(res))
         if res.completed:
             row["status"], row["stop_reason"] = "completed", "completed"

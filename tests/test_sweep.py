@@ -156,6 +156,8 @@ def test_reused_plant_and_controller_give_the_fresh_run(fmu_path, tmp_path):
     for t in tasks[:3]:
         sweepworker.run_point(t)
     again = sweepworker.run_point(tasks[3])
+    sc = parse_scenario(sw.points[3].data)
+    assert sweepworker._STATE.controller(sc, sw.points[3].controller, str(fmu_path))[1]   # a cache hit
     fresh = run_scenario(fmu_path, parse_scenario(sw.points[3].data), sw.points[3].controller)
     ref = sweepworker._metrics(fresh)
     assert first["status"] == again["status"] == "completed" and first["steps"] == 60
@@ -171,6 +173,7 @@ def test_dask_local_cluster_gives_the_pool_table(fmu_path, tmp_path):
     pool = run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys, workers=2)
     dask = run_many(sw.points, fmu_path, tmp_path / "dask", sw.axis_keys, workers=2, dask="local")
     assert pool.counts == dask.counts == {"completed": 4}
+    assert len(dask.where) == 3 and all(a.startswith("tcp://127.0.0.1:") for a in dask.where)  # loopback only
     changes, only_a, only_b = compare_sweeps(tmp_path / "pool", tmp_path / "dask", atol=0.0)
     assert changes == [] and only_a == only_b == []
     _, rows = read_rows(tmp_path / "dask" / "sweep.csv")
@@ -305,3 +308,15 @@ def test_failures_become_rows_with_their_reason(fmu_path, tmp_path):
     assert row["status"] == "timeout" and row["stop_reason"].startswith("timeout: still running after")
     row = sweepworker.run_point({**task, "timeout": None, "fmu": str(tmp_path / "no.fmu")})
     assert row["status"] == "error" and "no.fmu" in row["stop_reason"]
+
+
+def test_controller_cache_key_ignores_only_plant_side_settings():
+    base = {"scenario": {"duration": 3.0, "tau_s": 0.05}, "plant": {"m": 0.5}, "controller": {"horizon": 20}}
+    key = sweepworker.controller_key
+    same = [{**base, "plant": {"m": 0.6}}, {**base, "disturbance": [{"kind": "force"}]},
+            {**base, "scenario": {"duration": 9.0, "tau_s": 0.05}}, {**base, "initial_state": {"z": 3.0}}]
+    assert all(key(d, "full", "f.fmu") == key(base, "full", "f.fmu") for d in same)
+    other = [{**base, "controller": {"horizon": 30}}, {**base, "model": {"m": 0.6}},
+             {**base, "scenario": {"duration": 3.0, "tau_s": 0.1}}, {**base, "estimator": {"kind": "kalman"}}]
+    assert len({key(d, "full", "f.fmu") for d in [base, *other]}) == 5
+    assert key(base, "full", "f.fmu") != key(base, "parametrized", "f.fmu")
