@@ -121,7 +121,9 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=MAP_METRI
                         if failed[ib, ia]:
                             ax.plot(ia, ib, "x", color="red", ms=12, mew=2.5)
                         elif not np.isnan(z[ib, ia]) and len(av) * len(bv) <= 64:
-                            ax.text(ia, ib, f"{z[ib, ia]:.3g}", ha="center", va="center", fontsize=7, color="w")
+                            bright = (z[ib, ia] - lim[0]) > 0.6 * (lim[1] - lim[0])
+                            ax.text(ia, ib, f"{z[ib, ia]:.3g}", ha="center", va="center", fontsize=7,
+                                    color="k" if bright else "w")
                 ax.set_xticks(range(len(av)), [f"{v:g}" for v in av], fontsize=7)
                 ax.set_yticks(range(len(bv)), [f"{v:g}" for v in bv], fontsize=7)
                 ax.set_xlabel(a)

@@ -6,6 +6,7 @@ large dependency for tables of at most a few thousand rows."""
 from __future__ import annotations
 
 import csv
+import fcntl
 import math
 import os
 from pathlib import Path
@@ -68,11 +69,19 @@ class TableWriter:
         self.header = columns(axis_keys)
         self.names = [name_of(h) for h in self.header]
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fresh = not self.path.is_file() or self.path.stat().st_size == 0
-        if not fresh:
-            check_table(self.path, axis_keys)
-            _drop_partial_line(self.path)
         self._f = open(self.path, "a", newline="")
+        try:  # one writer per table: a second sweep into the same directory would interleave rows
+            fcntl.flock(self._f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fresh = self.path.stat().st_size == 0
+            if not fresh:
+                check_table(self.path, axis_keys)
+                _drop_partial_line(self.path)
+        except OSError:
+            self._f.close()
+            raise TableError(f"{self.path} is being written by another running sweep") from None
+        except TableError:
+            self._f.close()
+            raise
         self._w = csv.writer(self._f)
         if fresh:
             self._w.writerow(self.header)

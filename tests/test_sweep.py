@@ -168,6 +168,27 @@ def test_reused_plant_and_controller_give_the_fresh_run(fmu_path, tmp_path):
     assert rows[0.52]["steady_error_z"] < rows[0.46]["steady_error_z"] - 0.05
 
 
+def test_plant_reset_starts_a_new_experiment(fmu_path):
+    from cosim.fmu import Plant
+
+    x0 = np.zeros(12)
+    x0[4] = 3.0
+    with Plant(fmu_path, parameters={"m": 0.6}) as p:
+        hover = p.get_real(["omega_hover"])[0]
+        for k in range(20):
+            p.step_to(np.full(4, hover + 5.0), (k + 1) * 0.05)
+        p.set_disturbance(np.array([0.3, 0, 0, 0, 0, 0]))
+        assert p.state()[4] > 10.0
+        p.reset({"m": 0.45}, x0)
+        assert p.time == 0.0 and np.array_equal(p.state(), x0)
+        assert p.parameters()["m"] == 0.45 and p.get_real(["F_ext_x"])[0] == 0.0
+        h = p.get_real(["omega_hover"])[0]
+        assert abs(h - np.sqrt(0.45 * 9.81 / (4 * p.parameters()["b"]))) < 1e-9   # sqrt(m g / 4 b)
+        for k in range(20):
+            p.step_to(np.full(4, h), (k + 1) * 0.05)
+        assert np.max(np.abs(p.state() - x0)) < 1e-9    # hovers: the new mass is the one flown
+
+
 def test_dask_local_cluster_gives_the_pool_table(fmu_path, tmp_path):
     sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
     pool = run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys, workers=2)
@@ -205,8 +226,10 @@ def test_hanging_point_is_cut_by_its_timeout(fmu_path, tmp_path, monkeypatch):
     sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
     hung = sw.points[1].id
     monkeypatch.setenv(sweepworker.HANG_ENV, hung)
-    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=1, timeout=1.0)
+    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=1, timeout=1.0, keep_runs=True)
     assert st.counts == {"completed": 3, "timeout": 1}
+    for p in sw.points:   # --keep-runs: each finished point's CSV and summary
+        assert (tmp_path / "o" / "runs" / p.id / f"{p.controller}.csv").is_file() == (p.id != hung)
     _, rows = read_rows(tmp_path / "o" / "sweep.csv")
     bad = [r for r in rows if r["status"] != "completed"]
     assert [r["id"] for r in bad] == [hung] and "worker killed" in bad[0]["stop_reason"]
@@ -320,3 +343,15 @@ def test_controller_cache_key_ignores_only_plant_side_settings():
              {**base, "scenario": {"duration": 3.0, "tau_s": 0.1}}, {**base, "estimator": {"kind": "kalman"}}]
     assert len({key(d, "full", "f.fmu") for d in [base, *other]}) == 5
     assert key(base, "full", "f.fmu") != key(base, "parametrized", "f.fmu")
+
+
+def test_one_writer_per_table(tmp_path):
+    from cosim.sweeptable import TableError
+
+    t = tmp_path / "sweep.csv"
+    with TableWriter(t, ["plant.m"]):
+        with pytest.raises(TableError, match="another running sweep"):
+            TableWriter(t, ["plant.m"])
+    with pytest.raises(TableError, match="another sweep's table"):
+        TableWriter(t, ["plant.Ixx"])
+    TableWriter(t, ["plant.m"]).close()
