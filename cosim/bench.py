@@ -197,7 +197,8 @@ def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
     return out
 
 
-def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], None] = print) -> dict:
+def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], None] = print,
+                     points: int | None = None) -> dict:
     """Points per minute of `quadmpc sweep` on the paper scenario (parametrized MPC, plant mass
     varied) with 1 and 2 local workers and a 2-worker Dask LocalCluster, measured side by side;
     and the per-point overhead beyond the co-simulation loop itself (1 worker)."""
@@ -207,7 +208,7 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
     from cosim.sweepfile import parse_sweep
     from cosim.sweeptable import as_float, read_rows
 
-    k = 8 if quick else 24
+    k = points or (8 if quick else 24)
     sw = parse_sweep({"sweep": {"name": "throughput", "scenario": "paper", "controller": "parametrized"},
                       "axis": [{"key": "plant.m", "start": 0.47, "stop": 0.50, "num": k}]})
     configs = [("local pool, 1 worker", 1, None), ("local pool, 2 workers", 2, None),

@@ -93,9 +93,9 @@ def _main_thread() -> bool:
 
 
 class LocalPool:
-    """N worker processes (`python -m cosim.sweepworker`, each in its own session so a
-    terminal's Ctrl-C reaches only the parent), one point each at a time, replaced when they
-    die or hang. A fresh interpreter per worker: no inherited threads, FMU handles or
+    """N worker processes (`python -m cosim.sweepworker`, each in its own process group so a
+    terminal's Ctrl-C reaches only the parent; the same session, so the same scheduling group
+    as the parent and a Dask cluster), one point each at a time, replaced when they die or hang. A fresh interpreter per worker: no inherited threads, FMU handles or
     re-import of the caller's main script."""
 
     def __init__(self, workers: int):
@@ -107,8 +107,9 @@ class LocalPool:
     def _start(self) -> dict:
         ours, theirs = socket.socketpair()
         env = {**os.environ, **one_thread_env()}   # before numpy loads in the worker
+        group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
         proc = subprocess.Popen([sys.executable, "-m", "cosim.sweepworker", str(theirs.fileno())],
-                                pass_fds=(theirs.fileno(),), env=env, start_new_session=True)
+                                pass_fds=(theirs.fileno(),), env=env, **group)
         theirs.close()
         return {"proc": proc, "conn": Connection(ours.detach()), "sent": deque(), "running": False, "started": 0.0,
                 "ready": False}
@@ -200,6 +201,14 @@ class LocalPool:
             self.slots = []
 
 
+# A point runs in a Dask worker's thread pool beside the worker's event loop: every periodic
+# callback there takes the GIL from the co-simulation. The statistical profiler (every 10 ms),
+# the event-loop tick (20 ms) and the memory and system monitors are slowed or switched off.
+QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s",
+                 "distributed.worker.memory.monitor-interval": "1s",
+                 "distributed.admin.system-monitor.interval": "2s"}
+
+
 class DaskRunner:
     """The same tasks on a Dask distributed cluster: 'local' starts a LocalCluster on 127.0.0.1
     (N worker processes, one thread each); an address joins an existing scheduler. The FMU path
@@ -220,8 +229,7 @@ class DaskRunner:
         cluster = None
         import dask
 
-        # no statistical profiler in the workers: it samples the running point's stack every 10 ms
-        with _child_env(one_thread_env()), dask.config.set({"distributed.worker.profile.enabled": False}):
+        with _child_env(one_thread_env()), dask.config.set(QUIET_WORKERS):
             if self.address == "local":
                 cluster = LocalCluster(n_workers=self.n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                        dashboard_address="127.0.0.1:0", env=one_thread_env())
@@ -232,6 +240,7 @@ class DaskRunner:
             if cluster is not None:
                 client.wait_for_workers(self.n)
             stats.where = [client.scheduler.address, *client.scheduler_info()["workers"]]
+            client.run(sweepworker.warm_up)   # imports before the clock starts, as the pool's workers do
             stats.startup_s = time.perf_counter() - t0
             t1 = time.perf_counter()
             futs = {client.submit(sweepworker.dask_point, t, key=f"quadmpc-point-{t['id']}", pure=False): t

@@ -23,7 +23,7 @@ from cosim.scenario import ScenarioError, parse_scenario
 
 CONTROLLER_KEY = "controller"   # the axis that picks the controller kind, not a scenario key
 SAMPLERS = ("uniform", "lhs")
-_SWEEP_KEYS = {"name", "description", "scenario", "combine", "seed", "timeout", "controller", "solver"}
+_SWEEP_KEYS = {"name", "description", "scenario", "combine", "seed", "timeout", "controller"}
 _AXIS_KEYS = {"key", "values", "start", "stop", "num", "log", "sample", "low", "high", "integer", "group"}
 
 
@@ -59,7 +59,6 @@ class Sweep:
     axes: tuple
     points: tuple
     timeout: float | None = None
-    solver: str | None = None
 
     @property
     def axis_keys(self) -> list[str]:
@@ -263,12 +262,6 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
     default_kind = sw.get("controller", "parametrized")
     if default_kind not in CONTROLLERS:
         raise SweepError(f"{src}: sweep.controller: = {default_kind!r}: allowed {', '.join(CONTROLLERS)}")
-    solver = sw.get("solver")
-    if solver is not None:
-        from controller.solvers import SOLVERS
-
-        if solver not in SOLVERS:
-            raise SweepError(f"{src}: sweep.solver: = {solver!r}: allowed {', '.join(SOLVERS)}")
     name = sw.get("name", Path(source).stem)
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise SweepError(f"{src}: sweep.name: = {name!r}: letters, digits, '_', '-', '.' only")
@@ -351,10 +344,6 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
                 set_path(data, key, value)
             except KeyError as exc:
                 raise SweepError(f"{src}: axis {key} = {value!r}: {exc.args[0]}") from None
-        if solver is not None:
-            data.setdefault("controller", {})
-            if isinstance(data["controller"], dict):
-                data["controller"].setdefault("solver", solver)
         try:
             parse_scenario(data, "<point>")
         except ScenarioError as exc:
@@ -372,7 +361,7 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         points.append(Point(index=n, id=pid, controller=kind, settings=settings, data=data))
     desc = sw.get("description", "")
     return Sweep(name=name, description=desc if isinstance(desc, str) else "", source=source, base=base,
-                 axes=axes, points=tuple(points), timeout=timeout, solver=solver)
+                 axes=axes, points=tuple(points), timeout=timeout)
 
 
 def load_sweep(path: str | Path) -> Sweep:

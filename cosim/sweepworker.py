@@ -173,9 +173,7 @@ def pool_main(conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.update(one_thread_env())  # also set by the parent: before numpy is imported here
     try:
-        import cosim.build, cosim.master, cosim.results  # noqa: F401, E401  (imports before "ready")
-
-        conn.send(("ready", os.getpid()))
+        conn.send(("ready", warm_up()))
         while True:
             task = conn.recv()
             if task is None:
@@ -188,6 +186,13 @@ def pool_main(conn) -> None:
         for p in _STATE.plants.values():
             p.close()
         sys.stdout.flush()
+
+
+def warm_up() -> int:
+    """Import what a point needs (a pool worker does this before it reports ready)."""
+    import cosim.build, cosim.master, cosim.results  # noqa: F401, E401
+
+    return os.getpid()
 
 
 def dask_point(task: dict) -> dict:

@@ -355,3 +355,17 @@ def test_one_writer_per_table(tmp_path):
     with pytest.raises(TableError, match="another sweep's table"):
         TableWriter(t, ["plant.Ixx"])
     TableWriter(t, ["plant.m"]).close()
+
+
+def test_bench_sweep_throughput_reports_points_per_minute_and_ratios(fmu_path):
+    from cosim.bench import sweep_lines, sweep_throughput
+
+    sw = sweep_throughput(fmu_path, quick=True, log=lambda m: None, points=2)
+    assert [r["case"] for r in sw["rows"]] == ["local pool, 1 worker", "local pool, 2 workers",
+                                               "Dask LocalCluster, 2 workers"]
+    assert all(r["completed"] == 2 and r["points_per_minute"] > 0 for r in sw["rows"])
+    assert all(v > 0 for v in sw["ratios"].values())
+    o = sw["overhead"]
+    assert 0 < o["in_worker_median_s"] < o["loop_mean_s"] * 10 and o["overhead_fraction"] > 0
+    text = "\n".join(sweep_lines({"sweep": sw}))
+    assert text.count("points/min") == 3 and "ratio 2 workers / 1 worker" in text
