@@ -26,8 +26,6 @@ from cosim.sweeptable import TableWriter, finished_ids
 from cosim.sweepworker import one_thread_env
 
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
-
-
 PREFETCH = 2  # tasks queued at each pool worker: the running one and the next
 
 
@@ -201,9 +199,9 @@ class LocalPool:
             self.slots = []
 
 
-# A point runs in a Dask worker's thread pool beside the worker's event loop: every periodic
-# callback there takes the GIL from the co-simulation. The statistical profiler (every 10 ms),
-# the event-loop tick (20 ms) and the memory and system monitors are slowed or switched off.
+# A point runs in a Dask worker's thread pool beside the worker's event loop, whose periodic
+# callbacks need the GIL the co-simulation holds: the statistical profiler (every 10 ms) is
+# switched off, the event-loop tick (20 ms) and the memory and system monitors slowed.
 QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s",
                  "distributed.worker.memory.monitor-interval": "1s",
                  "distributed.admin.system-monitor.interval": "2s"}

@@ -124,6 +124,16 @@ def _metrics(res) -> dict:
     return row
 
 
+def _watchdog(t0: float, timeout: float):
+    """A master-loop progress callback that stops the loop once the point is past its timeout."""
+    deadline = t0 + timeout
+
+    def check(k: int, n: int) -> None:
+        if time.perf_counter() > deadline:
+            raise PointTimeout(f"still running after {timeout:g} s (at step {k} of {n})")
+    return check
+
+
 def run_point(task: dict) -> dict:
     """Fly one point (task: id, index, controller, settings, data, fmu, timeout, keep_dir) and
     return its row; every failure becomes a status and a reason, never an exception."""
@@ -139,13 +149,7 @@ def run_point(task: dict) -> dict:
         setup, _ = _STATE.controller(sc, task["controller"], task["fmu"])
         plant = _STATE.plant(sc, task["fmu"])
         timeout = task.get("timeout")
-        progress = None
-        if timeout:
-            deadline = t0 + timeout
-
-            def progress(k, n):
-                if time.perf_counter() > deadline:
-                    raise PointTimeout(f"still running after {timeout:g} s (at step {k} of {n})")
+        progress = _watchdog(t0, timeout) if timeout else None
         res = MasterAlgorithm(plant, setup.mpc, sc, name=task["controller"], estimator=setup.estimator,
                               progress=progress).run()
         row.update(_metrics(res))
@@ -190,7 +194,9 @@ def pool_main(conn) -> None:
 
 def warm_up() -> int:
     """Import what a point needs (a pool worker does this before it reports ready)."""
-    import cosim.build, cosim.master, cosim.results  # noqa: F401, E401
+    import cosim.build  # noqa: F401  (loaded now rather than during the first point)
+    import cosim.master  # noqa: F401
+    import cosim.results  # noqa: F401
 
     return os.getpid()
 
