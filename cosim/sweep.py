@@ -209,9 +209,9 @@ QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.admin
 
 class DaskRunner:
     """The same tasks on a Dask distributed cluster: 'local' starts a LocalCluster on 127.0.0.1
-    (N worker processes, one thread each); an address joins an existing scheduler. The FMU path
-    must be readable by the workers (shared file system) on a remote cluster. A point's timeout
-    is enforced inside its co-simulation loop (a hang inside one C call blocks that Dask worker)."""
+    (N worker processes, one thread each); an address joins an existing scheduler, whose workers
+    need quadmpc installed (the FMU is sent to them). A point's timeout is enforced inside its
+    co-simulation loop (a hang inside one C call blocks that Dask worker)."""
 
     def __init__(self, address: str, workers: int):
         self.address, self.n = address, workers
@@ -241,7 +241,8 @@ class DaskRunner:
             client.run(sweepworker.warm_up)   # imports before the clock starts, as the pool's workers do
             stats.startup_s = time.perf_counter() - t0
             t1 = time.perf_counter()
-            futs = {client.submit(sweepworker.dask_point, t, key=f"quadmpc-point-{t['id']}", pure=False): t
+            blob = client.scatter(Path(tasks[0]["fmu"]).read_bytes(), broadcast=True)  # once per worker
+            futs = {client.submit(sweepworker.dask_point, t, blob, key=f"quadmpc-point-{t['id']}", pure=False): t
                     for t in tasks}
             try:
                 for fut in as_completed(futs):

@@ -201,9 +201,25 @@ def warm_up() -> int:
     return os.getpid()
 
 
-def dask_point(task: dict) -> dict:
-    """The same point as a Dask task (the worker process keeps the module state between tasks)."""
-    return run_point(task)
+def local_fmu(blob: bytes) -> str:
+    """The FMU sent by the client, written once per host under the temp directory (named by
+    its hash; written to a side file and renamed, so concurrent workers never read half of it)."""
+    import hashlib
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.gettempdir()) / f"quadmpc-{hashlib.sha256(blob).hexdigest()[:16]}.fmu"
+    if not path.is_file():
+        part = path.with_name(f"{path.name}.{os.getpid()}.part")
+        part.write_bytes(blob)
+        part.replace(path)
+    return str(path)
+
+
+def dask_point(task: dict, fmu_blob: bytes) -> dict:
+    """The same point as a Dask task (the worker process keeps the module state between tasks);
+    the FMU travels with the tasks, so a remote worker needs no shared file system."""
+    return run_point({**task, "fmu": local_fmu(fmu_blob)})
 
 
 if __name__ == "__main__":  # started by cosim.sweep.LocalPool with the socket's descriptor
