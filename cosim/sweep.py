@@ -26,6 +26,7 @@ from cosim.sweeptable import TableWriter, finished_ids
 from cosim.sweepworker import one_thread_env
 
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
+STARTUP_LIMIT = 300.0  # s for a worker process to import its modules and report ready
 PREFETCH = 2  # tasks queued at each pool worker: the running one and the next
 
 
@@ -110,7 +111,7 @@ class LocalPool:
                                 pass_fds=(theirs.fileno(),), env=env, **group)
         theirs.close()
         return {"proc": proc, "conn": Connection(ours.detach()), "sent": deque(), "running": False, "started": 0.0,
-                "ready": False}
+                "ready": False, "spawned": time.perf_counter()}
 
     def _stop(self, slot: dict, kill: bool = False) -> None:
         proc = slot["proc"]
@@ -145,6 +146,7 @@ class LocalPool:
                 now = time.perf_counter()
                 deadlines = [s["started"] + hard_limit(s["sent"][0]["timeout"]) - now
                              for s in self.slots if s["running"] and s["sent"][0]["timeout"]]
+                deadlines += [s["spawned"] + STARTUP_LIMIT - now for s in self.slots if not s["ready"]]
                 ready = wait([s["conn"] for s in self.slots], timeout=max(0.0, min(deadlines)) if deadlines else None)
                 for i, s in enumerate(self.slots):
                     kind = None
@@ -183,6 +185,8 @@ class LocalPool:
                         s["conn"].close()
                         self.slots[i] = self._start()
                         continue
+                    if not s["ready"] and time.perf_counter() - s["spawned"] > STARTUP_LIMIT:
+                        raise RuntimeError(f"a sweep worker did not start within {STARTUP_LIMIT:g} s")
                     if s["running"] and s["sent"][0]["timeout"]:
                         over = time.perf_counter() - s["started"]
                         if over > hard_limit(s["sent"][0]["timeout"]):
