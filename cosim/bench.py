@@ -227,9 +227,11 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
                 _, table = read_rows(Path(tmp) / "sweep.csv")
             loop = np.array([as_float(r["wall_time"]) for r in table])
             point = np.array([as_float(r["point_time"]) for r in table])
+            cpu = np.array([as_float(r["point_cpu"]) for r in table])
             row = {"case": label, "workers": n, "points": k, "completed": st.counts.get("completed", 0),
                    "startup_s": st.startup_s, "run_s": st.run_s, "points_per_minute": 60.0 * k / st.run_s,
-                   "loop_mean_s": float(loop.mean()), "repeats": rep + 1}
+                   "loop_mean_s": float(loop.mean()), "cpu_per_point_median_s": float(np.median(cpu)),
+                   "repeats": rep + 1}
             if label in best and best[label].get("points_per_minute", 0) >= row["points_per_minute"]:
                 best[label]["repeats"] = rep + 1
                 continue
@@ -247,10 +249,16 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
                 one["all_in_fraction"] = one["all_in_per_point_s"] / one["loop_mean_s"]
     rows = [best[c[0]] for c in configs if c[0] in best]
     ppm = {r["case"]: r.get("points_per_minute") for r in rows}
+    cpu = {r["case"]: r.get("cpu_per_point_median_s") for r in rows}
     p1, p2, d2 = (ppm.get(c[0]) for c in configs)
+    c1, c2, cd = (cpu.get(c[0]) for c in configs)
     return {"points": k, "scenario": "paper (60 s), parametrized MPC, plant.m from 0.47 to 0.50 kg", "rows": rows,
-            "overhead": one, "ratios": {"2 workers / 1 worker": p2 / p1 if p1 and p2 else None,
-                                        "Dask 2 workers / local pool 2 workers": d2 / p2 if d2 and p2 else None}}
+            "overhead": one, "ratios": {
+                "2 workers / 1 worker": p2 / p1 if p1 and p2 else None,
+                "Dask 2 workers / local pool 2 workers": d2 / p2 if d2 and p2 else None,
+                # what the CPU cost per point allows where each worker has a free core
+                "2 workers / 1 worker from CPU per point": 2 * c1 / c2 if c1 and c2 else None,
+                "Dask / local pool from CPU per point": c2 / cd if c2 and cd else None}}
 
 
 def sweep_lines(report: dict) -> list[str]:
@@ -265,9 +273,11 @@ def sweep_lines(report: dict) -> list[str]:
             lines.append(f"  {r['case']:<30} not run: {r['note']}")
             continue
         lines.append(f"  {r['case']:<30} {r['points_per_minute']:8.0f} points/min  (start-up {r['startup_s']:.2f} s, "
-                     f"{r['run_s']:.2f} s for the points, loop {r['loop_mean_s'] * 1e3:.0f} ms each)")
+                     f"{r['run_s']:.2f} s for the points, loop {r['loop_mean_s'] * 1e3:.0f} ms each, CPU "
+                     f"{r['cpu_per_point_median_s'] * 1e3:.0f} ms per point)")
     for k, v in sw["ratios"].items():
         lines.append(f"  ratio {k}: {_fmt(v, '')}")
+    lines.append("  (wall-clock loop time above its CPU time: the workers waited for a core, i.e. the host was busy)")
     o = sw.get("overhead")
     if o:
         lines.append(f"  per-point overhead beyond the loop (1 worker): {o['overhead_per_point_s'] * 1e3:.1f} ms = "

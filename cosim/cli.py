@@ -184,8 +184,10 @@ def _cmd_sweep(args) -> int:
     quiet = args.quiet or not sys.stderr.isatty()
     try:
         already = len(finished_ids(table) & {p.id for p in sw.points})
+        bar = Progress(len(sw.points), not quiet, already)
         stats = run_many(sw.points, fmu_path, out, sw.axis_keys, workers=workers, dask=args.dask, timeout=timeout,
-                         keep_runs=args.keep_runs, progress=Progress(len(sw.points), not quiet, already))
+                         keep_runs=args.keep_runs, progress=bar)
+        bar.close()
     except TableError as exc:
         raise UsageError(str(exc)) from None
     except RuntimeError as exc:

@@ -285,6 +285,11 @@ class Progress:
                          f"{left} left, ETA {eta:5.0f} s{chr(10) if left == 0 else ''}")
         sys.stderr.flush()
 
+    def close(self) -> None:
+        """End a bar left unfinished (interrupted, points lost) so the next message starts a line."""
+        if self.enabled and self.already < self.done < self.total:
+            sys.stderr.write("\n")
+
 
 def _terminate_as_interrupt(signum, frame):
     raise KeyboardInterrupt

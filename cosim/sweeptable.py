@@ -27,7 +27,7 @@ METRICS = (  # (name, unit): from cosim.results.summarize, plus steady-state err
 )
 TIMING = (  # machine-dependent: recorded, never compared
     ("step_time_median", "s"), ("step_time_p99", "s"), ("step_time_max", "s"), ("solve_time_median", "s"),
-    ("wall_time", "s"), ("point_time", "s"), ("worker", ""),
+    ("wall_time", "s"), ("point_time", "s"), ("point_cpu", "s"), ("worker", ""),
 )
 TIMING_NAMES = tuple(n for n, _ in TIMING)
 METRIC_NAMES = tuple(n for n, _ in METRICS)

@@ -137,7 +137,7 @@ def _watchdog(t0: float, timeout: float):
 def run_point(task: dict) -> dict:
     """Fly one point (task: id, index, controller, settings, data, fmu, timeout, keep_dir) and
     return its row; every failure becomes a status and a reason, never an exception."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     row = {"id": task["id"], "index": task["index"], "controller": task["controller"], **task["settings"],
            "worker": f"{os.uname().nodename}:{os.getpid()}"}
     try:
@@ -168,6 +168,7 @@ def run_point(task: dict) -> dict:
     except Exception as exc:
         row["status"], row["stop_reason"] = "error", f"{type(exc).__name__}: {exc}"
     row["point_time"] = time.perf_counter() - t0
+    row["point_cpu"] = time.process_time() - c0   # all threads of the worker: below point_time when it waits for a core
     return row
 
 
