@@ -335,6 +335,7 @@ def write_plan(sweep: Sweep, out: Path, fmu_path: Path) -> Path:
     """OUT/sweep.json: the sweep file, its axes and every point's id and settings."""
     out.mkdir(parents=True, exist_ok=True)
     plan = {"name": sweep.name, "description": sweep.description, "source": sweep.source, "fmu": str(fmu_path),
+            "maps": list(sweep.maps),
             "axes": [{"key": a.key, "values": list(a.values), "group": a.group} for a in sweep.axes],
             "points": [{"index": p.index, "id": p.id, "controller": p.controller, "settings": p.settings}
                        for p in sweep.points]}

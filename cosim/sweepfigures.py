@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.sweeptable import METRICS, TIMING_NAMES, as_float, read_rows
+from cosim.sweeptable import DEFAULT_MAPS, METRICS, TIMING_NAMES, as_float, read_rows
 
 LINE_METRICS = ("max_abs_phi_deg", "max_abs_theta_deg", "steady_error_x", "steady_error_z", "rms_error_z",
                 "settling_time_x")
-MAP_METRICS = ("steady_error_x", "steady_error_z", "max_abs_theta_deg")
 UNITS = dict(METRICS)
 
 
@@ -37,9 +36,9 @@ def _label(m: str) -> str:
     return f"{m} [{UNITS[m]}]" if UNITS.get(m, "-") != "-" else m
 
 
-def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=MAP_METRICS) -> list[Path]:
+def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> list[Path]:
     """Write OUT/figures/metrics_vs_axes.png and, with two or more numeric axes,
-    OUT/figures/map_<metric>.png; returns the files written."""
+    OUT/figures/map_<metric>.png (metrics: the sweep file's sweep.maps); returns the files."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -49,8 +48,11 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=MAP_METRI
     names, rows = read_rows(out / "sweep.csv")
     plan = out / "sweep.json"
     if plan.is_file():  # the current sweep's points only, should the table hold others too
-        ids = {p["id"] for p in json.loads(plan.read_text())["points"]}
+        meta = json.loads(plan.read_text())
+        ids = {p["id"] for p in meta["points"]}
         rows = [r for r in rows if r["id"] in ids]
+        map_metrics = map_metrics or meta.get("maps")
+    map_metrics = map_metrics or DEFAULT_MAPS
     axes = _axes_of(names)
     num = [a for a in axes if _numeric(rows, a)]
     cats = ["controller"] + [a for a in axes if a not in num]
@@ -99,7 +101,8 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=MAP_METRI
         av = sorted({as_float(r[a]) for r in rows})
         bv = sorted({as_float(r[b]) for r in rows})
         for m in (m for m in map_metrics if m in names):
-            fig, panels = plt.subplots(1, len(series), figsize=(4.4 * len(series) + 0.8, 3.8), squeeze=False)
+            fig, panels = plt.subplots(1, len(series), figsize=(max(6.0, 4.4 * len(series) + 0.8), 4.0),
+                                       squeeze=False, layout="constrained")
             vals = [as_float(r[m]) for r in rows if r["status"] == "completed"]
             finite = [v for v in vals if not math.isnan(v)]
             lim = (min(finite), max(finite)) if finite else (0.0, 1.0)
@@ -128,10 +131,10 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=MAP_METRI
                 ax.set_yticks(range(len(bv)), [f"{v:g}" for v in bv], fontsize=7)
                 ax.set_xlabel(a)
                 ax.set_ylabel(b)
-                ax.set_title(label, fontsize=9)
+                ax.set_title("" if label == "all" else label, fontsize=9)
             fig.colorbar(im, ax=panels[0].tolist(), label=_label(m))
             extra = " (mean over the other numeric axes)" if len(num) > 2 else ""
-            fig.suptitle(f"{m} over {a} x {b}{extra}; red x: not completed", fontsize=10)
+            fig.suptitle(f"{m} over {a} x {b}{extra}\nred x: not completed", fontsize=10)
             p = figdir / f"map_{m}.png"
             fig.savefig(p, dpi=90)
             plt.close(fig)

@@ -20,10 +20,11 @@ from typing import Any
 
 from cosim.build import CONTROLLERS
 from cosim.scenario import ScenarioError, parse_scenario
+from cosim.sweeptable import DEFAULT_MAPS, METRIC_NAMES
 
 CONTROLLER_KEY = "controller"   # the axis that picks the controller kind, not a scenario key
 SAMPLERS = ("uniform", "lhs")
-_SWEEP_KEYS = {"name", "description", "scenario", "combine", "seed", "timeout", "controller"}
+_SWEEP_KEYS = {"name", "description", "scenario", "combine", "seed", "timeout", "controller", "maps"}
 _AXIS_KEYS = {"key", "values", "start", "stop", "num", "log", "sample", "low", "high", "integer", "group"}
 
 
@@ -59,6 +60,7 @@ class Sweep:
     axes: tuple
     points: tuple
     timeout: float | None = None
+    maps: tuple = DEFAULT_MAPS   # metrics drawn as 2-D maps over the first two numeric axes
 
     @property
     def axis_keys(self) -> list[str]:
@@ -262,6 +264,9 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
     default_kind = sw.get("controller", "parametrized")
     if default_kind not in CONTROLLERS:
         raise SweepError(f"{src}: sweep.controller: = {default_kind!r}: allowed {', '.join(CONTROLLERS)}")
+    maps = sw.get("maps", list(DEFAULT_MAPS))
+    if not isinstance(maps, list) or any(m not in METRIC_NAMES for m in maps):
+        raise SweepError(f"{src}: sweep.maps: = {maps!r}: a list of metrics from {', '.join(METRIC_NAMES)}")
     name = sw.get("name", Path(source).stem)
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise SweepError(f"{src}: sweep.name: = {name!r}: letters, digits, '_', '-', '.' only")
@@ -361,7 +366,7 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         points.append(Point(index=n, id=pid, controller=kind, settings=settings, data=data))
     desc = sw.get("description", "")
     return Sweep(name=name, description=desc if isinstance(desc, str) else "", source=source, base=base,
-                 axes=axes, points=tuple(points), timeout=timeout)
+                 axes=axes, points=tuple(points), timeout=timeout, maps=tuple(maps))
 
 
 def load_sweep(path: str | Path) -> Sweep:

@@ -31,6 +31,7 @@ TIMING = (  # machine-dependent: recorded, never compared
 )
 TIMING_NAMES = tuple(n for n, _ in TIMING)
 METRIC_NAMES = tuple(n for n, _ in METRICS)
+DEFAULT_MAPS = ("steady_error_x", "steady_error_z", "max_abs_theta_deg")  # 2-D maps unless sweep.maps says
 STEADY_WINDOW = 2.0  # s: steady-state error = mean(y - y_ref) over the last 2 s of the run
 
 

@@ -135,10 +135,26 @@ def test_axes_expand_as_grid_zip_ranges_and_latin_hypercube():
     assert [q.settings for q in parse_sweep(doc).points] != [q.settings for q in sw.points]
 
 
-def test_shipped_example_is_3_by_3_by_2():
+def test_sweep_table_errors_name_the_key():
+    base = {"scenario": {"duration": 1.0}}
+    for sweep, expected in [({"maps": ["speed"]}, "sweep.maps: = ['speed']: a list of metrics from"),
+                            ({"combine": "cross"}, "sweep.combine: = 'cross': allowed grid"),
+                            ({"seed": -1}, "sweep.seed: must be a non-negative integer"),
+                            ({"timeout": 0}, "sweep.timeout: = 0.0 must be > 0 s"),
+                            ({"name": "a b"}, "sweep.name: = 'a b'"),
+                            ({"scenario": "nope"}, "no packaged scenario 'nope'"),
+                            ({"colour": 1}, "sweep.colour: unknown key")]:
+        with pytest.raises(SweepError, match=expected.replace("[", r"\[").replace("(", r"\(")):
+            parse_sweep({"sweep": sweep, "base": base, "axis": [{"key": "plant.m", "values": [0.5]}]})
+
+
+def test_shipped_examples():
     sw = load_sweep("mass_wind")
     assert [len(a.values) for a in sw.axes] == [3, 3, 2] and len(sw.points) == 18
     assert {p.data["disturbance"][0]["amplitude"] for p in sw.points} == {0.0, 0.1, 0.2}
+    sw = load_sweep("beta_horizon")
+    assert len(sw.points) == 12 and {p.controller for p in sw.points} == {"parametrized"}
+    assert sw.maps == ("overshoot_x", "settling_time_x", "max_abs_theta_deg")
 
 
 # ---------------------------------------------------------------- workers
