@@ -198,7 +198,7 @@ def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
 
 
 def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], None] = print,
-                     points: int | None = None) -> dict:
+                     points: int | None = None, with_dask: bool = True) -> dict:
     """Points per minute of `quadmpc sweep` on the paper scenario (parametrized MPC, plant mass
     varied) with 1 and 2 local workers and a 2-worker Dask LocalCluster, measured side by side;
     and the per-point overhead beyond the co-simulation loop itself (1 worker)."""
@@ -212,7 +212,7 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
     sw = parse_sweep({"sweep": {"name": "throughput", "scenario": "paper", "controller": "parametrized"},
                       "axis": [{"key": "plant.m", "start": 0.47, "stop": 0.50, "num": k}]})
     configs = [("local pool, 1 worker", 1, None), ("local pool, 2 workers", 2, None),
-               ("Dask LocalCluster, 2 workers", 2, "local")]
+               ("Dask LocalCluster, 2 workers", 2, "local")][: 3 if with_dask else 2]
     best: dict = {}
     one = None
     for rep in range(1 if quick else 3):   # interleaved, best of the repeats: load on a shared host only slows
@@ -250,8 +250,8 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
     rows = [best[c[0]] for c in configs if c[0] in best]
     ppm = {r["case"]: r.get("points_per_minute") for r in rows}
     cpu = {r["case"]: r.get("cpu_per_point_median_s") for r in rows}
-    p1, p2, d2 = (ppm.get(c[0]) for c in configs)
-    c1, c2, cd = (cpu.get(c[0]) for c in configs)
+    p1, p2, d2 = (ppm.get(c) for c in ("local pool, 1 worker", "local pool, 2 workers", "Dask LocalCluster, 2 workers"))
+    c1, c2, cd = (cpu.get(c) for c in ("local pool, 1 worker", "local pool, 2 workers", "Dask LocalCluster, 2 workers"))
     return {"points": k, "scenario": "paper (60 s), parametrized MPC, plant.m from 0.47 to 0.50 kg", "rows": rows,
             "overhead": one, "ratios": {
                 "2 workers / 1 worker": p2 / p1 if p1 and p2 else None,

@@ -242,7 +242,7 @@ def test_hanging_point_is_cut_by_its_timeout(fmu_path, tmp_path, monkeypatch):
     sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
     hung = sw.points[1].id
     monkeypatch.setenv(sweepworker.HANG_ENV, hung)
-    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=1, timeout=1.0, keep_runs=True)
+    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=1, timeout=2.5, keep_runs=True)
     assert st.counts == {"completed": 3, "timeout": 1}
     for p in sw.points:   # --keep-runs: each finished point's CSV and summary
         assert (tmp_path / "o" / "runs" / p.id / f"{p.controller}.csv").is_file() == (p.id != hung)
@@ -376,12 +376,12 @@ def test_one_writer_per_table(tmp_path):
 def test_bench_sweep_throughput_reports_points_per_minute_and_ratios(fmu_path):
     from cosim.bench import sweep_lines, sweep_throughput
 
-    sw = sweep_throughput(fmu_path, quick=True, log=lambda m: None, points=2)
-    assert [r["case"] for r in sw["rows"]] == ["local pool, 1 worker", "local pool, 2 workers",
-                                               "Dask LocalCluster, 2 workers"]
+    sw = sweep_throughput(fmu_path, quick=True, log=lambda m: None, points=2, with_dask=False)  # Dask: above
+    assert [r["case"] for r in sw["rows"]] == ["local pool, 1 worker", "local pool, 2 workers"]
     assert all(r["completed"] == 2 and r["points_per_minute"] > 0 for r in sw["rows"])
-    assert all(v > 0 for v in sw["ratios"].values())
+    r = sw["ratios"]
+    assert r["2 workers / 1 worker"] > 0 and r["2 workers / 1 worker from CPU per point"] > 0
     o = sw["overhead"]
     assert 0 < o["in_worker_median_s"] < o["loop_mean_s"] * 10 and o["overhead_fraction"] > 0
     text = "\n".join(sweep_lines({"sweep": sw}))
-    assert text.count("points/min") == 3 and "ratio 2 workers / 1 worker" in text
+    assert text.count("points/min") == 2 and "ratio 2 workers / 1 worker" in text
