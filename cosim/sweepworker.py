@@ -150,7 +150,8 @@ def run_point(task: dict) -> dict:
         plant = _STATE.plant(sc, task["fmu"])
         timeout = task.get("timeout")
         progress = _watchdog(t0, timeout) if timeout else None
-        res = MasterAlgorithm(plant, setup.mpc, sc, name=task["controller"], estimator=setup.estimator,
+        loop = getattr(setup, "controller", None) or setup.mpc   # what run_scenario flies (a wrapper, or the MPC)
+        res = MasterAlgorithm(plant, loop, sc, name=task["controller"], estimator=setup.estimator,
                               progress=progress).run()
         row.update(_metrics(res))
         if res.completed:
