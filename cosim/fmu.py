@@ -320,6 +320,8 @@ class Plant:
               initial_state: Sequence[float] | None = None, start_time: float = 0.0) -> None:
         """A new experiment on the loaded instance (sweeps): fmi2Reset back to the start values,
         then set up, set `parameters` and the 12-state `initial_state`, and initialise again."""
+        if getattr(self, "fmi_version", 2) != 2:
+            raise PlantError(f"Plant.reset supports FMI 2.0 only (this FMU is FMI {self.fmi_version})")
         self._check(self._call("fmi2Reset"), "fmi2Reset")
         self.time = start_time
         self._dist[:] = 0.0  # the start values again: no external force or torque
