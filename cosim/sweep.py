@@ -23,11 +23,13 @@ from typing import Callable, Iterable
 
 from cosim.sweepfile import Point, Sweep
 from cosim.sweeptable import TableWriter, finished_ids
+from cosim import sweepworker
 from cosim.sweepworker import one_thread_env
 
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
 STARTUP_LIMIT = 300.0  # s for a worker process to import its modules and report ready
-PREFETCH = 2  # tasks queued at each pool worker: the running one and the next
+PREFETCH = 2
+POLL = 0.02  # s between looks for finished Dask points (and hung ones)  # tasks queued at each pool worker: the running one and the next
 
 
 def hard_limit(timeout: float) -> float:
@@ -215,17 +217,37 @@ class DaskRunner:
     """The same tasks on a Dask distributed cluster: 'local' starts a LocalCluster on 127.0.0.1
     (N worker processes, one thread each); an address joins an existing scheduler, whose workers
     need quadmpc installed (the FMU is sent to them). A point's timeout is enforced inside its
-    co-simulation loop (a hang inside one C call blocks that Dask worker)."""
+    co-simulation loop; a point hung beyond that (inside C code) is cancelled and its worker
+    restarted."""
 
     def __init__(self, address: str, workers: int):
         self.address, self.n = address, workers
+
+    @staticmethod
+    def _cut_hung(client, by_id: dict, started: dict, on_row: Callable[[dict], None]) -> None:
+        """A point past its hard limit (its loop did not stop itself: a hang inside C code) is
+        cancelled and its worker process told to exit (its nanny, where there is one, starts a
+        new one; a ctypes call releases the GIL, so the worker still hears); recorded as a timeout."""
+        now = time.perf_counter()
+        for pid, (t0, worker) in list(started.items()):
+            fut, task = by_id[pid]
+            if fut.done():
+                started.pop(pid, None)
+            elif task["timeout"] and now - t0 > hard_limit(task["timeout"]):
+                started.pop(pid, None)
+                client.cancel([fut])
+                try:
+                    client.run(sweepworker.end_soon, workers=[worker])
+                except Exception:  # it went already
+                    pass
+                on_row(_lost_row(task, "timeout", f"timeout: no result {now - t0:.0f} s after the start "
+                                                  f"(limit {task['timeout']:g} s); its Dask worker was ended"))
 
     def run(self, tasks: list[dict], on_row: Callable[[dict], None], stats: SweepStats) -> None:
         try:
             from distributed import Client, LocalCluster, as_completed
         except ImportError:
             raise RuntimeError("--dask needs the optional extra: pip install -e \".[dask]\"") from None
-        from cosim import sweepworker
 
         t0 = time.perf_counter()
         cluster = None
@@ -246,15 +268,27 @@ class DaskRunner:
             stats.startup_s = time.perf_counter() - t0
             t1 = time.perf_counter()
             blob = client.scatter(Path(tasks[0]["fmu"]).read_bytes(), broadcast=True)  # once per worker
+            started: dict = {}   # point id -> (time it started, worker address), from the workers' events
+            client.subscribe_topic(sweepworker.START_TOPIC,
+                                   lambda ev: started.setdefault(ev[1]["id"], (time.perf_counter(), ev[1]["worker"])))
             futs = {client.submit(sweepworker.dask_point, t, blob, key=f"quadmpc-point-{t['id']}", pure=False): t
                     for t in tasks}
+            by_id = {t["id"]: (f, t) for f, t in futs.items()}
+            ac = as_completed(futs)
             try:
-                for fut in as_completed(futs):
-                    task = futs[fut]
-                    try:
-                        on_row(fut.result())
-                    except Exception as exc:  # KilledWorker and the like: the point is lost, not the sweep
-                        on_row(_lost_row(task, "crashed", f"dask: {type(exc).__name__}: {exc}"))
+                while not ac.is_empty():
+                    batch = ac.next_batch(block=False)
+                    for fut in batch:
+                        task = futs[fut]
+                        if fut.cancelled():
+                            continue   # cut for its timeout: recorded below
+                        try:
+                            on_row(fut.result())
+                        except Exception as exc:  # KilledWorker and the like: the point is lost, not the sweep
+                            on_row(_lost_row(task, "crashed", f"dask: {type(exc).__name__}: {exc}"))
+                    self._cut_hung(client, by_id, started, on_row)
+                    if not batch:
+                        time.sleep(POLL)
             finally:
                 client.cancel(list(futs))
             stats.run_s = time.perf_counter() - t1

@@ -218,9 +218,24 @@ def local_fmu(blob: bytes) -> str:
     return str(path)
 
 
+def end_soon() -> None:
+    """End this Dask worker process a moment after answering (a point in it hung): its nanny
+    starts a fresh one."""
+    import threading
+
+    threading.Timer(0.2, os._exit, (1,)).start()
+
+
+START_TOPIC = "quadmpc-sweep-start"   # Dask event: a point started on a worker (for its hard timeout)
+
+
 def dask_point(task: dict, fmu_blob: bytes) -> dict:
     """The same point as a Dask task (the worker process keeps the module state between tasks);
     the FMU travels with the tasks, so a remote worker needs no shared file system."""
+    from distributed import get_worker
+
+    worker = get_worker()
+    worker.log_event(START_TOPIC, {"id": task["id"], "worker": worker.address})
     return run_point({**task, "fmu": local_fmu(fmu_blob)})
 
 

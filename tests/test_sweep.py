@@ -205,17 +205,28 @@ def test_plant_reset_starts_a_new_experiment(fmu_path):
         assert np.max(np.abs(p.state() - x0)) < 1e-9    # hovers: the new mass is the one flown
 
 
-def test_dask_local_cluster_gives_the_pool_table(fmu_path, tmp_path):
-    sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
-    pool = run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys, workers=2)
-    dask = run_many(sw.points, fmu_path, tmp_path / "dask", sw.axis_keys, workers=2, dask="local")
-    assert pool.counts == dask.counts == {"completed": 4}
+def test_dask_gives_the_pool_table_and_both_cut_a_hanging_point(fmu_path, tmp_path, monkeypatch):
+    """Same table from the pool and from a 2-worker Dask LocalCluster; a point that hangs (in
+    both) is cut by its timeout, recorded, and not rerun."""
+    axes = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.49, 0.52]")
+    sw = load_sweep(sweep_file(tmp_path, axes))
+    hung = sw.points[1].id
+    monkeypatch.setenv(sweepworker.HANG_ENV, hung)
+    pool = run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys, workers=2, timeout=2.0, keep_runs=True)
+    dask = run_many(sw.points, fmu_path, tmp_path / "dask", sw.axis_keys, workers=2, dask="local", timeout=2.0)
+    assert pool.counts == dask.counts == {"completed": 5, "timeout": 1}
+    _, rows = read_rows(tmp_path / "pool" / "sweep.csv")
+    bad = [r for r in rows if r["status"] != "completed"]
+    assert [r["id"] for r in bad] == [hung] and "worker killed" in bad[0]["stop_reason"]
+    for p in sw.points:   # --keep-runs: each finished point's CSV and summary
+        assert (tmp_path / "pool" / "runs" / p.id / f"{p.controller}.csv").is_file() == (p.id != hung)
+    assert run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys).skipped == 6   # a result: not rerun
     assert len(dask.where) == 3 and all(a.startswith("tcp://127.0.0.1:") for a in dask.where)  # loopback only
     changes, only_a, only_b = compare_sweeps(tmp_path / "pool", tmp_path / "dask", atol=0.0)
     assert changes == [] and only_a == only_b == []
     _, rows = read_rows(tmp_path / "dask" / "sweep.csv")
-    assert len({r["worker"] for r in rows}) == 2     # both Dask workers took points
-    assert sorted(int(r["index"]) for r in rows) == [0, 1, 2, 3]
+    assert sorted(int(r["index"]) for r in rows) == [0, 1, 2, 3, 4, 5]
+    assert "Dask worker was ended" in next(r["stop_reason"] for r in rows if r["status"] == "timeout")
 
 
 def test_killed_worker_loses_only_its_point_and_a_rerun_completes(fmu_path, tmp_path, monkeypatch):
@@ -236,20 +247,6 @@ def test_killed_worker_loses_only_its_point_and_a_rerun_completes(fmu_path, tmp_
     assert sorted(completed) == sorted(p.id for p in sw.points)   # every point once, none run twice
     _, last = read_rows(tmp_path / "o" / "sweep.csv")
     assert len(last) == 6 and {r["status"] for r in last} == {"completed"}
-
-
-def test_hanging_point_is_cut_by_its_timeout(fmu_path, tmp_path, monkeypatch):
-    sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
-    hung = sw.points[1].id
-    monkeypatch.setenv(sweepworker.HANG_ENV, hung)
-    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=1, timeout=2.5, keep_runs=True)
-    assert st.counts == {"completed": 3, "timeout": 1}
-    for p in sw.points:   # --keep-runs: each finished point's CSV and summary
-        assert (tmp_path / "o" / "runs" / p.id / f"{p.controller}.csv").is_file() == (p.id != hung)
-    _, rows = read_rows(tmp_path / "o" / "sweep.csv")
-    bad = [r for r in rows if r["status"] != "completed"]
-    assert [r["id"] for r in bad] == [hung] and "worker killed" in bad[0]["stop_reason"]
-    assert run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys).skipped == 4   # a result: not rerun
 
 
 def test_ctrl_c_keeps_the_table_and_the_rerun_resumes(fmu_path, tmp_path):
