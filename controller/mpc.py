@@ -10,12 +10,14 @@ import numpy as np
 
 from controller.basis import ExponentialBasis
 from controller.model import LinearModel, QuadrotorParameters
-from controller.qp import QPData, build_qp, selection
+from controller.qp import QPData, build_qp, reduce_rows, selection
 from controller.solvers import SOLVERS, make_solver
-from controller.solvers.base import BIG
 
 REGULATED = (0, 2, 4, 10)   # x, y, z, psi: C_r (13 printed columns, erratum: 12 states)
 CONSTRAINED = (6, 8)        # phi, theta: C_c
+MAX_HORIZON = 1000          # refused above: O(N^2) memory, O(N^3) build (measured in tests/bench)
+MAX_WEIGHT = 1e8            # Q_y, Q_u entries
+MAX_SLACK_WEIGHT = 1e12     # the exact penalty needs only exceed the largest multiplier
 
 
 def rotor_rate_limits(params: QuadrotorParameters, tau_s: float) -> tuple[float, float]:
@@ -55,56 +57,85 @@ class MPCConfig:
     solver_options: dict = field(default_factory=dict)
     soft_constraints: bool = True
     slack_weight: float = 1e7
+    remove_redundant_rows: bool = True   # drop implied constant rows (same solution, faster solves)
 
     def validated(self) -> "MPCConfig":
+        """self, after checking every field; ValueError names the field and the allowed range."""
         def bad(name, value, allowed):
             raise ValueError(f"MPCConfig.{name} = {value!r} is invalid: {allowed}")
 
+        def number(name, value, allowed, ok=lambda v: True):
+            if (isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))
+                    or not math.isfinite(value) or not ok(value)):
+                bad(name, value, allowed)
+
         if not (isinstance(self.horizon, (int, np.integer)) and not isinstance(self.horizon, bool)
-                and self.horizon >= 1):
-            bad("horizon", self.horizon, "an integer >= 1")
+                and 1 <= self.horizon <= MAX_HORIZON):
+            bad("horizon", self.horizon, f"an integer in [1, {MAX_HORIZON}] (the condensed QP's matrices grow "
+                "as N^2: N = 1000 needs about 1.5 GB and tens of seconds to build)")
         for name in ("Q_y", "Q_u"):
-            q = np.asarray(getattr(self, name), dtype=float)
+            raw = getattr(self, name)
+            try:
+                q = np.asarray(raw, dtype=float)
+            except (TypeError, ValueError):
+                bad(name, raw, "4 finite weights (x, y, z, psi or rotors 1-4) or a symmetric 4x4 matrix")
+            if q.shape not in ((4,), (4, 4)) or not np.all(np.isfinite(q)):
+                bad(name, raw, "4 finite weights (x, y, z, psi or rotors 1-4) or a symmetric 4x4 matrix")
+            if np.abs(q).max() > MAX_WEIGHT:
+                bad(name, raw, f"weights up to {MAX_WEIGHT:g} (the QP is posed in m, rad and rad/s; larger "
+                    "weights leave no significant digits for the others)")
             if q.ndim == 1:
-                if q.shape != (4,) or np.any(~np.isfinite(q)):
-                    bad(name, getattr(self, name), "4 finite weights (x, y, z, psi or rotors 1-4) or a 4x4 matrix")
                 ok = np.all(q > 0) if name == "Q_u" else np.all(q >= 0)
             else:
-                if q.shape != (4, 4) or not np.allclose(q, q.T):
+                if not np.allclose(q, q.T):
                     bad(name, "matrix", "a symmetric 4x4 matrix")
                 ev = np.linalg.eigvalsh(q)
                 ok = np.all(ev > 0) if name == "Q_u" else np.all(ev >= 0)
             if not ok:
-                bad(name, getattr(self, name), "positive definite" if name == "Q_u" else "positive semidefinite")
-        if not (0 < self.angle_limit_deg < 85):
-            bad("angle_limit_deg", self.angle_limit_deg, "in (0, 85) degrees")
-        if not (0 <= self.angle_backoff_deg < self.angle_limit_deg):
-            bad("angle_backoff_deg", self.angle_backoff_deg, f"in [0, angle_limit_deg = {self.angle_limit_deg})")
-        if self.u_max is not None and not (self.u_max > self.u_min):
-            bad("u_max", self.u_max, f"> u_min = {self.u_min}")
-        if not np.isfinite(self.u_min) or self.u_min < 0:
-            bad("u_min", self.u_min, ">= 0 rad/s (rotors cannot reverse)")
-        if self.delta_min is not None and not self.delta_min < 0:
-            bad("delta_min", self.delta_min, "< 0 rad/s per step")
-        if self.delta_max is not None and not self.delta_max > 0:
-            bad("delta_max", self.delta_max, "> 0 rad/s per step")
+                bad(name, raw, "positive definite" if name == "Q_u" else "positive semidefinite")
+        number("angle_limit_deg", self.angle_limit_deg, "in (0, 85) degrees", lambda v: 0 < v < 85)
+        number("angle_backoff_deg", self.angle_backoff_deg, f"in [0, angle_limit_deg = {self.angle_limit_deg})",
+               lambda v: 0 <= v < self.angle_limit_deg)
+        number("u_min", self.u_min, ">= 0 rad/s (rotors cannot reverse)", lambda v: v >= 0)
+        if self.u_max is not None:
+            number("u_max", self.u_max, f"a finite speed > u_min = {self.u_min} rad/s", lambda v: v > self.u_min)
+        if self.delta_min is not None:
+            number("delta_min", self.delta_min, "a finite rate < 0 rad/s per step", lambda v: v < 0)
+        if self.delta_max is not None:
+            number("delta_max", self.delta_max, "a finite rate > 0 rad/s per step", lambda v: v > 0)
         if self.parametrization is not None and not isinstance(self.parametrization, ExponentialBasis):
             bad("parametrization", self.parametrization, "an ExponentialBasis or None (full MPC)")
-        if self.solver not in SOLVERS:
+        if not isinstance(self.solver, str) or self.solver not in SOLVERS:
             bad("solver", self.solver, f"one of {', '.join(SOLVERS)}")
-        if not self.slack_weight > 0:
-            bad("slack_weight", self.slack_weight, "> 0")
+        if not isinstance(self.solver_options, dict) or not all(isinstance(k, str) for k in self.solver_options):
+            bad("solver_options", self.solver_options, "a dict of the back-end's settings by name")
+        for name in ("soft_constraints", "remove_redundant_rows"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                bad(name, getattr(self, name), "True or False")
+        number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
+               lambda v: 0 < v <= MAX_SLACK_WEIGHT)
         return self
 
 
-@dataclass
+def _check_hessian(H: np.ndarray, cfg: MPCConfig) -> None:
+    """The built Hessian must be finite and positive definite (else no back-end can solve)."""
+    try:
+        if not np.all(np.isfinite(H)):
+            raise np.linalg.LinAlgError
+        np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"MPCConfig.Q_y = {cfg.Q_y!r}, Q_u = {cfg.Q_u!r}: the QP's Hessian is not finite and "
+                         "positive definite with these weights (scale them to within 1e-6..1e6 of each other)") from None
+
+
+@dataclass(slots=True)
 class SolveInfo:
     """What the last `MPC.step` did."""
     status: str = "not solved"
     ok: bool = False
     iterations: int = 0
     solve_time: float = 0.0     # inside the solver [s]
-    step_time: float = 0.0      # the whole step: forming F(k), B_ineq(k), solving, extracting [s]
+    step_time: float = 0.0      # the whole step: checks, F(k), B_ineq(k), solving, extracting [s]
     objective: float = float("nan")
     slack: float = 0.0          # largest angle-constraint slack used [rad]
     fallback: bool = False      # the shifted previous plan was applied instead of a solution
@@ -121,7 +152,8 @@ class MPC:
     `step(xi, y_ref, u_prev)` returns absolute rotor speeds. The rate constraints need the
     previous applied command u(k-1): pass it as `u_prev` when something else decided it (a
     replay, a fallback outside), or leave it out to use the command this MPC returned last
-    (`previous_command`; `reset()` returns it to hover)."""
+    (`previous_command`; `reset()` returns it to hover). `qp` is the QP the solver was given:
+    built by `build_qp`, then without its implied constant rows (`reduce_rows`)."""
 
     def __init__(self, lin: LinearModel, config: MPCConfig | None = None):
         self.config = cfg = (config or MPCConfig()).validated()
@@ -141,33 +173,76 @@ class MPC:
         lim = np.radians(cfg.angle_limit_deg - cfg.angle_backoff_deg)
         self.C_r, self.C_c = selection(REGULATED, n), selection(CONSTRAINED, n)
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
-        self.qp: QPData = build_qp(
+        qp = build_qp(
             lin.A, lin.B, lin.x_eq, lin.u_eq, N, _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u),
             self.C_r, self.C_c, np.full(2, -lim), np.full(2, lim), np.full(m, cfg.u_min), np.full(m, u_max),
             np.full(m, self.delta_min), np.full(m, self.delta_max), P=self.P, soft=cfg.soft_constraints,
             slack_linear=cfg.slack_weight)
+        _check_hessian(qp.H, cfg)
+        self.qp: QPData = reduce_rows(qp) if cfg.remove_redundant_rows else qp
         self.solver = make_solver(cfg.solver, **cfg.solver_options)
         self.solver.setup(self.qp)
-        # preallocated per-step buffers: the hot path allocates almost nothing
-        self._fd = np.empty(n + N * 4)                 # [dxi; y_ref_flat]
-        self._yref = self._fd[n:].reshape(N, 4)
-        self._gd = np.empty(n + m)                     # [dxi; du_prev]
-        self._f = np.empty(self.qp.H.shape[0])
-        # only the leading rows of B_ineq(k) (angles, first rate block) depend on xi and u(k-1)
-        nz = np.flatnonzero(np.any(self.qp.G != 0, axis=1))
-        self._n_dyn = int(nz[-1]) + 1 if len(nz) else 0
-        self._G_dyn = np.ascontiguousarray(self.qp.G[:self._n_dyn])
-        self._g = np.empty(self._n_dyn)
-        self._c_lo = np.clip(self.qp.c_lo, -BIG, BIG)  # finite stand-ins for the infinite sides
-        self._c_hi = np.clip(self.qp.c_hi, -BIG, BIG)
-        self._lo, self._hi = self._c_lo.copy(), self._c_hi.copy()
-        self._first = np.ascontiguousarray(self.qp.to_moves[:m])  # u(k) - u_eq = first rows of v
+        self._stack_qp_maps()
         self.last = SolveInfo()
         self.reset()
+
+    def _stack_qp_maps(self) -> None:
+        """Precompute the maps from w = [dxi; y_ref; du_prev; 1] to the QP's vectors:
+
+            f  = Fd @ [dxi; y_ref_flat] + f_c                        (eq. 9, F(k))
+            hi = c_hi + G @ [dxi; du_prev], lo = c_lo + G @ [...]    (eq. 17, B_ineq(k))
+
+        with the reference held over the horizon (Fd's reference columns summed per output),
+        restricted to the leading rows of A whose bounds move (angles, first rate block)."""
+        qp, m, N = self.qp, self.m, self.N
+        n_x = qp.G.shape[1] - m                     # the QP's state: xi - x_eq (and whatever is appended)
+        n_f = qp.Fd.shape[0]
+        n_y = (qp.Fd.shape[1] - n_x) // N
+        nz = np.flatnonzero(np.any(qp.G != 0, axis=1))
+        d = int(nz[-1]) + 1 if len(nz) else 0       # the leading rows of A whose bounds move
+        self._n_x, self._n_y = n_x, n_y
+        Fy = qp.Fd[:, n_x:]
+        W = np.zeros((n_f, n_x + n_y + m + 1))       # f = W_f @ w
+        W[:, :n_x] = qp.Fd[:, :n_x]
+        W[:, n_x:n_x + n_y] = Fy.reshape(n_f, N, n_y).sum(axis=1)
+        W[:, -1] = qp.f_c
+        self._W_f = W
+        self._f = np.empty(n_f)
+        # hi/lo of the moving rows, written straight into the solver's buffers; only from the first
+        # row whose side is finite (the soft angle rows are one-sided)
+        sol = self.solver
+        self._dyn = []
+        for buf, c in ((sol.hi, qp.c_hi), (sol.lo, qp.c_lo)):
+            fin = np.flatnonzero(np.isfinite(c[:d]))
+            if fin.size == 0:
+                continue
+            r0 = int(fin[0])
+            Wb = np.zeros((d - r0, n_x + n_y + m + 1))
+            Wb[:, :n_x] = qp.G[r0:d, :n_x]
+            Wb[:, n_x + n_y:-1] = qp.G[r0:d, n_x:]
+            Wb[:, -1] = buf[r0:d]                    # the solver's finite copy of c_hi / c_lo
+            self._dyn.append((Wb, buf[r0:d]))
+        self._Fy = np.ascontiguousarray(Fy)          # for a reference that varies over the horizon
+        self._w = np.zeros(n_x + n_y + m + 1)
+        self._w[-1] = 1.0
+        self._x_eq = self.lin.x_eq[:n_x] if n_x <= self.n else np.r_[self.lin.x_eq, np.zeros(n_x - self.n)]
+        # u(k) - u_eq and the slacks from z: the first-move map (the first rows of to_moves)
+        ns = qp.n_slack
+        E = np.zeros((m + ns, qp.H.shape[0]))
+        E[:m] = qp.to_moves[:m]
+        if ns:
+            E[m:, -ns:] = np.eye(ns)
+        self._E = E
+        self._slack_idx = range(m, m + ns)
 
     @property
     def n_variables(self) -> int:
         return self.qp.H.shape[0]
+
+    @property
+    def first_move(self) -> np.ndarray:
+        """The map z -> u(k) - u_eq (n_u x n_z): the first rows of `qp.to_moves`."""
+        return self.qp.to_moves[:self.m]
 
     @property
     def plan(self) -> np.ndarray:
@@ -191,58 +266,76 @@ class MPC:
 
     def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
         """One MPC iteration: measured state xi (12,), reference y_ref (4,) or (N, 4), optional
-        previous applied command u_prev (4,) [rad/s]; returns u(k) [rad/s]."""
+        previous applied command u_prev (4,) [rad/s]; returns u(k) [rad/s], always finite."""
         t0 = time.perf_counter()
+        n_x, n_y, m = self._n_x, self._n_y, self.m
+        w = self._w
         xi = np.asarray(xi, dtype=float)
-        y = np.asarray(y_ref, dtype=float)
-        n, m, N = self.n, self.m, self.N
-        if xi.shape != (n,):
-            raise ValueError(f"xi has shape {xi.shape}: expected ({n},) in the order "
+        if xi.shape != (n_x,):
+            raise ValueError(f"xi has shape {xi.shape}: expected ({n_x},) in the order "
                              "x, x_dot, y, y_dot, z, z_dot, phi, phi_dot, theta, theta_dot, psi, psi_dot")
-        if not math.isfinite(xi.sum()):
-            bad = int(np.flatnonzero(~np.isfinite(xi))[0])
-            raise ValueError(f"xi[{bad}] = {xi[bad]} is not finite")
-        if y.shape == (4,):
-            self._yref[:] = y          # constant over the horizon (what the paper's setting implies)
-        elif y.shape == (N, 4):
-            self._yref[:] = y          # preview
+        np.subtract(xi, self._x_eq, out=w[:n_x])
+        y = np.asarray(y_ref, dtype=float)
+        preview = y.shape != (n_y,)
+        if preview:
+            if y.shape != (self.N, n_y):
+                raise ValueError(f"y_ref has shape {y.shape}: expected ({n_y},) or (horizon={self.N}, {n_y}) "
+                                 "for x [m], y [m], z [m], psi [rad]")
+            w[n_x:n_x + n_y] = 0.0
         else:
-            raise ValueError(f"y_ref has shape {y.shape}: expected (4,) or (horizon={N}, 4) "
-                             "for x [m], y [m], z [m], psi [rad]")
-        if not math.isfinite(y.sum()):
-            raise ValueError("y_ref contains a non-finite value")
+            w[n_x:n_x + n_y] = y        # held over the horizon (what the paper's setting implies)
         if u_prev is not None:
             up = np.asarray(u_prev, dtype=float)
-            if up.shape != (m,) or not math.isfinite(up.sum()):
+            if up.shape != (m,):
                 raise ValueError(f"u_prev = {u_prev!r}: expected {m} finite rotor speeds [rad/s]")
-            self._u_prev[:] = up
-        qp = self.qp
-        np.subtract(xi, self.lin.x_eq, out=self._fd[:n])
-        self._gd[:n] = self._fd[:n]
-        np.subtract(self._u_prev, self.lin.u_eq, out=self._gd[n:])
-        np.dot(qp.Fd, self._fd, out=self._f)
-        self._f += qp.f_c                                   # F(k), eq. 9 (reduced: F_r, eq. 25)
-        d = self._n_dyn
-        np.dot(self._G_dyn, self._gd, out=self._g)          # G1 xi(k) + G2 u(k-1), eq. 17
-        np.add(self._c_lo[:d], self._g, out=self._lo[:d])
-        np.add(self._c_hi[:d], self._g, out=self._hi[:d])
-        res = self.solver.solve(self._f, self._lo, self._hi)
-        info = SolveInfo(status=res.status, ok=res.ok, iterations=res.iterations, solve_time=res.solve_time,
-                         objective=res.objective)
+            self._u_prev = up.copy()
+        np.subtract(self._u_prev, self.lin.u_eq, out=w[n_x + n_y:-1])
+        if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
+            self._refuse(xi, y, u_prev)
+        np.dot(self._W_f, w, out=self._f)            # F(k), eq. 9
+        if preview:
+            self._f += self._Fy @ y.ravel()
+        for Wb, buf in self._dyn:                     # B_ineq(k), eq. 17, into the solver's buffers
+            np.dot(Wb, w, out=buf)
+        solver = self.solver
+        res = solver.solve(self._f, solver.lo, solver.hi)
+        u = None
         if res.ok:
-            self._z, self._shift = res.z, 0
-            u = self.lin.u_eq + self._first @ res.z
-            if qp.n_slack:
-                info.slack = float(max(0.0, res.z[-qp.n_slack:].max()))
-        else:
+            r = self._E @ res.z
+            if math.isfinite(r.dot(r)):
+                u = r[:m] + self.lin.u_eq
+                self._z, self._shift = res.z, 0
+                slack = max(0.0, max(map(r.item, self._slack_idx), default=0.0))
+        if u is None:
             # never fail mid-flight: apply the previous plan shifted by one step
             self._shift += 1
-            info.fallback = True
             u = np.clip(self.lin.u_eq + self.plan[:m], self.u_min, self.u_max)
+            info = SolveInfo(res.status if not res.ok else "non-finite solution", False, res.iterations,
+                             res.solve_time, 0.0, float("nan"), 0.0, True)
+        else:
+            info = SolveInfo(res.status, True, res.iterations, res.solve_time, 0.0, res.objective, slack, False)
         self._u_prev = u
         info.step_time = time.perf_counter() - t0
         self.last = info
         return u
+
+    def _refuse(self, xi, y, u_prev) -> None:
+        """The QP vectors overflowed or hold NaN: say which input did it (off the hot path)."""
+        for name, v in (("xi", xi), ("y_ref", y), ("u_prev", self._u_prev if u_prev is None else u_prev)):
+            v = np.asarray(v, dtype=float).ravel()
+            bad = np.flatnonzero(~np.isfinite(v))
+            if bad.size:
+                if name == "u_prev":
+                    raise ValueError(f"u_prev = {u_prev!r}: expected {self.m} finite rotor speeds [rad/s]")
+                if name == "xi":
+                    raise ValueError(f"xi[{int(bad[0])}] = {v[bad[0]]} is not finite")
+                raise ValueError("y_ref contains a non-finite value")
+        big = max(("xi", "y_ref", "u_prev"), key=lambda k: float(np.max(np.abs(np.asarray(
+            {"xi": xi, "y_ref": y, "u_prev": self._u_prev}[k], dtype=float)))))
+        raise ValueError(f"{big} is too large (largest |entry| "
+                         f"{np.max(np.abs(np.asarray({'xi': xi, 'y_ref': y, 'u_prev': self._u_prev}[big]))):.3g}): "
+                         "the QP's vectors F(k) and B_ineq(k) overflow; states and references must be "
+                         "physically meaningful (finite, far below 1e300)")
 
     def predict(self, xi) -> np.ndarray:
         """Predicted states xi(k+1..k+N) (N, 12) of the current plan from xi (eq. 3)."""

@@ -6,9 +6,14 @@ constant is built here once; per step the MPC only forms
 
     f  = Fd @ [dxi; y_ref_flat] + f_c                      (eq. 9, F(k))
     lo = c_lo + G @ [dxi; du_prev],  hi = c_hi + G @ [...]  (eq. 17, B_ineq(k), two-sided)
+
+The block-Toeplitz structure is used instead of Kronecker products (no N n x N n selection
+matrices), so the build costs O(N^3 m^3) flops in one matrix product and O(N^2) memory.
+`reduce_rows` drops the constant rows the others imply (same feasible set, fewer rows).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,11 +35,12 @@ class QPData:
     c_hi: np.ndarray
     z_lb: np.ndarray
     z_ub: np.ndarray
-    to_moves: np.ndarray  # v = to_moves @ z: the N n_u planned deviations
+    to_moves: np.ndarray  # v = to_moves @ z: the N n_u planned deviations (first n_u rows: u(k) - u_eq)
     n_slack: int
     angle_rows: slice     # rows of A that hold the angle constraints (both sides)
     Phi: np.ndarray       # prediction matrices of eqs. 3-5, kept for MPC.predict
     Psi: np.ndarray
+    rows_removed: int = 0  # constant rows dropped by reduce_rows (implied by the others)
 
 
 def selection(indices, n: int) -> np.ndarray:
@@ -44,6 +50,13 @@ def selection(indices, n: int) -> np.ndarray:
     return C
 
 
+def qp_bytes(N: int, n: int = 12, m: int = 4, n_r: int = 4, n_c: int = 2) -> int:
+    """Peak memory [bytes] of `build_qp` for the full (unparametrized) QP of horizon N: the
+    prediction matrix Psi and about five N m x N m dense blocks (H, F, A, products)."""
+    Nm = N * m
+    return 8 * (N * n * Nm + 2 * N * n_r * Nm + Nm * Nm + Nm * (n + N * n_r) + (2 * N * n_c + Nm) * Nm * 2)
+
+
 def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N: int,
              Q_y: np.ndarray, Q_u: np.ndarray, C_r: np.ndarray, C_c: np.ndarray,
              y_c_min: np.ndarray, y_c_max: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
@@ -51,80 +64,151 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
              soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2) -> QPData:
     """Assemble the constant matrices of the condensed QP (full when P is None)."""
     n, m = B.shape
-    n_c = C_c.shape[0]
+    n_r, n_c = C_r.shape[0], C_c.shape[0]
+    Nm = N * m
     Phi, Psi = prediction_matrices(A, B, N)                  # eqs. 3-5
-    I_N = np.eye(N)
-    Cr_bar = np.kron(I_N, C_r)                               # C_r applied at every step
-    Cc_bar = np.kron(I_N, C_c)
-    Qy_bar = np.kron(I_N, Q_y)
-    Qu_bar = np.kron(I_N, Q_u)
-    CrPsi = Cr_bar @ Psi
+    Psi3, Phi3 = Psi.reshape(N, n, Nm), Phi.reshape(N, n, n)
+    CrPsi = np.matmul(C_r, Psi3).reshape(N * n_r, Nm)        # C_r applied at every step
+    QCrPsi = np.matmul(Q_y, CrPsi.reshape(N, n_r, Nm)).reshape(N * n_r, Nm)  # Q_y (symmetric) per step
+    CrPhi = np.matmul(C_r, Phi3).reshape(N * n_r, n)
     # eq. 10: H = 2 sum_i (Psi_i' C_r' Q_y C_r Psi_i + Pi_i' Q_u Pi_i)
-    H = 2.0 * (CrPsi.T @ Qy_bar @ CrPsi + Qu_bar)
-    # eq. 11: F1 = 2 sum_i Psi_i' C_r' Q_y C_r Phi_i
-    F1 = 2.0 * CrPsi.T @ Qy_bar @ (Cr_bar @ Phi)
-    # eq. 12: F2 = -2 sum_i Psi_i' C_r' Q_y Pi_i; the reference enters as y_ref - C_r x_eq
-    F2 = -2.0 * CrPsi.T @ Qy_bar
+    H = CrPsi.T @ QCrPsi
+    del CrPsi
+    steps = np.arange(N)
+    H.reshape(N, m, N, m)[steps, :, steps, :] += Q_u         # block diagonal of Pi_i' Q_u Pi_i
+    H *= 2.0
+    # eq. 11: F1 = 2 sum_i Psi_i' C_r' Q_y C_r Phi_i;  eq. 12: F2 = -2 sum_i Psi_i' C_r' Q_y Pi_i,
+    # the reference entering as y_ref - C_r x_eq
+    F = np.empty((Nm, n + N * n_r))
+    np.matmul(QCrPsi.T, CrPhi, out=F[:, :n])
+    F[:, :n] *= 2.0
+    np.multiply(QCrPsi.T, -2.0, out=F[:, n:])
+    del QCrPsi
     # eq. 13 (F3) vanishes: the input reference is u_eq (erratum of eq. 7) and v = u - u_eq.
     y_eq = np.tile(C_r @ x_eq, N)
-    f_const = -F2 @ y_eq   # F2 (y_ref - y_eq) = F2 y_ref - F2 y_eq
+    f_const = -(F[:, n:] @ y_eq)   # F2 (y_ref - y_eq) = F2 y_ref - F2 y_eq
 
     # eqs. 14-15: y_c_min <= C_c (x_eq + Phi_i dxi + Psi_i v) <= y_c_max
-    A_ang = Cc_bar @ Psi
-    G_ang = np.hstack([-Cc_bar @ Phi, np.zeros((N * n_c, m))])
+    A_ang = np.matmul(C_c, Psi3).reshape(N * n_c, Nm)
+    G_ang = np.hstack([-np.matmul(C_c, Phi3).reshape(N * n_c, n), np.zeros((N * n_c, m))])
     yc_eq = np.tile(C_c @ x_eq, N)
     lo_ang, hi_ang = np.tile(y_c_min, N) - yc_eq, np.tile(y_c_max, N) - yc_eq
     # eq. 16: delta_min <= u(k+i) - u(k+i-1) <= delta_max, u(k-1) the previous applied command
-    D = np.eye(N * m) - np.eye(N * m, k=-m)
-    G_rate = np.zeros((N * m, n + m))
+    G_rate = np.zeros((Nm, n + m))
     G_rate[:m, n:] = np.eye(m)                               # G2 of eq. 16/19 (u(k-1), erratum of eq. 17)
     lo_rate, hi_rate = np.tile(delta_min, N), np.tile(delta_max, N)
     # eq. 20: u_min <= u(k+i) <= u_max
     v_lb, v_ub = np.tile(u_min - u_eq, N), np.tile(u_max - u_eq, N)
 
-    T = np.eye(N * m) if P is None else P                    # v = T z_u
-    n_z_u = T.shape[1]
-    Hz = T.T @ H @ T                                         # eq. 25: H_r = P' H P
-    Fz = T.T @ np.hstack([F1, F2])                           # F_r = P' F
-    fz_c = T.T @ f_const
-    rows_A = [A_ang @ T, D @ T]
-    rows_G = [G_ang, G_rate]
-    lo, hi = [lo_ang, lo_rate], [hi_ang, hi_rate]
-    if P is None:                                            # input bounds stay simple bounds
-        z_lb, z_ub = v_lb, v_ub
-    else:                                                    # ... or become rows of A_r
-        rows_A.append(P)
-        rows_G.append(np.zeros((N * m, n + m)))
-        lo.append(v_lb)
-        hi.append(v_ub)
+    if P is None:                                            # v = z_u: no products with an identity
+        n_z_u = Nm
+        Hz, Fz, fz_c = H, F, f_const
+        A_ang_z = A_ang
+        D_z = np.eye(Nm)
+        D_z[np.arange(m, Nm), np.arange(Nm - m)] = -1.0      # u(k+i) - u(k+i-1)
+        rows_A, rows_G, lo, hi = [D_z], [G_rate], [lo_rate], [hi_rate]
+        z_lb, z_ub = v_lb, v_ub                              # input bounds stay simple bounds
+    else:
+        n_z_u = P.shape[1]
+        HP = H @ P
+        Hz = P.T @ HP                                        # eq. 25: H_r = P' H P
+        Fz = P.T @ F                                         # F_r = P' F
+        fz_c = P.T @ f_const
+        A_ang_z = A_ang @ P
+        D_z = P.copy()
+        D_z[m:] -= P[:-m]
+        rows_A, rows_G = [D_z, P], [G_rate, np.zeros((Nm, n + m))]   # input bounds become rows of A_r
+        lo, hi = [lo_rate, v_lb], [hi_rate, v_ub]
         z_lb, z_ub = np.full(n_z_u, -INF), np.full(n_z_u, INF)
-    A_all, G_all = np.vstack(rows_A), np.vstack(rows_G)
-    c_lo, c_hi = np.concatenate(lo), np.concatenate(hi)
     n_ang = N * n_c
-
-    n_s = 0
+    n_s = n_c if soft else 0
+    n_rest = sum(r.shape[0] for r in rows_A)
+    n_ang_rows = 2 * n_ang if soft else n_ang
+    A_all = np.zeros((n_ang_rows + n_rest, n_z_u + n_s))
+    G_all = np.empty((n_ang_rows + n_rest, n + m))
     if soft:
         # One slack per constrained output, shared by all steps and both sides (an L-infinity
         # exact penalty): lo - s <= C_c xi <= hi + s. Split each angle row into an upper and a
         # lower row so that the slack enters with the right sign.
-        n_s = n_c
-        S = np.kron(np.ones((N, 1)), np.eye(n_c))
-        A_up = np.hstack([A_all[:n_ang], -S])
-        A_dn = np.hstack([A_all[:n_ang], S])
-        A_rest = np.hstack([A_all[n_ang:], np.zeros((A_all.shape[0] - n_ang, n_s))])
-        A_all = np.vstack([A_up, A_dn, A_rest])
-        G_all = np.vstack([G_all[:n_ang], G_all[:n_ang], G_all[n_ang:]])
-        c_lo = np.concatenate([np.full(n_ang, -INF), c_lo[:n_ang], c_lo[n_ang:]])
-        c_hi = np.concatenate([c_hi[:n_ang], np.full(n_ang, INF), c_hi[n_ang:]])
-        Hz = np.block([[Hz, np.zeros((n_z_u, n_s))], [np.zeros((n_s, n_z_u)), slack_quadratic * np.eye(n_s)]])
+        S = np.tile(np.eye(n_c), (N, 1))
+        A_all[:n_ang, :n_z_u] = A_ang_z
+        A_all[:n_ang, n_z_u:] = -S
+        A_all[n_ang:2 * n_ang, :n_z_u] = A_ang_z
+        A_all[n_ang:2 * n_ang, n_z_u:] = S
+        G_all[:n_ang] = G_ang
+        G_all[n_ang:2 * n_ang] = G_ang
+        c_lo = [np.full(n_ang, -INF), lo_ang]
+        c_hi = [hi_ang, np.full(n_ang, INF)]
+        Hs = np.zeros((n_z_u + n_s, n_z_u + n_s))
+        Hs[:n_z_u, :n_z_u] = Hz
+        Hs[n_z_u:, n_z_u:] = slack_quadratic * np.eye(n_s)
+        Hz = Hs
         Fz = np.vstack([Fz, np.zeros((n_s, Fz.shape[1]))])
         fz_c = np.concatenate([fz_c, np.full(n_s, slack_linear)])
         z_lb = np.concatenate([z_lb, np.zeros(n_s)])
         z_ub = np.concatenate([z_ub, np.full(n_s, INF)])
-        angle_rows = slice(0, 2 * n_ang)
     else:
-        angle_rows = slice(0, n_ang)
-    to_moves = np.hstack([T, np.zeros((N * m, n_s))])
+        A_all[:n_ang] = A_ang_z
+        G_all[:n_ang] = G_ang
+        c_lo, c_hi = [lo_ang], [hi_ang]
+    r = n_ang_rows
+    for Ar, Gr in zip(rows_A, rows_G):
+        A_all[r:r + Ar.shape[0], :n_z_u] = Ar
+        G_all[r:r + Ar.shape[0]] = Gr
+        r += Ar.shape[0]
+    c_lo, c_hi = np.concatenate(c_lo + lo), np.concatenate(c_hi + hi)
+    to_moves = np.zeros((Nm, n_z_u + n_s))
+    if P is None:
+        to_moves[:, :Nm] = np.eye(Nm)
+    else:
+        to_moves[:, :n_z_u] = P
     Hz = 0.5 * (Hz + Hz.T)
     return QPData(H=Hz, Fd=Fz, f_c=fz_c, A=A_all, G=G_all, c_lo=c_lo, c_hi=c_hi, z_lb=z_lb, z_ub=z_ub,
-                  to_moves=to_moves, n_slack=n_s, angle_rows=angle_rows, Phi=Phi, Psi=Psi)
+                  to_moves=to_moves, n_slack=n_s, angle_rows=slice(0, n_ang_rows), Phi=Phi, Psi=Psi)
+
+
+def reduce_rows(qp: QPData) -> QPData:
+    """The same QP without the constant-bound rows (a zero row of G, outside the angle rows)
+    that the other constant rows and the variable bounds imply, and without their implied
+    sides (set to +-inf). The feasible set is unchanged for every state, so the solution is
+    too; the solver works on fewer rows (parametrized paper QP: 600 -> 224). Redundancy is
+    decided by DAQP's minimal-representation routine (one LP per row, in C)."""
+    import daqp
+
+    ang = np.zeros(qp.A.shape[0], dtype=bool)
+    ang[qp.angle_rows] = True
+    const = ~ang & ~np.any(qp.G != 0, axis=1)
+    idx = np.flatnonzero(const)
+    if idx.size == 0:
+        return qp
+    cols = np.flatnonzero(np.any(qp.A[idx] != 0, axis=0))
+    Ac = qp.A[np.ix_(idx, cols)]
+    lo, hi = qp.c_lo[idx], qp.c_hi[idx]
+    zero = ~np.any(Ac != 0, axis=1)
+    up, dn = np.isfinite(hi) & ~zero, np.isfinite(lo) & ~zero
+    lb, ub = qp.z_lb[cols], qp.z_ub[cols]
+    blb, bub = np.isfinite(lb), np.isfinite(ub)
+    eye = np.eye(cols.size)
+    rows = np.vstack([Ac[up], -Ac[dn], eye[bub], -eye[blb]])
+    rhs = np.concatenate([hi[up], -lo[dn], ub[bub], -lb[blb]])
+    # minrep wants a bounded, nonempty polytope: the constant rows of these QPs always are one
+    # (input bounds, or rate rows together with the variable bounds); anything else stays as is
+    if rows.shape[0] == 0 or not np.all(np.isfinite(rhs)):
+        return qp
+    redundant = np.asarray(daqp.minrep(np.ascontiguousarray(rows), np.ascontiguousarray(rhs)), dtype=bool)
+    n_up, n_dn = int(up.sum()), int(dn.sum())
+    drop_hi = np.zeros(idx.size, dtype=bool)
+    drop_lo = np.zeros(idx.size, dtype=bool)
+    drop_hi[np.flatnonzero(up)] = redundant[:n_up]
+    drop_lo[np.flatnonzero(dn)] = redundant[n_up:n_up + n_dn]
+    drop_hi |= ~np.isfinite(hi)
+    drop_lo |= ~np.isfinite(lo)
+    zero_ok = zero & (lo <= 0) & (hi >= 0)
+    gone = (drop_hi & drop_lo) | zero_ok
+    c_lo, c_hi = qp.c_lo.copy(), qp.c_hi.copy()
+    c_hi[idx[drop_hi]] = INF
+    c_lo[idx[drop_lo]] = -INF
+    keep = np.ones(qp.A.shape[0], dtype=bool)
+    keep[idx[gone]] = False
+    return dataclasses.replace(qp, A=np.ascontiguousarray(qp.A[keep]), G=np.ascontiguousarray(qp.G[keep]),
+                               c_lo=c_lo[keep], c_hi=c_hi[keep], rows_removed=qp.rows_removed + int((~keep).sum()))

@@ -13,7 +13,7 @@ from controller.qp import QPData
 BIG = 1e20  # stands for an infinite bound in back-ends that want finite numbers
 
 
-@dataclass
+@dataclass(slots=True)
 class QPResult:
     z: np.ndarray | None
     ok: bool
@@ -24,12 +24,21 @@ class QPResult:
 
 
 class QPSolver:
-    """Set up once with the constant H, A and variable bounds; solve per step with new f, lo, hi."""
+    """Set up once with the constant H, A and variable bounds; solve per step with new f, lo, hi.
+
+    After `setup`, `lo` and `hi` are the solver's own buffers of the row bounds (finite, the
+    infinite sides as +-BIG): the MPC writes B_ineq(k) into them and passes them back to
+    `solve`, so no copy is made on the way into the solver."""
 
     name = "base"
+    lo: np.ndarray
+    hi: np.ndarray
 
     def setup(self, qp: QPData) -> None:
         raise NotImplementedError
+
+    def _row_buffers(self, qp: QPData) -> None:
+        self.lo, self.hi = finite(qp.c_lo), finite(qp.c_hi)
 
     def solve(self, f: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPResult:
         raise NotImplementedError

@@ -21,9 +21,17 @@ class CasadiConicSolver(QPSolver):
         self.name = plugin + ("_cold" if cold else "")
         self.cold = cold
         self.options = {**PLUGIN_OPTIONS.get(plugin, {"error_on_fail": False}), **options}
+        try:  # CasADi checks option names and types when the conic is made: try them on a 1 x 1 QP now
+            with quiet_stdout():
+                ca.conic("check", plugin, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, self.options)
+        except RuntimeError as exc:
+            first = next((ln for ln in str(exc).splitlines() if ln.strip()), str(exc))
+            raise ValueError(f"MPCConfig.solver_options = {options!r} rejected by {plugin}: "
+                             f"{first.split(': ', 1)[-1]}") from None
 
     def setup(self, qp: QPData) -> None:
         self.qp = qp
+        self._row_buffers(qp)
         self.H = ca.DM(qp.H)
         self.A = ca.DM(qp.A)
         self.lbx = ca.DM(qp.z_lb)   # CasADi maps +-inf to each plugin's own infinity

@@ -67,9 +67,18 @@ class OsqpSolver(QPSolver):
 
     def __init__(self, **settings):
         self.settings = {**self.DEFAULTS, **settings}
+        import osqp
+
+        try:  # OSQP checks its settings at setup: try them on a one-variable problem now
+            with quiet_stdout():
+                osqp.OSQP().setup(sp.eye(1, format="csc"), np.zeros(1), sp.eye(1, format="csc"), -np.ones(1),
+                                  np.ones(1), **self.settings)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"MPCConfig.solver_options = {settings!r} rejected by OSQP: {exc}") from None
 
     def setup(self, qp: QPData) -> None:
         self.qp = qp
+        self._row_buffers(qp)
         self.ns = qp.n_slack
         self.nv = qp.H.shape[0] - self.ns
         self._soft = None
