@@ -28,19 +28,36 @@ class ExponentialBasis:
     beta: float = 2.0
 
     def __post_init__(self):
-        n_e = np.atleast_1d(np.asarray(self.n_e))
-        alpha = np.atleast_1d(np.asarray(self.alpha, dtype=float))
-        if not np.all(np.equal(np.mod(n_e, 1), 0)) or np.any(n_e < 1):
-            raise ValueError(f"ExponentialBasis.n_e = {self.n_e!r}: each must be an integer >= 1")
-        if np.any(~np.isfinite(alpha)) or np.any(alpha <= 0):
-            raise ValueError(f"ExponentialBasis.alpha = {self.alpha!r}: settling times must be > 0 s")
-        if not (np.isfinite(self.beta) and self.beta > 1):
-            raise ValueError(f"ExponentialBasis.beta = {self.beta!r} must be > 1 (eq. 23)")
+        try:
+            n_e = np.atleast_1d(np.asarray(self.n_e, dtype=float))
+        except (TypeError, ValueError):
+            n_e = None
+        if n_e is None or n_e.ndim != 1 or n_e.size == 0 or np.any(~np.isfinite(n_e)) or np.any(n_e < 1) \
+                or np.any(n_e != np.round(n_e)) or isinstance(self.n_e, bool):
+            raise ValueError(f"ExponentialBasis.n_e = {self.n_e!r}: an integer >= 1, or one per rotor")
+        try:
+            alpha = np.atleast_1d(np.asarray(self.alpha, dtype=float))
+        except (TypeError, ValueError):
+            alpha = None
+        if alpha is None or alpha.ndim != 1 or alpha.size == 0 or np.any(~np.isfinite(alpha)) or np.any(alpha <= 0):
+            raise ValueError(f"ExponentialBasis.alpha = {self.alpha!r}: settling time(s) > 0 s, one or one per rotor")
+        if n_e.size > 1 and alpha.size > 1 and n_e.size != alpha.size:
+            raise ValueError(f"ExponentialBasis.alpha has {alpha.size} entries and n_e {n_e.size}: give one "
+                             "value, or one per rotor for each")
+        if isinstance(self.beta, bool) or not isinstance(self.beta, (int, float, np.integer, np.floating)) \
+                or not (np.isfinite(self.beta) and self.beta > 1):
+            raise ValueError(f"ExponentialBasis.beta = {self.beta!r} must be a finite number > 1 (eq. 23)")
 
     def per_input(self, n_u: int) -> tuple[np.ndarray, np.ndarray]:
-        n_e = np.broadcast_to(np.atleast_1d(np.asarray(self.n_e, dtype=int)), (n_u,))
-        alpha = np.broadcast_to(np.atleast_1d(np.asarray(self.alpha, dtype=float)), (n_u,))
-        return n_e, alpha
+        """n_e and alpha for each of the n_u inputs; ValueError when a per-rotor list has the wrong length."""
+        out = []
+        for name, dtype in (("n_e", int), ("alpha", float)):
+            v = np.atleast_1d(np.asarray(getattr(self, name), dtype=float)).astype(dtype)
+            if v.size not in (1, n_u):
+                raise ValueError(f"ExponentialBasis.{name} = {getattr(self, name)!r}: one value or one per "
+                                 f"input ({n_u} rotors), not {v.size}")
+            out.append(np.broadcast_to(v, (n_u,)))
+        return out[0], out[1]
 
     def rates(self, n_u: int) -> list[np.ndarray]:
         """lambda_l^j [1/s] for each rotor j (eq. 23)."""

@@ -15,7 +15,8 @@ from controller.solvers import SOLVERS, make_solver
 
 REGULATED = (0, 2, 4, 10)   # x, y, z, psi: C_r (13 printed columns, erratum: 12 states)
 CONSTRAINED = (6, 8)        # phi, theta: C_c
-MAX_HORIZON = 1000          # refused above: O(N^2) memory, O(N^3) build (measured in tests/bench)
+MAX_HORIZON = 1000          # refused above: O(N^2) memory (N = 1000 parametrized: 0.8 GB, 4.5 s to build)
+MAX_HORIZON_FULL = 400      # full MPC: the dense solver setup grows as N^3 (DAQP: ~5 s at N = 400)
 MAX_WEIGHT = 1e8            # Q_y, Q_u entries
 MAX_SLACK_WEIGHT = 1e12     # the exact penalty needs only exceed the largest multiplier
 
@@ -72,7 +73,11 @@ class MPCConfig:
         if not (isinstance(self.horizon, (int, np.integer)) and not isinstance(self.horizon, bool)
                 and 1 <= self.horizon <= MAX_HORIZON):
             bad("horizon", self.horizon, f"an integer in [1, {MAX_HORIZON}] (the condensed QP's matrices grow "
-                "as N^2: N = 1000 needs about 1.5 GB and tens of seconds to build)")
+                "as N^2: N = 1000 needs about 1 GB)")
+        if self.parametrization is None and self.horizon > MAX_HORIZON_FULL:
+            bad("horizon", self.horizon, f"at most {MAX_HORIZON_FULL} for the full MPC (parametrization = None): "
+                f"its dense QP has 4 N variables and the solver's setup grows as N^3 (about 5 s at N = "
+                f"{MAX_HORIZON_FULL}, minutes at N = 1000); the parametrized MPC allows up to {MAX_HORIZON}")
         for name in ("Q_y", "Q_u"):
             raw = getattr(self, name)
             try:
@@ -103,8 +108,10 @@ class MPCConfig:
             number("delta_min", self.delta_min, "a finite rate < 0 rad/s per step", lambda v: v < 0)
         if self.delta_max is not None:
             number("delta_max", self.delta_max, "a finite rate > 0 rad/s per step", lambda v: v > 0)
-        if self.parametrization is not None and not isinstance(self.parametrization, ExponentialBasis):
-            bad("parametrization", self.parametrization, "an ExponentialBasis or None (full MPC)")
+        if self.parametrization is not None:
+            if not isinstance(self.parametrization, ExponentialBasis):
+                bad("parametrization", self.parametrization, "an ExponentialBasis or None (full MPC)")
+            self.parametrization.per_input(4)   # per-rotor lists: one value or one per rotor
         if not isinstance(self.solver, str) or self.solver not in SOLVERS:
             bad("solver", self.solver, f"one of {', '.join(SOLVERS)}")
         if not isinstance(self.solver_options, dict) or not all(isinstance(k, str) for k in self.solver_options):

@@ -21,6 +21,7 @@ import numpy as np
 from controller.prediction import prediction_matrices
 
 INF = np.inf
+MINREP_MAX_COLUMNS = 64   # reduce_rows runs an LP per row only on constant rows in this many variables
 
 
 @dataclass(frozen=True)
@@ -172,7 +173,8 @@ def reduce_rows(qp: QPData) -> QPData:
     that the other constant rows and the variable bounds imply, and without their implied
     sides (set to +-inf). The feasible set is unchanged for every state, so the solution is
     too; the solver works on fewer rows (parametrized paper QP: 600 -> 224). Redundancy is
-    decided by DAQP's minimal-representation routine (one LP per row, in C)."""
+    decided by interval arithmetic against the variable bounds, then (in few variables) by
+    DAQP's minimal-representation routine (one LP per row, in C)."""
     import daqp
 
     ang = np.zeros(qp.A.shape[0], dtype=bool)
@@ -187,22 +189,34 @@ def reduce_rows(qp: QPData) -> QPData:
     zero = ~np.any(Ac != 0, axis=1)
     up, dn = np.isfinite(hi) & ~zero, np.isfinite(lo) & ~zero
     lb, ub = qp.z_lb[cols], qp.z_ub[cols]
+    # sides the variable bounds alone imply (interval arithmetic: exact for a box)
+    Ap, An = np.maximum(Ac, 0), np.minimum(Ac, 0)
+    with np.errstate(invalid="ignore"):
+        row_max = np.where(Ap != 0, Ap * ub, 0).sum(1) + np.where(An != 0, An * lb, 0).sum(1)
+        row_min = np.where(Ap != 0, Ap * lb, 0).sum(1) + np.where(An != 0, An * ub, 0).sum(1)
+    box_hi, box_lo = row_max <= hi, row_min >= lo
+    up &= ~box_hi
+    dn &= ~box_lo
+    redundant = np.zeros(int(up.sum() + dn.sum()), dtype=bool)
     blb, bub = np.isfinite(lb), np.isfinite(ub)
-    eye = np.eye(cols.size)
-    rows = np.vstack([Ac[up], -Ac[dn], eye[bub], -eye[blb]])
-    rhs = np.concatenate([hi[up], -lo[dn], ub[bub], -lb[blb]])
-    # minrep wants a bounded, nonempty polytope: the constant rows of these QPs always are one
-    # (input bounds, or rate rows together with the variable bounds); anything else stays as is
-    if rows.shape[0] == 0 or not np.all(np.isfinite(rhs)):
-        return qp
-    redundant = np.asarray(daqp.minrep(np.ascontiguousarray(rows), np.ascontiguousarray(rhs)), dtype=bool)
+    if 0 < cols.size <= MINREP_MAX_COLUMNS:
+        # minrep wants a bounded, nonempty polytope: the constant rows of the parametrized QP are
+        # one (the input bounds on v = P p); one LP per row, so only for few columns (the full
+        # QP's constant rows, rate limits between moves, are never implied: the rate range is
+        # narrower than the box)
+        eye = np.eye(cols.size)
+        rows = np.vstack([Ac[up], -Ac[dn], eye[bub], -eye[blb]])
+        rhs = np.concatenate([hi[up], -lo[dn], ub[bub], -lb[blb]])
+        if rows.shape[0] and np.all(np.isfinite(rhs)):
+            redundant = np.asarray(daqp.minrep(np.ascontiguousarray(rows), np.ascontiguousarray(rhs)),
+                                   dtype=bool)
     n_up, n_dn = int(up.sum()), int(dn.sum())
     drop_hi = np.zeros(idx.size, dtype=bool)
     drop_lo = np.zeros(idx.size, dtype=bool)
     drop_hi[np.flatnonzero(up)] = redundant[:n_up]
     drop_lo[np.flatnonzero(dn)] = redundant[n_up:n_up + n_dn]
-    drop_hi |= ~np.isfinite(hi)
-    drop_lo |= ~np.isfinite(lo)
+    drop_hi |= ~np.isfinite(hi) | box_hi
+    drop_lo |= ~np.isfinite(lo) | box_lo
     zero_ok = zero & (lo <= 0) & (hi >= 0)
     gone = (drop_hi & drop_lo) | zero_ok
     c_lo, c_hi = qp.c_lo.copy(), qp.c_hi.copy()

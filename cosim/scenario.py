@@ -130,8 +130,8 @@ class Scenario:
         fields_.update(self.full_overrides if kind == "full" else self.parametrized_overrides)
         if solver:
             fields_["solver"] = solver
-        par = ExponentialBasis(**self.parametrization) if kind == "parametrized" else None
         try:
+            par = ExponentialBasis(**self.parametrization) if kind == "parametrized" else None
             return MPCConfig(parametrization=par, **fields_).validated()
         except ValueError as exc:
             raise ScenarioError(f"{self.source}: [controller] {exc}") from None

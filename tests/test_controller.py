@@ -202,17 +202,29 @@ def u0_full_daqp(lin, loop_full):
     return _u0_sequence(lin, MPCConfig(parametrization=None, solver="daqp"), loop_full)
 
 
+# OSQP needs 0.1-12 s per QP here (see solvers/osqp_solver.py): the tests take QPs spread
+# over the loop, the transients included; `quadmpc bench --agreement` checks all 200.
+SAMPLE = {"qpoases": slice(None, None, 4), "osqp": slice(3, None, 25)}
+
+
+def _sampled(loop, solver):
+    return tuple(list(v)[SAMPLE[solver]] for v in loop)
+
+
 @pytest.mark.parametrize("solver", ["qpoases", "osqp"])
 def test_full_qp_back_ends_agree_with_daqp_on_u0(lin, loop_full, u0_full_daqp, solver):
-    other = _u0_sequence(lin, MPCConfig(parametrization=None, solver=solver), loop_full)
-    assert np.max(np.abs(u0_full_daqp - other)) < 1e-3
+    other = _u0_sequence(lin, MPCConfig(parametrization=None, solver=solver), _sampled(loop_full, solver))
+    ref = u0_full_daqp[SAMPLE[solver]]
+    assert len(other) >= 8
+    assert np.max(np.abs(ref - other)) < 1e-3
 
 
 @pytest.mark.parametrize("solver", ["qpoases", "osqp"])
 def test_parametrized_qp_back_ends_agree_with_daqp_on_u0(lin, loop_full, solver):
     par = ExponentialBasis()
-    ref = _u0_sequence(lin, MPCConfig(parametrization=par, solver="daqp"), loop_full)
-    other = _u0_sequence(lin, MPCConfig(parametrization=par, solver=solver), loop_full)
+    loop = _sampled(loop_full, solver)
+    ref = _u0_sequence(lin, MPCConfig(parametrization=par, solver="daqp"), loop)
+    other = _u0_sequence(lin, MPCConfig(parametrization=par, solver=solver), loop)
     assert np.max(np.abs(ref - other)) < 1e-3
 
 
@@ -342,3 +354,134 @@ def test_selection_matrices_are_the_corrected_C_r_and_C_c():
     assert C_r.shape == (4, 12) and C_c.shape == (2, 12)
     assert list(np.argmax(C_r, axis=1)) == [0, 2, 4, 10] and list(np.argmax(C_c, axis=1)) == [6, 8]
     assert build_qp is not None
+
+
+# ---------------------------------------------------------------- hardening (issue 9, items 1-3)
+
+@pytest.mark.parametrize("changes,match", [
+    ({"slack_weight": float("inf")}, "slack_weight"), ({"slack_weight": float("nan")}, "slack_weight"),
+    ({"slack_weight": 0.0}, "slack_weight"), ({"Q_u": (1e300,) * 4}, "Q_u"), ({"Q_y": ("a", "b", "c", "d")}, "Q_y"),
+    ({"Q_y": (50, 50, np.inf, 100)}, "Q_y"), ({"Q_u": [[1, 2], [3, 4]]}, "Q_u"), ({"horizon": 1001}, "horizon"),
+    ({"horizon": True}, "horizon"), ({"angle_limit_deg": "5"}, "angle_limit_deg"),
+    ({"angle_limit_deg": np.nan}, "angle_limit_deg"), ({"u_min": np.nan}, "u_min"), ({"u_max": np.inf}, "u_max"),
+    ({"delta_max": np.inf}, "delta_max"), ({"delta_min": -np.inf}, "delta_min"),
+    ({"angle_backoff_deg": 5.0}, "angle_backoff_deg"), ({"soft_constraints": "yes"}, "soft_constraints"),
+    ({"solver_options": ["iter_limit"]}, "solver_options"),
+    ({"solver_options": {"foo": 1}}, "unknown DAQP setting.*'foo'"),
+    ({"solver_options": {"iter_limit": "many"}}, r"solver_options\['iter_limit'\]"),
+    ({"solver": "osqp", "solver_options": {"foo": 1}}, "solver_options.*OSQP.*foo"),
+    ({"solver": "qpoases", "solver_options": {"foo": 1}}, "solver_options.*qpoases.*foo"),
+])
+def test_every_config_field_is_validated(lin, changes, match):
+    with pytest.raises(ValueError, match=match):
+        MPC(lin, MPCConfig(**changes))
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"n_e": [1, 2, 3]}, "n_e"), ({"alpha": [0.1, 0.2]}, "alpha"), ({"n_e": "two"}, "n_e"),
+    ({"n_e": 1.5}, "n_e"), ({"alpha": np.inf}, "alpha"), ({"beta": np.nan}, "beta"),
+])
+def test_basis_errors_name_the_field(lin, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MPC(lin, MPCConfig(parametrization=ExponentialBasis(**kwargs)))
+
+
+def test_per_rotor_basis_lists_of_the_right_length_work(lin):
+    mpc = MPC(lin, MPCConfig(parametrization=ExponentialBasis(n_e=[1, 2, 2, 3], alpha=[0.1, 0.1, 0.2, 0.2])))
+    assert mpc.n_variables == 8 + 2
+    assert np.all(np.isfinite(mpc.step(lin.x_eq, [1, 0, 10, 0]))) and mpc.last.ok
+
+
+@pytest.mark.parametrize("value", [1e308, 1e200, 1e20, -1e308])
+def test_huge_states_give_a_clean_error_or_a_finite_command(lin, value):
+    for par in (None, ExponentialBasis()):
+        mpc = MPC(lin, MPCConfig(parametrization=par))
+        try:
+            u = mpc.step(np.full(12, value), [0, 0, 10, 0])
+        except ValueError as exc:
+            assert "xi" in str(exc)
+            continue
+        assert np.all(np.isfinite(u)) and np.all(u >= mpc.u_min) and np.all(u <= mpc.u_max)
+
+
+def test_a_non_finite_solution_never_leaves_step(lin):
+    """Whatever a back-end returns, the command is finite: a NaN solution marked optimal is
+    replaced by the shifted previous plan and reported as a fallback."""
+    from controller.solvers.base import QPResult
+
+    mpc = MPC(lin, MPCConfig())
+    mpc.step(lin.x_eq, [1, 0, 10, 0])
+    plan = mpc.plan.copy()
+    nan = QPResult(np.full(mpc.n_variables, np.nan), True, "optimal", 1, 0.0, 0.0)
+    mpc.solver.solve = lambda f, lo, hi: nan
+    u = mpc.step(lin.x_eq, [1, 0, 10, 0])
+    assert np.all(np.isfinite(u)) and mpc.last.fallback and mpc.last.status == "non-finite solution"
+    np.testing.assert_allclose(u, lin.u_eq + plan[4:8])
+
+
+def test_nonfinite_u_prev_and_reference_are_refused(lin):
+    mpc = MPC(lin, MPCConfig())
+    with pytest.raises(ValueError, match="u_prev"):
+        mpc.step(lin.x_eq, [0, 0, 10, 0], u_prev=[200, 200, np.nan, 200])
+    with pytest.raises(ValueError, match="y_ref"):
+        mpc.step(lin.x_eq, [0, np.inf, 10, 0])
+    with pytest.raises(ValueError, match="y_ref"):
+        mpc.step(lin.x_eq, np.full((50, 4), np.nan))
+
+
+def test_long_horizons_build_or_are_refused_with_the_reason(lin):
+    """The structured build (no Kronecker products) scales: the parametrized MPC at N = 600 and
+    the full one at N = 200 build and solve; above the documented limits the refusal says why."""
+    from controller.mpc import MAX_HORIZON, MAX_HORIZON_FULL
+
+    for N, par in ((600, ExponentialBasis()), (200, None)):
+        mpc = MPC(lin, MPCConfig(horizon=N, parametrization=par))
+        assert mpc.qp.Psi.shape == (12 * N, 4 * N)
+        u = mpc.step(lin.x_eq, [1, 0, 10, 0])
+        assert mpc.last.ok and np.all(np.isfinite(u)) and abs(u[2] - u[0]) > 0.1   # pitches towards x = 1
+    with pytest.raises(ValueError, match=r"horizon.*\[1, 1000\].*N\^2"):
+        MPCConfig(horizon=MAX_HORIZON + 1).validated()
+    with pytest.raises(ValueError, match=r"horizon.*at most 400 for the full MPC.*N\^3"):
+        MPCConfig(horizon=MAX_HORIZON_FULL + 1, parametrization=None).validated()
+
+
+# ---------------------------------------------------------------- row reduction (issue 13)
+
+def test_row_reduction_removes_only_implied_rows_and_keeps_every_command(lin, loop_full):
+    """reduce_rows: 600 -> 224 rows for the paper's parametrized QP; every dropped side is implied
+    (an LP over the kept constant rows cannot exceed it); commands identical within 1e-9 rad/s."""
+    from scipy.optimize import linprog
+
+    from controller.qp import reduce_rows
+
+    par = ExponentialBasis()
+    red = MPC(lin, MPCConfig(parametrization=par))
+    full = MPC(lin, MPCConfig(parametrization=par, remove_redundant_rows=False))
+    assert full.qp.A.shape[0] == 600 and red.qp.A.shape[0] == 224 and red.qp.rows_removed == 376
+    assert reduce_rows(red.qp).A.shape[0] == 224                      # a fixed point
+    # the kept constant rows of the reduced QP, as A_ub z <= b_ub in the 8 parameters
+    const = ~np.any(red.qp.G != 0, axis=1)
+    const[red.qp.angle_rows] = False
+    Ak, lo, hi = red.qp.A[const][:, :8], red.qp.c_lo[const], red.qp.c_hi[const]
+    A_ub = np.vstack([Ak[np.isfinite(hi)], -Ak[np.isfinite(lo)]])
+    b_ub = np.r_[hi[np.isfinite(hi)], -lo[np.isfinite(lo)]]
+    rows = full.qp.A[400:][::9, :8]                                   # a sample of the input-bound rows
+    for a, b in zip(rows, full.qp.c_hi[400:][::9]):
+        s = np.linalg.norm(a)                     # late rows are tiny (e^(-20 t)): scale for the LP
+        res = linprog(-a / s, A_ub=A_ub, b_ub=b_ub, bounds=(None, None))
+        assert res.status == 0 and -res.fun * s <= b + 1e-7
+    u_red = _u0_sequence(lin, MPCConfig(parametrization=par), loop_full)
+    u_all = _u0_sequence(lin, MPCConfig(parametrization=par, remove_redundant_rows=False), loop_full)
+    assert np.max(np.abs(u_red - u_all)) <= 1e-9
+
+
+def test_reset_cold_starts_the_solver_like_a_fresh_one(lin, loop_full):
+    mpc = MPC(lin, MPCConfig())
+    for x, r, up in list(zip(*loop_full))[:30]:
+        mpc.step(x, r, u_prev=up)
+    mpc.reset()
+    fresh = MPC(lin, MPCConfig())
+    x, r, up = [v[30] for v in loop_full]
+    u1, u2 = mpc.step(x, r, u_prev=up), fresh.step(x, r, u_prev=up)
+    assert mpc.last.iterations == fresh.last.iterations
+    np.testing.assert_allclose(u1, u2, atol=1e-12)
