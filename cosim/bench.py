@@ -139,6 +139,104 @@ def cvxpy_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray) -> dict:
             **_stats(np.array(times)), "fallbacks": fails, "max_u0_diff": float(np.max(diffs))}
 
 
+def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3) -> dict:
+    """The controller step against the solver's limit, side by side on the same states: a bare
+    DAQP update + solve of the unreduced QP (all the paper's rows, vectors formed outside the
+    timer) then `MPC.step`, interleaved over the closed loop's states, `repeats` times. Wall
+    and CPU time (thread_time) of each; the ratio of medians and its spread over the repeats."""
+    import dataclasses as dc
+
+    import daqp
+
+    from controller.solvers.base import finite
+
+    bare = MPC(mpc.lin, dc.replace(mpc.config, remove_redundant_rows=False)).qp
+    K = len(ref_run)
+    u_prev = np.vstack([mpc.lin.u_eq, ref_run.u[:-1]])
+    dx = ref_run.x - mpc.lin.x_eq
+    F = (bare.Fd[:, :dx.shape[1]] @ dx.T + bare.Fd[:, dx.shape[1]:].reshape(bare.Fd.shape[0], mpc.N, -1).sum(1)
+         @ ref_run.ref.T).T + bare.f_c
+    Gw = (bare.G @ np.hstack([dx, u_prev - mpc.lin.u_eq]).T).T
+    BU = np.hstack([np.tile(finite(bare.z_ub), (K, 1)), finite(bare.c_hi + Gw)])
+    BL = np.hstack([np.tile(finite(bare.z_lb), (K, 1)), finite(bare.c_lo + Gw)])
+    H, A = np.ascontiguousarray(bare.H), np.ascontiguousarray(bare.A)
+    wall, cpu = time.perf_counter, time.thread_time
+    reps = []
+    for _ in range(repeats):
+        model = daqp.Model()
+        model.setup(H, F[0].copy(), A, BU[0].copy(), BL[0].copy())
+        mpc.reset()
+        t = np.empty((4, K))
+        du = 0.0
+        for k in range(K):
+            f, bu, bl = F[k], BU[k], BL[k]
+            c0, w0 = cpu(), wall()
+            model.update(f=f, bupper=bu, blower=bl)
+            model.solve()
+            t[0, k], t[1, k] = wall() - w0, cpu() - c0
+            c0, w0 = cpu(), wall()
+            u = mpc.step(ref_run.x[k], ref_run.ref[k], u_prev=u_prev[k])
+            t[2, k], t[3, k] = wall() - w0, cpu() - c0
+            du = max(du, float(np.max(np.abs(u - ref_run.u[k]))))
+        reps.append((t, du))
+    t = np.hstack([r[0] for r in reps])
+    ratios = [float(np.median(r[0][2]) / np.median(r[0][0])) for r in reps]
+    med = lambda v: float(np.median(v))  # noqa: E731
+    kind = "full" if mpc.P is None else "parametrized"
+    return {"case": f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)", "controller": kind,
+            "solver": "daqp", "mode": f"{repeats} x {K} replayed steps", "n_variables": mpc.n_variables,
+            "rows": int(mpc.qp.A.shape[0]), "rows_unreduced": int(bare.A.shape[0]),
+            **_stats(t[2]), "bare_median_s": med(t[0]), "bare_p99_s": float(np.percentile(t[0], 99)),
+            "bare_max_s": float(t[0].max()), "cpu_median_s": med(t[3]), "cpu_p99_s": float(np.percentile(t[3], 99)),
+            "cpu_max_s": float(t[3].max()), "bare_cpu_median_s": med(t[1]),
+            "ratio_to_bare": float(np.median(ratios)), "ratio_spread": [min(ratios), max(ratios)],
+            "medians_over_repeats_s": [med(r[0][2]) for r in reps],
+            "max_u0_diff": max(r[1] for r in reps)}
+
+
+def build_time_row(lin, horizon: int = 200) -> dict:
+    """Wall and CPU time to build the full MPC at a long horizon (QP and solver setup)."""
+    from controller import MPCConfig
+
+    c0, w0 = time.process_time(), time.perf_counter()
+    m = MPC(lin, MPCConfig(horizon=horizon, parametrization=None))
+    return {"case": f"build: full MPC at N = {horizon} (QP + DAQP setup)", "controller": "full", "solver": "daqp",
+            "mode": "build", "n_variables": m.n_variables, "build_wall_s": time.perf_counter() - w0,
+            "build_cpu_s": time.process_time() - c0}
+
+
+def osqp_agreement(fmu_path: Path, n: int = 200, log: Callable[[str], None] = print) -> dict:
+    """All n closed-loop QPs of the paper's first steps (the x, y, z steps in 10 s), re-solved by
+    OSQP and DAQP, full and parametrized: the largest |u0_OSQP - u0_DAQP| [rad/s] each (the test
+    suite samples 8 of them; the agreement the README states is for all)."""
+    from controller import ExponentialBasis, MPCConfig, QuadrotorModel
+    from cosim.fmu import Plant
+
+    lin = QuadrotorModel.from_fmu(fmu_path).discretize(0.05)
+    out = {}
+    for kind, par in (("full", None), ("parametrized", ExponentialBasis())):
+        log(f"OSQP agreement: {kind} MPC, {n} QPs ...")
+        ref = MPC(lin, MPCConfig(parametrization=par))
+        states, refs, prevs = [], [], []
+        with Plant(fmu_path) as p:
+            for k in range(n):
+                t = k * 0.05
+                r = np.array([10.0 if t >= 0.5 else 0.0, 10.0 if t >= 3 else 0.0, 10.0 if t < 6 else 0.0, 0.0])
+                states.append(p.state().copy())
+                refs.append(r)
+                prevs.append(ref.previous_command)
+                p.step(ref.step(states[-1], r), 0.05)
+        a, b = MPC(lin, MPCConfig(parametrization=par)), MPC(lin, MPCConfig(parametrization=par, solver="osqp"))
+        diffs, fails, t0 = [], 0, time.perf_counter()
+        for x, r, up in zip(states, refs, prevs):
+            ua, ub = a.step(x, r, u_prev=up), b.step(x, r, u_prev=up)
+            fails += (not a.last.ok) + (not b.last.ok)
+            diffs.append(float(np.max(np.abs(ua - ub))))
+        out[kind] = {"qps": n, "max_u0_diff": max(diffs), "failed": fails, "wall_s": time.perf_counter() - t0,
+                     "agree": max(diffs) < 1e-3 and fails == 0}
+    return out
+
+
 def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
     """Per 50 ms doStep: the C plant alone (the C host program, where a compiler is found),
     through fmpy's FMU2Slave convenience calls, and through the lean ctypes Plant."""
@@ -198,7 +296,8 @@ def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
 
 
 def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "osqp"),
-              log: Callable[[str], None] = print, scenario: Scenario | None = None) -> dict:
+              log: Callable[[str], None] = print, scenario: Scenario | None = None, repeats: int | None = None,
+              agreement: bool = False) -> dict:
     sc = scenario or load_scenario("paper")
     if quick:  # the first x step only, a few seconds of work
         sc = dataclasses.replace(sc, duration=14.0)
@@ -223,6 +322,13 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
             log(f"replayed QPs: {kind} MPC with {solver} ...")
             m = build_controller(sc, kind, fmu_path, solver).mpc
             rows.append(replay_row(m, ref, idx, f"ours: {kind} MPC, {label}", kind))
+    limits = {}
+    for kind in ("parametrized", "full"):
+        log(f"solver limit: {kind} MPC.step against a bare DAQP solve ...")
+        m = build_controller(sc, kind, fmu_path).mpc
+        limits[kind] = solver_limit_row(m, ref_runs[kind], repeats=repeats or (1 if quick else 3))
+        rows.append(limits[kind])
+    rows.append(build_time_row(m.lin))
     log("replayed QPs: CVXPY full QP ...")
     m_full = build_controller(sc, "full", fmu_path).mpc
     idx = np.unique(np.linspace(0, len(ref_runs["full"]) - 1, max(6, n_replay // 3)).astype(int))
@@ -242,11 +348,16 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         "paper_full_over_parametrized": PAPER[0]["mean_s"] / PAPER[1]["mean_s"],
         "qpoases_cold_full_over_parametrized": (cold_full / cold_par) if cold_full and cold_par else None,
         "cvxpy_full_over_ours_full (daqp)": (cvx / full) if cvx else None,
+        "parametrized_step_over_bare_daqp (median)": limits["parametrized"]["ratio_to_bare"],
+        "full_step_over_bare_daqp (median)": limits["full"]["ratio_to_bare"],
     }
     log("plant cost per step ...")
-    return {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
-            "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios,
-            "plant_cost": plant_cost(fmu_path, steps=600 if quick else 3000)}
+    report = {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
+              "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios,
+              "plant_cost": plant_cost(fmu_path, steps=600 if quick else 3000)}
+    if agreement:
+        report["osqp_agreement"] = osqp_agreement(fmu_path, log=log)
+    return report
 
 
 def _fmt(v, unit="s"):
@@ -265,6 +376,9 @@ def table(report: dict) -> str:
         lines.append(f"{p['case']:<70} {'':>5} {'-':>10} {'-':>10} {_fmt(p['max_s']):>10} {_fmt(p['mean_s']):>10} "
                      f"{'-':>10} {'-':>7}")
     for r in report["rows"]:
+        if "build_wall_s" in r:
+            lines.append(f"{r['case']:<70} {r['n_variables']:>5} wall {_fmt(r['build_wall_s'])}, CPU {_fmt(r['build_cpu_s'])}")
+            continue
         if "median_s" not in r:
             lines.append(f"{r['case']:<70} {r['mode']}")
             continue
@@ -274,6 +388,16 @@ def table(report: dict) -> str:
         lines.append(f"{name[:70]:<70} {r['n_variables']:>5} {_fmt(r['median_s']):>10} {_fmt(r['p99_s']):>10} "
                      f"{_fmt(r['max_s']):>10} {_fmt(r['mean_s']):>10} {_fmt(r['first_s']):>10} {rtf:>7} "
                      f"{r.get('fallbacks', 0):>5} {du:>9}")
+        if "ratio_to_bare" in r:
+            lo, hi = r["ratio_spread"]
+            lines.append(f"{'':<4}ratio to bare DAQP {r['ratio_to_bare']:.2f} (repeats {lo:.2f}..{hi:.2f}); bare "
+                         f"median {_fmt(r['bare_median_s'])}, p99 {_fmt(r['bare_p99_s'])}, max {_fmt(r['bare_max_s'])}; "
+                         f"step CPU median {_fmt(r['cpu_median_s'])}, p99 {_fmt(r['cpu_p99_s'])}, max "
+                         f"{_fmt(r['cpu_max_s'])}; rows {r['rows']} of {r['rows_unreduced']}")
+        elif r.get("mode") == "closed loop" and r.get("solver") == "daqp":
+            lim = next((x for x in report["rows"] if "ratio_to_bare" in x and x["controller"] == r["controller"]), None)
+            if lim:
+                lines[-1] += f"  [{lim['ratio_to_bare']:.2f}x bare]"
     lines.append("fails: QPs the back-end did not solve (the MPC then applies its shifted plan); max|du0|: "
                  "largest difference of u(k) from DAQP's on replayed QPs [rad/s]")
     lines.append("")
@@ -288,6 +412,10 @@ def table(report: dict) -> str:
     if pc:
         lines.append("plant per 50 ms step (median): "
                      + ", ".join(f"{k.replace('_per_step_s', '').replace('_', ' ')} {_fmt(v)}" for k, v in pc.items()))
+    for kind, a in report.get("osqp_agreement", {}).items():
+        lines.append(f"OSQP agreement, {kind} MPC: {a['qps']} QPs, max |u0_OSQP - u0_DAQP| {a['max_u0_diff']:.2g} "
+                     f"rad/s, {a['failed']} failed: {'within' if a['agree'] else 'BEYOND'} 1e-3 rad/s "
+                     f"({_fmt(a['wall_s'])})")
     m = report["machine"]
     lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
     return "\n".join(lines)
@@ -307,6 +435,9 @@ def markdown_table(report: dict) -> str:
         nv = "200" if p["controller"] == "full" else "8"
         lines.append(f"| {p['case']} | {nv} | – | – | {f(p['max_s'])} | **{f(p['mean_s'])}** | – | – |")
     for r in report["rows"]:
+        if "build_wall_s" in r:
+            lines.append(f"| {r['case']} | {r['n_variables']} | – | – | – | {f(r['build_wall_s'])} (wall) | – | – |")
+            continue
         if "median_s" not in r:
             lines.append(f"| {r['case']} | – | – | – | – | – | – | {r['mode']} |")
             continue
@@ -342,7 +473,8 @@ def write_report(report: dict, out: Path) -> list[Path]:
         json.dump(report, f, indent=2)
     keys = ["case", "controller", "solver", "mode", "n_variables", "median_s", "p99_s", "max_s", "mean_s", "first_s",
             "n", "iterations_mean", "iterations_max", "wall_s", "real_time_factor", "plant_median_s",
-            "controller_share", "fallbacks", "max_u0_diff"]
+            "controller_share", "fallbacks", "max_u0_diff", "ratio_to_bare", "bare_median_s", "cpu_median_s",
+            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s"]
     with open(out / "bench.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([k + (" [s]" if k.endswith("_s") else "") for k in keys])

@@ -161,12 +161,18 @@ def _cmd_bench(args) -> int:
             raise UsageError(f"--solvers: {s!r} is not known (choose from {', '.join(SOLVERS)})")
     if "daqp" not in solvers:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
-    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers,
+    if args.repeats is not None and args.repeats < 1:
+        raise UsageError(f"--repeats {args.repeats}: at least 1")
+    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers, repeats=args.repeats,
+                       agreement=args.agreement,
                        log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)))
     print(table(report))
     out = Path(args.out)
     for p in write_report(report, out):
         print(f"wrote {p}")
+    if not all(a["agree"] for a in report.get("osqp_agreement", {}).values()):
+        print("quadmpc bench: OSQP and DAQP disagree beyond 1e-3 rad/s", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -255,6 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--solvers", default="daqp,qpoases,osqp", help="back-ends to run (default: %(default)s)")
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
+    be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay (default: 3, quick 1)")
+    be.add_argument("--agreement", action="store_true",
+                    help="also re-solve all 200 closed-loop QPs with OSQP and DAQP (full and parametrized, "
+                         "a few minutes) and check they agree within 1e-3 rad/s (exit 1 if not)")
     be.add_argument("--quiet", "-q", action="store_true", help="no progress messages")
     be.set_defaults(func=_cmd_bench)
     return p
