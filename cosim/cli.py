@@ -2,9 +2,24 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
+
+
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread per quadmpc process (and the processes it starts), unless the user set
+    one: the controller's products are small, and threads of 2 processes on 2 cores fight
+    (QP build 0.035 s -> 0.3 s, 2 parallel runs 1.15x one instead of 1.9x). Only before numpy
+    is loaded, i.e. from the command line; a program importing the library keeps its own."""
+    if "numpy" in sys.modules:
+        return
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")
 
 
 class UsageError(Exception):
@@ -52,7 +67,6 @@ class Progress:
 
 def _cmd_run(args) -> int:
     from cosim import fmu
-    from cosim.figures import plot_results
     from cosim.build import run_scenario
     from cosim.results import write_results
     from cosim.scenario import ScenarioError, load_scenario
@@ -80,6 +94,8 @@ def _cmd_run(args) -> int:
             break
     summary = write_results(results, out, fmu_path)
     if not args.no_figures and any(len(r) for r in results):
+        from cosim.figures import plot_results  # matplotlib only when figures are drawn
+
         plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"], omega_max=results[0].config["u_max"])
     for kind, s in summary["controllers"].items():
         if s.get("steps", 0) == 0:
@@ -271,6 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    one_blas_thread()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

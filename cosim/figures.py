@@ -15,6 +15,14 @@ COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
 
 
+def _layout(fig, rows: int, title_on_top: bool = False) -> None:
+    """Fixed margins instead of tight_layout, which measures every tick label (about 0.35 s a
+    figure, more than drawing it)."""
+    h = fig.get_figheight()
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.5 / h, top=1 - (0.55 if title_on_top else 0.4) / h,
+                        hspace=0.12 if rows > 1 else 0.2, wspace=0.22)
+
+
 def _load(out: Path) -> dict[str, Table]:
     runs = {c: read_csv(out / f"{c}.csv") for c in ("full", "parametrized") if (out / f"{c}.csv").is_file()}
     if not runs:
@@ -39,7 +47,7 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
     axes[0].legend(loc="best", fontsize=8)
     axes[0].set_title(title)
     axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
+    _layout(fig, len(names))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -66,7 +74,7 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
     ax.set_title("Fig. 4: computation time of each MPC iteration")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    _layout(fig, 1)
     fig.savefig(out / "fig4_solve_time.png", dpi=110)
     plt.close(fig)
     files.append(out / "fig4_solve_time.png")
@@ -83,7 +91,7 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
             ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"Fig. 5: rotor speed commands, limits 0 and {omega_max:g} rad/s dashed")
-    fig.tight_layout()
+    _layout(fig, 2, title_on_top=True)
     fig.savefig(out / "fig5_rotors.png", dpi=110)
     plt.close(fig)
     files.append(out / "fig5_rotors.png")

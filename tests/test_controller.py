@@ -485,3 +485,24 @@ def test_reset_cold_starts_the_solver_like_a_fresh_one(lin, loop_full):
     u1, u2 = mpc.step(x, r, u_prev=up), fresh.step(x, r, u_prev=up)
     assert mpc.last.iterations == fresh.last.iterations
     np.testing.assert_allclose(u1, u2, atol=1e-12)
+
+
+def test_command_line_runs_with_one_blas_thread_unless_the_user_chose(tmp_path):
+    """quadmpc sets one BLAS thread before numpy loads (children inherit it); a value the user
+    set is kept, and a program that already imported numpy is left alone."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, sys; from cosim import cli; cli.one_blas_thread(); import numpy; "
+            "print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('OMP_NUM_THREADS'))")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "1"]
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["2", "1"]
+    late = ("import os, numpy; from cosim import cli; cli.one_blas_thread(); "
+            "print(os.environ.get('OPENBLAS_NUM_THREADS'))")
+    out = subprocess.run([sys.executable, "-c", late], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["None"]
