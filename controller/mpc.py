@@ -312,7 +312,7 @@ class MPC:
             if math.isfinite(r.dot(r)):
                 u = r[:m] + self.lin.u_eq
                 self._z, self._shift = res.z, 0
-                slack = max(0.0, max(map(r.item, self._slack_idx), default=0.0))
+                slack = max(0.0, *map(r.item, self._slack_idx)) if self._slack_idx else 0.0
         if u is None:
             # never fail mid-flight: apply the previous plan shifted by one step
             self._shift += 1
