@@ -213,22 +213,12 @@ class MPC:
         W[:, :n_x] = qp.Fd[:, :n_x]
         W[:, n_x:n_x + n_y] = Fy.reshape(n_f, N, n_y).sum(axis=1)
         W[:, -1] = qp.f_c
-        self._W_f = W
-        self._f = np.empty(n_f)
-        # hi/lo of the moving rows, written straight into the solver's buffers; only from the first
-        # row whose side is finite (the soft angle rows are one-sided)
-        sol = self.solver
-        self._dyn = []
-        for buf, c in ((sol.hi, qp.c_hi), (sol.lo, qp.c_lo)):
-            fin = np.flatnonzero(np.isfinite(c[:d]))
-            if fin.size == 0:
-                continue
-            r0 = int(fin[0])
-            Wb = np.zeros((d - r0, n_x + n_y + m + 1))
-            Wb[:, :n_x] = qp.G[r0:d, :n_x]
-            Wb[:, n_x + n_y:-1] = qp.G[r0:d, n_x:]
-            Wb[:, -1] = buf[r0:d]                    # the solver's finite copy of c_hi / c_lo
-            self._dyn.append((Wb, buf[r0:d]))
+        # the bounds of the moving rows (angles, first rate block): hi = W_hi @ w, lo = W_lo @ w
+        W_b = np.zeros((2, d, n_x + n_y + m + 1))
+        W_b[:, :, :n_x] = qp.G[:d, :n_x]
+        W_b[:, :, n_x + n_y:-1] = qp.G[:d, n_x:]
+        W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d], qp.c_lo[:d]
+        self.solver.bind(W, W_b[0], W_b[1])           # the solver writes them into its own buffers
         self._Fy = np.ascontiguousarray(Fy)          # for a reference that varies over the horizon
         self._w = np.zeros(n_x + n_y + m + 1)
         self._w[-1] = 1.0
@@ -299,13 +289,8 @@ class MPC:
         np.subtract(self._u_prev, self.lin.u_eq, out=w[n_x + n_y:-1])
         if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
             self._refuse(xi, y, u_prev)
-        np.dot(self._W_f, w, out=self._f)            # F(k), eq. 9
-        if preview:
-            self._f += self._Fy @ y.ravel()
-        for Wb, buf in self._dyn:                     # B_ineq(k), eq. 17, into the solver's buffers
-            np.dot(Wb, w, out=buf)
-        solver = self.solver
-        res = solver.solve(self._f, solver.lo, solver.hi)
+        # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
+        res = self.solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
         u = None
         if res.ok:
             r = self._E @ res.z

@@ -413,7 +413,7 @@ def test_a_non_finite_solution_never_leaves_step(lin):
     mpc.step(lin.x_eq, [1, 0, 10, 0])
     plan = mpc.plan.copy()
     nan = QPResult(np.full(mpc.n_variables, np.nan), True, "optimal", 1, 0.0, 0.0)
-    mpc.solver.solve = lambda f, lo, hi: nan
+    mpc.solver.solve_w = lambda w, f_extra=None: nan
     u = mpc.step(lin.x_eq, [1, 0, 10, 0])
     assert np.all(np.isfinite(u)) and mpc.last.fallback and mpc.last.status == "non-finite solution"
     np.testing.assert_allclose(u, lin.u_eq + plan[4:8])

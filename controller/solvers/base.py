@@ -40,6 +40,30 @@ class QPSolver:
     def _row_buffers(self, qp: QPData) -> None:
         self.lo, self.hi = finite(qp.c_lo), finite(qp.c_hi)
 
+    def bind(self, W_f: np.ndarray, W_hi: np.ndarray, W_lo: np.ndarray) -> None:
+        """Take the linear maps from the MPC's per-step vector w to f = W_f w and to the bounds
+        of the leading rows of A, hi[:d] = W_hi w, lo[:d] = W_lo w (infinite sides allowed);
+        `solve_w(w)` then forms and solves the QP. Back-ends may store them in their own layout."""
+        d = W_hi.shape[0]
+        self._W_f, self._f_w = W_f, np.empty(W_f.shape[0])
+        self._maps = []
+        for W, buf in ((W_hi, self.hi), (W_lo, self.lo)):
+            fin = np.flatnonzero(np.isfinite(W[:, -1]))
+            if fin.size:                           # from the first finite side on (soft angle rows are one-sided)
+                r0 = int(fin[0])
+                Wb = np.ascontiguousarray(W[r0:])
+                Wb[:, -1] = finite(Wb[:, -1])
+                self._maps.append((Wb, buf[r0:d]))
+
+    def solve_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult:
+        """Solve the QP of w (after `bind`); f_extra is added to f (a reference preview)."""
+        np.dot(self._W_f, w, out=self._f_w)
+        if f_extra is not None:
+            self._f_w += f_extra
+        for W, buf in self._maps:
+            np.dot(W, w, out=buf)
+        return self.solve(self._f_w, self.lo, self.hi)
+
     def solve(self, f: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPResult:
         raise NotImplementedError
 

@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from controller.qp import QPData
-from controller.solvers.base import QPResult, QPSolver, finite
+from controller.solvers.base import BIG, QPResult, QPSolver, finite
 
 _STATUS = {1: "optimal", 2: "optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
            -4: "iteration_limit", -5: "nonconvex", -6: "overdetermined_initial_active_set"}
@@ -35,34 +35,89 @@ class DaqpSolver(QPSolver):
         self.settings = {k: (int(v) if isinstance(known[k], int) else float(v)) for k, v in settings.items()}
 
     def setup(self, qp: QPData) -> None:
-        """Set the workspace up now (the factorisation of H and A R^-1 is the expensive part),
-        so that the first step costs what any other does."""
-        import daqp
-
+        """Keep the QP; the workspace (the factorisation of H and A R^-1, the expensive part) is
+        set up once, by `bind` or by the first `solve`, so the first step costs what any other does."""
         self.qp = qp
         self.n = n = qp.H.shape[0]
-        mA = qp.A.shape[0]
-        self._bu = np.concatenate([finite(qp.z_ub), finite(qp.c_hi)])
-        self._bl = np.concatenate([finite(qp.z_lb), finite(qp.c_lo)])
-        self.hi, self.lo = self._bu[n:], self._bl[n:]   # the row bounds, written in place by the MPC
-        self._sense = np.zeros(n + mA, dtype=np.intc)
+        self._row_buffers(qp)
+        self._model = None
+        self._bound = False
+        self._cold = True
+
+    def _make(self, A: np.ndarray, bu: np.ndarray, bl: np.ndarray, f: np.ndarray) -> None:
+        import daqp
+
+        self._bu, self._bl, self._f = bu, bl, f
+        self._sense = np.zeros(bu.size, dtype=np.intc)
         self._model = daqp.Model()
-        self._model.setup(np.ascontiguousarray(qp.H), np.ascontiguousarray(qp.f_c), np.ascontiguousarray(qp.A),
-                          self._bu, self._bl, self._sense)
+        self._model.setup(np.ascontiguousarray(self.qp.H), f, np.ascontiguousarray(A), bu, bl, self._sense)
         if self.settings:
             self._model.settings = dict(self.settings)
         self._cold = True
 
-    def solve(self, f, lo, hi) -> QPResult:
-        if hi is not self.hi:   # the MPC writes into self.hi/self.lo directly; other callers get a copy
-            self.hi[:] = hi
-            self.lo[:] = lo
+    def bind(self, W_f, W_hi, W_lo) -> None:
+        """DAQP's own layout, so that one product per step writes everything that moves: every
+        moving row made an upper bound (a lower-bounded row a'z >= lo is -a'z <= -lo; a two-sided
+        one becomes two rows), and f, the variable bounds and those upper bounds side by side in
+        one buffer. The blower vector never changes. Same QP, same solution."""
+        qp, n, d = self.qp, self.n, W_hi.shape[0]
+        rows, maps = [], []
+        for i in range(d):
+            if np.isfinite(W_hi[i, -1]):
+                rows.append(qp.A[i])
+                maps.append(W_hi[i])
+            if np.isfinite(W_lo[i, -1]):
+                rows.append(-qp.A[i])
+                maps.append(-W_lo[i])
+        d1, n_f = len(rows), W_f.shape[0]
+        A = np.vstack(rows + [qp.A[d:]]) if rows else qp.A[d:]
+        W = np.zeros((n_f + n + d1, W_f.shape[1]))
+        W[:n_f] = W_f
+        W[n_f:n_f + n, -1] = finite(qp.z_ub)          # constant rows: the variable bounds
+        if maps:
+            W[n_f + n:] = np.array(maps)
+        W[:, -1] = finite(W[:, -1])
+        buf = np.empty(n_f + n + A.shape[0])
+        buf[n_f + n + d1:] = finite(qp.c_hi[d:])
+        bl = np.concatenate([finite(qp.z_lb), np.full(d1, -BIG), finite(qp.c_lo[d:])])
+        np.dot(W, np.r_[np.zeros(W.shape[1] - 1), 1.0], out=buf[:n_f + n + d1])
+        self._W, self._head = W, buf[:n_f + n + d1]
+        self._make(A, buf[n_f:], bl, buf[:n_f])
+        self._bound = True
+
+    def solve_w(self, w, f_extra=None) -> QPResult:
+        np.dot(self._W, w, out=self._head)            # f, variable bounds, moving row bounds: one product
+        if f_extra is not None:
+            self._f += f_extra
         t0 = time.perf_counter()
         if self._cold:          # an explicit empty working set: a cold start without a new setup
-            self._model.update(f=f, bupper=self._bu, blower=self._bl, sense=self._sense)
+            self._model.update(f=self._f, bupper=self._bu, sense=self._sense)
             self._cold = False
         else:
-            self._model.update(f=f, bupper=self._bu, blower=self._bl)
+            self._model.update(f=self._f, bupper=self._bu)
+        x, fval, flag, info = self._model.solve()
+        dt = time.perf_counter() - t0
+        ok = flag > 0
+        return QPResult(x if ok else None, ok, _STATUS.get(flag, f"exitflag {flag}"),
+                        info["iterations"], fval if ok else np.nan, dt)
+
+    def solve(self, f, lo, hi) -> QPResult:
+        if self._bound:
+            raise RuntimeError("DaqpSolver.solve after bind: use solve_w (the rows are in DAQP's layout)")
+        if self._model is None:
+            self._make(self.qp.A, np.concatenate([finite(self.qp.z_ub), self.hi]),
+                       np.concatenate([finite(self.qp.z_lb), self.lo]), np.array(f, dtype=float))
+            self.hi, self.lo = self._bu[self.n:], self._bl[self.n:]
+        if hi is not self.hi:   # callers writing into self.hi/self.lo directly avoid this copy
+            self.hi[:] = hi
+            self.lo[:] = lo
+        self._f[:] = f
+        t0 = time.perf_counter()
+        if self._cold:
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl, sense=self._sense)
+            self._cold = False
+        else:
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
         x, fval, flag, info = self._model.solve()
         dt = time.perf_counter() - t0
         ok = flag > 0
