@@ -194,13 +194,14 @@ class MPC:
         self.reset()
 
     def _stack_qp_maps(self) -> None:
-        """Precompute the maps from w = [dxi; y_ref; du_prev; 1] to the QP's vectors:
+        """Precompute the maps from w = [xi; y_ref; u_prev; 1] to the QP's vectors:
 
-            f  = Fd @ [dxi; y_ref_flat] + f_c                        (eq. 9, F(k))
-            hi = c_hi + G @ [dxi; du_prev], lo = c_lo + G @ [...]    (eq. 17, B_ineq(k))
+            f  = Fd @ [xi - x_eq; y_ref_flat] + f_c                          (eq. 9, F(k))
+            hi = c_hi + G @ [xi - x_eq; u_prev - u_eq], lo = c_lo + G @ [...]  (eq. 17, B_ineq(k))
 
-        with the reference held over the horizon (Fd's reference columns summed per output),
-        restricted to the leading rows of A whose bounds move (angles, first rate block)."""
+        with the reference held over the horizon (Fd's reference columns summed per output) and
+        the offsets x_eq, u_eq folded into the constant column, for the leading rows of A whose
+        bounds move (angles, first rate block). The back-end takes them (`bind`)."""
         qp, m, N = self.qp, self.m, self.N
         n_x = qp.G.shape[1] - m                     # the QP's state: xi - x_eq (and whatever is appended)
         n_f = qp.Fd.shape[0]
@@ -208,21 +209,23 @@ class MPC:
         nz = np.flatnonzero(np.any(qp.G != 0, axis=1))
         d = int(nz[-1]) + 1 if len(nz) else 0       # the leading rows of A whose bounds move
         self._n_x, self._n_y = n_x, n_y
+        x_eq = self.lin.x_eq[:n_x] if n_x <= self.n else np.r_[self.lin.x_eq, np.zeros(n_x - self.n)]
         Fy = qp.Fd[:, n_x:]
         W = np.zeros((n_f, n_x + n_y + m + 1))       # f = W_f @ w
         W[:, :n_x] = qp.Fd[:, :n_x]
         W[:, n_x:n_x + n_y] = Fy.reshape(n_f, N, n_y).sum(axis=1)
-        W[:, -1] = qp.f_c
-        # the bounds of the moving rows (angles, first rate block): hi = W_hi @ w, lo = W_lo @ w
+        W[:, -1] = qp.f_c - qp.Fd[:, :n_x] @ x_eq
+        # the bounds of the moving rows: hi = W_hi @ w, lo = W_lo @ w (infinite sides stay infinite)
         W_b = np.zeros((2, d, n_x + n_y + m + 1))
         W_b[:, :, :n_x] = qp.G[:d, :n_x]
         W_b[:, :, n_x + n_y:-1] = qp.G[:d, n_x:]
-        W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d], qp.c_lo[:d]
+        g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
+        W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
         self.solver.bind(W, W_b[0], W_b[1])           # the solver writes them into its own buffers
         self._Fy = np.ascontiguousarray(Fy)          # for a reference that varies over the horizon
         self._w = np.zeros(n_x + n_y + m + 1)
         self._w[-1] = 1.0
-        self._x_eq = self.lin.x_eq[:n_x] if n_x <= self.n else np.r_[self.lin.x_eq, np.zeros(n_x - self.n)]
+        self._iu = slice(n_x + n_y, n_x + n_y + m)
         # u(k) - u_eq and the slacks from z: the first-move map (the first rows of to_moves)
         ns = qp.n_slack
         E = np.zeros((m + ns, qp.H.shape[0]))
@@ -271,22 +274,25 @@ class MPC:
         if xi.shape != (n_x,):
             raise ValueError(f"xi has shape {xi.shape}: expected ({n_x},) in the order "
                              "x, x_dot, y, y_dot, z, z_dot, phi, phi_dot, theta, theta_dot, psi, psi_dot")
-        np.subtract(xi, self._x_eq, out=w[:n_x])
+        w[:n_x] = xi
         y = np.asarray(y_ref, dtype=float)
         preview = y.shape != (n_y,)
         if preview:
             if y.shape != (self.N, n_y):
                 raise ValueError(f"y_ref has shape {y.shape}: expected ({n_y},) or (horizon={self.N}, {n_y}) "
                                  "for x [m], y [m], z [m], psi [rad]")
+            if not np.all(np.isfinite(y)):
+                raise ValueError("y_ref contains a non-finite value")
             w[n_x:n_x + n_y] = 0.0
         else:
             w[n_x:n_x + n_y] = y        # held over the horizon (what the paper's setting implies)
-        if u_prev is not None:
+        if u_prev is None:
+            w[self._iu] = self._u_prev
+        else:
             up = np.asarray(u_prev, dtype=float)
             if up.shape != (m,):
                 raise ValueError(f"u_prev = {u_prev!r}: expected {m} finite rotor speeds [rad/s]")
-            self._u_prev = up.copy()
-        np.subtract(self._u_prev, self.lin.u_eq, out=w[n_x + n_y:-1])
+            w[self._iu] = up
         if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
             self._refuse(xi, y, u_prev)
         # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
@@ -312,22 +318,23 @@ class MPC:
         return u
 
     def _refuse(self, xi, y, u_prev) -> None:
-        """The QP vectors overflowed or hold NaN: say which input did it (off the hot path)."""
-        for name, v in (("xi", xi), ("y_ref", y), ("u_prev", self._u_prev if u_prev is None else u_prev)):
-            v = np.asarray(v, dtype=float).ravel()
+        """The inputs hold NaN or inf, or are so large that the QP's vectors overflow: say which
+        (off the hot path)."""
+        given = {"xi": xi, "y_ref": y, "u_prev": self._u_prev if u_prev is None else u_prev}
+        arrays = {k: np.asarray(v, dtype=float).ravel() for k, v in given.items()}
+        for name, v in arrays.items():
             bad = np.flatnonzero(~np.isfinite(v))
-            if bad.size:
-                if name == "u_prev":
-                    raise ValueError(f"u_prev = {u_prev!r}: expected {self.m} finite rotor speeds [rad/s]")
-                if name == "xi":
-                    raise ValueError(f"xi[{int(bad[0])}] = {v[bad[0]]} is not finite")
-                raise ValueError("y_ref contains a non-finite value")
-        big = max(("xi", "y_ref", "u_prev"), key=lambda k: float(np.max(np.abs(np.asarray(
-            {"xi": xi, "y_ref": y, "u_prev": self._u_prev}[k], dtype=float)))))
-        raise ValueError(f"{big} is too large (largest |entry| "
-                         f"{np.max(np.abs(np.asarray({'xi': xi, 'y_ref': y, 'u_prev': self._u_prev}[big]))):.3g}): "
-                         "the QP's vectors F(k) and B_ineq(k) overflow; states and references must be "
-                         "physically meaningful (finite, far below 1e300)")
+            if bad.size == 0:
+                continue
+            if name == "u_prev":
+                raise ValueError(f"u_prev = {u_prev!r}: expected {self.m} finite rotor speeds [rad/s]")
+            if name == "xi":
+                raise ValueError(f"xi[{int(bad[0])}] = {v[bad[0]]} is not finite")
+            raise ValueError("y_ref contains a non-finite value")
+        big = max(arrays, key=lambda k: float(np.max(np.abs(arrays[k]))))
+        raise ValueError(f"{big} is too large (largest |entry| {np.max(np.abs(arrays[big])):.3g}): the QP's "
+                         "vectors F(k) and B_ineq(k) would overflow; states and references must be physically "
+                         "meaningful (finite, far below 1e150)")
 
     def predict(self, xi) -> np.ndarray:
         """Predicted states xi(k+1..k+N) (N, 12) of the current plan from xi (eq. 3)."""
