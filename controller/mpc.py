@@ -226,14 +226,10 @@ class MPC:
         self._w = np.zeros(n_x + n_y + m + 1)
         self._w[-1] = 1.0
         self._iu = slice(n_x + n_y, n_x + n_y + m)
-        # u(k) - u_eq and the slacks from z: the first-move map (the first rows of to_moves)
-        ns = qp.n_slack
-        E = np.zeros((m + ns, qp.H.shape[0]))
-        E[:m] = qp.to_moves[:m]
-        if ns:
-            E[m:, -ns:] = np.eye(ns)
-        self._E = E
-        self._slack_idx = range(m, m + ns)
+        # u(k) - u_eq from z (the first rows of to_moves), the slacks the last entries of z
+        self._first = np.ascontiguousarray(qp.to_moves[:m])
+        n_z, ns = qp.H.shape[0], qp.n_slack
+        self._slack_idx = range(n_z - ns, n_z)
 
     @property
     def n_variables(self) -> int:
@@ -299,11 +295,12 @@ class MPC:
         res = self.solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
         u = None
         if res.ok:
-            r = self._E @ res.z
-            if math.isfinite(r.dot(r)):
-                u = r[:m] + self.lin.u_eq
-                self._z, self._shift = res.z, 0
-                slack = max(0.0, *map(r.item, self._slack_idx)) if self._slack_idx else 0.0
+            z = res.z
+            if math.isfinite(z.dot(z)):              # then the command and the plan are finite too
+                u = self._first @ z                  # the first move u(k) - u_eq
+                u += self.lin.u_eq
+                self._z, self._shift = z, 0
+                slack = max(0.0, *map(z.item, self._slack_idx)) if self._slack_idx else 0.0
         if u is None:
             # never fail mid-flight: apply the previous plan shifted by one step
             self._shift += 1

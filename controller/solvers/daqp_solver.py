@@ -98,7 +98,7 @@ class DaqpSolver(QPSolver):
         x, fval, flag, info = self._model.solve()
         dt = time.perf_counter() - t0
         ok = flag > 0
-        return QPResult(x if ok else None, ok, _STATUS.get(flag, f"exitflag {flag}"),
+        return QPResult(x if ok else None, ok, (_STATUS.get(flag) or f"exitflag {flag}"),
                         info["iterations"], fval if ok else np.nan, dt)
 
     def solve(self, f, lo, hi) -> QPResult:
@@ -121,7 +121,7 @@ class DaqpSolver(QPSolver):
         x, fval, flag, info = self._model.solve()
         dt = time.perf_counter() - t0
         ok = flag > 0
-        return QPResult(x if ok else None, ok, _STATUS.get(flag, f"exitflag {flag}"),
+        return QPResult(x if ok else None, ok, (_STATUS.get(flag) or f"exitflag {flag}"),
                         info["iterations"], fval if ok else np.nan, dt)
 
     def reset(self) -> None:
