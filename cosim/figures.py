@@ -7,6 +7,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cosim.results import Table, read_csv  # noqa: E402
@@ -45,7 +46,7 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
         ax.set_ylabel(ylab)
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title(title)
+    axes[0].set_title(title, y=1.0)   # a fixed position: matplotlib skips measuring the axes for it
     axes[-1].set_xlabel("time [s]")
     _layout(fig, len(names))
     fig.savefig(path, dpi=110)
@@ -71,8 +72,9 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
                     label=f"{LABELS[c]} (median {np.median(tab['step_time']) * 1e3:.3g} ms)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("controller time per iteration [ms]")
-    ax.set_title("Fig. 4: computation time of each MPC iteration")
-    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title("Fig. 4: computation time of each MPC iteration", y=1.0)
+    ax.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())   # decades only: fewer tick artists
+    ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     _layout(fig, 1)
     fig.savefig(out / "fig4_solve_time.png", dpi=110)
