@@ -392,6 +392,7 @@ def test_per_rotor_basis_lists_of_the_right_length_work(lin):
     assert np.all(np.isfinite(mpc.step(lin.x_eq, [1, 0, 10, 0]))) and mpc.last.ok
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # the check that refuses them
 @pytest.mark.parametrize("value", [1e308, 1e200, 1e20, -1e308])
 def test_huge_states_give_a_clean_error_or_a_finite_command(lin, value):
     for par in (None, ExponentialBasis()):
