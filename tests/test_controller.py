@@ -476,6 +476,27 @@ def test_row_reduction_removes_only_implied_rows_and_keeps_every_command(lin, lo
     assert np.max(np.abs(u_red - u_all)) <= 1e-9
 
 
+def test_daqp_layout_solves_the_unreduced_qp(lin, loop_full):
+    """The MPC's DAQP workspace (reduced rows, moving rows as upper bounds, one buffer) gives,
+    from a cold start, the command of a one-shot daqp.solve of the QP with all the paper's rows."""
+    import daqp
+
+    from controller.solvers.base import finite
+
+    for par in (ExponentialBasis(), None):
+        mpc = MPC(lin, MPCConfig(parametrization=par))
+        qp = MPC(lin, MPCConfig(parametrization=par, remove_redundant_rows=False)).qp
+        H, A = np.ascontiguousarray(qp.H), np.ascontiguousarray(qp.A)
+        for x, r, up in list(zip(*loop_full))[::20]:
+            dx = x - lin.x_eq
+            f = qp.Fd @ np.r_[dx, np.tile(r, 50)] + qp.f_c
+            g = qp.G @ np.r_[dx, up - lin.u_eq]
+            z = daqp.solve(H, f, A, np.r_[finite(qp.z_ub), finite(qp.c_hi + g)],
+                           np.r_[finite(qp.z_lb), finite(qp.c_lo + g)])[0]
+            mpc.reset()
+            np.testing.assert_allclose(mpc.step(x, r, u_prev=up), lin.u_eq + qp.to_moves[:4] @ z, atol=1e-9, rtol=0)
+
+
 def test_reset_cold_starts_the_solver_like_a_fresh_one(lin, loop_full):
     mpc = MPC(lin, MPCConfig())
     for x, r, up in list(zip(*loop_full))[:30]:
