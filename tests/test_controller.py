@@ -528,3 +528,19 @@ def test_command_line_runs_with_one_blas_thread_unless_the_user_chose(tmp_path):
             "print(os.environ.get('OPENBLAS_NUM_THREADS'))")
     out = subprocess.run([sys.executable, "-c", late], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["None"]
+
+
+def test_generic_solve_after_bind_matches_the_hot_path(lin):
+    """solver.solve(f, lo, hi) with the QP's own vectors gives what MPC.step's solve_w gives."""
+    mpc = MPC(lin, MPCConfig())
+    x = lin.x_eq.copy()
+    x[0], x[8] = -1.0, 0.05
+    r = np.array([0.0, 0.0, 10.0, 0.0])
+    u = mpc.step(x, r)
+    qp, dx = mpc.qp, x - lin.x_eq
+    f = qp.Fd @ np.r_[dx, np.tile(r, 50)] + qp.f_c
+    g = qp.G @ np.r_[dx, np.zeros(4)]
+    mpc.solver.reset()
+    res = mpc.solver.solve(f, qp.c_lo + g, qp.c_hi + g)
+    np.testing.assert_allclose(lin.u_eq + mpc.first_move @ res.z, u, atol=1e-9)
+    np.testing.assert_allclose(mpc.step(x, r, u_prev=lin.u_eq), u, atol=1e-9)   # and back on the hot path

@@ -61,14 +61,18 @@ class DaqpSolver(QPSolver):
         one becomes two rows), and f, the variable bounds and those upper bounds side by side in
         one buffer. The blower vector never changes. Same QP, same solution."""
         qp, n, d = self.qp, self.n, W_hi.shape[0]
-        rows, maps = [], []
+        rows, maps, src = [], [], []                   # src: (row of qp.A, +1 upper / -1 negated lower)
         for i in range(d):
             if np.isfinite(W_hi[i, -1]):
                 rows.append(qp.A[i])
                 maps.append(W_hi[i])
+                src.append((i, 1))
             if np.isfinite(W_lo[i, -1]):
                 rows.append(-qp.A[i])
                 maps.append(-W_lo[i])
+                src.append((i, -1))
+        self._src = np.array(src, dtype=int).reshape(-1, 2)
+        self._d = d
         d1, n_f = len(rows), W_f.shape[0]
         A = np.vstack(rows + [qp.A[d:]]) if rows else qp.A[d:]
         W = np.zeros((n_f + n + d1, W_f.shape[1]))
@@ -83,10 +87,16 @@ class DaqpSolver(QPSolver):
         np.dot(W, np.r_[np.zeros(W.shape[1] - 1), 1.0], out=buf[:n_f + n + d1])
         self._W, self._head = W, buf[:n_f + n + d1]
         self._make(A, buf[n_f:], bl, buf[:n_f])
-        self._bound = True
+        self._bound, self._bl_dirty = True, False
 
     def solve_w(self, w, f_extra=None) -> QPResult:
-        np.dot(self._W, w, out=self._head)            # f, variable bounds, moving row bounds: one product
+        if w is not None:
+            np.dot(self._W, w, out=self._head)        # f, variable bounds, moving row bounds: one product
+            if self._bl_dirty:                        # a generic solve() changed the constant rows' bounds
+                self._bu[self.n + len(self._src):] = finite(self.qp.c_hi[self._d:])
+                self._bl[self.n + len(self._src):] = finite(self.qp.c_lo[self._d:])
+                self._model.update(blower=self._bl)
+                self._bl_dirty = False
         if f_extra is not None:
             self._f += f_extra
         t0 = time.perf_counter()
@@ -102,8 +112,16 @@ class DaqpSolver(QPSolver):
                         info["iterations"], fval if ok else np.nan, dt)
 
     def solve(self, f, lo, hi) -> QPResult:
-        if self._bound:
-            raise RuntimeError("DaqpSolver.solve after bind: use solve_w (the rows are in DAQP's layout)")
+        if self._bound:         # the generic entry after bind: the row bounds into DAQP's layout
+            n, d, (rows, sign) = self.n, self._d, self._src.T
+            d1 = rows.size
+            self._bu[n:n + d1] = finite(np.where(sign > 0, np.asarray(hi)[rows], -np.asarray(lo)[rows]))
+            self._bu[n + d1:] = finite(np.asarray(hi)[d:])
+            self._bl[n + d1:] = finite(np.asarray(lo)[d:])
+            self._f[:] = f
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
+            self._bl_dirty = True
+            return self.solve_w(None)
         if self._model is None:
             self._make(self.qp.A, np.concatenate([finite(self.qp.z_ub), self.hi]),
                        np.concatenate([finite(self.qp.z_lb), self.lo]), np.array(f, dtype=float))
