@@ -2,9 +2,24 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
+
+
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread per quadmpc process (and the processes it starts), unless the user set
+    one: the controller's products are small, and threads of 2 processes on 2 cores fight
+    (QP build 0.035 s -> 0.3 s, 2 parallel runs 1.15x one instead of 1.9x). Only before numpy
+    is loaded, i.e. from the command line; a program importing the library keeps its own."""
+    if "numpy" in sys.modules:
+        return
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")
 
 
 class UsageError(Exception):
@@ -52,7 +67,6 @@ class Progress:
 
 def _cmd_run(args) -> int:
     from cosim import fmu
-    from cosim.figures import plot_results
     from cosim.build import run_scenario
     from cosim.results import write_results
     from cosim.scenario import ScenarioError, load_scenario
@@ -80,6 +94,8 @@ def _cmd_run(args) -> int:
             break
     summary = write_results(results, out, fmu_path)
     if not args.no_figures and any(len(r) for r in results):
+        from cosim.figures import plot_results  # matplotlib only when figures are drawn
+
         plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"], omega_max=results[0].config["u_max"])
     for kind, s in summary["controllers"].items():
         if s.get("steps", 0) == 0:
@@ -263,6 +279,8 @@ def _cmd_bench(args) -> int:
             raise UsageError(f"--solvers: {s!r} is not known (choose from {', '.join(SOLVERS)})")
     if "daqp" not in solvers:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
+    if args.repeats is not None and args.repeats < 1:
+        raise UsageError(f"--repeats {args.repeats}: at least 1")
     log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
     if args.sweep_only:
         import json
@@ -276,7 +294,8 @@ def _cmd_bench(args) -> int:
         (out / "sweep_throughput.json").write_text(json.dumps(report, indent=2))
         print(f"wrote {out / 'sweep_throughput.json'}")
         return 0
-    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers, log=log)
+    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers, repeats=args.repeats,
+                       agreement=args.agreement, log=log)
     if not args.no_sweep:
         from cosim.bench import sweep_throughput
 
@@ -285,6 +304,9 @@ def _cmd_bench(args) -> int:
     out = Path(args.out)
     for p in write_report(report, out):
         print(f"wrote {p}")
+    if not all(a["agree"] for a in report.get("osqp_agreement", {}).values()):
+        print("quadmpc bench: OSQP and DAQP disagree beyond 1e-3 rad/s", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -395,6 +417,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--solvers", default="daqp,qpoases,osqp", help="back-ends to run (default: %(default)s)")
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
+    be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay (default: 3, quick 1)")
+    be.add_argument("--agreement", action="store_true",
+                    help="also re-solve all 200 closed-loop QPs with OSQP and DAQP (full and parametrized, "
+                         "a few minutes) and check they agree within 1e-3 rad/s (exit 1 if not)")
     be.add_argument("--quiet", "-q", action="store_true", help="no progress messages")
     be.add_argument("--no-sweep", action="store_true", help="leave out the sweep throughput (points per minute with "
                     "1 and 2 local workers and a 2-worker Dask LocalCluster)")
@@ -405,6 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    one_blas_thread()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

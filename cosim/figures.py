@@ -7,12 +7,21 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cosim.results import Table, read_csv  # noqa: E402
 
 COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
+
+
+def _layout(fig, rows: int, title_on_top: bool = False) -> None:
+    """Fixed margins instead of tight_layout, which measures every tick label (about 0.35 s a
+    figure, more than drawing it)."""
+    h = fig.get_figheight()
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.5 / h, top=1 - (0.55 if title_on_top else 0.4) / h,
+                        hspace=0.12 if rows > 1 else 0.2, wspace=0.22)
 
 
 def _load(out: Path) -> dict[str, Table]:
@@ -37,9 +46,9 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
         ax.set_ylabel(ylab)
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title(title)
+    axes[0].set_title(title, y=1.0)   # a fixed position: matplotlib skips measuring the axes for it
     axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
+    _layout(fig, len(names))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -63,10 +72,11 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
                     label=f"{LABELS[c]} (median {np.median(tab['step_time']) * 1e3:.3g} ms)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("controller time per iteration [ms]")
-    ax.set_title("Fig. 4: computation time of each MPC iteration")
-    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title("Fig. 4: computation time of each MPC iteration", y=1.0)
+    ax.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())   # decades only: fewer tick artists
+    ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    _layout(fig, 1)
     fig.savefig(out / "fig4_solve_time.png", dpi=110)
     plt.close(fig)
     files.append(out / "fig4_solve_time.png")
@@ -83,7 +93,7 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
             ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"Fig. 5: rotor speed commands, limits 0 and {omega_max:g} rad/s dashed")
-    fig.tight_layout()
+    _layout(fig, 2, title_on_top=True)
     fig.savefig(out / "fig5_rotors.png", dpi=110)
     plt.close(fig)
     files.append(out / "fig5_rotors.png")
