@@ -22,6 +22,9 @@ def one_blas_thread() -> None:
         os.environ.setdefault(var, "1")
 
 
+DEFAULT_POINT_TIMEOUT = 600.0  # s: a sweep point that runs longer is cut (a 60 s paper run takes about 1 s)
+
+
 class UsageError(Exception):
     """Bad input from the user: printed as one clear line, exit status 2."""
 
@@ -191,7 +194,7 @@ def _cmd_sweep(args) -> int:
     fmu_path = fmu.ensure_fmu(args.fmu)   # built once, here: workers get its path
     out = Path(args.out) if args.out else Path("out") / "sweeps" / sw.name
     table = out / "sweep.csv"
-    timeout = args.timeout or sw.timeout
+    timeout = args.timeout or sw.timeout or DEFAULT_POINT_TIMEOUT
     try:
         check_table(table, sw.axis_keys)
     except TableError as exc:
@@ -403,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--keep-runs", action="store_true", help="also write each point's CSV and summary.json "
                     "under OUT/runs/<id>/")
     sw.add_argument("--timeout", type=float, metavar="S", help="seconds per point before it is cut "
-                    "(default: the sweep file's sweep.timeout, else none)")
+                    f"(default: the sweep file's sweep.timeout, else {DEFAULT_POINT_TIMEOUT:g})")
     sw.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
     sw.add_argument("--no-figures", action="store_true", help="write the table only")
     sw.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
