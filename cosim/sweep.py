@@ -28,8 +28,8 @@ from cosim.sweepworker import one_thread_env
 
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
 STARTUP_LIMIT = 300.0  # s for a worker process to import its modules and report ready
-PREFETCH = 2
-POLL = 0.02  # s between looks for finished Dask points (and hung ones)  # tasks queued at each pool worker: the running one and the next
+PREFETCH = 2  # tasks queued at each pool worker: the running one and the next
+POLL = 0.02  # s between looks for finished Dask points (and hung ones)
 
 
 def hard_limit(timeout: float) -> float:
@@ -94,10 +94,11 @@ def _main_thread() -> bool:
 
 
 class LocalPool:
-    """N worker processes (`python -m cosim.sweepworker`, each in its own process group so a
-    terminal's Ctrl-C reaches only the parent; the same session, so the same scheduling group
-    as the parent and a Dask cluster), one point each at a time, replaced when they die or hang. A fresh interpreter per worker: no inherited threads, FMU handles or
-    re-import of the caller's main script."""
+    """N worker processes (`python -m cosim.sweepworker`: a fresh interpreter, no inherited
+    threads or FMU handles, no re-import of the caller's main script), each running one point
+    at a time and replaced when it dies or hangs. Each is in its own process group, so a
+    terminal's Ctrl-C reaches only the parent, but in the parent's session, so the scheduler
+    treats it like the parent and a Dask cluster."""
 
     def __init__(self, workers: int):
         if workers < 1:
@@ -179,8 +180,9 @@ class LocalPool:
                             code = s["proc"].wait()
                         if s["running"]:
                             why = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
-                            on_row(_lost_row(s["sent"].popleft(), "crashed", f"worker process died ({why}) while "
-                                                                              "running this point; a rerun tries it again"))
+                            on_row(_lost_row(s["sent"].popleft(), "crashed",
+                                             f"worker process died ({why}) while running this point; "
+                                             "a rerun tries it again"))
                         elif not s["ready"]:
                             raise RuntimeError(f"a sweep worker failed to start (exit status {code})")
                         pending.extendleft(reversed(s["sent"]))   # queued there, never started

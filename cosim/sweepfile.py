@@ -127,7 +127,8 @@ def _base_data(sw: dict, base_over: dict, src: str, here: Path) -> tuple[dict, s
     name = sw.get("scenario")
     if name is None:
         if not base_over:
-            raise SweepError(f"{src}: sweep.scenario: give a scenario (packaged name or .toml path) or an inline [base]")
+            raise SweepError(f"{src}: sweep.scenario: give a scenario (packaged name or .toml path) "
+                             "or an inline [base]")
         return copy.deepcopy(base_over), f"{src} [base]"
     if not isinstance(name, str):
         raise SweepError(f"{src}: sweep.scenario: must be a string, got {name!r}")

@@ -289,7 +289,8 @@ def _table(path: Path, rows: list[dict]) -> Path:
 
 def _rows(shift=0.0, fail=None):
     out = []
-    for i, (m, d, c) in enumerate([(m, d, c) for m in (0.45, 0.5) for d in (0.0, 0.1) for c in ("full", "parametrized")]):
+    grid = [(m, d, c) for m in (0.45, 0.5) for d in (0.0, 0.1) for c in ("full", "parametrized")]
+    for i, (m, d, c) in enumerate(grid):
         ok = i != fail
         out.append({"id": f"p{i}", "index": i, "controller": c, "plant.m": m, "disturbance.0.amplitude": d,
                     "status": "completed" if ok else "stopped", "stop_reason": "completed" if ok else "plant error",
