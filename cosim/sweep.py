@@ -261,7 +261,10 @@ class DaskRunner:
                                        dashboard_address="127.0.0.1:0", env=one_thread_env())
                 client = Client(cluster)
             else:
-                client = Client(self.address, timeout="10s")
+                try:
+                    client = Client(self.address, timeout="10s")
+                except (OSError, TimeoutError) as exc:
+                    raise RuntimeError(f"--dask {self.address}: no Dask scheduler answers there ({exc})") from None
         try:
             if cluster is not None:
                 client.wait_for_workers(self.n)
