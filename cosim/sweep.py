@@ -352,7 +352,9 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
     keep_dir = out / "runs" if keep_runs else None
     tasks = [_task(p, Path(fmu_path).resolve(), timeout, keep_dir) for p in todo]
     runner = DaskRunner(dask, workers) if dask else LocalPool(workers)
-    old_term = signal.signal(signal.SIGTERM, _terminate_as_interrupt) if _main_thread() else None
+    # SIGTERM as Ctrl-C, unless the caller (a CLI signal guard) already handles it
+    default = _main_thread() and signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None)
+    old_term = signal.signal(signal.SIGTERM, _terminate_as_interrupt) if default else None
     try:
         with TableWriter(table, axis_keys) as writer:
             def on_row(row: dict) -> None:
