@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 import time
+import traceback
 from pathlib import Path
 
 
@@ -11,20 +14,64 @@ class UsageError(Exception):
     """Bad input from the user: printed as one clear line, exit status 2."""
 
 
+def _fmu_file(arg: str | None, option: str = "--fmu") -> Path:
+    """The FMU named on the command line, checked to be the quadrotor plant (or the cached build)."""
+    import zipfile
+
+    from cosim import fmu
+
+    if arg is None:
+        return fmu.ensure_fmu()
+    p = Path(arg)
+    if not p.is_file():
+        raise UsageError(f"{option} {p}: {'is a directory, not an FMU' if p.is_dir() else 'no such file'}")
+    if not zipfile.is_zipfile(p):
+        raise UsageError(f"{option} {p}: not an FMU (an FMU is a zip archive)")
+    try:
+        from fmpy import read_model_description
+
+        names = {v.name for v in read_model_description(str(p)).modelVariables}
+    except Exception as exc:  # fmpy raises several kinds for a broken archive or XML
+        raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {str(exc)[:120]})") from None
+    missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in names]
+    if missing:
+        raise UsageError(f"{option} {p}: not the quadrotor plant FMU (it has no variable {missing[0]!r})")
+    return p
+
+
+def _writable_dir(path: Path, option: str) -> Path:
+    """Create `path` and prove a file can be written there, before anything long runs."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{option} {path}: is a file, not a directory")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(f"{option} {path}: {parent} is a file, not a directory")
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".quadmpc-probe-"):
+            pass
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from None
+    return path
+
+
 def _cmd_fmu_build(args) -> int:
     from cosim import fmu
 
-    out = fmu.build_fmu(args.output)
-    print(f"wrote {out}")
+    out = Path(args.output)
+    _writable_dir(out.parent, "--output")
+    if out.is_dir():
+        raise UsageError(f"--output {out}: is a directory, give the FMU's file name")
+    print(f"wrote {fmu.build_fmu(out)}")
     return 0
 
 
 def _cmd_fmu_validate(args) -> int:
     from cosim import fmu
 
-    path = Path(args.path) if args.path else fmu.ensure_fmu()
-    if not path.is_file():
-        raise UsageError(f"FMU not found: {path}")
+    path = _fmu_file(args.path, "validate")
     problems = fmu.validate(path)
     for p in problems:
         print(f"problem: {p}")
@@ -51,11 +98,10 @@ class Progress:
 
 
 def _cmd_run(args) -> int:
-    from cosim import fmu
-    from cosim.figures import plot_results
+    from cosim import interrupts
     from cosim.build import run_scenario
-    from cosim.results import write_results
-    from cosim.scenario import ScenarioError, load_scenario
+    from cosim.results import ResultWriter
+    from cosim.scenario import ScenarioError, check_physics, load_scenario
 
     try:
         sc = load_scenario(args.scenario)
@@ -64,46 +110,103 @@ def _cmd_run(args) -> int:
 
             if args.solver not in SOLVERS:
                 raise UsageError(f"--solver {args.solver!r} is not known (choose one of: {', '.join(SOLVERS)})")
+        fmu_path = _fmu_file(args.fmu)
+        check_physics(sc, fmu_path)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    fmu_path = fmu.ensure_fmu(args.fmu)
-    out = Path(args.out) if args.out else Path("out") / sc.name
+    out = _writable_dir(Path(args.out) if args.out else Path("out") / sc.name, "--out")
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
-    results, failed = [], False
-    for kind in kinds:
-        res = run_scenario(fmu_path, sc, kind, solver=args.solver,
-                           progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
-        results.append(res)
-        if not res.completed:
-            failed = True
-            print(f"quadmpc: {kind} run stopped at t = {res.stop_time:g} s: {res.stop_reason}", file=sys.stderr)
-            break
-    summary = write_results(results, out, fmu_path)
+    writer, failed = ResultWriter(out, fmu_path), False
+    try:
+        for kind in kinds:
+            try:
+                res = run_scenario(fmu_path, sc, kind, solver=args.solver,
+                                   progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
+            except Exception as exc:  # outside the loop (building the controller): keep the cause
+                failed = True
+                log = writer.add_error(kind, f"{kind}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}")
+                print(f"quadmpc: {kind} run failed before its first step: {type(exc).__name__}: {exc} "
+                      f"(traceback in {log})", file=sys.stderr)
+                break
+            writer.add(res)  # on disk before the next controller is even set up
+            if not res.completed:
+                failed = True
+                print(f"quadmpc: {kind} run stopped at t = {res.stop_time:g} s: {res.stop_reason}", file=sys.stderr)
+                if res.traceback:
+                    print(f"quadmpc: traceback in {writer.error_log(kind)}", file=sys.stderr)
+                break
+        if interrupts.received() is not None:  # the master kept the partial run; now stop like Ctrl-C
+            raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        if writer.results:
+            writer.flush()
+            print(f"quadmpc: interrupted; results so far in {writer.out}/", file=sys.stderr)
+        raise
+    finally:
+        if writer.fallback_reason:
+            print(f"quadmpc: {writer.fallback_reason}; results written to {writer.out}/ instead", file=sys.stderr)
+    out, summary = writer.out, writer.summary
+    results = writer.results
     if not args.no_figures and any(len(r) for r in results):
-        plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"], omega_max=results[0].config["u_max"])
-    for kind, s in summary["controllers"].items():
+        from cosim.figures import plot_results
+
+        try:
+            plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"],
+                         omega_max=results[0].config["u_max"])
+        except OSError as exc:
+            failed = True
+            print(f"quadmpc: figures not written: {exc}", file=sys.stderr)
+    for kind, s in summary.get("controllers", {}).items():
         if s.get("steps", 0) == 0:
             continue
         st = s["step_time_s"]
         print(f"{kind:>13}: max |phi| {s['max_abs_phi_deg']:.4f} deg, max |theta| {s['max_abs_theta_deg']:.4f} deg, "
               f"rotors {s['min_rotor_speed']:.1f}..{s['max_rotor_speed']:.1f} rad/s, step time median "
               f"{st['median'] * 1e6:.1f} us, p99 {st['p99'] * 1e6:.1f} us, max {st['max'] * 1e6:.1f} us")
-    print(f"wrote {out}/ ({', '.join(sorted(p.name for p in out.iterdir()))})")
-    return 1 if failed else 0
+    print(f"wrote {out}/ ({', '.join(sorted(p.name for p in out.iterdir() if not p.name.startswith('.')))})")
+    return 1 if failed or writer.fallback_reason else 0
 
 
 def _cmd_plot(args) -> int:
     from cosim.figures import plot_results
+    from cosim.results import ResultFileError
 
     out = Path(args.dir)
     if not out.is_dir():
         raise UsageError(f"{out}: no such result directory")
     try:
         files = plot_results(out)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ResultFileError) as exc:
         raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"{out}: cannot write the figures ({exc.strerror or exc})") from None
     print("wrote " + ", ".join(str(f) for f in files))
     return 0
+
+
+def _tolerance(value: float, option: str) -> float:
+    """A tolerance given on the command line: finite and >= 0."""
+    if not (value >= 0 and value < float("inf")):
+        raise UsageError(f"{option} = {value!r} is out of range [0, inf)")
+    return value
+
+
+def _figure_file(arg: str) -> Path:
+    """--figure: its folder must exist and be writable, its suffix an image format matplotlib writes."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    p = Path(arg)
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if p.suffix.lstrip(".").lower() not in formats:
+        raise UsageError(f"--figure {p}: unknown image format {p.suffix!r} (allowed: {', '.join(sorted(formats))})")
+    folder = p.parent
+    if not folder.is_dir():
+        raise UsageError(f"--figure {p}: {folder} is not a directory")
+    if p.is_dir():
+        raise UsageError(f"--figure {p}: is a directory")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UsageError(f"--figure {p}: {folder} is not writable")
+    return p
 
 
 def _cmd_compare(args) -> int:
@@ -113,18 +216,27 @@ def _cmd_compare(args) -> int:
     if args.update_baseline:
         if not a.is_dir():
             raise UsageError(f"--update-baseline: {a} must be a result directory (from quadmpc run)")
-        for p in update_baseline(a, b):
+        _writable_dir(b, "--update-baseline")
+        try:
+            written = update_baseline(a, b)
+        except CompareError as exc:
+            raise UsageError(f"--update-baseline: {exc}") from None
+        for p in written:
             print(f"baseline written: {p}")
         return 0
     per = {}
     for item in args.tol or []:
         name, _, val = item.partition("=")
         try:
-            per[name] = float(val)
+            per[name] = _tolerance(float(val), f"--tol {name}")
         except ValueError:
             raise UsageError(f"--tol {item!r}: expected SIGNAL=VALUE, e.g. x=1e-6") from None
+    _tolerance(args.atol, "--atol")
+    _tolerance(args.rtol, "--rtol")
+    figure = _figure_file(args.figure) if args.figure else None
     try:
         diffs = compare_runs(a, b, atol=args.atol, rtol=args.rtol, per_signal=per)
+        metrics = compare_summaries(a, b) if a.is_dir() and b.is_dir() else {}
     except CompareError as exc:
         print(f"quadmpc compare: unusable input: {exc}", file=sys.stderr)
         return 2
@@ -134,15 +246,17 @@ def _cmd_compare(args) -> int:
     for d in shown:
         print(f"{d.run:<13} {d.signal:<12} {d.max_abs:>12.3g} {d.at_time:>9.2f} {d.tolerance:>10.3g}"
               f"{'  DIFFERS' if not d.ok else ''}")
-    if a.is_dir() and b.is_dir():
-        metrics = compare_summaries(a, b)
-        changed = {k: v for k, v in metrics.items() if abs(v[2]) > 0 and "time" not in k and "versions" not in k}
-        if changed:
-            print(f"summary metrics that differ ({len(changed)}):")
-            for k, (va, vb, dv) in list(changed.items())[: (None if args.verbose else 12)]:
-                print(f"  {k}: {va:.6g} vs {vb:.6g} (A - B = {dv:.3g})")
-    if args.figure:
-        print(f"figure: {overlay_figure(a, b, Path(args.figure))}")
+    changed = {k: v for k, v in metrics.items() if abs(v[2]) > 0 and "time" not in k and "versions" not in k}
+    if changed:
+        print(f"summary metrics that differ ({len(changed)}):")
+        for k, (va, vb, dv) in list(changed.items())[: (None if args.verbose else 12)]:
+            print(f"  {k}: {va:.6g} vs {vb:.6g} (A - B = {dv:.3g})")
+    if figure:
+        try:
+            print(f"figure: {overlay_figure(a, b, figure)}")
+        except OSError as exc:
+            print(f"quadmpc compare: cannot write --figure {figure}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     print("A and B agree within tolerance" if not bad else
           f"A and B differ: {len(bad)} signal(s) beyond tolerance, first {bad[0].signal} in {bad[0].run} "
           f"by {bad[0].max_abs:.3g} at t = {bad[0].at_time:.2f} s")
@@ -150,7 +264,6 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from cosim import fmu
     from cosim.bench import run_bench, table, write_report
 
     solvers = tuple(s.strip() for s in args.solvers.split(","))
@@ -161,24 +274,27 @@ def _cmd_bench(args) -> int:
             raise UsageError(f"--solvers: {s!r} is not known (choose from {', '.join(SOLVERS)})")
     if "daqp" not in solvers:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
-    report = run_bench(fmu.ensure_fmu(args.fmu), quick=args.quick, solvers=solvers,
+    fmu_path = _fmu_file(args.fmu)
+    out = _writable_dir(Path(args.out), "--out")  # checked before the long part
+    report = run_bench(fmu_path, quick=args.quick, solvers=solvers,
                        log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)))
     print(table(report))
-    out = Path(args.out)
     for p in write_report(report, out):
         print(f"wrote {p}")
     return 0
 
 
 def _cmd_fmu_replay(args) -> int:
-    from cosim import fmu
     from cosim.compare import CompareError, replay_with_fmpy
 
     run = Path(args.run_csv)
     if not run.is_file():
         raise UsageError(f"{run}: no such result CSV")
+    _tolerance(args.atol, "--atol")
+    fmu_path = _fmu_file(args.fmu)
+    work = _writable_dir(Path(args.work), "--work")
     try:
-        worst = replay_with_fmpy(run, fmu.ensure_fmu(args.fmu), Path(args.work))
+        worst = replay_with_fmpy(run, fmu_path, work)
     except CompareError as exc:
         raise UsageError(str(exc)) from None
     ok = worst <= args.atol
@@ -260,17 +376,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _internal_error(exc: Exception) -> int:
+    """An exception no check foresaw: one line on stderr, the traceback in a log file, exit 1."""
+    try:
+        fd, log = tempfile.mkstemp(prefix="quadmpc-error-", suffix=".log")
+        with os.fdopen(fd, "w") as f:
+            f.write(traceback.format_exc())
+        where = f"traceback in {log}"
+    except OSError:
+        where = "no traceback written"
+    print(f"quadmpc: internal error: {type(exc).__name__}: {str(exc)[:200]} ({where}; please report it)",
+          file=sys.stderr)
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Exit status: 0 success, 1 a failed run or check (differ, problems), 2 unusable input,
+    130 / 143 interrupted by SIGINT / SIGTERM (results so far kept)."""
+    from cosim.interrupts import SignalGuard
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except UsageError as exc:
-        print(f"quadmpc: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("quadmpc: interrupted", file=sys.stderr)
-        return 130
+    with SignalGuard() as guard:
+        try:
+            return int(args.func(args) or 0)
+        except UsageError as exc:
+            print(f"quadmpc: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"quadmpc: interrupted{' (SIGTERM)' if guard.exit_status == 143 else ''}", file=sys.stderr)
+            return guard.exit_status
+        except Exception as exc:
+            return _internal_error(exc)
 
 
 if __name__ == "__main__":

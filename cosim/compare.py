@@ -3,18 +3,19 @@ through `fmpy simulate` (the FMU must behave the same under another master)."""
 from __future__ import annotations
 
 import csv
-import json
 import math
 import shutil
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from controller.model import STATE_NAMES
-from cosim.results import INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, Table, read_csv
+from cosim.results import (INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, ResultFileError, Table, read_csv,
+                           read_summary)
 
 TIMING = ("step_time", "solve_time", "plant_time", "iterations")   # machine-dependent: not compared
 BASELINE_COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, "slack [rad]", "fallback [-]")
@@ -56,13 +57,11 @@ def _pairs(a: Path, b: Path) -> list[tuple[str, Path, Path]]:
 
 
 def _read(p: Path) -> Table:
+    """A result CSV with at least one row and a numeric time column, else CompareError."""
     try:
-        t = read_csv(p)
-    except (OSError, ValueError, IndexError) as exc:
-        raise CompareError(f"{p}: not a result CSV ({exc})") from None
-    if "time" not in t:
-        raise CompareError(f"{p}: no 'time [s]' column")
-    return t
+        return read_csv(p, min_rows=1, numeric=("time",))
+    except ResultFileError as exc:
+        raise CompareError(str(exc)) from None
 
 
 def compare_runs(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float = 0.0,
@@ -110,7 +109,10 @@ def compare_summaries(a: Path, b: Path) -> dict[str, tuple[float, float, float]]
     fa, fb = Path(a) / "summary.json", Path(b) / "summary.json"
     if not (fa.is_file() and fb.is_file()):
         return {}
-    sa, sb = _flatten(json.loads(fa.read_text())), _flatten(json.loads(fb.read_text()))
+    try:
+        sa, sb = _flatten(read_summary(a)), _flatten(read_summary(b))
+    except ResultFileError as exc:
+        raise CompareError(str(exc)) from None
     return {k: (sa[k], sb[k], sa[k] - sb[k]) for k in sorted(set(sa) & set(sb)) if ".config." not in k}
 
 
@@ -189,11 +191,17 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
     for n in STATE_NAMES:
         start += [n, repr(float(t[n][0]))]
     fmpy_cli = Path(sys.executable).with_name("fmpy")
-    cmd = [str(fmpy_cli) if fmpy_cli.exists() else "fmpy", "simulate", str(fmu_path),
-           "--interface-type", "CoSimulation", "--input-file", str(inp), "--step-size", repr(tau),
-           "--output-interval", repr(tau), "--stop-time", repr(stop), "--output-file", str(outp),
-           "--start-values", *start]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # fmpy simulate gets the FMU unpacked by us, in a folder removed however this call ends
+    # (the child, killed on Ctrl-C or SIGTERM, would leave its own extraction in /tmp)
+    with tempfile.TemporaryDirectory(prefix="quadmpc-replay-") as unzipped:
+        from fmpy import extract
+
+        extract(str(fmu_path), unzipdir=unzipped)
+        cmd = [str(fmpy_cli) if fmpy_cli.exists() else "fmpy", "simulate", str(Path(unzipped).resolve()),
+               "--interface-type", "CoSimulation", "--input-file", str(inp), "--step-size", repr(tau),
+               "--output-interval", repr(tau), "--stop-time", repr(stop), "--output-file", str(outp),
+               "--start-values", *start]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise CompareError(f"fmpy simulate failed: {proc.stderr.strip()[-500:]}")
     with open(outp) as f:

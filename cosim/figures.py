@@ -15,8 +15,13 @@ COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
 
 
+PLOTTED = ("time", "x", "y", "z", "psi", "phi", "theta", "step_time", "omega1", "omega2", "omega3", "omega4")
+
+
 def _load(out: Path) -> dict[str, Table]:
-    runs = {c: read_csv(out / f"{c}.csv") for c in ("full", "parametrized") if (out / f"{c}.csv").is_file()}
+    """The run CSVs of `out`; ResultFileError names a file that is corrupt, empty or lacks a plotted column."""
+    runs = {c: read_csv(out / f"{c}.csv", min_rows=1, numeric=PLOTTED)
+            for c in ("full", "parametrized") if (out / f"{c}.csv").is_file()}
     if not runs:
         raise FileNotFoundError(f"{out}: no full.csv or parametrized.csv to plot")
     return runs

@@ -19,6 +19,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from controller.model import STATE_NAMES  # the paper's state order: one definition
+from cosim.interrupts import held
 
 SOURCE_FILES = ("model.c", "fmi2Functions.c")
 HEADER_FILES = ("model.h",)
@@ -180,17 +181,30 @@ class Plant:
     def __init__(self, path: str | os.PathLike, parameters: Mapping[str, float] | None = None,
                  initial_state: Sequence[float] | Mapping[str, float] | None = None,
                  start_time: float = 0.0, instance_name: str = "plant"):
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
-        from fmpy.fmi2 import calloc, free
+        from fmpy import read_model_description
 
         self.path = Path(path)
         self.md = read_model_description(str(self.path))
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.log: list[LogRecord] = []
-        self._unzipdir = extract(str(self.path))
+        self._unzipdir, self._slave, self._c, self._freed = None, None, None, False
+        try:  # from here on, any exit (error, Ctrl-C, SIGTERM) frees what exists and removes the folder
+            self._open(parameters, initial_state, start_time, instance_name)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, parameters, initial_state, start_time: float, instance_name: str) -> None:
+        """Extract, load, instantiate and initialise (parameters, initial state) the FMU."""
+        from fmpy import extract
+        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+        from fmpy.fmi2 import calloc, free
+
+        with held():  # the folder exists only once self._unzipdir names it
+            self._unzipdir = tempfile.mkdtemp(prefix="quadmpc-fmu-")
+        extract(str(self.path), unzipdir=self._unzipdir)
 
         def _logger(env, instance, status, category, message):
             self.log.append(LogRecord(int(status), (category or b"").decode(errors="replace"),
@@ -203,13 +217,9 @@ class Plant:
         self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzipdir,
                                 modelIdentifier=self.md.coSimulation.modelIdentifier,
                                 instanceName=instance_name)
-        self._freed = False
         try:
             self._slave.instantiate(callbacks=self._callbacks)
         except Exception as exc:
-            self._slave.freeLibrary()
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
-            self._freed = True
             raise PlantError(f"cannot instantiate {self.path}: {exc}; {self.last_message()}") from None
         self._c = self._slave.component
         dll = self._slave.dll
@@ -232,24 +242,20 @@ class Plant:
         self._d_p = self._dist.ctypes.data_as(dp)
         self._x_p = self._x.ctypes.data_as(dp)
         self.time = start_time
-        try:
-            self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
-            if parameters:
-                self.set_real(dict(parameters))
-            if initial_state is not None:
-                if isinstance(initial_state, Mapping):
-                    self.set_real(dict(initial_state))
-                else:
-                    x0 = np.asarray(initial_state, dtype=float)
-                    if x0.shape != (12,):
-                        raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
-                                         f"got shape {x0.shape}")
-                    self.set_real(dict(zip(STATE_NAMES, x0)))
-            self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
-            self._check(self._call("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
-        except BaseException:
-            self.close()
-            raise
+        self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
+        if parameters:
+            self.set_real(dict(parameters))
+        if initial_state is not None:
+            if isinstance(initial_state, Mapping):
+                self.set_real(dict(initial_state))
+            else:
+                x0 = np.asarray(initial_state, dtype=float)
+                if x0.shape != (12,):
+                    raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
+                                     f"got shape {x0.shape}")
+                self.set_real(dict(zip(STATE_NAMES, x0)))
+        self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+        self._check(self._call("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
 
     def _setup_experiment(self, start_time: float) -> int:
         f = self._slave.dll["fmi2SetupExperiment"]
@@ -317,14 +323,21 @@ class Plant:
         self.time = t_next
 
     def close(self) -> None:
+        """Free the instance and the library and remove the extraction folder (whatever of them exists)."""
         if self._freed:
             return
         self._freed = True
         try:
-            self._slave.fmi2FreeInstance(self._c)
+            if self._slave is not None:
+                try:
+                    if self._c:
+                        self._slave.fmi2FreeInstance(self._c)
+                finally:
+                    self._slave.freeLibrary()
         finally:
-            self._slave.freeLibrary()
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
+            if self._unzipdir:
+                with held():
+                    shutil.rmtree(self._unzipdir, ignore_errors=True)
 
     def __enter__(self) -> "Plant":
         return self

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -40,6 +41,7 @@ class RunResult:
     wall_time: float = 0.0
     n_variables: int = 0
     config: dict = field(default_factory=dict)
+    traceback: str = ""      # of an unexpected exception that stopped the run (kept for the error log)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -73,7 +75,7 @@ class MasterAlgorithm:
         step_t, solve_t, plant_t = np.zeros(n), np.zeros(n), np.zeros(n)
         iters, slack, fb = np.zeros(n, dtype=int), np.zeros(n), np.zeros(n, dtype=bool)
         status = [""] * n
-        reason, completed = "completed", True
+        reason, completed, tb = "completed", True, ""
         every = max(1, n // 100)
         wall0 = time.perf_counter()
         perf = time.perf_counter_ns
@@ -95,10 +97,10 @@ class MasterAlgorithm:
                     self.progress(k, n)
         except PlantError as exc:
             completed, reason = False, f"plant error: {exc}"
-        except KeyboardInterrupt:
-            completed, reason = False, "interrupted (Ctrl-C)"
-        except Exception as exc:  # keep what was recorded, say why it stopped
-            completed, reason = False, f"{type(exc).__name__}: {exc}"
+        except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM turned into one by the CLI (its text names it)
+            completed, reason = False, f"interrupted ({str(exc) or 'Ctrl-C'})"
+        except Exception as exc:  # keep what was recorded, say why it stopped, and keep the traceback
+            completed, reason, tb = False, f"{type(exc).__name__}: {exc}", traceback.format_exc()
         wall = time.perf_counter() - wall0
         m = int(np.count_nonzero(~np.isnan(U[:, 0])))  # rows with a state and the command applied from it
         if self.progress and completed:
@@ -109,4 +111,4 @@ class MasterAlgorithm:
                          x=X[:m], u=U[:m], step_time=step_t[:m], solve_time=solve_t[:m], plant_time=plant_t[:m],
                          iterations=iters[:m], status=status[:m], slack=slack[:m], fallback=fb[:m],
                          completed=completed, stop_reason=reason, stop_time=None if completed else float(m * tau),
-                         wall_time=wall, n_variables=mpc.n_variables, config=cfg)
+                         wall_time=wall, n_variables=mpc.n_variables, config=cfg, traceback=tb)

@@ -1,9 +1,11 @@
 """Result files: one CSV per controller (header names units) and summary.json; reading back."""
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import os
 import platform
 from dataclasses import dataclass
 from importlib import metadata
@@ -22,17 +24,37 @@ INFO_COLUMNS = ("step_time [s]", "solve_time [s]", "plant_time [s]", "iterations
                 "slack [rad]", "fallback [-]")
 COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, *INFO_COLUMNS)
 SETTLE_BAND = 0.05  # m: the tolerance of "settled" for position steps
+CHUNK = 10_000      # rows converted to text at a time: memory stays flat for long runs
+
+
+class ResultFileError(ValueError):
+    """A result CSV or summary.json that cannot be read back; the message names the file and why."""
+
+
+@contextlib.contextmanager
+def _atomic(path: Path):
+    """Write to a hidden sibling, then rename: a reader (or an interrupted run) never sees half a file."""
+    part = path.with_name(f".{path.name}.part")
+    try:
+        with open(part, "w", newline="") as f:
+            yield f
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
 
 
 def write_csv(res: RunResult, path: Path) -> Path:
     """Numbers in full precision (repr), so a replay reproduces the run exactly."""
-    numeric = np.column_stack([res.t, res.ref, res.x, res.u, res.step_time, res.solve_time, res.plant_time]).tolist()
-    iters, slack, fb = res.iterations.tolist(), res.slack.tolist(), res.fallback.astype(int).tolist()
-    with open(path, "w", newline="") as f:
+    cols = (res.t, res.ref, res.x, res.u, res.step_time, res.solve_time, res.plant_time)
+    with _atomic(path) as f:
         w = csv.writer(f)
         w.writerow(COLUMNS)
-        for k, row in enumerate(numeric):  # Python floats: repr is the shortest exact round trip
-            w.writerow([*map(repr, row), iters[k], res.status[k], repr(slack[k]), fb[k]])
+        for a in range(0, len(res), CHUNK):
+            numeric = np.column_stack([c[a:a + CHUNK] for c in cols]).tolist()
+            iters, slack = res.iterations[a:a + CHUNK].tolist(), res.slack[a:a + CHUNK].tolist()
+            fb = res.fallback[a:a + CHUNK].astype(int).tolist()
+            for k, row in enumerate(numeric):  # Python floats: repr is the shortest exact round trip
+                w.writerow([*map(repr, row), iters[k], res.status[a + k], repr(slack[k]), fb[k]])
     return path
 
 
@@ -56,13 +78,25 @@ class Table:
         return list(self.columns)
 
 
-def read_csv(path: str | Path) -> Table:
+def read_csv(path: str | Path, min_rows: int = 0, numeric: tuple[str, ...] = ()) -> Table:
+    """A result CSV; ResultFileError if it is unreadable, ragged, has fewer than `min_rows`
+    data rows or a non-numeric entry in one of the `numeric` columns."""
     path = Path(path)
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = [r for r in csv.reader(f) if r]
+    except OSError as exc:
+        raise ResultFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ResultFileError(f"{path}: not a result CSV ({exc})") from None
     if not rows:
-        raise ValueError(f"{path}: empty file")
+        raise ResultFileError(f"{path}: empty file")
     header = rows[0]
+    for i, r in enumerate(rows[1:]):
+        if len(r) != len(header):
+            raise ResultFileError(f"{path}: row {i + 1} has {len(r)} fields, the header {len(header)}")
+    if len(rows) - 1 < min_rows:
+        raise ResultFileError(f"{path}: {len(rows) - 1} data rows (a header only?), at least {min_rows} needed")
     names, units = [], {}
     for h in header:
         name, _, unit = h.partition(" [")
@@ -75,7 +109,21 @@ def read_csv(path: str | Path) -> Table:
             cols[n] = np.array([float(v) for v in vals])
         except ValueError:
             cols[n] = np.array(vals, dtype=object)
+    for n in numeric:
+        if n not in cols:
+            raise ResultFileError(f"{path}: no {n!r} column")
+        if cols[n].dtype == object:
+            bad = next(i for i, v in enumerate(cols[n]) if not _is_float(v))
+            raise ResultFileError(f"{path}: column {n!r}, row {bad + 1}: {str(cols[n][bad])[:30]!r} is not a number")
     return Table(cols, units)
+
+
+def _is_float(v: str) -> bool:
+    try:
+        float(v)
+        return True
+    except ValueError:
+        return False
 
 
 def _step_metrics(t, y, events, end_time):
@@ -154,7 +202,7 @@ def _jsonable(v):
     if isinstance(v, (list, tuple)):
         return [_jsonable(x) for x in v]
     if isinstance(v, (np.floating, np.integer)):
-        return v.item()
+        return _jsonable(v.item())  # a numpy NaN becomes None like a Python one
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
@@ -176,13 +224,19 @@ def versions(solver: str) -> dict:
 def write_results(results: list[RunResult], out: Path, fmu_path: Path | None = None) -> dict:
     """<controller>.csv for each run and summary.json for all of them."""
     out.mkdir(parents=True, exist_ok=True)
+    for r in results:
+        write_csv(r, out / f"{r.controller}.csv")
+    return write_summary(results, out, fmu_path)
+
+
+def write_summary(results: list[RunResult], out: Path, fmu_path: Path | None = None) -> dict:
+    """summary.json for the runs so far (rewritten as each controller finishes)."""
     summary = {"scenario": results[0].scenario.name if results else None,
                "scenario_source": results[0].scenario.source if results else None,
                "fmu": str(fmu_path) if fmu_path else None,
                "versions": versions(results[0].solver if results else "daqp"),
                "controllers": {}}
     for r in results:
-        write_csv(r, out / f"{r.controller}.csv")
         summary["controllers"][r.controller] = _jsonable(summarize(r))
     if len(results) == 2 and all(len(r) for r in results):
         a, b = results
@@ -193,11 +247,80 @@ def write_results(results: list[RunResult], out: Path, fmu_path: Path | None = N
             "mean_step_time_ratio": float(np.mean(a.step_time[:m]) / np.mean(b.step_time[:m]))
             if a.controller == "full" else float(np.mean(b.step_time[:m]) / np.mean(a.step_time[:m])),
         }
-    with open(out / "summary.json", "w") as f:
+    with _atomic(out / "summary.json") as f:
         json.dump(summary, f, indent=2, allow_nan=False)
     return summary
 
 
 def read_summary(out: Path) -> dict:
-    with open(Path(out) / "summary.json") as f:
-        return json.load(f)
+    """summary.json of a result directory; ResultFileError if it is unreadable or not JSON."""
+    path = Path(out) / "summary.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ResultFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ResultFileError(f"{path}: not valid JSON ({str(exc)[:80]})") from None
+    if not isinstance(data, dict):
+        raise ResultFileError(f"{path}: not a quadmpc summary (a JSON object expected)")
+    return data
+
+
+class ResultWriter:
+    """Writes each run into `out` as soon as it finishes (its CSV, the summary so far and, for a
+    run stopped by an exception, <controller>.error.log with the traceback). If `out` stops
+    accepting files, everything is written to a new fallback directory instead and
+    `fallback_reason` says why. Signals are held while a file is written, so none is cut short."""
+
+    def __init__(self, out: Path, fmu_path: Path | None = None, fallback_parent: Path | None = None):
+        self.out, self.fmu_path, self.fallback_parent = Path(out), fmu_path, fallback_parent
+        self.results: list[RunResult] = []
+        self.logs: dict[str, str] = {}       # controller -> error text
+        self.summary: dict = {}
+        self.fallback_reason: str | None = None
+        self._written: set[str] = set()
+
+    def add(self, res: RunResult) -> None:
+        self.results.append(res)
+        if res.traceback:
+            self.logs[res.controller] = f"{res.controller} run: {res.stop_reason}\n\n{res.traceback}"
+        self.flush()
+
+    def add_error(self, controller: str, text: str) -> Path:
+        """Record a failure outside the loop (e.g. while building the controller); its log path."""
+        self.logs[controller] = text
+        self.flush()
+        return self.error_log(controller)
+
+    def error_log(self, controller: str) -> Path:
+        return self.out / f"{controller}.error.log"
+
+    def flush(self) -> None:
+        from cosim.interrupts import held
+
+        with held():
+            try:
+                self._write_all()
+            except OSError as exc:
+                if self.fallback_reason is not None:
+                    raise
+                import tempfile
+
+                self.fallback_reason = f"cannot write to {self.out}: {exc.strerror or exc}"
+                parent = self.fallback_parent or Path(tempfile.gettempdir())
+                self.out, self._written = Path(tempfile.mkdtemp(prefix="quadmpc-results-", dir=parent)), set()
+                self._write_all()
+
+    def _write_all(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        for r in self.results:
+            if r.controller not in self._written:
+                write_csv(r, self.out / f"{r.controller}.csv")
+                self._written.add(r.controller)
+        for c, text in self.logs.items():
+            if f"{c}.error.log" not in self._written:
+                with _atomic(self.error_log(c)) as f:
+                    f.write(text)
+                self._written.add(f"{c}.error.log")
+        if self.results:
+            self.summary = write_summary(self.results, self.out, self.fmu_path)

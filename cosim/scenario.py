@@ -22,6 +22,11 @@ FORCE_AXES = ("x", "y", "z")
 TORQUE_AXES = ("phi", "theta", "psi")
 PARAMETER_NAMES = tuple(QuadrotorParameters.__dataclass_fields__)
 PLANT_ONLY = ("tau_rotor", "max_step")  # FMU parameters the controller's model does not have
+STRICTLY_POSITIVE = ("m", "l", "b", "Ixx", "Iyy", "Izz", "omega_max", "max_step")
+TAU_S_MIN = 1e-4            # s: the shortest sampling time a scenario may ask for
+MAX_FILE_BYTES = 1 << 20    # a scenario file is a page of TOML, never megabytes
+MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
+MAX_SUBSTEPS = 100_000      # plant RK4 sub-steps (tau_s / max_step) per communication step
 
 
 class ScenarioError(ValueError):
@@ -130,8 +135,8 @@ class Scenario:
         fields_.update(self.full_overrides if kind == "full" else self.parametrized_overrides)
         if solver:
             fields_["solver"] = solver
-        par = ExponentialBasis(**self.parametrization) if kind == "parametrized" else None
         try:
+            par = ExponentialBasis(**self.parametrization) if kind == "parametrized" else None
             return MPCConfig(parametrization=par, **fields_).validated()
         except ValueError as exc:
             raise ScenarioError(f"{self.source}: [controller] {exc}") from None
@@ -167,10 +172,14 @@ class _Checker:
     def number(self, value, key: str, lo=-math.inf, hi=math.inf, lo_open=False, integer=False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
             self.fail(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # a TOML integer such as 10**400 has no float
+            v = math.inf if value > 0 else -math.inf
         if not math.isfinite(v) or v < lo or v > hi or (lo_open and v <= lo):
             rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-            self.fail(key, f"= {value!r} is out of range {rng}")
+            shown = repr(value) if len(repr(value)) <= 40 else f"{repr(value)[:12]}... ({len(repr(value))} digits)"
+            self.fail(key, f"= {shown} is out of range {rng}")
         return int(value) if integer else v
 
     def typed(self, value, typ, key: str):
@@ -238,6 +247,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     tau_s = c.number(sc.get("tau_s", 0.05), "scenario.tau_s", 0.0, 1.0, lo_open=True)
     if tau_s > duration:
         c.fail("scenario.tau_s", f"= {tau_s} is longer than scenario.duration = {duration}")
+    if tau_s < TAU_S_MIN:
+        c.fail("scenario.tau_s", f"= {tau_s:g} s is out of range [{TAU_S_MIN:g}, 1] s")
     if abs(duration / tau_s - round(duration / tau_s)) > 1e-9 * duration / tau_s:
         c.fail("scenario.duration", f"= {duration} is not a whole number of tau_s = {tau_s} steps")
     name = c.typed(sc.get("name", Path(source).stem), str, "scenario.name")
@@ -320,6 +331,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     basis = c.table(ctl.get("parametrization", {}), "controller.parametrization")
     c.keys(basis, _BASIS, "controller.parametrization")
     for k, v in basis.items():
+        if isinstance(v, list) and len(v) not in (1, 4):
+            c.fail(f"controller.parametrization.{k}", f"needs 1 value or 4 (one per rotor), got {len(v)}")
         if k == "beta":
             c.number(v, "controller.parametrization.beta", 1.0, 1e3, lo_open=True)
         elif k == "alpha":
@@ -333,9 +346,77 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
                  parametrization=basis, full_overrides=full_o, parametrized_overrides=par_o,
                  preview=preview, source=source, raw=data)
-    for kind in ("full", "parametrized"):
-        s.mpc_config(kind)  # every controller field checked before anything runs
+    horizon = max(s.mpc_config(kind).horizon for kind in ("full", "parametrized"))  # all fields checked
+    need = run_memory_bytes(s.n_steps, horizon, preview)
+    if need > MEMORY_LIMIT:
+        c.fail("scenario.duration", f"= {duration:g} s at tau_s = {tau_s:g} s is {s.n_steps} steps, which would "
+                                    f"need about {need / 2**30:.3g} GiB of arrays (limit {MEMORY_LIMIT / 2**30:g} GiB"
+                                    f"{'; scenario.preview multiplies it by the horizon' if preview else ''}): "
+                                    f"shorten the duration or lengthen tau_s")
     return s
+
+
+def run_memory_bytes(n_steps: int, horizon: int, preview: bool) -> int:
+    """Rough peak size of one run's arrays: ~40 doubles recorded per step, and with preview the
+    reference over the horizon (N x 4 doubles a step, about 3 copies while it is built)."""
+    return int(n_steps) * 8 * (40 + (12 * horizon if preview else 0))
+
+
+def parameter_ranges(fmu_path: str | Path) -> dict[str, tuple[float, float, float]]:
+    """(start, min, max) of each real FMU parameter, read from its modelDescription."""
+    from fmpy import read_model_description
+
+    out = {}
+    for v in read_model_description(str(fmu_path)).modelVariables:
+        if v.causality == "parameter" and v.type == "Real" and v.start is not None:
+            out[v.name] = (float(v.start), -math.inf if v.min is None else float(v.min),
+                           math.inf if v.max is None else float(v.max))
+    return out
+
+
+def check_physics(sc: Scenario, fmu_path: str | Path) -> None:
+    """[plant] and [model] against the FMU's parameter ranges and the hover they imply (the
+    scenario starts in hover): raises ScenarioError naming the key before anything runs."""
+    c = _Checker(sc.source)
+    ranges = parameter_ranges(fmu_path)
+    for section, over in (("plant", sc.plant), ("model", sc.model)):
+        for k, v in over.items():
+            if k not in ranges:
+                c.fail(f"{section}.{k}", f"the FMU {Path(fmu_path).name} has no parameter {k!r}")
+            c.number(v, f"{section}.{k}", *ranges[k][1:], lo_open=k in STRICTLY_POSITIVE)
+        p = {k: r[0] for k, r in ranges.items()} | over
+
+        def key(*names: str) -> str:  # the keys the scenario set, else the FMU's defaults
+            given = [n for n in names if n in over]
+            return ", ".join(f"{section}.{n}" for n in given) if given else f"{section} (FMU defaults)"
+
+        if not p["g"] > 0:
+            c.fail(key("g"), f"g = {p['g']:g} m/s^2: the scenario starts in hover, which needs g > 0")
+        w_h = math.sqrt(p["m"] * p["g"] / (4.0 * p["b"]))  # hover: 4 b w^2 = m g (thrust, section 2)
+        if not w_h < p["omega_max"]:
+            c.fail(key("m", "g", "b", "omega_max"), f"the hover speed sqrt(m g / (4 b)) = {w_h:.6g} rad/s is not "
+                                                    f"below omega_max = {p['omega_max']:.6g} rad/s")
+        if section == "plant" and sc.tau_s / p["max_step"] > MAX_SUBSTEPS:
+            c.fail(key("max_step"), f"max_step = {p['max_step']:g} s needs {sc.tau_s / p['max_step']:.3g} RK4 "
+                                    f"sub-steps per tau_s = {sc.tau_s:g} s (at most {MAX_SUBSTEPS}: "
+                                    f"max_step >= {sc.tau_s / MAX_SUBSTEPS:g} s)")
+        if section == "model":
+            for k in ("Jr", "d"):
+                if not p[k] > 0:
+                    c.fail(key(k), f"{k} = {p[k]:g}: the controller's rotor-rate limits come from "
+                                   f"Jr w' = tau - d w^2 and need Jr > 0 and d > 0")
+            for kind in ("full", "parametrized"):
+                cfg = sc.mpc_config(kind)
+                u_max = p["omega_max"] if cfg.u_max is None else cfg.u_max
+                if u_max > p["omega_max"]:
+                    c.fail("controller.u_max", f"= {u_max:g} rad/s is above the model's omega_max = "
+                                               f"{p['omega_max']:g} rad/s")
+                if not cfg.u_min < w_h < u_max:
+                    own = sc.full_overrides if kind == "full" else sc.parametrized_overrides
+                    bounds = [f"controller.{kind}.{b}" if b in own else f"controller.{b}"
+                              for b in ("u_min", "u_max") if b in own or b in sc.controller]
+                    c.fail(", ".join(bounds) or key("m", "g", "b"), f"the hover speed sqrt(m g / (4 b)) = {w_h:.6g} rad/s is outside the "
+                                               f"{kind} controller's [u_min, u_max] = [{cfg.u_min:g}, {u_max:g}] rad/s")
 
 
 def packaged_scenarios() -> list[str]:
@@ -354,9 +435,29 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     else:
         if not p.is_file():
             raise ScenarioError(f"{p}: no such scenario file")
-        text, source = p.read_text(), str(p)
+        text, source = _read_text(p), str(p)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: not valid TOML: arrays or tables nested too deeply") from None
     return parse_scenario(data, source)
+
+
+def _read_text(p: Path) -> str:
+    """The file as UTF-8 text (TOML's encoding), refusing binary and oversized files."""
+    try:
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(f"{p}: {size} bytes is too large for a scenario file (at most {MAX_FILE_BYTES})")
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{p}: not a TOML text file: byte {exc.start} is not UTF-8") from None
+    if "\x00" in text:
+        raise ScenarioError(f"{p}: not a TOML text file: it holds a NUL byte at {text.index(chr(0))}")
+    return text
