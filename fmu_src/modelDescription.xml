@@ -3,7 +3,7 @@
   fmiVersion="2.0"
   modelName="Quadrotor"
   guid="{8f10679a-cefb-541f-9a5d-0a0d0c0f0001}"
-  description="Nonlinear quadrotor (Euler-Lagrange, + configuration) driven by four rotor speeds; states in the order of Santos et al., Parametrized MPC to Quadrotor"
+  description="Nonlinear quadrotor (Euler-Lagrange, + configuration) driven by four rotor speeds; states in the order of the paper &quot;Parametrized Model Predictive Control to Quadrotor&quot;"
   author="quadmpc developers"
   version="0.1.0"
   license="MIT"
