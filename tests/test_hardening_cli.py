@@ -408,3 +408,33 @@ def test_sigterm_in_the_loop_keeps_the_partial_run_and_exits_143(fmu_path, tmp_p
     p = s["parametrized"]
     assert not p["completed"] and p["stop_reason"] == "interrupted (SIGTERM)"
     assert 10 <= _steps(out / "parametrized.csv") == p["steps"] < 60
+
+
+def test_other_output_options_are_checked_before_the_work(fmu_path, tmp_path, capsys, monkeypatch):
+    import cosim.bench as bench
+    import cosim.fmu as fmu
+
+    monkeypatch.setattr(bench, "run_bench", lambda *a, **k: pytest.fail("benchmarked despite an unusable --out"))
+    monkeypatch.setattr(fmu, "build_fmu", lambda *a, **k: pytest.fail("built despite an unusable --output"))
+    a_file = tmp_path / "taken"
+    a_file.write_text("x")
+    for args, option in ((["bench", "--quick", "--fmu", fmu_path, "--out", a_file], f"--out {a_file}"),
+                         (["fmu", "build", "--output", a_file / "Q.fmu"], f"--output {a_file}"),
+                         (["fmu", "replay", a_file, "--fmu", fmu_path, "--work", a_file], f"--work {a_file}"),
+                         (["compare", tmp_path, a_file, "--update-baseline"], f"--update-baseline {a_file}: is a file"),
+                         (["compare", a_file, a_file, "--tol", "x=-1"], "--tol x = -1.0 is out of range")):
+        rc, err = _run_cli(args, capsys)
+        assert rc == 2 and option in _one_error_line(err), err
+
+
+def test_an_unforeseen_error_is_one_line_and_a_log(tmp_path, capsys, monkeypatch):
+    import cosim.figures as figures
+
+    monkeypatch.setattr(figures, "plot_results", lambda out: 1 / 0)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    rc, err = _run_cli(["plot", tmp_path], capsys)
+    line = _one_error_line(err)
+    assert rc == 1 and "internal error: ZeroDivisionError" in line
+    (log,) = (tmp_path / "tmp").glob("quadmpc-error-*.log")
+    assert str(log) in line and "Traceback (most recent call last)" in log.read_text()
