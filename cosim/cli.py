@@ -14,6 +14,11 @@ class UsageError(Exception):
     """Bad input from the user: printed as one clear line, exit status 2."""
 
 
+class Failure(Exception):
+    """The command could not do its job for a reason outside the user's input (no C compiler,
+    say): printed as one clear line, exit status 1."""
+
+
 def _fmu_file(arg: str | None, option: str = "--fmu") -> Path:
     """The FMU named on the command line, checked to be the quadrotor plant (or the cached build)."""
     import zipfile
@@ -21,7 +26,10 @@ def _fmu_file(arg: str | None, option: str = "--fmu") -> Path:
     from cosim import fmu
 
     if arg is None:
-        return fmu.ensure_fmu()
+        try:
+            return fmu.ensure_fmu()
+        except fmu.FMUBuildError as exc:
+            raise Failure(f"cannot build the plant FMU: {str(exc).splitlines()[0]}") from None
     p = Path(arg)
     if not p.is_file():
         raise UsageError(f"{option} {p}: {'is a directory, not an FMU' if p.is_dir() else 'no such file'}")
@@ -64,7 +72,12 @@ def _cmd_fmu_build(args) -> int:
     _writable_dir(out.parent, "--output")
     if out.is_dir():
         raise UsageError(f"--output {out}: is a directory, give the FMU's file name")
-    print(f"wrote {fmu.build_fmu(out)}")
+    try:
+        print(f"wrote {fmu.build_fmu(out)}")
+    except fmu.FMUBuildError as exc:  # the compiler's own output follows the first line
+        raise Failure(str(exc)) from None
+    except OSError as exc:  # CC names no program, or the FMU cannot be written
+        raise Failure(f"building {out} failed: {exc}") from None
     return 0
 
 
@@ -317,7 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--output", "-o", default="Quadrotor.fmu", help="where to write the FMU (default: %(default)s)")
     b.set_defaults(func=_cmd_fmu_build)
     v = fsub.add_parser("validate", help="fmpy validation plus a short hover simulation",
-                        description="Run fmpy's model-description validation and a 2 s hover; exit 1 on any problem.")
+                        description="Run fmpy's model-description validation and a 2 s hover; exit 1 on any problem, "
+                                    "2 if PATH is not an FMU at all.")
     v.add_argument("path", nargs="?", help="the FMU (default: the cached build of the installed sources)")
     v.set_defaults(func=_cmd_fmu_validate)
     rp = fsub.add_parser("replay", help="replay a run's rotor commands through `fmpy simulate` and compare states",
@@ -343,7 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     pl = sub.add_parser("plot", help="redraw the figures of a result directory",
-                        description="Redraw Figs. 2a, 2b, 3, 4 and 5 from the CSV files in DIR.")
+                        description="Redraw Figs. 2a, 2b, 3, 4 and 5 from the CSV files in DIR; exit 2 if DIR "
+                                    "holds no readable result CSV or cannot take the figures.")
     pl.add_argument("dir", help="a directory written by quadmpc run")
     pl.set_defaults(func=_cmd_plot)
 
@@ -403,6 +418,9 @@ def main(argv: list[str] | None = None) -> int:
         except UsageError as exc:
             print(f"quadmpc: error: {exc}", file=sys.stderr)
             return 2
+        except Failure as exc:
+            print(f"quadmpc: {exc}", file=sys.stderr)
+            return 1
         except KeyboardInterrupt:
             print(f"quadmpc: interrupted{' (SIGTERM)' if guard.exit_status == 143 else ''}", file=sys.stderr)
             return guard.exit_status

@@ -438,3 +438,10 @@ def test_an_unforeseen_error_is_one_line_and_a_log(tmp_path, capsys, monkeypatch
     assert rc == 1 and "internal error: ZeroDivisionError" in line
     (log,) = (tmp_path / "tmp").glob("quadmpc-error-*.log")
     assert str(log) in line and "Traceback (most recent call last)" in log.read_text()
+
+
+def test_no_c_compiler_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    rc, err = _run_cli(["fmu", "build", "--output", tmp_path / "Q.fmu"], capsys)
+    line = _one_error_line(err)
+    assert rc == 1 and "no-such-cc" in line and not (tmp_path / "Q.fmu").exists()
