@@ -110,9 +110,34 @@ class Progress:
         sys.stderr.flush()
 
 
-def _cmd_run(args) -> int:
+def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer) -> bool:
+    """Fly the controllers in turn, each result on disk (via `writer`) before the next is set up.
+    Returns True if a run failed or stopped; a signal (even one the master absorbed to keep its
+    partial run) is raised again as KeyboardInterrupt once the results so far are written."""
     from cosim import interrupts
     from cosim.build import run_scenario
+
+    for kind in kinds:
+        try:
+            res = run_scenario(fmu_path, sc, kind, solver=args.solver,
+                               progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
+        except Exception as exc:  # outside the loop (building the controller): keep the cause
+            log = writer.add_error(kind, f"{kind}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}")
+            print(f"quadmpc: {kind} run failed before its first step: {type(exc).__name__}: {exc} "
+                  f"(traceback in {log})", file=sys.stderr)
+            return True
+        writer.add(res)
+        if interrupts.received() is not None:
+            raise KeyboardInterrupt
+        if not res.completed:
+            print(f"quadmpc: {kind} run stopped at t = {res.stop_time:g} s: {res.stop_reason}", file=sys.stderr)
+            if res.traceback:
+                print(f"quadmpc: traceback in {writer.error_log(kind)}", file=sys.stderr)
+            return True
+    return False
+
+
+def _cmd_run(args) -> int:
     from cosim.results import ResultWriter
     from cosim.scenario import ScenarioError, check_physics, load_scenario
 
@@ -129,27 +154,9 @@ def _cmd_run(args) -> int:
         raise UsageError(str(exc)) from None
     out = _writable_dir(Path(args.out) if args.out else Path("out") / sc.name, "--out")
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
-    writer, failed = ResultWriter(out, fmu_path), False
+    writer = ResultWriter(out, fmu_path)
     try:
-        for kind in kinds:
-            try:
-                res = run_scenario(fmu_path, sc, kind, solver=args.solver,
-                                   progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
-            except Exception as exc:  # outside the loop (building the controller): keep the cause
-                failed = True
-                log = writer.add_error(kind, f"{kind}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}")
-                print(f"quadmpc: {kind} run failed before its first step: {type(exc).__name__}: {exc} "
-                      f"(traceback in {log})", file=sys.stderr)
-                break
-            writer.add(res)  # on disk before the next controller is even set up
-            if not res.completed:
-                failed = True
-                print(f"quadmpc: {kind} run stopped at t = {res.stop_time:g} s: {res.stop_reason}", file=sys.stderr)
-                if res.traceback:
-                    print(f"quadmpc: traceback in {writer.error_log(kind)}", file=sys.stderr)
-                break
-        if interrupts.received() is not None:  # the master kept the partial run; now stop like Ctrl-C
-            raise KeyboardInterrupt
+        failed = _fly_each(sc, fmu_path, kinds, args, writer)
     except KeyboardInterrupt:
         if writer.results:
             writer.flush()
@@ -158,8 +165,7 @@ def _cmd_run(args) -> int:
     finally:
         if writer.fallback_reason:
             print(f"quadmpc: {writer.fallback_reason}; results written to {writer.out}/ instead", file=sys.stderr)
-    out, summary = writer.out, writer.summary
-    results = writer.results
+    out, summary, results = writer.out, writer.summary, writer.results
     if not args.no_figures and any(len(r) for r in results):
         from cosim.figures import plot_results
 

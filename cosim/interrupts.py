@@ -10,7 +10,6 @@ import threading
 HANDLED = (signal.SIGINT, signal.SIGTERM)
 EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal number, as shells report
 
-
 _active: "SignalGuard | None" = None
 
 
@@ -18,20 +17,29 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where Ctrl-C would be; its text names the signal for the run's stop reason."""
 
 
+def _interruption(signum: int) -> KeyboardInterrupt:
+    return Terminated("SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt("SIGINT")
+
+
 class SignalGuard:
-    """While active, SIGINT raises KeyboardInterrupt and SIGTERM raises Terminated; `received`
-    is the first signal seen. The previous handlers are restored on exit."""
+    """While active, SIGINT raises KeyboardInterrupt and SIGTERM raises Terminated (inside a
+    `held()` section: at its end); `received` is the first signal seen. The previous handlers
+    are restored on exit."""
 
     def __init__(self):
         self.received: int | None = None
+        self.pending: int | None = None
+        self.holding = 0
         self._previous: dict = {}
+        self._outer: SignalGuard | None = None
 
     def _handle(self, signum, frame):
         if self.received is None:
             self.received = signum
-        if signum == signal.SIGTERM:
-            raise Terminated("SIGTERM")
-        raise KeyboardInterrupt("SIGINT")
+        if self.holding:
+            self.pending = signum
+            return
+        raise _interruption(signum)
 
     def __enter__(self) -> "SignalGuard":
         global _active
@@ -60,13 +68,19 @@ def received() -> int | None:
 
 @contextlib.contextmanager
 def held():
-    """Block SIGINT and SIGTERM for a short critical section (creating or removing a temporary
-    folder, renaming a finished file); a signal that arrives meanwhile is delivered at the end."""
-    if not hasattr(signal, "pthread_sigmask"):  # not POSIX: nothing to hold
+    """A short critical section (creating or removing a temporary folder, writing a result file):
+    a SIGINT or SIGTERM arriving meanwhile is raised at its end. Python runs signal handlers in
+    the main thread whichever thread the signal hits, so this holds in threaded processes too;
+    without an active guard (library use) it does nothing."""
+    guard = _active
+    if guard is None:
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, HANDLED)
+    guard.holding += 1
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        guard.holding -= 1
+        if not guard.holding and guard.pending is not None:
+            signum, guard.pending = guard.pending, None
+            raise _interruption(signum)

@@ -268,7 +268,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         c.keys(tab, allowed, section)
         out = {}
         for k, v in tab.items():
-            lo_open = k in ("m", "l", "b", "Ixx", "Iyy", "Izz", "omega_max", "max_step")
+            lo_open = k in STRICTLY_POSITIVE
             out[k] = c.number(v, f"{section}.{k}", 0.0 if k != "g" else -100.0, 1e6, lo_open=lo_open)
         return out
 

@@ -445,3 +445,23 @@ def test_no_c_compiler_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
     rc, err = _run_cli(["fmu", "build", "--output", tmp_path / "Q.fmu"], capsys)
     line = _one_error_line(err)
     assert rc == 1 and "no-such-cc" in line and not (tmp_path / "Q.fmu").exists()
+
+
+def test_a_signal_inside_a_held_section_is_raised_at_its_end():
+    from cosim.interrupts import SignalGuard, Terminated, held
+
+    done = []
+    with SignalGuard() as guard:
+        with pytest.raises(Terminated):
+            with held():
+                os.kill(os.getpid(), signal.SIGTERM)
+                for _ in range(1000):  # the handler has run by now: it must not cut this short
+                    pass
+                done.append("finished")
+        assert done == ["finished"] and guard.exit_status == 143
+        with pytest.raises(KeyboardInterrupt):  # outside a held section: at once
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):
+                pass
+            done.append("not reached")
+    assert done == ["finished"]
