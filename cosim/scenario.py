@@ -252,6 +252,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if abs(duration / tau_s - round(duration / tau_s)) > 1e-9 * duration / tau_s:
         c.fail("scenario.duration", f"= {duration} is not a whole number of tau_s = {tau_s} steps")
     name = c.typed(sc.get("name", Path(source).stem), str, "scenario.name")
+    if not name or name in (".", "..") or len(name) > 100 or any(ch in name for ch in '/\\\0'):
+        c.fail("scenario.name", f"= {name[:40]!r}: it names the default result folder out/<name>, so 1-100 "
+                                "characters without / or \\")
     desc = c.typed(sc.get("description", ""), str, "scenario.description")
     preview = c.typed(sc.get("preview", False), bool, "scenario.preview")
 
@@ -434,7 +437,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         text, source = res.read_text(), f"{name_or_path}.toml"
     else:
         if not p.is_file():
-            raise ScenarioError(f"{p}: no such scenario file")
+            raise ScenarioError(f"{p}: {'is a directory, not a' if p.is_dir() else 'no such'} scenario file")
         text, source = _read_text(p), str(p)
     try:
         data = tomllib.loads(text)

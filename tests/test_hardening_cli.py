@@ -84,6 +84,8 @@ MALFORMED = [  # (id, file content, what the message must name)
     ("unknown-table", B + "[wind]\nspeed = 3.0\n", "wind: unknown key"),
     ("unknown-key", B + "colour = 'red'\n", "scenario.colour: unknown key"),
     ("name-type", "[scenario]\nname = 5\nduration = 1.0\n", "scenario.name: must be a string"),
+    ("name-path", "[scenario]\nname = '../../etc'\nduration = 1.0\n", "scenario.name"),
+    ("name-empty", "[scenario]\nname = ''\nduration = 1.0\n", "scenario.name"),
     ("preview-type", B + "preview = 'yes'\n", "scenario.preview: must be true or false"),
     ("initial-range", B + "[initial_state]\ntheta = 2.0\n", "initial_state.theta"),
     ("initial-key", B + "[initial_state]\nw = 1.0\n", "initial_state.w: unknown key"),
