@@ -427,6 +427,13 @@ def main(argv: list[str] | None = None) -> int:
         except Failure as exc:
             print(f"quadmpc: {exc}", file=sys.stderr)
             return 1
+        except OSError as exc:  # a path the user gave that the system refuses (too long, no access, ...)
+            if exc.filename is None:
+                return _internal_error(exc)
+            name = str(exc.filename)
+            print(f"quadmpc: error: {name if len(name) <= 80 else name[:60] + '...'}: {exc.strerror or exc}",
+                  file=sys.stderr)
+            return 2
         except KeyboardInterrupt:
             print(f"quadmpc: interrupted{' (SIGTERM)' if guard.exit_status == 143 else ''}", file=sys.stderr)
             return guard.exit_status

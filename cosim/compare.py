@@ -56,10 +56,13 @@ def _pairs(a: Path, b: Path) -> list[tuple[str, Path, Path]]:
     raise CompareError(f"compare two directories or two CSV files, not {a} and {b}")
 
 
-def _read(p: Path) -> Table:
-    """A result CSV with at least one row and a numeric time column, else CompareError."""
+REPLAYED = ("time", *STATE_NAMES, "omega1", "omega2", "omega3", "omega4")  # what a replay reads
+
+
+def _read(p: Path, numeric: tuple[str, ...] = ("time",)) -> Table:
+    """A result CSV with at least one row and the `numeric` columns, else CompareError."""
     try:
-        return read_csv(p, min_rows=1, numeric=("time",))
+        return read_csv(p, min_rows=1, numeric=numeric)
     except ResultFileError as exc:
         raise CompareError(str(exc)) from None
 
@@ -167,7 +170,7 @@ def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
     """The run's rotor commands as an fmpy input CSV holding each u_k over [t_k, t_k+1): a
     zero-order hold written as two rows at every switching time (fmpy applies the value after
     such an event), so no interpolation blends neighbouring commands."""
-    t = _read(run_csv)
+    t = _read(run_csv, REPLAYED)
     U = np.column_stack([t[f"omega{i}"] for i in range(1, 5)]).tolist()
     times = t["time"].tolist()
     with open(path, "w", newline="") as f:
@@ -186,7 +189,7 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
     work.mkdir(parents=True, exist_ok=True)
     inp, outp = work / "replay_input.csv", work / "replay_output.csv"
     tau, stop = write_replay_input(run_csv, inp)
-    t = _read(run_csv)
+    t = _read(run_csv, REPLAYED)
     start = []
     for n in STATE_NAMES:
         start += [n, repr(float(t[n][0]))]

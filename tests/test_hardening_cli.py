@@ -467,3 +467,20 @@ def test_a_signal_inside_a_held_section_is_raised_at_its_end():
                 pass
             done.append("not reached")
     assert done == ["finished"]
+
+
+def test_a_path_the_system_refuses_is_a_usage_error(tmp_path, capsys):
+    long = "a" * 5000
+    for args in (["run", long + ".toml"], ["run", "paper", "--fmu", long], ["plot", long], ["compare", long, long]):
+        rc, err = _run_cli(args, capsys)
+        line = _one_error_line(err)
+        assert rc == 2 and "File name too long" in line and len(line) < 200, line
+
+
+def test_replay_of_a_csv_without_the_commands(short_run, fmu_path, tmp_path, capsys):
+    rows = list(csv.reader((short_run / "parametrized.csv").open()))
+    keep = [j for j, h in enumerate(rows[0]) if not h.startswith("omega3")]
+    with (tmp_path / "cut.csv").open("w", newline="") as fh:
+        csv.writer(fh).writerows([[r[j] for j in keep] for r in rows])
+    rc, err = _run_cli(["fmu", "replay", tmp_path / "cut.csv", "--fmu", fmu_path, "--work", tmp_path / "w"], capsys)
+    assert rc == 2 and "cut.csv: no 'omega3' column" in _one_error_line(err)
