@@ -98,6 +98,13 @@ class Progress:
     def __init__(self, label: str, enabled: bool = True):
         self.label, self.enabled = label, enabled
         self.t0 = time.perf_counter()
+        self.open = False  # a bar is drawn and its line not yet ended
+
+    def end_line(self) -> None:
+        """End a bar cut short (a stopped or interrupted run), so the next message starts a line."""
+        if self.open:
+            sys.stderr.write("\n")
+            self.open = False
 
     def __call__(self, k: int, n: int) -> None:
         if not self.enabled:
@@ -106,6 +113,7 @@ class Progress:
         bar = "#" * int(30 * frac)
         el = time.perf_counter() - self.t0
         end = "\n" if k >= n else ""
+        self.open = not end
         sys.stderr.write(f"\r{self.label:<14} [{bar:<30}] {100 * frac:5.1f} %  {el:6.1f} s{end}")
         sys.stderr.flush()
 
@@ -118,14 +126,18 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer) -> bool:
     from cosim.build import run_scenario
 
     for kind in kinds:
+        progress = Progress(kind, enabled=not args.quiet and sys.stderr.isatty())
         try:
-            res = run_scenario(fmu_path, sc, kind, solver=args.solver,
-                               progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
+            res = run_scenario(fmu_path, sc, kind, solver=args.solver, progress=progress)
+        except KeyboardInterrupt:
+            progress.end_line()
+            raise
         except Exception as exc:  # outside the loop (building the controller): keep the cause
             log = writer.add_error(kind, f"{kind}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}")
             print(f"quadmpc: {kind} run failed before its first step: {type(exc).__name__}: {exc} "
                   f"(traceback in {log})", file=sys.stderr)
             return True
+        progress.end_line()
         writer.add(res)
         if interrupts.received() is not None:
             raise KeyboardInterrupt

@@ -397,6 +397,9 @@ def test_sigterm_in_the_loop_keeps_the_partial_run_and_exits_143(fmu_path, tmp_p
             if self.label == "parametrized" and k >= 10:
                 os.kill(os.getpid(), signal.SIGTERM)
 
+        def end_line(self):
+            pass
+
     monkeypatch.setattr(cli, "Progress", KillAt)
     f = tmp_path / "s.toml"
     f.write_text(SHORT.replace("1.0", "3.0"))
