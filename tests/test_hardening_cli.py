@@ -47,14 +47,14 @@ def short_run(fmu_path, tmp_path_factory):
     return out
 
 
-def _unwritable_dir(tmp_path: Path) -> Path:
-    """A directory nobody may create files in, root included (sysfs refuses new entries)."""
+def _unwritable_dirs(tmp_path: Path) -> list[Path]:
+    """Directories nobody may create files in, root included (sysfs refuses new entries)."""
     if os.geteuid() == 0:
-        return Path("/sys/quadmpc-test-out")
+        return [Path("/sys/quadmpc-test-out")] if Path("/sys/kernel").is_dir() else []
     d = tmp_path / "locked"
     d.mkdir()
     d.chmod(0o500)
-    return d / "out"
+    return [d / "out"]
 
 
 # ---------------------------------------------------------------- malformed scenario files
@@ -153,7 +153,7 @@ def test_out_that_cannot_hold_results_is_refused_before_running(fmu_path, tmp_pa
     a_file = tmp_path / "taken"
     a_file.write_text("not a directory")
     for out, says in ((a_file, "is a file, not a directory"), (a_file / "sub" / "dir", f"{a_file} is a file"),
-                      (_unwritable_dir(tmp_path), "cannot write there")):
+                      *((d, "cannot write there") for d in _unwritable_dirs(tmp_path))):
         rc, err = _run_cli(["run", f, "--out", out, "--fmu", fmu_path, "--quiet"], capsys)
         line = _one_error_line(err)
         assert rc == 2 and f"--out {out}" in line and says in line, line
