@@ -10,6 +10,20 @@ import traceback
 from pathlib import Path
 
 
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread per quadmpc process (and the processes it starts), unless the user set
+    one: the controller's products are small, and threads of 2 processes on 2 cores fight
+    (QP build 0.035 s -> 0.3 s, 2 parallel runs 1.15x one instead of 1.9x). Only before numpy
+    is loaded, i.e. from the command line; a program importing the library keeps its own."""
+    if "numpy" in sys.modules:
+        return
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")
+
+
 class UsageError(Exception):
     """Bad input from the user: printed as one clear line, exit status 2."""
 
@@ -179,7 +193,7 @@ def _cmd_run(args) -> int:
             print(f"quadmpc: {writer.fallback_reason}; results written to {writer.out}/ instead", file=sys.stderr)
     out, summary, results = writer.out, writer.summary, writer.results
     if not args.no_figures and any(len(r) for r in results):
-        from cosim.figures import plot_results
+        from cosim.figures import plot_results  # matplotlib only when figures are drawn
 
         try:
             plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"],
@@ -305,13 +319,19 @@ def _cmd_bench(args) -> int:
             raise UsageError(f"--solvers: {s!r} is not known (choose from {', '.join(SOLVERS)})")
     if "daqp" not in solvers:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
+    if args.repeats is not None and args.repeats < 1:
+        raise UsageError(f"--repeats {args.repeats}: at least 1")
     fmu_path = _fmu_file(args.fmu)
     out = _writable_dir(Path(args.out), "--out")  # checked before the long part
-    report = run_bench(fmu_path, quick=args.quick, solvers=solvers,
+    report = run_bench(fmu_path, quick=args.quick, solvers=solvers, repeats=args.repeats,
+                       agreement=args.agreement,
                        log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)))
     print(table(report))
     for p in write_report(report, out):
         print(f"wrote {p}")
+    if not all(a["agree"] for a in report.get("osqp_agreement", {}).values()):
+        print("quadmpc bench: OSQP and DAQP disagree beyond 1e-3 rad/s", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -404,6 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--solvers", default="daqp,qpoases,osqp", help="back-ends to run (default: %(default)s)")
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
+    be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay (default: 3, quick 1)")
+    be.add_argument("--agreement", action="store_true",
+                    help="also re-solve all 200 closed-loop QPs with OSQP and DAQP (full and parametrized, "
+                         "a few minutes) and check they agree within 1e-3 rad/s (exit 1 if not)")
     be.add_argument("--quiet", "-q", action="store_true", help="no progress messages")
     be.set_defaults(func=_cmd_bench)
     return p
@@ -428,6 +452,7 @@ def main(argv: list[str] | None = None) -> int:
     130 / 143 interrupted by SIGINT / SIGTERM (results so far kept)."""
     from cosim.interrupts import SignalGuard
 
+    one_blas_thread()
     parser = build_parser()
     args = parser.parse_args(argv)
     with SignalGuard() as guard:
