@@ -16,6 +16,9 @@ COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
 
 
+PLOTTED = ("time", "x", "y", "z", "psi", "phi", "theta", "step_time", "omega1", "omega2", "omega3", "omega4")
+
+
 def _layout(fig, rows: int, title_on_top: bool = False) -> None:
     """Fixed margins instead of tight_layout, which measures every tick label (about 0.35 s a
     figure, more than drawing it)."""
@@ -25,7 +28,9 @@ def _layout(fig, rows: int, title_on_top: bool = False) -> None:
 
 
 def _load(out: Path) -> dict[str, Table]:
-    runs = {c: read_csv(out / f"{c}.csv") for c in ("full", "parametrized") if (out / f"{c}.csv").is_file()}
+    """The run CSVs of `out`; ResultFileError names a file that is corrupt, empty or lacks a plotted column."""
+    runs = {c: read_csv(out / f"{c}.csv", min_rows=1, numeric=PLOTTED)
+            for c in ("full", "parametrized") if (out / f"{c}.csv").is_file()}
     if not runs:
         raise FileNotFoundError(f"{out}: no full.csv or parametrized.csv to plot")
     return runs

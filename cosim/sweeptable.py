@@ -89,8 +89,11 @@ class TableWriter:
             self._f.flush()
 
     def append(self, row: dict) -> None:
-        self._w.writerow([_cell(row.get(n)) for n in self.names])
-        self._f.flush()
+        from cosim.interrupts import held
+
+        with held():   # Ctrl-C or SIGTERM waits for the end of the line (under the CLI's signal guard)
+            self._w.writerow([_cell(row.get(n)) for n in self.names])
+            self._f.flush()
 
     def close(self) -> None:
         self._f.close()
