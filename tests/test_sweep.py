@@ -383,3 +383,19 @@ def test_bench_sweep_throughput_reports_points_per_minute_and_ratios(fmu_path):
     assert 0 < o["in_worker_median_s"] < o["loop_mean_s"] * 10 and o["overhead_fraction"] > 0
     text = "\n".join(sweep_lines({"sweep": sw}))
     assert text.count("points/min") == 2 and "ratio 2 workers / 1 worker" in text
+
+
+def test_progress_bar_counts_done_failed_left_and_is_silent_when_disabled(capsys):
+    from cosim.sweep import Progress
+
+    bar = Progress(5, enabled=True, already=2)
+    bar({"status": "completed"})
+    bar({"status": "timeout"})
+    err = capsys.readouterr().err
+    assert "4/5 done, 1 failed, 1 left, ETA" in err and err.count("\r") == 2
+    bar.close()
+    assert capsys.readouterr().err == "\n"      # an unfinished bar ends its line
+    quiet = Progress(5, enabled=False)
+    quiet({"status": "completed"})
+    quiet.close()
+    assert capsys.readouterr().err == ""
