@@ -123,7 +123,9 @@ class MPC:
     replay, a fallback outside), or leave it out to use the command this MPC returned last
     (`previous_command`; `reset()` returns it to hover)."""
 
-    def __init__(self, lin: LinearModel, config: MPCConfig | None = None):
+    def __init__(self, lin: LinearModel, config: MPCConfig | None = None, u_target: np.ndarray | None = None):
+        """`lin` may be the disturbance-augmented model of controller.offset_free (then the state
+        passed to `step` is [xi; d_hat]) with `u_target` its steady-state input map (input_target)."""
         self.config = cfg = (config or MPCConfig()).validated()
         self.lin = lin
         p = lin.params
@@ -145,7 +147,7 @@ class MPC:
             lin.A, lin.B, lin.x_eq, lin.u_eq, N, _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u),
             self.C_r, self.C_c, np.full(2, -lim), np.full(2, lim), np.full(m, cfg.u_min), np.full(m, u_max),
             np.full(m, self.delta_min), np.full(m, self.delta_max), P=self.P, soft=cfg.soft_constraints,
-            slack_linear=cfg.slack_weight)
+            slack_linear=cfg.slack_weight, u_target=u_target)
         self.solver = make_solver(cfg.solver, **cfg.solver_options)
         self.solver.setup(self.qp)
         # preallocated per-step buffers: the hot path allocates almost nothing

@@ -48,8 +48,16 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
              Q_y: np.ndarray, Q_u: np.ndarray, C_r: np.ndarray, C_c: np.ndarray,
              y_c_min: np.ndarray, y_c_max: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
              delta_min: np.ndarray, delta_max: np.ndarray, P: np.ndarray | None = None,
-             soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2) -> QPData:
-    """Assemble the constant matrices of the condensed QP (full when P is None)."""
+             soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2,
+             u_target: np.ndarray | None = None) -> QPData:
+    """Assemble the constant matrices of the condensed QP (full when P is None).
+
+    `u_target` (m x n), optional: the offset-free input target u_s - u_eq = u_target @ dxi of a
+    disturbance-augmented state. The input cost is paid on v - u_s instead of v; the
+    parametrized QP's exponentials then shape the deviation from u_s, v = P p + 1 (x) u_s (eq. 22
+    with u_s for u_eq: the modes decay to the target, not to hover), and the caller adds u_s to
+    the first move (controller.offset_free.LoopController). Fd and G gain the columns of d; H
+    and A are unchanged."""
     n, m = B.shape
     n_c = C_c.shape[0]
     Phi, Psi = prediction_matrices(A, B, N)                  # eqs. 3-5
@@ -63,6 +71,9 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     H = 2.0 * (CrPsi.T @ Qy_bar @ CrPsi + Qu_bar)
     # eq. 11: F1 = 2 sum_i Psi_i' C_r' Q_y C_r Phi_i
     F1 = 2.0 * CrPsi.T @ Qy_bar @ (Cr_bar @ Phi)
+    if u_target is not None:
+        # sum_i (v_i - u_s)' Q_u (v_i - u_s): the eq. 10 input term moved to the target u_s
+        F1 = F1 - 2.0 * Qu_bar @ np.kron(np.ones((N, 1)), np.asarray(u_target, float))
     # eq. 12: F2 = -2 sum_i Psi_i' C_r' Q_y Pi_i; the reference enters as y_ref - C_r x_eq
     F2 = -2.0 * CrPsi.T @ Qy_bar
     # eq. 13 (F3) vanishes: the input reference is u_eq (erratum of eq. 7) and v = u - u_eq.
@@ -84,6 +95,13 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
 
     T = np.eye(N * m) if P is None else P                    # v = T z_u
     n_z_u = T.shape[1]
+    G_bound = np.zeros((N * m, n + m))
+    if P is not None and u_target is not None:               # v = P z + S dxi, S = 1 (x) u_target
+        S = np.kron(np.ones((N, 1)), np.asarray(u_target, float))
+        F1 = F1 + H @ S                                      # 1/2 v'Hv: the cross term z'P'H S dxi
+        G_ang = G_ang - np.hstack([A_ang @ S, np.zeros((N * n_c, m))])
+        G_rate = G_rate - np.hstack([D @ S, np.zeros((N * m, m))])
+        G_bound = -np.hstack([S, np.zeros((N * m, m))])
     Hz = T.T @ H @ T                                         # eq. 25: H_r = P' H P
     Fz = T.T @ np.hstack([F1, F2])                           # F_r = P' F
     fz_c = T.T @ f_const
@@ -94,7 +112,7 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
         z_lb, z_ub = v_lb, v_ub
     else:                                                    # ... or become rows of A_r
         rows_A.append(P)
-        rows_G.append(np.zeros((N * m, n + m)))
+        rows_G.append(G_bound)
         lo.append(v_lb)
         hi.append(v_ub)
         z_lb, z_ub = np.full(n_z_u, -INF), np.full(n_z_u, INF)

@@ -8,6 +8,8 @@ from pathlib import Path
 from typing import Callable
 
 from controller import MPC, LinearModel, QuadrotorModel
+from controller.estimator import KalmanDisturbanceEstimator
+from controller.offset_free import LoopController, augment, input_target
 from cosim.scenario import Scenario
 
 CONTROLLERS = ("full", "parametrized")
@@ -15,26 +17,45 @@ CONTROLLERS = ("full", "parametrized")
 
 @dataclass
 class ControllerSetup:
-    """What `build_controller` made: the controller's model of the plant, its linearisation
-    and the MPC around it (the estimator joins here)."""
+    """What `build_controller` made: the controller's model of the plant, its (12-state)
+    linearisation, the MPC (on the disturbance-augmented model when offset-free), the estimator
+    (or None) and `controller`, what the loop calls: the MPC or its yaw-frame wrapper."""
     kind: str
     model: QuadrotorModel
     lin: LinearModel
     mpc: MPC
-    estimator: object | None = None
+    estimator: KalmanDisturbanceEstimator | None = None
+    controller: object | None = None
+
+    def __post_init__(self):
+        if self.controller is None:
+            self.controller = self.mpc
 
 
 def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver: str | None = None
                      ) -> ControllerSetup:
     """The 'full' or 'parametrized' MPC of `scenario`: the FMU's parameters with the scenario's
     [model] overrides (a mismatch against [plant] is one line of the scenario), linearised at
-    hover and discretised at tau_s."""
+    hover and discretised at tau_s; offset-free, it predicts with the four estimated constant
+    disturbances and pays for the input away from their steady-state target."""
     if kind not in CONTROLLERS:
         raise ValueError(f"controller = {kind!r}: allowed {', '.join(CONTROLLERS)}")
     config = scenario.mpc_config(kind, solver)
     model = QuadrotorModel.from_fmu(fmu_path, scenario.model)
     lin = model.discretize(scenario.tau_s)
-    return ControllerSetup(kind=kind, model=model, lin=lin, mpc=MPC(lin, config))
+    offset = None
+    if scenario.offset_free:
+        lin_a = augment(lin)
+        M = input_target(lin_a)
+        mpc = MPC(lin_a, config, u_target=M)
+        offset = M if config.parametrization is not None else None   # see build_qp's u_target
+    else:
+        mpc = MPC(lin, config)
+    est = (KalmanDisturbanceEstimator(lin, scenario.estimator_config()) if scenario.estimator_kind == "kalman"
+           else None)
+    return ControllerSetup(kind=kind, model=model, lin=lin, mpc=mpc, estimator=est,
+                           controller=LoopController(mpc, scenario.yaw_frame, offset)
+                           if scenario.yaw_frame or offset is not None else mpc)
 
 
 def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: str | None = None,
@@ -45,5 +66,5 @@ def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: st
 
     setup = build_controller(scenario, kind, fmu_path, solver)
     with Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
-        return MasterAlgorithm(plant, setup.mpc, scenario, name=kind, estimator=setup.estimator,
+        return MasterAlgorithm(plant, setup.controller, scenario, name=kind, estimator=setup.estimator,
                                progress=progress).run()

@@ -1,9 +1,11 @@
-"""The fixed-step master algorithm: at each tau_s read the plant's 12 states, ask the MPC for
-rotor speeds, hold them over the step, doStep the FMU. Records everything into preallocated
-arrays; a failure or Ctrl-C part-way keeps what was recorded and says when and why."""
+"""The fixed-step master algorithm: at each tau_s read the plant's 12 states, add the
+scenario's measurement noise, update the estimator (if any), ask the controller for rotor
+speeds, hold them over the step, doStep the FMU. Records everything into preallocated arrays; a
+failure, a loss of control or Ctrl-C part-way keeps what was recorded and says when and why."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +42,7 @@ class RunResult:
     wall_time: float = 0.0
     n_variables: int = 0
     config: dict = field(default_factory=dict)
+    estimate: np.ndarray | None = None   # (n, 16) [xi_hat; d_hat] after the update at t_k, or None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -52,8 +55,8 @@ class MasterAlgorithm:
 
     def __init__(self, plant: Plant, controller: MPC, scenario: Scenario, name: str = "mpc",
                  estimator=None, progress: Callable[[int, int], None] | None = None):
-        if estimator is not None:
-            raise NotImplementedError("state estimation is not implemented yet")
+        """`controller.step(x, y_ref)` gets the estimate [xi_hat; d_hat] cut to its state size
+        `controller.n` when there is an estimator, else the (noisy) measurement."""
         self.plant, self.mpc, self.scenario = plant, controller, scenario
         self.name, self.estimator, self.progress = name, estimator, progress
 
@@ -73,6 +76,13 @@ class MasterAlgorithm:
         step_t, solve_t, plant_t = np.zeros(n), np.zeros(n), np.zeros(n)
         iters, slack, fb = np.zeros(n, dtype=int), np.zeros(n), np.zeros(n, dtype=bool)
         status = [""] * n
+        est = self.estimator
+        E = np.full((n, len(est.names)), np.nan) if est is not None else None
+        n_ctl = int(mpc.n)
+        noise = sc.measurement_noise(n)              # (n, 12) or None, seeded
+        timed_outside = est is not None or not isinstance(mpc, MPC)
+        lc = sc.loss_of_control
+        env = np.radians(lc.attitude_deg)
         reason, completed = "completed", True
         every = max(1, n // 100)
         wall0 = time.perf_counter()
@@ -80,11 +90,28 @@ class MasterAlgorithm:
         try:
             mpc.reset()
             for k in range(n):
-                X[k] = plant.state()
-                u = mpc.step(X[k], ref_prev[k] if sc.preview else ref[k])
+                X[k] = xk = plant.state()
+                lost = self._lost_control(xk, ref[k], env, lc.position_error_m)
+                if lost:
+                    completed, reason = False, f"loss of control at t = {k * tau:g} s: {lost}"
+                    break
+                y = xk + noise[k] if noise is not None else xk
+                c0 = perf()
+                if est is not None:
+                    if k == 0:
+                        est.reset(y)
+                        xh = est.estimate
+                    else:
+                        xh = est.update(y, U[k - 1])
+                    E[k] = xh
+                    y = xh[:n_ctl]
+                u = mpc.step(y, ref_prev[k] if sc.preview else ref[k])
+                c1 = perf()
                 info = mpc.last
                 U[k] = u
-                step_t[k], solve_t[k], iters[k] = info.step_time, info.solve_time, info.iterations
+                # the whole controller (estimator + wrapper + MPC.step) when there is more than MPC.step
+                step_t[k] = (c1 - c0) * 1e-9 if timed_outside else info.step_time
+                solve_t[k], iters[k] = info.solve_time, info.iterations
                 slack[k], fb[k], status[k] = info.slack, info.fallback, info.status
                 p0 = perf()
                 if dist_changes[k]:
@@ -105,8 +132,25 @@ class MasterAlgorithm:
             self.progress(n, n)
         cfg = dataclasses.asdict(mpc.config)  # the parametrization becomes a dict too
         cfg["delta_min"], cfg["delta_max"], cfg["u_max"] = mpc.delta_min, mpc.delta_max, mpc.u_max
+        cfg["estimator"] = sc.estimator_kind
+        cfg["offset_free"], cfg["yaw_frame"] = sc.offset_free, sc.yaw_frame
+        cfg["loss_of_control"] = dataclasses.asdict(lc)
+        cfg["measurement_std"] = list(sc.measurement_std) if sc.measurement_std is not None else None
         return RunResult(controller=self.name, scenario=sc, solver=mpc.config.solver, t=t[:m], ref=ref[:m],
                          x=X[:m], u=U[:m], step_time=step_t[:m], solve_time=solve_t[:m], plant_time=plant_t[:m],
                          iterations=iters[:m], status=status[:m], slack=slack[:m], fallback=fb[:m],
                          completed=completed, stop_reason=reason, stop_time=None if completed else float(m * tau),
-                         wall_time=wall, n_variables=mpc.n_variables, config=cfg)
+                         wall_time=wall, n_variables=mpc.n_variables, config=cfg,
+                         estimate=None if E is None else E[:m])
+
+    @staticmethod
+    def _lost_control(x: np.ndarray, r: np.ndarray, envelope: float, max_err: float) -> str:
+        """Why the vehicle counts as lost (attitude outside the envelope, position error beyond
+        its limit, a non-finite state), or '' while it is under control."""
+        if not (abs(x[6]) <= envelope and abs(x[8]) <= envelope):
+            return (f"attitude |phi| = {np.degrees(abs(x[6])):.2f} deg, |theta| = {np.degrees(abs(x[8])):.2f} deg "
+                    f"outside the {np.degrees(envelope):g} deg envelope")
+        e = math.sqrt((x[0] - r[0]) ** 2 + (x[2] - r[1]) ** 2 + (x[4] - r[2]) ** 2)
+        if not e <= max_err:
+            return f"position error {e:.2f} m beyond {max_err:g} m (diverging)"
+        return ""

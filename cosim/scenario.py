@@ -88,6 +88,14 @@ class Disturbance:
 
 
 @dataclass(frozen=True)
+class LossOfControl:
+    """When a run stops as lost: attitude outside +-attitude_deg or position error beyond
+    position_error_m (a diverging flight is a result, not a success)."""
+    attitude_deg: float = 60.0
+    position_error_m: float = 50.0
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -105,6 +113,34 @@ class Scenario:
     preview: bool = False
     source: str = ""
     raw: dict = field(default_factory=dict, repr=False)
+    estimator_kind: str = "none"          # "kalman" | "none"
+    estimator: dict = field(default_factory=dict)   # EstimatorConfig fields
+    offset_free: bool = False
+    yaw_frame: bool = False
+    measurement_std: tuple | None = None  # 12 standard deviations (SI), None: exact measurement
+    measurement_seed: int = 0
+    loss_of_control: LossOfControl = field(default_factory=LossOfControl)
+
+    def measurement_noise(self, n: int) -> np.ndarray | None:
+        """(n, 12) seeded Gaussian noise added to what the plant reports, or None."""
+        if self.measurement_std is None or not any(self.measurement_std):
+            return None
+        rng = np.random.default_rng(self.measurement_seed)
+        return rng.standard_normal((n, 12)) * np.asarray(self.measurement_std)
+
+    def estimator_config(self):
+        """The EstimatorConfig of [estimator] (its measurement noise defaults to the [measurement]
+        noise where that is larger than the filter's default)."""
+        from controller.estimator import DEFAULT_MEASUREMENT_STD, EstimatorConfig
+
+        fields_ = dict(self.estimator)
+        if "measurement_std" not in fields_ and self.measurement_std is not None:
+            fields_["measurement_std"] = tuple(max(a, b) for a, b in zip(DEFAULT_MEASUREMENT_STD,
+                                                                        self.measurement_std))
+        try:
+            return EstimatorConfig(**fields_).validated()
+        except ValueError as exc:
+            raise ScenarioError(f"{self.source}: [estimator] {exc}") from None
 
     @property
     def n_steps(self) -> int:
@@ -139,7 +175,9 @@ class Scenario:
 
 # ---------------------------------------------------------------- parsing and validation
 
-_TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller"}
+_TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller", "estimator",
+        "measurement", "loss_of_control"}
+_CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool}   # the loop around the MPC, both controllers
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
 _CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
                "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
@@ -296,7 +334,38 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         dists.append(Disturbance(kind, axis, shape, start, dur, amp))
 
     ctl = c.table(data.get("controller", {}), "controller")
-    c.keys(ctl, {*_CONTROLLER, "parametrization", "full", "parametrized"}, "controller")
+    c.keys(ctl, {*_CONTROLLER, *_CONTROLLER_LOOP, "parametrization", "full", "parametrized"}, "controller")
+
+    est = c.table(data.get("estimator", {}), "estimator")
+    c.keys(est, {"kind", "measurement_std", "process_std", "disturbance_std"}, "estimator")
+    est_kind = est.get("kind", "kalman")
+    if est_kind not in ("kalman", "none"):
+        c.fail("estimator.kind", f"= {est_kind!r}: allowed kalman, none")
+    est_fields = {}
+    for k, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 4)):
+        if k in est:
+            v = est[k]
+            if not isinstance(v, list) or len(v) != size:
+                c.fail(f"estimator.{k}", f"must be an array of {size} standard deviations")
+            est_fields[k] = tuple(c.number(q, f"estimator.{k}[{j}]", 0.0, 1e6, lo_open=True) for j, q in enumerate(v))
+    offset_free = c.typed(ctl.get("offset_free", est_kind == "kalman"), bool, "controller.offset_free")
+    if offset_free and est_kind != "kalman":
+        c.fail("controller.offset_free", "= true needs the disturbance estimate: [estimator] kind = \"kalman\"")
+    yaw = c.typed(ctl.get("yaw_frame", est_kind == "kalman"), bool, "controller.yaw_frame")
+
+    meas = c.table(data.get("measurement", {}), "measurement")
+    c.keys(meas, {*(f"{n}_std" for n in STATE_NAMES), "seed"}, "measurement")
+    m_std = None
+    if any(k != "seed" for k in meas):
+        m_std = tuple(c.number(meas.get(f"{nm}_std", 0.0), f"measurement.{nm}_std", 0.0, 100.0)
+                      for nm in STATE_NAMES)
+    seed = c.number(meas.get("seed", 0), "measurement.seed", 0, 2 ** 63 - 1, integer=True)
+
+    loc = c.table(data.get("loss_of_control", {}), "loss_of_control")
+    c.keys(loc, {"attitude_deg", "position_error_m"}, "loss_of_control")
+    lc = LossOfControl(c.number(loc.get("attitude_deg", 60.0), "loss_of_control.attitude_deg", 0.0, 89.0, lo_open=True),
+                       c.number(loc.get("position_error_m", 50.0), "loss_of_control.position_error_m", 0.0, 1e6,
+                                lo_open=True))
 
     def ctl_fields(tab: dict, key: str) -> dict:
         out = {}
@@ -313,8 +382,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
             out[k] = v
         return out
 
-    common = ctl_fields({k: v for k, v in ctl.items() if k not in ("parametrization", "full", "parametrized")},
-                        "controller")
+    common = ctl_fields({k: v for k, v in ctl.items()
+                         if k not in ("parametrization", "full", "parametrized", *_CONTROLLER_LOOP)}, "controller")
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
     basis = c.table(ctl.get("parametrization", {}), "controller.parametrization")
@@ -332,9 +401,13 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
                  parametrization=basis, full_overrides=full_o, parametrized_overrides=par_o,
-                 preview=preview, source=source, raw=data)
+                 preview=preview, source=source, raw=data, estimator_kind=est_kind, estimator=est_fields,
+                 offset_free=offset_free, yaw_frame=yaw, measurement_std=m_std, measurement_seed=seed,
+                 loss_of_control=lc)
     for kind in ("full", "parametrized"):
         s.mpc_config(kind)  # every controller field checked before anything runs
+    if est_kind == "kalman":
+        s.estimator_config()
     return s
 
 

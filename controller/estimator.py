@@ -1,0 +1,115 @@
+"""State and disturbance estimator: a steady-state Kalman filter on the hover model augmented
+with four constant accelerations (controller.offset_free.augment).
+
+A plain linear filter, so it can be exported as is: with s = xi_a - x_eq_a in the frame turned
+by the measured psi (controller.offset_free.yaw_frame on the x-y pairs),
+
+    s(k) = A_L s(k-1) + B_L (u(k-1) - u_eq) + L (y(k) - x_eq)        (predict, then correct)
+    A_L = (I - L C) A,  B_L = (I - L C) B,  C = [I_12 0]
+
+with L the steady-state gain from the discrete Riccati equation. The estimate is stored in
+the inertial frame and turned into the current yaw frame and back at each update; the state
+order is AUGMENTED_NAMES (12 plant states, then d_x_dd, d_y_dd, d_z_dd, d_psi_dd)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from controller.model import LinearModel
+from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment
+
+# per-signal standard deviations, in the order of STATE_NAMES
+DEFAULT_MEASUREMENT_STD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01,
+                           math.radians(0.1), math.radians(0.1), math.radians(0.1), math.radians(0.1),
+                           math.radians(0.1), math.radians(0.1))
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Noise covariances of the Kalman filter (diagonal, as standard deviations).
+
+    measurement_std: per measured state (12) in SI units (what the sensors deliver);
+    process_std: per plant state and step (12) for unmodelled effects;
+    disturbance_std: per step random walk of the four disturbances (4) [m/s^2, rad/s^2],
+    which sets how fast a new disturbance is picked up."""
+    measurement_std: Sequence[float] = DEFAULT_MEASUREMENT_STD
+    process_std: Sequence[float] = (1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3)
+    disturbance_std: Sequence[float] = (0.02, 0.02, 0.02, 0.02)
+
+    def validated(self) -> "EstimatorConfig":
+        for name, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 4)):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (size,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ValueError(f"EstimatorConfig.{name} = {getattr(self, name)!r}: "
+                                 f"expected {size} finite standard deviations > 0")
+        return self
+
+
+class KalmanDisturbanceEstimator:
+    """Steady-state Kalman filter of [xi; d]; `update(y, u_prev)` returns the estimate (16,)."""
+
+    names = AUGMENTED_NAMES
+
+    def __init__(self, lin: LinearModel, config: EstimatorConfig | None = None):
+        self.config = cfg = (config or EstimatorConfig()).validated()
+        self.model = lin_a = augment(lin)
+        n_a, m = lin_a.B.shape
+        n = lin.A.shape[0]
+        self.A, self.B = lin_a.A, lin_a.B
+        self.C = np.hstack([np.eye(n), np.zeros((n, n_a - n))])
+        self.Q = np.diag(np.concatenate([cfg.process_std, cfg.disturbance_std]) ** 2)
+        self.R = np.diag(np.asarray(cfg.measurement_std, float) ** 2)
+        # steady-state prediction covariance P = A P A' - A P C'(C P C' + R)^-1 C P A' + Q
+        P = solve_discrete_are(self.A.T, self.C.T, self.Q, self.R)
+        self.P = P
+        self.L = P @ self.C.T @ np.linalg.inv(self.C @ P @ self.C.T + self.R)   # filter gain
+        ILC = np.eye(n_a) - self.L @ self.C
+        self.A_L, self.B_L = ILC @ self.A, ILC @ self.B
+        if np.max(np.abs(np.linalg.eigvals(self.A_L))) >= 1.0:
+            raise ValueError("KalmanDisturbanceEstimator: the filter is not stable (check the covariances)")
+        # one matvec per update: s = W @ [s; du; y - x_eq]
+        self._W = np.ascontiguousarray(np.hstack([self.A_L, self.B_L, self.L]))
+        self.x_eq, self.u_eq = lin_a.x_eq, lin_a.u_eq
+        self.n, self.n_a, self.m = n, n_a, m
+        self._v = np.zeros(n_a + m + n)
+        self._s = np.zeros(n_a)
+        self.reset()
+
+    def reset(self, y0: np.ndarray | None = None) -> None:
+        """Start from the measurement y0 (or hover) with no disturbance."""
+        self._s[:] = 0.0
+        if y0 is not None:
+            self._s[:self.n] = np.asarray(y0, float) - self.x_eq[:self.n]
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """[xi_hat; d_hat] (16,) absolute, inertial frame (copy)."""
+        return self._s + self.x_eq
+
+    def update(self, y: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """One filter step with the measurement y (12,) and the command applied since the last
+        update u_prev (4,) [rad/s]; returns the estimate (16,) absolute, inertial frame."""
+        v, n, n_a = self._v, self.n, self.n_a
+        psi = float(y[10])
+        c, s = math.cos(psi), math.sin(psi)
+        st = self._s
+        v[:n_a] = st
+        np.subtract(u_prev, self.u_eq, out=v[n_a:n_a + self.m])
+        ym = v[n_a + self.m:]
+        np.subtract(y, self.x_eq[:n], out=ym)
+        o = n_a + self.m
+        for i, j in YAW_PAIRS:                 # into the frame turned by the measured psi
+            a, b = st[i], st[j]
+            v[i], v[j] = c * a + s * b, -s * a + c * b
+            if j < n:
+                a, b = ym[i], ym[j]
+                v[o + i], v[o + j] = c * a + s * b, -s * a + c * b
+        np.dot(self._W, v, out=st)
+        for i, j in YAW_PAIRS:                 # back to the inertial frame
+            a, b = st[i], st[j]
+            st[i], st[j] = c * a - s * b, s * a + c * b
+        return st + self.x_eq

@@ -1,0 +1,127 @@
+"""Offset-free pieces around the paper's MPC: the constant-disturbance model, the exact
+steady-state input target, the yaw-frame transform, and a thin `step`-compatible wrapper.
+
+The augmented state is xi_a = [xi (12, the order of STATE_NAMES); d (4)], d = constant
+accelerations on x_dd [m/s^2], y_dd [m/s^2], z_dd [m/s^2] and psi_dd [rad/s^2]. A mass error,
+a steady wind or a yaw-torque bias all appear as such constants; the QP predicts with them and
+pays for the input away from the steady-state target u_s(d), not from hover, so a constant
+disturbance leaves no steady-state error in x, y, z, psi."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+from controller.model import STATE_NAMES, LinearModel
+
+DISTURBANCE_NAMES = ("d_x_dd", "d_y_dd", "d_z_dd", "d_psi_dd")
+DISTURBANCE_UNITS = ("m/s^2", "m/s^2", "m/s^2", "rad/s^2")
+DISTURBANCE_STATES = (1, 3, 5, 11)       # the state derivatives they add to: x_dot, y_dot, z_dot, psi_dot
+AUGMENTED_NAMES = STATE_NAMES + DISTURBANCE_NAMES
+REGULATED = (0, 2, 4, 10)
+# pairs of (x-component, y-component) that turn with the yaw frame, in the augmented order
+YAW_PAIRS = ((0, 2), (1, 3), (12, 13))
+
+
+def augment(lin: LinearModel) -> LinearModel:
+    """xi_a(k+1) = [[A, B_d], [0, I]] xi_a(k) + [B; 0] u(k): the hover model with four constant
+    disturbances, zero-order hold of the continuous model (eq. 2) with d as held inputs."""
+    n, m = lin.B.shape
+    nd = len(DISTURBANCE_STATES)
+    Bdc = np.zeros((n, nd))
+    Bdc[list(DISTURBANCE_STATES), np.arange(nd)] = 1.0
+    M = np.zeros((n + m + nd, n + m + nd))
+    M[:n, :n], M[:n, n:n + m], M[:n, n + m:] = lin.Ac, lin.Bc, Bdc
+    E = expm(M * lin.tau_s)
+    A = np.eye(n + nd)
+    A[:n, :n], A[:n, n:] = E[:n, :n], E[:n, n + m:]
+    B = np.zeros((n + nd, m))
+    B[:n] = E[:n, n:n + m]
+    Ac = np.zeros((n + nd, n + nd))
+    Ac[:n, :n], Ac[:n, n:] = lin.Ac, Bdc
+    Bc = np.zeros((n + nd, m))
+    Bc[:n] = lin.Bc
+    return LinearModel(A=A, B=B, x_eq=np.concatenate([lin.x_eq, np.zeros(nd)]), u_eq=lin.u_eq.copy(),
+                       tau_s=lin.tau_s, Ac=Ac, Bc=Bc, params=lin.params)
+
+
+def input_target(lin_a: LinearModel) -> np.ndarray:
+    """M (m x n_a) with u_s - u_eq = M @ (xi_a - x_eq_a): the exact steady state of the augmented
+    model holding y = C_r xi at its reference under the disturbance d,
+    (A - I) xi_s + B u_s + B_d d = 0, C_r xi_s = r  (only d enters u_s; r moves xi_s alone)."""
+    n_a, m = lin_a.B.shape
+    n = n_a - len(DISTURBANCE_NAMES)
+    A, B = lin_a.A[:n, :n], lin_a.B[:n]
+    Bd = lin_a.A[:n, n:]
+    C_r = np.zeros((len(REGULATED), n))
+    C_r[np.arange(len(REGULATED)), list(REGULATED)] = 1.0
+    K = np.block([[A - np.eye(n), B], [C_r, np.zeros((len(REGULATED), m))]])
+    rhs = np.vstack([-Bd, np.zeros((len(REGULATED), Bd.shape[1]))])
+    sol = np.linalg.solve(K, rhs)                      # K is square and regular at hover
+    if not np.allclose(K @ sol, rhs, atol=1e-9):
+        raise ValueError("input_target: no exact steady state for the disturbance model")
+    M = np.zeros((m, n_a))
+    M[:, n:] = sol[n:]
+    return M
+
+
+def wrap_angle(a):
+    """a wrapped into [-pi, pi): the short way round (a psi error of 6.2 rad is -0.08 rad)."""
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+def yaw_frame(x: np.ndarray, y_ref: np.ndarray, psi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pure function: the state x (12 or 16, absolute) and reference y_ref ((4,) or (N, 4)) seen
+    from the frame turned by psi about z, with the psi reference moved the short way from psi.
+
+    The hover dynamics are invariant under a yaw rotation of x-y: in the frame turned by the
+    current psi, x_dd = g theta and y_dd = -g phi hold as in the psi = 0 linearisation. Rotating
+    the state and the reference by the same angle leaves the error vector's length unchanged."""
+    c, s = math.cos(psi), math.sin(psi)
+    xr = np.array(x, dtype=float)
+    for i, j in YAW_PAIRS[: 3 if xr.shape[0] > 12 else 2]:
+        xr[i], xr[j] = c * x[i] + s * x[j], -s * x[i] + c * x[j]
+    yr = np.array(y_ref, dtype=float)
+    rx, ry = yr[..., 0].copy(), yr[..., 1]
+    yr[..., 0] = c * rx + s * ry
+    yr[..., 1] = -s * rx + c * ry
+    yr[..., 3] = xr[10] + wrap_angle(yr[..., 3] - xr[10])
+    return xr, yr
+
+
+class LoopController:
+    """`MPC.step`-compatible wrapper for the offset-free loop: optionally turns the state and the
+    reference into the frame of the state's psi (`yaw_frame`), calls the wrapped MPC and, for a
+    parametrized offset-free MPC built with `u_target` (its exponentials shape the deviation from
+    the input target), adds that target u_s - u_eq = input_offset @ (x - x_eq) to the first move.
+    The state passed in is [xi; d_hat] (16) for an augmented MPC, xi (12) otherwise."""
+
+    def __init__(self, mpc, yaw: bool = True, input_offset: np.ndarray | None = None):
+        self.mpc, self.yaw = mpc, yaw
+        self.input_offset = None if input_offset is None else np.ascontiguousarray(input_offset)
+        self._u_prev = mpc.lin.u_eq.copy()
+
+    def __getattr__(self, name):          # config, N, n, n_variables, last, limits ...
+        return getattr(self.mpc, name)
+
+    def reset(self) -> None:
+        self.mpc.reset()
+        self._u_prev = self.mpc.lin.u_eq.copy()
+
+    @property
+    def previous_command(self) -> np.ndarray:
+        return self._u_prev.copy()
+
+    def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
+        """Absolute rotor speeds [rad/s] for the (estimated) state xi and reference y_ref."""
+        if self.yaw:
+            xi, y_ref = yaw_frame(xi, y_ref, float(xi[10]))
+        if self.input_offset is None:
+            u = self.mpc.step(xi, y_ref, u_prev)
+        else:
+            up = self._u_prev if u_prev is None else u_prev
+            u = self.mpc.step(xi, y_ref, up) + self.input_offset @ (np.asarray(xi) - self.mpc.lin.x_eq)
+            np.clip(u, self.mpc.u_min, self.mpc.u_max, out=u)
+        self._u_prev = u
+        return u
