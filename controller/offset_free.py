@@ -92,14 +92,24 @@ def yaw_frame(x: np.ndarray, y_ref: np.ndarray, psi: float) -> tuple[np.ndarray,
 
 class LoopController:
     """`MPC.step`-compatible wrapper for the offset-free loop: optionally turns the state and the
-    reference into the frame of the state's psi (`yaw_frame`), calls the wrapped MPC and, for a
-    parametrized offset-free MPC built with `u_target` (its exponentials shape the deviation from
-    the input target), adds that target u_s - u_eq = input_offset @ (x - x_eq) to the first move.
-    The state passed in is [xi; d_hat] (16) for an augmented MPC, xi (12) otherwise."""
+    reference into the frame of the state's psi (what `yaw_frame` computes, done here in place on
+    preallocated buffers), calls the wrapped MPC and, for a parametrized offset-free MPC built with
+    `u_target` (its exponentials shape the deviation from the input target), adds that target
+    u_s - u_eq = input_offset @ (x - x_eq) to the first move. The state passed in is
+    [xi; d_hat] (16) for an augmented MPC, xi (12) otherwise."""
 
     def __init__(self, mpc, yaw: bool = True, input_offset: np.ndarray | None = None):
         self.mpc, self.yaw = mpc, yaw
-        self.input_offset = None if input_offset is None else np.ascontiguousarray(input_offset)
+        n = mpc.lin.x_eq.shape[0]
+        self._pairs = YAW_PAIRS[: 3 if n > 12 else 2]
+        self.input_offset = None if input_offset is None else np.asarray(input_offset, float)
+        if self.input_offset is not None:     # only the disturbance columns are non-zero
+            self._Md = np.ascontiguousarray(self.input_offset[:, 12:])
+            if np.any(self.input_offset[:, :12]):
+                raise ValueError("input_offset: the input target depends on the disturbances only")
+        self._x = np.empty(n)
+        self._r = np.empty(4)
+        self._rN = np.empty((mpc.N, 4))
         self._u_prev = mpc.lin.u_eq.copy()
 
     def __getattr__(self, name):          # config, N, n, n_variables, last, limits ...
@@ -113,15 +123,34 @@ class LoopController:
     def previous_command(self) -> np.ndarray:
         return self._u_prev.copy()
 
+    def _turn(self, xi, y_ref):
+        xr = self._x
+        xr[:] = xi
+        psi = float(xr[10])
+        c, s = math.cos(psi), math.sin(psi)
+        for i, j in self._pairs:
+            a, b = xr[i], xr[j]
+            xr[i], xr[j] = c * a + s * b, -s * a + c * b
+        y = np.asarray(y_ref, dtype=float)
+        if y.shape == (4,):
+            r = self._r
+            rx, ry, rpsi = float(y[0]), float(y[1]), float(y[3])
+            r[0], r[1], r[2] = c * rx + s * ry, -s * rx + c * ry, y[2]
+            r[3] = psi + (rpsi - psi + math.pi) % (2 * math.pi) - math.pi
+            return xr, r
+        return xr, yaw_frame(xi, y, psi)[1]
+
     def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
         """Absolute rotor speeds [rad/s] for the (estimated) state xi and reference y_ref."""
         if self.yaw:
-            xi, y_ref = yaw_frame(xi, y_ref, float(xi[10]))
+            xi, y_ref = self._turn(xi, y_ref)
         if self.input_offset is None:
             u = self.mpc.step(xi, y_ref, u_prev)
         else:
             up = self._u_prev if u_prev is None else u_prev
-            u = self.mpc.step(xi, y_ref, up) + self.input_offset @ (np.asarray(xi) - self.mpc.lin.x_eq)
-            np.clip(u, self.mpc.u_min, self.mpc.u_max, out=u)
+            u = self.mpc.step(xi, y_ref, up)
+            u = u + self._Md @ xi[12:]      # a new array: never write into what MPC.step returned
+            if self.mpc.last.fallback:    # the QP's bounds hold the shifted move; a fallback may not
+                np.clip(u, self.mpc.u_min, self.mpc.u_max, out=u)
         self._u_prev = u
         return u

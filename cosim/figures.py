@@ -46,7 +46,8 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
 
 
 def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float = 250.0) -> list[Path]:
-    """Write fig2a_xy.png, fig2b_z_psi.png, fig3_angles.png, fig4_solve_time.png, fig5_rotors.png."""
+    """Write fig2a_xy.png, fig2b_z_psi.png, fig3_angles.png, fig4_solve_time.png, fig5_rotors.png, and
+    fig6_disturbances.png when the runs had an estimator."""
     out = Path(out)
     runs = _load(out)
     files = [
@@ -87,4 +88,27 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
     fig.savefig(out / "fig5_rotors.png", dpi=110)
     plt.close(fig)
     files.append(out / "fig5_rotors.png")
+    if any("d_x_dd_hat" in tab for tab in runs.values()):
+        files.append(_disturbances(runs, out / "fig6_disturbances.png"))
     return files
+
+
+def _disturbances(runs, path: Path) -> Path:
+    """The estimator's four constant-disturbance estimates over time (runs with an estimator)."""
+    names = [("d_x_dd_hat", "d_x_dd [m/s^2]"), ("d_y_dd_hat", "d_y_dd [m/s^2]"),
+             ("d_z_dd_hat", "d_z_dd [m/s^2]"), ("d_psi_dd_hat", "d_psi_dd [rad/s^2]")]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+    for ax, (col, ylab) in zip(axes.ravel(), names):
+        for c, tab in runs.items():
+            if col in tab:
+                ax.plot(tab["time"], tab[col], color=COLORS[c], lw=1.0, label=LABELS[c])
+        ax.set_ylabel(ylab)
+        ax.grid(True, alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Estimated disturbances (constant accelerations, inertial frame)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.model import STATE_NAMES
+from controller.offset_free import DISTURBANCE_NAMES, DISTURBANCE_UNITS, wrap_angle
 from cosim.master import RunResult
 
 STATE_UNITS = ("m", "m/s", "m", "m/s", "m", "m/s", "rad", "rad/s", "rad", "rad/s", "rad", "rad/s")
@@ -21,18 +22,25 @@ INPUT_COLUMNS = tuple(f"omega{i} [rad/s]" for i in range(1, 5))
 INFO_COLUMNS = ("step_time [s]", "solve_time [s]", "plant_time [s]", "iterations [-]", "status [-]",
                 "slack [rad]", "fallback [-]")
 COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, *INFO_COLUMNS)
+# with an estimator: its estimate after the update at t_k, then the estimated disturbances
+ESTIMATE_COLUMNS = (*(f"{n}_hat [{u}]" for n, u in zip(STATE_NAMES, STATE_UNITS)),
+                    *(f"{n}_hat [{u}]" for n, u in zip(DISTURBANCE_NAMES, DISTURBANCE_UNITS)))
 SETTLE_BAND = 0.05  # m: the tolerance of "settled" for position steps
+HOLD_MIN_S = 4.0    # s: references constant at least this long count as a hold
+HOLD_WINDOW_S = 2.0  # s: the steady-state error of a hold is taken over its last 2 s
 
 
 def write_csv(res: RunResult, path: Path) -> Path:
     """Numbers in full precision (repr), so a replay reproduces the run exactly."""
     numeric = np.column_stack([res.t, res.ref, res.x, res.u, res.step_time, res.solve_time, res.plant_time]).tolist()
     iters, slack, fb = res.iterations.tolist(), res.slack.tolist(), res.fallback.astype(int).tolist()
+    est = res.estimate.tolist() if res.estimate is not None else None
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(COLUMNS)
+        w.writerow(COLUMNS + (ESTIMATE_COLUMNS if est is not None else ()))
         for k, row in enumerate(numeric):  # Python floats: repr is the shortest exact round trip
-            w.writerow([*map(repr, row), iters[k], res.status[k], repr(slack[k]), fb[k]])
+            extra = list(map(repr, est[k])) if est is not None else []
+            w.writerow([*map(repr, row), iters[k], res.status[k], repr(slack[k]), fb[k], *extra])
     return path
 
 
@@ -104,6 +112,29 @@ def _step_metrics(t, y, events, end_time):
     return out
 
 
+def holds(t: np.ndarray, ref: np.ndarray, y: np.ndarray, end_time: float, tau_s: float) -> list[dict]:
+    """Steady-state errors per hold: for each stretch of at least HOLD_MIN_S over which the x, y, z
+    and psi references are all constant, the largest |error| per channel in its last HOLD_WINDOW_S."""
+    if len(t) == 0:
+        return []
+    change = np.r_[True, np.any(ref[1:] != ref[:-1], axis=1)]
+    starts = np.flatnonzero(change)
+    out = []
+    for i, a in enumerate(starts):
+        b = starts[i + 1] if i + 1 < len(starts) else len(t)
+        t0, t1 = float(t[a]), float(t[b - 1] + tau_s) if b == len(t) else float(t[b])
+        if t1 - t0 < HOLD_MIN_S - 1e-9:
+            continue
+        sel = slice(a, b)
+        win = (t[sel] >= t1 - HOLD_WINDOW_S - 1e-9)
+        e = np.abs(y[sel][win] - ref[sel][win])
+        e[:, 3] = np.abs(wrap_angle(y[sel][win][:, 3] - ref[sel][win][:, 3]))
+        out.append({"start": t0, "end": t1, "reference": {c: float(ref[a, j]) for j, c in enumerate(("x", "y", "z", "psi"))},
+                    "window_s": HOLD_WINDOW_S,
+                    "max_abs_error": {c: float(e[:, j].max()) for j, c in enumerate(("x", "y", "z", "psi"))}})
+    return out
+
+
 def timing_stats(v: np.ndarray) -> dict:
     """mean, median, p99 and max of per-iteration times (None for an empty run)."""
     if len(v) == 0:
@@ -126,6 +157,9 @@ def summarize(res: RunResult) -> dict:
     out["steps_response"] = {c: _step_metrics(res.t, res.x[:, [0, 2, 4, 10][i]], sc.references[c].step_events(),
                                               sc.duration)
                              for i, c in enumerate(("x", "y", "z", "psi"))}
+    out["holds"] = holds(res.t, res.ref, res.x[:, [0, 2, 4, 10]], sc.duration, sc.tau_s)
+    if res.estimate is not None:
+        out["final_disturbance_estimate"] = {n: float(v) for n, v in zip(DISTURBANCE_NAMES, res.estimate[-1, 12:])}
     ang = np.degrees(np.abs(res.x[:, [6, 8]]))
     out["max_abs_phi_deg"] = float(ang[:, 0].max())
     out["max_abs_theta_deg"] = float(ang[:, 1].max())
