@@ -1,5 +1,5 @@
 """State and disturbance estimator: a steady-state Kalman filter on the hover model augmented
-with four constant accelerations (controller.offset_free.augment).
+with six constant accelerations (controller.offset_free.augment).
 
 A plain linear filter, so it can be exported as is: with s = xi_a - x_eq_a in the frame turned
 by the measured psi (controller.offset_free.yaw_frame on the x-y pairs),
@@ -9,7 +9,8 @@ by the measured psi (controller.offset_free.yaw_frame on the x-y pairs),
 
 with L the steady-state gain from the discrete Riccati equation. The estimate is stored in
 the inertial frame and turned into the current yaw frame and back at each update; the state
-order is AUGMENTED_NAMES (12 plant states, then d_x_dd, d_y_dd, d_z_dd, d_psi_dd)."""
+order is AUGMENTED_NAMES (12 plant states, then d_x_dd, d_y_dd, d_z_dd, d_phi_dd, d_theta_dd,
+d_psi_dd)."""
 from __future__ import annotations
 
 import math
@@ -34,14 +35,14 @@ class EstimatorConfig:
 
     measurement_std: per measured state (12) in SI units (what the sensors deliver);
     process_std: per plant state and step (12) for unmodelled effects;
-    disturbance_std: per step random walk of the four disturbances (4) [m/s^2, rad/s^2],
+    disturbance_std: per step random walk of the six disturbances (6) [m/s^2, rad/s^2],
     which sets how fast a new disturbance is picked up."""
     measurement_std: Sequence[float] = DEFAULT_MEASUREMENT_STD
     process_std: Sequence[float] = (1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3)
-    disturbance_std: Sequence[float] = (0.02, 0.02, 0.02, 0.02)
+    disturbance_std: Sequence[float] = (0.02, 0.02, 0.02, 0.02, 0.02, 0.02)
 
     def validated(self) -> "EstimatorConfig":
-        for name, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 4)):
+        for name, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
             v = np.asarray(getattr(self, name), dtype=float)
             if v.shape != (size,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
                 raise ValueError(f"EstimatorConfig.{name} = {getattr(self, name)!r}: "
@@ -50,7 +51,7 @@ class EstimatorConfig:
 
 
 class KalmanDisturbanceEstimator:
-    """Steady-state Kalman filter of [xi; d]; `update(y, u_prev)` returns the estimate (16,)."""
+    """Steady-state Kalman filter of [xi; d]; `update(y, u_prev)` returns the estimate (18,)."""
 
     names = AUGMENTED_NAMES
 
@@ -87,12 +88,12 @@ class KalmanDisturbanceEstimator:
 
     @property
     def estimate(self) -> np.ndarray:
-        """[xi_hat; d_hat] (16,) absolute, inertial frame (copy)."""
+        """[xi_hat; d_hat] (18,) absolute, inertial frame (copy)."""
         return self._s + self.x_eq
 
     def update(self, y: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """One filter step with the measurement y (12,) and the command applied since the last
-        update u_prev (4,) [rad/s]; returns the estimate (16,) absolute, inertial frame."""
+        update u_prev (4,) [rad/s]; returns the estimate (18,) absolute, inertial frame."""
         v, n, n_a = self._v, self.n, self.n_a
         psi = float(y[10])
         c, s = math.cos(psi), math.sin(psi)

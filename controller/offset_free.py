@@ -1,9 +1,10 @@
 """Offset-free pieces around the paper's MPC: the constant-disturbance model, the exact
 steady-state input target, the yaw-frame transform, and a thin `step`-compatible wrapper.
 
-The augmented state is xi_a = [xi (12, the order of STATE_NAMES); d (4)], d = constant
-accelerations on x_dd [m/s^2], y_dd [m/s^2], z_dd [m/s^2] and psi_dd [rad/s^2]. A mass error,
-a steady wind or a yaw-torque bias all appear as such constants; the QP predicts with them and
+The augmented state is xi_a = [xi (12, the order of STATE_NAMES); d (6)], d = constant
+accelerations on x_dd, y_dd, z_dd [m/s^2] (inertial frame) and phi_dd, theta_dd, psi_dd
+[rad/s^2] (body axes). A mass or inertia error, a steady wind or a torque bias all appear as
+such constants; the QP predicts with them and
 pays for the input away from the steady-state target u_s(d), not from hover, so a constant
 disturbance leaves no steady-state error in x, y, z, psi."""
 from __future__ import annotations
@@ -15,9 +16,12 @@ from scipy.linalg import expm
 
 from controller.model import STATE_NAMES, LinearModel
 
-DISTURBANCE_NAMES = ("d_x_dd", "d_y_dd", "d_z_dd", "d_psi_dd")
-DISTURBANCE_UNITS = ("m/s^2", "m/s^2", "m/s^2", "rad/s^2")
-DISTURBANCE_STATES = (1, 3, 5, 11)       # the state derivatives they add to: x_dot, y_dot, z_dot, psi_dot
+# Six, not the four translational + yaw of the issue's prototype: measured on the random flights
+# (cosim.robustness), a roll or pitch torque bias of 0.01 N m left the four-disturbance loop
+# with a standing tilt it read as a horizontal force, and most flights drifted away.
+DISTURBANCE_NAMES = ("d_x_dd", "d_y_dd", "d_z_dd", "d_phi_dd", "d_theta_dd", "d_psi_dd")
+DISTURBANCE_UNITS = ("m/s^2", "m/s^2", "m/s^2", "rad/s^2", "rad/s^2", "rad/s^2")
+DISTURBANCE_STATES = (1, 3, 5, 7, 9, 11)  # the state derivatives they add to: x_dot ... psi_dot
 AUGMENTED_NAMES = STATE_NAMES + DISTURBANCE_NAMES
 REGULATED = (0, 2, 4, 10)
 # pairs of (x-component, y-component) that turn with the yaw frame, in the augmented order
@@ -25,7 +29,7 @@ YAW_PAIRS = ((0, 2), (1, 3), (12, 13))
 
 
 def augment(lin: LinearModel) -> LinearModel:
-    """xi_a(k+1) = [[A, B_d], [0, I]] xi_a(k) + [B; 0] u(k): the hover model with four constant
+    """xi_a(k+1) = [[A, B_d], [0, I]] xi_a(k) + [B; 0] u(k): the hover model with six constant
     disturbances, zero-order hold of the continuous model (eq. 2) with d as held inputs."""
     n, m = lin.B.shape
     nd = len(DISTURBANCE_STATES)
@@ -72,7 +76,7 @@ def wrap_angle(a):
 
 
 def yaw_frame(x: np.ndarray, y_ref: np.ndarray, psi: float) -> tuple[np.ndarray, np.ndarray]:
-    """Pure function: the state x (12 or 16, absolute) and reference y_ref ((4,) or (N, 4)) seen
+    """Pure function: the state x (12 or 18, absolute) and reference y_ref ((4,) or (N, 4)) seen
     from the frame turned by psi about z, with the psi reference moved the short way from psi.
 
     The hover dynamics are invariant under a yaw rotation of x-y: in the frame turned by the
@@ -96,7 +100,7 @@ class LoopController:
     preallocated buffers), calls the wrapped MPC and, for a parametrized offset-free MPC built with
     `u_target` (its exponentials shape the deviation from the input target), adds that target
     u_s - u_eq = input_offset @ (x - x_eq) to the first move. The state passed in is
-    [xi; d_hat] (16) for an augmented MPC, xi (12) otherwise."""
+    [xi; d_hat] (18) for an augmented MPC, xi (12) otherwise."""
 
     def __init__(self, mpc, yaw: bool = True, input_offset: np.ndarray | None = None):
         self.mpc, self.yaw = mpc, yaw

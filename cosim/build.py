@@ -36,7 +36,7 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
                      ) -> ControllerSetup:
     """The 'full' or 'parametrized' MPC of `scenario`: the FMU's parameters with the scenario's
     [model] overrides (a mismatch against [plant] is one line of the scenario), linearised at
-    hover and discretised at tau_s; offset-free, it predicts with the four estimated constant
+    hover and discretised at tau_s; offset-free, it predicts with the six estimated constant
     disturbances and pays for the input away from their steady-state target."""
     if kind not in CONTROLLERS:
         raise ValueError(f"controller = {kind!r}: allowed {', '.join(CONTROLLERS)}")

@@ -94,10 +94,11 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
 
 
 def _disturbances(runs, path: Path) -> Path:
-    """The estimator's four constant-disturbance estimates over time (runs with an estimator)."""
-    names = [("d_x_dd_hat", "d_x_dd [m/s^2]"), ("d_y_dd_hat", "d_y_dd [m/s^2]"),
+    """The estimator's six constant-disturbance estimates over time (runs with an estimator)."""
+    names = [("d_x_dd_hat", "d_x_dd [m/s^2]"), ("d_phi_dd_hat", "d_phi_dd [rad/s^2]"),
+             ("d_y_dd_hat", "d_y_dd [m/s^2]"), ("d_theta_dd_hat", "d_theta_dd [rad/s^2]"),
              ("d_z_dd_hat", "d_z_dd [m/s^2]"), ("d_psi_dd_hat", "d_psi_dd [rad/s^2]")]
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+    fig, axes = plt.subplots(3, 2, figsize=(10, 8), sharex=True)
     for ax, (col, ylab) in zip(axes.ravel(), names):
         for c, tab in runs.items():
             if col in tab:
@@ -107,7 +108,7 @@ def _disturbances(runs, path: Path) -> Path:
     for ax in axes[1]:
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle("Estimated disturbances (constant accelerations, inertial frame)")
+    fig.suptitle("Estimated disturbances: constant accelerations (x, y, z inertial; phi, theta, psi body)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

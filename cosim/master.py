@@ -42,7 +42,7 @@ class RunResult:
     wall_time: float = 0.0
     n_variables: int = 0
     config: dict = field(default_factory=dict)
-    estimate: np.ndarray | None = None   # (n, 16) [xi_hat; d_hat] after the update at t_k, or None
+    estimate: np.ndarray | None = None   # (n, 18) [xi_hat; d_hat] after the update at t_k, or None
 
     def __len__(self) -> int:
         return len(self.t)

@@ -342,7 +342,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if est_kind not in ("kalman", "none"):
         c.fail("estimator.kind", f"= {est_kind!r}: allowed kalman, none")
     est_fields = {}
-    for k, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 4)):
+    for k, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
         if k in est:
             v = est[k]
             if not isinstance(v, list) or len(v) != size:
