@@ -21,7 +21,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from controller.model import LinearModel
-from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment
+from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment, to_virtual
 
 # per-signal standard deviations, in the order of STATE_NAMES
 DEFAULT_MEASUREMENT_STD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01,
@@ -55,8 +55,11 @@ class KalmanDisturbanceEstimator:
 
     names = AUGMENTED_NAMES
 
-    def __init__(self, lin: LinearModel, config: EstimatorConfig | None = None):
+    def __init__(self, lin: LinearModel, config: EstimatorConfig | None = None, virtual_input: bool = False):
+        """virtual_input: predict with nu = to_virtual(u_prev) (the loop's MPC works on nu too),
+        so that the estimator's and the MPC's models agree and d holds only what both miss."""
         self.config = cfg = (config or EstimatorConfig()).validated()
+        self.omega_h = float(lin.u_eq[0]) if virtual_input else None
         self.model = lin_a = augment(lin)
         n_a, m = lin_a.B.shape
         n = lin.A.shape[0]
@@ -99,7 +102,10 @@ class KalmanDisturbanceEstimator:
         c, s = math.cos(psi), math.sin(psi)
         st = self._s
         v[:n_a] = st
-        np.subtract(u_prev, self.u_eq, out=v[n_a:n_a + self.m])
+        if self.omega_h is None:
+            np.subtract(u_prev, self.u_eq, out=v[n_a:n_a + self.m])
+        else:
+            np.subtract(to_virtual(u_prev, self.omega_h), self.u_eq, out=v[n_a:n_a + self.m])
         ym = v[n_a + self.m:]
         np.subtract(y, self.x_eq[:n], out=ym)
         o = n_a + self.m

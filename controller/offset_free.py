@@ -94,16 +94,50 @@ def yaw_frame(x: np.ndarray, y_ref: np.ndarray, psi: float) -> tuple[np.ndarray,
     return xr, yr
 
 
-class LoopController:
-    """`MPC.step`-compatible wrapper for the offset-free loop: optionally turns the state and the
-    reference into the frame of the state's psi (what `yaw_frame` computes, done here in place on
-    preallocated buffers), calls the wrapped MPC and, for a parametrized offset-free MPC built with
-    `u_target` (its exponentials shape the deviation from the input target), adds that target
-    u_s - u_eq = input_offset @ (x - x_eq) to the first move. The state passed in is
-    [xi; d_hat] (18) for an augmented MPC, xi (12) otherwise."""
+def to_virtual(omega, omega_h: float):
+    """Pure function: the virtual rotor command nu = (omega^2 + omega_h^2) / (2 omega_h) [rad/s].
 
-    def __init__(self, mpc, yaw: bool = True, input_offset: np.ndarray | None = None):
-        self.mpc, self.yaw = mpc, yaw
+    Thrust and torques are b omega^2, l b omega^2, d omega^2 per rotor: affine in nu with the
+    slope 2 b omega_h of the hover linearisation, so the hover model's B is exact in nu at any
+    rotor speed (in omega it overstates the torque per rad/s once the rotors slow down).
+    nu = omega at hover."""
+    return (np.square(omega) + omega_h * omega_h) / (2.0 * omega_h)
+
+
+def from_virtual(nu, omega_h: float):
+    """Pure function: the rotor speed omega = sqrt(2 omega_h nu - omega_h^2) of a virtual command."""
+    return np.sqrt(np.maximum(2.0 * omega_h * np.asarray(nu, float) - omega_h * omega_h, 0.0))
+
+
+# the virtual input's rate limits are the rotor's scaled by this: |d omega| = |d nu| omega_h /
+# omega_mean stays inside the rotor's limits down to 0.7 omega_h (the paper scenario's rotors
+# reach 0.7 omega_h after the steps at 40 s) and is tighter above hover
+VIRTUAL_RATE_SCALE = 0.7
+
+
+def virtual_limits(u_min: float, u_max: float, delta_min: float, delta_max: float, omega_h: float
+                   ) -> tuple[float, float, float, float]:
+    """(nu_min, nu_max, delta_nu_min, delta_nu_max) of the rotor limits for the virtual input."""
+    return (float(to_virtual(u_min, omega_h)), float(to_virtual(u_max, omega_h)),
+            VIRTUAL_RATE_SCALE * delta_min, VIRTUAL_RATE_SCALE * delta_max)
+
+
+TARGET_MARGIN = 5.0   # rad/s kept between the input target and the rotor limits
+
+
+class LoopController:
+    """`MPC.step`-compatible wrapper for the offset-free loop, in this order:
+    - yaw: turn the state and reference into the frame of the state's psi (what `yaw_frame`
+      computes, done here in place on preallocated buffers);
+    - input_offset: for a parametrized offset-free MPC built with `u_target` (its exponentials
+      shape the deviation from the input target), add the target u_s - u_eq = input_offset @
+      (x - x_eq) to the first move, the target pulled back inside the rotor range if needed;
+    - omega_h: the MPC works on the virtual input nu (`to_virtual`); return omega (`from_virtual`).
+    The state passed in is [xi; d_hat] (18) for an augmented MPC, xi (12) otherwise."""
+
+    def __init__(self, mpc, yaw: bool = True, input_offset: np.ndarray | None = None,
+                 omega_h: float | None = None):
+        self.mpc, self.yaw, self.omega_h = mpc, yaw, omega_h
         n = mpc.lin.x_eq.shape[0]
         self._pairs = YAW_PAIRS[: 3 if n > 12 else 2]
         self.input_offset = None if input_offset is None else np.asarray(input_offset, float)
@@ -113,15 +147,18 @@ class LoopController:
                 raise ValueError("input_offset: the input target depends on the disturbances only")
         self._x = np.empty(n)
         self._r = np.empty(4)
-        self._rN = np.empty((mpc.N, 4))
-        self._u_prev = mpc.lin.u_eq.copy()
+        self.reset_command()
 
     def __getattr__(self, name):          # config, N, n, n_variables, last, limits ...
         return getattr(self.mpc, name)
 
+    def reset_command(self) -> None:
+        self._v_prev = self.mpc.lin.u_eq.copy()      # the MPC's own input (nu or omega)
+        self._u_prev = self.mpc.lin.u_eq.copy()      # the rotor speeds returned last
+
     def reset(self) -> None:
         self.mpc.reset()
-        self._u_prev = self.mpc.lin.u_eq.copy()
+        self.reset_command()
 
     @property
     def previous_command(self) -> np.ndarray:
@@ -144,17 +181,47 @@ class LoopController:
             return xr, r
         return xr, yaw_frame(xi, y, psi)[1]
 
+    def _target_scale(self, du_s: np.ndarray) -> float:
+        """1, or the factor that brings the input target u_s back inside [u_min, u_max] with a
+        TARGET_MARGIN: a disturbance the rotors cannot hold (too heavy a plant) would otherwise
+        leave the parametrized QP infeasible, since its modes decay to u_s."""
+        mpc = self.mpc
+        hi = mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq
+        lo = mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq
+        k = 1.0
+        for j in range(du_s.shape[0]):
+            v = du_s[j]
+            if v > hi[j]:
+                k = min(k, hi[j] / v)
+            elif v < lo[j]:
+                k = min(k, lo[j] / v)
+        return max(k, 0.0)
+
     def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
-        """Absolute rotor speeds [rad/s] for the (estimated) state xi and reference y_ref."""
+        """Absolute rotor speeds [rad/s] for the (estimated) state xi and reference y_ref;
+        u_prev, if given, is the rotor command applied since the last step [rad/s]."""
         if self.yaw:
             xi, y_ref = self._turn(xi, y_ref)
-        if self.input_offset is None:
-            u = self.mpc.step(xi, y_ref, u_prev)
+        if u_prev is None:
+            vp = self._v_prev
         else:
-            up = self._u_prev if u_prev is None else u_prev
-            u = self.mpc.step(xi, y_ref, up)
-            u = u + self._Md @ xi[12:]      # a new array: never write into what MPC.step returned
+            vp = to_virtual(np.asarray(u_prev, float), self.omega_h) if self.omega_h else u_prev
+        if self.input_offset is None:
+            v = self.mpc.step(xi, y_ref, vp)
+        else:
+            du_s = self._Md @ xi[12:]
+            k = self._target_scale(du_s)
+            if k < 1.0:                    # the target lies outside the rotor range: aim at its edge
+                if xi is not self._x:
+                    self._x[:] = xi
+                    xi = self._x
+                xi[14:] *= k               # d_z, d_phi, d_theta, d_psi: the ones that move the rotors
+                du_s = self._Md @ xi[12:]
+            v = self.mpc.step(xi, y_ref, vp)
+            v = v + du_s                   # a new array: never write into what MPC.step returned
             if self.mpc.last.fallback:    # the QP's bounds hold the shifted move; a fallback may not
-                np.clip(u, self.mpc.u_min, self.mpc.u_max, out=u)
+                np.clip(v, self.mpc.u_min, self.mpc.u_max, out=v)
+        self._v_prev = v
+        u = from_virtual(v, self.omega_h) if self.omega_h else v
         self._u_prev = u
         return u

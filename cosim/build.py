@@ -3,13 +3,13 @@ once there is one, its estimator), and the composition of plant + controller + m
 CLI, the benchmarks, sweeps and tests all call."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-from controller import MPC, LinearModel, QuadrotorModel
+from controller import MPC, LinearModel, QuadrotorModel, rotor_rate_limits
 from controller.estimator import KalmanDisturbanceEstimator
-from controller.offset_free import LoopController, augment, input_target
+from controller.offset_free import LoopController, augment, input_target, virtual_limits
 from cosim.scenario import Scenario
 
 CONTROLLERS = ("full", "parametrized")
@@ -43,6 +43,14 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
     config = scenario.mpc_config(kind, solver)
     model = QuadrotorModel.from_fmu(fmu_path, scenario.model)
     lin = model.discretize(scenario.tau_s)
+    virtual = scenario.virtual_input[kind]
+    omega_h = float(lin.u_eq[0]) if virtual else None
+    if virtual:   # the same rotor limits, expressed on nu (controller.offset_free.to_virtual)
+        d_lo, d_hi = rotor_rate_limits(lin.params, lin.tau_s)
+        lims = virtual_limits(config.u_min, lin.params.omega_max if config.u_max is None else config.u_max,
+                              d_lo if config.delta_min is None else config.delta_min,
+                              d_hi if config.delta_max is None else config.delta_max, omega_h)
+        config = replace(config, u_min=lims[0], u_max=lims[1], delta_min=lims[2], delta_max=lims[3])
     offset = None
     if scenario.offset_free:
         lin_a = augment(lin)
@@ -51,11 +59,11 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
         offset = M if config.parametrization is not None else None   # see build_qp's u_target
     else:
         mpc = MPC(lin, config)
-    est = (KalmanDisturbanceEstimator(lin, scenario.estimator_config()) if scenario.estimator_kind == "kalman"
-           else None)
+    est = (KalmanDisturbanceEstimator(lin, scenario.estimator_config(), virtual_input=virtual)
+           if scenario.estimator_kind == "kalman" else None)
+    wrap = scenario.yaw_frame or offset is not None or virtual
     return ControllerSetup(kind=kind, model=model, lin=lin, mpc=mpc, estimator=est,
-                           controller=LoopController(mpc, scenario.yaw_frame, offset)
-                           if scenario.yaw_frame or offset is not None else mpc)
+                           controller=LoopController(mpc, scenario.yaw_frame, offset, omega_h) if wrap else mpc)
 
 
 def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: str | None = None,

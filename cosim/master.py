@@ -134,6 +134,7 @@ class MasterAlgorithm:
         cfg["delta_min"], cfg["delta_max"], cfg["u_max"] = mpc.delta_min, mpc.delta_max, mpc.u_max
         cfg["estimator"] = sc.estimator_kind
         cfg["offset_free"], cfg["yaw_frame"] = sc.offset_free, sc.yaw_frame
+        cfg["virtual_input"] = getattr(mpc, "omega_h", None) is not None   # limits above are then on nu
         cfg["loss_of_control"] = dataclasses.asdict(lc)
         cfg["measurement_std"] = list(sc.measurement_std) if sc.measurement_std is not None else None
         return RunResult(controller=self.name, scenario=sc, solver=mpc.config.solver, t=t[:m], ref=ref[:m],

@@ -117,6 +117,7 @@ class Scenario:
     estimator: dict = field(default_factory=dict)   # EstimatorConfig fields
     offset_free: bool = False
     yaw_frame: bool = False
+    virtual_input: dict = field(default_factory=lambda: {"full": False, "parametrized": False})
     measurement_std: tuple | None = None  # 12 standard deviations (SI), None: exact measurement
     measurement_seed: int = 0
     loss_of_control: LossOfControl = field(default_factory=LossOfControl)
@@ -177,7 +178,7 @@ class Scenario:
 
 _TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller", "estimator",
         "measurement", "loss_of_control"}
-_CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool}   # the loop around the MPC, both controllers
+_CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": bool}   # the loop around the MPC
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
 _CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
                "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
@@ -370,6 +371,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     def ctl_fields(tab: dict, key: str) -> dict:
         out = {}
         for k, v in tab.items():
+            if k == "virtual_input":
+                continue
             if k not in _CONTROLLER:
                 c.fail(f"{key}.{k}", f"unknown key (allowed: {', '.join(sorted(_CONTROLLER))})")
             v = c.typed(v, _CONTROLLER[k], f"{key}.{k}")
@@ -386,6 +389,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                          if k not in ("parametrization", "full", "parametrized", *_CONTROLLER_LOOP)}, "controller")
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
+    vi_common = c.typed(ctl.get("virtual_input", est_kind == "kalman"), bool, "controller.virtual_input")
+    virtual = {kind: c.typed(ctl.get(kind, {}).get("virtual_input", vi_common), bool, f"controller.{kind}.virtual_input")
+               for kind in ("full", "parametrized")}
     basis = c.table(ctl.get("parametrization", {}), "controller.parametrization")
     c.keys(basis, _BASIS, "controller.parametrization")
     for k, v in basis.items():
@@ -402,7 +408,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
                  parametrization=basis, full_overrides=full_o, parametrized_overrides=par_o,
                  preview=preview, source=source, raw=data, estimator_kind=est_kind, estimator=est_fields,
-                 offset_free=offset_free, yaw_frame=yaw, measurement_std=m_std, measurement_seed=seed,
+                 offset_free=offset_free, yaw_frame=yaw, virtual_input=virtual, measurement_std=m_std, measurement_seed=seed,
                  loss_of_control=lc)
     for kind in ("full", "parametrized"):
         s.mpc_config(kind)  # every controller field checked before anything runs
