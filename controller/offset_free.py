@@ -109,10 +109,12 @@ def from_virtual(nu, omega_h: float):
     return np.sqrt(np.maximum(2.0 * omega_h * np.asarray(nu, float) - omega_h * omega_h, 0.0))
 
 
-# the virtual input's rate limits are the rotor's scaled by this: |d omega| = |d nu| omega_h /
-# omega_mean stays inside the rotor's limits down to 0.7 omega_h (the paper scenario's rotors
-# reach 0.7 omega_h after the steps at 40 s) and is tighter above hover
-VIRTUAL_RATE_SCALE = 0.7
+# The virtual input's rate limits are the rotor's scaled by this: |d omega| = |d nu| omega_h /
+# omega_mean stays inside the rotor's limits down to 0.8 omega_h and is tighter above hover.
+# Measured on the paper scenario (full MPC): 0.8 keeps d omega within [-22.6, 10.9] rad/s per
+# step (limits -22.7, 12.8) with |psi| <= 0.89 deg; 1.0 lets d omega reach -30.4 rad/s; 0.7
+# starves the yaw (|psi| 1.21 deg).
+VIRTUAL_RATE_SCALE = 0.8
 
 
 def virtual_limits(u_min: float, u_max: float, delta_min: float, delta_max: float, omega_h: float
