@@ -168,6 +168,8 @@ def test_interrupted_run_leaves_readable_partial_results(fmu_path, paper, tmp_pa
 def test_plant_error_part_way_keeps_results_and_says_why(fmu_path, paper, tmp_path, capsys):
     f = tmp_path / "flip.toml"
     f.write_text(BASE.replace("2.0", "6.0") + textwrap.dedent("""
+        [loss_of_control]
+        attitude_deg = 89.0   # let it flip into the plant's Euler singularity (the default 60 deg stops it earlier)
         [[disturbance]]
         kind = "torque"
         axis = "theta"
@@ -194,7 +196,7 @@ def test_cli_run_writes_csv_summary_and_five_figures(fmu_path, tmp_path, capsys)
     assert cli.main(["run", str(f), "--out", str(out), "--fmu", str(fmu_path), "--quiet"]) == 0
     names = {p.name for p in out.iterdir()}
     assert {"full.csv", "parametrized.csv", "summary.json", "fig2a_xy.png", "fig2b_z_psi.png", "fig3_angles.png",
-            "fig4_solve_time.png", "fig5_rotors.png"} <= names
+            "fig4_solve_time.png", "fig5_rotors.png", "fig6_disturbances.png"} <= names
     header = (out / "full.csv").read_text().splitlines()[0]
     assert header.startswith("time [s],x_ref [m],y_ref [m],z_ref [m],psi_ref [rad],x [m],x_dot [m/s]")
     summary = json.loads((out / "summary.json").read_text())
@@ -203,7 +205,7 @@ def test_cli_run_writes_csv_summary_and_five_figures(fmu_path, tmp_path, capsys)
     for p in out.glob("*.png"):
         p.unlink()
     assert cli.main(["plot", str(out)]) == 0
-    assert len(list(out.glob("fig*.png"))) == 5
+    assert len(list(out.glob("fig*.png"))) == 6   # a new scenario has the Kalman filter: fig6_disturbances too
 
 
 def test_cli_help_for_every_subcommand(capsys):
