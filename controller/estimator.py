@@ -80,6 +80,8 @@ class KalmanDisturbanceEstimator:
         self.x_eq, self.u_eq = lin_a.x_eq, lin_a.u_eq
         self.n, self.n_a, self.m = n, n_a, m
         self._v = np.zeros(n_a + m + n)
+        self._x_eq_list = lin_a.x_eq[:n].tolist()
+        self._u_eq_list = lin_a.u_eq.tolist()
         self._s = np.zeros(n_a)
         self.reset()
 
@@ -96,27 +98,35 @@ class KalmanDisturbanceEstimator:
 
     def update(self, y: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """One filter step with the measurement y (12,) and the command applied since the last
-        update u_prev (4,) [rad/s]; returns the estimate (18,) absolute, inertial frame."""
-        v, n, n_a = self._v, self.n, self.n_a
-        psi = float(y[10])
+        update u_prev (4,) [rad/s]; returns the estimate (18,) absolute, inertial frame.
+        (Plain floats for the few rotations and the input map: cheaper than numpy on 2-vectors.)"""
+        n, n_a, m = self.n, self.n_a, self.m
+        yl = y.tolist()
+        psi = yl[10]
         c, s = math.cos(psi), math.sin(psi)
-        st = self._s
-        v[:n_a] = st
-        if self.omega_h is None:
-            np.subtract(u_prev, self.u_eq, out=v[n_a:n_a + self.m])
-        else:
-            np.subtract(to_virtual(u_prev, self.omega_h), self.u_eq, out=v[n_a:n_a + self.m])
-        ym = v[n_a + self.m:]
-        np.subtract(y, self.x_eq[:n], out=ym)
-        o = n_a + self.m
+        sl = self._s.tolist()
+        for k, e in enumerate(self._x_eq_list):
+            yl[k] -= e
         for i, j in YAW_PAIRS:                 # into the frame turned by the measured psi
-            a, b = st[i], st[j]
-            v[i], v[j] = c * a + s * b, -s * a + c * b
+            a, b = sl[i], sl[j]
+            sl[i], sl[j] = c * a + s * b, -s * a + c * b
             if j < n:
-                a, b = ym[i], ym[j]
-                v[o + i], v[o + j] = c * a + s * b, -s * a + c * b
+                a, b = yl[i], yl[j]
+                yl[i], yl[j] = c * a + s * b, -s * a + c * b
+        ul = u_prev.tolist() if isinstance(u_prev, np.ndarray) else [float(q) for q in u_prev]
+        if self.omega_h is None:
+            dul = [q - e for q, e in zip(ul, self._u_eq_list)]
+        else:                                  # to_virtual, minus u_eq
+            h = self.omega_h
+            dul = [(q * q + h * h) / (2.0 * h) - e for q, e in zip(ul, self._u_eq_list)]
+        v = self._v
+        v[:n_a] = sl
+        v[n_a:n_a + m] = dul
+        v[n_a + m:] = yl
+        st = self._s
         np.dot(self._W, v, out=st)
-        for i, j in YAW_PAIRS:                 # back to the inertial frame
-            a, b = st[i], st[j]
-            st[i], st[j] = c * a - s * b, s * a + c * b
+        a0, b0, a1, b1, a2, b2 = st[0], st[2], st[1], st[3], st[12], st[13]
+        st[0], st[2] = c * a0 - s * b0, s * a0 + c * b0      # back to the inertial frame (YAW_PAIRS)
+        st[1], st[3] = c * a1 - s * b1, s * a1 + c * b1
+        st[12], st[13] = c * a2 - s * b2, s * a2 + c * b2
         return st + self.x_eq

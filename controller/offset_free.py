@@ -149,6 +149,8 @@ class LoopController:
                 raise ValueError("input_offset: the input target depends on the disturbances only")
         self._x = np.empty(n)
         self._r = np.empty(4)
+        self._t_hi = (mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq).tolist()
+        self._t_lo = (mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq).tolist()
         self.reset_command()
 
     def __getattr__(self, name):          # config, N, n, n_variables, last, limits ...
@@ -187,16 +189,12 @@ class LoopController:
         """1, or the factor that brings the input target u_s back inside [u_min, u_max] with a
         TARGET_MARGIN: a disturbance the rotors cannot hold (too heavy a plant) would otherwise
         leave the parametrized QP infeasible, since its modes decay to u_s."""
-        mpc = self.mpc
-        hi = mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq
-        lo = mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq
         k = 1.0
-        for j in range(du_s.shape[0]):
-            v = du_s[j]
-            if v > hi[j]:
-                k = min(k, hi[j] / v)
-            elif v < lo[j]:
-                k = min(k, lo[j] / v)
+        for v, lo, hi in zip(du_s.tolist(), self._t_lo, self._t_hi):
+            if v > hi:
+                k = min(k, hi / v)
+            elif v < lo:
+                k = min(k, lo / v)
         return max(k, 0.0)
 
     def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
@@ -224,6 +222,10 @@ class LoopController:
             if self.mpc.last.fallback:    # the QP's bounds hold the shifted move; a fallback may not
                 np.clip(v, self.mpc.u_min, self.mpc.u_max, out=v)
         self._v_prev = v
-        u = from_virtual(v, self.omega_h) if self.omega_h else v
+        if self.omega_h:                   # from_virtual on 4 floats
+            h = self.omega_h
+            u = np.array([math.sqrt(max(2.0 * h * q - h * h, 0.0)) for q in v.tolist()])
+        else:
+            u = v
         self._u_prev = u
         return u

@@ -150,6 +150,6 @@ def format_counts(c: dict) -> str:
         f"({c['beyond_angle_box_lost']} stopped as lost, {c['constraint_violations_beyond_box']} above 5.05 deg)",
         f"within both: {c['inside']} flights, {c['inside_lost']} stopped as lost, {c['constraint_violations']} above "
         f"5.05 deg; worst steady-state error "
-        f"(last {FINAL_WINDOW_S:g} s) {'n/a' if w is None else f'{w:.4f} m'}, median "
+        f"(largest |x|, |y|, |z| error over the last {FINAL_WINDOW_S:g} s of the flight; a 20 s flight with 20 m steps may still be moving) {'n/a' if w is None else f'{w:.4f} m'}, median "
         f"{'n/a' if med is None else f'{med:.4f} m'}",
     ])

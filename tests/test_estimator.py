@@ -223,6 +223,8 @@ def test_yaw_then_x_step_settles_in_both_controllers(fmu_path):
     sc, runs = _fly(fmu_path, "yaw")
     for kind, r in runs.items():
         late = r.t >= 25.0                             # 10 s after the x step at 15 s
+        print(f"{kind}: from 25 s max |y| {np.abs(r.x[late, 2]).max():.4f} m, |x - 5| "
+              f"{np.abs(r.x[late, 0] - 5).max():.4f} m")
         assert np.abs(r.x[late, 2]).max() <= 0.02, kind
         assert np.abs(r.x[late, 0] - 5).max() <= 0.02, kind
         assert abs(r.x[-1, 10] - 0.5) < 0.01
@@ -249,6 +251,7 @@ def test_psi_reference_across_pi_turns_the_short_way(fmu_path, tmp_path):
         """)
     r = run_scenario(fmu_path, load_scenario(f), "parametrized")
     turned = np.abs(r.x[:, 10] - 3.1).max()
+    print(f"psi reference 3.1 -> -3.1 rad: the vehicle turned {turned:.3f} rad")
     assert r.completed and turned <= 0.2, turned
     assert abs(wrap_angle(r.x[-1, 10] + 3.1)) < 0.01   # ends at -3.1 rad, the same heading as 3.18
 
