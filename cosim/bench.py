@@ -18,6 +18,7 @@ from typing import Callable
 import numpy as np
 
 from controller import MPC
+from controller.offset_free import from_virtual, to_virtual
 from cosim.build import build_controller, run_scenario
 from cosim.master import RunResult
 from cosim.results import timing_stats, versions
@@ -127,10 +128,12 @@ def cvxpy_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray) -> dict:
         return {"case": "CVXPY + OSQP, full QP (typical formulation)", "controller": "full", "solver": "cvxpy/osqp",
                 "mode": "not run: pip install 'quadmpc[bench]'"}
     c = CvxpyFullMPC(mpc)
+    h = getattr(mpc, "omega_h", None)   # a controller on the virtual input nu: the same QP in nu
     times, diffs, fails = [], [], 0
     for k in idx:
         up = ref_run.u[k - 1] if k > 0 else mpc.lin.u_eq
-        u, dt, ok = c.step(ref_run.x[k], ref_run.ref[k], up)
+        u, dt, ok = c.step(ref_run.x[k], ref_run.ref[k], to_virtual(up, h) if h else up)
+        u = from_virtual(u, h) if h else u
         times.append(dt)
         fails += not ok
         diffs.append(float(np.max(np.abs(u - ref_run.u[k]))))
@@ -221,10 +224,10 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
             extra.append(("osqp", "OSQP (rescaled), full QP"))
         for solver, label in extra:
             log(f"replayed QPs: {kind} MPC with {solver} ...")
-            m = build_controller(sc, kind, fmu_path, solver).mpc
+            m = build_controller(sc, kind, fmu_path, solver).controller  # takes and returns rotor speeds
             rows.append(replay_row(m, ref, idx, f"ours: {kind} MPC, {label}", kind))
     log("replayed QPs: CVXPY full QP ...")
-    m_full = build_controller(sc, "full", fmu_path).mpc
+    m_full = build_controller(sc, "full", fmu_path).controller
     idx = np.unique(np.linspace(0, len(ref_runs["full"]) - 1, max(6, n_replay // 3)).astype(int))
     rows.append(cvxpy_row(m_full, ref_runs["full"], idx))
 

@@ -105,7 +105,7 @@ def _disturbances(runs, path: Path) -> Path:
                 ax.plot(tab["time"], tab[col], color=COLORS[c], lw=1.0, label=LABELS[c])
         ax.set_ylabel(ylab)
         ax.grid(True, alpha=0.3)
-    for ax in axes[1]:
+    for ax in axes[-1]:
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Estimated disturbances: constant accelerations (x, y, z inertial; phi, theta, psi body)")
