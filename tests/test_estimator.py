@@ -12,7 +12,8 @@ import pytest
 from controller import MPC, MPCConfig
 from controller.estimator import EstimatorConfig, KalmanDisturbanceEstimator
 from controller.offset_free import (AUGMENTED_NAMES, DISTURBANCE_STATES, LoopController, augment,
-                                    input_target, wrap_angle, yaw_frame)
+                                    from_virtual, input_target, to_virtual, virtual_limits, wrap_angle,
+                                    yaw_frame)
 from cosim import cli
 from cosim.build import run_scenario
 from cosim.figures import plot_results
@@ -112,6 +113,19 @@ def test_yaw_frame_is_a_rotation_and_wraps_the_short_way():
     rN = np.tile(r, (5, 1))
     _, rrN = yaw_frame(x, rN, 3.1)
     assert np.allclose(rrN, rr) and r[3] == -3.1
+
+
+def test_virtual_input_makes_thrust_exactly_affine(model):
+    p = model.params
+    h = p.omega_hover
+    omega = np.array([0.0, 120.0, h, 249.0])
+    nu = to_virtual(omega, h)
+    assert np.allclose(from_virtual(nu, h), omega, atol=1e-9) and to_virtual(h, h) == pytest.approx(h)
+    # b omega^2 = b omega_h^2 + 2 b omega_h (nu - omega_h): the hover slope, exactly, at any speed
+    assert np.allclose(p.b * omega ** 2, p.b * h ** 2 + 2 * p.b * h * (nu - h), rtol=1e-12)
+    lo, hi, dlo, dhi = virtual_limits(0.0, 250.0, -22.7, 12.8, h)
+    assert from_virtual(lo, h) == pytest.approx(0.0, abs=1e-6) and from_virtual(hi, h) == pytest.approx(250.0)
+    assert dlo < 0 < dhi and abs(dlo) < 22.7
 
 
 @pytest.mark.parametrize("kind", ["full", "parametrized"])
@@ -256,9 +270,18 @@ def test_psi_reference_across_pi_turns_the_short_way(fmu_path, tmp_path):
     assert abs(wrap_angle(r.x[-1, 10] + 3.1)) < 0.01   # ends at -3.1 rad, the same heading as 3.18
 
 
-def test_paper_scenario_has_no_estimator(paper_runs):
+def test_paper_scenario_has_no_estimator_and_no_back_off(paper_runs, model):
+    from controller import rotor_rate_limits
+
     r = paper_runs["parametrized"]
     assert r.estimate is None and r.config["estimator"] == "none" and not r.config["offset_free"]
+    assert not r.config["virtual_input"] and not r.config["yaw_frame"]     # the paper's loop as it was
+    f = paper_runs["full"]
+    assert f.config["virtual_input"] and f.config["angle_backoff_deg"] == 0.0
+    assert np.degrees(np.abs(f.x[:, [6, 8]])).max() <= 5.05
+    du = np.diff(f.u, axis=0)                       # the rotor's own rate limits hold in omega
+    lo, hi = rotor_rate_limits(model.params, 0.05)
+    assert lo <= du.min() and du.max() <= hi, (du.min(), du.max(), lo, hi)
 
 
 def test_loss_of_control_stops_the_run_and_says_why(fmu_path, tmp_path, capsys):
