@@ -170,20 +170,21 @@ class LoopController:
         return self._u_prev.copy()
 
     def _turn(self, xi, y_ref):
-        xr = self._x
-        xr[:] = xi
-        psi = float(xr[10])
+        """`yaw_frame` into the preallocated buffers (plain floats: cheaper than numpy scalars)."""
+        xl = xi.tolist() if isinstance(xi, np.ndarray) else [float(q) for q in xi]
+        psi = xl[10]
         c, s = math.cos(psi), math.sin(psi)
         for i, j in self._pairs:
-            a, b = xr[i], xr[j]
-            xr[i], xr[j] = c * a + s * b, -s * a + c * b
-        y = np.asarray(y_ref, dtype=float)
+            a, b = xl[i], xl[j]
+            xl[i], xl[j] = c * a + s * b, -s * a + c * b
+        xr = self._x
+        xr[:] = xl
+        y = y_ref if isinstance(y_ref, np.ndarray) else np.asarray(y_ref, dtype=float)
         if y.shape == (4,):
-            r = self._r
-            rx, ry, rpsi = float(y[0]), float(y[1]), float(y[3])
-            r[0], r[1], r[2] = c * rx + s * ry, -s * rx + c * ry, y[2]
-            r[3] = psi + (rpsi - psi + math.pi) % (2 * math.pi) - math.pi
-            return xr, r
+            rx, ry, rz, rpsi = y.tolist()
+            self._r[:] = (c * rx + s * ry, -s * rx + c * ry, rz,
+                          psi + (rpsi - psi + math.pi) % (2 * math.pi) - math.pi)
+            return xr, self._r
         return xr, yaw_frame(xi, y, psi)[1]
 
     def _target_scale(self, du_s: np.ndarray) -> float:
@@ -225,7 +226,8 @@ class LoopController:
         self._v_prev = v
         if self.omega_h:                   # from_virtual on 4 floats
             h = self.omega_h
-            u = np.array([math.sqrt(max(2.0 * h * q - h * h, 0.0)) for q in v.tolist()])
+            hh = h * h
+            u = np.array([math.sqrt(max(2.0 * h * q - hh, 0.0)) for q in v.tolist()])
         else:
             u = v
         self._u_prev = u
