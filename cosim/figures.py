@@ -119,7 +119,7 @@ def _disturbances(runs, path: Path) -> Path:
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Estimated disturbances: constant accelerations (x, y, z inertial; phi, theta, psi body)")
-    fig.tight_layout()
+    _layout(fig, 3, title_on_top=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
