@@ -162,7 +162,9 @@ class MPC:
     (`previous_command`; `reset()` returns it to hover). `qp` is the QP the solver was given:
     built by `build_qp`, then without its implied constant rows (`reduce_rows`)."""
 
-    def __init__(self, lin: LinearModel, config: MPCConfig | None = None):
+    def __init__(self, lin: LinearModel, config: MPCConfig | None = None, u_target: np.ndarray | None = None):
+        """`lin` may be the disturbance-augmented model of controller.offset_free (then the state
+        passed to `step` is [xi; d_hat]) with `u_target` its steady-state input map (input_target)."""
         self.config = cfg = (config or MPCConfig()).validated()
         self.lin = lin
         p = lin.params
@@ -184,7 +186,7 @@ class MPC:
             lin.A, lin.B, lin.x_eq, lin.u_eq, N, _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u),
             self.C_r, self.C_c, np.full(2, -lim), np.full(2, lim), np.full(m, cfg.u_min), np.full(m, u_max),
             np.full(m, self.delta_min), np.full(m, self.delta_max), P=self.P, soft=cfg.soft_constraints,
-            slack_linear=cfg.slack_weight)
+            slack_linear=cfg.slack_weight, u_target=u_target)
         _check_hessian(qp.H, cfg)
         self.qp: QPData = reduce_rows(qp) if cfg.remove_redundant_rows else qp
         self.solver = make_solver(cfg.solver, **cfg.solver_options)

@@ -62,8 +62,16 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
              Q_y: np.ndarray, Q_u: np.ndarray, C_r: np.ndarray, C_c: np.ndarray,
              y_c_min: np.ndarray, y_c_max: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
              delta_min: np.ndarray, delta_max: np.ndarray, P: np.ndarray | None = None,
-             soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2) -> QPData:
-    """Assemble the constant matrices of the condensed QP (full when P is None)."""
+             soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2,
+             u_target: np.ndarray | None = None) -> QPData:
+    """Assemble the constant matrices of the condensed QP (full when P is None).
+
+    `u_target` (m x n), optional: the offset-free input target u_s - u_eq = u_target @ dxi of a
+    disturbance-augmented state. The input cost is paid on v - u_s instead of v; the
+    parametrized QP's exponentials then shape the deviation from u_s, v = P p + 1 (x) u_s (eq. 22
+    with u_s for u_eq: the modes decay to the target, not to hover), and the caller adds u_s to
+    the first move (controller.offset_free.LoopController). Fd and G gain the columns of d; H
+    and A are unchanged."""
     n, m = B.shape
     n_r, n_c = C_r.shape[0], C_c.shape[0]
     Nm = N * m
@@ -85,6 +93,10 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     F[:, :n] *= 2.0
     np.multiply(QCrPsi.T, -2.0, out=F[:, n:])
     del QCrPsi
+    if u_target is not None:
+        # sum_i (v_i - u_s)' Q_u (v_i - u_s): the eq. 10 input term moved to the target u_s
+        u_target = np.asarray(u_target, float)
+        F[:, :n] -= 2.0 * np.tile(Q_u @ u_target, (N, 1))
     # eq. 13 (F3) vanishes: the input reference is u_eq (erratum of eq. 7) and v = u - u_eq.
     y_eq = np.tile(C_r @ x_eq, N)
     f_const = -(F[:, n:] @ y_eq)   # F2 (y_ref - y_eq) = F2 y_ref - F2 y_eq
@@ -101,6 +113,13 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     # eq. 20: u_min <= u(k+i) <= u_max
     v_lb, v_ub = np.tile(u_min - u_eq, N), np.tile(u_max - u_eq, N)
 
+    G_bound = np.zeros((Nm, n + m))
+    if P is not None and u_target is not None:               # v = P z + S dxi, S = 1 (x) u_target
+        S_t = np.tile(u_target, (N, 1))
+        F[:, :n] += H @ S_t                                  # 1/2 v'Hv: the cross term z'P'H S dxi
+        G_ang[:, :n] -= A_ang @ S_t
+        G_rate[:m, :n] -= u_target                           # D S: only the first move differs
+        G_bound[:, :n] = -S_t
     if P is None:                                            # v = z_u: no products with an identity
         n_z_u = Nm
         Hz, Fz, fz_c = H, F, f_const
@@ -118,7 +137,7 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
         A_ang_z = A_ang @ P
         D_z = P.copy()
         D_z[m:] -= P[:-m]
-        rows_A, rows_G = [D_z, P], [G_rate, np.zeros((Nm, n + m))]   # input bounds become rows of A_r
+        rows_A, rows_G = [D_z, P], [G_rate, G_bound]         # input bounds become rows of A_r
         lo, hi = [lo_rate, v_lb], [hi_rate, v_ub]
         z_lb, z_ub = np.full(n_z_u, -INF), np.full(n_z_u, INF)
     n_ang = N * n_c

@@ -3,11 +3,13 @@ once there is one, its estimator), and the composition of plant + controller + m
 CLI, the benchmarks, sweeps and tests all call."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-from controller import MPC, LinearModel, QuadrotorModel
+from controller import MPC, LinearModel, QuadrotorModel, rotor_rate_limits
+from controller.estimator import KalmanDisturbanceEstimator
+from controller.offset_free import LoopController, augment, input_target, virtual_limits
 from cosim.scenario import Scenario
 
 CONTROLLERS = ("full", "parametrized")
@@ -15,26 +17,53 @@ CONTROLLERS = ("full", "parametrized")
 
 @dataclass
 class ControllerSetup:
-    """What `build_controller` made: the controller's model of the plant, its linearisation
-    and the MPC around it (the estimator joins here)."""
+    """What `build_controller` made: the controller's model of the plant, its (12-state)
+    linearisation, the MPC (on the disturbance-augmented model when offset-free), the estimator
+    (or None) and `controller`, what the loop calls: the MPC or its yaw-frame wrapper."""
     kind: str
     model: QuadrotorModel
     lin: LinearModel
     mpc: MPC
-    estimator: object | None = None
+    estimator: KalmanDisturbanceEstimator | None = None
+    controller: object | None = None
+
+    def __post_init__(self):
+        if self.controller is None:
+            self.controller = self.mpc
 
 
 def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver: str | None = None
                      ) -> ControllerSetup:
     """The 'full' or 'parametrized' MPC of `scenario`: the FMU's parameters with the scenario's
     [model] overrides (a mismatch against [plant] is one line of the scenario), linearised at
-    hover and discretised at tau_s."""
+    hover and discretised at tau_s; offset-free, it predicts with the six estimated constant
+    disturbances and pays for the input away from their steady-state target."""
     if kind not in CONTROLLERS:
         raise ValueError(f"controller = {kind!r}: allowed {', '.join(CONTROLLERS)}")
     config = scenario.mpc_config(kind, solver)
     model = QuadrotorModel.from_fmu(fmu_path, scenario.model)
     lin = model.discretize(scenario.tau_s)
-    return ControllerSetup(kind=kind, model=model, lin=lin, mpc=MPC(lin, config))
+    virtual = scenario.virtual_input[kind]
+    omega_h = float(lin.u_eq[0]) if virtual else None
+    if virtual:   # the same rotor limits, expressed on nu (controller.offset_free.to_virtual)
+        d_lo, d_hi = rotor_rate_limits(lin.params, lin.tau_s)
+        lims = virtual_limits(config.u_min, lin.params.omega_max if config.u_max is None else config.u_max,
+                              d_lo if config.delta_min is None else config.delta_min,
+                              d_hi if config.delta_max is None else config.delta_max, omega_h)
+        config = replace(config, u_min=lims[0], u_max=lims[1], delta_min=lims[2], delta_max=lims[3])
+    offset = None
+    if scenario.offset_free:
+        lin_a = augment(lin)
+        M = input_target(lin_a)
+        mpc = MPC(lin_a, config, u_target=M)
+        offset = M if config.parametrization is not None else None   # see build_qp's u_target
+    else:
+        mpc = MPC(lin, config)
+    est = (KalmanDisturbanceEstimator(lin, scenario.estimator_config(), virtual_input=virtual)
+           if scenario.estimator_kind == "kalman" else None)
+    wrap = scenario.yaw_frame or offset is not None or virtual
+    return ControllerSetup(kind=kind, model=model, lin=lin, mpc=mpc, estimator=est,
+                           controller=LoopController(mpc, scenario.yaw_frame, offset, omega_h) if wrap else mpc)
 
 
 def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: str | None = None,
@@ -45,5 +74,5 @@ def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: st
 
     setup = build_controller(scenario, kind, fmu_path, solver)
     with Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
-        return MasterAlgorithm(plant, setup.mpc, scenario, name=kind, estimator=setup.estimator,
+        return MasterAlgorithm(plant, setup.controller, scenario, name=kind, estimator=setup.estimator,
                                progress=progress).run()
