@@ -47,11 +47,13 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
     out = Path(out)
     names, rows = read_rows(out / "sweep.csv")
     plan = out / "sweep.json"
+    title = out.name
     if plan.is_file():  # the current sweep's points only, should the table hold others too
         meta = json.loads(plan.read_text())
         ids = {p["id"] for p in meta["points"]}
         rows = [r for r in rows if r["id"] in ids]
         map_metrics = map_metrics or meta.get("maps")
+        title = meta.get("name", title)
     map_metrics = map_metrics or DEFAULT_MAPS
     axes = _axes_of(names)
     num = [a for a in axes if _numeric(rows, a)]
@@ -64,7 +66,7 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     metrics = [m for m in line_metrics if m in names and m not in TIMING_NAMES]
     if num and metrics:
-        fig, grid = plt.subplots(len(metrics), len(num), figsize=(4.2 * len(num), 2.3 * len(metrics)),
+        fig, grid = plt.subplots(len(metrics), len(num), figsize=(max(6.5, 4.2 * len(num)), 2.3 * len(metrics)),
                                  squeeze=False, sharex="col")
         for j, a in enumerate(num):
             for i, m in enumerate(metrics):
@@ -90,7 +92,7 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
                 if i == len(metrics) - 1:
                     ax.set_xlabel(a)
         grid[0][0].legend(fontsize=7)
-        fig.suptitle(f"sweep {out.name}: {len(rows)} points, mean over the other axes as lines", fontsize=10)
+        fig.suptitle(f"sweep {title}: {len(rows)} points, mean over the other axes as lines", fontsize=10)
         fig.tight_layout()
         p = figdir / "metrics_vs_axes.png"
         fig.savefig(p, dpi=90)

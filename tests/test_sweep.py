@@ -152,6 +152,8 @@ def test_shipped_examples():
     sw = load_sweep("mass_wind")
     assert [len(a.values) for a in sw.axes] == [3, 3, 2] and len(sw.points) == 18
     assert {p.data["disturbance"][0]["amplitude"] for p in sw.points} == {0.0, 0.1, 0.2}
+    sw = load_sweep("mass_estimator")
+    assert len(sw.points) == 12 and {p.data["estimator"]["kind"] for p in sw.points} == {"none", "kalman"}
     sw = load_sweep("beta_horizon")
     assert len(sw.points) == 12 and {p.controller for p in sw.points} == {"parametrized"}
     assert sw.maps == ("overshoot_x", "settling_time_x", "max_abs_theta_deg")
