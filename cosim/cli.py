@@ -318,7 +318,7 @@ def _cmd_sweep(args) -> int:
     import shlex
 
     from cosim.interrupts import EXIT_STATUS, received
-    from cosim.sweep import Progress, run_many, write_plan
+    from cosim.sweep import Progress, check_same_plant, run_many, write_plan
     from cosim.sweepfile import SweepError, load_sweep
     from cosim.sweeptable import TableError, check_table, finished_ids, read_rows
 
@@ -339,7 +339,8 @@ def _cmd_sweep(args) -> int:
     timeout = args.timeout or sw.timeout or DEFAULT_POINT_TIMEOUT
     try:
         check_table(table, sw.axis_keys)
-    except TableError as exc:
+        check_same_plant(out, fmu_path)
+    except (TableError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     write_plan(sw, out, fmu_path)
     quiet = args.quiet or not sys.stderr.isatty()

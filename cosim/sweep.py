@@ -372,11 +372,36 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
     return stats
 
 
+def fmu_digest(fmu_path: str | Path) -> str:
+    """SHA-256 of the FMU file: rows of one table must come from one plant."""
+    import hashlib
+
+    return hashlib.sha256(Path(fmu_path).read_bytes()).hexdigest()
+
+
+def check_same_plant(out: Path, fmu_path: Path) -> None:
+    """Refuse to add rows to OUT/sweep.csv flown on another FMU than its existing rows (the
+    point ids hash the settings, not the plant): ValueError naming both."""
+    plan, table = out / "sweep.json", out / "sweep.csv"
+    if not (plan.is_file() and table.is_file() and table.stat().st_size):
+        return
+    try:
+        before = json.loads(plan.read_text()).get("fmu_sha256")
+    except (OSError, ValueError):
+        return
+    if before and before != fmu_digest(fmu_path):
+        raise ValueError(f"{table} holds rows flown on another FMU (sha256 {before[:12]}, now "
+                         f"{fmu_digest(fmu_path)[:12]} from {fmu_path}): choose another --out to fly this one")
+
+
 def write_plan(sweep: Sweep, out: Path, fmu_path: Path) -> Path:
-    """OUT/sweep.json: the sweep file, its axes and every point's id and settings."""
+    """OUT/sweep.json: the sweep file, its axes, every point's id and settings, the FMU (and its
+    hash) and the versions it ran with."""
+    from cosim.results import versions
+
     out.mkdir(parents=True, exist_ok=True)
     plan = {"name": sweep.name, "description": sweep.description, "source": sweep.source, "fmu": str(fmu_path),
-            "maps": list(sweep.maps),
+            "fmu_sha256": fmu_digest(fmu_path), "versions": versions("daqp"), "maps": list(sweep.maps),
             "axes": [{"key": a.key, "values": list(a.values), "group": a.group} for a in sweep.axes],
             "points": [{"index": p.index, "id": p.id, "controller": p.controller, "settings": p.settings}
                        for p in sweep.points]}

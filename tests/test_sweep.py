@@ -15,7 +15,7 @@ import pytest
 
 from cosim import sweepworker
 from cosim.compare import compare_sweeps
-from cosim.sweep import run_many
+from cosim.sweep import check_same_plant, run_many
 from cosim.sweepfile import SweepError, load_sweep, parse_sweep
 from cosim.sweeptable import TableWriter, read_rows
 
@@ -278,6 +278,10 @@ def test_ctrl_c_keeps_the_table_and_the_rerun_resumes(fmu_path, tmp_path):
     assert "skipped 2 of 6 points" in res.stdout
     ids = [r["id"] for r in raw_rows(table)]
     assert sorted(ids) == sorted(p.id for p in sw.points)      # each point exactly once
+    other = tmp_path / "other.fmu"                              # the same table, another plant: refused
+    other.write_bytes(Path(fmu_path).read_bytes() + b"\0")
+    with pytest.raises(ValueError, match="rows flown on another FMU"):
+        check_same_plant(out, other)
 
 
 # ---------------------------------------------------------------- tables, compare, figures
