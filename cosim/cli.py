@@ -542,11 +542,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("dir", help="a directory written by quadmpc run")
     pl.set_defaults(func=_cmd_plot)
 
-    c = sub.add_parser("compare", help="compare two result directories, CSVs or sweep tables (exit 0 agree, 1 differ, 2 unusable)",
+    c = sub.add_parser("compare", help="compare two result directories, CSVs or sweep tables "
+                       "(exit 0 agree, 1 differ, 2 unusable)",
                        description="Per signal the largest |A - B| and when it occurs, the differences of the "
                                    "summary metrics, optionally a figure overlaying both. Two sweep tables "
                                    "(sweep.csv or their directories) are matched point by point by id: changed "
-                                   "status or metrics. Timing columns are not compared. Exit status: 0 within tolerance, 1 differ, 2 unusable input.")
+                                   "status or metrics. Timing columns are not compared. Exit status: 0 within "
+                                   "tolerance, 1 differ, 2 unusable input.")
     c.add_argument("a", help="result directory or CSV (A)")
     c.add_argument("b", help="result directory or CSV (B); with --update-baseline, the baseline directory")
     c.add_argument("--atol", type=float, default=1e-9, help="absolute tolerance (default: %(default)g)")
