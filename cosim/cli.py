@@ -263,6 +263,10 @@ def _cmd_compare(args) -> int:
 
     a, b = Path(args.a), Path(args.b)
     if not args.update_baseline and is_sweep_table(a) and is_sweep_table(b):
+        _tolerance(args.atol, "--atol")
+        _tolerance(args.rtol, "--rtol")
+        if args.tol or args.figure:
+            raise UsageError("--tol and --figure apply to runs, not to sweep tables (use --atol, --rtol)")
         return _compare_sweep_tables(a, b, args)
     if args.update_baseline:
         if not a.is_dir():

@@ -317,6 +317,8 @@ def test_compare_two_sweep_tables(tmp_path):
     assert main(["compare", str(a), str(a)]) == 0
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 1
     assert main(["compare", str(a), str(b), "--atol", "0.02"]) == 0
+    assert main(["compare", str(a), str(b), "--atol", "-1"]) == 2
+    assert main(["compare", str(a), str(b), "--tol", "x=1"]) == 2
     changes, _, _ = compare_sweeps(a, c)
     assert [(ch.id, ch.status) for ch in changes] == [("p5", ("completed", "stopped"))]
     other = _table(tmp_path / "d" / "sweep.csv", [dict(r, id="q" + r["id"]) for r in _rows()])
