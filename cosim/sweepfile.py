@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cosim.build import CONTROLLERS
-from cosim.scenario import ScenarioError, parse_scenario
+from cosim.scenario import ScenarioError, _read_text, parse_scenario
 from cosim.sweeptable import DEFAULT_MAPS, METRIC_NAMES
 
 CONTROLLER_KEY = "controller"   # the axis that picks the controller kind, not a scenario key
@@ -136,17 +136,13 @@ def _base_data(sw: dict, base_over: dict, src: str, here: Path) -> tuple[dict, s
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
             raise SweepError(f"{src}: sweep.scenario: no such scenario file {p}")
-        text, source = p.read_text(), str(p)
+        text, source = _text(p), str(p)
     else:
         res = resources.files("cosim.scenarios") / f"{name}.toml"
         if not res.is_file():
             raise SweepError(f"{src}: sweep.scenario: no packaged scenario {name!r} and no file {p}")
         text, source = res.read_text(), f"{name}.toml"
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{source}: not valid TOML: {exc}") from None
-    return _merge(data, base_over), source
+    return _merge(_loads(text, source), base_over), source
 
 
 def _number(v, where: str) -> float:
@@ -370,19 +366,37 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
                  axes=axes, points=tuple(points), timeout=timeout, maps=tuple(maps))
 
 
+def _loads(text: str, source: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise SweepError(f"{source}: not valid TOML: arrays or tables nested too deeply") from None
+
+
+def _text(p: Path) -> str:
+    """A sweep or scenario file as UTF-8 text (binary and oversized files refused)."""
+    try:
+        return _read_text(p)
+    except ScenarioError as exc:
+        raise SweepError(str(exc).replace("scenario file", "sweep or scenario file")) from None
+
+
+def packaged_sweeps() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("cosim.sweeps").iterdir() if p.name.endswith(".toml"))
+
+
 def load_sweep(path: str | Path) -> Sweep:
     """A sweep file by path, or a packaged example by name (cosim/sweeps/NAME.toml)."""
     p = Path(path)
     if not p.is_file():
         res = resources.files("cosim.sweeps") / f"{p.stem}.toml"
-        if p.suffix in ("", ".toml") and p.parent == Path(".") and res.is_file():
+        if p.suffix in ("", ".toml") and p.parent == Path(".") and not p.exists() and res.is_file():
             text, source, here = res.read_text(), f"{p.stem}.toml", Path(".")
         else:
-            raise SweepError(f"{p}: no such sweep file")
+            what = "is a directory, not a" if p.is_dir() else "no such"
+            raise SweepError(f"{p}: {what} sweep file (packaged examples: {', '.join(packaged_sweeps())})")
     else:
-        text, source, here = p.read_text(), str(p), p.parent
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{source}: not valid TOML: {exc}") from None
-    return parse_sweep(doc, source, here)
+        text, source, here = _text(p), str(p), p.parent
+    return parse_sweep(_loads(text, source), source, here)

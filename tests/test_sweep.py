@@ -96,6 +96,11 @@ def test_bad_sweep_file_on_the_command_line_is_one_line_and_exit_2(tmp_path, cap
     assert err.count("\n") == 1 and "axis plant.m = 0.0" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()   # nothing ran, nothing written
     assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
+    assert main(["sweep", str(tmp_path)]) == 2                       # a directory
+    (tmp_path / "bin.toml").write_bytes(b"[sweep]\n\xff\xfe")
+    assert main(["sweep", str(tmp_path / "bin.toml")]) == 2          # not UTF-8 text
+    err = capsys.readouterr().err
+    assert "is a directory, not a sweep file" in err and "is not UTF-8" in err and "Traceback" not in err
     assert main(["sweep", str(f), "--workers", "0"]) == 2
 
 
