@@ -330,6 +330,12 @@ def _cmd_sweep(args) -> int:
         raise UsageError(f"--workers {args.workers}: must be at least 1")
     if args.timeout is not None and not args.timeout > 0:
         raise UsageError(f"--timeout {args.timeout}: must be > 0 s")
+    from cosim.sweeptable import STATUS
+
+    retry = tuple(s.strip() for s in args.retry.split(",")) if args.retry else ()
+    for s in retry:
+        if s not in STATUS or s == "completed":
+            raise UsageError(f"--retry {s!r}: allowed {', '.join(x for x in STATUS if x != 'completed')}")
     try:
         sw = load_sweep(args.file)
     except SweepError as exc:
@@ -349,10 +355,10 @@ def _cmd_sweep(args) -> int:
     write_plan(sw, out, fmu_path)
     quiet = args.quiet or not sys.stderr.isatty()
     try:
-        already = len(finished_ids(table) & {p.id for p in sw.points})
+        already = len(finished_ids(table, retry) & {p.id for p in sw.points})
         bar = Progress(len(sw.points), not quiet, already)
         stats = run_many(sw.points, fmu_path, out, sw.axis_keys, workers=workers, dask=args.dask, timeout=timeout,
-                         keep_runs=args.keep_runs, progress=bar)
+                         keep_runs=args.keep_runs, progress=bar, retry=retry)
         bar.close()
     except TableError as exc:
         raise UsageError(str(exc)) from None
@@ -370,7 +376,7 @@ def _cmd_sweep(args) -> int:
     if stats.interrupted:
         again = ["quadmpc", "sweep", args.file, "--out", str(out)]
         for flag, val in (("--workers", args.workers), ("--dask", args.dask), ("--timeout", args.timeout),
-                          ("--fmu", args.fmu)):
+                          ("--fmu", args.fmu), ("--retry", args.retry)):
             again += [flag, str(val)] if val is not None else []
         cmd = shlex.join(again + (["--keep-runs"] if args.keep_runs else []))
         print(f"quadmpc sweep: interrupted: {len(rows)} of {stats.total} points are in {table}; "
@@ -581,6 +587,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "under OUT/runs/<id>/")
     sw.add_argument("--timeout", type=float, metavar="S", help="seconds per point before it is cut "
                     f"(default: the sweep file's sweep.timeout, else {DEFAULT_POINT_TIMEOUT:g})")
+    sw.add_argument("--retry", metavar="STATUS,...", help="fly again the points whose last row has one of these "
+                    "statuses (timeout, error, stopped; crashed points are always tried again)")
     sw.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
     sw.add_argument("--no-figures", action="store_true", help="write the table only")
     sw.add_argument("--quiet", "-q", action="store_true", help="no progress bar")

@@ -336,15 +336,16 @@ def _terminate_as_interrupt(signum, frame):
 
 def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axis_keys: list[str],
              workers: int = 1, dask: str | None = None, timeout: float | None = None, keep_runs: bool = False,
-             progress: Callable[[dict], None] | None = None) -> SweepStats:
+             progress: Callable[[dict], None] | None = None, retry: tuple[str, ...] = ()) -> SweepStats:
     """Fly every point not yet in OUT/sweep.csv and append its row there as it finishes.
     The FMU is built or located once by the caller: workers receive its path. Ctrl-C or
     SIGTERM stops the workers and returns with stats.interrupted set; the table keeps every
-    finished point and a rerun of the same call resumes."""
+    finished point and a rerun of the same call resumes; `retry` names statuses to fly again
+    (their new rows follow the old ones; readers keep the last row of each id)."""
     out = Path(out)
     points = list(points)
     table = out / "sweep.csv"
-    done = finished_ids(table)
+    done = finished_ids(table, retry)
     todo = [p for p in points if p.id not in done]
     stats = SweepStats(total=len(points), skipped=len(points) - len(todo))
     if not todo:

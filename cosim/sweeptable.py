@@ -151,12 +151,13 @@ def read_rows(path: str | Path, last_only: bool = True) -> tuple[list[str], list
     return names, rows
 
 
-def finished_ids(path: str | Path) -> set[str]:
-    """Points a rerun skips: every id whose last row is a result of the point itself."""
+def finished_ids(path: str | Path, retry: tuple[str, ...] = ()) -> set[str]:
+    """Points a rerun skips: every id whose last row is a result of the point itself, except
+    those whose status is in `retry` (e.g. timeout, after raising the timeout)."""
     if not Path(path).is_file():
         return set()
     _, rows = read_rows(path)
-    return {r["id"] for r in rows if r["status"] not in RETRIED}
+    return {r["id"] for r in rows if r["status"] not in (*RETRIED, *retry)}
 
 
 def as_float(s: str) -> float:

@@ -214,7 +214,7 @@ def test_plant_reset_starts_a_new_experiment(fmu_path):
 
 def test_dask_gives_the_pool_table_and_both_cut_a_hanging_point(fmu_path, tmp_path, monkeypatch):
     """Same table from the pool and from a 2-worker Dask LocalCluster; a point that hangs (in
-    both) is cut by its timeout, recorded, and not rerun."""
+    both) is cut by its timeout, recorded, and not rerun unless asked to (--retry timeout)."""
     axes = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.49, 0.52]")
     sw = load_sweep(sweep_file(tmp_path, axes))
     hung = sw.points[1].id
@@ -234,6 +234,11 @@ def test_dask_gives_the_pool_table_and_both_cut_a_hanging_point(fmu_path, tmp_pa
     _, rows = read_rows(tmp_path / "dask" / "sweep.csv")
     assert sorted(int(r["index"]) for r in rows) == [0, 1, 2, 3, 4, 5]
     assert "Dask worker was ended" in next(r["stop_reason"] for r in rows if r["status"] == "timeout")
+    monkeypatch.delenv(sweepworker.HANG_ENV)                 # retried on request: its new row is the one read
+    st = run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys, retry=("timeout",))
+    assert st.skipped == 5 and st.counts == {"completed": 1}
+    _, rows = read_rows(tmp_path / "pool" / "sweep.csv")
+    assert len(rows) == 6 and {r["status"] for r in rows} == {"completed"}
 
 
 def test_killed_worker_loses_only_its_point_and_a_rerun_completes(fmu_path, tmp_path, monkeypatch):
