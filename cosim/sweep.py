@@ -374,10 +374,19 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
 
 
 def fmu_digest(fmu_path: str | Path) -> str:
-    """SHA-256 of the FMU file: rows of one table must come from one plant."""
+    """SHA-256 of the FMU's contents (each member's name and bytes, not the zip's timestamps, so
+    a rebuild of the same sources matches): rows of one table must come from one plant."""
     import hashlib
+    import zipfile
 
-    return hashlib.sha256(Path(fmu_path).read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    try:
+        with zipfile.ZipFile(fmu_path) as z:
+            for name in sorted(z.namelist()):
+                h.update(name.encode() + b"\0" + z.read(name))
+    except zipfile.BadZipFile:
+        h.update(Path(fmu_path).read_bytes())
+    return h.hexdigest()
 
 
 def check_same_plant(out: Path, fmu_path: Path) -> None:

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -288,10 +289,13 @@ def test_ctrl_c_keeps_the_table_and_the_rerun_resumes(fmu_path, tmp_path):
     assert "skipped 2 of 6 points" in res.stdout
     ids = [r["id"] for r in raw_rows(table)]
     assert sorted(ids) == sorted(p.id for p in sw.points)      # each point exactly once
-    other = tmp_path / "other.fmu"                              # the same table, another plant: refused
-    other.write_bytes(Path(fmu_path).read_bytes() + b"\0")
+    for name, change in (("same.fmu", b""), ("other.fmu", b"/* changed */\n")):   # rezipped, one source edited
+        with zipfile.ZipFile(fmu_path) as src, zipfile.ZipFile(tmp_path / name, "w") as dst:
+            for n in src.namelist():
+                dst.writestr(n, src.read(n) + (change if n.endswith(".c") else b""))
+    check_same_plant(out, tmp_path / "same.fmu")               # new zip timestamps, same plant: accepted
     with pytest.raises(ValueError, match="rows flown on another FMU"):
-        check_same_plant(out, other)
+        check_same_plant(out, tmp_path / "other.fmu")
 
 
 # ---------------------------------------------------------------- tables, compare, figures
