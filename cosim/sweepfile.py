@@ -75,14 +75,10 @@ def point_id(data: dict, controller: str) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-def _split(key: str) -> list[str]:
-    return [p for p in key.split(".")]
-
-
 def set_path(data: dict, key: str, value: Any) -> None:
     """Set a dotted path in TOML data: tables are created as needed, array elements
     (``disturbance.0``) must exist. Raises KeyError with a reason."""
-    parts = _split(key)
+    parts = key.split(".")
     if any(p == "" for p in parts):
         raise KeyError(f"{key!r} is not a dotted path such as plant.m")
     node: Any = data
