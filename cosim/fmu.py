@@ -6,6 +6,7 @@ ships, and carries its sources so that ``fmpy compile`` can rebuild it elsewhere
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import hashlib
 import os
 import shutil
@@ -85,13 +86,22 @@ def build_fmu(output: str | os.PathLike, cc: str | None = None) -> Path:
         if proc.returncode != 0:
             raise FMUBuildError(f"compiling the plant failed:\n{' '.join(cmd)}\n{proc.stderr}")
         output.parent.mkdir(parents=True, exist_ok=True)
-        partial = output.with_name(output.name + ".part")
-        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
-            z.write(src / "modelDescription.xml", "modelDescription.xml")
-            z.write(lib, f"binaries/{platform_dir()}/{MODEL_IDENTIFIER}.so")
-            for f in (*SOURCE_FILES, *HEADER_FILES):
-                z.write(src / f, f"sources/{f}")
-        partial.replace(output)  # atomic: a concurrent reader never sees half an FMU
+        # a name no other process uses, in the target directory (same file system), then an
+        # atomic rename: a concurrent reader sees the old FMU or the new one, never half of one
+        fd, partial_name = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".part", dir=output.parent)
+        os.close(fd)
+        partial = Path(partial_name)
+        try:
+            with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+                z.write(src / "modelDescription.xml", "modelDescription.xml")
+                z.write(lib, f"binaries/{platform_dir()}/{MODEL_IDENTIFIER}.so")
+                for f in (*SOURCE_FILES, *HEADER_FILES):
+                    z.write(src / f, f"sources/{f}")
+            os.chmod(partial, 0o644)
+            os.replace(partial, output)
+        except BaseException:
+            partial.unlink(missing_ok=True)
+            raise
     return output
 
 
@@ -134,8 +144,17 @@ def ensure_fmu(path: str | os.PathLike | None = None) -> Path:
             raise FileNotFoundError(f"FMU not found: {p}")
         return p
     p = default_fmu_path()
-    if not p.is_file():
-        build_fmu(p)
+    if p.is_file():
+        return p
+    p.parent.mkdir(parents=True, exist_ok=True)
+    # one builder at a time per cache entry; the others wait, then find the finished FMU
+    with open(p.with_name(p.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not p.is_file():
+                build_fmu(p)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
     return p
 
 
