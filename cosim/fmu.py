@@ -22,7 +22,7 @@ import numpy as np
 from controller.model import STATE_NAMES  # the paper's state order: one definition
 
 SOURCE_FILES = ("model.c", "fmi2Functions.c")
-HEADER_FILES = ("model.h",)
+HEADER_FILES = ("model.h", "variables.h")
 MODEL_IDENTIFIER = "Quadrotor"
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC", "-fvisibility=hidden")
 INPUT_NAMES = ("omega1", "omega2", "omega3", "omega4")
@@ -118,8 +118,9 @@ def build_c_host(fmu_path: str | os.PathLike, workdir: str | os.PathLike) -> tup
         z.extractall(workdir)
     exe = workdir / "fmu_host"
     src = Path(__file__).parent / "host" / "fmu_host.c"
+    # value references come from the FMU's own sources/variables.h
     cmd = [cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra", "-Werror",
-           "-I", str(fmi_headers_dir()), str(src), "-o", str(exe), "-ldl"]
+           "-I", str(fmi_headers_dir()), "-I", str(workdir / "sources"), str(src), "-o", str(exe), "-ldl", "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FMUBuildError(f"compiling the C host failed:\n{' '.join(cmd)}\n{proc.stderr}")

@@ -1,7 +1,11 @@
-/* Quadrotor equations (paper section 2; ../shared/reference.md), variable access by
- * value reference and the RK4 integrator. Nothing here knows the FMI call sequence. */
+/* Quadrotor plant core (paper section 2; ../shared/reference.md): the equations, the RK4
+ * integrator with an exact rotor lag, parameter and state checks, variable access by value
+ * reference, logging and FMU state handling. No FMI version is known here: every function
+ * returns a Status and logs through the callback the FMI layer installed. */
 #include <math.h>
+#include <stdarg.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 #include "model.h"
 
@@ -11,7 +15,7 @@
 /* A state this large has diverged: no quadrotor flies 1000 km away or at 10 km/s. */
 #define STATE_LIMIT 1.0e6
 
-static const char *const names[N_VARIABLES] = {
+static const char *const variable_names[N_VARIABLES] = {
     "time",
     "x", "x_dot", "y", "y_dot", "z", "z_dot",
     "phi", "phi_dot", "theta", "theta_dot", "psi", "psi_dot",
@@ -23,6 +27,149 @@ static const char *const names[N_VARIABLES] = {
     "A_x", "A_y", "A_z", "omega_max", "tau_rotor", "max_step",
     "omega_hover"
 };
+
+static VariableKind variable_kind(unsigned int vr) {
+    if (vr == vr_time) return kind_independent;
+    if (vr >= vr_x && vr <= vr_psi_dot) return kind_state;
+    if (vr >= vr_x_ddot && vr <= vr_psi_ddot) return kind_calculated;
+    if (vr >= vr_omega1 && vr <= vr_tau_ext_psi) return kind_input;
+    if (vr >= vr_omega1_actual && vr <= vr_omega4_actual) return kind_calculated;
+    if (vr >= vr_m && vr <= vr_max_step) return kind_parameter;
+    if (vr == vr_omega_hover) return kind_calculated_parameter;
+    return kind_unknown;
+}
+
+
+
+/* ------------------------------------------------------------------ life cycle, logging */
+
+struct SavedState {
+    unsigned magic;
+    int type;
+    SavedState *next, *prev; /* the instance's list of live states */
+    ModelData data;
+};
+#define STATE_MAGIC 0x51554144u      /* "QUAD": a live FMU state */
+#define SERIAL_MAGIC 0x51534552u     /* serialized bytes */
+#define SERIAL_VERSION 2u
+/* serialized layout: magic, version, interface type, size of ModelData, then ModelData */
+typedef struct { unsigned magic, version, type, size; } SerialHeader;
+
+ModelInstance *model_new(const char *instanceName, InterfaceType type, void *env, LogCallback log,
+                         AllocateCallback allocate, FreeCallback free_, int loggingOn) {
+    ModelInstance *c;
+    size_t len;
+    if (!allocate || !free_) return NULL;
+    if (!instanceName) instanceName = MODEL_IDENTIFIER;
+    c = (ModelInstance *)allocate(1, sizeof(ModelInstance));
+    if (!c) return NULL;
+    len = strlen(instanceName) + 1;
+    c->instanceName = (char *)allocate(len, 1);
+    if (!c->instanceName) { free_(c); return NULL; }
+    memcpy(c->instanceName, instanceName, len);
+    c->type = type;
+    c->env = env;
+    c->log = log;
+    c->allocate = allocate;
+    c->free = free_;
+    c->logWarnings = 1;
+    c->logErrors = 1;
+    c->logCalls = loggingOn ? 1 : 0;
+    c->states = NULL;
+    model_set_defaults(&c->data);
+    c->data.state = StateInstantiated;
+    return c;
+}
+
+void model_delete(ModelInstance *c) {
+    FreeCallback free_;
+    if (!c) return;
+    free_ = c->free;
+    /* the importer may never free its states: they go with the instance */
+    while (c->states) {
+        SavedState *s = c->states;
+        c->states = s->next;
+        s->magic = 0;
+        free_(s);
+    }
+    free_(c->instanceName);
+    free_(c);
+}
+
+void model_reset(ModelInstance *c) {
+    model_set_defaults(&c->data);
+    c->data.state = StateInstantiated;
+}
+
+const char *model_state_name(int s) {
+    switch (s) {
+    case StateInstantiated: return "Instantiated";
+    case StateInitializationMode: return "InitializationMode";
+    case StateStepMode: return "StepMode";
+    case StateEventMode: return "EventMode";
+    case StateContinuousTimeMode: return "ContinuousTimeMode";
+    case StateTerminated: return "Terminated";
+    default: return "Error";
+    }
+}
+
+const char *model_num(ModelInstance *c, double v) {
+    char *b = c->num[c->inum];
+    int digits;
+    c->inum = (c->inum + 1) % 8;
+    for (digits = 15; digits <= 17; digits++) {
+        snprintf(b, sizeof(c->num[0]), "%.*g", digits, v);
+        if (strtod(b, NULL) == v) break;
+    }
+    return b;
+}
+
+static void vlog(ModelInstance *c, Status status, const char *category, const char *fmt, va_list ap) {
+    char buf[512];
+    int on = status >= StatusError ? c->logErrors : (status == StatusWarning ? c->logWarnings : c->logCalls);
+    if (!on || !c->log) return;
+    vsnprintf(buf, sizeof(buf), fmt, ap);
+    c->log(c->env, c->instanceName, status, category, buf);
+}
+
+void model_log(ModelInstance *c, Status status, const char *category, const char *fmt, ...) {
+    va_list ap;
+    va_start(ap, fmt);
+    vlog(c, status, category, fmt, ap);
+    va_end(ap);
+}
+
+Status model_error(ModelInstance *c, const char *fmt, ...) {
+    va_list ap;
+    c->data.state = StateError;
+    va_start(ap, fmt);
+    vlog(c, StatusError, "logStatusError", fmt, ap);
+    va_end(ap);
+    return StatusError;
+}
+
+Status model_set_debug_logging(ModelInstance *c, const char *f, int on, size_t n, const char *const categories[]) {
+    size_t i;
+    if (n == 0) {
+        c->logWarnings = c->logErrors = c->logCalls = on ? 1 : 0;
+        return StatusOK;
+    }
+    if (!categories) return model_error(c, "%s: argument categories is NULL", f);
+    for (i = 0; i < n; i++) {
+        if (categories[i] && !strcmp(categories[i], "logStatusWarning")) c->logWarnings = on;
+        else if (categories[i] && !strcmp(categories[i], "logStatusError")) c->logErrors = on;
+        else if (categories[i] && !strcmp(categories[i], "logCalls")) c->logCalls = on;
+        else {
+            /* not a state change: the instance stays usable */
+            model_log(c, StatusError, "logStatusError", "%s: unknown category '%s' (known: logStatusWarning, "
+                      "logStatusError, logCalls)", f, categories[i] ? categories[i] : "(null)");
+            return StatusError;
+        }
+    }
+    return StatusOK;
+}
+
+/* ------------------------------------------------------------------ parameters and state */
 
 void model_set_defaults(ModelData *d) {
     int i;
@@ -45,27 +192,17 @@ void model_set_defaults(ModelData *d) {
     d->p.max_step = 1.0e-3;
     d->x[vr_z - vr_x] = 10.0; /* hover at z = 10 m */
     for (i = 0; i < NU; i++) {
-        d->omega_cmd[i] = 199.85208322798385; /* omega_hover of the defaults */
+        d->omega_cmd[i] = model_omega_hover(&d->p);
         d->omega_act[i] = d->omega_cmd[i];
     }
 }
 
-VariableKind model_variable_kind(fmi2ValueReference vr) {
-    if (vr == vr_time) return kind_independent;
-    if (vr >= vr_x && vr <= vr_psi_dot) return kind_state;
-    if (vr >= vr_x_ddot && vr <= vr_psi_ddot) return kind_calculated;
-    if (vr >= vr_omega1 && vr <= vr_tau_ext_psi) return kind_input;
-    if (vr >= vr_omega1_actual && vr <= vr_omega4_actual) return kind_calculated;
-    if (vr >= vr_m && vr <= vr_max_step) return kind_parameter;
-    if (vr == vr_omega_hover) return kind_calculated_parameter;
-    return kind_unknown;
+/* hover speed: b sum(omega^2) = m g */
+double model_omega_hover(const Parameters *p) {
+    return sqrt(p->m * p->g / (4.0 * p->b));
 }
 
-const char *model_variable_name(fmi2ValueReference vr) {
-    return vr < N_VARIABLES ? names[vr] : "(unknown)";
-}
-
-static double *parameter_slot(Parameters *p, fmi2ValueReference vr) {
+static double *parameter_slot(Parameters *p, unsigned int vr) {
     switch (vr) {
     case vr_m: return &p->m;
     case vr_l: return &p->l;
@@ -90,6 +227,48 @@ static double clamp(double v, double lo, double hi) {
     return v < lo ? lo : (v > hi ? hi : v);
 }
 
+/* NULL when the parameters are physical, else a message (in buf) naming the offending one. */
+static const char *check_parameters(ModelInstance *c, const Parameters *p, char *buf, size_t len) {
+    struct { const char *name; double value; int strictly; } pos[15];
+    size_t i, n = 0;
+#define POS(field, strict) do { pos[n].name = #field; pos[n].value = p->field; pos[n].strictly = strict; n++; } while (0)
+    POS(m, 1); POS(l, 1); POS(b, 1); POS(d, 0); POS(Ixx, 1); POS(Iyy, 1); POS(Izz, 1); POS(Jr, 0);
+    POS(g, 1); POS(A_x, 0); POS(A_y, 0); POS(A_z, 0); POS(omega_max, 1); POS(tau_rotor, 0); POS(max_step, 1);
+#undef POS
+    for (i = 0; i < n; i++) {
+        int bad = pos[i].strictly ? !(pos[i].value > 0.0) : !(pos[i].value >= 0.0);
+        if (bad || !isfinite(pos[i].value)) {
+            snprintf(buf, len, "parameter %s = %s is invalid: it must be finite and %s 0",
+                     pos[i].name, model_num(c, pos[i].value), pos[i].strictly ? ">" : ">=");
+            return buf;
+        }
+    }
+    if (!isfinite(model_omega_hover(p)) || !isfinite(p->omega_max * p->omega_max * p->b)) {
+        snprintf(buf, len, "parameters m = %s, g = %s, b = %s give a non-finite hover speed sqrt(m g / (4 b)) "
+                 "or thrust: they must be of physical size", model_num(c, p->m), model_num(c, p->g), model_num(c, p->b));
+        return buf;
+    }
+    return NULL;
+}
+
+/* NULL when the state is finite and away from the Euler-angle singularity. */
+static const char *check_state(ModelInstance *c, const double *x, char *buf, size_t len) {
+    int i;
+    for (i = 0; i < NX; i++) {
+        if (!isfinite(x[i]) || fabs(x[i]) > STATE_LIMIT) {
+            snprintf(buf, len, "state %s = %s has diverged (allowed: finite, |value| <= %s)",
+                     variable_names[vr_x + i], model_num(c, x[i]), model_num(c, STATE_LIMIT));
+            return buf;
+        }
+    }
+    if (fabs(cos(x[vr_theta - vr_x])) < cos(THETA_LIMIT)) {
+        snprintf(buf, len, "theta = %s deg reaches the Euler-angle singularity at +-90 deg "
+                 "(allowed: |theta| < 85 deg)", model_num(c, x[vr_theta - vr_x] / DEG));
+        return buf;
+    }
+    return NULL;
+}
+
 void model_effective_rotor(const ModelData *d, const double *omega_act, double *omega) {
     int i;
     for (i = 0; i < NU; i++) {
@@ -98,86 +277,129 @@ void model_effective_rotor(const ModelData *d, const double *omega_act, double *
     }
 }
 
-int model_get_real(const ModelData *d, fmi2ValueReference vr, double *value) {
-    double dx[NX], omega[NU];
-    if (vr == vr_time) { *value = d->time; return 1; }
-    if (vr >= vr_x && vr <= vr_psi_dot) { *value = d->x[vr - vr_x]; return 1; }
-    if (vr >= vr_x_ddot && vr <= vr_psi_ddot) {
-        model_effective_rotor(d, d->omega_act, omega);
-        model_derivatives(d, d->x, omega, dx);
-        *value = dx[2 * (vr - vr_x_ddot) + 1];
-        return 1;
-    }
-    if (vr >= vr_omega1 && vr <= vr_omega4) { *value = d->omega_cmd[vr - vr_omega1]; return 1; }
-    if (vr >= vr_F_ext_x && vr <= vr_F_ext_z) { *value = d->F_ext[vr - vr_F_ext_x]; return 1; }
-    if (vr >= vr_tau_ext_phi && vr <= vr_tau_ext_psi) { *value = d->tau_ext[vr - vr_tau_ext_phi]; return 1; }
-    if (vr >= vr_omega1_actual && vr <= vr_omega4_actual) {
-        model_effective_rotor(d, d->omega_act, omega);
-        *value = omega[vr - vr_omega1_actual];
-        return 1;
-    }
-    if (vr == vr_omega_hover) {
-        /* hover speed: b sum(omega^2) = m g */
-        *value = sqrt(d->p.m * d->p.g / (4.0 * d->p.b));
-        return 1;
-    }
-    {
-        double *slot = parameter_slot((Parameters *)&d->p, vr);
-        if (slot) { *value = *slot; return 1; }
-    }
-    return 0;
-}
+/* ------------------------------------------------------------------ variable access */
 
-int model_set_real(ModelData *d, fmi2ValueReference vr, double value) {
-    double *slot;
-    if (vr >= vr_x && vr <= vr_psi_dot) { d->x[vr - vr_x] = value; return 1; }
-    if (vr >= vr_omega1 && vr <= vr_omega4) { d->omega_cmd[vr - vr_omega1] = value; return 1; }
-    if (vr >= vr_F_ext_x && vr <= vr_F_ext_z) { d->F_ext[vr - vr_F_ext_x] = value; return 1; }
-    if (vr >= vr_tau_ext_phi && vr <= vr_tau_ext_psi) { d->tau_ext[vr - vr_tau_ext_phi] = value; return 1; }
-    slot = parameter_slot(&d->p, vr);
-    if (slot) { *slot = value; return 1; }
-    return 0;
-}
-
-const char *model_check_parameters(const Parameters *p, char *buf, size_t len) {
-    struct { const char *name; double value; int strictly; } pos[] = {
-        {"m", p->m, 1}, {"l", p->l, 1}, {"b", p->b, 1}, {"d", p->d, 0},
-        {"Ixx", p->Ixx, 1}, {"Iyy", p->Iyy, 1}, {"Izz", p->Izz, 1}, {"Jr", p->Jr, 0},
-        {"A_x", p->A_x, 0}, {"A_y", p->A_y, 0}, {"A_z", p->A_z, 0},
-        {"omega_max", p->omega_max, 1}, {"tau_rotor", p->tau_rotor, 0}, {"max_step", p->max_step, 1}
-    };
+Status model_get_reals(ModelInstance *c, const char *f, const unsigned int vr[], size_t n, double value[]) {
+    ModelData *d = &c->data;
     size_t i;
-    for (i = 0; i < sizeof(pos) / sizeof(pos[0]); i++) {
-        int bad = pos[i].strictly ? !(pos[i].value > 0.0) : !(pos[i].value >= 0.0);
-        if (bad || !isfinite(pos[i].value)) {
-            snprintf(buf, len, "parameter %s = %g is invalid: it must be finite and %s 0",
-                     pos[i].name, pos[i].value, pos[i].strictly ? ">" : ">=");
-            return buf;
-        }
+    if (n == 0) return StatusOK;
+    if (!vr) return model_error(c, "%s: argument vr is NULL", f);
+    if (!value) return model_error(c, "%s: argument value is NULL", f);
+    for (i = 0; i < n; i++) {
+        unsigned int r = vr[i];
+        double dx[NX], omega[NU];
+        double *slot = parameter_slot(&d->p, r);
+        if (r == vr_time) value[i] = d->time;
+        else if (r >= vr_x && r <= vr_psi_dot) value[i] = d->x[r - vr_x];
+        else if (r >= vr_x_ddot && r <= vr_psi_ddot) {
+            model_effective_rotor(d, d->omega_act, omega);
+            model_derivatives(d, d->x, omega, dx);
+            value[i] = dx[2 * (r - vr_x_ddot) + 1];
+        } else if (r >= vr_omega1 && r <= vr_omega4) value[i] = d->omega_cmd[r - vr_omega1];
+        else if (r >= vr_F_ext_x && r <= vr_F_ext_z) value[i] = d->F_ext[r - vr_F_ext_x];
+        else if (r >= vr_tau_ext_phi && r <= vr_tau_ext_psi) value[i] = d->tau_ext[r - vr_tau_ext_phi];
+        else if (r >= vr_omega1_actual && r <= vr_omega4_actual) {
+            model_effective_rotor(d, d->omega_act, omega);
+            value[i] = omega[r - vr_omega1_actual];
+        } else if (r == vr_omega_hover) {
+            value[i] = model_omega_hover(&d->p);
+            if (!isfinite(value[i]))
+                return model_error(c, "%s: omega_hover = sqrt(m g / (4 b)) is not finite for m = %s, g = %s, "
+                                   "b = %s (allowed: m, g, b finite and > 0)", f, model_num(c, d->p.m),
+                                   model_num(c, d->p.g), model_num(c, d->p.b));
+        } else if (slot) value[i] = *slot;
+        else return model_error(c, "%s: unknown value reference %u (valid: 0..%d)", f, r, N_VARIABLES - 1);
     }
-    if (!isfinite(p->g)) {
-        snprintf(buf, len, "parameter g = %g is invalid: it must be finite", p->g);
-        return buf;
-    }
-    return NULL;
+    return StatusOK;
 }
 
-const char *model_check_state(const double *x, char *buf, size_t len) {
+/* Log a rotor command that starts (or changes) saturating: the plant clips it to [0, omega_max]. */
+static Status log_saturation(ModelInstance *c) {
+    ModelData *d = &c->data;
+    Status status = StatusOK;
     int i;
-    for (i = 0; i < NX; i++) {
-        if (!isfinite(x[i]) || fabs(x[i]) > STATE_LIMIT) {
-            snprintf(buf, len, "state %s = %g has diverged (allowed: finite, |value| <= %g)",
-                     names[vr_x + i], x[i], STATE_LIMIT);
-            return buf;
+    for (i = 0; i < NU; i++) {
+        double w = d->omega_cmd[i];
+        int sat = w < 0.0 ? -1 : (w > d->p.omega_max ? 1 : 0);
+        if (sat && sat != d->saturated[i]) {
+            model_log(c, StatusWarning, "logStatusWarning", "t = %s: omega%d = %s rad/s is outside [0, omega_max = %s]; "
+                      "the rotor saturates", model_num(c, d->time), i + 1, model_num(c, w), model_num(c, d->p.omega_max));
+            status = StatusWarning;
         }
+        d->saturated[i] = sat;
     }
-    if (fabs(cos(x[vr_theta - vr_x])) < cos(THETA_LIMIT)) {
-        snprintf(buf, len, "theta = %g deg reaches the Euler-angle singularity at +-90 deg "
-                 "(allowed: |theta| < 85 deg)", x[vr_theta - vr_x] / DEG);
-        return buf;
-    }
-    return NULL;
+    return status;
 }
+
+Status model_set_reals(ModelInstance *c, const char *f, const unsigned int vr[], size_t n, const double value[]) {
+    ModelData *d = &c->data;
+    size_t i;
+    int before_init_end, rotors = 0;
+    if (n == 0) return StatusOK;
+    if (!vr) return model_error(c, "%s: argument vr is NULL", f);
+    if (!value) return model_error(c, "%s: argument value is NULL", f);
+    before_init_end = d->state & (StateInstantiated | StateInitializationMode);
+    /* check everything first, so that a refused call changes nothing */
+    for (i = 0; i < n; i++) {
+        VariableKind k = variable_kind(vr[i]);
+        if (k == kind_unknown)
+            return model_error(c, "%s: unknown value reference %u (valid: 0..%d)", f, vr[i], N_VARIABLES - 1);
+        if (k == kind_independent || k == kind_calculated || k == kind_calculated_parameter)
+            return model_error(c, "%s: %s (vr %u) is computed by the FMU and cannot be set", f,
+                               variable_names[vr[i]], vr[i]);
+        if ((k == kind_parameter || k == kind_state) && !before_init_end)
+            return model_error(c, "%s: %s (vr %u) is %s and can only be set before the end of initialisation "
+                               "(state now %s)", f, variable_names[vr[i]], vr[i],
+                               k == kind_parameter ? "a fixed parameter" : "an initial state",
+                               model_state_name(d->state));
+        if (!isfinite(value[i]))
+            return model_error(c, "%s: %s = %s is not finite", f, variable_names[vr[i]], model_num(c, value[i]));
+    }
+    for (i = 0; i < n; i++) {
+        unsigned int r = vr[i];
+        double *slot = parameter_slot(&d->p, r);
+        if (r >= vr_x && r <= vr_psi_dot) d->x[r - vr_x] = value[i];
+        else if (r >= vr_omega1 && r <= vr_omega4) { d->omega_cmd[r - vr_omega1] = value[i]; rotors = 1; }
+        else if (r >= vr_F_ext_x && r <= vr_F_ext_z) d->F_ext[r - vr_F_ext_x] = value[i];
+        else if (r >= vr_tau_ext_phi && r <= vr_tau_ext_psi) d->tau_ext[r - vr_tau_ext_phi] = value[i];
+        else if (slot) *slot = value[i];
+    }
+    /* saturation is reported when the command arrives, in co-simulation and model exchange;
+     * the call then returns Warning (the values are taken) */
+    return rotors ? log_saturation(c) : StatusOK;
+}
+
+/* ------------------------------------------------------------------ initialisation */
+
+Status model_setup(ModelInstance *c, const char *f, double startTime, int stopTimeDefined, double stopTime) {
+    if (!isfinite(startTime))
+        return model_error(c, "%s: startTime = %s must be finite", f, model_num(c, startTime));
+    if (stopTimeDefined && !(stopTime >= startTime))
+        return model_error(c, "%s: stopTime = %s must be >= startTime = %s", f, model_num(c, stopTime),
+                           model_num(c, startTime));
+    c->data.time = startTime;
+    return StatusOK;
+}
+
+Status model_exit_initialization(ModelInstance *c, const char *f) {
+    ModelData *d = &c->data;
+    char buf[320];
+    const char *msg;
+    int i;
+    msg = check_parameters(c, &d->p, buf, sizeof(buf));
+    if (msg) return model_error(c, "%s: %s", f, msg);
+    msg = check_state(c, d->x, buf, sizeof(buf));
+    if (msg) return model_error(c, "%s: initial %s", f, msg);
+    if (c->type == ModelExchange && d->p.tau_rotor > 0.0)
+        return model_error(c, "%s: tau_rotor = %s > 0 is supported in co-simulation only (model exchange "
+                           "exposes the 12 rigid-body states; use tau_rotor = 0)", f, model_num(c, d->p.tau_rotor));
+    /* rotors start at the (saturated) commanded speed */
+    for (i = 0; i < NU; i++) d->omega_act[i] = clamp(d->omega_cmd[i], 0.0, d->p.omega_max);
+    d->state = c->type == CoSimulation ? StateStepMode : StateEventMode;
+    return StatusOK;
+}
+
+/* ------------------------------------------------------------------ equations */
 
 /* xi_dot = f(xi, u): paper eq. (1), Euler-Lagrange model of reference.md. */
 void model_derivatives(const ModelData *d, const double *x, const double *omega, double *dx) {
@@ -233,45 +455,323 @@ void model_derivatives(const ModelData *d, const double *x, const double *omega,
     dx[10] = dpsi;
 }
 
-/* Rigid body plus, when tau_rotor > 0, the first-order rotor lag. */
-static void full_derivatives(const ModelData *d, const double *s, double *ds) {
-    double omega[NU];
+/* RK4 over [0, h] in n equal sub-steps of the body, paper eq. (1). The first-order rotor lag
+ * omega_dot = (sat(omega_cmd) - omega) / tau_rotor has, for the command held over the step,
+ * the exact solution omega(s) = c + (omega_0 - c) exp(-s / tau_rotor): the body sees it at each
+ * RK4 stage time, and the rotor state is updated exactly (never unstable, however stiff).
+ * Returns NULL, or a message (in buf) when the state leaves the valid region, where it stops. */
+static const char *rk4(ModelInstance *c, double *x, double *w0, const double *wc, int lag, double h, long n,
+                       char *buf, size_t len) {
+    ModelData *d = &c->data;
+    double k1[NX], k2[NX], k3[NX], k4[NX], tmp[NX], wh[NU], w1[NU], dt = h / (double)n;
+    double e_half = lag ? exp(-0.5 * dt / d->p.tau_rotor) : 0.0, e_full = lag ? exp(-dt / d->p.tau_rotor) : 0.0;
+    const char *msg;
+    long k;
     int i;
-    model_effective_rotor(d, s + NX, omega);
-    model_derivatives(d, s, omega, ds);
-    for (i = 0; i < NU; i++) {
-        ds[NX + i] = d->p.tau_rotor > 0.0
-            ? (clamp(d->omega_cmd[i], 0.0, d->p.omega_max) - s[NX + i]) / d->p.tau_rotor
-            : 0.0;
+    for (k = 0; k < n; k++) {
+        for (i = 0; i < NU; i++) {
+            wh[i] = lag ? wc[i] + (w0[i] - wc[i]) * e_half : wc[i];
+            w1[i] = lag ? wc[i] + (w0[i] - wc[i]) * e_full : wc[i];
+        }
+        model_derivatives(d, x, w0, k1);
+        for (i = 0; i < NX; i++) tmp[i] = x[i] + 0.5 * dt * k1[i];
+        model_derivatives(d, tmp, wh, k2);
+        for (i = 0; i < NX; i++) tmp[i] = x[i] + 0.5 * dt * k2[i];
+        model_derivatives(d, tmp, wh, k3);
+        for (i = 0; i < NX; i++) tmp[i] = x[i] + dt * k3[i];
+        model_derivatives(d, tmp, w1, k4);
+        for (i = 0; i < NX; i++) x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        memcpy(w0, w1, sizeof(w1));
+        /* checked at every sub-step: near theta = 90 deg the next one would blow up */
+        if ((msg = check_state(c, x, buf, len)) != NULL) return msg;
     }
+    return NULL;
 }
 
-const char *model_integrate(ModelData *d, double h, char *buf, size_t len) {
-    enum { NS = NX + NU };
-    double s[NS], k1[NS], k2[NS], k3[NS], k4[NS], tmp[NS], dt;
-    const char *msg = NULL;
-    long n, k;
-    int i;
-    /* equal sub-steps no longer than max_step, so the communication point is hit exactly */
-    n = (long)ceil(h / d->p.max_step * (1.0 - 1e-12));
-    if (n < 1) n = 1;
-    dt = h / (double)n;
-    memcpy(s, d->x, sizeof(d->x));
-    memcpy(s + NX, d->omega_act, sizeof(d->omega_act));
-    for (k = 0; k < n; k++) {
-        full_derivatives(d, s, k1);
-        for (i = 0; i < NS; i++) tmp[i] = s[i] + 0.5 * dt * k1[i];
-        full_derivatives(d, tmp, k2);
-        for (i = 0; i < NS; i++) tmp[i] = s[i] + 0.5 * dt * k2[i];
-        full_derivatives(d, tmp, k3);
-        for (i = 0; i < NS; i++) tmp[i] = s[i] + dt * k3[i];
-        full_derivatives(d, tmp, k4);
-        for (i = 0; i < NS; i++) s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-        /* checked at every sub-step: near theta = 90 deg the next one would blow up */
-        msg = model_check_state(s, buf, len);
-        if (msg) break;
+/* Sub-step counts for [0, h]: n1 steps over the rotor transient [0, h1], where a lag shorter
+ * than max_step is resolved with sub-steps of tau_rotor / 4 (after 40 tau_rotor it has decayed
+ * below double precision), then n2 equal steps no longer than max_step. The communication
+ * point is hit exactly. Returns the total as a double, checked before any conversion. */
+static double substeps(const ModelData *d, double h, double *h1, double *n1, double *n2) {
+    double dt1 = d->p.max_step;
+    int i, transient = 0;
+    *h1 = 0.0;
+    if (d->p.tau_rotor > 0.0 && d->p.tau_rotor < 4.0 * d->p.max_step) {
+        for (i = 0; i < NU; i++)
+            if (d->omega_act[i] != clamp(d->omega_cmd[i], 0.0, d->p.omega_max)) transient = 1;
+        if (transient) {
+            *h1 = 40.0 * d->p.tau_rotor < h ? 40.0 * d->p.tau_rotor : h;
+            dt1 = 0.25 * d->p.tau_rotor;
+        }
     }
-    memcpy(d->x, s, sizeof(d->x));
-    memcpy(d->omega_act, s + NX, sizeof(d->omega_act));
-    return msg;
+    *n1 = *h1 > 0.0 ? ceil(*h1 / dt1 * (1.0 - 1e-12)) : 0.0;
+    *n2 = h - *h1 > 0.0 ? ceil((h - *h1) / d->p.max_step * (1.0 - 1e-12)) : 0.0;
+    if (*n1 == 0.0 && *n2 < 1.0) *n2 = 1.0;
+    if (*h1 > 0.0 && *n1 < 1.0) *n1 = 1.0;
+    return *n1 + *n2;
+}
+
+Status model_do_step(ModelInstance *c, const char *f, double t, double h) {
+    ModelData *d = &c->data;
+    char buf[320];
+    const char *msg = NULL;
+    double x[NX], w0[NU], wc[NU], h1, n1, n2, n;
+    int lag = d->p.tau_rotor > 0.0, i;
+    if (!(h > 0.0) || !isfinite(h))
+        return model_error(c, "%s: communicationStepSize = %s must be finite and > 0", f, model_num(c, h));
+    if (!isfinite(t) || fabs(t - d->time) > 1e-9 * (1.0 + fabs(d->time)))
+        return model_error(c, "%s: currentCommunicationPoint = %s does not match the FMU's time %s", f,
+                           model_num(c, t), model_num(c, d->time));
+    /* bounded work per call: the count is checked as a double, before any conversion */
+    n = substeps(d, h, &h1, &n1, &n2);
+    if (!(n <= MAX_SUBSTEPS))
+        return model_error(c, "%s: communicationStepSize = %s needs %s RK4 sub-steps of at most max_step = %s s; "
+                           "at most %s are allowed (use a shorter communication step or a longer max_step)", f,
+                           model_num(c, h), model_num(c, n), model_num(c, d->p.max_step),
+                           model_num(c, MAX_SUBSTEPS));
+    memcpy(x, d->x, sizeof(x));
+    for (i = 0; i < NU; i++) {
+        wc[i] = clamp(d->omega_cmd[i], 0.0, d->p.omega_max);
+        w0[i] = lag ? d->omega_act[i] : wc[i];
+    }
+    if (n1 > 0.0) msg = rk4(c, x, w0, wc, lag, h1, (long)n1, buf, sizeof(buf));
+    if (!msg && n2 > 0.0) msg = rk4(c, x, w0, wc, lag, h - h1, (long)n2, buf, sizeof(buf));
+    memcpy(d->x, x, sizeof(x));
+    if (lag) memcpy(d->omega_act, w0, sizeof(w0));
+    if (msg) return model_error(c, "%s from t = %s: %s", f, model_num(c, t), msg);
+    d->time = t + h;
+    return StatusOK;
+}
+
+/* ------------------------------------------------------------------ model exchange */
+
+static Status check_nx(ModelInstance *c, const char *f, const void *p, size_t n) {
+    if (!p) return model_error(c, "%s: the array argument is NULL", f);
+    if (n != NX) return model_error(c, "%s: nx = %lu, this FMU has %d states", f, (unsigned long)n, NX);
+    return StatusOK;
+}
+
+Status model_set_time(ModelInstance *c, const char *f, double time) {
+    if (!isfinite(time)) return model_error(c, "%s: time = %s is not finite", f, model_num(c, time));
+    c->data.time = time;
+    return StatusOK;
+}
+
+Status model_get_derivatives(ModelInstance *c, const char *f, double dx[], size_t n) {
+    double omega[NU];
+    char buf[320];
+    const char *msg;
+    if (check_nx(c, f, dx, n) != StatusOK) return StatusError;
+    msg = check_state(c, c->data.x, buf, sizeof(buf));
+    if (msg) return model_error(c, "%s at t = %s: %s", f, model_num(c, c->data.time), msg);
+    model_effective_rotor(&c->data, c->data.omega_act, omega);
+    model_derivatives(&c->data, c->data.x, omega, dx);
+    return StatusOK;
+}
+
+Status model_get_states(ModelInstance *c, const char *f, double x[], size_t n) {
+    if (check_nx(c, f, x, n) != StatusOK) return StatusError;
+    memcpy(x, c->data.x, sizeof(c->data.x));
+    return StatusOK;
+}
+
+Status model_set_states(ModelInstance *c, const char *f, const double x[], size_t n) {
+    size_t i;
+    if (check_nx(c, f, x, n) != StatusOK) return StatusError;
+    for (i = 0; i < NX; i++)
+        if (!isfinite(x[i]))
+            return model_error(c, "%s: %s = %s is not finite", f, variable_names[vr_x + i], model_num(c, x[i]));
+    memcpy(c->data.x, x, sizeof(c->data.x));
+    return StatusOK;
+}
+
+Status model_get_nominals(ModelInstance *c, const char *f, double x[], size_t n) {
+    size_t i;
+    if (check_nx(c, f, x, n) != StatusOK) return StatusError;
+    for (i = 0; i < NX; i++) x[i] = 1.0;
+    return StatusOK;
+}
+
+Status model_completed_integrator_step(ModelInstance *c, const char *f) {
+    char buf[320];
+    const char *msg = check_state(c, c->data.x, buf, sizeof(buf));
+    if (msg) return model_error(c, "%s at t = %s: %s", f, model_num(c, c->data.time), msg);
+    return StatusOK;
+}
+
+/* ------------------------------------------------------------------ FMU state */
+
+static int valid_model_state(int s) {
+    return s == StateInstantiated || s == StateInitializationMode || s == StateStepMode || s == StateEventMode ||
+           s == StateContinuousTimeMode || s == StateTerminated || s == StateError;
+}
+
+/* A restored state is checked as the setters and the end of initialisation check values:
+ * crafted or corrupted bytes are refused, never flown. */
+static const char *check_saved(ModelInstance *c, const ModelData *d, int type, char *buf, size_t len) {
+    const char *msg;
+    int i;
+    if (type != (int)c->type) {
+        snprintf(buf, len, "the state was saved by a %s instance; this one is %s",
+                 type == ModelExchange ? "model-exchange" : (type == CoSimulation ? "co-simulation" : "unknown"),
+                 c->type == ModelExchange ? "model exchange" : "co-simulation");
+        return buf;
+    }
+    if (!valid_model_state(d->state) ||
+        (type == CoSimulation && (d->state & (StateEventMode | StateContinuousTimeMode))) ||
+        (type == ModelExchange && (d->state & StateStepMode))) {
+        snprintf(buf, len, "the saved instance state %d is not a state of this interface", d->state);
+        return buf;
+    }
+    if (!isfinite(d->time)) {
+        snprintf(buf, len, "saved time = %s is not finite", model_num(c, d->time));
+        return buf;
+    }
+    for (i = 0; i < NU; i++) {
+        if (!isfinite(d->omega_cmd[i]) || !isfinite(d->omega_act[i])) {
+            snprintf(buf, len, "saved rotor %d speed (command %s, actual %s) is not finite", i + 1,
+                     model_num(c, d->omega_cmd[i]), model_num(c, d->omega_act[i]));
+            return buf;
+        }
+        if (d->saturated[i] < -1 || d->saturated[i] > 1) {
+            snprintf(buf, len, "saved saturation flag of rotor %d = %d is not -1, 0 or 1", i + 1, d->saturated[i]);
+            return buf;
+        }
+    }
+    for (i = 0; i < 3; i++) {
+        if (!isfinite(d->F_ext[i]) || !isfinite(d->tau_ext[i])) {
+            snprintf(buf, len, "saved disturbance %d (force %s, torque %s) is not finite", i + 1,
+                     model_num(c, d->F_ext[i]), model_num(c, d->tau_ext[i]));
+            return buf;
+        }
+    }
+    if (d->state & (StateInstantiated | StateInitializationMode)) {
+        /* before the end of initialisation the setters only ask for finite values */
+        const double *p = (const double *)&d->p;
+        for (i = 0; i < (int)(sizeof(Parameters) / sizeof(double)); i++)
+            if (!isfinite(p[i])) { snprintf(buf, len, "a saved parameter is not finite"); return buf; }
+        for (i = 0; i < NX; i++)
+            if (!isfinite(d->x[i])) { snprintf(buf, len, "saved state %s is not finite", variable_names[vr_x + i]); return buf; }
+        return NULL;
+    }
+    if ((msg = check_parameters(c, &d->p, buf, len)) != NULL) return msg;
+    if (d->state != StateError && (msg = check_state(c, d->x, buf, len)) != NULL) return msg;
+    for (i = 0; i < NU; i++) {
+        if (d->omega_act[i] < 0.0 || d->omega_act[i] > d->p.omega_max) {
+            snprintf(buf, len, "saved rotor %d speed %s is outside [0, omega_max = %s]", i + 1,
+                     model_num(c, d->omega_act[i]), model_num(c, d->p.omega_max));
+            return buf;
+        }
+    }
+    return NULL;
+}
+
+static SavedState *live_state(const void *state) {
+    SavedState *s = (SavedState *)state;
+    return s && s->magic == STATE_MAGIC ? s : NULL;
+}
+
+static SavedState *new_state(ModelInstance *c) {
+    SavedState *s = (SavedState *)c->allocate(1, sizeof(SavedState));
+    if (!s) return NULL;
+    s->magic = STATE_MAGIC;
+    s->type = (int)c->type;
+    s->prev = NULL;
+    s->next = c->states;
+    if (c->states) c->states->prev = s;
+    c->states = s;
+    return s;
+}
+
+Status model_get_fmu_state(ModelInstance *c, const char *f, void **state) {
+    SavedState *s;
+    if (!state) return model_error(c, "%s: argument FMUstate is NULL", f);
+    if (*state) {
+        s = live_state(*state);
+        if (!s) return model_error(c, "%s: *FMUstate is not a state of this FMU (pass NULL for a new one)", f);
+    } else {
+        s = new_state(c);
+        if (!s) return model_error(c, "%s: out of memory", f);
+    }
+    s->type = (int)c->type;
+    s->data = c->data;
+    *state = s;
+    return StatusOK;
+}
+
+Status model_set_fmu_state(ModelInstance *c, const char *f, const void *state) {
+    char buf[320];
+    const char *msg;
+    SavedState *s = live_state(state);
+    if (!state) return model_error(c, "%s: argument FMUstate is NULL", f);
+    if (!s) return model_error(c, "%s: not a state of this FMU", f);
+    msg = check_saved(c, &s->data, s->type, buf, sizeof(buf));
+    if (msg) return model_error(c, "%s: refused: %s", f, msg);
+    c->data = s->data;
+    return StatusOK;
+}
+
+Status model_free_fmu_state(ModelInstance *c, const char *f, void **state) {
+    SavedState *s;
+    if (!state || !*state) return StatusOK;
+    s = live_state(*state);
+    if (!s) return model_error(c, "%s: not a state of this FMU", f);
+    if (s->prev) s->prev->next = s->next;
+    else if (c->states == s) c->states = s->next;
+    if (s->next) s->next->prev = s->prev;
+    s->magic = 0;
+    c->free(s);
+    *state = NULL;
+    return StatusOK;
+}
+
+size_t model_serialized_size(void) {
+    return sizeof(SerialHeader) + sizeof(ModelData);
+}
+
+Status model_serialize(ModelInstance *c, const char *f, const void *state, unsigned char *buf, size_t size) {
+    SerialHeader h;
+    const SavedState *s = live_state(state);
+    if (!s) return model_error(c, "%s: FMUstate is not a state of this FMU", f);
+    if (!buf) return model_error(c, "%s: argument serializedState is NULL", f);
+    if (size < model_serialized_size())
+        return model_error(c, "%s: buffer of %lu bytes is too small (need %lu)", f, (unsigned long)size,
+                           (unsigned long)model_serialized_size());
+    h.magic = SERIAL_MAGIC;
+    h.version = SERIAL_VERSION;
+    h.type = (unsigned)s->type;
+    h.size = (unsigned)sizeof(ModelData);
+    memcpy(buf, &h, sizeof(h));
+    memcpy(buf + sizeof(h), &s->data, sizeof(ModelData));
+    return StatusOK;
+}
+
+Status model_deserialize(ModelInstance *c, const char *f, const unsigned char *buf, size_t size, void **state) {
+    SerialHeader h;
+    ModelData d;
+    SavedState *s;
+    char msgbuf[320];
+    const char *msg;
+    if (!buf) return model_error(c, "%s: argument serializedState is NULL", f);
+    if (!state) return model_error(c, "%s: argument FMUstate is NULL", f);
+    if (size != model_serialized_size())
+        return model_error(c, "%s: %lu bytes given, a state of this FMU has %lu", f, (unsigned long)size,
+                           (unsigned long)model_serialized_size());
+    memcpy(&h, buf, sizeof(h));
+    if (h.magic != SERIAL_MAGIC || h.version != SERIAL_VERSION || h.size != sizeof(ModelData))
+        return model_error(c, "%s: the bytes are not a state of this FMU (version %u)", f, SERIAL_VERSION);
+    memcpy(&d, buf + sizeof(h), sizeof(d));
+    msg = check_saved(c, &d, (int)h.type, msgbuf, sizeof(msgbuf));
+    if (msg) return model_error(c, "%s: refused: %s", f, msg);
+    if (*state) {
+        s = live_state(*state);
+        if (!s) return model_error(c, "%s: *FMUstate is not a state of this FMU (pass NULL for a new one)", f);
+    } else {
+        s = new_state(c);
+        if (!s) return model_error(c, "%s: out of memory", f);
+    }
+    s->type = (int)h.type;
+    s->data = d;
+    *state = s;
+    return StatusOK;
 }
