@@ -14,11 +14,11 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import expm
 
-N_STATES = 12
-N_INPUTS = 4
-N_DISTURBANCES = 6
-STATE_NAMES = ("x", "x_dot", "y", "y_dot", "z", "z_dot",
-               "phi", "phi_dot", "theta", "theta_dot", "psi", "psi_dot")
+from fmu_src.variables import DISTURBANCE_NAMES, INPUT_NAMES, POSITIVE_PARAMETERS, STATE_NAMES
+
+N_STATES = len(STATE_NAMES)  # the paper's state order, from the plant's variable table
+N_INPUTS = len(INPUT_NAMES)
+N_DISTURBANCES = len(DISTURBANCE_NAMES)
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class QuadrotorParameters:
             if k not in names:
                 raise ValueError(f"unknown plant parameter {k!r} (known: {', '.join(sorted(names))})")
         p = replace(self, **{k: float(v) for k, v in overrides.items()})
-        for k in ("m", "l", "b", "Ixx", "Iyy", "Izz", "omega_max"):
+        for k in (n for n in POSITIVE_PARAMETERS if n in names):
             if not getattr(p, k) > 0:
                 raise ValueError(f"parameter {k} = {getattr(p, k)} must be > 0")
         return p

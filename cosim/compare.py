@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.model import STATE_NAMES
+from fmu_src.variables import INPUT_NAMES
 from cosim.results import INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, Table, read_csv
 
 TIMING = ("step_time", "solve_time", "plant_time", "iterations")   # machine-dependent: not compared
@@ -170,7 +171,7 @@ def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
     times = t["time"].tolist()
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["time", "omega1", "omega2", "omega3", "omega4"])
+        w.writerow(["time", *INPUT_NAMES])
         for k, tk in enumerate(times):
             if k:
                 w.writerow([repr(tk), *map(repr, U[k - 1])])

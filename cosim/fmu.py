@@ -19,14 +19,14 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from controller.model import STATE_NAMES  # the paper's state order: one definition
+from fmu_src import generate
+from fmu_src.variables import DISTURBANCE_NAMES, INPUT_NAMES, STATE_NAMES  # the one table
 
-SOURCE_FILES = ("model.c", "fmi2Functions.c")
-HEADER_FILES = ("model.h", "variables.h")
+HEADER_FILES = ("model.h",)  # hand-written; variables.h/.c and the XML are generated
 MODEL_IDENTIFIER = "Quadrotor"
+FMI_VERSIONS = (2, 3)
+DEFAULT_FMI_VERSION = 2
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC", "-fvisibility=hidden")
-INPUT_NAMES = ("omega1", "omega2", "omega3", "omega4")
-DISTURBANCE_NAMES = ("F_ext_x", "F_ext_y", "F_ext_z", "tau_ext_phi", "tau_ext_theta", "tau_ext_psi")
 
 
 class FMUBuildError(RuntimeError):
@@ -54,34 +54,47 @@ def fmi_headers_dir() -> Path:
     return d
 
 
-def sources_digest() -> str:
-    """Hash of the sources and build flags: names the cached FMU, so edits force a rebuild."""
+def _hand_written(fmi_version: int) -> tuple[str, ...]:
+    """The C files of fmu_src/ in the FMU of this version (the rest is generated)."""
+    return (*(f for f in generate.sources(fmi_version) if f != "variables.c"), *HEADER_FILES)
+
+
+def sources_digest(fmi_version: int = DEFAULT_FMI_VERSION) -> str:
+    """Hash of the sources, the variable table, its generator and the build flags: names the
+    cached FMU, so edits force a rebuild."""
     h = hashlib.sha256()
     src = source_dir()
-    for name in (*SOURCE_FILES, *HEADER_FILES, "modelDescription.xml"):
+    for name in (*_hand_written(fmi_version), "variables.py", "generate.py"):
         h.update(name.encode())
         h.update((src / name).read_bytes())
     h.update(" ".join(CFLAGS).encode())
+    h.update(str(fmi_version).encode())
     return h.hexdigest()[:16]
 
 
-def platform_dir() -> str:
+def platform_dir(fmi_version: int = DEFAULT_FMI_VERSION) -> str:
+    """binaries/ folder of this platform: 'linux64' in FMI 2.0, 'x86_64-linux' in FMI 3.0."""
     import fmpy
 
-    return fmpy.platform
+    return fmpy.platform if fmi_version == 2 else fmpy.platform_tuple
 
 
-def build_fmu(output: str | os.PathLike, cc: str | None = None) -> Path:
-    """Compile the plant and write a co-simulation + model-exchange FMU with its sources."""
+def build_fmu(output: str | os.PathLike, cc: str | None = None, fmi_version: int = DEFAULT_FMI_VERSION) -> Path:
+    """Generate the variable files, compile the plant and write a co-simulation + model-exchange
+    FMU of FMI version 2 or 3 that carries its sources."""
+    if fmi_version not in FMI_VERSIONS:
+        raise ValueError(f"fmi_version = {fmi_version!r}: allowed {', '.join(map(str, FMI_VERSIONS))}")
     output = Path(output)
     src = source_dir()
     cc = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise FMUBuildError("no C compiler found: install gcc or set CC")
     with tempfile.TemporaryDirectory() as tmp:
+        gen = generate.write(tmp, fmi_version)
         lib = Path(tmp) / f"{MODEL_IDENTIFIER}.so"
-        cmd = [cc, *CFLAGS, "-shared", "-I", str(src), "-I", str(fmi_headers_dir()),
-               *(str(src / f) for f in SOURCE_FILES), "-o", str(lib), "-lm"]
+        c_files = [gen["sources/variables.c"] if f == "variables.c" else src / f for f in generate.sources(fmi_version)]
+        cmd = [cc, *CFLAGS, "-shared", "-I", str(Path(tmp) / "sources"), "-I", str(src), "-I", str(fmi_headers_dir()),
+               *map(str, c_files), "-o", str(lib), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise FMUBuildError(f"compiling the plant failed:\n{' '.join(cmd)}\n{proc.stderr}")
@@ -93,9 +106,10 @@ def build_fmu(output: str | os.PathLike, cc: str | None = None) -> Path:
         partial = Path(partial_name)
         try:
             with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
-                z.write(src / "modelDescription.xml", "modelDescription.xml")
-                z.write(lib, f"binaries/{platform_dir()}/{MODEL_IDENTIFIER}.so")
-                for f in (*SOURCE_FILES, *HEADER_FILES):
+                for rel, path in gen.items():
+                    z.write(path, rel)
+                z.write(lib, f"binaries/{platform_dir(fmi_version)}/{MODEL_IDENTIFIER}.so")
+                for f in _hand_written(fmi_version):
                     z.write(src / f, f"sources/{f}")
             os.chmod(partial, 0o644)
             os.replace(partial, output)
@@ -132,19 +146,20 @@ def cache_dir() -> Path:
     return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
 
 
-def default_fmu_path() -> Path:
+def default_fmu_path(fmi_version: int = DEFAULT_FMI_VERSION) -> Path:
     """Where the FMU for the installed sources lives once built (keyed by their hash)."""
-    return cache_dir() / f"{MODEL_IDENTIFIER}-{sources_digest()}.fmu"
+    tag = "" if fmi_version == 2 else f"fmi{fmi_version}-"
+    return cache_dir() / f"{MODEL_IDENTIFIER}-{tag}{sources_digest(fmi_version)}.fmu"
 
 
-def ensure_fmu(path: str | os.PathLike | None = None) -> Path:
+def ensure_fmu(path: str | os.PathLike | None = None, fmi_version: int = DEFAULT_FMI_VERSION) -> Path:
     """The given FMU, or the cached build of the installed sources, built on first use."""
     if path is not None:
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(f"FMU not found: {p}")
         return p
-    p = default_fmu_path()
+    p = default_fmu_path(fmi_version)
     if p.is_file():
         return p
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -153,7 +168,7 @@ def ensure_fmu(path: str | os.PathLike | None = None) -> Path:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             if not p.is_file():
-                build_fmu(p)
+                build_fmu(p, fmi_version=fmi_version)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
     return p

@@ -11,10 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.model import STATE_NAMES
+from fmu_src.variables import STATE_NAMES, STATE_UNITS
 from cosim.master import RunResult
 
-STATE_UNITS = ("m", "m/s", "m", "m/s", "m", "m/s", "rad", "rad/s", "rad", "rad/s", "rad", "rad/s")
 REF_COLUMNS = ("x_ref [m]", "y_ref [m]", "z_ref [m]", "psi_ref [rad]")
 STATE_COLUMNS = tuple(f"{n} [{u}]" for n, u in zip(STATE_NAMES, STATE_UNITS))
 INPUT_COLUMNS = tuple(f"omega{i} [rad/s]" for i in range(1, 5))

@@ -15,13 +15,15 @@ import numpy as np
 
 from controller import ExponentialBasis, MPCConfig
 from controller.model import STATE_NAMES, QuadrotorParameters
+from fmu_src.variables import PARAMETER_NAMES as FMU_PARAMETERS
+from fmu_src.variables import POSITIVE_PARAMETERS
 
 CHANNELS = ("x", "y", "z", "psi")
 UNITS = {"x": "m", "y": "m", "z": "m", "psi": "rad"}
 FORCE_AXES = ("x", "y", "z")
 TORQUE_AXES = ("phi", "theta", "psi")
 PARAMETER_NAMES = tuple(QuadrotorParameters.__dataclass_fields__)
-PLANT_ONLY = ("tau_rotor", "max_step")  # FMU parameters the controller's model does not have
+PLANT_ONLY = tuple(n for n in FMU_PARAMETERS if n not in PARAMETER_NAMES)  # the controller's model has not these
 
 
 class ScenarioError(ValueError):
@@ -257,8 +259,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         c.keys(tab, allowed, section)
         out = {}
         for k, v in tab.items():
-            lo_open = k in ("m", "l", "b", "Ixx", "Iyy", "Izz", "omega_max", "max_step")
-            out[k] = c.number(v, f"{section}.{k}", 0.0 if k != "g" else -100.0, 1e6, lo_open=lo_open)
+            lo_open = k in POSITIVE_PARAMETERS
+            out[k] = c.number(v, f"{section}.{k}", 0.0, 1e6, lo_open=lo_open)
         return out
 
     plant = params("plant", (*PARAMETER_NAMES, *PLANT_ONLY))

@@ -15,31 +15,10 @@
 /* A state this large has diverged: no quadrotor flies 1000 km away or at 10 km/s. */
 #define STATE_LIMIT 1.0e6
 
-static const char *const variable_names[N_VARIABLES] = {
-    "time",
-    "x", "x_dot", "y", "y_dot", "z", "z_dot",
-    "phi", "phi_dot", "theta", "theta_dot", "psi", "psi_dot",
-    "x_ddot", "y_ddot", "z_ddot", "phi_ddot", "theta_ddot", "psi_ddot",
-    "omega1", "omega2", "omega3", "omega4",
-    "F_ext_x", "F_ext_y", "F_ext_z", "tau_ext_phi", "tau_ext_theta", "tau_ext_psi",
-    "omega1_actual", "omega2_actual", "omega3_actual", "omega4_actual",
-    "m", "l", "b", "d", "Ixx", "Iyy", "Izz", "Jr", "g",
-    "A_x", "A_y", "A_z", "omega_max", "tau_rotor", "max_step",
-    "omega_hover"
-};
-
-static VariableKind variable_kind(unsigned int vr) {
-    if (vr == vr_time) return kind_independent;
-    if (vr >= vr_x && vr <= vr_psi_dot) return kind_state;
-    if (vr >= vr_x_ddot && vr <= vr_psi_ddot) return kind_calculated;
-    if (vr >= vr_omega1 && vr <= vr_tau_ext_psi) return kind_input;
-    if (vr >= vr_omega1_actual && vr <= vr_omega4_actual) return kind_calculated;
-    if (vr >= vr_m && vr <= vr_max_step) return kind_parameter;
-    if (vr == vr_omega_hover) return kind_calculated_parameter;
-    return kind_unknown;
-}
-
-
+/* the table's groups have the sizes of the core's arrays (a compile error otherwise) */
+typedef char check_states[VR_STATE_LAST - VR_STATE_FIRST + 1 == NX ? 1 : -1];
+typedef char check_rotors[VR_ROTOR_LAST - VR_ROTOR_FIRST + 1 == NU ? 1 : -1];
+typedef char check_accelerations[2 * (VR_ACCELERATION_LAST - VR_ACCELERATION_FIRST + 1) == NX ? 1 : -1];
 
 /* ------------------------------------------------------------------ life cycle, logging */
 
@@ -171,26 +150,14 @@ Status model_set_debug_logging(ModelInstance *c, const char *f, int on, size_t n
 
 /* ------------------------------------------------------------------ parameters and state */
 
+static double *parameter_slot(Parameters *p, unsigned int vr);
+
+/* Start values of the variable table; the rotors start at the hover speed of the parameters. */
 void model_set_defaults(ModelData *d) {
     int i;
     memset(d, 0, sizeof(*d));
-    /* Madani & Benallegue (2006) vehicle, see reference.md "Physical parameters". */
-    d->p.m = 0.486;
-    d->p.l = 0.25;
-    d->p.b = 2.9842e-5;
-    d->p.d = 3.2320e-7;
-    d->p.Ixx = 3.8278e-3;
-    d->p.Iyy = 3.8278e-3;
-    d->p.Izz = 7.6566e-3;
-    d->p.Jr = 2.8385e-5;
-    d->p.g = 9.81;
-    d->p.A_x = 0.0;
-    d->p.A_y = 0.0;
-    d->p.A_z = 0.0;
-    d->p.omega_max = 250.0;
-    d->p.tau_rotor = 0.0;
-    d->p.max_step = 1.0e-3;
-    d->x[vr_z - vr_x] = 10.0; /* hover at z = 10 m */
+    for (i = 0; i < N_PARAMETERS; i++) *parameter_slot(&d->p, parameter_info[i].vr) = parameter_info[i].start;
+    for (i = 0; i < NX; i++) d->x[i] = state_start[i];
     for (i = 0; i < NU; i++) {
         d->omega_cmd[i] = model_omega_hover(&d->p);
         d->omega_act[i] = d->omega_cmd[i];
@@ -204,21 +171,9 @@ double model_omega_hover(const Parameters *p) {
 
 static double *parameter_slot(Parameters *p, unsigned int vr) {
     switch (vr) {
-    case vr_m: return &p->m;
-    case vr_l: return &p->l;
-    case vr_b: return &p->b;
-    case vr_d: return &p->d;
-    case vr_Ixx: return &p->Ixx;
-    case vr_Iyy: return &p->Iyy;
-    case vr_Izz: return &p->Izz;
-    case vr_Jr: return &p->Jr;
-    case vr_g: return &p->g;
-    case vr_A_x: return &p->A_x;
-    case vr_A_y: return &p->A_y;
-    case vr_A_z: return &p->A_z;
-    case vr_omega_max: return &p->omega_max;
-    case vr_tau_rotor: return &p->tau_rotor;
-    case vr_max_step: return &p->max_step;
+#define X(name) case vr_##name: return &p->name;
+    FOR_EACH_PARAMETER(X)
+#undef X
     default: return NULL;
     }
 }
@@ -229,17 +184,14 @@ static double clamp(double v, double lo, double hi) {
 
 /* NULL when the parameters are physical, else a message (in buf) naming the offending one. */
 static const char *check_parameters(ModelInstance *c, const Parameters *p, char *buf, size_t len) {
-    struct { const char *name; double value; int strictly; } pos[15];
-    size_t i, n = 0;
-#define POS(field, strict) do { pos[n].name = #field; pos[n].value = p->field; pos[n].strictly = strict; n++; } while (0)
-    POS(m, 1); POS(l, 1); POS(b, 1); POS(d, 0); POS(Ixx, 1); POS(Iyy, 1); POS(Izz, 1); POS(Jr, 0);
-    POS(g, 1); POS(A_x, 0); POS(A_y, 0); POS(A_z, 0); POS(omega_max, 1); POS(tau_rotor, 0); POS(max_step, 1);
-#undef POS
-    for (i = 0; i < n; i++) {
-        int bad = pos[i].strictly ? !(pos[i].value > 0.0) : !(pos[i].value >= 0.0);
-        if (bad || !isfinite(pos[i].value)) {
-            snprintf(buf, len, "parameter %s = %s is invalid: it must be finite and %s 0",
-                     pos[i].name, model_num(c, pos[i].value), pos[i].strictly ? ">" : ">=");
+    int i;
+    for (i = 0; i < N_PARAMETERS; i++) {
+        const ParameterInfo *info = &parameter_info[i];
+        double v = *parameter_slot((Parameters *)p, info->vr);
+        int bad = info->strict ? !(v > info->low) : !(v >= info->low);
+        if (bad || !isfinite(v)) {
+            snprintf(buf, len, "parameter %s = %s is invalid: it must be finite and %s %s",
+                     variable_names[info->vr], model_num(c, v), info->strict ? ">" : ">=", model_num(c, info->low));
             return buf;
         }
     }
@@ -257,13 +209,13 @@ static const char *check_state(ModelInstance *c, const double *x, char *buf, siz
     for (i = 0; i < NX; i++) {
         if (!isfinite(x[i]) || fabs(x[i]) > STATE_LIMIT) {
             snprintf(buf, len, "state %s = %s has diverged (allowed: finite, |value| <= %s)",
-                     variable_names[vr_x + i], model_num(c, x[i]), model_num(c, STATE_LIMIT));
+                     variable_names[VR_STATE_FIRST + i], model_num(c, x[i]), model_num(c, STATE_LIMIT));
             return buf;
         }
     }
-    if (fabs(cos(x[vr_theta - vr_x])) < cos(THETA_LIMIT)) {
+    if (fabs(cos(x[vr_theta - VR_STATE_FIRST])) < cos(THETA_LIMIT)) {
         snprintf(buf, len, "theta = %s deg reaches the Euler-angle singularity at +-90 deg "
-                 "(allowed: |theta| < 85 deg)", model_num(c, x[vr_theta - vr_x] / DEG));
+                 "(allowed: |theta| < 85 deg)", model_num(c, x[vr_theta - VR_STATE_FIRST] / DEG));
         return buf;
     }
     return NULL;
@@ -290,17 +242,17 @@ Status model_get_reals(ModelInstance *c, const char *f, const unsigned int vr[],
         double dx[NX], omega[NU];
         double *slot = parameter_slot(&d->p, r);
         if (r == vr_time) value[i] = d->time;
-        else if (r >= vr_x && r <= vr_psi_dot) value[i] = d->x[r - vr_x];
-        else if (r >= vr_x_ddot && r <= vr_psi_ddot) {
+        else if (r >= VR_STATE_FIRST && r <= VR_STATE_LAST) value[i] = d->x[r - VR_STATE_FIRST];
+        else if (r >= VR_ACCELERATION_FIRST && r <= VR_ACCELERATION_LAST) {
             model_effective_rotor(d, d->omega_act, omega);
             model_derivatives(d, d->x, omega, dx);
-            value[i] = dx[2 * (r - vr_x_ddot) + 1];
-        } else if (r >= vr_omega1 && r <= vr_omega4) value[i] = d->omega_cmd[r - vr_omega1];
-        else if (r >= vr_F_ext_x && r <= vr_F_ext_z) value[i] = d->F_ext[r - vr_F_ext_x];
-        else if (r >= vr_tau_ext_phi && r <= vr_tau_ext_psi) value[i] = d->tau_ext[r - vr_tau_ext_phi];
-        else if (r >= vr_omega1_actual && r <= vr_omega4_actual) {
+            value[i] = dx[2 * (r - VR_ACCELERATION_FIRST) + 1];
+        } else if (r >= VR_ROTOR_FIRST && r <= VR_ROTOR_LAST) value[i] = d->omega_cmd[r - VR_ROTOR_FIRST];
+        else if (r >= VR_FORCE_FIRST && r <= VR_FORCE_LAST) value[i] = d->F_ext[r - VR_FORCE_FIRST];
+        else if (r >= VR_TORQUE_FIRST && r <= VR_TORQUE_LAST) value[i] = d->tau_ext[r - VR_TORQUE_FIRST];
+        else if (r >= VR_ROTOR_ACTUAL_FIRST && r <= VR_ROTOR_ACTUAL_LAST) {
             model_effective_rotor(d, d->omega_act, omega);
-            value[i] = omega[r - vr_omega1_actual];
+            value[i] = omega[r - VR_ROTOR_ACTUAL_FIRST];
         } else if (r == vr_omega_hover) {
             value[i] = model_omega_hover(&d->p);
             if (!isfinite(value[i]))
@@ -341,7 +293,7 @@ Status model_set_reals(ModelInstance *c, const char *f, const unsigned int vr[],
     before_init_end = d->state & (StateInstantiated | StateInitializationMode);
     /* check everything first, so that a refused call changes nothing */
     for (i = 0; i < n; i++) {
-        VariableKind k = variable_kind(vr[i]);
+        VariableKind k = vr[i] < N_VARIABLES ? (VariableKind)variable_kinds[vr[i]] : kind_unknown;
         if (k == kind_unknown)
             return model_error(c, "%s: unknown value reference %u (valid: 0..%d)", f, vr[i], N_VARIABLES - 1);
         if (k == kind_independent || k == kind_calculated || k == kind_calculated_parameter)
@@ -358,10 +310,10 @@ Status model_set_reals(ModelInstance *c, const char *f, const unsigned int vr[],
     for (i = 0; i < n; i++) {
         unsigned int r = vr[i];
         double *slot = parameter_slot(&d->p, r);
-        if (r >= vr_x && r <= vr_psi_dot) d->x[r - vr_x] = value[i];
-        else if (r >= vr_omega1 && r <= vr_omega4) { d->omega_cmd[r - vr_omega1] = value[i]; rotors = 1; }
-        else if (r >= vr_F_ext_x && r <= vr_F_ext_z) d->F_ext[r - vr_F_ext_x] = value[i];
-        else if (r >= vr_tau_ext_phi && r <= vr_tau_ext_psi) d->tau_ext[r - vr_tau_ext_phi] = value[i];
+        if (r >= VR_STATE_FIRST && r <= VR_STATE_LAST) d->x[r - VR_STATE_FIRST] = value[i];
+        else if (r >= VR_ROTOR_FIRST && r <= VR_ROTOR_LAST) { d->omega_cmd[r - VR_ROTOR_FIRST] = value[i]; rotors = 1; }
+        else if (r >= VR_FORCE_FIRST && r <= VR_FORCE_LAST) d->F_ext[r - VR_FORCE_FIRST] = value[i];
+        else if (r >= VR_TORQUE_FIRST && r <= VR_TORQUE_LAST) d->tau_ext[r - VR_TORQUE_FIRST] = value[i];
         else if (slot) *slot = value[i];
     }
     /* saturation is reported when the command arrives, in co-simulation and model exchange;
@@ -580,7 +532,7 @@ Status model_set_states(ModelInstance *c, const char *f, const double x[], size_
     if (check_nx(c, f, x, n) != StatusOK) return StatusError;
     for (i = 0; i < NX; i++)
         if (!isfinite(x[i]))
-            return model_error(c, "%s: %s = %s is not finite", f, variable_names[vr_x + i], model_num(c, x[i]));
+            return model_error(c, "%s: %s = %s is not finite", f, variable_names[VR_STATE_FIRST + i], model_num(c, x[i]));
     memcpy(c->data.x, x, sizeof(c->data.x));
     return StatusOK;
 }
@@ -651,7 +603,7 @@ static const char *check_saved(ModelInstance *c, const ModelData *d, int type, c
         for (i = 0; i < (int)(sizeof(Parameters) / sizeof(double)); i++)
             if (!isfinite(p[i])) { snprintf(buf, len, "a saved parameter is not finite"); return buf; }
         for (i = 0; i < NX; i++)
-            if (!isfinite(d->x[i])) { snprintf(buf, len, "saved state %s is not finite", variable_names[vr_x + i]); return buf; }
+            if (!isfinite(d->x[i])) { snprintf(buf, len, "saved state %s is not finite", variable_names[VR_STATE_FIRST + i]); return buf; }
         return NULL;
     }
     if ((msg = check_parameters(c, &d->p, buf, len)) != NULL) return msg;

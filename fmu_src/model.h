@@ -33,11 +33,11 @@ typedef enum {
     StateError = 1 << 6
 } ModelState;
 
+/* one double per parameter of the table, named as there */
 typedef struct {
-    double m, l, b, d;
-    double Ixx, Iyy, Izz, Jr, g;
-    double A_x, A_y, A_z;
-    double omega_max, tau_rotor, max_step;
+#define X(name) double name;
+    FOR_EACH_PARAMETER(X)
+#undef X
 } Parameters;
 
 /* Everything that a saved FMU state must hold, and nothing that points outside it. */

@@ -95,12 +95,12 @@ def test_fmpy_validation_finds_no_problem(fmu_path):
 
 def test_fmu_carries_its_sources_and_rebuilds_with_fmpy_compile(fmu_path, tmp_path):
     names = zipfile.ZipFile(fmu_path).namelist()
-    for f in ("sources/model.c", "sources/model.h", "sources/fmi2Functions.c", "modelDescription.xml",
-              f"binaries/{fmu_mod.platform_dir()}/Quadrotor.so"):
+    for f in ("sources/model.c", "sources/model.h", "sources/fmi2Functions.c", "sources/variables.h",
+              "sources/variables.c", "modelDescription.xml", f"binaries/{fmu_mod.platform_dir()}/Quadrotor.so"):
         assert f in names
     md = read_model_description(str(fmu_path))
     assert md.coSimulation.canGetAndSetFMUstate and md.coSimulation.canSerializeFMUstate
-    assert set(md.buildConfigurations[0].sourceFileSets[0].sourceFiles) == {"model.c", "fmi2Functions.c"}
+    assert set(md.buildConfigurations[0].sourceFileSets[0].sourceFiles) == {"model.c", "variables.c", "fmi2Functions.c"}
     # strip the binary, rebuild from sources with fmpy's CMake project, and fly it
     src_only = tmp_path / "src_only.fmu"
     with zipfile.ZipFile(fmu_path) as zin, zipfile.ZipFile(src_only, "w") as zout:
@@ -130,12 +130,14 @@ def test_only_fmi2_symbols_are_exported(fmu_path, tmp_path):
 
 
 def test_model_description_matches_c_sources(fmu_path):
-    """Names, value references and start values of the XML are those of model.c."""
-    src = (fmu_mod.source_dir() / "model.c").read_text()
-    table = re.search(r"names\[N_VARIABLES\] = \{(.*?)\};", src, re.S).group(1)
+    """Names, value references and start values of the XML are those the compiled C reports."""
+    with zipfile.ZipFile(fmu_path) as z:
+        table = re.search(r"variable_names\[N_VARIABLES\] = \{(.*?)\};", z.read("sources/variables.c").decode(),
+                          re.S).group(1)
     c_names = re.findall(r'"(\w+)"', table)
     md = read_model_description(str(fmu_path))
-    assert [(v.name, v.valueReference) for v in md.modelVariables] == [(n, i) for i, n in enumerate(c_names)]
+    assert c_names[0] == "time"  # declared in FMI 3.0 only
+    assert [(v.name, v.valueReference) for v in md.modelVariables] == [(n, i) for i, n in enumerate(c_names)][1:]
     raw = RawFMU(fmu_path)
     try:
         assert raw.init() == OK

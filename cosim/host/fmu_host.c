@@ -139,10 +139,15 @@ static int run_misuse(void *lib, const char *guid) {
     EXPECT(a.get_state(c, &state) == fmi2OK && a.ser_size(c, state, &size) == fmi2OK, "get state");
     bytes = (fmi2Byte *)calloc(size, 1);
     EXPECT(a.serialize(c, state, bytes, size) == fmi2OK, "serialize");
-    for (i = 0; i + sizeof(double) <= size; i++) {
-        double v;
-        memcpy(&v, bytes + i, sizeof(v));
-        if (v == 0.486) { v = -1.0; memcpy(bytes + i, &v, sizeof(v)); break; }
+    {
+        fmi2ValueReference vr_mass = vr_m;
+        double m = 0.0;
+        EXPECT(a.get_real(c, &vr_mass, 1, &m) == fmi2OK, "get m");
+        for (i = 0; i + sizeof(double) <= size; i++) {
+            double v;
+            memcpy(&v, bytes + i, sizeof(v));
+            if (v == m) { v = -1.0; memcpy(bytes + i, &v, sizeof(v)); break; }
+        }
     }
     EXPECT(i + sizeof(double) <= size, "m not found in the bytes");
     EXPECT(a.deserialize(c, bytes, size, &state) == fmi2Error, "crafted state restored");
