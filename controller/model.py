@@ -71,6 +71,17 @@ class QuadrotorParameters:
         return float(np.sqrt(self.m * self.g / (4.0 * self.b)))
 
 
+def zero_order_hold(Ac: np.ndarray, Bc: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation of (Ac, Bc) at tau_s (eq. 2): one matrix exponential."""
+    if not (np.isfinite(tau_s) and tau_s > 0):
+        raise ValueError(f"tau_s = {tau_s} must be > 0 s")
+    n, m = Bc.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = Ac, Bc
+    E = expm(M * tau_s)
+    return E[:n, :n], E[:n, n:]
+
+
 @dataclass(frozen=True)
 class LinearModel:
     """Discrete model xi(k+1) = A xi(k) + B u(k) in deviations from (x_eq, u_eq), eq. (2)."""
@@ -81,7 +92,49 @@ class LinearModel:
     tau_s: float
     Ac: np.ndarray
     Bc: np.ndarray
-    params: QuadrotorParameters
+    params: QuadrotorParameters | None
+
+    @classmethod
+    def from_fmu(cls, fmu: str | os.PathLike, tau_s: float, trim: tuple | None = None,
+                 parameters: Mapping[str, float] | None = None, inputs: tuple[str, ...] | None = INPUT_NAMES,
+                 tol: float = 1e-9) -> "LinearModel":
+        """Linearise any FMU with model exchange and directional derivatives at a trim point and
+        discretise it with zero-order hold (eq. 2), without knowing its equations.
+
+        trim = (x_eq, u_eq) is checked to be an equilibrium; None finds one: x_eq = the FMU's
+        start state, u_eq by Gauss-Newton on f(x_eq, u) = 0 from the inputs' start values (for the
+        quadrotor: hover). `inputs` are the manipulated inputs (None: all inputs of the FMU).
+        `params` holds the quadrotor parameters when the FMU declares them (else None)."""
+        from fmpy import read_model_description
+
+        from controller.fmu_model import FMUModel
+
+        md = read_model_description(str(fmu))
+        start = {v.name: v.start for v in md.modelVariables}
+        with FMUModel(fmu, parameters=parameters, inputs=list(inputs) if inputs is not None else None) as f:
+            if trim is None:
+                x_eq = np.array([float(start[n] or 0.0) for n in f.state_names])
+                u_eq = np.array([float(start[n] or 0.0) for n in f.input_names])
+                for _ in range(30):  # Gauss-Newton on the derivatives: quadratic near the solution
+                    r = f.derivatives(x_eq, u_eq)
+                    if np.max(np.abs(r)) <= 1e-13:
+                        break
+                    _, Bc = f.jacobians(x_eq, u_eq)
+                    u_eq = u_eq - np.linalg.lstsq(Bc, r, rcond=None)[0]
+            else:
+                x_eq, u_eq = (np.asarray(v, float) for v in trim)
+            res = float(np.max(np.abs(f.derivatives(x_eq, u_eq))))
+            if not res <= tol:
+                raise ValueError(f"{fmu}: (x_eq, u_eq) is not an equilibrium: |f| = {res:.3g} > {tol:g}; "
+                                 "give trim = (x_eq, u_eq) with f = 0")
+            Ac, Bc = f.jacobians(x_eq, u_eq)
+        A, B = zero_order_hold(Ac, Bc, tau_s)
+        try:
+            params = QuadrotorParameters.from_fmu(fmu, {k: v for k, v in (parameters or {}).items()
+                                                        if k in QuadrotorParameters.__dataclass_fields__})
+        except ValueError:
+            params = None  # not a quadrotor FMU
+        return cls(A=A, B=B, x_eq=x_eq, u_eq=u_eq, tau_s=float(tau_s), Ac=Ac, Bc=Bc, params=params)
 
 
 def _dynamics(p: QuadrotorParameters) -> ca.Function:
@@ -175,9 +228,5 @@ class QuadrotorModel:
             raise ValueError(f"(x_eq, u_eq) is not an equilibrium: |f(x_eq, u_eq)| = {np.max(np.abs(f0)):.3g}; "
                              "the prediction model of eq. (2) needs f = 0 there")
         Ac, Bc = self.linearize(x_eq, u_eq)
-        n, m = Bc.shape
-        M = np.zeros((n + m, n + m))
-        M[:n, :n], M[:n, n:] = Ac, Bc
-        E = expm(M * tau_s)
-        return LinearModel(A=E[:n, :n], B=E[:n, n:], x_eq=x_eq, u_eq=u_eq, tau_s=float(tau_s),
-                           Ac=Ac, Bc=Bc, params=self.params)
+        A, B = zero_order_hold(Ac, Bc, tau_s)
+        return LinearModel(A=A, B=B, x_eq=x_eq, u_eq=u_eq, tau_s=float(tau_s), Ac=Ac, Bc=Bc, params=self.params)

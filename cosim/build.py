@@ -28,12 +28,16 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
                      ) -> ControllerSetup:
     """The 'full' or 'parametrized' MPC of `scenario`: the FMU's parameters with the scenario's
     [model] overrides (a mismatch against [plant] is one line of the scenario), linearised at
-    hover and discretised at tau_s."""
+    hover (by CasADi, or with [model] source = "fmu" by the FMU's directional derivatives) and
+    discretised at tau_s."""
     if kind not in CONTROLLERS:
         raise ValueError(f"controller = {kind!r}: allowed {', '.join(CONTROLLERS)}")
     config = scenario.mpc_config(kind, solver)
     model = QuadrotorModel.from_fmu(fmu_path, scenario.model)
-    lin = model.discretize(scenario.tau_s)
+    if scenario.model_source == "fmu":  # linearised by the FMU's own directional derivatives
+        lin = LinearModel.from_fmu(fmu_path, scenario.tau_s, parameters=scenario.model)
+    else:
+        lin = model.discretize(scenario.tau_s)
     return ControllerSetup(kind=kind, model=model, lin=lin, mpc=MPC(lin, config))
 
 

@@ -14,15 +14,15 @@ class UsageError(Exception):
 def _cmd_fmu_build(args) -> int:
     from cosim import fmu
 
-    out = fmu.build_fmu(args.output)
-    print(f"wrote {out}")
+    out = fmu.build_fmu(args.output, fmi_version=args.fmi_version)
+    print(f"wrote {out} (FMI {args.fmi_version}.0)")
     return 0
 
 
 def _cmd_fmu_validate(args) -> int:
     from cosim import fmu
 
-    path = Path(args.path) if args.path else fmu.ensure_fmu()
+    path = Path(args.path) if args.path else fmu.ensure_fmu(fmi_version=args.fmi_version)
     if not path.is_file():
         raise UsageError(f"FMU not found: {path}")
     problems = fmu.validate(path)
@@ -66,7 +66,9 @@ def _cmd_run(args) -> int:
                 raise UsageError(f"--solver {args.solver!r} is not known (choose one of: {', '.join(SOLVERS)})")
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    fmu_path = fmu.ensure_fmu(args.fmu)
+    if args.fmu and args.fmi_version is not None:
+        raise UsageError("--fmi-version chooses the cached build; with --fmu the FMU's own version is used")
+    fmu_path = fmu.ensure_fmu(args.fmu, fmi_version=args.fmi_version or fmu.DEFAULT_FMI_VERSION)
     out = Path(args.out) if args.out else Path("out") / sc.name
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
     results, failed = [], False
@@ -199,10 +201,14 @@ def build_parser() -> argparse.ArgumentParser:
                                     "fmpy's FMI 2.0 headers and write a co-simulation + model-exchange FMU "
                                     "that carries its sources.")
     b.add_argument("--output", "-o", default="Quadrotor.fmu", help="where to write the FMU (default: %(default)s)")
+    b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
+                   help="FMI 2.0 or 3.0, co-simulation and model exchange (default: %(default)s)")
     b.set_defaults(func=_cmd_fmu_build)
     v = fsub.add_parser("validate", help="fmpy validation plus a short hover simulation",
                         description="Run fmpy's model-description validation and a 2 s hover; exit 1 on any problem.")
     v.add_argument("path", nargs="?", help="the FMU (default: the cached build of the installed sources)")
+    v.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
+                   help="which cached build to validate when no path is given (default: %(default)s)")
     v.set_defaults(func=_cmd_fmu_validate)
     rp = fsub.add_parser("replay", help="replay a run's rotor commands through `fmpy simulate` and compare states",
                          description="Write RUN_CSV's commands as an fmpy input file, simulate the FMU with the "
@@ -222,6 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--solver", help="QP back-end, overriding the scenario: daqp, osqp, qpoases, qpoases_cold")
     r.add_argument("--out", help="result directory (default: out/<scenario name>)")
     r.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
+    r.add_argument("--fmi-version", type=int, choices=(2, 3), default=None,
+                   help="FMI version of the cached plant build (default: 2)")
     r.add_argument("--no-figures", action="store_true", help="write the CSV and JSON files only")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_run)

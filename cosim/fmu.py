@@ -120,26 +120,29 @@ def build_fmu(output: str | os.PathLike, cc: str | None = None, fmi_version: int
 
 
 def build_c_host(fmu_path: str | os.PathLike, workdir: str | os.PathLike) -> tuple[Path, Path, str]:
-    """Compile the small C importer (cosim/host/fmu_host.c: dlopen + FMI 2 calls, no Python)
-    and unpack the FMU next to it. Returns (executable, shared library, GUID)."""
+    """Compile the small C importer of the FMU's version (cosim/host/fmu_host.c for FMI 2.0,
+    fmu_host3.c for 3.0: dlopen + FMI calls, no Python) and unpack the FMU next to it.
+    Returns (executable, shared library, GUID or instantiation token)."""
     from fmpy import read_model_description
 
     workdir = Path(workdir)
+    md = read_model_description(str(fmu_path))
+    version = int(md.fmiVersion.split(".")[0])
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise FMUBuildError("no C compiler found: install gcc or set CC")
     with zipfile.ZipFile(fmu_path) as z:
         z.extractall(workdir)
-    exe = workdir / "fmu_host"
-    src = Path(__file__).parent / "host" / "fmu_host.c"
+    exe = workdir / ("fmu_host" if version == 2 else "fmu_host3")
+    src = Path(__file__).parent / "host" / f"{exe.name}.c"
     # value references come from the FMU's own sources/variables.h
     cmd = [cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra", "-Werror",
            "-I", str(fmi_headers_dir()), "-I", str(workdir / "sources"), str(src), "-o", str(exe), "-ldl", "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FMUBuildError(f"compiling the C host failed:\n{' '.join(cmd)}\n{proc.stderr}")
-    so = workdir / "binaries" / platform_dir() / f"{MODEL_IDENTIFIER}.so"
-    return exe, so, read_model_description(str(fmu_path)).guid
+    so = workdir / "binaries" / platform_dir(version) / f"{MODEL_IDENTIFIER}.so"
+    return exe, so, md.guid
 
 
 def cache_dir() -> Path:
@@ -206,8 +209,9 @@ class LogRecord:
 
 
 class Plant:
-    """The FMU as a co-simulation slave, with the per-step calls made through preallocated
-    ctypes arrays (fmpy's convenience calls cost about twice as much per step).
+    """The FMU (FMI 2.0 or 3.0, read from its modelDescription) as a co-simulation slave, with
+    the per-step calls made through preallocated ctypes arrays (fmpy's convenience calls cost
+    about twice as much per step). Both versions behind one interface.
 
     Messages the FMU logs are kept in ``log``; an error status raises ``PlantError`` with
     the FMU's last message."""
@@ -216,47 +220,27 @@ class Plant:
                  initial_state: Sequence[float] | Mapping[str, float] | None = None,
                  start_time: float = 0.0, instance_name: str = "plant"):
         from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
-        from fmpy.fmi2 import calloc, free
 
         self.path = Path(path)
         self.md = read_model_description(str(self.path))
+        self.fmi_version = int(self.md.fmiVersion.split(".")[0])
+        if self.fmi_version not in FMI_VERSIONS:
+            raise PlantError(f"{self.path}: FMI version {self.md.fmiVersion} (supported: 2.0, 3.0)")
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.log: list[LogRecord] = []
         self._unzipdir = extract(str(self.path))
-
-        def _logger(env, instance, status, category, message):
-            self.log.append(LogRecord(int(status), (category or b"").decode(errors="replace"),
-                                      (message or b"").decode(errors="replace")))
-
-        self._callbacks = fmi2CallbackFunctions()
-        self._callbacks.logger = fmi2CallbackLoggerTYPE(_logger)
-        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzipdir,
-                                modelIdentifier=self.md.coSimulation.modelIdentifier,
-                                instanceName=instance_name)
         self._freed = False
         try:
-            self._slave.instantiate(callbacks=self._callbacks)
+            self._open(instance_name)
         except Exception as exc:
-            self._slave.freeLibrary()
+            if hasattr(self, "_slave"):
+                self._slave.freeLibrary()
             shutil.rmtree(self._unzipdir, ignore_errors=True)
             self._freed = True
             raise PlantError(f"cannot instantiate {self.path}: {exc}; {self.last_message()}") from None
         self._c = self._slave.component
-        dll = self._slave.dll
-        self._setReal = dll["fmi2SetReal"]
-        self._getReal = dll["fmi2GetReal"]
-        self._doStep = dll["fmi2DoStep"]
-        vrp, dp = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double)
-        self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
-        self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
-        self._doStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
-        for f in (self._setReal, self._getReal, self._doStep):
-            f.restype = ctypes.c_int
+        dp = ctypes.POINTER(ctypes.c_double)
         self._vr_u = (ctypes.c_uint * 4)(*[self.vr[n] for n in INPUT_NAMES])
         self._vr_d = (ctypes.c_uint * 6)(*[self.vr[n] for n in DISTURBANCE_NAMES])
         self._vr_x = (ctypes.c_uint * 12)(*[self.vr[n] for n in STATE_NAMES])
@@ -268,7 +252,8 @@ class Plant:
         self._x_p = self._x.ctypes.data_as(dp)
         self.time = start_time
         try:
-            self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
+            if self.fmi_version == 2:
+                self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
             if parameters:
                 self.set_real(dict(parameters))
             if initial_state is not None:
@@ -280,11 +265,86 @@ class Plant:
                         raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
                                          f"got shape {x0.shape}")
                     self.set_real(dict(zip(STATE_NAMES, x0)))
-            self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
-            self._check(self._call("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
+            if self.fmi_version == 2:
+                self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+            else:
+                f = self._slave.dll["fmi3EnterInitializationMode"]
+                f.argtypes = [ctypes.c_void_p, ctypes.c_bool, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
+                              ctypes.c_double]
+                f.restype = ctypes.c_int
+                self._check(f(self._c, False, 0.0, start_time, False, 0.0), "fmi3EnterInitializationMode")
+            exit_init = f"fmi{self.fmi_version}ExitInitializationMode"
+            self._check(self._call(exit_init), exit_init)
         except BaseException:
             self.close()
             raise
+
+    def _open(self, instance_name: str) -> None:
+        """Load the library, instantiate, and bind the per-step calls of this FMI version."""
+        vrp, dp = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double)
+        ident = self.md.coSimulation.modelIdentifier
+        if self.fmi_version == 2:
+            from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+            from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+            from fmpy.fmi2 import calloc, free
+
+            def _logger(env, instance, status, category, message):
+                self._record(status, category, message)
+
+            self._callbacks = fmi2CallbackFunctions()
+            self._callbacks.logger = fmi2CallbackLoggerTYPE(_logger)
+            self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
+                                    instanceName=instance_name)
+            self._slave.instantiate(callbacks=self._callbacks)
+            dll = self._slave.dll
+            self._setReal, self._getReal, self._doStep = dll["fmi2SetReal"], dll["fmi2GetReal"], dll["fmi2DoStep"]
+            self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
+            self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
+            self._doStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+        else:
+            from fmpy.fmi3 import FMU3Slave
+
+            def _log3(env, status, category, message):
+                self._record(status, category, message)
+
+            self._slave = FMU3Slave(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
+                                    instanceName=instance_name)
+            self._slave.instantiate(logMessage=_log3)
+            dll = self._slave.dll
+            self._setReal, self._getReal, self._doStep = (dll["fmi3SetFloat64"], dll["fmi3GetFloat64"],
+                                                          dll["fmi3DoStep"])
+            self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp, ctypes.c_size_t]
+            self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp, ctypes.c_size_t]
+            bp = ctypes.POINTER(ctypes.c_bool)
+            self._doStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool, bp, bp, bp, dp]
+            self._flags = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool())
+            self._last_time = ctypes.c_double()
+        for f in (self._setReal, self._getReal, self._doStep):
+            f.restype = ctypes.c_int
+        self._n_set, self._n_get, self._n_step = (f.__name__ for f in (self._setReal, self._getReal, self._doStep))
+
+    def _record(self, status, category, message) -> None:
+        self.log.append(LogRecord(int(status), (category or b"").decode(errors="replace"),
+                                  (message or b"").decode(errors="replace")))
+
+    def _set(self, vrs, n: int, values) -> int:
+        if self.fmi_version == 2:
+            return self._setReal(self._c, vrs, n, values)
+        return self._setReal(self._c, vrs, n, values, n)
+
+    def _get(self, vrs, n: int, values) -> int:
+        if self.fmi_version == 2:
+            return self._getReal(self._c, vrs, n, values)
+        return self._getReal(self._c, vrs, n, values, n)
+
+    def _step(self, t: float, h: float) -> int:
+        if self.fmi_version == 2:
+            return self._doStep(self._c, t, h, 1)
+        e, term, early = self._flags
+        return self._doStep(self._c, t, h, True, ctypes.byref(e), ctypes.byref(term), ctypes.byref(early),
+                            ctypes.byref(self._last_time))
 
     def _setup_experiment(self, start_time: float) -> int:
         f = self._slave.dll["fmi2SetupExperiment"]
@@ -315,14 +375,14 @@ class Plant:
         n = len(values)
         vrs = (ctypes.c_uint * n)(*[self.vr[k] for k in values])
         vals = (ctypes.c_double * n)(*[float(v) for v in values.values()])
-        self._check(self._setReal(self._c, vrs, n, vals), "fmi2SetReal")
+        self._check(self._set(vrs, n, vals), self._n_set)
 
     def get_real(self, names: Iterable[str]) -> np.ndarray:
         names = list(names)
         n = len(names)
         vrs = (ctypes.c_uint * n)(*[self.vr[k] for k in names])
         vals = (ctypes.c_double * n)()
-        self._check(self._getReal(self._c, vrs, n, vals), "fmi2GetReal")
+        self._check(self._get(vrs, n, vals), self._n_get)
         return np.array(vals[:])
 
     def parameters(self) -> dict[str, float]:
@@ -331,12 +391,12 @@ class Plant:
 
     def state(self) -> np.ndarray:
         """The 12 states in the paper's order (a view refreshed by each call)."""
-        self._check(self._getReal(self._c, self._vr_x, 12, self._x_p), "fmi2GetReal")
+        self._check(self._get(self._vr_x, 12, self._x_p), self._n_get)
         return self._x
 
     def set_disturbance(self, d: np.ndarray) -> None:
         self._dist[:] = d
-        self._check(self._setReal(self._c, self._vr_d, 6, self._d_p), "fmi2SetReal")
+        self._check(self._set(self._vr_d, 6, self._d_p), self._n_set)
 
     def step(self, u: np.ndarray, h: float) -> None:
         """Hold the rotor commands u over [t, t + h] and advance the plant."""
@@ -347,8 +407,8 @@ class Plant:
         stepping to absolute points keeps the time base free of accumulated rounding, and is
         what fmpy's own master does, so both give the FMU the very same step sizes)."""
         self._u[:] = u
-        self._check(self._setReal(self._c, self._vr_u, 4, self._u_p), "fmi2SetReal")
-        self._check(self._doStep(self._c, self.time, t_next - self.time, 1), "fmi2DoStep")
+        self._check(self._set(self._vr_u, 4, self._u_p), self._n_set)
+        self._check(self._step(self.time, t_next - self.time), self._n_step)
         self.time = t_next
 
     def close(self) -> None:
@@ -356,7 +416,7 @@ class Plant:
             return
         self._freed = True
         try:
-            self._slave.fmi2FreeInstance(self._c)
+            getattr(self._slave, f"fmi{self.fmi_version}FreeInstance")(self._c)
         finally:
             self._slave.freeLibrary()
             shutil.rmtree(self._unzipdir, ignore_errors=True)

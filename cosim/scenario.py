@@ -23,6 +23,7 @@ UNITS = {"x": "m", "y": "m", "z": "m", "psi": "rad"}
 FORCE_AXES = ("x", "y", "z")
 TORQUE_AXES = ("phi", "theta", "psi")
 PARAMETER_NAMES = tuple(QuadrotorParameters.__dataclass_fields__)
+MODEL_SOURCES = ("casadi", "fmu")  # where the controller's linear model comes from
 PLANT_ONLY = tuple(n for n in FMU_PARAMETERS if n not in PARAMETER_NAMES)  # the controller's model has not these
 
 
@@ -106,6 +107,7 @@ class Scenario:
     parametrized_overrides: dict
     preview: bool = False
     source: str = ""
+    model_source: str = "casadi"  # [model] source: the controller's model from "casadi" or the "fmu" itself
     raw: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -254,8 +256,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         lim = 80.0 * math.pi / 180 if k in ("phi", "theta") else 1e4
         x0[STATE_NAMES.index(k)] = c.number(v, f"initial_state.{k}", -lim, lim)
 
-    def params(section: str, allowed) -> dict:
-        tab = c.table(data.get(section, {}), section)
+    def params(section: str, allowed, tab: dict | None = None) -> dict:
+        tab = c.table(data.get(section, {}) if tab is None else tab, section)
         c.keys(tab, allowed, section)
         out = {}
         for k, v in tab.items():
@@ -264,7 +266,11 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         return out
 
     plant = params("plant", (*PARAMETER_NAMES, *PLANT_ONLY))
-    model = params("model", PARAMETER_NAMES)
+    model_tab = dict(c.table(data.get("model", {}), "model"))
+    model_source = model_tab.pop("source", "casadi")
+    if model_source not in MODEL_SOURCES:
+        c.fail("model.source", f"= {model_source!r}: allowed {', '.join(MODEL_SOURCES)}")
+    model = params("model", PARAMETER_NAMES, model_tab)
 
     refs_tab = c.table(data.get("reference", {}), "reference")
     c.keys(refs_tab, CHANNELS, "reference")
@@ -334,7 +340,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
                  parametrization=basis, full_overrides=full_o, parametrized_overrides=par_o,
-                 preview=preview, source=source, raw=data)
+                 preview=preview, source=source, model_source=model_source, raw=data)
     for kind in ("full", "parametrized"):
         s.mpc_config(kind)  # every controller field checked before anything runs
     return s

@@ -206,9 +206,8 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component comp, const fmi2Byte serialized
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component comp, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
                                         const fmi2ValueReference vKnown_ref[], size_t nKnown,
                                         const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
-    BEGIN("fmi2GetDirectionalDerivative", MASK_ANY);
-    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
-    RET(model_error(c, "%s: not provided (providesDirectionalDerivative=false)", fn));
+    BEGIN("fmi2GetDirectionalDerivative", MASK_GET & ~StateInstantiated);
+    RET(model_directional_derivative(c, fn, vUnknown_ref, nUnknown, vKnown_ref, nKnown, dvKnown, dvUnknown));
 }
 
 /* ---- model exchange ---- */

@@ -171,7 +171,7 @@ def _structure_lists():
     return outputs, derivatives, initial
 
 
-def model_description(fmi_version: int, directional: bool = False) -> str:
+def model_description(fmi_version: int, directional: bool = True) -> str:
     """modelDescription.xml of the FMI 2.0 or 3.0 FMU (co-simulation and model exchange)."""
     if fmi_version == 2:
         return _md2(directional)

@@ -727,3 +727,109 @@ Status model_deserialize(ModelInstance *c, const char *f, const unsigned char *b
     *state = s;
     return StatusOK;
 }
+
+/* ------------------------------------------------------------------ directional derivatives */
+
+/* Forward-mode dual numbers: v + d eps with eps^2 = 0, so f(v + d eps) = f(v) + f'(v) d eps. */
+typedef struct { double v, d; } Dual;
+static Dual D(double v) { Dual r; r.v = v; r.d = 0.0; return r; }
+static Dual dadd(Dual a, Dual b) { Dual r; r.v = a.v + b.v; r.d = a.d + b.d; return r; }
+static Dual dsub(Dual a, Dual b) { Dual r; r.v = a.v - b.v; r.d = a.d - b.d; return r; }
+static Dual dmul(Dual a, Dual b) { Dual r; r.v = a.v * b.v; r.d = a.d * b.v + a.v * b.d; return r; }
+static Dual ddiv(Dual a, Dual b) { Dual r; r.v = a.v / b.v; r.d = (a.d * b.v - a.v * b.d) / (b.v * b.v); return r; }
+static Dual dscale(double k, Dual a) { Dual r; r.v = k * a.v; r.d = k * a.d; return r; }
+static Dual dneg(Dual a) { Dual r; r.v = -a.v; r.d = -a.d; return r; }
+static Dual dsin(Dual a) { Dual r; r.v = sin(a.v); r.d = cos(a.v) * a.d; return r; }
+static Dual dcos(Dual a) { Dual r; r.v = cos(a.v); r.d = -sin(a.v) * a.d; return r; }
+
+/* model_derivatives, statement for statement, on dual numbers (a test checks that the values
+ * are bit-identical to model_derivatives and the derivatives match central differences). */
+static void derivatives_dual(const ModelData *d, const Dual *x, const Dual *omega, const Dual *F_ext,
+                             const Dual *tau_ext, Dual *dx) {
+    const Parameters *p = &d->p;
+    Dual w2[NU], T, tau[3], Om;
+    Dual phi = x[6], dphi = x[7], theta = x[8], dtheta = x[9], psi = x[10], dpsi = x[11];
+    Dual sph = dsin(phi), cph = dcos(phi), sth = dsin(theta), cth = dcos(theta);
+    Dual sps = dsin(psi), cps = dcos(psi);
+    Dual nu[3], Wd_eta[3], Inu[3], rhs[3], nud[3];
+    int i;
+
+    for (i = 0; i < NU; i++) w2[i] = dmul(omega[i], omega[i]);
+    T = dscale(p->b, dadd(dadd(dadd(w2[0], w2[1]), w2[2]), w2[3]));
+    tau[0] = dadd(dscale(p->l * p->b, dsub(w2[3], w2[1])), tau_ext[0]);
+    tau[1] = dadd(dscale(p->l * p->b, dsub(w2[2], w2[0])), tau_ext[1]);
+    tau[2] = dadd(dscale(p->d, dadd(dsub(dadd(dneg(w2[0]), w2[1]), w2[2]), w2[3])), tau_ext[2]);
+    Om = dsub(dadd(dsub(omega[0], omega[1]), omega[2]), omega[3]);
+
+    dx[0] = x[1];
+    dx[1] = ddiv(dadd(dsub(dmul(T, dadd(dmul(dmul(cph, sth), cps), dmul(sph, sps))), dscale(p->A_x, x[1])), F_ext[0]), D(p->m));
+    dx[2] = x[3];
+    dx[3] = ddiv(dadd(dsub(dmul(T, dsub(dmul(dmul(cph, sth), sps), dmul(sph, cps))), dscale(p->A_y, x[3])), F_ext[1]), D(p->m));
+    dx[4] = x[5];
+    dx[5] = dsub(ddiv(dadd(dsub(dmul(dmul(T, cph), cth), dscale(p->A_z, x[5])), F_ext[2]), D(p->m)), D(p->g));
+
+    nu[0] = dsub(dphi, dmul(sth, dpsi));
+    nu[1] = dadd(dmul(cph, dtheta), dmul(dmul(sph, cth), dpsi));
+    nu[2] = dadd(dmul(dneg(sph), dtheta), dmul(dmul(cph, cth), dpsi));
+    Wd_eta[0] = dmul(dmul(dneg(cth), dtheta), dpsi);
+    Wd_eta[1] = dadd(dmul(dmul(dneg(sph), dphi), dtheta),
+                     dmul(dsub(dmul(dmul(cph, cth), dphi), dmul(dmul(sph, sth), dtheta)), dpsi));
+    Wd_eta[2] = dadd(dmul(dmul(dneg(cph), dphi), dtheta),
+                     dmul(dsub(dmul(dmul(dneg(sph), cth), dphi), dmul(dmul(cph, sth), dtheta)), dpsi));
+    Inu[0] = dscale(p->Ixx, nu[0]);
+    Inu[1] = dscale(p->Iyy, nu[1]);
+    Inu[2] = dscale(p->Izz, nu[2]);
+    rhs[0] = dsub(dsub(tau[0], dsub(dmul(nu[1], Inu[2]), dmul(nu[2], Inu[1]))), dmul(dscale(p->Jr, Om), nu[1]));
+    rhs[1] = dadd(dsub(tau[1], dsub(dmul(nu[2], Inu[0]), dmul(nu[0], Inu[2]))), dmul(dscale(p->Jr, Om), nu[0]));
+    rhs[2] = dsub(tau[2], dsub(dmul(nu[0], Inu[1]), dmul(nu[1], Inu[0])));
+    nud[0] = dsub(ddiv(rhs[0], D(p->Ixx)), Wd_eta[0]);
+    nud[1] = dsub(ddiv(rhs[1], D(p->Iyy)), Wd_eta[1]);
+    nud[2] = dsub(ddiv(rhs[2], D(p->Izz)), Wd_eta[2]);
+    dx[6] = dphi;
+    dx[11] = ddiv(dadd(dmul(sph, nud[1]), dmul(cph, nud[2])), cth);
+    dx[9] = dsub(dmul(cph, nud[1]), dmul(sph, nud[2]));
+    dx[7] = dadd(nud[0], dmul(sth, dx[11]));
+    dx[8] = dtheta;
+    dx[10] = dpsi;
+}
+
+Status model_directional_derivative(ModelInstance *c, const char *f, const unsigned int unknowns[], size_t nu,
+                                    const unsigned int knowns[], size_t nk, const double seed[], double out[]) {
+    ModelData *d = &c->data;
+    Dual x[NX], w[NU], F[3], tq[3], dx[NX];
+    double dw_cmd[NU];
+    size_t i;
+    int j, lag = d->p.tau_rotor > 0.0;
+    if ((nu && (!unknowns || !out)) || (nk && (!knowns || !seed)))
+        return model_error(c, "%s: an array argument is NULL", f);
+    for (j = 0; j < NX; j++) x[j] = D(d->x[j]);
+    for (j = 0; j < 3; j++) { F[j] = D(d->F_ext[j]); tq[j] = D(d->tau_ext[j]); }
+    for (j = 0; j < NU; j++) dw_cmd[j] = 0.0;
+    for (i = 0; i < nk; i++) {
+        unsigned int r = knowns[i];
+        if (!isfinite(seed[i])) return model_error(c, "%s: seed %lu = %s is not finite", f, (unsigned long)i, model_num(c, seed[i]));
+        if (r >= VR_STATE_FIRST && r <= VR_STATE_LAST) x[r - VR_STATE_FIRST].d += seed[i];
+        else if (r >= VR_ROTOR_FIRST && r <= VR_ROTOR_LAST) dw_cmd[r - VR_ROTOR_FIRST] += seed[i];
+        else if (r >= VR_FORCE_FIRST && r <= VR_FORCE_LAST) F[r - VR_FORCE_FIRST].d += seed[i];
+        else if (r >= VR_TORQUE_FIRST && r <= VR_TORQUE_LAST) tq[r - VR_TORQUE_FIRST].d += seed[i];
+        else return model_error(c, "%s: known %u (%s) is not a state or an input", f, r,
+                                r < N_VARIABLES ? variable_names[r] : "unknown value reference");
+    }
+    /* the rotor speed acting on the body: the saturated command (its slope is 1 inside
+     * [0, omega_max], 0 outside), or with a rotor lag the rotor state, which no input moves */
+    for (j = 0; j < NU; j++) {
+        double cmd = d->omega_cmd[j];
+        w[j].v = lag ? clamp(d->omega_act[j], 0.0, d->p.omega_max) : clamp(cmd, 0.0, d->p.omega_max);
+        w[j].d = !lag && cmd >= 0.0 && cmd <= d->p.omega_max ? dw_cmd[j] : 0.0;
+    }
+    derivatives_dual(d, x, w, F, tq, dx);
+    for (i = 0; i < nu; i++) {
+        unsigned int r = unknowns[i];
+        if (r >= VR_STATE_FIRST && r <= VR_STATE_LAST) out[i] = x[r - VR_STATE_FIRST].d;
+        else if (r >= VR_ACCELERATION_FIRST && r <= VR_ACCELERATION_LAST) out[i] = dx[2 * (r - VR_ACCELERATION_FIRST) + 1].d;
+        else if (r >= VR_ROTOR_ACTUAL_FIRST && r <= VR_ROTOR_ACTUAL_LAST) out[i] = w[r - VR_ROTOR_ACTUAL_FIRST].d;
+        else return model_error(c, "%s: unknown %u (%s) is not a state, derivative or output", f, r,
+                                r < N_VARIABLES ? variable_names[r] : "unknown value reference");
+    }
+    return StatusOK;
+}

@@ -120,6 +120,12 @@ void model_effective_rotor(const ModelData *d, const double *omega_act, double *
 /* Rigid-body derivative f(xi, omega) with the disturbances of d, paper eq. (1). */
 void model_derivatives(const ModelData *d, const double *x, const double *omega, double *dx);
 
+/* ---- directional derivatives (forward mode, exact) ----
+ * d(unknowns) = J d(knowns): unknowns are states, state derivatives (accelerations) or the
+ * rotor outputs; knowns are states or inputs. */
+Status model_directional_derivative(ModelInstance *c, const char *f, const unsigned int unknowns[], size_t nu,
+                                    const unsigned int knowns[], size_t nk, const double seed[], double out[]);
+
 #if defined(__GNUC__) && !defined(_WIN32)
 #pragma GCC visibility pop
 #endif
