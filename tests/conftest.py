@@ -32,3 +32,9 @@ def paper_runs(fmu_path, paper):
     from cosim.build import run_scenario
 
     return {k: run_scenario(fmu_path, paper, k) for k in ("full", "parametrized")}
+
+
+@pytest.fixture(scope="session")
+def fmu3_path(tmp_path_factory):
+    """The FMI 3.0 build of the same sources."""
+    return fmu_mod.build_fmu(tmp_path_factory.mktemp("fmu3") / "Quadrotor.fmu", fmi_version=3)

@@ -234,3 +234,17 @@ def test_c_host_misuse_cases_under_valgrind_no_error_no_byte_lost(c_host):
     assert "misuse: 0 failed" in out.stdout
     assert "ERROR SUMMARY: 0 errors" in out.stderr
     assert "All heap blocks were freed -- no leaks are possible" in out.stderr
+
+
+def test_model_exchange_logs_the_saturation_warning_too(fmu_path):
+    sys.path.insert(0, str(TESTS))
+    from test_fmu import RawFMU
+
+    me = RawFMU(fmu_path, kind=0)
+    try:
+        assert me.init() == OK
+        assert me.set("omega2", -3.0) == WARNING
+        assert [m for s, m in me.messages if s == WARNING] == [
+            "t = 0: omega2 = -3 rad/s is outside [0, omega_max = 250]; the rotor saturates"]
+    finally:
+        me.free()
