@@ -108,8 +108,11 @@ def _columns(path: Path) -> dict[str, np.ndarray]:
     return {h: np.array([r[i] for r in rows[1:]]) for i, h in enumerate(rows[0])}
 
 
-def test_cli_run_with_fmi3_gives_the_fmi2_results(tmp_path, monkeypatch):
+def test_cli_run_with_fmi3_gives_the_fmi2_results(fmu_path, fmu3_path, tmp_path, monkeypatch):
     monkeypatch.setenv("QUADMPC_CACHE", str(tmp_path / "cache"))
+    for v, built in ((2, fmu_path), (3, fmu3_path)):  # the session's builds of these sources, as cached
+        fmu_mod.default_fmu_path(v).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(built, fmu_mod.default_fmu_path(v))
     short = tmp_path / "short.toml"  # the paper's controllers, a step in x and y within 4 s
     short.write_text('[scenario]\nname = "short"\nduration = 4.0\ntau_s = 0.05\n'
                      '[reference.x]\nsteps = [[0.5, 2.0]]\n[reference.y]\nsteps = [[1.0, -1.0]]\n')
