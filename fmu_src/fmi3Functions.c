@@ -226,21 +226,43 @@ fmi3Status fmi3SetClock(fmi3Instance instance, const fmi3ValueReference vr[], si
     return no_such_type(c, fn, nvr, vr);
 }
 
-/* ---- dependencies: given in the modelDescription's ModelStructure ---- */
+/* ---- dependencies: the ModelStructure's lists of the state derivatives ---- */
+
+static int declared(ModelInstance *c, const char *f, fmi3ValueReference vr) {
+    if (vr < N_VARIABLES && has_dependencies[vr]) return 1;
+    model_error(c, "%s: value reference %u is not a state derivative (only those have declared dependencies)", f, vr);
+    return 0;
+}
 
 fmi3Status fmi3GetNumberOfVariableDependencies(fmi3Instance instance, fmi3ValueReference valueReference,
                                                size_t *nDependencies) {
-    (void)valueReference; (void)nDependencies;
-    REFUSE("fmi3GetNumberOfVariableDependencies", "not provided: see the ModelStructure of modelDescription.xml");
+    BEGIN("fmi3GetNumberOfVariableDependencies", MASK_ANY);
+    if (!nDependencies) RET(model_error(c, "%s: argument nDependencies is NULL", fn));
+    if (!declared(c, fn, valueReference)) return fmi3Error;
+    *nDependencies = dependency_start[valueReference + 1] - dependency_start[valueReference];
+    return fmi3OK;
 }
 
 fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference dependent,
                                        size_t elementIndicesOfDependent[], fmi3ValueReference independents[],
                                        size_t elementIndicesOfIndependents[], fmi3DependencyKind dependencyKinds[],
                                        size_t nDependencies) {
-    (void)dependent; (void)elementIndicesOfDependent; (void)independents; (void)elementIndicesOfIndependents;
-    (void)dependencyKinds; (void)nDependencies;
-    REFUSE("fmi3GetVariableDependencies", "not provided: see the ModelStructure of modelDescription.xml");
+    size_t i, n;
+    BEGIN("fmi3GetVariableDependencies", MASK_ANY);
+    if (!declared(c, fn, dependent)) return fmi3Error;
+    n = dependency_start[dependent + 1] - dependency_start[dependent];
+    if (nDependencies != n)
+        RET(model_error(c, "%s: nDependencies = %lu, %s has %lu", fn, (unsigned long)nDependencies,
+                        variable_names[dependent], (unsigned long)n));
+    if (n && (!elementIndicesOfDependent || !independents || !elementIndicesOfIndependents || !dependencyKinds))
+        RET(model_error(c, "%s: an array argument is NULL", fn));
+    for (i = 0; i < n; i++) {
+        elementIndicesOfDependent[i] = 0; /* scalars */
+        independents[i] = dependency_vr[dependency_start[dependent] + i];
+        elementIndicesOfIndependents[i] = 0;
+        dependencyKinds[i] = fmi3Dependent; /* nonlinear in general */
+    }
+    return fmi3OK;
 }
 
 /* ---- FMU state ---- */

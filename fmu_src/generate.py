@@ -92,6 +92,12 @@ extern const char *const variable_names[N_VARIABLES];
 extern const unsigned char variable_kinds[N_VARIABLES];
 extern const double state_start[VR_STATE_LAST - VR_STATE_FIRST + 1];
 extern const ParameterInfo parameter_info[N_PARAMETERS];
+/* declared dependencies (the ModelStructure's) of the state derivatives: those of variable vr
+ * are dependency_vr[dependency_start[vr] .. dependency_start[vr + 1] - 1]; has_dependencies[vr]
+ * says whether vr has a declared list */
+extern const unsigned char has_dependencies[N_VARIABLES];
+extern const unsigned int dependency_start[N_VARIABLES + 1];
+extern const unsigned int dependency_vr[];
 
 #if defined(__GNUC__) && !defined(_WIN32)
 #pragma GCC visibility pop
@@ -107,8 +113,19 @@ def c_source() -> str:
     states = ", ".join(_c_num(v.start) for v in V.VARIABLES if v.group == "state")
     params = ",\n".join(f"    {{vr_{p.name}, {_c_num(p.start)}, {_c_num(p.low)}, {int(p.strict)}}}"
                         for p in V.PARAMETERS)
+    declared = {v.name for v in _structure_lists()[1]}
+    has = ", ".join("1" if v.name in declared else "0" for v in V.VARIABLES)
+    starts, flat = [0], []
+    for v in V.VARIABLES:
+        if v.name in declared:
+            flat += [V.VR[d] for d in v.depends_on]
+        starts.append(len(flat))
     return f"""/* {HEADER}. */
 #include "variables.h"
+
+const unsigned char has_dependencies[N_VARIABLES] = {{{has}}};
+const unsigned int dependency_start[N_VARIABLES + 1] = {{{", ".join(map(str, starts))}}};
+const unsigned int dependency_vr[] = {{{", ".join(map(str, flat))}}};
 
 const char *const variable_names[N_VARIABLES] = {{
 {names}

@@ -126,3 +126,34 @@ def test_cli_run_with_fmi3_gives_the_fmi2_results(fmu_path, fmu3_path, tmp_path,
         assert len(a["time [s]"]) == 80 and float(a["x [m]"][-1]) > 0.5  # the vehicle has moved
         for h in signals:
             np.testing.assert_array_equal(a[h], b[h], err_msg=h)
+
+
+def test_variable_dependencies_from_the_api_are_those_of_the_model_structure(fmu3_path):
+    import ctypes
+    import xml.etree.ElementTree as ET
+
+    from fmpy.fmi3 import FMU3Model
+
+    with zipfile.ZipFile(fmu3_path) as z:
+        root = ET.fromstring(z.read("modelDescription.xml"))
+    declared = {int(el.get("valueReference")): [int(d) for d in el.get("dependencies").split()]
+                for el in root.findall("ModelStructure/ContinuousStateDerivative")}
+    md = read_model_description(str(fmu3_path))
+    d = extract(str(fmu3_path))
+    m = FMU3Model(guid=md.guid, unzipDirectory=d, modelIdentifier="Quadrotor")
+    m.instantiate()
+    try:
+        count, deps = m.dll.fmi3GetNumberOfVariableDependencies, m.dll.fmi3GetVariableDependencies
+        count.argtypes = [ctypes.c_void_p, ctypes.c_uint32, ctypes.POINTER(ctypes.c_size_t)]
+        deps.argtypes = [ctypes.c_void_p, ctypes.c_uint32] + [ctypes.c_void_p] * 4 + [ctypes.c_size_t]
+        assert len(declared) == 12
+        for vr, expected in declared.items():
+            n = ctypes.c_size_t()
+            assert count(m.component, vr, ctypes.byref(n)) == 0
+            arrays = [(t * n.value)() for t in (ctypes.c_size_t, ctypes.c_uint32, ctypes.c_size_t, ctypes.c_int)]
+            assert deps(m.component, vr, *arrays, n.value) == 0
+            assert list(arrays[1]) == expected and set(arrays[3]) <= {5}  # fmi3Dependent
+        assert count(m.component, 33, ctypes.byref(n)) == 3  # m: a parameter, not a state derivative
+    finally:
+        m.freeInstance()
+        shutil.rmtree(d, ignore_errors=True)

@@ -127,3 +127,13 @@ def test_paper_scenario_with_the_controller_built_from_the_fmu_alone(fmu_path, p
         diff = max(np.max(np.abs(a.x - b.x)), np.max(np.abs(a.u - b.u)))
         print(f"{kind}: casadi vs fmu linear model, max state/command difference {diff:.2e}")
         assert diff <= 1e-6
+
+
+def test_the_controller_reads_the_fmu_without_cosim():
+    """controller/ never imports cosim/: LinearModel.from_fmu loads the FMU with fmpy itself."""
+    import subprocess
+
+    code = ("import sys, controller, controller.model, controller.fmu_model; "
+            "bad = [m for m in sys.modules if m == 'cosim' or m.startswith('cosim.')]; print(bad); assert not bad")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
