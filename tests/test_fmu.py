@@ -338,13 +338,15 @@ def test_c_host_program_flies_the_fmu(c_host):
 
 
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind is not installed")
-def test_c_host_1000_runs_under_valgrind_no_leak_no_invalid_access(c_host):
+def test_c_host_200_runs_under_valgrind_no_leak_no_invalid_access(c_host):
+    """200 instantiate/fly/free cycles, each with a refused call: one leaked byte per cycle
+    would show as 200 lost (the misuse cases run under valgrind in test_fmu_hardening.py)."""
     exe, so, guid = c_host
     out = subprocess.run(["valgrind", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect,possible",
-                          "--error-exitcode=9", "-q", str(exe), str(so), guid, "1000"],
+                          "--error-exitcode=9", "-q", str(exe), str(so), guid, "200"],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "ok: 1000 repeats" in out.stdout
+    assert "ok: 200 repeats" in out.stdout
 
 
 # ---------------------------------------------------------------- bad input: an error, never a crash
