@@ -197,9 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Build the plant FMU from fmu_src/ or validate an FMU.")
     fsub = f.add_subparsers(dest="fmu_command", metavar="ACTION", required=True)
     b = fsub.add_parser("build", help="compile fmu_src/ into Quadrotor.fmu (binary and sources)",
-                        description="Compile the C plant with -std=c99 -O2 -Wall -Wextra -Werror against "
-                                    "fmpy's FMI 2.0 headers and write a co-simulation + model-exchange FMU "
-                                    "that carries its sources.")
+                        description="Generate the variable files from fmu_src/variables.py, compile the C "
+                                    "plant with -std=c99 -O2 -Wall -Wextra -Werror against fmpy's FMI headers "
+                                    "and write a co-simulation + model-exchange FMU (FMI 2.0 or 3.0) that "
+                                    "carries its sources.")
     b.add_argument("--output", "-o", default="Quadrotor.fmu", help="where to write the FMU (default: %(default)s)")
     b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
                    help="FMI 2.0 or 3.0, co-simulation and model exchange (default: %(default)s)")

@@ -1,6 +1,6 @@
 """Build and validate the quadrotor plant FMU, and a lean fmpy slave for the master loop.
 
-The FMU is compiled from ``fmu_src/`` against the FMI 2.0 headers that the installed fmpy
+The FMU (FMI 2.0 or 3.0) is compiled from ``fmu_src/`` against the FMI headers that the installed fmpy
 ships, and carries its sources so that ``fmpy compile`` can rebuild it elsewhere.
 """
 from __future__ import annotations
@@ -45,12 +45,12 @@ def source_dir() -> Path:
 
 
 def fmi_headers_dir() -> Path:
-    """FMI 2.0 headers shipped by the installed fmpy (fmpy/c-code)."""
+    """FMI 2.0 and 3.0 headers shipped by the installed fmpy (fmpy/c-code)."""
     import fmpy
 
     d = Path(fmpy.__file__).parent / "c-code"
-    if not (d / "fmi2Functions.h").is_file():
-        raise FMUBuildError(f"fmpy at {d.parent} ships no FMI 2.0 headers in c-code/")
+    if not ((d / "fmi2Functions.h").is_file() and (d / "fmi3Functions.h").is_file()):
+        raise FMUBuildError(f"fmpy at {d.parent} ships no FMI 2.0 / 3.0 headers in c-code/")
     return d
 
 

@@ -137,3 +137,15 @@ def test_the_controller_reads_the_fmu_without_cosim():
             "bad = [m for m in sys.modules if m == 'cosim' or m.startswith('cosim.')]; print(bad); assert not bad")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_scenario_key_model_source(tmp_path):
+    from cosim.scenario import ScenarioError, load_scenario
+
+    f = tmp_path / "s.toml"
+    f.write_text('[scenario]\nduration = 2.0\ntau_s = 0.05\n[model]\nsource = "fmu"\nm = 0.5\n')
+    sc = load_scenario(str(f))
+    assert sc.model_source == "fmu" and sc.model == {"m": 0.5}
+    f.write_text('[scenario]\nduration = 2.0\ntau_s = 0.05\n[model]\nsource = "simulink"\n')
+    with pytest.raises(ScenarioError, match=r"model\.source: = 'simulink': allowed casadi, fmu"):
+        load_scenario(str(f))
