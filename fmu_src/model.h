@@ -1,6 +1,6 @@
 /* Quadrotor plant core: parameters, state, the instance and everything the FMI layers share.
- * No FMI header and no FMI version here: fmi2Functions.c (and fmi3Functions.c) map their
- * API onto these types and functions. The equations live in model.c. */
+ * No FMI header and no FMI version here: fmi2Functions.c and fmi3Functions.c map their API
+ * onto these types and functions. The physics lives in model.c, the instance in instance.c. */
 #ifndef QUADROTOR_MODEL_H
 #define QUADROTOR_MODEL_H
 
@@ -112,9 +112,25 @@ size_t model_serialized_size(void);
 Status model_serialize(ModelInstance *c, const char *f, const void *state, unsigned char *buf, size_t size);
 Status model_deserialize(ModelInstance *c, const char *f, const unsigned char *buf, size_t size, void **state);
 
-/* ---- the equations (also used by the tests through the FMU) ---- */
+/* ---- the physics (model.c) ---- */
+static inline double model_clamp(double v, double lo, double hi) { return v < lo ? lo : (v > hi ? hi : v); }
 void model_set_defaults(ModelData *d);
 double model_omega_hover(const Parameters *p);
+double *model_parameter_slot(Parameters *p, unsigned int vr);
+/* NULL when the parameters are physical, else a message (in buf) naming the offending one. */
+const char *model_check_parameters(ModelInstance *c, const Parameters *p, char *buf, size_t len);
+/* NULL when the state is finite and away from the Euler-angle singularity, else a message. */
+const char *model_check_state(ModelInstance *c, const double *x, char *buf, size_t len);
+/* RK4 sub-steps a doStep of length h needs (a double: checked before any conversion). */
+double model_substeps(const ModelData *d, double h);
+/* Advance the instance's state by h; NULL, or a message where the state left the valid region. */
+const char *model_integrate(ModelInstance *c, double h, char *buf, size_t len);
+/* Forward-mode dual numbers: v + d eps with eps^2 = 0, so f(v + d eps) = f(v) + f'(v) d eps. */
+typedef struct { double v, d; } Dual;
+static inline Dual model_constant(double v) { Dual r; r.v = v; r.d = 0.0; return r; }
+/* model_derivatives, statement for statement, on dual numbers. */
+void model_derivatives_dual(const ModelData *d, const Dual *x, const Dual *omega, const Dual *F_ext,
+                            const Dual *tau_ext, Dual *dx);
 /* Saturated rotor speeds acting on the body: the command, or the lagged rotor state. */
 void model_effective_rotor(const ModelData *d, const double *omega_act, double *omega);
 /* Rigid-body derivative f(xi, omega) with the disturbances of d, paper eq. (1). */

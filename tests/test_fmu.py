@@ -95,12 +95,13 @@ def test_fmpy_validation_finds_no_problem(fmu_path):
 
 def test_fmu_carries_its_sources_and_rebuilds_with_fmpy_compile(fmu_path, tmp_path):
     names = zipfile.ZipFile(fmu_path).namelist()
-    for f in ("sources/model.c", "sources/model.h", "sources/fmi2Functions.c", "sources/variables.h",
+    for f in ("sources/model.c", "sources/instance.c", "sources/model.h", "sources/fmi2Functions.c", "sources/variables.h",
               "sources/variables.c", "modelDescription.xml", f"binaries/{fmu_mod.platform_dir()}/Quadrotor.so"):
         assert f in names
     md = read_model_description(str(fmu_path))
     assert md.coSimulation.canGetAndSetFMUstate and md.coSimulation.canSerializeFMUstate
-    assert set(md.buildConfigurations[0].sourceFileSets[0].sourceFiles) == {"model.c", "variables.c", "fmi2Functions.c"}
+    assert md.buildConfigurations[0].sourceFileSets[0].sourceFiles == ["model.c", "instance.c", "variables.c",
+                                                                        "fmi2Functions.c"]
     # strip the binary, rebuild from sources with fmpy's CMake project, and fly it
     src_only = tmp_path / "src_only.fmu"
     with zipfile.ZipFile(fmu_path) as zin, zipfile.ZipFile(src_only, "w") as zout:
