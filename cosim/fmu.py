@@ -19,6 +19,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from cosim.interrupts import held
 from fmu_src import generate
 from fmu_src.variables import DISTURBANCE_NAMES, INPUT_NAMES, STATE_NAMES  # the one table
 
@@ -219,7 +220,7 @@ class Plant:
     def __init__(self, path: str | os.PathLike, parameters: Mapping[str, float] | None = None,
                  initial_state: Sequence[float] | Mapping[str, float] | None = None,
                  start_time: float = 0.0, instance_name: str = "plant"):
-        from fmpy import extract, read_model_description
+        from fmpy import read_model_description
 
         self.path = Path(path)
         self.md = read_model_description(str(self.path))
@@ -229,15 +230,23 @@ class Plant:
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.log: list[LogRecord] = []
-        self._unzipdir = extract(str(self.path))
-        self._freed = False
+        self._unzipdir, self._slave, self._c, self._freed = None, None, None, False
+        try:  # from here on, any exit (error, Ctrl-C, SIGTERM) frees what exists and removes the folder
+            self._open(parameters, initial_state, start_time, instance_name)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, parameters, initial_state, start_time: float, instance_name: str) -> None:
+        """Extract, load, instantiate and initialise (parameters, initial state) the FMU."""
+        from fmpy import extract
+
+        with held():  # the folder exists only once self._unzipdir names it
+            self._unzipdir = tempfile.mkdtemp(prefix="quadmpc-fmu-")
+        extract(str(self.path), unzipdir=self._unzipdir)
         try:
-            self._open(instance_name)
+            self._instantiate(instance_name)
         except Exception as exc:
-            if hasattr(self, "_slave"):
-                self._slave.freeLibrary()
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
-            self._freed = True
             raise PlantError(f"cannot instantiate {self.path}: {exc}; {self.last_message()}") from None
         self._c = self._slave.component
         dp = ctypes.POINTER(ctypes.c_double)
@@ -251,35 +260,31 @@ class Plant:
         self._d_p = self._dist.ctypes.data_as(dp)
         self._x_p = self._x.ctypes.data_as(dp)
         self.time = start_time
-        try:
-            if self.fmi_version == 2:
-                self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
-            if parameters:
-                self.set_real(dict(parameters))
-            if initial_state is not None:
-                if isinstance(initial_state, Mapping):
-                    self.set_real(dict(initial_state))
-                else:
-                    x0 = np.asarray(initial_state, dtype=float)
-                    if x0.shape != (12,):
-                        raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
-                                         f"got shape {x0.shape}")
-                    self.set_real(dict(zip(STATE_NAMES, x0)))
-            if self.fmi_version == 2:
-                self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+        if self.fmi_version == 2:
+            self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
+        if parameters:
+            self.set_real(dict(parameters))
+        if initial_state is not None:
+            if isinstance(initial_state, Mapping):
+                self.set_real(dict(initial_state))
             else:
-                f = self._slave.dll["fmi3EnterInitializationMode"]
-                f.argtypes = [ctypes.c_void_p, ctypes.c_bool, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
-                              ctypes.c_double]
-                f.restype = ctypes.c_int
-                self._check(f(self._c, False, 0.0, start_time, False, 0.0), "fmi3EnterInitializationMode")
-            exit_init = f"fmi{self.fmi_version}ExitInitializationMode"
-            self._check(self._call(exit_init), exit_init)
-        except BaseException:
-            self.close()
-            raise
+                x0 = np.asarray(initial_state, dtype=float)
+                if x0.shape != (12,):
+                    raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
+                                     f"got shape {x0.shape}")
+                self.set_real(dict(zip(STATE_NAMES, x0)))
+        if self.fmi_version == 2:
+            self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+        else:
+            f = self._slave.dll["fmi3EnterInitializationMode"]
+            f.argtypes = [ctypes.c_void_p, ctypes.c_bool, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
+                          ctypes.c_double]
+            f.restype = ctypes.c_int
+            self._check(f(self._c, False, 0.0, start_time, False, 0.0), "fmi3EnterInitializationMode")
+        exit_init = f"fmi{self.fmi_version}ExitInitializationMode"
+        self._check(self._call(exit_init), exit_init)
 
-    def _open(self, instance_name: str) -> None:
+    def _instantiate(self, instance_name: str) -> None:
         """Load the library, instantiate, and bind the per-step calls of this FMI version."""
         vrp, dp = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double)
         ident = self.md.coSimulation.modelIdentifier
@@ -412,14 +417,21 @@ class Plant:
         self.time = t_next
 
     def close(self) -> None:
+        """Free the instance and the library and remove the extraction folder (whatever of them exists)."""
         if self._freed:
             return
         self._freed = True
         try:
-            getattr(self._slave, f"fmi{self.fmi_version}FreeInstance")(self._c)
+            if self._slave is not None:
+                try:
+                    if self._c:
+                        getattr(self._slave, f"fmi{self.fmi_version}FreeInstance")(self._c)
+                finally:
+                    self._slave.freeLibrary()
         finally:
-            self._slave.freeLibrary()
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
+            if self._unzipdir:
+                with held():
+                    shutil.rmtree(self._unzipdir, ignore_errors=True)
 
     def __enter__(self) -> "Plant":
         return self

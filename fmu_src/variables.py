@@ -10,7 +10,7 @@ from dataclasses import dataclass
 MODEL_IDENTIFIER = "Quadrotor"
 INSTANTIATION_TOKEN = "{8f10679a-cefb-541f-9a5d-0a0d0c0f0001}"
 MODEL_DESCRIPTION = ("Nonlinear quadrotor (Euler-Lagrange, + configuration) driven by four rotor speeds; "
-                     "states in the order of 'Parametrized Model Predictive Control to Quadrotor'")
+                     "states in the order of the paper \"Parametrized Model Predictive Control to Quadrotor\"")
 VERSION = "0.2.0"
 DEFAULT_EXPERIMENT = {"startTime": "0", "stopTime": "10", "tolerance": "1e-06", "stepSize": "0.05"}
 

@@ -1,4 +1,4 @@
-"""DAQP: dense dual active-set, workspace reused and warm-started from the last active set."""
+"""DAQP: dense dual active-set, workspace set up once and warm-started from the last active set."""
 from __future__ import annotations
 
 import time
@@ -6,49 +6,141 @@ import time
 import numpy as np
 
 from controller.qp import QPData
-from controller.solvers.base import QPResult, QPSolver, finite
+from controller.solvers.base import BIG, QPResult, QPSolver, finite
 
 _STATUS = {1: "optimal", 2: "optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
            -4: "iteration_limit", -5: "nonconvex", -6: "overdetermined_initial_active_set"}
+
+
+def _known_settings() -> dict:
+    import daqp
+
+    return daqp.Model().settings
 
 
 class DaqpSolver(QPSolver):
     name = "daqp"
 
     def __init__(self, **settings):
-        self.settings = settings
+        known = _known_settings()
+        unknown = sorted(set(settings) - set(known))
+        if unknown:
+            raise ValueError(f"MPCConfig.solver_options: unknown DAQP setting(s) {', '.join(map(repr, unknown))} "
+                             f"(known: {', '.join(known)})")
+        for k, v in settings.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise ValueError(f"MPCConfig.solver_options[{k!r}] = {v!r}: DAQP settings are finite numbers")
+            if isinstance(known[k], int) and float(v) != int(v):
+                raise ValueError(f"MPCConfig.solver_options[{k!r}] = {v!r}: an integer")
+        self.settings = {k: (int(v) if isinstance(known[k], int) else float(v)) for k, v in settings.items()}
 
     def setup(self, qp: QPData) -> None:
+        """Keep the QP; the workspace (the factorisation of H and A R^-1, the expensive part) is
+        set up once, by `bind` or by the first `solve`, so the first step costs what any other does."""
+        self.qp = qp
+        self.n = n = qp.H.shape[0]
+        self._row_buffers(qp)
+        self._model = None
+        self._bound = False
+        self._cold = True
+
+    def _make(self, A: np.ndarray, bu: np.ndarray, bl: np.ndarray, f: np.ndarray) -> None:
         import daqp
 
-        self.qp = qp
-        self.n = qp.H.shape[0]
-        self._bu = np.concatenate([finite(qp.z_ub), np.zeros(qp.A.shape[0])])
-        self._bl = np.concatenate([finite(qp.z_lb), np.zeros(qp.A.shape[0])])
-        self._model = None
-        self._daqp = daqp
-
-    def _build(self, f, lo, hi):
-        m = self._daqp.Model()
-        m.setup(np.ascontiguousarray(self.qp.H), f, np.ascontiguousarray(self.qp.A), self._bu, self._bl)
+        self._bu, self._bl, self._f = bu, bl, f
+        self._sense = np.zeros(bu.size, dtype=np.intc)
+        self._model = daqp.Model()
+        self._model.setup(np.ascontiguousarray(self.qp.H), f, np.ascontiguousarray(A), bu, bl, self._sense)
         if self.settings:
-            m.settings = dict(self.settings)
-        return m
+            self._model.settings = dict(self.settings)
+        self._cold = True
 
-    def solve(self, f, lo, hi) -> QPResult:
-        n = self.n
-        self._bu[n:] = hi   # the MPC passes finite bounds (infinite sides as +-BIG)
-        self._bl[n:] = lo
+    def bind(self, W_f, W_hi, W_lo) -> None:
+        """DAQP's own layout, so that one product per step writes everything that moves: every
+        moving row made an upper bound (a lower-bounded row a'z >= lo is -a'z <= -lo; a two-sided
+        one becomes two rows), and f, the variable bounds and those upper bounds side by side in
+        one buffer. The blower vector never changes. Same QP, same solution."""
+        qp, n, d = self.qp, self.n, W_hi.shape[0]
+        rows, maps, src = [], [], []                   # src: (row of qp.A, +1 upper / -1 negated lower)
+        for i in range(d):
+            if np.isfinite(W_hi[i, -1]):
+                rows.append(qp.A[i])
+                maps.append(W_hi[i])
+                src.append((i, 1))
+            if np.isfinite(W_lo[i, -1]):
+                rows.append(-qp.A[i])
+                maps.append(-W_lo[i])
+                src.append((i, -1))
+        self._src = np.array(src, dtype=int).reshape(-1, 2)
+        self._d = d
+        d1, n_f = len(rows), W_f.shape[0]
+        A = np.vstack(rows + [qp.A[d:]]) if rows else qp.A[d:]
+        W = np.zeros((n_f + n + d1, W_f.shape[1]))
+        W[:n_f] = W_f
+        W[n_f:n_f + n, -1] = finite(qp.z_ub)          # constant rows: the variable bounds
+        if maps:
+            W[n_f + n:] = np.array(maps)
+        W[:, -1] = finite(W[:, -1])
+        buf = np.empty(n_f + n + A.shape[0])
+        buf[n_f + n + d1:] = finite(qp.c_hi[d:])
+        bl = np.concatenate([finite(qp.z_lb), np.full(d1, -BIG), finite(qp.c_lo[d:])])
+        np.dot(W, np.r_[np.zeros(W.shape[1] - 1), 1.0], out=buf[:n_f + n + d1])
+        self._W, self._head = W, buf[:n_f + n + d1]
+        self._make(A, buf[n_f:], bl, buf[:n_f])
+        self._bound, self._bl_dirty = True, False
+
+    def solve_w(self, w, f_extra=None) -> QPResult:
+        if w is not None:
+            np.dot(self._W, w, out=self._head)        # f, variable bounds, moving row bounds: one product
+            if self._bl_dirty:                        # a generic solve() changed the constant rows' bounds
+                self._bu[self.n + len(self._src):] = finite(self.qp.c_hi[self._d:])
+                self._bl[self.n + len(self._src):] = finite(self.qp.c_lo[self._d:])
+                self._model.update(blower=self._bl)
+                self._bl_dirty = False
+        if f_extra is not None:
+            self._f += f_extra
         t0 = time.perf_counter()
-        if self._model is None:
-            self._model = self._build(f, lo, hi)
+        if self._cold:          # an explicit empty working set: a cold start without a new setup
+            self._model.update(f=self._f, bupper=self._bu, sense=self._sense)
+            self._cold = False
         else:
-            self._model.update(f=f, bupper=self._bu, blower=self._bl)
+            self._model.update(f=self._f, bupper=self._bu)
         x, fval, flag, info = self._model.solve()
         dt = time.perf_counter() - t0
         ok = flag > 0
-        return QPResult(np.array(x) if ok else None, ok, _STATUS.get(flag, f"exitflag {flag}"),
-                        int(info.get("iterations", 0)), float(fval) if ok else np.nan, dt)
+        return QPResult(x if ok else None, ok, (_STATUS.get(flag) or f"exitflag {flag}"),
+                        info["iterations"], fval if ok else np.nan, dt)
+
+    def solve(self, f, lo, hi) -> QPResult:
+        if self._bound:         # the generic entry after bind: the row bounds into DAQP's layout
+            n, d, (rows, sign) = self.n, self._d, self._src.T
+            d1 = rows.size
+            self._bu[n:n + d1] = finite(np.where(sign > 0, np.asarray(hi)[rows], -np.asarray(lo)[rows]))
+            self._bu[n + d1:] = finite(np.asarray(hi)[d:])
+            self._bl[n + d1:] = finite(np.asarray(lo)[d:])
+            self._f[:] = f
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
+            self._bl_dirty = True
+            return self.solve_w(None)
+        if self._model is None:
+            self._make(self.qp.A, np.concatenate([finite(self.qp.z_ub), self.hi]),
+                       np.concatenate([finite(self.qp.z_lb), self.lo]), np.array(f, dtype=float))
+            self.hi, self.lo = self._bu[self.n:], self._bl[self.n:]
+        if hi is not self.hi:   # callers writing into self.hi/self.lo directly avoid this copy
+            self.hi[:] = hi
+            self.lo[:] = lo
+        self._f[:] = f
+        t0 = time.perf_counter()
+        if self._cold:
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl, sense=self._sense)
+            self._cold = False
+        else:
+            self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
+        x, fval, flag, info = self._model.solve()
+        dt = time.perf_counter() - t0
+        ok = flag > 0
+        return QPResult(x if ok else None, ok, (_STATUS.get(flag) or f"exitflag {flag}"),
+                        info["iterations"], fval if ok else np.nan, dt)
 
     def reset(self) -> None:
-        self._model = None
+        self._cold = True
