@@ -33,7 +33,7 @@ class Failure(Exception):
     say): printed as one clear line, exit status 1."""
 
 
-def _fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int = 2) -> Path:
+def _fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = None) -> Path:
     """The FMU named on the command line, checked to be the quadrotor plant (or the cached build
     of that FMI version)."""
     import zipfile
@@ -42,7 +42,7 @@ def _fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int = 2) -> P
 
     if arg is None:
         try:
-            return fmu.ensure_fmu(fmi_version=fmi_version)
+            return fmu.ensure_fmu(fmi_version=fmi_version or fmu.DEFAULT_FMI_VERSION)
         except fmu.FMUBuildError as exc:
             raise Failure(f"cannot build the plant FMU: {str(exc).splitlines()[0]}") from None
     p = Path(arg)
@@ -88,7 +88,8 @@ def _cmd_fmu_build(args) -> int:
     if out.is_dir():
         raise UsageError(f"--output {out}: is a directory, give the FMU's file name")
     try:
-        print(f"wrote {fmu.build_fmu(out, fmi_version=args.fmi_version)} (FMI {args.fmi_version}.0)")
+        version = args.fmi_version or fmu.DEFAULT_FMI_VERSION
+        print(f"wrote {fmu.build_fmu(out, fmi_version=version)} (FMI {version}.0)")
     except fmu.FMUBuildError as exc:  # the compiler's own output follows the first line
         raise Failure(str(exc)) from None
     except OSError as exc:  # CC names no program, or the FMU cannot be written
@@ -177,7 +178,7 @@ def _cmd_run(args) -> int:
                 raise UsageError(f"--solver {args.solver!r} is not known (choose one of: {', '.join(SOLVERS)})")
         if args.fmu and args.fmi_version is not None:
             raise UsageError("--fmi-version chooses the cached build; with --fmu the FMU's own version is used")
-        fmu_path = _fmu_file(args.fmu, fmi_version=args.fmi_version or fmu.DEFAULT_FMI_VERSION)
+        fmu_path = _fmu_file(args.fmu, fmi_version=args.fmi_version)
         check_physics(sc, fmu_path)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
@@ -370,15 +371,15 @@ def build_parser() -> argparse.ArgumentParser:
                                     "and write a co-simulation + model-exchange FMU (FMI 2.0 or 3.0) that "
                                     "carries its sources.")
     b.add_argument("--output", "-o", default="Quadrotor.fmu", help="where to write the FMU (default: %(default)s)")
-    b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
-                   help="FMI 2.0 or 3.0, co-simulation and model exchange (default: %(default)s)")
+    b.add_argument("--fmi-version", type=int, choices=(2, 3),
+                   help="FMI 2.0 or 3.0, co-simulation and model exchange (default: 2, read by the most tools)")
     b.set_defaults(func=_cmd_fmu_build)
     v = fsub.add_parser("validate", help="fmpy validation plus a short hover simulation",
                         description="Run fmpy's model-description validation and a 2 s hover; exit 1 on any problem, "
                                     "2 if PATH is not an FMU at all.")
     v.add_argument("path", nargs="?", help="the FMU (default: the cached build of the installed sources)")
-    v.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
-                   help="which cached build to validate when no path is given (default: %(default)s)")
+    v.add_argument("--fmi-version", type=int, choices=(2, 3),
+                   help="which cached build to validate when no path is given (default: 2)")
     v.set_defaults(func=_cmd_fmu_validate)
     rp = fsub.add_parser("replay", help="replay a run's rotor commands through `fmpy simulate` and compare states",
                          description="Write RUN_CSV's commands as an fmpy input file, simulate the FMU with the "

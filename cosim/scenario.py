@@ -379,7 +379,7 @@ def parameter_ranges(fmu_path: str | Path) -> dict[str, tuple[float, float, floa
 
     out = {}
     for v in read_model_description(str(fmu_path)).modelVariables:
-        if v.causality == "parameter" and v.type == "Real" and v.start is not None:
+        if v.causality == "parameter" and v.type in ("Real", "Float64") and v.start is not None:  # FMI 2.0, 3.0
             out[v.name] = (float(v.start), -math.inf if v.min is None else float(v.min),
                            math.inf if v.max is None else float(v.max))
     return out
