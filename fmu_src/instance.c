@@ -439,14 +439,26 @@ Status model_get_fmu_state(ModelInstance *c, const char *f, void **state) {
     return StatusOK;
 }
 
+/* A state that cannot be restored is refused with StatusError and a logged message, and the
+ * instance keeps the state it had: the importer can go on, or restore another state. */
+static Status refuse(ModelInstance *c, const char *fmt, ...) {
+    char buf[512];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(buf, sizeof(buf), fmt, ap);
+    va_end(ap);
+    model_log(c, StatusError, "logStatusError", "%s (the instance keeps its state)", buf);
+    return StatusError;
+}
+
 Status model_set_fmu_state(ModelInstance *c, const char *f, const void *state) {
     char buf[320];
     const char *msg;
     SavedState *s = live_state(state);
-    if (!state) return model_error(c, "%s: argument FMUstate is NULL", f);
-    if (!s) return model_error(c, "%s: not a state of this FMU", f);
+    if (!state) return refuse(c, "%s: argument FMUstate is NULL", f);
+    if (!s) return refuse(c, "%s: not a state of this FMU", f);
     msg = check_saved(c, &s->data, s->type, buf, sizeof(buf));
-    if (msg) return model_error(c, "%s: refused: %s", f, msg);
+    if (msg) return refuse(c, "%s: refused: %s", f, msg);
     c->data = s->data;
     return StatusOK;
 }
@@ -492,20 +504,20 @@ Status model_deserialize(ModelInstance *c, const char *f, const unsigned char *b
     SavedState *s;
     char msgbuf[320];
     const char *msg;
-    if (!buf) return model_error(c, "%s: argument serializedState is NULL", f);
-    if (!state) return model_error(c, "%s: argument FMUstate is NULL", f);
+    if (!buf) return refuse(c, "%s: argument serializedState is NULL", f);
+    if (!state) return refuse(c, "%s: argument FMUstate is NULL", f);
     if (size != model_serialized_size())
-        return model_error(c, "%s: %lu bytes given, a state of this FMU has %lu", f, (unsigned long)size,
+        return refuse(c, "%s: %lu bytes given, a state of this FMU has %lu", f, (unsigned long)size,
                            (unsigned long)model_serialized_size());
     memcpy(&h, buf, sizeof(h));
     if (h.magic != SERIAL_MAGIC || h.version != SERIAL_VERSION || h.size != sizeof(ModelData))
-        return model_error(c, "%s: the bytes are not a state of this FMU (version %u)", f, SERIAL_VERSION);
+        return refuse(c, "%s: the bytes are not a state of this FMU (version %u)", f, SERIAL_VERSION);
     memcpy(&d, buf + sizeof(h), sizeof(d));
     msg = check_saved(c, &d, (int)h.type, msgbuf, sizeof(msgbuf));
-    if (msg) return model_error(c, "%s: refused: %s", f, msg);
+    if (msg) return refuse(c, "%s: refused: %s", f, msg);
     if (*state) {
         s = live_state(*state);
-        if (!s) return model_error(c, "%s: *FMUstate is not a state of this FMU (pass NULL for a new one)", f);
+        if (!s) return refuse(c, "%s: *FMUstate is not a state of this FMU (pass NULL for a new one)", f);
     } else {
         s = new_state(c);
         if (!s) return model_error(c, "%s: out of memory", f);

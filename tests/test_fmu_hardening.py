@@ -146,6 +146,7 @@ def test_crafted_serialized_state_with_negative_mass_is_refused(fmu_path):
         blob[at:at + 8] = struct.pack("d", -1.0)
         with pytest.raises(Exception):
             s.deSerializeFMUstate(bytes(blob))
+        s.doStep(0.0, 0.05)  # refused, not broken: the instance keeps its state
         # the untouched bytes still restore, and the instance flies on
         s2, d2 = _slave(fmu_path)
         try:
@@ -161,15 +162,14 @@ def test_crafted_serialized_state_with_negative_mass_is_refused(fmu_path):
 def test_model_exchange_state_is_refused_by_a_co_simulation_instance(fmu_path):
     me, dme = _slave(fmu_path, FMU2Model)
     cs, dcs = _slave(fmu_path)
-    messages = []
     try:
         blob = me.serializeFMUstate(me.getFMUstate())
         with pytest.raises(Exception):
             cs.deSerializeFMUstate(blob)
+        cs.doStep(0.0, 0.05)  # the refused state left the instance as it was: it flies on
     finally:
         _close(me, dme)
         _close(cs, dcs)
-    del messages
 
 
 def test_refused_state_message_names_the_interface(raw_fmu, fmu_path):
@@ -187,6 +187,7 @@ def test_refused_state_message_names_the_interface(raw_fmu, fmu_path):
     assert raw_fmu.call("fmi2DeSerializeFMUstate", (ct.c_char * size.value).from_buffer(blob), size,
                         ct.byref(restored)) == ERROR
     assert "model-exchange" in raw_fmu.last_error() and "co-simulation" in raw_fmu.last_error()
+    assert "keeps its state" in raw_fmu.last_error() and raw_fmu.do_step(0.0, 0.05) == OK
 
 
 # ---------------------------------------------------------------- 9. messages and statuses

@@ -166,6 +166,7 @@ static int run_misuse(void *lib, const char *guid) {
     a.free_state(me, &state);
     state = NULL;
     EXPECT(a.deserialize(c, bytes, size, &state) == fmi2Error && state == NULL, "ME bytes restored into CS");
+    EXPECT(a.do_step(c, 0.0, 0.05, fmi2True) == fmi2OK, "instance unusable after a refused state");
     free(bytes);
     a.free_instance(me);
     a.free_instance(c);

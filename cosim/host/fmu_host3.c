@@ -116,6 +116,8 @@ int main(int argc, char **argv) {
             fmi3FreeFMUState(me, &st);
             st = NULL;
             EXPECT(fmi3DeserializeFMUState(c, bytes, size, &st) == fmi3Error && st == NULL, "ME bytes into CS");
+            EXPECT(fmi3DoStep(c, 0.0, 0.05, fmi3True, &ev, &term, &early, &last) == fmi3OK,
+                   "instance unusable after a refused state");
             free(bytes);
             fmi3FreeInstance(c);
             c = fmi3InstantiateCoSimulation("cs", token, "", fmi3False, fmi3False, fmi3False, fmi3False, NULL, 0,
