@@ -259,6 +259,10 @@ class Plant:
         self._u_p = self._u.ctypes.data_as(dp)
         self._d_p = self._dist.ctypes.data_as(dp)
         self._x_p = self._x.ctypes.data_as(dp)
+        self._initialise(parameters, initial_state, start_time)
+
+    def _initialise(self, parameters, initial_state, start_time: float) -> None:
+        """Set up the experiment, set parameters and initial state, enter and exit initialisation."""
         self.time = start_time
         if self.fmi_version == 2:
             self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
@@ -417,22 +421,13 @@ class Plant:
         self.time = t_next
 
     def reset(self, parameters: Mapping[str, float] | None = None,
-              initial_state: Sequence[float] | None = None, start_time: float = 0.0) -> None:
-        """A new experiment on the loaded instance (sweeps): fmi2Reset back to the start values,
-        then set up, set `parameters` and the 12-state `initial_state`, and initialise again."""
-        if getattr(self, "fmi_version", 2) != 2:
-            raise PlantError(f"Plant.reset supports FMI 2.0 only (this FMU is FMI {self.fmi_version})")
-        self._check(self._call("fmi2Reset"), "fmi2Reset")
-        self.time = start_time
+              initial_state: Sequence[float] | Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
+        """A new experiment on the loaded instance (sweeps): fmi2Reset / fmi3Reset back to the
+        start values, then the same initialisation as a new Plant (parameters, initial state)."""
+        name = f"fmi{self.fmi_version}Reset"
+        self._check(self._call(name), name)
         self._dist[:] = 0.0  # the start values again: no external force or torque
-        self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
-        values = dict(parameters or {})
-        if initial_state is not None:
-            values.update(zip(STATE_NAMES, np.asarray(initial_state, dtype=float)))
-        if values:
-            self.set_real(values)
-        self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
-        self._check(self._call("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
+        self._initialise(parameters, initial_state, start_time)
 
     def close(self) -> None:
         """Free the instance and the library and remove the extraction folder (whatever of them exists)."""

@@ -192,12 +192,13 @@ def test_reused_plant_and_controller_give_the_fresh_run(fmu_path, tmp_path):
     assert rows[0.52]["steady_error_z"] < rows[0.46]["steady_error_z"] - 0.05
 
 
-def test_plant_reset_starts_a_new_experiment(fmu_path):
+@pytest.mark.parametrize("fixture", ["fmu_path", "fmu3_path"])
+def test_plant_reset_starts_a_new_experiment(request, fixture):
     from cosim.fmu import Plant
 
     x0 = np.zeros(12)
     x0[4] = 3.0
-    with Plant(fmu_path, parameters={"m": 0.6}) as p:
+    with Plant(request.getfixturevalue(fixture), parameters={"m": 0.6}) as p:
         hover = p.get_real(["omega_hover"])[0]
         for k in range(20):
             p.step_to(np.full(4, hover + 5.0), (k + 1) * 0.05)
