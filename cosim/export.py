@@ -1,0 +1,451 @@
+"""The controller FMU and the SSP system: turn a configured MPC into C data (the QP it solves),
+build an FMI 2.0 co-simulation FMU from ctrl_src/ around it, and package plant + controller
+as an SSP 1.0 system. Everything is generated from the QPData's shapes, never fixed sizes."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import uuid
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import escape, quoteattr
+
+import numpy as np
+
+from controller import MPC
+from controller.model import STATE_NAMES
+from controller.solvers.base import BIG
+from cosim.fmu import FMUBuildError, cache_dir, fmi_headers_dir, platform_dir
+from cosim.scenario import Scenario
+
+MODEL_IDENTIFIER = "QuadMPC"
+SOURCE_FILES = ("qp.c", "controller.c", "fmi2Functions.c")
+HEADER_FILES = ("qp.h", "controller.h")
+CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC")
+REFERENCE_NAMES = ("x_ref", "y_ref", "z_ref", "psi_ref")
+COMMAND_NAMES = ("omega1", "omega2", "omega3", "omega4")   # the plant's input names
+MAX_ITER = 1000
+TOL_PRIMAL = 1e-11     # allowed violation of a unit-scaled row
+
+
+class ExportError(ValueError):
+    """The scenario or controller cannot be exported (the message names the field)."""
+
+
+def source_dir() -> Path:
+    """The controller FMU's hand-written C sources (a data package like fmu_src)."""
+    import ctrl_src
+
+    return Path(list(ctrl_src.__path__)[0])
+
+
+# ------------------------------------------------------------------ the QP as C data
+
+@dataclass
+class ControllerData:
+    """The constant arrays the C controller needs; rows are [finite simple bounds; A], unit-scaled
+    in w = R z (H = R'R), so that row j reads lo_j <= M_j w <= hi_j."""
+    nz: int
+    nx: int
+    nu: int
+    nref: int
+    N: int
+    n_slack: int
+    n_dyn: int
+    x_eq: np.ndarray
+    u_eq: np.ndarray
+    Rinv: np.ndarray
+    M: np.ndarray
+    c_lo: np.ndarray
+    c_hi: np.ndarray
+    dc_lo: np.ndarray     # d c / d angle limit [per rad]
+    dc_hi: np.ndarray
+    has_lo: np.ndarray
+    has_hi: np.ndarray
+    G: np.ndarray         # n_dyn x (nx + nu)
+    F_x: np.ndarray
+    F_r: np.ndarray       # the reference columns of Fd summed over the horizon (held reference)
+    f_c: np.ndarray
+    to_moves: np.ndarray
+    row_src: np.ndarray   # index into [z bounds; A rows] of each row (tests map QPs through it)
+    row_scale: np.ndarray
+
+
+def _angle_derivative(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
+    """How c_lo, c_hi move with the angle limit: only the angle rows' bounds do (eqs. 14-15), by
+    +-1 per rad. Found by rebuilding at another limit, so that it follows the QP's row layout."""
+    cfg = mpc.config
+    step = min(1.0, 0.5 * (85.0 - cfg.angle_limit_deg))
+    other = MPC(mpc.lin, dataclasses.replace(cfg, angle_limit_deg=cfg.angle_limit_deg + step, solver="daqp"))
+    a, b = mpc.qp, other.qp
+    if a.A.shape != b.A.shape or not np.array_equal(a.A, b.A):
+        raise ExportError("the QP's rows change with the angle limit: angle_limit_deg cannot be a parameter")
+    out = []
+    for c1, c2 in ((a.c_lo, b.c_lo), (a.c_hi, b.c_hi)):
+        fin = np.isfinite(c1) & np.isfinite(c2)
+        d = np.zeros_like(c1)
+        d[fin] = (c2[fin] - c1[fin]) / np.radians(step)
+        r = np.round(d)
+        d = np.where(np.abs(d - r) < 1e-6, r, d)   # exactly +-1 or 0 up to rounding
+        out.append(d)
+    return out[0], out[1]
+
+
+def controller_data(mpc: MPC) -> ControllerData:
+    """The exported form of mpc.qp (the QP MPC.step solves) and of the MPC's step."""
+    qp = mpc.qp
+    nz, m, N = qp.H.shape[0], mpc.m, mpc.N
+    nx = qp.G.shape[1] - m
+    nref = (qp.Fd.shape[1] - nx) // N
+    if nx + N * nref != qp.Fd.shape[1]:
+        raise ExportError(f"Fd has {qp.Fd.shape[1]} columns: expected {nx} states + horizon {N} x references")
+    R = np.linalg.cholesky(qp.H).T                    # H = R'R, R upper
+    Rinv = np.linalg.solve(R, np.eye(nz))
+    Rinv = np.triu(Rinv)
+    bound_rows = np.flatnonzero(np.isfinite(qp.z_lb) | np.isfinite(qp.z_ub))
+    A_full = np.vstack([np.eye(nz)[bound_rows], qp.A])
+    G_full = np.vstack([np.zeros((len(bound_rows), qp.G.shape[1])), qp.G])
+    lo_full = np.concatenate([qp.z_lb[bound_rows], qp.c_lo])
+    hi_full = np.concatenate([qp.z_ub[bound_rows], qp.c_hi])
+    src = np.concatenate([bound_rows, nz + np.arange(qp.A.shape[0])])
+    dlo, dhi = _angle_derivative(mpc)
+    dlo_full = np.concatenate([np.zeros(len(bound_rows)), dlo])
+    dhi_full = np.concatenate([np.zeros(len(bound_rows)), dhi])
+    M = A_full @ Rinv
+    norm = np.linalg.norm(M, axis=1)
+    keep = norm > 0
+    if np.any(~keep & np.any(G_full != 0, axis=1)):
+        raise ExportError("a constraint row without variables depends on the state")
+    scale = 1.0 / norm[keep]
+    M = M[keep] * scale[:, None]
+    has_lo = np.isfinite(lo_full[keep]) & (lo_full[keep] > -BIG)
+    has_hi = np.isfinite(hi_full[keep]) & (hi_full[keep] < BIG)
+    c_lo = np.where(has_lo, np.clip(lo_full[keep], -BIG, BIG), 0.0) * scale
+    c_hi = np.where(has_hi, np.clip(hi_full[keep], -BIG, BIG), 0.0) * scale
+    G = G_full[keep] * scale[:, None]
+    nzrow = np.flatnonzero(np.any(G != 0, axis=1))
+    n_dyn = int(nzrow[-1]) + 1 if len(nzrow) else 0
+    F_x = qp.Fd[:, :nx]
+    F_r = qp.Fd[:, nx:].reshape(nz, N, nref).sum(axis=1)
+    return ControllerData(
+        nz=nz, nx=nx, nu=m, nref=nref, N=N, n_slack=qp.n_slack, n_dyn=n_dyn,
+        x_eq=np.asarray(mpc.lin.x_eq, float), u_eq=np.asarray(mpc.lin.u_eq, float), Rinv=Rinv, M=M,
+        c_lo=c_lo, c_hi=c_hi, dc_lo=dlo_full[keep] * scale, dc_hi=dhi_full[keep] * scale,
+        has_lo=has_lo.astype(np.uint8), has_hi=has_hi.astype(np.uint8), G=G[:n_dyn], F_x=F_x, F_r=F_r,
+        f_c=qp.f_c, to_moves=qp.to_moves, row_src=src[keep], row_scale=scale)
+
+
+def _c_array(ctype: str, name: str, values, fmt: str = ".17g") -> str:
+    v = np.asarray(values).ravel()
+    if v.size == 0:
+        v = np.zeros(1)
+    items = [format(float(x), fmt) if fmt else str(int(x)) for x in v]
+    lines = [", ".join(items[i:i + 6]) for i in range(0, len(items), 6)]
+    return f"static const {ctype} {name}[{v.size}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
+
+
+# ------------------------------------------------------------------ the FMU's variables
+
+@dataclass(frozen=True)
+class Variable:
+    name: str
+    vr: int
+    type: str            # Real, Integer, Boolean
+    causality: str
+    variability: str
+    description: str
+    start: float | int | bool | None = None
+    initial: str | None = None
+    unit: str | None = None
+
+
+@dataclass
+class ExportSettings:
+    """What is fixed at export, recorded in the modelDescription."""
+    scenario: Scenario
+    kind: str
+    plant_fmu: str
+    use_reference_table: bool = False
+    estimator: str = "none"
+
+
+def variables(mpc: MPC, data: ControllerData, settings: ExportSettings) -> list[Variable]:
+    """One table: value references, causality and start values; the C enum and the
+    modelDescription are both generated from it."""
+    sc = settings.scenario
+    if data.nx != len(STATE_NAMES):
+        raise ExportError(f"the MPC's state has {data.nx} entries but no estimator is exported: "
+                          f"the controller FMU's inputs are the plant's {len(STATE_NAMES)} states")
+    ref0 = sc.reference_array(np.zeros(1))[0]
+    v: list[Variable] = []
+    units = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad"}
+    for i, name in enumerate(STATE_NAMES):
+        base = name.replace("_dot", "")
+        unit = units[base] + ("/s" if name.endswith("_dot") else "")
+        v.append(Variable(name, i, "Real", "input", "continuous", f"measured plant state {name}",
+                          float(data.x_eq[i]), unit=unit))
+    for i, name in enumerate(REFERENCE_NAMES):
+        v.append(Variable(name, data.nx + i, "Real", "input", "continuous",
+                          f"reference of {name[:-4]} (held over the horizon)", float(ref0[i]),
+                          unit="rad" if name == "psi_ref" else "m"))
+    k = data.nx + data.nref
+    for i, name in enumerate(COMMAND_NAMES):
+        v.append(Variable(name, k + i, "Real", "output", "discrete", f"rotor {i + 1} speed command u(k)",
+                          float(data.u_eq[i]), initial="exact", unit="rad/s"))
+    k += data.nu
+    v.append(Variable("slack", k, "Real", "output", "discrete",
+                      "largest angle-constraint slack of the last QP", 0.0, initial="exact", unit="rad"))
+    v.append(Variable("angle_limit_deg", k + 1, "Real", "parameter", "tunable",
+                      "bound on |phi|, |theta| (enters the angle rows' bounds only; in (backoff, 85))",
+                      float(mpc.config.angle_limit_deg), initial="exact", unit="deg"))
+    k += 2
+    consts = [("tau_s", sc.tau_s, "s", "controller sample time"),
+              ("u_min", mpc.u_min, "rad/s", "lowest rotor command"),
+              ("u_max", mpc.u_max, "rad/s", "highest rotor command"),
+              ("delta_min", mpc.delta_min, "rad/s", "largest decrease of a command per sample"),
+              ("delta_max", mpc.delta_max, "rad/s", "largest increase of a command per sample"),
+              ("angle_backoff_deg", mpc.config.angle_backoff_deg, "deg", "internal tightening of the angle limit"),
+              ("slack_weight", mpc.config.slack_weight, None, "linear penalty of the angle slack")]
+    for j, (name, val, unit, desc) in enumerate(consts):
+        v.append(Variable(name, k + j, "Real", "local", "constant", f"{desc} (fixed at export)", float(val),
+                          initial="exact", unit=unit))
+    v.append(Variable("status", 0, "Integer", "output", "discrete",
+                      "last QP: 1 solved, -1 infeasible, -4 iteration limit, -7 not finite (then the shifted "
+                      "previous plan is applied), 0 before the first sample", 0, initial="exact"))
+    v.append(Variable("iterations", 1, "Integer", "output", "discrete", "active-set changes of the last QP", 0,
+                      initial="exact"))
+    v.append(Variable("horizon", 2, "Integer", "local", "constant", "prediction horizon N (fixed at export)",
+                      int(data.N), initial="exact"))
+    v.append(Variable("use_reference_table", 0, "Boolean", "parameter", "fixed",
+                      f"true: follow the scenario's references sampled at tau_s (embedded at export) instead "
+                      f"of the reference inputs", bool(settings.use_reference_table), initial="exact"))
+    return v
+
+
+def _config_header(mpc: MPC, data: ControllerData, settings: ExportSettings, vars_: list[Variable],
+                   guid: str) -> str:
+    reals = [x for x in vars_ if x.type == "Real"]
+    consts = [x for x in reals if x.variability == "constant"]
+    enum = ",\n    ".join(f"vr_{x.name} = {x.vr}" for x in vars_
+                          if x.name not in STATE_NAMES and x.name not in REFERENCE_NAMES)
+    names = ", ".join(f'"{x.name}"' for x in reals if x.causality == "input")
+    starts = ", ".join(format(float(x.start), ".17g") for x in reals if x.causality == "input")
+    cfg = mpc.config
+    return f"""/* Generated by quadmpc export-controller: sizes and settings of this export. Do not edit. */
+#ifndef QUADMPC_CTRL_CONFIG_H
+#define QUADMPC_CTRL_CONFIG_H
+
+#define CTRL_MODEL_IDENTIFIER "{MODEL_IDENTIFIER}"
+#define CTRL_GUID "{guid}"
+#define CTRL_NZ {data.nz}          /* QP variables */
+#define CTRL_NROWS {len(data.c_lo)}     /* constraint rows (simple bounds first) */
+#define CTRL_NDYN {data.n_dyn}      /* leading rows whose bounds depend on xi(k), u(k-1) */
+#define CTRL_NX {data.nx}          /* MPC state */
+#define CTRL_NU {data.nu}
+#define CTRL_NREF {data.nref}
+#define CTRL_N {data.N}
+#define CTRL_NSLACK {data.n_slack}
+#define CTRL_NREFTAB {settings.scenario.n_steps}
+#define CTRL_TAU_S {settings.scenario.tau_s!r}
+#define CTRL_U_MIN {float(mpc.u_min)!r}
+#define CTRL_U_MAX {float(mpc.u_max)!r}
+#define CTRL_ANGLE_LIMIT_DEG {float(cfg.angle_limit_deg)!r}
+#define CTRL_ANGLE_BACKOFF_DEG {float(cfg.angle_backoff_deg)!r}
+#define CTRL_USE_REFERENCE_TABLE {1 if settings.use_reference_table else 0}
+#define CTRL_MAX_ITER {MAX_ITER}
+#define CTRL_TOL_PRIMAL {TOL_PRIMAL!r}
+#define CTRL_FIRST_CONSTANT {consts[0].vr}
+#define CTRL_N_CONSTANTS {len(consts)}
+
+/* value references (inputs: 0 .. CTRL_NX + CTRL_NREF - 1, the states then the references) */
+typedef enum {{
+    {enum}
+}} CtrlValueReference;
+
+static const char *const ctrl_input_names[{data.nx + data.nref}] = {{ {names} }};
+static const double ctrl_input_start[{data.nx + data.nref}] = {{ {starts} }};
+static const double ctrl_constants[{len(consts)}] = {{ {", ".join(format(float(x.start), ".17g") for x in consts)} }};
+
+#endif
+"""
+
+
+def _data_header(data: ControllerData, ref_table: np.ndarray) -> str:
+    d = data
+    parts = ["/* Generated by quadmpc export-controller: the QP of the exported MPC. Do not edit. */\n"
+             "#ifndef QUADMPC_CTRL_DATA_H\n#define QUADMPC_CTRL_DATA_H\n"]
+    for name, arr in (("ctrl_x_eq", d.x_eq), ("ctrl_u_eq", d.u_eq), ("ctrl_Rinv", d.Rinv), ("ctrl_M", d.M),
+                      ("ctrl_c_lo", d.c_lo), ("ctrl_c_hi", d.c_hi), ("ctrl_dc_lo", d.dc_lo),
+                      ("ctrl_dc_hi", d.dc_hi), ("ctrl_G", d.G), ("ctrl_F_x", d.F_x), ("ctrl_F_r", d.F_r),
+                      ("ctrl_f_c", d.f_c), ("ctrl_to_moves", d.to_moves), ("ctrl_row_scale", d.row_scale),
+                      ("ctrl_ref_table", ref_table)):
+        parts.append(_c_array("double", name, arr))
+    parts.append(_c_array("unsigned char", "ctrl_has_lo", d.has_lo, fmt=""))
+    parts.append(_c_array("unsigned char", "ctrl_has_hi", d.has_hi, fmt=""))
+    parts.append(_c_array("int", "ctrl_row_src", d.row_src, fmt=""))
+    parts.append("#endif\n")
+    return "\n".join(parts)
+
+
+def _model_description(vars_: list[Variable], guid: str, settings: ExportSettings, mpc: MPC,
+                       data: ControllerData) -> str:
+    sc = settings.scenario
+    record = {"scenario": sc.name, "scenario_source": str(sc.source), "controller": settings.kind,
+              "estimator": settings.estimator, "plant_fmu": settings.plant_fmu,
+              "tau_s": sc.tau_s, "qp_variables": data.nz, "qp_rows": int(len(data.c_lo)),
+              "mpc_config": json.loads(json.dumps(dataclasses.asdict(mpc.config), default=str)),
+              "delta_min": mpc.delta_min, "delta_max": mpc.delta_max, "u_max": mpc.u_max,
+              "model_overrides": sc.model, "solver": "dual active set (Goldfarb-Idnani), ctrl_src/qp.c"}
+    rows = []
+    for x in sorted(vars_, key=lambda x: ({"Real": 0, "Integer": 1, "Boolean": 2}[x.type], x.vr)):
+        attrs = f'name={quoteattr(x.name)} valueReference="{x.vr}" causality="{x.causality}" ' \
+                f'variability="{x.variability}"'
+        if x.initial:
+            attrs += f' initial="{x.initial}"'
+        attrs += f" description={quoteattr(x.description)}"
+        start = "" if x.start is None else (f' start="{"true" if x.start else "false"}"' if x.type == "Boolean"
+                                            else f' start="{format(x.start, ".17g") if x.type == "Real" else int(x.start)}"')
+        unit = f' unit="{x.unit}"' if x.unit else ""
+        rows.append(f"    <ScalarVariable {attrs}>\n      <{x.type}{start}{unit if x.type == 'Real' else ''}/>\n"
+                    f"    </ScalarVariable>")
+    order = sorted(vars_, key=lambda x: ({"Real": 0, "Integer": 1, "Boolean": 2}[x.type], x.vr))
+    outputs = [str(i + 1) for i, x in enumerate(order) if x.causality == "output"]
+    units = sorted({x.unit for x in vars_ if x.unit})
+    unit_defs = "\n".join(f'    <Unit name="{u}"/>' for u in units)
+    desc = (f"Parametrized MPC of the quadrotor ('Parametrized Model Predictive Control to Quadrotor', "
+            f"eq. 25), exported from scenario '{sc.name}' ({settings.kind}); QP of {data.nz} variables and "
+            f"{len(data.c_lo)} rows solved by a dual active-set method in C. Fixed at export: everything but "
+            f"angle_limit_deg.")
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="2.0" modelName="{MODEL_IDENTIFIER}" guid="{guid}"
+  description={quoteattr(desc)} generationTool="quadmpc export-controller" variableNamingConvention="flat"
+  numberOfEventIndicators="0">
+  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" canHandleVariableCommunicationStepSize="true"
+    canInterpolateInputs="false" canBeInstantiatedOnlyOncePerProcess="false" canGetAndSetFMUstate="false"
+    canSerializeFMUstate="false" canNotUseMemoryManagementFunctions="false" providesDirectionalDerivative="false">
+    <SourceFiles>
+{chr(10).join(f'      <File name="{f}"/>' for f in SOURCE_FILES)}
+    </SourceFiles>
+  </CoSimulation>
+  <UnitDefinitions>
+{unit_defs}
+  </UnitDefinitions>
+  <LogCategories>
+    <Category name="logStatusWarning" description="QP failures (the shifted plan applied)"/>
+    <Category name="logStatusError" description="refused calls and invalid inputs"/>
+    <Category name="logCalls" description="function calls"/>
+  </LogCategories>
+  <DefaultExperiment startTime="0" stopTime="{sc.duration!r}" stepSize="{sc.tau_s!r}"/>
+  <VendorAnnotations>
+    <Tool name="quadmpc">
+      <Export>{escape(json.dumps(record, sort_keys=True))}</Export>
+    </Tool>
+  </VendorAnnotations>
+  <ModelVariables>
+{chr(10).join(rows)}
+  </ModelVariables>
+  <ModelStructure>
+    <Outputs>
+{chr(10).join(f'      <Unknown index="{i}"/>' for i in outputs)}
+    </Outputs>
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def generate_sources(mpc: MPC, settings: ExportSettings) -> dict[str, str]:
+    """The generated files of one export: ctrl_config.h, ctrl_data.h, modelDescription.xml."""
+    sc = settings.scenario
+    if sc.preview:
+        raise ExportError("scenario.preview = true: the controller FMU takes the current reference only")
+    data = controller_data(mpc)
+    ref_table = sc.reference_array(sc.times())
+    data_h = _data_header(data, ref_table)
+    vars_ = variables(mpc, data, settings)
+    key = hashlib.sha256(data_h.encode())
+    key.update(json.dumps([dataclasses.astuple(v) for v in vars_]).encode())
+    for f in (*SOURCE_FILES, *HEADER_FILES):
+        key.update((source_dir() / f).read_bytes())
+    guid = "{" + str(uuid.UUID(key.hexdigest()[:32])) + "}"
+    return {"ctrl_config.h": _config_header(mpc, data, settings, vars_, guid), "ctrl_data.h": data_h,
+            "modelDescription.xml": _model_description(vars_, guid, settings, mpc, data)}
+
+
+def _compile(src: Path, out: Path, extra: tuple[str, ...] = ()) -> None:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise FMUBuildError("no C compiler found: install gcc or set CC")
+    cmd = [cc, *CFLAGS, *extra, "-shared", "-I", str(src), "-I", str(fmi_headers_dir()),
+           *(str(src / f) for f in SOURCE_FILES), "-o", str(out), "-lm"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise FMUBuildError(f"compiling the controller failed:\n{' '.join(cmd)}\n{proc.stderr}")
+
+
+def build_controller_fmu(mpc: MPC, settings: ExportSettings, output: str | os.PathLike) -> Path:
+    """Generate the data of `mpc`, compile ctrl_src/ around it and write the FMU (with sources)."""
+    output = Path(output)
+    files = generate_sources(mpc, settings)
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        for f in (*SOURCE_FILES, *HEADER_FILES):
+            shutil.copy(source_dir() / f, t / f)
+        for name, text in files.items():
+            (t / name).write_text(text)
+        lib = t / f"{MODEL_IDENTIFIER}.so"
+        _compile(t, lib, ("-fvisibility=hidden",))
+        output.parent.mkdir(parents=True, exist_ok=True)
+        partial = output.with_name(output.name + ".part")
+        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+            z.write(t / "modelDescription.xml", "modelDescription.xml")
+            z.write(lib, f"binaries/{platform_dir()}/{MODEL_IDENTIFIER}.so")
+            for f in (*SOURCE_FILES, *HEADER_FILES, "ctrl_config.h", "ctrl_data.h"):
+                z.write(t / f, f"sources/{f}")
+        partial.replace(output)
+    return output
+
+
+def build_controller_library(mpc: MPC, settings: ExportSettings, workdir: str | os.PathLike) -> Path:
+    """The same sources as a plain shared library with every function visible (ctypes tests
+    call ctrl_solve_qp on recorded QPs)."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    for f in (*SOURCE_FILES, *HEADER_FILES):
+        shutil.copy(source_dir() / f, workdir / f)
+    for name, text in generate_sources(mpc, settings).items():
+        (workdir / name).write_text(text)
+    lib = workdir / "libquadmpc_ctrl.so"
+    _compile(workdir, lib)
+    return lib
+
+
+def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, output: str | os.PathLike,
+                      use_reference_table: bool = False, setup=None) -> Path:
+    """`quadmpc export-controller`: the MPC of `scenario` as an FMI 2.0 co-simulation FMU."""
+    from cosim.build import build_controller
+
+    setup = setup or build_controller(scenario, kind, plant_fmu)
+    if setup.estimator is not None:
+        raise ExportError("the scenario's [estimator] is not exported yet: the controller FMU reads the states")
+    settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
+                              use_reference_table=use_reference_table)
+    return build_controller_fmu(setup.mpc, settings, output)
+
+
+def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, setup,
+                          use_reference_table: bool = False) -> Path:
+    """The controller FMU of this scenario and MPC from the cache (QUADMPC_CACHE), exported on first use."""
+    settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
+                              use_reference_table=use_reference_table)
+    files = generate_sources(setup.mpc, settings)
+    digest = hashlib.sha256("".join(files.values()).encode()).hexdigest()[:16]
+    path = cache_dir() / f"{MODEL_IDENTIFIER}-{digest}.fmu"
+    if not path.is_file():
+        build_controller_fmu(setup.mpc, settings, path)
+    return path

@@ -1,0 +1,118 @@
+/* The MPC step (eqs. 9, 17, 25 of the paper, condensed as in controller/qp.py). */
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+#include "controller.h"
+#include "ctrl_data.h"
+
+static const QPProblem problem = {
+    CTRL_NZ, CTRL_NROWS, ctrl_M, ctrl_Rinv, ctrl_has_lo, ctrl_has_hi, CTRL_MAX_ITER, CTRL_TOL_PRIMAL
+};
+
+unsigned long ctrl_sizeof(void) { return (unsigned long)sizeof(Controller); }
+
+void ctrl_reset(Controller *c) {
+    memcpy(c->u_prev, ctrl_u_eq, sizeof(c->u_prev));
+    memcpy(c->u, ctrl_u_eq, sizeof(c->u));
+    memset(c->z, 0, sizeof(c->z));
+    c->have_plan = 0;
+    c->shift = 0;
+    c->status = 0;
+    c->iterations = 0;
+    c->slack = 0.0;
+    qp_reset(&c->qp);
+}
+
+int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len) {
+    double dlim;
+    int j;
+    if (!(deg > CTRL_ANGLE_BACKOFF_DEG && deg < 85.0)) {
+        snprintf(msg, (size_t)len, "angle_limit_deg = %g is invalid: allowed (%g, 85) degrees "
+                 "(above the export's angle_backoff_deg)", deg, CTRL_ANGLE_BACKOFF_DEG);
+        return -1;
+    }
+    c->angle_limit_deg = deg;
+    /* the limit enters the angle rows' bounds linearly (eqs. 14-15): c = c(lim0) + (lim - lim0) dc */
+    dlim = (deg - CTRL_ANGLE_LIMIT_DEG) * (3.14159265358979323846 / 180.0);
+    for (j = 0; j < CTRL_NROWS; j++) {
+        c->lo0[j] = ctrl_c_lo[j] + dlim * ctrl_dc_lo[j];
+        c->hi0[j] = ctrl_c_hi[j] + dlim * ctrl_dc_hi[j];
+    }
+    memcpy(c->lo, c->lo0, sizeof(c->lo));
+    memcpy(c->hi, c->hi0, sizeof(c->hi));
+    return 0;
+}
+
+static void apply_plan(Controller *c) {
+    /* never fail mid-flight: the previous plan shifted by one step, clipped (as MPC.step) */
+    int i, r, k;
+    c->shift++;
+    k = c->shift < CTRL_N - 1 ? c->shift : CTRL_N - 1;
+    for (i = 0; i < CTRL_NU; i++) {
+        double u = ctrl_u_eq[i];
+        if (c->have_plan) {
+            const double *row = ctrl_to_moves + (size_t)(k * CTRL_NU + i) * CTRL_NZ;
+            for (r = 0; r < CTRL_NZ; r++) u += row[r] * c->z[r];
+        }
+        c->u[i] = u < CTRL_U_MIN ? CTRL_U_MIN : (u > CTRL_U_MAX ? CTRL_U_MAX : u);
+    }
+}
+
+void ctrl_step(Controller *c, const double *x, const double *ref) {
+    double z[CTRL_NZ];
+    int i, j, r, st;
+    for (i = 0; i < CTRL_NX; i++) c->g[i] = x[i] - ctrl_x_eq[i];
+    for (i = 0; i < CTRL_NU; i++) c->g[CTRL_NX + i] = c->u_prev[i] - ctrl_u_eq[i];
+    /* F(k) = F1 dxi + F2 y_ref + f_c (eq. 9; reduced F_r = P'F, eq. 25); the reference is
+       held over the horizon, so F2's N blocks are summed at export */
+    for (i = 0; i < CTRL_NZ; i++) {
+        double s = ctrl_f_c[i];
+        const double *fx = ctrl_F_x + (size_t)i * CTRL_NX, *fr = ctrl_F_r + (size_t)i * CTRL_NREF;
+        for (r = 0; r < CTRL_NX; r++) s += fx[r] * c->g[r];
+        for (r = 0; r < CTRL_NREF; r++) s += fr[r] * ref[r];
+        c->f[i] = s;
+    }
+    /* B_ineq(k) = c + G1 xi(k) + G2 u(k-1) (eq. 17): only the leading rows depend on them */
+    for (j = 0; j < CTRL_NDYN; j++) {
+        const double *gj = ctrl_G + (size_t)j * (CTRL_NX + CTRL_NU);
+        double s = 0.0;
+        for (r = 0; r < CTRL_NX + CTRL_NU; r++) s += gj[r] * c->g[r];
+        c->lo[j] = c->lo0[j] + s;
+        c->hi[j] = c->hi0[j] + s;
+    }
+    st = qp_solve(&problem, &c->qp, c->f, c->lo, c->hi, z, &c->iterations);
+    c->status = st;
+    if (st == QP_OPTIMAL) {
+        memcpy(c->z, z, sizeof(z));
+        c->have_plan = 1;
+        c->shift = 0;
+        for (i = 0; i < CTRL_NU; i++) {            /* u(k) = u_eq + first move (eq. 25: v = P p) */
+            const double *row = ctrl_to_moves + (size_t)i * CTRL_NZ;
+            double u = ctrl_u_eq[i];
+            for (r = 0; r < CTRL_NZ; r++) u += row[r] * z[r];
+            c->u[i] = u;
+        }
+        c->slack = 0.0;
+        for (i = CTRL_NZ - CTRL_NSLACK; i < CTRL_NZ; i++)
+            if (z[i] > c->slack) c->slack = z[i];
+    } else {
+        apply_plan(c);
+    }
+    memcpy(c->u_prev, c->u, sizeof(c->u));
+}
+
+const double *ctrl_reference_at(long k) {
+    if (k < 0) k = 0;
+    if (k >= CTRL_NREFTAB) k = CTRL_NREFTAB - 1;
+    return ctrl_ref_table + (size_t)k * CTRL_NREF;
+}
+
+int ctrl_solve_qp(Controller *c, const double *f, const double *lo, const double *hi, double *z, int *iters) {
+    int j;
+    for (j = 0; j < CTRL_NROWS; j++) {
+        int s = ctrl_row_src[j];
+        c->lo[j] = lo[s] * ctrl_row_scale[j];
+        c->hi[j] = hi[s] * ctrl_row_scale[j];
+    }
+    return qp_solve(&problem, &c->qp, f, c->lo, c->hi, z, iters);
+}

@@ -1,0 +1,37 @@
+/* The parametrized MPC step of the controller FMU: forms F(k) and B_ineq(k) from the measured
+ * state and the reference, solves the QP (qp.c), applies the first move or, when the QP fails,
+ * the shifted previous plan. All matrices come from the generated ctrl_data.h. */
+#ifndef QUADMPC_CONTROLLER_H
+#define QUADMPC_CONTROLLER_H
+
+#include "ctrl_config.h"
+#include "qp.h"
+
+typedef struct {
+    double angle_limit_deg;            /* parameter: enters the angle rows' bounds only */
+    double u_prev[CTRL_NU];            /* u(k-1), the last command [rad/s] */
+    double u[CTRL_NU];                 /* u(k) */
+    double z[CTRL_NZ];                 /* last QP solution (the plan) */
+    double f[CTRL_NZ];
+    double g[CTRL_NX + CTRL_NU];       /* [xi - x_eq; u(k-1) - u_eq] */
+    double lo0[CTRL_NROWS], hi0[CTRL_NROWS];   /* constant parts of the scaled bounds */
+    double lo[CTRL_NROWS], hi[CTRL_NROWS];
+    int have_plan, shift;              /* steps since the plan was computed */
+    int status, iterations;            /* of the last step (QP_* codes, 0 before the first) */
+    double slack;                      /* largest angle slack used [rad] */
+    QPWork qp;
+} Controller;
+
+/* Back to hover: u(k-1) = u_eq, no plan, cold solver. */
+void ctrl_reset(Controller *c);
+/* Set the angle limit [deg]; returns 0, or -1 (out of range: message in msg). */
+int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len);
+/* One MPC iteration from the measured state x (CTRL_NX) and the reference r (CTRL_NREF). */
+void ctrl_step(Controller *c, const double *x, const double *r);
+/* The reference of the embedded scenario table at sample k (held at the ends). */
+const double *ctrl_reference_at(long k);
+/* The QP alone, for tests: f (nz), bounds of [z; A z] as build_qp gives them (unscaled). */
+int ctrl_solve_qp(Controller *c, const double *f, const double *lo, const double *hi, double *z, int *iters);
+unsigned long ctrl_sizeof(void);
+
+#endif

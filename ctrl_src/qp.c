@@ -1,0 +1,210 @@
+/* Dual active-set solver of qp.h: the Goldfarb-Idnani method on the least-distance form. */
+#include <math.h>
+#include <string.h>
+#include "qp.h"
+
+#define DEPENDENT 1e-12   /* |projection|^2 of a unit row below this: linearly dependent */
+
+static double dot(const double *a, const double *b, int n) {
+    double s = 0.0;
+    int i;
+    for (i = 0; i < n; i++) s += a[i] * b[i];
+    return s;
+}
+
+void qp_reset(QPWork *ws) {
+    memset(ws->in_set, 0, sizeof(ws->in_set));
+    ws->nact = 0;
+}
+
+/* Cholesky factor of K = N_W N_W' (N_i = sgn_i m_i) from scratch; 0 if K is singular. */
+static int factor(const QPProblem *P, QPWork *ws) {
+    int i, j, l, k = ws->nact, nz = P->nz;
+    for (i = 0; i < k; i++) {
+        const double *mi = P->M + (size_t)ws->act[i] * nz;
+        for (j = 0; j <= i; j++) {
+            double s = ws->sgn[i] * ws->sgn[j] * dot(mi, P->M + (size_t)ws->act[j] * nz, nz);
+            for (l = 0; l < j; l++) s -= ws->L[i * CTRL_NZ + l] * ws->L[j * CTRL_NZ + l];
+            if (i == j) {
+                if (!(s > DEPENDENT)) return 0;
+                ws->L[i * CTRL_NZ + i] = sqrt(s);
+            } else {
+                ws->L[i * CTRL_NZ + j] = s / ws->L[j * CTRL_NZ + j];
+            }
+        }
+    }
+    return 1;
+}
+
+/* Solve L y = b in place (forward), then optionally L' x = y (backward). */
+static void forward(const QPWork *ws, double *b) {
+    int i, l;
+    for (i = 0; i < ws->nact; i++) {
+        double s = b[i];
+        for (l = 0; l < i; l++) s -= ws->L[i * CTRL_NZ + l] * b[l];
+        b[i] = s / ws->L[i * CTRL_NZ + i];
+    }
+}
+
+static void backward(const QPWork *ws, double *y) {
+    int i, l;
+    for (i = ws->nact - 1; i >= 0; i--) {
+        double s = y[i];
+        for (l = i + 1; l < ws->nact; l++) s -= ws->L[l * CTRL_NZ + i] * y[l];
+        y[i] = s / ws->L[i * CTRL_NZ + i];
+    }
+}
+
+static void remove_active(QPWork *ws, int i) {
+    int l;
+    ws->in_set[ws->act[i]] = 0;
+    for (l = i + 1; l < ws->nact; l++) {
+        ws->act[l - 1] = ws->act[l];
+        ws->sgn[l - 1] = ws->sgn[l];
+        ws->lam[l - 1] = ws->lam[l];
+    }
+    ws->nact--;
+}
+
+/* The signed bound beta_i of active row i: N_i w <= beta_i. */
+static double beta(const QPWork *ws, int i, const double *lo, const double *hi) {
+    return ws->sgn[i] > 0 ? hi[ws->act[i]] : -lo[ws->act[i]];
+}
+
+/* w = -v - N_W' lam: the primal point of the current dual iterate. */
+static void primal(const QPProblem *P, QPWork *ws) {
+    int i, r, nz = P->nz;
+    for (r = 0; r < nz; r++) ws->w[r] = -ws->v[r];
+    for (i = 0; i < ws->nact; i++) {
+        const double *mi = P->M + (size_t)ws->act[i] * nz;
+        double c = ws->sgn[i] * ws->lam[i];
+        for (r = 0; r < nz; r++) ws->w[r] -= c * mi[r];
+    }
+}
+
+/* Multipliers of the equality problem on the active set: K lam = -(beta_W + N_W v). Rows whose
+ * multiplier comes out negative leave (the most negative first) until all are >= 0. */
+static int warm_start(const QPProblem *P, QPWork *ws, const double *lo, const double *hi, int *iters) {
+    int nz = P->nz;
+    if (ws->nact && !factor(P, ws)) qp_reset(ws);
+    while (ws->nact) {
+        int i, worst = -1;
+        double most = 0.0;
+        for (i = 0; i < ws->nact; i++)
+            ws->lam[i] = -(beta(ws, i, lo, hi) + ws->sgn[i] * dot(P->M + (size_t)ws->act[i] * nz, ws->v, nz));
+        forward(ws, ws->lam);
+        backward(ws, ws->lam);
+        for (i = 0; i < ws->nact; i++)
+            if (ws->lam[i] < most) { most = ws->lam[i]; worst = i; }
+        if (worst < 0) break;
+        remove_active(ws, worst);
+        ++*iters;
+        if (!factor(P, ws)) qp_reset(ws);
+    }
+    return 0;
+}
+
+/* One step of iterative refinement on the final active set: w and lam come from sums with
+ * large cancelling terms (v carries the slack price), so re-impose N_W w = beta_W. */
+static void refine(const QPProblem *P, QPWork *ws, const double *lo, const double *hi) {
+    int i, r, nz = P->nz;
+    if (!ws->nact) return;
+    for (i = 0; i < ws->nact; i++)
+        ws->q[i] = ws->sgn[i] * dot(P->M + (size_t)ws->act[i] * nz, ws->w, nz) - beta(ws, i, lo, hi);
+    forward(ws, ws->q);
+    backward(ws, ws->q);
+    for (i = 0; i < ws->nact; i++) {
+        const double *mi = P->M + (size_t)ws->act[i] * nz;
+        double c = ws->sgn[i] * ws->q[i];
+        ws->lam[i] += ws->q[i];
+        for (r = 0; r < nz; r++) ws->w[r] -= c * mi[r];
+    }
+}
+
+int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, const double *hi,
+             double *z, int *iterations) {
+    const int nz = P->nz, nrows = P->nrows;
+    int i, r, iters = 0;
+    /* v = R^-T f, so that 1/2 z'Hz + f'z = 1/2 |w + v|^2 + const */
+    for (i = 0; i < nz; i++) {
+        double s = 0.0;
+        for (r = 0; r <= i; r++) s += P->Rinv[r * nz + i] * f[r];
+        ws->v[i] = s;
+    }
+    warm_start(P, ws, lo, hi, &iters);
+    primal(P, ws);
+    for (;;) {
+        int j = -1, s = 0;
+        double worst = P->tol_primal, viol, lam_new = 0.0;
+        const double *mj;
+        /* the most violated row (in scaled units) */
+        for (r = 0; r < nrows; r++) {
+            double val;
+            if (ws->in_set[r]) continue;
+            val = dot(P->M + (size_t)r * nz, ws->w, nz);
+            if (P->has_hi[r] && val - hi[r] > worst) { worst = val - hi[r]; j = r; s = 1; }
+            if (P->has_lo[r] && lo[r] - val > worst) { worst = lo[r] - val; j = r; s = -1; }
+        }
+        if (j < 0) break;
+        if (!isfinite(worst)) return QP_NOT_FINITE;
+        mj = P->M + (size_t)j * nz;
+        viol = worst;
+        /* raise its multiplier until it is satisfied, dropping rows whose multipliers reach 0 */
+        for (;;) {
+            double delta, t_full, t_dual = HUGE_VAL, t;
+            int k = ws->nact, block = -1;
+            if (++iters > P->max_iter) { qp_reset(ws); *iterations = iters; return QP_ITERATION_LIMIT; }
+            for (i = 0; i < k; i++)
+                ws->q[i] = s * ws->sgn[i] * dot(P->M + (size_t)ws->act[i] * nz, mj, nz);
+            forward(ws, ws->q);                              /* l = L^-1 N_W n_j */
+            delta = dot(mj, mj, nz) - dot(ws->q, ws->q, k);  /* |n_j projected off span N_W|^2 */
+            for (i = 0; i < k; i++) ws->p[i] = -ws->q[i];
+            backward(ws, ws->p);                             /* p = -K^-1 N_W n_j */
+            for (r = 0; r < nz; r++) ws->d[r] = s * mj[r];   /* d = n_j + N_W' p */
+            for (i = 0; i < k; i++) {
+                const double *mi = P->M + (size_t)ws->act[i] * nz;
+                double c = ws->sgn[i] * ws->p[i];
+                for (r = 0; r < nz; r++) ws->d[r] += c * mi[r];
+            }
+            t_full = delta > DEPENDENT ? viol / delta : HUGE_VAL;
+            for (i = 0; i < k; i++)
+                if (ws->p[i] < 0.0) {
+                    double ratio = ws->lam[i] / -ws->p[i];
+                    if (ratio < t_dual) { t_dual = ratio; block = i; }
+                }
+            if (t_full == HUGE_VAL && block < 0) {   /* no dual direction bounded: primal infeasible */
+                qp_reset(ws);
+                *iterations = iters;
+                return QP_INFEASIBLE;
+            }
+            t = t_full <= t_dual ? t_full : t_dual;
+            for (r = 0; r < nz; r++) ws->w[r] -= t * ws->d[r];
+            for (i = 0; i < k; i++) ws->lam[i] += t * ws->p[i];
+            lam_new += t;
+            viol -= t * delta;
+            if (t_full <= t_dual) {                          /* row j joins: extend the factor */
+                for (i = 0; i < k; i++) ws->L[k * CTRL_NZ + i] = ws->q[i];
+                ws->L[k * CTRL_NZ + k] = sqrt(delta);
+                ws->act[k] = j;
+                ws->sgn[k] = (signed char)s;
+                ws->lam[k] = lam_new;
+                ws->in_set[j] = (signed char)s;
+                ws->nact = k + 1;
+                primal(P, ws);                               /* keep w consistent with lam */
+                break;
+            }
+            remove_active(ws, block);                        /* a multiplier reached 0 */
+            if (!factor(P, ws)) { qp_reset(ws); *iterations = iters; return QP_INFEASIBLE; }
+        }
+    }
+    refine(P, ws, lo, hi);
+    refine(P, ws, lo, hi);
+    for (i = 0; i < nz; i++) {                               /* z = R^-1 w */
+        double acc = 0.0;
+        for (r = i; r < nz; r++) acc += P->Rinv[i * nz + r] * ws->w[r];
+        z[i] = acc;
+        if (!isfinite(acc)) { qp_reset(ws); *iterations = iters; return QP_NOT_FINITE; }
+    }
+    *iterations = iters;
+    return QP_OPTIMAL;
+}
