@@ -63,3 +63,17 @@ def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: s
     with ControllerFMU(path, setup.mpc, scenario.tau_s) as ctrl, \
             Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
         return MasterAlgorithm(plant, ctrl, scenario, name="fmu", progress=progress).run()
+
+
+def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scenario, kind: str = "parametrized"):
+    """Our master on the exported SSP system's coupling (both FMUs stepped in parallel, each
+    command applied from the next sample on): the run libcosim's must reproduce."""
+    from cosim.controller_fmu import ControllerFMU, JacobiCoupling
+    from cosim.fmu import Plant
+    from cosim.master import MasterAlgorithm
+
+    setup = build_controller(scenario, kind, fmu_path)
+    with ControllerFMU(controller_fmu, setup.mpc, scenario.tau_s) as ctrl, \
+            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+        return MasterAlgorithm(plant, JacobiCoupling(ctrl, setup.lin.u_eq), scenario, name="system",
+                               progress=None).run()

@@ -101,6 +101,17 @@ void ctrl_step(Controller *c, const double *x, const double *ref) {
     memcpy(c->u_prev, c->u, sizeof(c->u));
 }
 
+void ctrl_predict(const Controller *c, const double *x, double *x_next) {
+    int i, r;
+    for (i = 0; i < CTRL_NX; i++) {        /* xi(k+1) = x_eq + A (xi(k) - x_eq) + B (u(k) - u_eq), eq. 2 */
+        const double *a = ctrl_A + (size_t)i * CTRL_NX, *b = ctrl_B + (size_t)i * CTRL_NU;
+        double s = ctrl_x_eq[i];
+        for (r = 0; r < CTRL_NX; r++) s += a[r] * (x[r] - ctrl_x_eq[r]);
+        for (r = 0; r < CTRL_NU; r++) s += b[r] * (c->u[r] - ctrl_u_eq[r]);
+        x_next[i] = s;
+    }
+}
+
 const double *ctrl_reference_at(long k) {
     if (k < 0) k = 0;
     if (k >= CTRL_NREFTAB) k = CTRL_NREFTAB - 1;

@@ -28,6 +28,9 @@ void ctrl_reset(Controller *c);
 int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len);
 /* One MPC iteration from the measured state x (CTRL_NX) and the reference r (CTRL_NREF). */
 void ctrl_step(Controller *c, const double *x, const double *r);
+/* x(k+1) predicted by the discrete model (eq. 2) from x(k) and the command applied over
+ * [t_k, t_k+1) (the last output): what an engine that applies each output one sample later needs. */
+void ctrl_predict(const Controller *c, const double *x, double *x_next);
 /* The reference of the embedded scenario table at sample k (held at the ends). */
 const double *ctrl_reference_at(long k);
 /* The QP alone, for tests: f (nz), bounds of [z; A z] as build_qp gives them (unscaled). */

@@ -32,7 +32,7 @@ typedef struct {
     double start_time, time, next_sample;
     long sample;                       /* index of the next controller sample */
     double inputs[CTRL_NX + CTRL_NREF];
-    fmi2Boolean use_reference_table;
+    fmi2Boolean use_reference_table, predict_one_sample;
     Controller ctrl;
 } Instance;
 
@@ -119,6 +119,7 @@ static void defaults(Instance *c) {
     for (i = 0; i < CTRL_NX; i++) c->inputs[i] = ctrl_input_start[i];
     for (i = 0; i < CTRL_NREF; i++) c->inputs[CTRL_NX + i] = ctrl_input_start[CTRL_NX + i];
     c->use_reference_table = CTRL_USE_REFERENCE_TABLE;
+    c->predict_one_sample = CTRL_PREDICT_ONE_SAMPLE;
     c->start_time = c->time = c->next_sample = 0.0;
     c->sample = 0;
     ctrl_reset(&c->ctrl);
@@ -296,9 +297,9 @@ EXPORT fmi2Status fmi2GetBoolean(fmi2Component comp, const fmi2ValueReference vr
     NULLARG("fmi2GetBoolean", vr);
     NULLARG("fmi2GetBoolean", value);
     for (i = 0; i < n; i++) {
-        if (vr[i] != vr_use_reference_table)
-            return fail(c, "fmi2GetBoolean: unknown value reference %u", (unsigned)vr[i]);
-        value[i] = c->use_reference_table;
+        if (vr[i] == vr_use_reference_table) value[i] = c->use_reference_table;
+        else if (vr[i] == vr_predict_one_sample) value[i] = c->predict_one_sample;
+        else return fail(c, "fmi2GetBoolean: unknown value reference %u", (unsigned)vr[i]);
     }
     return fmi2OK;
 }
@@ -311,9 +312,9 @@ EXPORT fmi2Status fmi2SetBoolean(fmi2Component comp, const fmi2ValueReference vr
     NULLARG("fmi2SetBoolean", vr);
     NULLARG("fmi2SetBoolean", value);
     for (i = 0; i < n; i++) {
-        if (vr[i] != vr_use_reference_table)
-            return fail(c, "fmi2SetBoolean: unknown value reference %u", (unsigned)vr[i]);
-        c->use_reference_table = value[i] ? fmi2True : fmi2False;
+        if (vr[i] == vr_use_reference_table) c->use_reference_table = value[i] ? fmi2True : fmi2False;
+        else if (vr[i] == vr_predict_one_sample) c->predict_one_sample = value[i] ? fmi2True : fmi2False;
+        else return fail(c, "fmi2SetBoolean: unknown value reference %u", (unsigned)vr[i]);
     }
     return fmi2OK;
 }
@@ -387,8 +388,13 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boo
         return fail(c, "fmi2DoStep: communicationStepSize = %g exceeds the controller's sample time "
                     "tau_s = %g (fixed at export)", h, CTRL_TAU_S);
     if (t >= c->next_sample - eps) {
-        const double *ref = c->use_reference_table ? ctrl_reference_at(c->sample) : c->inputs + CTRL_NX;
-        ctrl_step(&c->ctrl, c->inputs, ref);
+        /* predict_one_sample: the engine applies this sample's output from the next one on (a
+           Jacobi master), so the MPC plans from the state predicted for then */
+        long k = c->sample + (c->predict_one_sample ? 1 : 0);
+        const double *ref = c->use_reference_table ? ctrl_reference_at(k) : c->inputs + CTRL_NX;
+        double x_next[CTRL_NX];
+        if (c->predict_one_sample) ctrl_predict(&c->ctrl, c->inputs, x_next);
+        ctrl_step(&c->ctrl, c->predict_one_sample ? x_next : c->inputs, ref);
         if (c->ctrl.status != QP_OPTIMAL)
             logmsg(c, fmi2Warning, "logStatusWarning", "t = %g: the QP was not solved (status %d); "
                    "the shifted previous plan is applied", t, c->ctrl.status);
