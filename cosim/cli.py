@@ -70,16 +70,23 @@ def _cmd_run(args) -> int:
     out = Path(args.out) if args.out else Path("out") / sc.name
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
     results, failed = [], False
+    if args.controller_fmu and args.controller != "fmu":
+        raise UsageError("--controller-fmu needs --controller fmu")
+    if args.controller_fmu and not Path(args.controller_fmu).is_file():
+        raise UsageError(f"--controller-fmu: {args.controller_fmu}: no such file")
     for kind in kinds:
-        res = run_scenario(fmu_path, sc, kind, solver=args.solver,
-                           progress=Progress(kind, enabled=not args.quiet and sys.stderr.isatty()))
+        bar = Progress(kind, enabled=not args.quiet and sys.stderr.isatty())
+        if kind == "fmu":
+            res = _run_controller_fmu(fmu_path, sc, args.controller_fmu, bar)
+        else:
+            res = run_scenario(fmu_path, sc, kind, solver=args.solver, progress=bar)
         results.append(res)
         if not res.completed:
             failed = True
             print(f"quadmpc: {kind} run stopped at t = {res.stop_time:g} s: {res.stop_reason}", file=sys.stderr)
             break
     summary = write_results(results, out, fmu_path)
-    if not args.no_figures and any(len(r) for r in results):
+    if not args.no_figures and any(len(r) and r.controller in ("full", "parametrized") for r in results):
         plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"], omega_max=results[0].config["u_max"])
     for kind, s in summary["controllers"].items():
         if s.get("steps", 0) == 0:
@@ -90,6 +97,53 @@ def _cmd_run(args) -> int:
               f"{st['median'] * 1e6:.1f} us, p99 {st['p99'] * 1e6:.1f} us, max {st['max'] * 1e6:.1f} us")
     print(f"wrote {out}/ ({', '.join(sorted(p.name for p in out.iterdir()))})")
     return 1 if failed else 0
+
+
+def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
+    """The parametrized MPC as its own FMU in the loop (exported into the cache unless given)."""
+    from cosim.build import run_scenario_fmu
+    from cosim.export import ExportError
+
+    try:
+        return run_scenario_fmu(fmu_path, sc, controller_fmu=controller_fmu, progress=bar)
+    except ExportError as exc:
+        raise UsageError(f"--controller fmu: {exc}") from None
+
+
+def _load_for_export(args):
+    from cosim import fmu
+    from cosim.scenario import ScenarioError, load_scenario
+
+    try:
+        sc = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        raise UsageError(str(exc)) from None
+    return sc, fmu.ensure_fmu(args.fmu)
+
+
+def _cmd_export_controller(args) -> int:
+    from cosim.export import ExportError, export_controller
+
+    sc, plant = _load_for_export(args)
+    try:
+        out = export_controller(sc, args.controller, plant, args.output, use_reference_table=args.reference_table,
+                                predict_one_sample=args.predict_one_sample)
+    except ExportError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_export_system(args) -> int:
+    from cosim.export import ExportError, export_system
+
+    sc, plant = _load_for_export(args)
+    try:
+        out = export_system(sc, plant, args.output, kind=args.controller)
+    except ExportError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {out}")
+    return 0
 
 
 def _cmd_plot(args) -> int:
@@ -217,14 +271,45 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a scenario (a packaged name such as 'paper', or a TOML file) on the "
                                    "plant FMU and write <controller>.csv, summary.json and the paper's figures.")
     r.add_argument("scenario", help="packaged scenario name (e.g. paper) or path to a .toml file")
-    r.add_argument("--controller", choices=("full", "parametrized", "both"), default="both",
-                   help="which MPC to run (default: %(default)s)")
+    r.add_argument("--controller", choices=("full", "parametrized", "both", "fmu"), default="both",
+                   help="which MPC to run; fmu: the parametrized MPC exported as its own FMU, in the loop "
+                        "with the plant FMU (default: %(default)s)")
+    r.add_argument("--controller-fmu", help="with --controller fmu: this exported controller FMU "
+                   "(default: export the scenario's into the cache)")
     r.add_argument("--solver", help="QP back-end, overriding the scenario: daqp, osqp, qpoases, qpoases_cold")
     r.add_argument("--out", help="result directory (default: out/<scenario name>)")
     r.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
     r.add_argument("--no-figures", action="store_true", help="write the CSV and JSON files only")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_run)
+
+    ec = sub.add_parser("export-controller", help="export the scenario's MPC as an FMI 2.0 co-simulation FMU",
+                        description="Generate C data from the configured MPC (its QP, first-move rows, limits) and "
+                                    "compile ctrl_src/ (a dual active-set QP solver, the MPC step, an FMI 2.0 layer) "
+                                    "into a co-simulation FMU with sources. Inputs: the 12 plant states and "
+                                    "x_ref, y_ref, z_ref, psi_ref; outputs: omega1..4, status, iterations, slack.")
+    ec.add_argument("scenario", help="packaged scenario name (e.g. paper) or path to a .toml file")
+    ec.add_argument("--output", "-o", default="QuadMPC.fmu", help="where to write the FMU (default: %(default)s)")
+    ec.add_argument("--controller", choices=("parametrized", "full"), default="parametrized",
+                    help="which MPC of the scenario (default: %(default)s)")
+    ec.add_argument("--fmu", help="plant FMU whose parameters the MPC uses (default: the cached build of fmu_src/)")
+    ec.add_argument("--reference-table", action="store_true",
+                    help="follow the scenario's references (embedded, sampled at tau_s) instead of the reference inputs")
+    ec.add_argument("--predict-one-sample", action="store_true",
+                    help="plan from the state predicted one sample ahead: for engines that apply each output one "
+                         "sample later (parallel/Jacobi stepping)")
+    ec.set_defaults(func=_cmd_export_controller)
+    es = sub.add_parser("export-system", help="write plant FMU + controller FMU as an SSP 1.0 closed loop",
+                        description="Write System.ssp: SystemStructure.ssd connecting the plant's 12 states to the "
+                                    "controller and its 4 commands to the plant, both FMUs under resources/. The "
+                                    "controller follows the scenario's references and compensates the one-sample "
+                                    "delay of parallel stepping; run it at step tau_s.")
+    es.add_argument("scenario", help="packaged scenario name (e.g. paper) or path to a .toml file")
+    es.add_argument("--output", "-o", default="System.ssp", help="where to write the SSP (default: %(default)s)")
+    es.add_argument("--controller", choices=("parametrized", "full"), default="parametrized",
+                    help="which MPC of the scenario (default: %(default)s)")
+    es.add_argument("--fmu", help="the plant FMU to package (default: the cached build of fmu_src/)")
+    es.set_defaults(func=_cmd_export_system)
 
     pl = sub.add_parser("plot", help="redraw the figures of a result directory",
                         description="Redraw Figs. 2a, 2b, 3, 4 and 5 from the CSV files in DIR.")
