@@ -127,3 +127,12 @@ int ctrl_solve_qp(Controller *c, const double *f, const double *lo, const double
     }
     return qp_solve(&problem, &c->qp, f, c->lo, c->hi, z, iters);
 }
+
+int ctrl_active_set(const Controller *c, int *rows, int *sides) {
+    int i;
+    for (i = 0; i < c->qp.nact; i++) {
+        rows[i] = ctrl_row_src[c->qp.act[i]];
+        sides[i] = c->qp.sgn[i];
+    }
+    return c->qp.nact;
+}

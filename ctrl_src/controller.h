@@ -35,6 +35,8 @@ void ctrl_predict(const Controller *c, const double *x, double *x_next);
 const double *ctrl_reference_at(long k);
 /* The QP alone, for tests: f (nz), bounds of [z; A z] as build_qp gives them (unscaled). */
 int ctrl_solve_qp(Controller *c, const double *f, const double *lo, const double *hi, double *z, int *iters);
+/* The active rows of the last QP as indices into [z; A z] and their sides (+1 upper, -1 lower). */
+int ctrl_active_set(const Controller *c, int *rows, int *sides);
 unsigned long ctrl_sizeof(void);
 
 #endif

@@ -12,6 +12,20 @@ static double dot(const double *a, const double *b, int n) {
     return s;
 }
 
+static qreal dotl(const double *a, const qreal *b, int n) {
+    qreal s = 0.0L;
+    int i;
+    for (i = 0; i < n; i++) s += a[i] * b[i];
+    return s;
+}
+
+static qreal dotrr(const double *a, const double *b, int n) {
+    qreal s = 0.0L;
+    int i;
+    for (i = 0; i < n; i++) s += (qreal)a[i] * b[i];
+    return s;
+}
+
 void qp_reset(QPWork *ws) {
     memset(ws->in_set, 0, sizeof(ws->in_set));
     ws->nact = 0;
@@ -23,11 +37,11 @@ static int factor(const QPProblem *P, QPWork *ws) {
     for (i = 0; i < k; i++) {
         const double *mi = P->M + (size_t)ws->act[i] * nz;
         for (j = 0; j <= i; j++) {
-            double s = ws->sgn[i] * ws->sgn[j] * dot(mi, P->M + (size_t)ws->act[j] * nz, nz);
+            qreal s = ws->sgn[i] * ws->sgn[j] * dotrr(mi, P->M + (size_t)ws->act[j] * nz, nz);
             for (l = 0; l < j; l++) s -= ws->L[i * CTRL_NZ + l] * ws->L[j * CTRL_NZ + l];
             if (i == j) {
                 if (!(s > DEPENDENT)) return 0;
-                ws->L[i * CTRL_NZ + i] = sqrt(s);
+                ws->L[i * CTRL_NZ + i] = sqrtl(s);
             } else {
                 ws->L[i * CTRL_NZ + j] = s / ws->L[j * CTRL_NZ + j];
             }
@@ -36,20 +50,20 @@ static int factor(const QPProblem *P, QPWork *ws) {
     return 1;
 }
 
-/* Solve L y = b in place (forward), then optionally L' x = y (backward). */
-static void forward(const QPWork *ws, double *b) {
+/* Solve L y = b in place (forward), and L' x = y (backward). */
+static void forward(const QPWork *ws, qreal *b) {
     int i, l;
     for (i = 0; i < ws->nact; i++) {
-        double s = b[i];
+        qreal s = b[i];
         for (l = 0; l < i; l++) s -= ws->L[i * CTRL_NZ + l] * b[l];
         b[i] = s / ws->L[i * CTRL_NZ + i];
     }
 }
 
-static void backward(const QPWork *ws, double *y) {
+static void backward(const QPWork *ws, qreal *y) {
     int i, l;
     for (i = ws->nact - 1; i >= 0; i--) {
-        double s = y[i];
+        qreal s = y[i];
         for (l = i + 1; l < ws->nact; l++) s -= ws->L[l * CTRL_NZ + i] * y[l];
         y[i] = s / ws->L[i * CTRL_NZ + i];
     }
@@ -71,27 +85,28 @@ static double beta(const QPWork *ws, int i, const double *lo, const double *hi) 
     return ws->sgn[i] > 0 ? hi[ws->act[i]] : -lo[ws->act[i]];
 }
 
-/* w = -v - N_W' lam: the primal point of the current dual iterate. */
+/* w = -v - N_W' lam: the primal point of the current dual iterate (and its double copy). */
 static void primal(const QPProblem *P, QPWork *ws) {
     int i, r, nz = P->nz;
     for (r = 0; r < nz; r++) ws->w[r] = -ws->v[r];
     for (i = 0; i < ws->nact; i++) {
         const double *mi = P->M + (size_t)ws->act[i] * nz;
-        double c = ws->sgn[i] * ws->lam[i];
+        qreal c = ws->sgn[i] * ws->lam[i];
         for (r = 0; r < nz; r++) ws->w[r] -= c * mi[r];
     }
+    for (r = 0; r < nz; r++) ws->wd[r] = (double)ws->w[r];
 }
 
 /* Multipliers of the equality problem on the active set: K lam = -(beta_W + N_W v). Rows whose
  * multiplier comes out negative leave (the most negative first) until all are >= 0. */
-static int warm_start(const QPProblem *P, QPWork *ws, const double *lo, const double *hi, int *iters) {
+static void warm_start(const QPProblem *P, QPWork *ws, const double *lo, const double *hi, int *iters) {
     int nz = P->nz;
     if (ws->nact && !factor(P, ws)) qp_reset(ws);
     while (ws->nact) {
         int i, worst = -1;
-        double most = 0.0;
+        qreal most = 0.0L;
         for (i = 0; i < ws->nact; i++)
-            ws->lam[i] = -(beta(ws, i, lo, hi) + ws->sgn[i] * dot(P->M + (size_t)ws->act[i] * nz, ws->v, nz));
+            ws->lam[i] = -(beta(ws, i, lo, hi) + ws->sgn[i] * dotl(P->M + (size_t)ws->act[i] * nz, ws->v, nz));
         forward(ws, ws->lam);
         backward(ws, ws->lam);
         for (i = 0; i < ws->nact; i++)
@@ -101,24 +116,18 @@ static int warm_start(const QPProblem *P, QPWork *ws, const double *lo, const do
         ++*iters;
         if (!factor(P, ws)) qp_reset(ws);
     }
-    return 0;
 }
 
-/* One step of iterative refinement on the final active set: w and lam come from sums with
- * large cancelling terms (v carries the slack price), so re-impose N_W w = beta_W. */
+/* Iterative refinement on the final active set: re-impose N_W w = beta_W. */
 static void refine(const QPProblem *P, QPWork *ws, const double *lo, const double *hi) {
-    int i, r, nz = P->nz;
+    int i, nz = P->nz;
     if (!ws->nact) return;
     for (i = 0; i < ws->nact; i++)
-        ws->q[i] = ws->sgn[i] * dot(P->M + (size_t)ws->act[i] * nz, ws->w, nz) - beta(ws, i, lo, hi);
+        ws->q[i] = ws->sgn[i] * dotl(P->M + (size_t)ws->act[i] * nz, ws->w, nz) - beta(ws, i, lo, hi);
     forward(ws, ws->q);
     backward(ws, ws->q);
-    for (i = 0; i < ws->nact; i++) {
-        const double *mi = P->M + (size_t)ws->act[i] * nz;
-        double c = ws->sgn[i] * ws->q[i];
-        ws->lam[i] += ws->q[i];
-        for (r = 0; r < nz; r++) ws->w[r] -= c * mi[r];
-    }
+    for (i = 0; i < ws->nact; i++) ws->lam[i] += ws->q[i];
+    primal(P, ws);
 }
 
 int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, const double *hi,
@@ -127,52 +136,54 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
     int i, r, iters = 0;
     /* v = R^-T f, so that 1/2 z'Hz + f'z = 1/2 |w + v|^2 + const */
     for (i = 0; i < nz; i++) {
-        double s = 0.0;
-        for (r = 0; r <= i; r++) s += P->Rinv[r * nz + i] * f[r];
+        qreal s = 0.0L;
+        for (r = 0; r <= i; r++) s += (qreal)P->Rinv[r * nz + i] * f[r];
         ws->v[i] = s;
     }
     warm_start(P, ws, lo, hi, &iters);
     primal(P, ws);
     for (;;) {
         int j = -1, s = 0;
-        double worst = P->tol_primal, viol, lam_new = 0.0;
+        double worst = P->tol_primal;
+        qreal viol, lam_new = 0.0L;
         const double *mj;
         /* the most violated row (in scaled units) */
         for (r = 0; r < nrows; r++) {
             double val;
             if (ws->in_set[r]) continue;
-            val = dot(P->M + (size_t)r * nz, ws->w, nz);
+            val = dot(P->M + (size_t)r * nz, ws->wd, nz);
             if (P->has_hi[r] && val - hi[r] > worst) { worst = val - hi[r]; j = r; s = 1; }
             if (P->has_lo[r] && lo[r] - val > worst) { worst = lo[r] - val; j = r; s = -1; }
         }
         if (j < 0) break;
-        if (!isfinite(worst)) return QP_NOT_FINITE;
+        if (!isfinite(worst)) { qp_reset(ws); *iterations = iters; return QP_NOT_FINITE; }
         mj = P->M + (size_t)j * nz;
-        viol = worst;
+        viol = s > 0 ? dotl(mj, ws->w, nz) - hi[j] : lo[j] - dotl(mj, ws->w, nz);
         /* raise its multiplier until it is satisfied, dropping rows whose multipliers reach 0 */
         for (;;) {
-            double delta, t_full, t_dual = HUGE_VAL, t;
+            qreal delta, t_full, t_dual = HUGE_VALL, t;
             int k = ws->nact, block = -1;
             if (++iters > P->max_iter) { qp_reset(ws); *iterations = iters; return QP_ITERATION_LIMIT; }
             for (i = 0; i < k; i++)
-                ws->q[i] = s * ws->sgn[i] * dot(P->M + (size_t)ws->act[i] * nz, mj, nz);
-            forward(ws, ws->q);                              /* l = L^-1 N_W n_j */
-            delta = dot(mj, mj, nz) - dot(ws->q, ws->q, k);  /* |n_j projected off span N_W|^2 */
+                ws->q[i] = s * ws->sgn[i] * dotrr(P->M + (size_t)ws->act[i] * nz, mj, nz);
+            forward(ws, ws->q);                                /* l = L^-1 N_W n_j */
+            delta = dotrr(mj, mj, nz);                         /* |n_j projected off span N_W|^2 */
+            for (i = 0; i < k; i++) delta -= ws->q[i] * ws->q[i];
             for (i = 0; i < k; i++) ws->p[i] = -ws->q[i];
-            backward(ws, ws->p);                             /* p = -K^-1 N_W n_j */
-            for (r = 0; r < nz; r++) ws->d[r] = s * mj[r];   /* d = n_j + N_W' p */
+            backward(ws, ws->p);                               /* p = -K^-1 N_W n_j */
+            for (r = 0; r < nz; r++) ws->d[r] = s * mj[r];     /* d = n_j + N_W' p */
             for (i = 0; i < k; i++) {
                 const double *mi = P->M + (size_t)ws->act[i] * nz;
-                double c = ws->sgn[i] * ws->p[i];
+                qreal c = ws->sgn[i] * ws->p[i];
                 for (r = 0; r < nz; r++) ws->d[r] += c * mi[r];
             }
-            t_full = delta > DEPENDENT ? viol / delta : HUGE_VAL;
+            t_full = delta > DEPENDENT ? viol / delta : HUGE_VALL;
             for (i = 0; i < k; i++)
-                if (ws->p[i] < 0.0) {
-                    double ratio = ws->lam[i] / -ws->p[i];
+                if (ws->p[i] < 0.0L) {
+                    qreal ratio = ws->lam[i] / -ws->p[i];
                     if (ratio < t_dual) { t_dual = ratio; block = i; }
                 }
-            if (t_full == HUGE_VAL && block < 0) {   /* no dual direction bounded: primal infeasible */
+            if (t_full == HUGE_VALL && block < 0) {   /* no dual direction bounded: primal infeasible */
                 qp_reset(ws);
                 *iterations = iters;
                 return QP_INFEASIBLE;
@@ -182,28 +193,27 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
             for (i = 0; i < k; i++) ws->lam[i] += t * ws->p[i];
             lam_new += t;
             viol -= t * delta;
-            if (t_full <= t_dual) {                          /* row j joins: extend the factor */
+            if (t_full <= t_dual) {                            /* row j joins: extend the factor */
                 for (i = 0; i < k; i++) ws->L[k * CTRL_NZ + i] = ws->q[i];
-                ws->L[k * CTRL_NZ + k] = sqrt(delta);
+                ws->L[k * CTRL_NZ + k] = sqrtl(delta);
                 ws->act[k] = j;
                 ws->sgn[k] = (signed char)s;
                 ws->lam[k] = lam_new;
                 ws->in_set[j] = (signed char)s;
                 ws->nact = k + 1;
-                primal(P, ws);                               /* keep w consistent with lam */
+                primal(P, ws);                                 /* keep w consistent with lam */
                 break;
             }
-            remove_active(ws, block);                        /* a multiplier reached 0 */
+            remove_active(ws, block);                          /* a multiplier reached 0 */
             if (!factor(P, ws)) { qp_reset(ws); *iterations = iters; return QP_INFEASIBLE; }
         }
     }
     refine(P, ws, lo, hi);
-    refine(P, ws, lo, hi);
-    for (i = 0; i < nz; i++) {                               /* z = R^-1 w */
-        double acc = 0.0;
+    for (i = 0; i < nz; i++) {                                 /* z = R^-1 w */
+        qreal acc = 0.0L;
         for (r = i; r < nz; r++) acc += P->Rinv[i * nz + r] * ws->w[r];
-        z[i] = acc;
-        if (!isfinite(acc)) { qp_reset(ws); *iterations = iters; return QP_NOT_FINITE; }
+        z[i] = (double)acc;
+        if (!isfinite(z[i])) { qp_reset(ws); *iterations = iters; return QP_NOT_FINITE; }
     }
     *iterations = iters;
     return QP_OPTIMAL;

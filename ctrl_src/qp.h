@@ -25,14 +25,20 @@ typedef struct {
     double tol_primal;       /* allowed violation in scaled units */
 } QPProblem;
 
+/* The small dense algebra (multipliers, Cholesky factor, the point w) runs in long double: the
+ * slack price (~1e7) makes w = -v - N_W' lam a difference of large terms. The row scans, where
+ * the time goes, use a double copy of w. */
+typedef long double qreal;
+
 typedef struct {
     int nact;                        /* active rows, their sides (+1 upper, -1 lower) */
     int act[CTRL_NZ];
     signed char sgn[CTRL_NZ];
-    double lam[CTRL_NZ];             /* multipliers >= 0 */
-    double L[CTRL_NZ * CTRL_NZ];     /* Cholesky factor of N_W N_W', row-major lower */
+    qreal lam[CTRL_NZ];              /* multipliers >= 0 */
+    qreal L[CTRL_NZ * CTRL_NZ];      /* Cholesky factor of N_W N_W', row-major lower */
     signed char in_set[CTRL_NROWS];  /* side of row j in the active set, 0 when inactive */
-    double v[CTRL_NZ], w[CTRL_NZ], d[CTRL_NZ], q[CTRL_NZ], p[CTRL_NZ];
+    qreal v[CTRL_NZ], w[CTRL_NZ], d[CTRL_NZ], q[CTRL_NZ], p[CTRL_NZ];
+    double wd[CTRL_NZ];              /* w rounded to double, for the row scans */
 } QPWork;
 
 void qp_reset(QPWork *ws);
