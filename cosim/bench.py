@@ -139,6 +139,38 @@ def cvxpy_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray) -> dict:
             **_stats(np.array(times)), "fallbacks": fails, "max_u0_diff": float(np.max(diffs))}
 
 
+def controller_fmu_row(fmu_path: Path, sc: Scenario, ref_run: RunResult, repeats: int = 5) -> dict:
+    """The parametrized MPC exported as its own FMU, stepped by the C host (cosim/host/ctrl_host.c:
+    dlopen + FMI 2 calls) on the states and references of the Python run: per-sample doStep time,
+    and the largest difference of its commands from that run's."""
+    import re
+    import subprocess
+    import tempfile
+
+    from cosim.export import build_controller_host, cached_controller_fmu
+    from cosim.fmu import FMUBuildError
+
+    case = "ours: parametrized MPC as controller FMU, C host (doStep)"
+    setup = build_controller(sc, "parametrized", fmu_path)
+    try:
+        ctrl = cached_controller_fmu(sc, "parametrized", fmu_path, setup)
+        with tempfile.TemporaryDirectory() as tmp:
+            exe, so, guid = build_controller_host(ctrl, tmp)
+            inp, out = Path(tmp) / "in.bin", Path(tmp) / "out.bin"
+            np.ascontiguousarray(np.hstack([ref_run.x, ref_run.ref])).tofile(inp)
+            res = subprocess.run([str(exe), str(so), guid, str(inp), str(ref_run.x.shape[1] + 4), str(out),
+                                  str(repeats)], capture_output=True, text=True, check=True)
+            u = np.fromfile(out).reshape(-1, 4)
+    except (FMUBuildError, subprocess.CalledProcessError) as exc:
+        return {"case": case, "controller": "parametrized", "solver": "ctrl_src", "mode": f"not run: {exc}"}
+    vals = dict(re.findall(r"(median|p99|max|mean|first) ([0-9.]+) us", res.stdout))
+    row = {"case": case, "controller": "parametrized", "solver": "ctrl_src dual active set",
+           "mode": f"C host, {len(u)} recorded samples x {repeats}", "n_variables": setup.mpc.n_variables,
+           **{f"{k}_s": float(v) * 1e-6 for k, v in vals.items()}, "n": len(u) * repeats,
+           "fallbacks": 0, "max_u0_diff": float(np.max(np.abs(u - ref_run.u)))}
+    return row
+
+
 def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
     """Per 50 ms doStep: the C plant alone (the C host program, where a compiler is found),
     through fmpy's FMU2Slave convenience calls, and through the lean ctypes Plant."""
@@ -223,6 +255,8 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
             log(f"replayed QPs: {kind} MPC with {solver} ...")
             m = build_controller(sc, kind, fmu_path, solver).mpc
             rows.append(replay_row(m, ref, idx, f"ours: {kind} MPC, {label}", kind))
+    log("controller FMU in the C host ...")
+    rows.append(controller_fmu_row(fmu_path, sc, ref_runs["parametrized"], repeats=2 if quick else 5))
     log("replayed QPs: CVXPY full QP ...")
     m_full = build_controller(sc, "full", fmu_path).mpc
     idx = np.unique(np.linspace(0, len(ref_runs["full"]) - 1, max(6, n_replay // 3)).astype(int))
@@ -235,7 +269,10 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
     cvx = next((r.get("mean_s") for r in rows if r["solver"] == "cvxpy/osqp"), None)
     cold_full = mean_of("ours: full MPC, qpOASES cold start every step (the paper's setting)")
     cold_par = mean_of("ours: parametrized MPC, qpOASES cold start every step (the paper's setting)")
+    cfmu = next((r.get("median_s") for r in rows if r["solver"] == "ctrl_src dual active set"), None)
+    py_par = next((r["median_s"] for r in rows if r["case"] == "ours: parametrized MPC, daqp"), None)
     ratios = {
+        "python_mpc_step_over_controller_fmu_c_host (parametrized, median)": (py_par / cfmu) if cfmu else None,
         "full_over_parametrized (daqp, mean)": full / par,
         "paper_full_over_ours_full (daqp)": PAPER[0]["mean_s"] / full,
         "paper_parametrized_over_ours_parametrized (daqp)": PAPER[1]["mean_s"] / par,

@@ -68,7 +68,8 @@ class ControllerData:
     dc_hi: np.ndarray
     has_lo: np.ndarray
     has_hi: np.ndarray
-    G: np.ndarray         # n_dyn x (nx + nu)
+    G: np.ndarray         # the distinct rows of G over the first n_dyn rows, n_gu x (nx + nu)
+    G_row: np.ndarray     # which of them each of the n_dyn rows uses
     F_x: np.ndarray
     F_r: np.ndarray       # the reference columns of Fd summed over the horizon (held reference)
     f_c: np.ndarray
@@ -133,11 +134,12 @@ def controller_data(mpc: MPC) -> ControllerData:
     n_dyn = int(nzrow[-1]) + 1 if len(nzrow) else 0
     F_x = qp.Fd[:, :nx]
     F_r = qp.Fd[:, nx:].reshape(nz, N, nref).sum(axis=1)
+    G_u, G_row = np.unique(G[:n_dyn], axis=0, return_inverse=True)
     return ControllerData(
         nz=nz, nx=nx, nu=m, nref=nref, N=N, n_slack=qp.n_slack, n_dyn=n_dyn,
         x_eq=np.asarray(mpc.lin.x_eq, float), u_eq=np.asarray(mpc.lin.u_eq, float), Rinv=Rinv, M=M,
         c_lo=c_lo, c_hi=c_hi, dc_lo=dlo_full[keep] * scale, dc_hi=dhi_full[keep] * scale,
-        has_lo=has_lo.astype(np.uint8), has_hi=has_hi.astype(np.uint8), G=G[:n_dyn], F_x=F_x, F_r=F_r,
+        has_lo=has_lo.astype(np.uint8), has_hi=has_hi.astype(np.uint8), G=G_u, G_row=np.ravel(G_row), F_x=F_x, F_r=F_r,
         f_c=qp.f_c, to_moves=qp.to_moves, row_src=src[keep], row_scale=scale)
 
 
@@ -251,6 +253,7 @@ def _config_header(mpc: MPC, data: ControllerData, settings: ExportSettings, var
 #define CTRL_NZ {data.nz}          /* QP variables */
 #define CTRL_NROWS {len(data.c_lo)}     /* constraint rows (simple bounds first) */
 #define CTRL_NDYN {data.n_dyn}      /* leading rows whose bounds depend on xi(k), u(k-1) */
+#define CTRL_NGU {max(1, len(data.G))}       /* distinct rows of G among them */
 #define CTRL_NX {data.nx}          /* MPC state */
 #define CTRL_NU {data.nu}
 #define CTRL_NREF {data.nref}
@@ -295,6 +298,7 @@ def _data_header(data: ControllerData, ref_table: np.ndarray, A: np.ndarray, B: 
     parts.append(_c_array("unsigned char", "ctrl_has_lo", d.has_lo, fmt=""))
     parts.append(_c_array("unsigned char", "ctrl_has_hi", d.has_hi, fmt=""))
     parts.append(_c_array("int", "ctrl_row_src", d.row_src, fmt=""))
+    parts.append(_c_array("int", "ctrl_G_row", d.G_row, fmt=""))
     parts.append("#endif\n")
     return "\n".join(parts)
 

@@ -72,13 +72,21 @@ void ctrl_step(Controller *c, const double *x, const double *ref) {
         for (r = 0; r < CTRL_NREF; r++) s += fr[r] * ref[r];
         c->f[i] = s;
     }
-    /* B_ineq(k) = c + G1 xi(k) + G2 u(k-1) (eq. 17): only the leading rows depend on them */
-    for (j = 0; j < CTRL_NDYN; j++) {
+    /* B_ineq(k) = c + G1 xi(k) + G2 u(k-1) (eq. 17): only the leading rows depend on them, and
+       the upper and lower angle rows share their G rows, so each distinct row is formed once */
+    for (j = 0; j < CTRL_NGU; j++) {
         const double *gj = ctrl_G + (size_t)j * (CTRL_NX + CTRL_NU);
-        double s = 0.0;
-        for (r = 0; r < CTRL_NX + CTRL_NU; r++) s += gj[r] * c->g[r];
-        c->lo[j] = c->lo0[j] + s;
-        c->hi[j] = c->hi0[j] + s;
+        double s0 = 0.0, s1 = 0.0;
+        for (r = 0; r + 1 < CTRL_NX + CTRL_NU; r += 2) {
+            s0 += gj[r] * c->g[r];
+            s1 += gj[r + 1] * c->g[r + 1];
+        }
+        if ((CTRL_NX + CTRL_NU) % 2) s0 += gj[CTRL_NX + CTRL_NU - 1] * c->g[CTRL_NX + CTRL_NU - 1];
+        c->gval[j] = s0 + s1;
+    }
+    for (j = 0; j < CTRL_NDYN; j++) {
+        c->lo[j] = c->lo0[j] + c->gval[ctrl_G_row[j]];
+        c->hi[j] = c->hi0[j] + c->gval[ctrl_G_row[j]];
     }
     st = qp_solve(&problem, &c->qp, c->f, c->lo, c->hi, z, &c->iterations);
     c->status = st;

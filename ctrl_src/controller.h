@@ -14,6 +14,7 @@ typedef struct {
     double z[CTRL_NZ];                 /* last QP solution (the plan) */
     double f[CTRL_NZ];
     double g[CTRL_NX + CTRL_NU];       /* [xi - x_eq; u(k-1) - u_eq] */
+    double gval[CTRL_NGU];             /* G g for the distinct rows of G */
     double lo0[CTRL_NROWS], hi0[CTRL_NROWS];   /* constant parts of the scaled bounds */
     double lo[CTRL_NROWS], hi[CTRL_NROWS];
     int have_plan, shift;              /* steps since the plan was computed */

@@ -5,11 +5,17 @@
 
 #define DEPENDENT 1e-12   /* |projection|^2 of a unit row below this: linearly dependent */
 
-static double dot(const double *a, const double *b, int n) {
-    double s = 0.0;
+/* The row scan's dot product at the export's fixed size, in two interleaved sums (pairs of
+ * lanes the compiler can keep in one SIMD register). */
+static double dot_row(const double *a, const double *b) {
+    double s0 = 0.0, s1 = 0.0;
     int i;
-    for (i = 0; i < n; i++) s += a[i] * b[i];
-    return s;
+    for (i = 0; i + 1 < CTRL_NZ; i += 2) {
+        s0 += a[i] * b[i];
+        s1 += a[i + 1] * b[i + 1];
+    }
+    if (CTRL_NZ % 2) s0 += a[CTRL_NZ - 1] * b[CTRL_NZ - 1];
+    return s0 + s1;
 }
 
 static qreal dotl(const double *a, const qreal *b, int n) {
@@ -151,7 +157,7 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
         for (r = 0; r < nrows; r++) {
             double val;
             if (ws->in_set[r]) continue;
-            val = dot(P->M + (size_t)r * nz, ws->wd, nz);
+            val = dot_row(P->M + (size_t)r * CTRL_NZ, ws->wd);
             if (P->has_hi[r] && val - hi[r] > worst) { worst = val - hi[r]; j = r; s = 1; }
             if (P->has_lo[r] && lo[r] - val > worst) { worst = lo[r] - val; j = r; s = -1; }
         }

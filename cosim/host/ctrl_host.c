@@ -42,7 +42,7 @@ int main(int argc, char **argv) {
     void *lib;
     int nin, repeats = 1, r, i, status = 0;
     long n, k;
-    double *in = NULL, *out = NULL, *times = NULL, t;
+    double *in = NULL, *out = NULL, *times = NULL, *first = NULL, t, mean = 0.0;
     FILE *f;
     fmi2CallbackFunctions cb;
     fmi2ValueReference vr_in[64], vr_out[4] = {0, 0, 0, 0};
@@ -58,6 +58,7 @@ int main(int argc, char **argv) {
     in = malloc(sizeof(double) * nin * (n > 0 ? n : 1));
     out = malloc(sizeof(double) * 4 * (n > 0 ? n : 1));
     times = malloc(sizeof(double) * (n > 0 ? n : 1) * repeats);
+    first = times;
     if (!in || !out || !times || n < 1 || fread(in, sizeof(double) * nin, (size_t)n, f) != (size_t)n) {
         fprintf(stderr, "cannot read %s\n", argv[3]);
         fclose(f);
@@ -119,9 +120,12 @@ int main(int argc, char **argv) {
         f = fopen(argv[5], "wb");
         if (!f || fwrite(out, sizeof(double) * 4, (size_t)n, f) != (size_t)n) status = 1;
         if (f) fclose(f);
+        double t_first = first[0];
+        for (k = 0; k < n * repeats; k++) mean += times[k] / (double)(n * repeats);
         qsort(times, (size_t)(n * repeats), sizeof(double), cmp);
-        printf("controller doStep: median %.3f us, max %.3f us over %ld samples\n",
-               1e6 * times[n * repeats / 2], 1e6 * times[n * repeats - 1], n * repeats);
+        printf("controller doStep: median %.3f us, p99 %.3f us, max %.3f us, mean %.3f us, first %.3f us "
+               "over %ld samples\n", 1e6 * times[n * repeats / 2], 1e6 * times[(n * repeats * 99) / 100],
+               1e6 * times[n * repeats - 1], 1e6 * mean, 1e6 * t_first, n * repeats);
     }
     free(in); free(out); free(times);
     dlclose(lib);
