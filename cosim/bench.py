@@ -362,7 +362,9 @@ def markdown_table(report: dict) -> str:
               f"paper / ours: full **{x('paper_full_over_ours_full (daqp)')}**, parametrized "
               f"**{x('paper_parametrized_over_ours_parametrized (daqp)')}**; full / parametrized with qpOASES "
               f"cold-started **{x('qpoases_cold_full_over_parametrized')}** (paper: {x('paper_full_over_parametrized')}); "
-              f"CVXPY / ours (full QP) **{x('cvxpy_full_over_ours_full (daqp)')}**."]
+              f"CVXPY / ours (full QP) **{x('cvxpy_full_over_ours_full (daqp)')}**; Python `MPC.step` / the controller "
+              f"FMU in the C host (parametrized, median) "
+              f"**{x('python_mpc_step_over_controller_fmu_c_host (parametrized, median)')}**."]
     if pc:
         lines.append(f"Plant per 50 ms step (median): {f(pc.get('c_host_per_step_s'))} in the C host, "
                      f"{f(pc.get('lean_plant_per_step_s'))} through the lean ctypes slave, "
