@@ -137,7 +137,7 @@ def controller_data(mpc: MPC) -> ControllerData:
     G_u, G_row = np.unique(G[:n_dyn], axis=0, return_inverse=True)
     return ControllerData(
         nz=nz, nx=nx, nu=m, nref=nref, N=N, n_slack=qp.n_slack, n_dyn=n_dyn,
-        x_eq=np.asarray(mpc.lin.x_eq, float), u_eq=np.asarray(mpc.lin.u_eq, float), Rinv=Rinv, M=M,
+        x_eq=np.concatenate([np.asarray(mpc.lin.x_eq, float), np.zeros(nx - len(mpc.lin.x_eq))]), u_eq=np.asarray(mpc.lin.u_eq, float), Rinv=Rinv, M=M,
         c_lo=c_lo, c_hi=c_hi, dc_lo=dlo_full[keep] * scale, dc_hi=dhi_full[keep] * scale,
         has_lo=has_lo.astype(np.uint8), has_hi=has_hi.astype(np.uint8), G=G_u, G_row=np.ravel(G_row), F_x=F_x, F_r=F_r,
         f_c=qp.f_c, to_moves=qp.to_moves, row_src=src[keep], row_scale=scale)
@@ -168,6 +168,34 @@ class Variable:
 
 
 @dataclass
+class EstimatorData:
+    """A linear estimator as the controller FMU runs it, in deviations from x_eq, u_eq, y_eq:
+    x-(k) = A x(k-1) + B (u(k-1) - u_eq), x(k) = x-(k) + L (T(y(k)) - y_eq - C x-(k)), where T
+    rotates the measurement pairs in `yaw_pairs` by -psi (psi = y[yaw_index]) into the yaw frame.
+    A steady-state Kalman filter on an augmented model (disturbance states appended) has this form."""
+    A: np.ndarray          # nx x nx (nx: the MPC's state, the plant's 12 first)
+    B: np.ndarray          # nx x nu
+    C: np.ndarray          # ny x nx
+    L: np.ndarray          # nx x ny
+    y_eq: np.ndarray       # ny
+    x0: np.ndarray | None = None    # initial estimate (deviation); default zero
+    yaw_pairs: tuple = ()  # ((i, j), ...) indices of y rotated into the yaw frame
+    yaw_index: int = 10
+    kind: str = "kalman"
+
+
+def estimator_data(estimator) -> EstimatorData:
+    """The matrices of an estimator object: it must offer `linear_form() -> EstimatorData`."""
+    if isinstance(estimator, EstimatorData):
+        return estimator
+    form = getattr(estimator, "linear_form", None)
+    if form is None:
+        raise ExportError(f"estimator {type(estimator).__name__} has no linear_form(): the controller FMU "
+                          "exports linear estimators given as matrices (cosim.export.EstimatorData)")
+    return form()
+
+
+@dataclass
 class ExportSettings:
     """What is fixed at export, recorded in the modelDescription."""
     scenario: Scenario
@@ -175,16 +203,27 @@ class ExportSettings:
     plant_fmu: str
     use_reference_table: bool = False
     predict_one_sample: bool = False
-    estimator: str = "none"
+    estimator: EstimatorData | None = None
 
 
 def variables(mpc: MPC, data: ControllerData, settings: ExportSettings) -> list[Variable]:
     """One table: value references, causality and start values; the C enum and the
     modelDescription are both generated from it."""
     sc = settings.scenario
-    if data.nx != len(STATE_NAMES):
+    ny = len(STATE_NAMES)
+    est = settings.estimator
+    if est is None and data.nx != ny:
         raise ExportError(f"the MPC's state has {data.nx} entries but no estimator is exported: "
-                          f"the controller FMU's inputs are the plant's {len(STATE_NAMES)} states")
+                          f"the controller FMU's inputs are the plant's {ny} states")
+    if est is not None:
+        shapes = {"A": (data.nx, data.nx), "B": (data.nx, data.nu), "C": (ny, data.nx), "L": (data.nx, ny),
+                  "y_eq": (ny,)}
+        for name, shape in shapes.items():
+            if np.shape(getattr(est, name)) != shape:
+                raise ExportError(f"estimator.{name} has shape {np.shape(getattr(est, name))}: expected {shape}")
+        if settings.predict_one_sample:
+            raise ExportError("predict_one_sample with an estimator is not supported (the estimator's time "
+                              "update would use the delayed command)")
     ref0 = sc.reference_array(np.zeros(1))[0]
     v: list[Variable] = []
     units = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad"}
@@ -194,10 +233,10 @@ def variables(mpc: MPC, data: ControllerData, settings: ExportSettings) -> list[
         v.append(Variable(name, i, "Real", "input", "continuous", f"measured plant state {name}",
                           float(data.x_eq[i]), unit=unit))
     for i, name in enumerate(REFERENCE_NAMES):
-        v.append(Variable(name, data.nx + i, "Real", "input", "continuous",
+        v.append(Variable(name, ny + i, "Real", "input", "continuous",
                           f"reference of {name[:-4]} (held over the horizon)", float(ref0[i]),
                           unit="rad" if name == "psi_ref" else "m"))
-    k = data.nx + data.nref
+    k = ny + data.nref
     for i, name in enumerate(COMMAND_NAMES):
         v.append(Variable(name, k + i, "Real", "output", "discrete", f"rotor {i + 1} speed command u(k)",
                           float(data.u_eq[i]), initial="exact", unit="rad/s"))
@@ -255,6 +294,10 @@ def _config_header(mpc: MPC, data: ControllerData, settings: ExportSettings, var
 #define CTRL_NDYN {data.n_dyn}      /* leading rows whose bounds depend on xi(k), u(k-1) */
 #define CTRL_NGU {max(1, len(data.G))}       /* distinct rows of G among them */
 #define CTRL_NX {data.nx}          /* MPC state */
+#define CTRL_NY {len(STATE_NAMES)}          /* measured plant states (inputs) */
+#define CTRL_EST {0 if settings.estimator is None else 1}           /* linear estimator exported */
+#define CTRL_EST_NYAW {0 if settings.estimator is None else len(settings.estimator.yaw_pairs)}
+#define CTRL_EST_YAW_INDEX {0 if settings.estimator is None else int(settings.estimator.yaw_index)}
 #define CTRL_NU {data.nu}
 #define CTRL_NREF {data.nref}
 #define CTRL_N {data.N}
@@ -277,15 +320,16 @@ typedef enum {{
     {enum}
 }} CtrlValueReference;
 
-static const char *const ctrl_input_names[{data.nx + data.nref}] = {{ {names} }};
-static const double ctrl_input_start[{data.nx + data.nref}] = {{ {starts} }};
+static const char *const ctrl_input_names[{len(STATE_NAMES) + data.nref}] = {{ {names} }};
+static const double ctrl_input_start[{len(STATE_NAMES) + data.nref}] = {{ {starts} }};
 static const double ctrl_constants[{len(consts)}] = {{ {", ".join(format(float(x.start), ".17g") for x in consts)} }};
 
 #endif
 """
 
 
-def _data_header(data: ControllerData, ref_table: np.ndarray, A: np.ndarray, B: np.ndarray) -> str:
+def _data_header(data: ControllerData, ref_table: np.ndarray, A: np.ndarray, B: np.ndarray,
+                 est: EstimatorData | None = None) -> str:
     d = data
     parts = ["/* Generated by quadmpc export-controller: the QP of the exported MPC. Do not edit. */\n"
              "#ifndef QUADMPC_CTRL_DATA_H\n#define QUADMPC_CTRL_DATA_H\n"]
@@ -299,6 +343,13 @@ def _data_header(data: ControllerData, ref_table: np.ndarray, A: np.ndarray, B: 
     parts.append(_c_array("unsigned char", "ctrl_has_hi", d.has_hi, fmt=""))
     parts.append(_c_array("int", "ctrl_row_src", d.row_src, fmt=""))
     parts.append(_c_array("int", "ctrl_G_row", d.G_row, fmt=""))
+    if est is not None:
+        x0 = np.zeros(d.nx) if est.x0 is None else est.x0
+        for name, arr in (("ctrl_est_A", est.A), ("ctrl_est_B", est.B), ("ctrl_est_C", est.C),
+                          ("ctrl_est_L", est.L), ("ctrl_est_y_eq", est.y_eq), ("ctrl_est_x0", x0)):
+            parts.append(_c_array("double", name, arr))
+        if est.yaw_pairs:
+            parts.append(_c_array("int", "ctrl_est_yaw_pairs", np.asarray(est.yaw_pairs).ravel(), fmt=""))
     parts.append("#endif\n")
     return "\n".join(parts)
 
@@ -307,7 +358,7 @@ def _model_description(vars_: list[Variable], guid: str, settings: ExportSetting
                        data: ControllerData) -> str:
     sc = settings.scenario
     record = {"scenario": sc.name, "scenario_source": str(sc.source), "controller": settings.kind,
-              "estimator": settings.estimator, "plant_fmu": settings.plant_fmu,
+              "estimator": "none" if settings.estimator is None else settings.estimator.kind, "plant_fmu": settings.plant_fmu,
               "tau_s": sc.tau_s, "qp_variables": data.nz, "qp_rows": int(len(data.c_lo)),
               "mpc_config": json.loads(json.dumps(dataclasses.asdict(mpc.config), default=str)),
               "delta_min": mpc.delta_min, "delta_max": mpc.delta_max, "u_max": mpc.u_max,
@@ -376,7 +427,9 @@ def generate_sources(mpc: MPC, settings: ExportSettings) -> dict[str, str]:
         raise ExportError("scenario.preview = true: the controller FMU takes the current reference only")
     data = controller_data(mpc)
     ref_table = sc.reference_array(sc.times())
-    data_h = _data_header(data, ref_table, mpc.lin.A, mpc.lin.B)
+    est = settings.estimator
+    A, B = (mpc.lin.A, mpc.lin.B) if est is None else (est.A, est.B)
+    data_h = _data_header(data, ref_table, A, B, est)
     vars_ = variables(mpc, data, settings)
     key = hashlib.sha256(data_h.encode())
     key.update(json.dumps([dataclasses.astuple(v) for v in vars_]).encode())
@@ -436,15 +489,17 @@ def build_controller_library(mpc: MPC, settings: ExportSettings, workdir: str | 
 
 
 def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, output: str | os.PathLike,
-                      use_reference_table: bool = False, predict_one_sample: bool = False, setup=None) -> Path:
-    """`quadmpc export-controller`: the MPC of `scenario` as an FMI 2.0 co-simulation FMU."""
+                      use_reference_table: bool = False, predict_one_sample: bool = False, setup=None,
+                      estimator=None) -> Path:
+    """`quadmpc export-controller`: the MPC of `scenario` (and its estimator, or the one given)
+    as an FMI 2.0 co-simulation FMU."""
     from cosim.build import build_controller
 
     setup = setup or build_controller(scenario, kind, plant_fmu)
-    if setup.estimator is not None:
-        raise ExportError("the scenario's [estimator] is not exported yet: the controller FMU reads the states")
+    est = estimator if estimator is not None else setup.estimator
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
-                              use_reference_table=use_reference_table, predict_one_sample=predict_one_sample)
+                              use_reference_table=use_reference_table, predict_one_sample=predict_one_sample,
+                              estimator=None if est is None else estimator_data(est))
     return build_controller_fmu(setup.mpc, settings, output)
 
 
@@ -452,7 +507,8 @@ def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.Pat
                           use_reference_table: bool = False) -> Path:
     """The controller FMU of this scenario and MPC from the cache (QUADMPC_CACHE), exported on first use."""
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
-                              use_reference_table=use_reference_table)
+                              use_reference_table=use_reference_table,
+                              estimator=None if setup.estimator is None else estimator_data(setup.estimator))
     files = generate_sources(setup.mpc, settings)
     digest = hashlib.sha256("".join(files.values()).encode()).hexdigest()[:16]
     path = cache_dir() / f"{MODEL_IDENTIFIER}-{digest}.fmu"

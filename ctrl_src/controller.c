@@ -20,6 +20,8 @@ void ctrl_reset(Controller *c) {
     c->status = 0;
     c->iterations = 0;
     c->slack = 0.0;
+    memset(c->xhat, 0, sizeof(c->xhat));
+    c->have_estimate = 0;
     qp_reset(&c->qp);
 }
 
@@ -107,6 +109,52 @@ void ctrl_step(Controller *c, const double *x, const double *ref) {
         apply_plan(c);
     }
     memcpy(c->u_prev, c->u, sizeof(c->u));
+}
+
+void ctrl_estimate(Controller *c, const double *y, double *x) {
+#if CTRL_EST
+    /* x^-(k) = A_e x^(k-1) + B_e (u(k-1) - u_eq);  x^(k) = x^-(k) + L_e (T(y(k)) - y_eq - C_e x^-(k)),
+       T rotating the listed pairs of measurements into the yaw frame; deviations from x_eq */
+    double xm[CTRL_NX], e[CTRL_NY];
+    int i, r;
+    if (!c->have_estimate) {
+        for (i = 0; i < CTRL_NX; i++) c->xhat[i] = ctrl_est_x0[i];
+        memcpy(xm, c->xhat, sizeof(xm));
+        c->have_estimate = 1;
+    } else {
+        for (i = 0; i < CTRL_NX; i++) {
+            double s = 0.0;
+            for (r = 0; r < CTRL_NX; r++) s += ctrl_est_A[i * CTRL_NX + r] * c->xhat[r];
+            for (r = 0; r < CTRL_NU; r++) s += ctrl_est_B[i * CTRL_NU + r] * (c->u_prev[r] - ctrl_u_eq[r]);
+            xm[i] = s;
+        }
+    }
+    for (i = 0; i < CTRL_NY; i++) e[i] = y[i];
+#if CTRL_EST_NYAW
+    {
+        double cp = cos(y[CTRL_EST_YAW_INDEX]), sp = sin(y[CTRL_EST_YAW_INDEX]);
+        for (i = 0; i < CTRL_EST_NYAW; i++) {
+            int a = ctrl_est_yaw_pairs[2 * i], b = ctrl_est_yaw_pairs[2 * i + 1];
+            e[a] = cp * y[a] + sp * y[b];          /* R(-psi) [y_a; y_b] */
+            e[b] = -sp * y[a] + cp * y[b];
+        }
+    }
+#endif
+    for (i = 0; i < CTRL_NY; i++) {
+        double s = e[i] - ctrl_est_y_eq[i];
+        for (r = 0; r < CTRL_NX; r++) s -= ctrl_est_C[i * CTRL_NX + r] * xm[r];
+        e[i] = s;
+    }
+    for (i = 0; i < CTRL_NX; i++) {
+        double s = xm[i];
+        for (r = 0; r < CTRL_NY; r++) s += ctrl_est_L[i * CTRL_NY + r] * e[r];
+        c->xhat[i] = s;
+        x[i] = ctrl_x_eq[i] + s;
+    }
+#else
+    (void)c;
+    memcpy(x, y, sizeof(double) * CTRL_NX);   /* the measured states are the MPC's state */
+#endif
 }
 
 void ctrl_predict(const Controller *c, const double *x, double *x_next) {

@@ -17,6 +17,8 @@ typedef struct {
     double gval[CTRL_NGU];             /* G g for the distinct rows of G */
     double lo0[CTRL_NROWS], hi0[CTRL_NROWS];   /* constant parts of the scaled bounds */
     double lo[CTRL_NROWS], hi[CTRL_NROWS];
+    double xhat[CTRL_NX];              /* estimator state, deviation from x_eq (CTRL_EST only) */
+    int have_estimate;
     int have_plan, shift;              /* steps since the plan was computed */
     int status, iterations;            /* of the last step (QP_* codes, 0 before the first) */
     double slack;                      /* largest angle slack used [rad] */
@@ -27,7 +29,10 @@ typedef struct {
 void ctrl_reset(Controller *c);
 /* Set the angle limit [deg]; returns 0, or -1 (out of range: message in msg). */
 int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len);
-/* One MPC iteration from the measured state x (CTRL_NX) and the reference r (CTRL_NREF). */
+/* The MPC's state (CTRL_NX, absolute) from the measurement y (CTRL_NY): y itself without an
+ * estimator; with one (CTRL_EST), the steady-state filter on the exported linear model. */
+void ctrl_estimate(Controller *c, const double *y, double *x);
+/* One MPC iteration from the state x (CTRL_NX) and the reference r (CTRL_NREF). */
 void ctrl_step(Controller *c, const double *x, const double *r);
 /* x(k+1) predicted by the discrete model (eq. 2) from x(k) and the command applied over
  * [t_k, t_k+1) (the last output): what an engine that applies each output one sample later needs. */

@@ -31,7 +31,7 @@ typedef struct {
     int log_errors, log_warnings, log_calls;
     double start_time, time, next_sample;
     long sample;                       /* index of the next controller sample */
-    double inputs[CTRL_NX + CTRL_NREF];
+    double inputs[CTRL_NY + CTRL_NREF];
     fmi2Boolean use_reference_table, predict_one_sample;
     Controller ctrl;
 } Instance;
@@ -116,8 +116,7 @@ static void log_early(const fmi2CallbackFunctions *f, const char *name, const ch
 static void defaults(Instance *c) {
     char msg[8];
     int i;
-    for (i = 0; i < CTRL_NX; i++) c->inputs[i] = ctrl_input_start[i];
-    for (i = 0; i < CTRL_NREF; i++) c->inputs[CTRL_NX + i] = ctrl_input_start[CTRL_NX + i];
+    for (i = 0; i < CTRL_NY + CTRL_NREF; i++) c->inputs[i] = ctrl_input_start[i];
     c->use_reference_table = CTRL_USE_REFERENCE_TABLE;
     c->predict_one_sample = CTRL_PREDICT_ONE_SAMPLE;
     c->start_time = c->time = c->next_sample = 0.0;
@@ -212,7 +211,7 @@ EXPORT fmi2Status fmi2Reset(fmi2Component comp) {
 /* ---- get / set ---- */
 
 static fmi2Status get_real(Instance *c, fmi2ValueReference vr, fmi2Real *v) {
-    if (vr < CTRL_NX + CTRL_NREF) { *v = c->inputs[vr]; return fmi2OK; }
+    if (vr < CTRL_NY + CTRL_NREF) { *v = c->inputs[vr]; return fmi2OK; }
     if (vr >= vr_omega1 && vr < vr_omega1 + CTRL_NU) { *v = c->ctrl.u[vr - vr_omega1]; return fmi2OK; }
     switch (vr) {
     case vr_slack: *v = c->ctrl.slack; return fmi2OK;
@@ -249,7 +248,7 @@ EXPORT fmi2Status fmi2SetReal(fmi2Component comp, const fmi2ValueReference vr[],
     for (i = 0; i < n; i++) {
         fmi2ValueReference r = vr[i];
         double v = value[i];
-        if (r < CTRL_NX + CTRL_NREF) {
+        if (r < CTRL_NY + CTRL_NREF) {
             if (!isfinite(v))
                 return fail(c, "fmi2SetReal: input %s = %g is not finite", ctrl_input_names[r], v);
             c->inputs[r] = v;
@@ -391,10 +390,11 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boo
         /* predict_one_sample: the engine applies this sample's output from the next one on (a
            Jacobi master), so the MPC plans from the state predicted for then */
         long k = c->sample + (c->predict_one_sample ? 1 : 0);
-        const double *ref = c->use_reference_table ? ctrl_reference_at(k) : c->inputs + CTRL_NX;
-        double x_next[CTRL_NX];
-        if (c->predict_one_sample) ctrl_predict(&c->ctrl, c->inputs, x_next);
-        ctrl_step(&c->ctrl, c->predict_one_sample ? x_next : c->inputs, ref);
+        const double *ref = c->use_reference_table ? ctrl_reference_at(k) : c->inputs + CTRL_NY;
+        double x[CTRL_NX], x_next[CTRL_NX];
+        ctrl_estimate(&c->ctrl, c->inputs, x);           /* the MPC's state from the measurement */
+        if (c->predict_one_sample) ctrl_predict(&c->ctrl, x, x_next);
+        ctrl_step(&c->ctrl, c->predict_one_sample ? x_next : x, ref);
         if (c->ctrl.status != QP_OPTIMAL)
             logmsg(c, fmi2Warning, "logStatusWarning", "t = %g: the QP was not solved (status %d); "
                    "the shifted previous plan is applied", t, c->ctrl.status);

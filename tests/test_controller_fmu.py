@@ -267,3 +267,43 @@ def test_cli_export_and_bad_input(tmp_path, capsys, monkeypatch, fmu_path):
     err = capsys.readouterr().err
     assert "preview" in err and "Traceback" not in err
     assert main(["run", "paper", "--controller", "full", "--controller-fmu", "x.fmu"]) == 2
+
+
+def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, paper, fmu_path, tmp_path, ctrl_fmu):
+    """A steady-state Kalman filter (matrices) exported with the MPC: the FMU's commands on noisy
+    measurements equal the Python MPC fed by the same filter written out in numpy."""
+    from scipy.linalg import solve_discrete_are
+
+    from cosim.export import EstimatorData
+
+    _, res, _ = python_run
+    lin = setup.lin
+    n, m = lin.B.shape
+    C = np.eye(n)
+    Q, R = 1e-4 * np.eye(n), 1e-3 * np.eye(n)
+    P = solve_discrete_are(lin.A.T, C.T, Q, R)
+    L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+    est = EstimatorData(A=lin.A, B=lin.B, C=C, L=L, y_eq=np.asarray(lin.x_eq), yaw_pairs=((1, 3),), yaw_index=10)
+    fmu_e = export_controller(paper, "parametrized", fmu_path, tmp_path / "QuadMPC_kf.fmu", setup=setup,
+                              estimator=est)
+    rng = np.random.default_rng(7)
+    idx = range(180, 360)
+    Y = res.x[list(idx)] + rng.normal(0.0, 1e-3, (len(idx), n))
+    mpc = MPC(lin, dataclasses.replace(setup.mpc.config, solver_options=TIGHT))
+    xh, u_prev, u_py = np.zeros(n), lin.u_eq.copy(), []
+    for j, k in enumerate(idx):
+        y = Y[j].copy()
+        c, s = np.cos(y[10]), np.sin(y[10])
+        y[1], y[3] = c * Y[j, 1] + s * Y[j, 3], -s * Y[j, 1] + c * Y[j, 3]
+        xm = xh if j == 0 else lin.A @ xh + lin.B @ (u_prev - lin.u_eq)
+        xh = xm + L @ (y - lin.x_eq - C @ xm)
+        u_prev = mpc.step(lin.x_eq + xh, res.ref[k], u_prev=u_prev)
+        u_py.append(u_prev)
+    with ControllerFMU(fmu_e, setup.mpc, paper.tau_s) as c:
+        u_fmu = np.array([c.step(Y[j], res.ref[k]) for j, k in enumerate(idx)])
+    assert np.max(np.abs(u_fmu - np.array(u_py))) <= 1e-6
+    md = zipfile.ZipFile(fmu_e).read("modelDescription.xml").decode()
+    assert '"estimator": "kalman"' in md
+    with ControllerFMU(ctrl_fmu, setup.mpc, paper.tau_s) as c:    # without it, the noise reaches the commands
+        u_raw = np.array([c.step(Y[j], res.ref[k]) for j, k in enumerate(idx)])
+    assert np.max(np.abs(u_raw - u_fmu)) > 1e-3
