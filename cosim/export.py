@@ -531,10 +531,25 @@ def _ssd(scenario: Scenario, plant_md, ctrl_md, plant_src: str, ctrl_src: str) -
     ctrl_c = [(n, "input") for n in STATE_NAMES] + [(n, "output") for n in COMMAND_NAMES]
     conns = [("plant", n, "controller", n) for n in STATE_NAMES] + \
             [("controller", n, "plant", n) for n in COMMAND_NAMES]
+    # the scenario's plant parameters, and the initial states that differ from the FMU's start
+    # values (some engines, libcosim among them, do not set outputs from a parameter set)
+    start = {v.name: float(v.start) for v in plant_md.modelVariables if v.start is not None and v.type == "Real"}
     values = dict(scenario.plant)
-    values.update(zip(STATE_NAMES, map(float, scenario.initial_state)))
+    values.update({k: float(x) for k, x in zip(STATE_NAMES, scenario.initial_state) if start.get(k) != float(x)})
     params = "\n".join(f'                <ssv:Parameter name="{k}"><ssv:Real value="{float(v)!r}"/></ssv:Parameter>'
                        for k, v in values.items())
+    bindings = "" if not values else f"""
+        <ssd:ParameterBindings>
+          <ssd:ParameterBinding>
+            <ssd:ParameterValues>
+              <ssv:ParameterSet version="1.0" name="scenario">
+                <ssv:Parameters>
+{params}
+                </ssv:Parameters>
+              </ssv:ParameterSet>
+            </ssd:ParameterValues>
+          </ssd:ParameterBinding>
+        </ssd:ParameterBindings>"""
     lines = "\n".join(f'      <ssd:Connection startElement="{a}" startConnector="{b}" endElement="{c}" '
                       f'endConnector="{d}"/>' for a, b, c, d in conns)
     return f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -548,18 +563,7 @@ def _ssd(scenario: Scenario, plant_md, ctrl_md, plant_src: str, ctrl_src: str) -
       <ssd:Component name="plant" type="application/x-fmu-sharedlibrary" source="{plant_src}">
         <ssd:Connectors>
 {connectors(plant_md, plant_c)}
-        </ssd:Connectors>
-        <ssd:ParameterBindings>
-          <ssd:ParameterBinding>
-            <ssd:ParameterValues>
-              <ssv:ParameterSet version="1.0" name="scenario">
-                <ssv:Parameters>
-{params}
-                </ssv:Parameters>
-              </ssv:ParameterSet>
-            </ssd:ParameterValues>
-          </ssd:ParameterBinding>
-        </ssd:ParameterBindings>
+        </ssd:Connectors>{bindings}
       </ssd:Component>
       <ssd:Component name="controller" type="application/x-fmu-sharedlibrary" source="{ctrl_src}">
         <ssd:Connectors>
