@@ -379,9 +379,9 @@ def _model_description(vars_: list[Variable], guid: str, settings: ExportSetting
     outputs = [str(i + 1) for i, x in enumerate(order) if x.causality == "output"]
     units = sorted({x.unit for x in vars_ if x.unit})
     unit_defs = "\n".join(f'    <Unit name="{u}"/>' for u in units)
-    desc = (f"Parametrized MPC of the quadrotor ('Parametrized Model Predictive Control to Quadrotor', "
-            f"eq. 25), exported from scenario '{sc.name}' ({settings.kind}); QP of {data.nz} variables and "
-            f"{len(data.c_lo)} rows solved by a dual active-set method in C. Fixed at export: everything but "
+    what = "Exponentially parametrized MPC (eq. 25)" if settings.kind == "parametrized" else "Full MPC (eqs. 8-21)"
+    desc = (f"{what} of the quadrotor ('Parametrized Model Predictive Control to Quadrotor'), exported from "
+            f"scenario '{sc.name}' ({settings.kind}); QP of {data.nz} variables and {len(data.c_lo)} rows solved by a dual active-set method in C. Fixed at export: everything but "
             f"angle_limit_deg.")
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="{MODEL_IDENTIFIER}" guid="{guid}"

@@ -134,6 +134,7 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
         assert np.max(np.abs(zc - zd)) <= 1e-7
         certified += 1
     assert agree >= 1150 and agree + certified == len(qps)
+    print(f"QPs within 1e-8 of DAQP: {agree}; certified where DAQP's point is infeasible: {certified}")
     # soft: tilted beyond the limit, the slack must carry the angle rows
     f0, lo0, hi0 = qps[300]
     xi = np.array(mpc.lin.x_eq)
