@@ -260,6 +260,10 @@ def test_c_host_under_valgrind(ctrl_fmu, python_run, tmp_path):
 def test_cli_export_and_bad_input(tmp_path, capsys, monkeypatch, fmu_path):
     from cosim.cli import main
 
+    for sub in ("export-controller", "export-system"):
+        with pytest.raises(SystemExit) as exc:
+            main([sub, "--help"])
+        assert exc.value.code == 0
     assert main(["export-controller", "paper", "-o", str(tmp_path / "Q.fmu"), "--fmu", str(fmu_path)]) == 0
     assert (tmp_path / "Q.fmu").is_file()
     bad = tmp_path / "bad.toml"
