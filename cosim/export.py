@@ -169,30 +169,50 @@ class Variable:
 
 @dataclass
 class EstimatorData:
-    """A linear estimator as the controller FMU runs it, in deviations from x_eq, u_eq, y_eq:
-    x-(k) = A x(k-1) + B (u(k-1) - u_eq), x(k) = x-(k) + L (T(y(k)) - y_eq - C x-(k)), where T
-    rotates the measurement pairs in `yaw_pairs` by -psi (psi = y[yaw_index]) into the yaw frame.
-    A steady-state Kalman filter on an augmented model (disturbance states appended) has this form."""
+    """A linear estimator as the controller FMU runs it, in deviations s = x - x_eq, in the frame
+    turned by the measured psi = y[yaw_index] (R: the `yaw_pairs` of s, and of y where both
+    indices are measured, turned by -psi), the estimate kept in the inertial frame:
+
+        x-(k) = A R s(k-1) + B (v(k-1) - u_eq),   s(k) = R'(x-(k) + L (R (y(k) - y_eq) - C x-(k)))
+
+    with v = u, or the virtual command (u^2 + omega_h^2) / (2 omega_h) when omega_h is given. A
+    steady-state Kalman filter on an augmented model (disturbances appended) has this form."""
     A: np.ndarray          # nx x nx (nx: the MPC's state, the plant's 12 first)
     B: np.ndarray          # nx x nu
     C: np.ndarray          # ny x nx
     L: np.ndarray          # nx x ny
     y_eq: np.ndarray       # ny
     x0: np.ndarray | None = None    # initial estimate (deviation); default zero
-    yaw_pairs: tuple = ()  # ((i, j), ...) indices of y rotated into the yaw frame
+    yaw_pairs: tuple = ()  # ((i, j), ...) indices of s turned into the yaw frame
     yaw_index: int = 10
+    omega_h: float | None = None
     kind: str = "kalman"
 
 
 def estimator_data(estimator) -> EstimatorData:
-    """The matrices of an estimator object: it must offer `linear_form() -> EstimatorData`."""
+    """The matrices of an estimator: an EstimatorData, an object with `linear_form()`, or one
+    with the attributes A, B, C, L, x_eq (and optionally yaw_pairs, omega_h) of a steady-state
+    filter in predict-then-correct form."""
     if isinstance(estimator, EstimatorData):
         return estimator
     form = getattr(estimator, "linear_form", None)
-    if form is None:
-        raise ExportError(f"estimator {type(estimator).__name__} has no linear_form(): the controller FMU "
-                          "exports linear estimators given as matrices (cosim.export.EstimatorData)")
-    return form()
+    if form is not None:
+        return form()
+    if all(hasattr(estimator, k) for k in ("A", "B", "C", "L", "x_eq")):
+        ny = np.shape(estimator.C)[0]
+        pairs = getattr(estimator, "yaw_pairs", None)
+        if pairs is None:
+            try:
+                from controller.offset_free import YAW_PAIRS as pairs   # the estimator's own convention
+            except ImportError:
+                pairs = ()
+        nx = np.shape(estimator.A)[0]
+        return EstimatorData(A=np.asarray(estimator.A), B=np.asarray(estimator.B), C=np.asarray(estimator.C),
+                             L=np.asarray(estimator.L), y_eq=np.asarray(estimator.x_eq)[:ny],
+                             yaw_pairs=tuple((int(i), int(j)) for i, j in pairs if max(i, j) < nx),
+                             omega_h=getattr(estimator, "omega_h", None))
+    raise ExportError(f"estimator {type(estimator).__name__} is not linear in a form the controller FMU "
+                      "runs (cosim.export.EstimatorData)")
 
 
 @dataclass
@@ -298,6 +318,7 @@ def _config_header(mpc: MPC, data: ControllerData, settings: ExportSettings, var
 #define CTRL_EST {0 if settings.estimator is None else 1}           /* linear estimator exported */
 #define CTRL_EST_NYAW {0 if settings.estimator is None else len(settings.estimator.yaw_pairs)}
 #define CTRL_EST_YAW_INDEX {0 if settings.estimator is None else int(settings.estimator.yaw_index)}
+#define CTRL_EST_OMEGA_H {float((settings.estimator.omega_h if settings.estimator is not None else None) or 0.0)!r}
 #define CTRL_NU {data.nu}
 #define CTRL_NREF {data.nref}
 #define CTRL_N {data.N}

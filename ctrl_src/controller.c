@@ -20,8 +20,11 @@ void ctrl_reset(Controller *c) {
     c->status = 0;
     c->iterations = 0;
     c->slack = 0.0;
+#if CTRL_EST
+    memcpy(c->xhat, ctrl_est_x0, sizeof(c->xhat));
+#else
     memset(c->xhat, 0, sizeof(c->xhat));
-    c->have_estimate = 0;
+#endif
     qp_reset(&c->qp);
 }
 
@@ -113,44 +116,56 @@ void ctrl_step(Controller *c, const double *x, const double *ref) {
 
 void ctrl_estimate(Controller *c, const double *y, double *x) {
 #if CTRL_EST
-    /* x^-(k) = A_e x^(k-1) + B_e (u(k-1) - u_eq);  x^(k) = x^-(k) + L_e (T(y(k)) - y_eq - C_e x^-(k)),
-       T rotating the listed pairs of measurements into the yaw frame; deviations from x_eq */
-    double xm[CTRL_NX], e[CTRL_NY];
+    /* Steady-state filter in deviations s = x - x_eq, in the frame turned by the measured psi:
+       s(k) = x-(k) + L (e - C x-(k)),  x-(k) = A R s(k-1) + B (v(k-1) - u_eq),  e = R (y(k) - y_eq),
+       R turning the listed pairs by -psi; the estimate is kept in the inertial frame (R' after).
+       v = u, or the virtual command (u^2 + w_h^2) / (2 w_h) when the model is in it. */
+    double sr[CTRL_NX], xm[CTRL_NX], e[CTRL_NY], du[CTRL_NU];
     int i, r;
-    if (!c->have_estimate) {
-        for (i = 0; i < CTRL_NX; i++) c->xhat[i] = ctrl_est_x0[i];
-        memcpy(xm, c->xhat, sizeof(xm));
-        c->have_estimate = 1;
-    } else {
-        for (i = 0; i < CTRL_NX; i++) {
-            double s = 0.0;
-            for (r = 0; r < CTRL_NX; r++) s += ctrl_est_A[i * CTRL_NX + r] * c->xhat[r];
-            for (r = 0; r < CTRL_NU; r++) s += ctrl_est_B[i * CTRL_NU + r] * (c->u_prev[r] - ctrl_u_eq[r]);
-            xm[i] = s;
-        }
-    }
-    for (i = 0; i < CTRL_NY; i++) e[i] = y[i];
 #if CTRL_EST_NYAW
-    {
-        double cp = cos(y[CTRL_EST_YAW_INDEX]), sp = sin(y[CTRL_EST_YAW_INDEX]);
-        for (i = 0; i < CTRL_EST_NYAW; i++) {
-            int a = ctrl_est_yaw_pairs[2 * i], b = ctrl_est_yaw_pairs[2 * i + 1];
-            e[a] = cp * y[a] + sp * y[b];          /* R(-psi) [y_a; y_b] */
-            e[b] = -sp * y[a] + cp * y[b];
+    const double cp = cos(y[CTRL_EST_YAW_INDEX]), sp = sin(y[CTRL_EST_YAW_INDEX]);
+#endif
+    memcpy(sr, c->xhat, sizeof(sr));
+    for (i = 0; i < CTRL_NY; i++) e[i] = y[i] - ctrl_est_y_eq[i];
+#if CTRL_EST_NYAW
+    for (i = 0; i < CTRL_EST_NYAW; i++) {
+        int a = ctrl_est_yaw_pairs[2 * i], b = ctrl_est_yaw_pairs[2 * i + 1];
+        sr[a] = cp * c->xhat[a] + sp * c->xhat[b];
+        sr[b] = -sp * c->xhat[a] + cp * c->xhat[b];
+        if (b < CTRL_NY) {
+            double ea = e[a], eb = e[b];
+            e[a] = cp * ea + sp * eb;
+            e[b] = -sp * ea + cp * eb;
         }
     }
 #endif
-    for (i = 0; i < CTRL_NY; i++) {
-        double s = e[i] - ctrl_est_y_eq[i];
-        for (r = 0; r < CTRL_NX; r++) s -= ctrl_est_C[i * CTRL_NX + r] * xm[r];
-        e[i] = s;
+    for (r = 0; r < CTRL_NU; r++) {
+        double u = c->u_prev[r];
+        du[r] = (CTRL_EST_OMEGA_H > 0.0 ? (u * u + CTRL_EST_OMEGA_H * CTRL_EST_OMEGA_H) / (2.0 * CTRL_EST_OMEGA_H)
+                 : u) - ctrl_u_eq[r];
     }
+    for (i = 0; i < CTRL_NX; i++) {
+        double s = 0.0;
+        for (r = 0; r < CTRL_NX; r++) s += ctrl_est_A[i * CTRL_NX + r] * sr[r];
+        for (r = 0; r < CTRL_NU; r++) s += ctrl_est_B[i * CTRL_NU + r] * du[r];
+        xm[i] = s;
+    }
+    for (i = 0; i < CTRL_NY; i++)
+        for (r = 0; r < CTRL_NX; r++) e[i] -= ctrl_est_C[i * CTRL_NX + r] * xm[r];
     for (i = 0; i < CTRL_NX; i++) {
         double s = xm[i];
         for (r = 0; r < CTRL_NY; r++) s += ctrl_est_L[i * CTRL_NY + r] * e[r];
         c->xhat[i] = s;
-        x[i] = ctrl_x_eq[i] + s;
     }
+#if CTRL_EST_NYAW
+    for (i = 0; i < CTRL_EST_NYAW; i++) {           /* back to the inertial frame */
+        int a = ctrl_est_yaw_pairs[2 * i], b = ctrl_est_yaw_pairs[2 * i + 1];
+        double sa = c->xhat[a], sb = c->xhat[b];
+        c->xhat[a] = cp * sa - sp * sb;
+        c->xhat[b] = sp * sa + cp * sb;
+    }
+#endif
+    for (i = 0; i < CTRL_NX; i++) x[i] = ctrl_x_eq[i] + c->xhat[i];
 #else
     (void)c;
     memcpy(x, y, sizeof(double) * CTRL_NX);   /* the measured states are the MPC's state */

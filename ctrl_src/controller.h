@@ -17,8 +17,7 @@ typedef struct {
     double gval[CTRL_NGU];             /* G g for the distinct rows of G */
     double lo0[CTRL_NROWS], hi0[CTRL_NROWS];   /* constant parts of the scaled bounds */
     double lo[CTRL_NROWS], hi[CTRL_NROWS];
-    double xhat[CTRL_NX];              /* estimator state, deviation from x_eq (CTRL_EST only) */
-    int have_estimate;
+    double xhat[CTRL_NX];              /* estimate, deviation from x_eq, inertial frame (CTRL_EST) */
     int have_plan, shift;              /* steps since the plan was computed */
     int status, iterations;            /* of the last step (QP_* codes, 0 before the first) */
     double slack;                      /* largest angle slack used [rad] */

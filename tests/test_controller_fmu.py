@@ -288,25 +288,41 @@ def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, p
     Q, R = 1e-4 * np.eye(n), 1e-3 * np.eye(n)
     P = solve_discrete_are(lin.A.T, C.T, Q, R)
     L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
-    est = EstimatorData(A=lin.A, B=lin.B, C=C, L=L, y_eq=np.asarray(lin.x_eq), yaw_pairs=((1, 3),), yaw_index=10)
+    wh = float(lin.u_eq[0])
+    est = EstimatorData(A=lin.A, B=lin.B, C=C, L=L, y_eq=np.asarray(lin.x_eq), yaw_pairs=((0, 2), (1, 3)),
+                        yaw_index=10, omega_h=wh)
     fmu_e = export_controller(paper, "parametrized", fmu_path, tmp_path / "QuadMPC_kf.fmu", setup=setup,
                               estimator=est)
     rng = np.random.default_rng(7)
     idx = range(180, 360)
     Y = res.x[list(idx)] + rng.normal(0.0, 1e-3, (len(idx), n))
+    Y[:, 10] += 0.3                                    # a yaw angle, so that the frame turns
     mpc = MPC(lin, dataclasses.replace(setup.mpc.config, solver_options=TIGHT))
-    xh, u_prev, u_py = np.zeros(n), lin.u_eq.copy(), []
+    s, u_prev, u_py = np.zeros(n), lin.u_eq.copy(), []
+
+    def turn(v, c, sn, pairs):
+        v = v.copy()
+        for i, j in pairs:
+            v[i], v[j] = c * v[i] + sn * v[j], -sn * v[i] + c * v[j]
+        return v
+
     for j, k in enumerate(idx):
-        y = Y[j].copy()
-        c, s = np.cos(y[10]), np.sin(y[10])
-        y[1], y[3] = c * Y[j, 1] + s * Y[j, 3], -s * Y[j, 1] + c * Y[j, 3]
-        xm = xh if j == 0 else lin.A @ xh + lin.B @ (u_prev - lin.u_eq)
-        xh = xm + L @ (y - lin.x_eq - C @ xm)
-        u_prev = mpc.step(lin.x_eq + xh, res.ref[k], u_prev=u_prev)
+        c, sn = np.cos(Y[j, 10]), np.sin(Y[j, 10])
+        pairs = ((0, 2), (1, 3))
+        e = turn(Y[j] - lin.x_eq, c, sn, pairs)
+        xm = lin.A @ turn(s, c, sn, pairs) + lin.B @ ((u_prev ** 2 + wh ** 2) / (2 * wh) - lin.u_eq)
+        s = turn(xm + L @ (e - C @ xm), c, -sn, pairs)     # back to the inertial frame
+        u_prev = mpc.step(lin.x_eq + s, res.ref[k], u_prev=u_prev)
         u_py.append(u_prev)
     with ControllerFMU(fmu_e, setup.mpc, paper.tau_s) as c:
         u_fmu = np.array([c.step(Y[j], res.ref[k]) for j, k in enumerate(idx)])
     assert np.max(np.abs(u_fmu - np.array(u_py))) <= 1e-6
+    from types import SimpleNamespace
+
+    from cosim.export import estimator_data
+
+    duck = estimator_data(SimpleNamespace(A=lin.A, B=lin.B, C=C, L=L, x_eq=lin.x_eq, yaw_pairs=((1, 3), (12, 13))))
+    assert duck.yaw_pairs == ((1, 3),) and np.array_equal(duck.L, L) and duck.omega_h is None
     md = zipfile.ZipFile(fmu_e).read("modelDescription.xml").decode()
     assert '"estimator": "kalman"' in md
     with ControllerFMU(ctrl_fmu, setup.mpc, paper.tau_s) as c:    # without it, the noise reaches the commands
