@@ -285,8 +285,8 @@ def variables(mpc: MPC, data: ControllerData, settings: ExportSettings) -> list[
     v.append(Variable("horizon", 2, "Integer", "local", "constant", "prediction horizon N (fixed at export)",
                       int(data.N), initial="exact"))
     v.append(Variable("use_reference_table", 0, "Boolean", "parameter", "fixed",
-                      f"true: follow the scenario's references sampled at tau_s (embedded at export) instead "
-                      f"of the reference inputs", bool(settings.use_reference_table), initial="exact"))
+                      "true: follow the scenario's references sampled at tau_s (embedded at export) instead "
+                      "of the reference inputs", bool(settings.use_reference_table), initial="exact"))
     v.append(Variable("predict_one_sample", 1, "Boolean", "parameter", "fixed",
                       "true: plan from the state predicted one sample ahead (eq. 2), for engines that apply "
                       "each output one sample later (Jacobi masters such as libcosim)",
