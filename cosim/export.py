@@ -443,6 +443,9 @@ def _model_description(vars_: list[Variable], guid: str, settings: ExportSetting
 
 def generate_sources(mpc: MPC, settings: ExportSettings) -> dict[str, str]:
     """The generated files of one export: ctrl_config.h, ctrl_data.h, modelDescription.xml."""
+    if not isinstance(mpc, MPC):   # a wrapper transforms states or commands the C step would not
+        raise ExportError(f"the controller is a {type(mpc).__name__}, not an MPC: only the MPC itself "
+                          "(with a linear estimator) is exported")
     sc = settings.scenario
     if sc.preview:
         raise ExportError("scenario.preview = true: the controller FMU takes the current reference only")
