@@ -39,20 +39,22 @@ def ctrl_fmu(setup, paper, fmu_path, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def python_run(setup, paper, fmu_path):
-    """The paper run with the Python MPC (DAQP to 1e-12), every QP recorded."""
+    """The paper run with the Python MPC (DAQP to 1e-12) and the QP of each of its steps."""
     mpc = MPC(setup.lin, dataclasses.replace(setup.mpc.config, solver_options=TIGHT))
-    qps = []
-    solve = mpc.solver.solve
-
-    def recording(f, lo, hi):
-        qps.append((f.copy(), lo.copy(), hi.copy()))
-        return solve(f, lo, hi)
-
-    mpc.solver.solve = recording
     with Plant(fmu_path, parameters=paper.plant, initial_state=paper.initial_state) as plant:
         res = MasterAlgorithm(plant, mpc, paper, name="parametrized").run()
     assert res.completed and len(res) == 1200
+    u_prev = np.vstack([mpc.lin.u_eq, res.u[:-1]])
+    qps = [_qp_of(mpc, res.x[k], res.ref[k], u_prev[k]) for k in range(len(res))]
     return mpc, res, qps
+
+
+def _qp_of(mpc, xi, y_ref, u_prev):
+    """f, lo, hi of the QP MPC.step solves at (xi, y_ref, u_prev): eqs. 9 and 17 on mpc.qp."""
+    qp, dx = mpc.qp, np.asarray(xi, float) - mpc.lin.x_eq
+    f = qp.Fd @ np.concatenate([dx, np.tile(y_ref, mpc.N)]) + qp.f_c
+    g = qp.G @ np.concatenate([dx, np.asarray(u_prev, float) - mpc.lin.u_eq])
+    return f, np.clip(qp.c_lo + g, -BIG, BIG), np.clip(qp.c_hi + g, -BIG, BIG)
 
 
 def test_commands_equal_python_controller_at_every_step(python_run, ctrl_fmu, setup, paper):
@@ -142,7 +144,7 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
     xi[7] = 1.0
     mpc.step(xi, [1.0, 0.0, 10.0, 0.0], u_prev=mpc.lin.u_eq)
     assert mpc.last.ok and mpc.last.slack > 1e-3
-    f, lo, hi = mpc._f.copy(), mpc._lo.copy(), mpc._hi.copy()
+    f, lo, hi = _qp_of(mpc, xi, [1.0, 0.0, 10.0, 0.0], mpc.lin.u_eq)
     st, zc, _, _ = solve(f, lo, hi)
     zd, flag = _daqp(qp, f, lo, hi)
     assert st == 1 and zc[-qp.n_slack:].max() > 1e-3
@@ -150,7 +152,7 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
     # infeasible: the previous command 400 rad/s cannot come down to u_max = 250 within one rate step
     mpc.step(mpc.lin.x_eq, [0.0, 0.0, 10.0, 0.0], u_prev=np.full(4, 400.0))
     assert not mpc.last.ok
-    f, lo, hi = mpc._f.copy(), mpc._lo.copy(), mpc._hi.copy()
+    f, lo, hi = _qp_of(mpc, mpc.lin.x_eq, [0.0, 0.0, 10.0, 0.0], np.full(4, 400.0))
     st, _, _, _ = solve(f, lo, hi)
     _, flag = _daqp(qp, f, lo, hi)
     assert st == -1 and flag == -1
