@@ -38,7 +38,7 @@ class ControllerFMU:
         self.md = read_model_description(str(self.path))
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.config = dataclasses.replace(mpc.config, solver="fmu (ctrl_src dual active set)")
-        self.N, self.m = mpc.N, mpc.m
+        self.N, self.m, self.n = mpc.N, mpc.m, len(STATE_NAMES)   # it takes the 12 measured states
         self.delta_min, self.delta_max, self.u_min, self.u_max = mpc.delta_min, mpc.delta_max, mpc.u_min, mpc.u_max
         self.n_variables = mpc.n_variables
         self.tau_s = tau_s
@@ -159,7 +159,8 @@ class JacobiCoupling:
 
     def __init__(self, controller: ControllerFMU, u_initial):
         self.c = controller
-        self.config, self.N, self.m, self.n_variables = controller.config, controller.N, controller.m, controller.n_variables
+        self.config, self.N, self.m, self.n = controller.config, controller.N, controller.m, controller.n
+        self.n_variables = controller.n_variables
         self.delta_min, self.delta_max, self.u_max = controller.delta_min, controller.delta_max, controller.u_max
         self.u0 = np.asarray(u_initial, dtype=float).copy()
         self.reset()
