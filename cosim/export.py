@@ -512,6 +512,14 @@ def build_controller_library(mpc: MPC, settings: ExportSettings, workdir: str | 
     return lib
 
 
+def _check_exportable(setup) -> None:
+    """Refuse what the C step does not do yet, rather than export the bare MPC without it."""
+    if setup.controller is not setup.mpc:
+        raise ExportError(f"the {setup.kind} controller runs inside a {type(setup.controller).__name__} (yaw frame, "
+                          "input target or virtual input): the controller FMU exports the MPC and a linear "
+                          "estimator only; set [controller] yaw_frame, offset_free and virtual_input to false")
+
+
 def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, output: str | os.PathLike,
                       use_reference_table: bool = False, predict_one_sample: bool = False, setup=None,
                       estimator=None) -> Path:
@@ -520,6 +528,7 @@ def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLik
     from cosim.build import build_controller
 
     setup = setup or build_controller(scenario, kind, plant_fmu)
+    _check_exportable(setup)
     est = estimator if estimator is not None else setup.estimator
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
                               use_reference_table=use_reference_table, predict_one_sample=predict_one_sample,
@@ -530,6 +539,7 @@ def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLik
 def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, setup,
                           use_reference_table: bool = False) -> Path:
     """The controller FMU of this scenario and MPC from the cache (QUADMPC_CACHE), exported on first use."""
+    _check_exportable(setup)
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
                               use_reference_table=use_reference_table,
                               estimator=None if setup.estimator is None else estimator_data(setup.estimator))
