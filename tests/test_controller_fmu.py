@@ -269,10 +269,13 @@ def test_cli_export_and_bad_input(tmp_path, capsys, monkeypatch, fmu_path):
     assert main(["export-controller", "paper", "-o", str(tmp_path / "Q.fmu"), "--fmu", str(fmu_path)]) == 0
     assert (tmp_path / "Q.fmu").is_file()
     bad = tmp_path / "bad.toml"
-    bad.write_text("[scenario]\nname = 'b'\nduration = 1.0\ntau_s = 0.05\npreview = true\n")
+    bad.write_text("[scenario]\nname = 'b'\nduration = 1.0\ntau_s = 0.05\npreview = true\n[estimator]\nkind = 'none'\n")
     assert main(["export-controller", str(bad), "-o", str(tmp_path / "B.fmu"), "--fmu", str(fmu_path)]) == 2
     err = capsys.readouterr().err
     assert "preview" in err and "Traceback" not in err
+    assert main(["export-controller", "heavy_windy", "-o", str(tmp_path / "H.fmu"), "--fmu", str(fmu_path)]) == 2
+    err = capsys.readouterr().err
+    assert "LoopController" in err and len(err.strip().splitlines()) == 1
     assert main(["run", "paper", "--controller", "full", "--controller-fmu", "x.fmu"]) == 2
 
 
