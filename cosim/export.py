@@ -79,23 +79,15 @@ class ControllerData:
 
 
 def _angle_derivative(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
-    """How c_lo, c_hi move with the angle limit: only the angle rows' bounds do (eqs. 14-15), by
-    +-1 per rad. Found by rebuilding at another limit, so that it follows the QP's row layout."""
-    cfg = mpc.config
-    step = min(1.0, 0.5 * (85.0 - cfg.angle_limit_deg))
-    other = MPC(mpc.lin, dataclasses.replace(cfg, angle_limit_deg=cfg.angle_limit_deg + step, solver="daqp"))
-    a, b = mpc.qp, other.qp
-    if a.A.shape != b.A.shape or not np.array_equal(a.A, b.A):
-        raise ExportError("the QP's rows change with the angle limit: angle_limit_deg cannot be a parameter")
-    out = []
-    for c1, c2 in ((a.c_lo, b.c_lo), (a.c_hi, b.c_hi)):
-        fin = np.isfinite(c1) & np.isfinite(c2)
-        d = np.zeros_like(c1)
-        d[fin] = (c2[fin] - c1[fin]) / np.radians(step)
-        r = np.round(d)
-        d = np.where(np.abs(d - r) < 1e-6, r, d)   # exactly +-1 or 0 up to rounding
-        out.append(d)
-    return out[0], out[1]
+    """How c_lo, c_hi move with the angle limit: only the angle rows' finite sides do, by -1 and
+    +1 per rad (eqs. 14-15: -lim - C_c x_eq <= C_c dxi <= lim - C_c x_eq)."""
+    qp = mpc.qp
+    d_lo, d_hi = np.zeros(qp.A.shape[0]), np.zeros(qp.A.shape[0])
+    rows = np.zeros(qp.A.shape[0], dtype=bool)
+    rows[qp.angle_rows] = True
+    d_lo[rows & np.isfinite(qp.c_lo)] = -1.0
+    d_hi[rows & np.isfinite(qp.c_hi)] = 1.0
+    return d_lo, d_hi
 
 
 def controller_data(mpc: MPC) -> ControllerData:
@@ -175,14 +167,14 @@ class EstimatorData:
 
         x-(k) = A R s(k-1) + B (v(k-1) - u_eq),   s(k) = R'(x-(k) + L (R (y(k) - y_eq) - C x-(k)))
 
-    with v = u, or the virtual command (u^2 + omega_h^2) / (2 omega_h) when omega_h is given. A
-    steady-state Kalman filter on an augmented model (disturbances appended) has this form."""
+    with v = u, or the virtual command (u^2 + omega_h^2) / (2 omega_h) when omega_h is given; the
+    first sample starts from the measurement (s = [y - y_eq; 0]), as the master's estimator.reset(y).
+    A steady-state Kalman filter on an augmented model (disturbances appended) has this form."""
     A: np.ndarray          # nx x nx (nx: the MPC's state, the plant's 12 first)
     B: np.ndarray          # nx x nu
     C: np.ndarray          # ny x nx
     L: np.ndarray          # nx x ny
     y_eq: np.ndarray       # ny
-    x0: np.ndarray | None = None    # initial estimate (deviation); default zero
     yaw_pairs: tuple = ()  # ((i, j), ...) indices of s turned into the yaw frame
     yaw_index: int = 10
     omega_h: float | None = None
@@ -216,6 +208,39 @@ def estimator_data(estimator) -> EstimatorData:
 
 
 @dataclass
+class LoopData:
+    """What controller.offset_free.LoopController does around MPC.step: the yaw frame (the
+    state's `yaw_pairs` and the reference turned by the state's psi), the input target
+    u_s - u_eq = Md d (pulled inside [t_lo, t_hi]) added to the command, the virtual input."""
+    yaw: bool
+    yaw_pairs: tuple
+    Md: np.ndarray | None
+    t_lo: np.ndarray | None
+    t_hi: np.ndarray | None
+    omega_h: float | None
+
+
+def loop_data(controller, mpc: MPC) -> LoopData | None:
+    """The LoopController around `mpc` as data (None when the loop calls the MPC directly)."""
+    if controller is mpc:
+        return None
+    from controller.offset_free import TARGET_MARGIN, YAW_PAIRS, LoopController
+
+    if not isinstance(controller, LoopController) or controller.mpc is not mpc:
+        raise ExportError(f"the controller is a {type(controller).__name__} around another object: "
+                          "only MPC and LoopController(MPC) are exported")
+    n = len(mpc.lin.x_eq)
+    off = controller.input_offset
+    if off is not None and np.any(off[:, :12]):
+        raise ExportError("the input target depends on the plant states: not exported")
+    return LoopData(yaw=bool(controller.yaw), yaw_pairs=tuple(YAW_PAIRS[: 3 if n > 12 else 2]),
+                    Md=None if off is None else np.asarray(off, float)[:, 12:],
+                    t_lo=None if off is None else mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq,
+                    t_hi=None if off is None else mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq,
+                    omega_h=controller.omega_h)
+
+
+@dataclass
 class ExportSettings:
     """What is fixed at export, recorded in the modelDescription."""
     scenario: Scenario
@@ -224,6 +249,7 @@ class ExportSettings:
     use_reference_table: bool = False
     predict_one_sample: bool = False
     estimator: EstimatorData | None = None
+    loop: LoopData | None = None
 
 
 def variables(mpc: MPC, data: ControllerData, settings: ExportSettings) -> list[Variable]:
@@ -241,9 +267,9 @@ def variables(mpc: MPC, data: ControllerData, settings: ExportSettings) -> list[
         for name, shape in shapes.items():
             if np.shape(getattr(est, name)) != shape:
                 raise ExportError(f"estimator.{name} has shape {np.shape(getattr(est, name))}: expected {shape}")
-        if settings.predict_one_sample:
-            raise ExportError("predict_one_sample with an estimator is not supported (the estimator's time "
-                              "update would use the delayed command)")
+    if settings.predict_one_sample and (est is not None or settings.loop is not None):
+        raise ExportError("predict_one_sample is for the MPC on measured states only: with an estimator or "
+                          "the offset-free loop the time update would use the delayed command")
     ref0 = sc.reference_array(np.zeros(1))[0]
     v: list[Variable] = []
     units = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad"}
@@ -318,6 +344,12 @@ def _config_header(mpc: MPC, data: ControllerData, settings: ExportSettings, var
 #define CTRL_EST {0 if settings.estimator is None else 1}           /* linear estimator exported */
 #define CTRL_EST_NYAW {0 if settings.estimator is None else len(settings.estimator.yaw_pairs)}
 #define CTRL_EST_YAW_INDEX {0 if settings.estimator is None else int(settings.estimator.yaw_index)}
+#define CTRL_LOOP {0 if settings.loop is None else 1}          /* LoopController around the MPC */
+#define CTRL_LOOP_YAW {1 if settings.loop is not None and settings.loop.yaw else 0}
+#define CTRL_LOOP_NYAW {len(settings.loop.yaw_pairs) if settings.loop is not None and settings.loop.yaw else 0}
+#define CTRL_LOOP_OFFSET {1 if settings.loop is not None and settings.loop.Md is not None else 0}
+#define CTRL_LOOP_VIRTUAL {1 if settings.loop is not None and settings.loop.omega_h else 0}
+#define CTRL_LOOP_OMEGA_H {float((settings.loop.omega_h if settings.loop is not None else None) or 0.0)!r}
 #define CTRL_EST_OMEGA_H {float((settings.estimator.omega_h if settings.estimator is not None else None) or 0.0)!r}
 #define CTRL_NU {data.nu}
 #define CTRL_NREF {data.nref}
@@ -350,7 +382,7 @@ static const double ctrl_constants[{len(consts)}] = {{ {", ".join(format(float(x
 
 
 def _data_header(data: ControllerData, ref_table: np.ndarray, A: np.ndarray, B: np.ndarray,
-                 est: EstimatorData | None = None) -> str:
+                 est: EstimatorData | None = None, loop: LoopData | None = None) -> str:
     d = data
     parts = ["/* Generated by quadmpc export-controller: the QP of the exported MPC. Do not edit. */\n"
              "#ifndef QUADMPC_CTRL_DATA_H\n#define QUADMPC_CTRL_DATA_H\n"]
@@ -365,12 +397,16 @@ def _data_header(data: ControllerData, ref_table: np.ndarray, A: np.ndarray, B: 
     parts.append(_c_array("int", "ctrl_row_src", d.row_src, fmt=""))
     parts.append(_c_array("int", "ctrl_G_row", d.G_row, fmt=""))
     if est is not None:
-        x0 = np.zeros(d.nx) if est.x0 is None else est.x0
         for name, arr in (("ctrl_est_A", est.A), ("ctrl_est_B", est.B), ("ctrl_est_C", est.C),
-                          ("ctrl_est_L", est.L), ("ctrl_est_y_eq", est.y_eq), ("ctrl_est_x0", x0)):
+                          ("ctrl_est_L", est.L), ("ctrl_est_y_eq", est.y_eq)):
             parts.append(_c_array("double", name, arr))
         if est.yaw_pairs:
             parts.append(_c_array("int", "ctrl_est_yaw_pairs", np.asarray(est.yaw_pairs).ravel(), fmt=""))
+    if loop is not None and loop.yaw:
+        parts.append(_c_array("int", "ctrl_loop_yaw_pairs", np.asarray(loop.yaw_pairs).ravel(), fmt=""))
+    if loop is not None and loop.Md is not None:
+        for name, arr in (("ctrl_loop_Md", loop.Md), ("ctrl_loop_t_lo", loop.t_lo), ("ctrl_loop_t_hi", loop.t_hi)):
+            parts.append(_c_array("double", name, arr))
     parts.append("#endif\n")
     return "\n".join(parts)
 
@@ -383,7 +419,10 @@ def _model_description(vars_: list[Variable], guid: str, settings: ExportSetting
               "tau_s": sc.tau_s, "qp_variables": data.nz, "qp_rows": int(len(data.c_lo)),
               "mpc_config": json.loads(json.dumps(dataclasses.asdict(mpc.config), default=str)),
               "delta_min": mpc.delta_min, "delta_max": mpc.delta_max, "u_max": mpc.u_max,
-              "model_overrides": sc.model, "solver": "dual active set (Goldfarb-Idnani), ctrl_src/qp.c"}
+              "model_overrides": sc.model,
+              "loop": None if settings.loop is None else {"yaw_frame": settings.loop.yaw,
+                                                          "input_target": settings.loop.Md is not None,
+                                                          "virtual_input_omega_h": settings.loop.omega_h}, "solver": "dual active set (Goldfarb-Idnani), ctrl_src/qp.c"}
     rows = []
     for x in sorted(vars_, key=lambda x: ({"Real": 0, "Integer": 1, "Boolean": 2}[x.type], x.vr)):
         attrs = f'name={quoteattr(x.name)} valueReference="{x.vr}" causality="{x.causality}" ' \
@@ -453,7 +492,7 @@ def generate_sources(mpc: MPC, settings: ExportSettings) -> dict[str, str]:
     ref_table = sc.reference_array(sc.times())
     est = settings.estimator
     A, B = (mpc.lin.A, mpc.lin.B) if est is None else (est.A, est.B)
-    data_h = _data_header(data, ref_table, A, B, est)
+    data_h = _data_header(data, ref_table, A, B, est, settings.loop)
     vars_ = variables(mpc, data, settings)
     key = hashlib.sha256(data_h.encode())
     key.update(json.dumps([dataclasses.astuple(v) for v in vars_]).encode())
@@ -512,14 +551,6 @@ def build_controller_library(mpc: MPC, settings: ExportSettings, workdir: str | 
     return lib
 
 
-def _check_exportable(setup) -> None:
-    """Refuse what the C step does not do yet, rather than export the bare MPC without it."""
-    if setup.controller is not setup.mpc:
-        raise ExportError(f"the {setup.kind} controller runs inside a {type(setup.controller).__name__} (yaw frame, "
-                          "input target or virtual input): the controller FMU exports the MPC and a linear "
-                          "estimator only; set [controller] yaw_frame, offset_free and virtual_input to false")
-
-
 def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, output: str | os.PathLike,
                       use_reference_table: bool = False, predict_one_sample: bool = False, setup=None,
                       estimator=None) -> Path:
@@ -528,21 +559,21 @@ def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLik
     from cosim.build import build_controller
 
     setup = setup or build_controller(scenario, kind, plant_fmu)
-    _check_exportable(setup)
     est = estimator if estimator is not None else setup.estimator
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
                               use_reference_table=use_reference_table, predict_one_sample=predict_one_sample,
-                              estimator=None if est is None else estimator_data(est))
+                              estimator=None if est is None else estimator_data(est),
+                              loop=loop_data(setup.controller, setup.mpc))
     return build_controller_fmu(setup.mpc, settings, output)
 
 
 def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, setup,
                           use_reference_table: bool = False) -> Path:
     """The controller FMU of this scenario and MPC from the cache (QUADMPC_CACHE), exported on first use."""
-    _check_exportable(setup)
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
                               use_reference_table=use_reference_table,
-                              estimator=None if setup.estimator is None else estimator_data(setup.estimator))
+                              estimator=None if setup.estimator is None else estimator_data(setup.estimator),
+                              loop=loop_data(setup.controller, setup.mpc))
     files = generate_sources(setup.mpc, settings)
     digest = hashlib.sha256("".join(files.values()).encode()).hexdigest()[:16]
     path = cache_dir() / f"{MODEL_IDENTIFIER}-{digest}.fmu"

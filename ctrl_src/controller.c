@@ -11,20 +11,27 @@ static const QPProblem problem = {
 
 unsigned long ctrl_sizeof(void) { return (unsigned long)sizeof(Controller); }
 
+/* the rotor speed of a virtual command nu (controller.offset_free.from_virtual); the identity
+ * when the MPC works on the rotor speeds */
+static double from_virtual(double nu) {
+    double q = 2.0 * CTRL_LOOP_OMEGA_H * nu - CTRL_LOOP_OMEGA_H * CTRL_LOOP_OMEGA_H;
+    if (!CTRL_LOOP_VIRTUAL) return nu;
+    return sqrt(q > 0.0 ? q : 0.0);
+}
+
 void ctrl_reset(Controller *c) {
+    int i;
     memcpy(c->u_prev, ctrl_u_eq, sizeof(c->u_prev));
     memcpy(c->u, ctrl_u_eq, sizeof(c->u));
+    for (i = 0; i < CTRL_NU; i++) c->omega[i] = from_virtual(ctrl_u_eq[i]);
     memset(c->z, 0, sizeof(c->z));
     c->have_plan = 0;
     c->shift = 0;
     c->status = 0;
     c->iterations = 0;
     c->slack = 0.0;
-#if CTRL_EST
-    memcpy(c->xhat, ctrl_est_x0, sizeof(c->xhat));
-#else
     memset(c->xhat, 0, sizeof(c->xhat));
-#endif
+    c->have_estimate = 0;
     qp_reset(&c->qp);
 }
 
@@ -125,6 +132,12 @@ void ctrl_estimate(Controller *c, const double *y, double *x) {
 #if CTRL_EST_NYAW
     const double cp = cos(y[CTRL_EST_YAW_INDEX]), sp = sin(y[CTRL_EST_YAW_INDEX]);
 #endif
+    if (!c->have_estimate) {   /* the first sample: the measurement itself, no disturbance */
+        for (i = 0; i < CTRL_NX; i++) c->xhat[i] = i < CTRL_NY ? y[i] - ctrl_est_y_eq[i] : 0.0;
+        for (i = 0; i < CTRL_NX; i++) x[i] = ctrl_x_eq[i] + c->xhat[i];
+        c->have_estimate = 1;
+        return;
+    }
     memcpy(sr, c->xhat, sizeof(sr));
     for (i = 0; i < CTRL_NY; i++) e[i] = y[i] - ctrl_est_y_eq[i];
 #if CTRL_EST_NYAW
@@ -140,7 +153,7 @@ void ctrl_estimate(Controller *c, const double *y, double *x) {
     }
 #endif
     for (r = 0; r < CTRL_NU; r++) {
-        double u = c->u_prev[r];
+        double u = c->omega[r];   /* the rotor speeds applied since the last sample */
         du[r] = (CTRL_EST_OMEGA_H > 0.0 ? (u * u + CTRL_EST_OMEGA_H * CTRL_EST_OMEGA_H) / (2.0 * CTRL_EST_OMEGA_H)
                  : u) - ctrl_u_eq[r];
     }
@@ -181,6 +194,66 @@ void ctrl_predict(const Controller *c, const double *x, double *x_next) {
         for (r = 0; r < CTRL_NU; r++) s += b[r] * (c->u[r] - ctrl_u_eq[r]);
         x_next[i] = s;
     }
+}
+
+void ctrl_loop_step(Controller *c, const double *x, const double *ref) {
+#if CTRL_LOOP
+    double xr[CTRL_NX], rr[CTRL_NREF], du_s[CTRL_NU];
+    int i, r;
+    memcpy(xr, x, sizeof(xr));
+    memcpy(rr, ref, sizeof(rr));
+#if CTRL_LOOP_YAW
+    {   /* the state and the reference seen from the frame turned by the state's psi; the psi
+           reference moved the short way round from psi */
+        const double psi = x[10], cp = cos(psi), sp = sin(psi), pi = 3.14159265358979323846;
+        double d;
+        for (i = 0; i < CTRL_LOOP_NYAW; i++) {
+            int a = ctrl_loop_yaw_pairs[2 * i], b = ctrl_loop_yaw_pairs[2 * i + 1];
+            xr[a] = cp * x[a] + sp * x[b];
+            xr[b] = -sp * x[a] + cp * x[b];
+        }
+        rr[0] = cp * ref[0] + sp * ref[1];
+        rr[1] = -sp * ref[0] + cp * ref[1];
+        d = fmod(ref[3] - psi + pi, 2.0 * pi);   /* Python's % : the result takes the divisor's sign */
+        if (d < 0.0) d += 2.0 * pi;
+        rr[3] = psi + (d - pi);
+    }
+#endif
+#if CTRL_LOOP_OFFSET
+    {   /* the input target u_s - u_eq = M_d d (the disturbances' steady state), pulled back inside
+           the rotor range with a margin when the rotors cannot hold it */
+        double k = 1.0;
+        for (i = 0; i < CTRL_NU; i++) {
+            double s = 0.0;
+            for (r = 0; r < CTRL_NX - CTRL_NY; r++) s += ctrl_loop_Md[i * (CTRL_NX - CTRL_NY) + r] * xr[CTRL_NY + r];
+            du_s[i] = s;
+            if (s > ctrl_loop_t_hi[i]) { if (ctrl_loop_t_hi[i] / s < k) k = ctrl_loop_t_hi[i] / s; }
+            else if (s < ctrl_loop_t_lo[i]) { if (ctrl_loop_t_lo[i] / s < k) k = ctrl_loop_t_lo[i] / s; }
+        }
+        if (k < 0.0) k = 0.0;
+        if (k < 1.0) {
+            for (r = CTRL_NY + 2; r < CTRL_NX; r++) xr[r] *= k;   /* d_z, d_phi, d_theta, d_psi */
+            for (i = 0; i < CTRL_NU; i++) {
+                double s = 0.0;
+                for (r = 0; r < CTRL_NX - CTRL_NY; r++) s += ctrl_loop_Md[i * (CTRL_NX - CTRL_NY) + r] * xr[CTRL_NY + r];
+                du_s[i] = s;
+            }
+        }
+    }
+#else
+    for (i = 0; i < CTRL_NU; i++) du_s[i] = 0.0;
+#endif
+    ctrl_step(c, xr, rr);
+    for (i = 0; i < CTRL_NU; i++) {
+        double v = c->u[i] + du_s[i];
+        if (c->status != QP_OPTIMAL) v = v < CTRL_U_MIN ? CTRL_U_MIN : (v > CTRL_U_MAX ? CTRL_U_MAX : v);
+        c->u_prev[i] = v;                  /* the MPC's previous input is what was applied */
+        c->omega[i] = from_virtual(v);
+    }
+#else
+    ctrl_step(c, x, ref);
+    memcpy(c->omega, c->u, sizeof(c->omega));
+#endif
 }
 
 const double *ctrl_reference_at(long k) {

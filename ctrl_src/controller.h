@@ -9,8 +9,9 @@
 
 typedef struct {
     double angle_limit_deg;            /* parameter: enters the angle rows' bounds only */
-    double u_prev[CTRL_NU];            /* u(k-1), the last command [rad/s] */
-    double u[CTRL_NU];                 /* u(k) */
+    double u_prev[CTRL_NU];            /* u(k-1) of the rate constraints, in the MPC's input */
+    double u[CTRL_NU];                 /* u(k) from the QP, in the MPC's input */
+    double omega[CTRL_NU];             /* the rotor speed commands output [rad/s] */
     double z[CTRL_NZ];                 /* last QP solution (the plan) */
     double f[CTRL_NZ];
     double g[CTRL_NX + CTRL_NU];       /* [xi - x_eq; u(k-1) - u_eq] */
@@ -18,6 +19,7 @@ typedef struct {
     double lo0[CTRL_NROWS], hi0[CTRL_NROWS];   /* constant parts of the scaled bounds */
     double lo[CTRL_NROWS], hi[CTRL_NROWS];
     double xhat[CTRL_NX];              /* estimate, deviation from x_eq, inertial frame (CTRL_EST) */
+    int have_estimate;
     int have_plan, shift;              /* steps since the plan was computed */
     int status, iterations;            /* of the last step (QP_* codes, 0 before the first) */
     double slack;                      /* largest angle slack used [rad] */
@@ -33,6 +35,9 @@ int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len);
 void ctrl_estimate(Controller *c, const double *y, double *x);
 /* One MPC iteration from the state x (CTRL_NX) and the reference r (CTRL_NREF). */
 void ctrl_step(Controller *c, const double *x, const double *r);
+/* The controller as the loop runs it (controller.offset_free.LoopController when CTRL_LOOP):
+ * yaw frame, input target, virtual input around ctrl_step; sets omega. */
+void ctrl_loop_step(Controller *c, const double *x, const double *r);
 /* x(k+1) predicted by the discrete model (eq. 2) from x(k) and the command applied over
  * [t_k, t_k+1) (the last output): what an engine that applies each output one sample later needs. */
 void ctrl_predict(const Controller *c, const double *x, double *x_next);

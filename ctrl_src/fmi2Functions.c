@@ -212,7 +212,7 @@ EXPORT fmi2Status fmi2Reset(fmi2Component comp) {
 
 static fmi2Status get_real(Instance *c, fmi2ValueReference vr, fmi2Real *v) {
     if (vr < CTRL_NY + CTRL_NREF) { *v = c->inputs[vr]; return fmi2OK; }
-    if (vr >= vr_omega1 && vr < vr_omega1 + CTRL_NU) { *v = c->ctrl.u[vr - vr_omega1]; return fmi2OK; }
+    if (vr >= vr_omega1 && vr < vr_omega1 + CTRL_NU) { *v = c->ctrl.omega[vr - vr_omega1]; return fmi2OK; }
     switch (vr) {
     case vr_slack: *v = c->ctrl.slack; return fmi2OK;
     case vr_angle_limit_deg: *v = c->ctrl.angle_limit_deg; return fmi2OK;
@@ -394,7 +394,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boo
         double x[CTRL_NX], x_next[CTRL_NX];
         ctrl_estimate(&c->ctrl, c->inputs, x);           /* the MPC's state from the measurement */
         if (c->predict_one_sample) ctrl_predict(&c->ctrl, x, x_next);
-        ctrl_step(&c->ctrl, c->predict_one_sample ? x_next : x, ref);
+        ctrl_loop_step(&c->ctrl, c->predict_one_sample ? x_next : x, ref);
         if (c->ctrl.status != QP_OPTIMAL)
             logmsg(c, fmi2Warning, "logStatusWarning", "t = %g: the QP was not solved (status %d); "
                    "the shifted previous plan is applied", t, c->ctrl.status);
