@@ -199,7 +199,7 @@ void ctrl_predict(const Controller *c, const double *x, double *x_next) {
 void ctrl_loop_step(Controller *c, const double *x, const double *ref) {
 #if CTRL_LOOP
     double xr[CTRL_NX], rr[CTRL_NREF], du_s[CTRL_NU];
-    int i, r;
+    int i;
     memcpy(xr, x, sizeof(xr));
     memcpy(rr, ref, sizeof(rr));
 #if CTRL_LOOP_YAW
@@ -223,6 +223,7 @@ void ctrl_loop_step(Controller *c, const double *x, const double *ref) {
     {   /* the input target u_s - u_eq = M_d d (the disturbances' steady state), pulled back inside
            the rotor range with a margin when the rotors cannot hold it */
         double k = 1.0;
+        int r;
         for (i = 0; i < CTRL_NU; i++) {
             double s = 0.0;
             for (r = 0; r < CTRL_NX - CTRL_NY; r++) s += ctrl_loop_Md[i * (CTRL_NX - CTRL_NY) + r] * xr[CTRL_NY + r];

@@ -273,9 +273,6 @@ def test_cli_export_and_bad_input(tmp_path, capsys, monkeypatch, fmu_path):
     assert main(["export-controller", str(bad), "-o", str(tmp_path / "B.fmu"), "--fmu", str(fmu_path)]) == 2
     err = capsys.readouterr().err
     assert "preview" in err and "Traceback" not in err
-    assert main(["export-controller", "heavy_windy", "-o", str(tmp_path / "H.fmu"), "--fmu", str(fmu_path)]) == 2
-    err = capsys.readouterr().err
-    assert "LoopController" in err and len(err.strip().splitlines()) == 1
     assert main(["run", "paper", "--controller", "full", "--controller-fmu", "x.fmu"]) == 2
 
 
@@ -315,8 +312,11 @@ def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, p
         c, sn = np.cos(Y[j, 10]), np.sin(Y[j, 10])
         pairs = ((0, 2), (1, 3))
         e = turn(Y[j] - lin.x_eq, c, sn, pairs)
-        xm = lin.A @ turn(s, c, sn, pairs) + lin.B @ ((u_prev ** 2 + wh ** 2) / (2 * wh) - lin.u_eq)
-        s = turn(xm + L @ (e - C @ xm), c, -sn, pairs)     # back to the inertial frame
+        if j == 0:                                          # starts from the first measurement
+            s = Y[0] - lin.x_eq
+        else:
+            xm = lin.A @ turn(s, c, sn, pairs) + lin.B @ ((u_prev ** 2 + wh ** 2) / (2 * wh) - lin.u_eq)
+            s = turn(xm + L @ (e - C @ xm), c, -sn, pairs)     # back to the inertial frame
         u_prev = mpc.step(lin.x_eq + s, res.ref[k], u_prev=u_prev)
         u_py.append(u_prev)
     with ControllerFMU(fmu_e, setup.mpc, paper.tau_s) as c:
@@ -333,3 +333,24 @@ def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, p
     with ControllerFMU(ctrl_fmu, setup.mpc, paper.tau_s) as c:    # without it, the noise reaches the commands
         u_raw = np.array([c.step(Y[j], res.ref[k]) for j, k in enumerate(idx)])
     assert np.max(np.abs(u_raw - u_fmu)) > 1e-3
+
+
+def test_kalman_offset_free_loop_in_the_fmu_equals_the_python_loop(fmu_path, tmp_path):
+    """heavy_windy_noisy: heavier plant, wind, measurement noise; Kalman filter of state and six
+    disturbances, offset-free MPC on the augmented model, yaw frame, virtual input. The FMU
+    (all of it in C) flies it as the Python loop does."""
+    from cosim.build import run_scenario
+    from cosim.scenario import load_scenario
+
+    sc = dataclasses.replace(load_scenario("heavy_windy_noisy"), duration=25.0)
+    tight = dataclasses.replace(sc, controller={**sc.controller, "solver_options": TIGHT})
+    setup = build_controller(sc, "parametrized", fmu_path)
+    assert setup.estimator is not None and setup.controller is not setup.mpc and setup.mpc.n == 18
+    ctrl = export_controller(sc, "parametrized", fmu_path, tmp_path / "QuadMPC_of.fmu", setup=setup)
+    py = run_scenario(fmu_path, tight, "parametrized")
+    fr = run_scenario_fmu(fmu_path, sc, controller_fmu=ctrl)
+    assert py.completed and fr.completed and len(fr) == len(py) == 500
+    assert np.max(np.abs(fr.u - py.u)) <= 1e-6
+    assert np.max(np.abs(fr.x - py.x)) <= 1e-6
+    md = zipfile.ZipFile(ctrl).read("modelDescription.xml").decode()
+    assert '"estimator": "kalman"' in md and '"input_target": true' in md
