@@ -222,11 +222,12 @@ def _cmd_run(args) -> int:
 def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
     """The parametrized MPC as its own FMU in the loop (exported into the cache unless given)."""
     from cosim.build import run_scenario_fmu
+    from cosim.controller_fmu import ControllerFMUError
     from cosim.export import ExportError
 
     try:
         return run_scenario_fmu(fmu_path, sc, controller_fmu=controller_fmu, progress=bar)
-    except ExportError as exc:
+    except (ExportError, ControllerFMUError) as exc:
         raise UsageError(f"--controller fmu: {exc}") from None
 
 

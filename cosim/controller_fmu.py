@@ -35,8 +35,19 @@ class ControllerFMU:
         from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 
         self.path = Path(path)
-        self.md = read_model_description(str(self.path))
+        try:
+            self.md = read_model_description(str(self.path))
+        except Exception as exc:
+            raise ControllerFMUError(f"{self.path}: not a readable FMU ({exc})") from None
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        missing = [n for n in (*STATE_NAMES, *REFERENCE_NAMES, *COMMAND_NAMES, "status", "iterations", "slack",
+                               "tau_s", "angle_limit_deg") if n not in self.vr]
+        if missing or self.md.coSimulation is None:
+            raise ControllerFMUError(f"{self.path} is not a controller FMU exported by quadmpc "
+                                     f"(no variable {missing[0] if missing else 'for co-simulation'})")
+        start = {v.name: v.start for v in self.md.modelVariables}
+        if abs(float(start["tau_s"]) - tau_s) > 1e-12 * tau_s:
+            raise ControllerFMUError(f"{self.path} samples at tau_s = {start['tau_s']} s, the scenario at {tau_s} s")
         self.config = dataclasses.replace(mpc.config, solver="fmu (ctrl_src dual active set)")
         self.N, self.m, self.n = mpc.N, mpc.m, len(STATE_NAMES)   # it takes the 12 measured states
         self.delta_min, self.delta_max, self.u_min, self.u_max = mpc.delta_min, mpc.delta_max, mpc.u_min, mpc.u_max

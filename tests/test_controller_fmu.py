@@ -274,6 +274,11 @@ def test_cli_export_and_bad_input(tmp_path, capsys, monkeypatch, fmu_path):
     err = capsys.readouterr().err
     assert "preview" in err and "Traceback" not in err
     assert main(["run", "paper", "--controller", "full", "--controller-fmu", "x.fmu"]) == 2
+    capsys.readouterr()
+    assert main(["run", "paper", "--controller", "fmu", "--controller-fmu", str(fmu_path), "--out",
+                 str(tmp_path / "r"), "--fmu", str(fmu_path)]) == 2      # the plant FMU is no controller
+    err = capsys.readouterr().err
+    assert "is not a controller FMU exported by quadmpc" in err and "Traceback" not in err
 
 
 def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, paper, fmu_path, tmp_path, ctrl_fmu):
