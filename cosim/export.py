@@ -179,6 +179,11 @@ class EstimatorData:
     yaw_index: int = 10
     omega_h: float | None = None
     kind: str = "kalman"
+    settings: dict | None = None   # what it was designed from (noise covariances), for the record
+
+
+def _as_dict(config) -> dict | None:
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else None
 
 
 def estimator_data(estimator) -> EstimatorData:
@@ -202,7 +207,8 @@ def estimator_data(estimator) -> EstimatorData:
         return EstimatorData(A=np.asarray(estimator.A), B=np.asarray(estimator.B), C=np.asarray(estimator.C),
                              L=np.asarray(estimator.L), y_eq=np.asarray(estimator.x_eq)[:ny],
                              yaw_pairs=tuple((int(i), int(j)) for i, j in pairs if max(i, j) < nx),
-                             omega_h=getattr(estimator, "omega_h", None))
+                             omega_h=getattr(estimator, "omega_h", None),
+                             settings=_as_dict(getattr(estimator, "config", None)))
     raise ExportError(f"estimator {type(estimator).__name__} is not linear in a form the controller FMU "
                       "runs (cosim.export.EstimatorData)")
 
@@ -415,7 +421,9 @@ def _model_description(vars_: list[Variable], guid: str, settings: ExportSetting
                        data: ControllerData) -> str:
     sc = settings.scenario
     record = {"scenario": sc.name, "scenario_source": str(sc.source), "controller": settings.kind,
-              "estimator": "none" if settings.estimator is None else settings.estimator.kind, "plant_fmu": settings.plant_fmu,
+              "estimator": "none" if settings.estimator is None else settings.estimator.kind,
+              "estimator_settings": None if settings.estimator is None else settings.estimator.settings,
+              "plant_fmu": settings.plant_fmu,
               "tau_s": sc.tau_s, "qp_variables": data.nz, "qp_rows": int(len(data.c_lo)),
               "mpc_config": json.loads(json.dumps(dataclasses.asdict(mpc.config), default=str)),
               "delta_min": mpc.delta_min, "delta_max": mpc.delta_max, "u_max": mpc.u_max,
