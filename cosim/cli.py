@@ -33,15 +33,16 @@ class Failure(Exception):
     say): printed as one clear line, exit status 1."""
 
 
-def _fmu_file(arg: str | None, option: str = "--fmu") -> Path:
-    """The FMU named on the command line, checked to be the quadrotor plant (or the cached build)."""
+def _fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = None) -> Path:
+    """The FMU named on the command line, checked to be the quadrotor plant (or the cached build
+    of that FMI version)."""
     import zipfile
 
     from cosim import fmu
 
     if arg is None:
         try:
-            return fmu.ensure_fmu()
+            return fmu.ensure_fmu(fmi_version=fmi_version or fmu.DEFAULT_FMI_VERSION)
         except fmu.FMUBuildError as exc:
             raise Failure(f"cannot build the plant FMU: {str(exc).splitlines()[0]}") from None
     p = Path(arg)
@@ -87,7 +88,8 @@ def _cmd_fmu_build(args) -> int:
     if out.is_dir():
         raise UsageError(f"--output {out}: is a directory, give the FMU's file name")
     try:
-        print(f"wrote {fmu.build_fmu(out)}")
+        version = args.fmi_version or fmu.DEFAULT_FMI_VERSION
+        print(f"wrote {fmu.build_fmu(out, fmi_version=version)} (FMI {version}.0)")
     except fmu.FMUBuildError as exc:  # the compiler's own output follows the first line
         raise Failure(str(exc)) from None
     except OSError as exc:  # CC names no program, or the FMU cannot be written
@@ -98,7 +100,7 @@ def _cmd_fmu_build(args) -> int:
 def _cmd_fmu_validate(args) -> int:
     from cosim import fmu
 
-    path = _fmu_file(args.path, "validate")
+    path = _fmu_file(args.path, "validate", fmi_version=args.fmi_version)
     problems = fmu.validate(path)
     for p in problems:
         print(f"problem: {p}")
@@ -177,7 +179,9 @@ def _cmd_run(args) -> int:
 
             if args.solver not in SOLVERS:
                 raise UsageError(f"--solver {args.solver!r} is not known (choose one of: {', '.join(SOLVERS)})")
-        fmu_path = _fmu_file(args.fmu)
+        if args.fmu and args.fmi_version is not None:
+            raise UsageError("--fmi-version chooses the cached build; with --fmu the FMU's own version is used")
+        fmu_path = _fmu_file(args.fmu, fmi_version=args.fmi_version)
         check_physics(sc, fmu_path)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
@@ -440,15 +444,20 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Build the plant FMU from fmu_src/ or validate an FMU.")
     fsub = f.add_subparsers(dest="fmu_command", metavar="ACTION", required=True)
     b = fsub.add_parser("build", help="compile fmu_src/ into Quadrotor.fmu (binary and sources)",
-                        description="Compile the C plant with -std=c99 -O2 -Wall -Wextra -Werror against "
-                                    "fmpy's FMI 2.0 headers and write a co-simulation + model-exchange FMU "
-                                    "that carries its sources.")
+                        description="Generate the variable files from fmu_src/variables.py, compile the C "
+                                    "plant with -std=c99 -O2 -Wall -Wextra -Werror against fmpy's FMI headers "
+                                    "and write a co-simulation + model-exchange FMU (FMI 2.0 or 3.0) that "
+                                    "carries its sources.")
     b.add_argument("--output", "-o", default="Quadrotor.fmu", help="where to write the FMU (default: %(default)s)")
+    b.add_argument("--fmi-version", type=int, choices=(2, 3),
+                   help="FMI 2.0 or 3.0, co-simulation and model exchange (default: 2, read by the most tools)")
     b.set_defaults(func=_cmd_fmu_build)
     v = fsub.add_parser("validate", help="fmpy validation plus a short hover simulation",
                         description="Run fmpy's model-description validation and a 2 s hover; exit 1 on any problem, "
                                     "2 if PATH is not an FMU at all.")
     v.add_argument("path", nargs="?", help="the FMU (default: the cached build of the installed sources)")
+    v.add_argument("--fmi-version", type=int, choices=(2, 3),
+                   help="which cached build to validate when no path is given (default: 2)")
     v.set_defaults(func=_cmd_fmu_validate)
     rp = fsub.add_parser("replay", help="replay a run's rotor commands through `fmpy simulate` and compare states",
                          description="Write RUN_CSV's commands as an fmpy input file, simulate the FMU with the "
@@ -471,6 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--solver", help="QP back-end, overriding the scenario: daqp, osqp, qpoases, qpoases_cold")
     r.add_argument("--out", help="result directory (default: out/<scenario name>)")
     r.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
+    r.add_argument("--fmi-version", type=int, choices=(2, 3), default=None,
+                   help="FMI version of the cached plant build (default: 2)")
     r.add_argument("--no-figures", action="store_true", help="write the CSV and JSON files only")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_run)

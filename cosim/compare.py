@@ -16,6 +16,7 @@ import numpy as np
 from controller.model import STATE_NAMES
 from cosim.results import (INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, ResultFileError, Table, read_csv,
                            read_summary)
+from fmu_src.variables import INPUT_NAMES
 
 TIMING = ("step_time", "solve_time", "plant_time", "iterations")   # machine-dependent: not compared
 BASELINE_COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, "slack [rad]", "fallback [-]")
@@ -56,7 +57,7 @@ def _pairs(a: Path, b: Path) -> list[tuple[str, Path, Path]]:
     raise CompareError(f"compare two directories or two CSV files, not {a} and {b}")
 
 
-REPLAYED = ("time", *STATE_NAMES, "omega1", "omega2", "omega3", "omega4")  # what a replay reads
+REPLAYED = ("time", *STATE_NAMES, *INPUT_NAMES)  # what a replay reads
 
 
 def _read(p: Path, numeric: tuple[str, ...] = ("time",)) -> Table:
@@ -175,7 +176,7 @@ def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
     times = t["time"].tolist()
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["time", "omega1", "omega2", "omega3", "omega4"])
+        w.writerow(["time", *INPUT_NAMES])
         for k, tk in enumerate(times):
             if k:
                 w.writerow([repr(tk), *map(repr, U[k - 1])])

@@ -538,7 +538,7 @@ def build_controller_fmu(mpc: MPC, settings: ExportSettings, output: str | os.Pa
         partial = output.with_name(output.name + ".part")
         with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
             z.write(t / "modelDescription.xml", "modelDescription.xml")
-            z.write(lib, f"binaries/{platform_dir()}/{MODEL_IDENTIFIER}.so")
+            z.write(lib, f"binaries/{platform_dir(2)}/{MODEL_IDENTIFIER}.so")
             for f in (*SOURCE_FILES, *HEADER_FILES, "ctrl_config.h", "ctrl_data.h"):
                 z.write(t / f, f"sources/{f}")
         partial.replace(output)
@@ -698,5 +698,5 @@ def build_controller_host(controller_fmu: str | os.PathLike, workdir: str | os.P
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FMUBuildError(f"compiling the controller host failed:\n{' '.join(cmd)}\n{proc.stderr}")
-    so = workdir / "binaries" / platform_dir() / f"{MODEL_IDENTIFIER}.so"
+    so = workdir / "binaries" / platform_dir(2) / f"{MODEL_IDENTIFIER}.so"
     return exe, so, read_model_description(str(controller_fmu)).guid

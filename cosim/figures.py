@@ -11,12 +11,13 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cosim.results import Table, read_csv  # noqa: E402
+from fmu_src.variables import INPUT_NAMES  # noqa: E402
 
 COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
 
 
-PLOTTED = ("time", "x", "y", "z", "psi", "phi", "theta", "step_time", "omega1", "omega2", "omega3", "omega4")
+PLOTTED = ("time", "x", "y", "z", "psi", "phi", "theta", "step_time", *INPUT_NAMES)
 
 
 def _layout(fig, rows: int, title_on_top: bool = False) -> None:

@@ -1,11 +1,12 @@
 """Build and validate the quadrotor plant FMU, and a lean fmpy slave for the master loop.
 
-The FMU is compiled from ``fmu_src/`` against the FMI 2.0 headers that the installed fmpy
+The FMU (FMI 2.0 or 3.0) is compiled from ``fmu_src/`` against the FMI headers that the installed fmpy
 ships, and carries its sources so that ``fmpy compile`` can rebuild it elsewhere.
 """
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import hashlib
 import os
 import shutil
@@ -18,15 +19,15 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from controller.model import STATE_NAMES  # the paper's state order: one definition
 from cosim.interrupts import held
+from fmu_src import generate
+from fmu_src.variables import DISTURBANCE_NAMES, INPUT_NAMES, STATE_NAMES  # the one table
 
-SOURCE_FILES = ("model.c", "fmi2Functions.c")
-HEADER_FILES = ("model.h",)
+HEADER_FILES = ("model.h",)  # hand-written; variables.h/.c and the XML are generated
 MODEL_IDENTIFIER = "Quadrotor"
+FMI_VERSIONS = (2, 3)
+DEFAULT_FMI_VERSION = 2
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC", "-fvisibility=hidden")
-INPUT_NAMES = ("omega1", "omega2", "omega3", "omega4")
-DISTURBANCE_NAMES = ("F_ext_x", "F_ext_y", "F_ext_z", "tau_ext_phi", "tau_ext_theta", "tau_ext_psi")
 
 
 class FMUBuildError(RuntimeError):
@@ -45,98 +46,135 @@ def source_dir() -> Path:
 
 
 def fmi_headers_dir() -> Path:
-    """FMI 2.0 headers shipped by the installed fmpy (fmpy/c-code)."""
+    """FMI 2.0 and 3.0 headers shipped by the installed fmpy (fmpy/c-code)."""
     import fmpy
 
     d = Path(fmpy.__file__).parent / "c-code"
-    if not (d / "fmi2Functions.h").is_file():
-        raise FMUBuildError(f"fmpy at {d.parent} ships no FMI 2.0 headers in c-code/")
+    if not ((d / "fmi2Functions.h").is_file() and (d / "fmi3Functions.h").is_file()):
+        raise FMUBuildError(f"fmpy at {d.parent} ships no FMI 2.0 / 3.0 headers in c-code/")
     return d
 
 
-def sources_digest() -> str:
-    """Hash of the sources and build flags: names the cached FMU, so edits force a rebuild."""
+def _hand_written(fmi_version: int) -> tuple[str, ...]:
+    """The C files of fmu_src/ in the FMU of this version (the rest is generated)."""
+    return (*(f for f in generate.sources(fmi_version) if f != "variables.c"), *HEADER_FILES)
+
+
+def sources_digest(fmi_version: int = DEFAULT_FMI_VERSION) -> str:
+    """Hash of the sources, the variable table, its generator and the build flags: names the
+    cached FMU, so edits force a rebuild."""
     h = hashlib.sha256()
     src = source_dir()
-    for name in (*SOURCE_FILES, *HEADER_FILES, "modelDescription.xml"):
+    for name in (*_hand_written(fmi_version), "variables.py", "generate.py"):
         h.update(name.encode())
         h.update((src / name).read_bytes())
     h.update(" ".join(CFLAGS).encode())
+    h.update(str(fmi_version).encode())
     return h.hexdigest()[:16]
 
 
-def platform_dir() -> str:
+def platform_dir(fmi_version: int = DEFAULT_FMI_VERSION) -> str:
+    """binaries/ folder of this platform: 'linux64' in FMI 2.0, 'x86_64-linux' in FMI 3.0."""
     import fmpy
 
-    return fmpy.platform
+    return fmpy.platform if fmi_version == 2 else fmpy.platform_tuple
 
 
-def build_fmu(output: str | os.PathLike, cc: str | None = None) -> Path:
-    """Compile the plant and write a co-simulation + model-exchange FMU with its sources."""
+def build_fmu(output: str | os.PathLike, cc: str | None = None, fmi_version: int = DEFAULT_FMI_VERSION) -> Path:
+    """Generate the variable files, compile the plant and write a co-simulation + model-exchange
+    FMU of FMI version 2 or 3 that carries its sources."""
+    if fmi_version not in FMI_VERSIONS:
+        raise ValueError(f"fmi_version = {fmi_version!r}: allowed {', '.join(map(str, FMI_VERSIONS))}")
     output = Path(output)
     src = source_dir()
     cc = cc or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise FMUBuildError("no C compiler found: install gcc or set CC")
     with tempfile.TemporaryDirectory() as tmp:
+        gen = generate.write(tmp, fmi_version)
         lib = Path(tmp) / f"{MODEL_IDENTIFIER}.so"
-        cmd = [cc, *CFLAGS, "-shared", "-I", str(src), "-I", str(fmi_headers_dir()),
-               *(str(src / f) for f in SOURCE_FILES), "-o", str(lib), "-lm"]
+        c_files = [gen["sources/variables.c"] if f == "variables.c" else src / f for f in generate.sources(fmi_version)]
+        cmd = [cc, *CFLAGS, "-shared", "-I", str(Path(tmp) / "sources"), "-I", str(src), "-I", str(fmi_headers_dir()),
+               *map(str, c_files), "-o", str(lib), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise FMUBuildError(f"compiling the plant failed:\n{' '.join(cmd)}\n{proc.stderr}")
         output.parent.mkdir(parents=True, exist_ok=True)
-        partial = output.with_name(output.name + ".part")
-        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
-            z.write(src / "modelDescription.xml", "modelDescription.xml")
-            z.write(lib, f"binaries/{platform_dir()}/{MODEL_IDENTIFIER}.so")
-            for f in (*SOURCE_FILES, *HEADER_FILES):
-                z.write(src / f, f"sources/{f}")
-        partial.replace(output)  # atomic: a concurrent reader never sees half an FMU
+        # a name no other process uses, in the target directory (same file system), then an
+        # atomic rename: a concurrent reader sees the old FMU or the new one, never half of one
+        fd, partial_name = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".part", dir=output.parent)
+        os.close(fd)
+        partial = Path(partial_name)
+        try:
+            with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+                for rel, path in gen.items():
+                    z.write(path, rel)
+                z.write(lib, f"binaries/{platform_dir(fmi_version)}/{MODEL_IDENTIFIER}.so")
+                for f in _hand_written(fmi_version):
+                    z.write(src / f, f"sources/{f}")
+            os.chmod(partial, 0o644)
+            os.replace(partial, output)
+        except BaseException:
+            partial.unlink(missing_ok=True)
+            raise
     return output
 
 
 def build_c_host(fmu_path: str | os.PathLike, workdir: str | os.PathLike) -> tuple[Path, Path, str]:
-    """Compile the small C importer (cosim/host/fmu_host.c: dlopen + FMI 2 calls, no Python)
-    and unpack the FMU next to it. Returns (executable, shared library, GUID)."""
+    """Compile the small C importer of the FMU's version (cosim/host/fmu_host.c for FMI 2.0,
+    fmu_host3.c for 3.0: dlopen + FMI calls, no Python) and unpack the FMU next to it.
+    Returns (executable, shared library, GUID or instantiation token)."""
     from fmpy import read_model_description
 
     workdir = Path(workdir)
+    md = read_model_description(str(fmu_path))
+    version = int(md.fmiVersion.split(".")[0])
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise FMUBuildError("no C compiler found: install gcc or set CC")
     with zipfile.ZipFile(fmu_path) as z:
         z.extractall(workdir)
-    exe = workdir / "fmu_host"
-    src = Path(__file__).parent / "host" / "fmu_host.c"
+    exe = workdir / ("fmu_host" if version == 2 else "fmu_host3")
+    src = Path(__file__).parent / "host" / f"{exe.name}.c"
+    # value references come from the FMU's own sources/variables.h
     cmd = [cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra", "-Werror",
-           "-I", str(fmi_headers_dir()), str(src), "-o", str(exe), "-ldl"]
+           "-I", str(fmi_headers_dir()), "-I", str(workdir / "sources"), str(src), "-o", str(exe), "-ldl", "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FMUBuildError(f"compiling the C host failed:\n{' '.join(cmd)}\n{proc.stderr}")
-    so = workdir / "binaries" / platform_dir() / f"{MODEL_IDENTIFIER}.so"
-    return exe, so, read_model_description(str(fmu_path)).guid
+    so = workdir / "binaries" / platform_dir(version) / f"{MODEL_IDENTIFIER}.so"
+    return exe, so, md.guid
 
 
 def cache_dir() -> Path:
     return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
 
 
-def default_fmu_path() -> Path:
+def default_fmu_path(fmi_version: int = DEFAULT_FMI_VERSION) -> Path:
     """Where the FMU for the installed sources lives once built (keyed by their hash)."""
-    return cache_dir() / f"{MODEL_IDENTIFIER}-{sources_digest()}.fmu"
+    tag = "" if fmi_version == 2 else f"fmi{fmi_version}-"
+    return cache_dir() / f"{MODEL_IDENTIFIER}-{tag}{sources_digest(fmi_version)}.fmu"
 
 
-def ensure_fmu(path: str | os.PathLike | None = None) -> Path:
+def ensure_fmu(path: str | os.PathLike | None = None, fmi_version: int = DEFAULT_FMI_VERSION) -> Path:
     """The given FMU, or the cached build of the installed sources, built on first use."""
     if path is not None:
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(f"FMU not found: {p}")
         return p
-    p = default_fmu_path()
-    if not p.is_file():
-        build_fmu(p)
+    p = default_fmu_path(fmi_version)
+    if p.is_file():
+        return p
+    p.parent.mkdir(parents=True, exist_ok=True)
+    # one builder at a time per cache entry; the others wait, then find the finished FMU
+    with open(p.with_name(p.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not p.is_file():
+                build_fmu(p, fmi_version=fmi_version)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
     return p
 
 
@@ -172,8 +210,9 @@ class LogRecord:
 
 
 class Plant:
-    """The FMU as a co-simulation slave, with the per-step calls made through preallocated
-    ctypes arrays (fmpy's convenience calls cost about twice as much per step).
+    """The FMU (FMI 2.0 or 3.0, read from its modelDescription) as a co-simulation slave, with
+    the per-step calls made through preallocated ctypes arrays (fmpy's convenience calls cost
+    about twice as much per step). Both versions behind one interface.
 
     Messages the FMU logs are kept in ``log``; an error status raises ``PlantError`` with
     the FMU's last message."""
@@ -185,6 +224,9 @@ class Plant:
 
         self.path = Path(path)
         self.md = read_model_description(str(self.path))
+        self.fmi_version = int(self.md.fmiVersion.split(".")[0])
+        if self.fmi_version not in FMI_VERSIONS:
+            raise PlantError(f"{self.path}: FMI version {self.md.fmiVersion} (supported: 2.0, 3.0)")
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.variables = {v.name: v for v in self.md.modelVariables}
         self.log: list[LogRecord] = []
@@ -198,40 +240,16 @@ class Plant:
     def _open(self, parameters, initial_state, start_time: float, instance_name: str) -> None:
         """Extract, load, instantiate and initialise (parameters, initial state) the FMU."""
         from fmpy import extract
-        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
-        from fmpy.fmi2 import calloc, free
 
         with held():  # the folder exists only once self._unzipdir names it
             self._unzipdir = tempfile.mkdtemp(prefix="quadmpc-fmu-")
         extract(str(self.path), unzipdir=self._unzipdir)
-
-        def _logger(env, instance, status, category, message):
-            self.log.append(LogRecord(int(status), (category or b"").decode(errors="replace"),
-                                      (message or b"").decode(errors="replace")))
-
-        self._callbacks = fmi2CallbackFunctions()
-        self._callbacks.logger = fmi2CallbackLoggerTYPE(_logger)
-        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzipdir,
-                                modelIdentifier=self.md.coSimulation.modelIdentifier,
-                                instanceName=instance_name)
         try:
-            self._slave.instantiate(callbacks=self._callbacks)
+            self._instantiate(instance_name)
         except Exception as exc:
             raise PlantError(f"cannot instantiate {self.path}: {exc}; {self.last_message()}") from None
         self._c = self._slave.component
-        dll = self._slave.dll
-        self._setReal = dll["fmi2SetReal"]
-        self._getReal = dll["fmi2GetReal"]
-        self._doStep = dll["fmi2DoStep"]
-        vrp, dp = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double)
-        self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
-        self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
-        self._doStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
-        for f in (self._setReal, self._getReal, self._doStep):
-            f.restype = ctypes.c_int
+        dp = ctypes.POINTER(ctypes.c_double)
         self._vr_u = (ctypes.c_uint * 4)(*[self.vr[n] for n in INPUT_NAMES])
         self._vr_d = (ctypes.c_uint * 6)(*[self.vr[n] for n in DISTURBANCE_NAMES])
         self._vr_x = (ctypes.c_uint * 12)(*[self.vr[n] for n in STATE_NAMES])
@@ -242,7 +260,8 @@ class Plant:
         self._d_p = self._dist.ctypes.data_as(dp)
         self._x_p = self._x.ctypes.data_as(dp)
         self.time = start_time
-        self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
+        if self.fmi_version == 2:
+            self._check(self._setup_experiment(start_time), "fmi2SetupExperiment")
         if parameters:
             self.set_real(dict(parameters))
         if initial_state is not None:
@@ -254,8 +273,83 @@ class Plant:
                     raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
                                      f"got shape {x0.shape}")
                 self.set_real(dict(zip(STATE_NAMES, x0)))
-        self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
-        self._check(self._call("fmi2ExitInitializationMode"), "fmi2ExitInitializationMode")
+        if self.fmi_version == 2:
+            self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
+        else:
+            f = self._slave.dll["fmi3EnterInitializationMode"]
+            f.argtypes = [ctypes.c_void_p, ctypes.c_bool, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
+                          ctypes.c_double]
+            f.restype = ctypes.c_int
+            self._check(f(self._c, False, 0.0, start_time, False, 0.0), "fmi3EnterInitializationMode")
+        exit_init = f"fmi{self.fmi_version}ExitInitializationMode"
+        self._check(self._call(exit_init), exit_init)
+
+    def _instantiate(self, instance_name: str) -> None:
+        """Load the library, instantiate, and bind the per-step calls of this FMI version."""
+        vrp, dp = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double)
+        ident = self.md.coSimulation.modelIdentifier
+        if self.fmi_version == 2:
+            from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+            from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+            from fmpy.fmi2 import calloc, free
+
+            def _logger(env, instance, status, category, message):
+                self._record(status, category, message)
+
+            self._callbacks = fmi2CallbackFunctions()
+            self._callbacks.logger = fmi2CallbackLoggerTYPE(_logger)
+            self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
+                                    instanceName=instance_name)
+            self._slave.instantiate(callbacks=self._callbacks)
+            dll = self._slave.dll
+            self._setReal, self._getReal, self._doStep = dll["fmi2SetReal"], dll["fmi2GetReal"], dll["fmi2DoStep"]
+            self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
+            self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
+            self._doStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+        else:
+            from fmpy.fmi3 import FMU3Slave
+
+            def _log3(env, status, category, message):
+                self._record(status, category, message)
+
+            self._slave = FMU3Slave(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
+                                    instanceName=instance_name)
+            self._slave.instantiate(logMessage=_log3)
+            dll = self._slave.dll
+            self._setReal, self._getReal, self._doStep = (dll["fmi3SetFloat64"], dll["fmi3GetFloat64"],
+                                                          dll["fmi3DoStep"])
+            self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp, ctypes.c_size_t]
+            self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp, ctypes.c_size_t]
+            bp = ctypes.POINTER(ctypes.c_bool)
+            self._doStep.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool, bp, bp, bp, dp]
+            self._flags = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool())
+            self._last_time = ctypes.c_double()
+        for f in (self._setReal, self._getReal, self._doStep):
+            f.restype = ctypes.c_int
+        self._n_set, self._n_get, self._n_step = (f.__name__ for f in (self._setReal, self._getReal, self._doStep))
+
+    def _record(self, status, category, message) -> None:
+        self.log.append(LogRecord(int(status), (category or b"").decode(errors="replace"),
+                                  (message or b"").decode(errors="replace")))
+
+    def _set(self, vrs, n: int, values) -> int:
+        if self.fmi_version == 2:
+            return self._setReal(self._c, vrs, n, values)
+        return self._setReal(self._c, vrs, n, values, n)
+
+    def _get(self, vrs, n: int, values) -> int:
+        if self.fmi_version == 2:
+            return self._getReal(self._c, vrs, n, values)
+        return self._getReal(self._c, vrs, n, values, n)
+
+    def _step(self, t: float, h: float) -> int:
+        if self.fmi_version == 2:
+            return self._doStep(self._c, t, h, 1)
+        e, term, early = self._flags
+        return self._doStep(self._c, t, h, True, ctypes.byref(e), ctypes.byref(term), ctypes.byref(early),
+                            ctypes.byref(self._last_time))
 
     def _setup_experiment(self, start_time: float) -> int:
         f = self._slave.dll["fmi2SetupExperiment"]
@@ -286,14 +380,14 @@ class Plant:
         n = len(values)
         vrs = (ctypes.c_uint * n)(*[self.vr[k] for k in values])
         vals = (ctypes.c_double * n)(*[float(v) for v in values.values()])
-        self._check(self._setReal(self._c, vrs, n, vals), "fmi2SetReal")
+        self._check(self._set(vrs, n, vals), self._n_set)
 
     def get_real(self, names: Iterable[str]) -> np.ndarray:
         names = list(names)
         n = len(names)
         vrs = (ctypes.c_uint * n)(*[self.vr[k] for k in names])
         vals = (ctypes.c_double * n)()
-        self._check(self._getReal(self._c, vrs, n, vals), "fmi2GetReal")
+        self._check(self._get(vrs, n, vals), self._n_get)
         return np.array(vals[:])
 
     def parameters(self) -> dict[str, float]:
@@ -302,12 +396,12 @@ class Plant:
 
     def state(self) -> np.ndarray:
         """The 12 states in the paper's order (a view refreshed by each call)."""
-        self._check(self._getReal(self._c, self._vr_x, 12, self._x_p), "fmi2GetReal")
+        self._check(self._get(self._vr_x, 12, self._x_p), self._n_get)
         return self._x
 
     def set_disturbance(self, d: np.ndarray) -> None:
         self._dist[:] = d
-        self._check(self._setReal(self._c, self._vr_d, 6, self._d_p), "fmi2SetReal")
+        self._check(self._set(self._vr_d, 6, self._d_p), self._n_set)
 
     def step(self, u: np.ndarray, h: float) -> None:
         """Hold the rotor commands u over [t, t + h] and advance the plant."""
@@ -318,8 +412,8 @@ class Plant:
         stepping to absolute points keeps the time base free of accumulated rounding, and is
         what fmpy's own master does, so both give the FMU the very same step sizes)."""
         self._u[:] = u
-        self._check(self._setReal(self._c, self._vr_u, 4, self._u_p), "fmi2SetReal")
-        self._check(self._doStep(self._c, self.time, t_next - self.time, 1), "fmi2DoStep")
+        self._check(self._set(self._vr_u, 4, self._u_p), self._n_set)
+        self._check(self._step(self.time, t_next - self.time), self._n_step)
         self.time = t_next
 
     def close(self) -> None:
@@ -331,7 +425,7 @@ class Plant:
             if self._slave is not None:
                 try:
                     if self._c:
-                        self._slave.fmi2FreeInstance(self._c)
+                        getattr(self._slave, f"fmi{self.fmi_version}FreeInstance")(self._c)
                 finally:
                     self._slave.freeLibrary()
         finally:
