@@ -23,13 +23,14 @@ from controller.model import STATE_NAMES
 from controller.solvers.base import BIG
 from cosim.fmu import FMUBuildError, cache_dir, fmi_headers_dir, platform_dir
 from cosim.scenario import Scenario
+from fmu_src.variables import INPUT_NAMES, STATE_UNITS
 
 MODEL_IDENTIFIER = "QuadMPC"
 SOURCE_FILES = ("qp.c", "controller.c", "fmi2Functions.c")
 HEADER_FILES = ("qp.h", "controller.h")
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC")
 REFERENCE_NAMES = ("x_ref", "y_ref", "z_ref", "psi_ref")
-COMMAND_NAMES = ("omega1", "omega2", "omega3", "omega4")   # the plant's input names
+COMMAND_NAMES = INPUT_NAMES   # the controller's outputs carry the plant's input names
 MAX_ITER = 1000
 TOL_PRIMAL = 1e-11     # allowed violation of a unit-scaled row
 
@@ -278,10 +279,7 @@ def variables(mpc: MPC, data: ControllerData, settings: ExportSettings) -> list[
                           "the offset-free loop the time update would use the delayed command")
     ref0 = sc.reference_array(np.zeros(1))[0]
     v: list[Variable] = []
-    units = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad"}
-    for i, name in enumerate(STATE_NAMES):
-        base = name.replace("_dot", "")
-        unit = units[base] + ("/s" if name.endswith("_dot") else "")
+    for i, (name, unit) in enumerate(zip(STATE_NAMES, STATE_UNITS)):
         v.append(Variable(name, i, "Real", "input", "continuous", f"measured plant state {name}",
                           float(data.x_eq[i]), unit=unit))
     for i, name in enumerate(REFERENCE_NAMES):
