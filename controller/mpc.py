@@ -15,6 +15,7 @@ from controller.solvers import SOLVERS, make_solver
 
 REGULATED = (0, 2, 4, 10)   # x, y, z, psi: C_r (13 printed columns, erratum: 12 states)
 CONSTRAINED = (6, 8)        # phi, theta: C_c
+N_PLANT = 12               # the quadrotor's states; an augmented model appends its disturbances
 MAX_HORIZON = 1000          # refused above: O(N^2) memory (N = 1000 parametrized: 0.8 GB, 4.5 s to build)
 MAX_HORIZON_FULL = 400      # full MPC: the dense solver setup grows as N^3 (DAQP: ~5 s at N = 400)
 MAX_WEIGHT = 1e8            # Q_y, Q_u entries
@@ -59,6 +60,7 @@ class MPCConfig:
     soft_constraints: bool = True
     slack_weight: float = 1e7
     remove_redundant_rows: bool = True   # drop implied constant rows (same solution, faster solves)
+    terminal_cost: bool = False          # beyond the paper: LQR cost-to-go on x(k+N) (`terminal_weight`)
 
     def validated(self) -> "MPCConfig":
         """self, after checking every field; ValueError names the field and the allowed range."""
@@ -116,12 +118,47 @@ class MPCConfig:
             bad("solver", self.solver, f"one of {', '.join(SOLVERS)}")
         if not isinstance(self.solver_options, dict) or not all(isinstance(k, str) for k in self.solver_options):
             bad("solver_options", self.solver_options, "a dict of the back-end's settings by name")
-        for name in ("soft_constraints", "remove_redundant_rows"):
+        for name in ("soft_constraints", "remove_redundant_rows", "terminal_cost"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 bad(name, getattr(self, name), "True or False")
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
         return self
+
+
+def terminal_weight(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, Q_y: np.ndarray, Q_u: np.ndarray,
+                    n_plant: int = N_PLANT) -> np.ndarray:
+    """P_N (n x n): the infinite-horizon LQR cost-to-go beyond step N of the first n_plant (plant)
+    states, P - C_r' Q_y C_r with P the DARE solution for the stage cost y' Q_y y + v' Q_u v
+    (the QP already pays y(k+N)). Beyond the paper: it makes short horizons stable."""
+    from scipy.linalg import solve_discrete_are
+
+    n, k = A.shape[0], n_plant
+    Cp = C_r[:, :k]
+    Q = Cp.T @ Q_y @ Cp
+    P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
+    P_N = np.zeros((n, n))
+    P_N[:k, :k] = 0.5 * ((P - Q) + (P - Q).T)
+    return P_N
+
+
+def state_target(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, u_target: np.ndarray,
+                 n_plant: int = N_PLANT) -> np.ndarray:
+    """X (n x n) with x_s - x_eq = X @ dxi: the plant states of the steady state that the input
+    target u_s - u_eq = u_target @ dxi holds under the constant disturbances (the states beyond
+    n_plant), with the regulated outputs at their reference: (A - I) x_s + A_d d + B u_s = 0."""
+    n, k = A.shape[0], n_plant
+    D = np.zeros((n - k, n))
+    D[:, k:] = np.eye(n - k)                           # the disturbances stay as they are
+    lhs = np.vstack([A[:k, :k] - np.eye(k), C_r[:, :k]])
+    rhs = np.vstack([-(A[:k, k:] @ D + B[:k] @ u_target), np.zeros((C_r.shape[0], n))])
+    X_p, *_ = np.linalg.lstsq(lhs, rhs, rcond=None)
+    if not np.allclose(lhs @ X_p, rhs, atol=1e-8):
+        raise ValueError("state_target: the input target holds no steady state of the model")
+    X = np.zeros((n, n))
+    X[:k] = X_p
+    X[k:] = D                                          # x_N's disturbances equal d: no terminal error
+    return X
 
 
 def _check_hessian(H: np.ndarray, cfg: MPCConfig) -> None:
@@ -182,11 +219,16 @@ class MPC:
         lim = np.radians(cfg.angle_limit_deg - cfg.angle_backoff_deg)
         self.C_r, self.C_c = selection(REGULATED, n), selection(CONSTRAINED, n)
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
+        Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
+        P_N = x_tgt = None
+        if cfg.terminal_cost:
+            P_N = terminal_weight(lin.A, lin.B, self.C_r, Q_y, Q_u)
+            x_tgt = None if u_target is None else state_target(lin.A, lin.B, self.C_r, u_target)
         qp = build_qp(
-            lin.A, lin.B, lin.x_eq, lin.u_eq, N, _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u),
+            lin.A, lin.B, lin.x_eq, lin.u_eq, N, Q_y, Q_u,
             self.C_r, self.C_c, np.full(2, -lim), np.full(2, lim), np.full(m, cfg.u_min), np.full(m, u_max),
             np.full(m, self.delta_min), np.full(m, self.delta_max), P=self.P, soft=cfg.soft_constraints,
-            slack_linear=cfg.slack_weight, u_target=u_target)
+            slack_linear=cfg.slack_weight, u_target=u_target, P_N=P_N, x_target=x_tgt)
         _check_hessian(qp.H, cfg)
         self.qp: QPData = reduce_rows(qp) if cfg.remove_redundant_rows else qp
         self.solver = make_solver(cfg.solver, **cfg.solver_options)

@@ -63,7 +63,8 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
              y_c_min: np.ndarray, y_c_max: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
              delta_min: np.ndarray, delta_max: np.ndarray, P: np.ndarray | None = None,
              soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2,
-             u_target: np.ndarray | None = None) -> QPData:
+             u_target: np.ndarray | None = None, P_N: np.ndarray | None = None,
+             x_target: np.ndarray | None = None) -> QPData:
     """Assemble the constant matrices of the condensed QP (full when P is None).
 
     `u_target` (m x n), optional: the offset-free input target u_s - u_eq = u_target @ dxi of a
@@ -71,7 +72,11 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     parametrized QP's exponentials then shape the deviation from u_s, v = P p + 1 (x) u_s (eq. 22
     with u_s for u_eq: the modes decay to the target, not to hover), and the caller adds u_s to
     the first move (controller.offset_free.LoopController). Fd and G gain the columns of d; H
-    and A are unchanged."""
+    and A are unchanged.
+
+    `P_N` (n x n), optional: a terminal cost (x(k+N) - x_s)' P_N (x(k+N) - x_s) on the last
+    predicted state (beyond the paper, which has none), x_s - x_eq = C_r'(y_ref(k+N) - C_r x_eq)
+    + x_target @ dxi the steady state at the last reference (x_target: its disturbance part)."""
     n, m = B.shape
     n_r, n_c = C_r.shape[0], C_c.shape[0]
     Nm = N * m
@@ -97,6 +102,14 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
         # sum_i (v_i - u_s)' Q_u (v_i - u_s): the eq. 10 input term moved to the target u_s
         u_target = np.asarray(u_target, float)
         F[:, :n] -= 2.0 * np.tile(Q_u @ u_target, (N, 1))
+    if P_N is not None:
+        # beyond the paper: e_N = (Phi_N - X) dxi + Psi_N v - C_r'(r_N - y_eq), cost e_N' P_N e_N
+        Psi_N, Phi_N = Psi3[-1], Phi3[-1]
+        PPsi = P_N @ Psi_N
+        H += 2.0 * (Psi_N.T @ PPsi)
+        Phi_e = Phi_N if x_target is None else Phi_N - x_target
+        F[:, :n] += 2.0 * (PPsi.T @ Phi_e)
+        F[:, n + (N - 1) * n_r:] -= 2.0 * (PPsi.T @ C_r.T)
     # eq. 13 (F3) vanishes: the input reference is u_eq (erratum of eq. 7) and v = u - u_eq.
     y_eq = np.tile(C_r @ x_eq, N)
     f_const = -(F[:, n:] @ y_eq)   # F2 (y_ref - y_eq) = F2 y_ref - F2 y_eq

@@ -187,7 +187,7 @@ _CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": boo
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
 _CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
                "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
-               "soft_constraints": bool, "slack_weight": float}
+               "soft_constraints": bool, "slack_weight": float, "terminal_cost": bool}
 _BASIS = {"n_e": (int, list), "alpha": (float, list), "beta": float}
 
 
@@ -401,6 +401,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
 
     common = ctl_fields({k: v for k, v in ctl.items()
                          if k not in ("parametrization", "full", "parametrized", *_CONTROLLER_LOOP)}, "controller")
+    # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
+    # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
+    common.setdefault("terminal_cost", est_kind == "kalman")
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
     vi_common = c.typed(ctl.get("virtual_input", est_kind == "kalman"), bool, "controller.virtual_input")
