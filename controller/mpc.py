@@ -61,6 +61,7 @@ class MPCConfig:
     slack_weight: float = 1e7
     remove_redundant_rows: bool = True   # drop implied constant rows (same solution, faster solves)
     terminal_cost: bool = False          # beyond the paper: LQR cost-to-go on x(k+N) (`terminal_weight`)
+    torque_uncertainty: float = 0.0      # beyond the paper: relative torque-per-input error (`angle_margin`)
 
     def validated(self) -> "MPCConfig":
         """self, after checking every field; ValueError names the field and the allowed range."""
@@ -103,6 +104,8 @@ class MPCConfig:
         number("angle_limit_deg", self.angle_limit_deg, "in (0, 85) degrees", lambda v: 0 < v < 85)
         number("angle_backoff_deg", self.angle_backoff_deg, f"in [0, angle_limit_deg = {self.angle_limit_deg})",
                lambda v: 0 <= v < self.angle_limit_deg)
+        number("torque_uncertainty", self.torque_uncertainty, "a fraction in [0, 1) of the torque per unit input "
+               "the plant may lack (inertia or rotor error)", lambda v: 0 <= v < 1)
         number("u_min", self.u_min, ">= 0 rad/s (rotors cannot reverse)", lambda v: v >= 0)
         if self.u_max is not None:
             number("u_max", self.u_max, f"a finite speed > u_min = {self.u_min} rad/s", lambda v: v > self.u_min)
@@ -161,6 +164,20 @@ def state_target(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, u_target: np.nda
     return X
 
 
+def angle_margin(B: np.ndarray, C_c: np.ndarray, delta_min: float, delta_max: float, uncertainty: float) -> float:
+    """Tightening [rad] of the predicted angle bound for a plant whose torque per unit input may be
+    short by the fraction `uncertainty` (inertia larger than the model's, weaker rotors): that
+    fraction of the largest angle change one sample of rate-limited input moves can cause,
+    max over v in [delta_min, delta_max]^m of |C_c B v| -- the one-step prediction error of the
+    angle; the loop measures the angle every sample, so the error does not build up further.
+    Beyond the paper (its model is exact)."""
+    if uncertainty == 0:
+        return 0.0
+    CB = C_c @ B
+    reach = np.maximum(CB * delta_max, CB * delta_min).sum(axis=1)   # per constrained angle, both signs alike
+    return float(uncertainty * reach.max())
+
+
 def _check_hessian(H: np.ndarray, cfg: MPCConfig) -> None:
     """The built Hessian must be finite and positive definite (else no back-end can solve)."""
     try:
@@ -216,8 +233,13 @@ class MPC:
             raise ValueError(f"the hover command {lin.u_eq.min():.1f} rad/s must lie inside "
                              f"[u_min, u_max] = [{cfg.u_min}, {u_max}]")
         self.u_min, self.u_max = cfg.u_min, u_max
-        lim = np.radians(cfg.angle_limit_deg - cfg.angle_backoff_deg)
         self.C_r, self.C_c = selection(REGULATED, n), selection(CONSTRAINED, n)
+        self.angle_margin = angle_margin(lin.B, self.C_c, self.delta_min, self.delta_max, cfg.torque_uncertainty)
+        lim = np.radians(cfg.angle_limit_deg - cfg.angle_backoff_deg) - self.angle_margin
+        if lim <= 0:
+            raise ValueError(f"MPCConfig.torque_uncertainty = {cfg.torque_uncertainty!r} is invalid: its angle "
+                             f"margin {np.degrees(self.angle_margin):.3g} deg leaves no room inside angle_limit_deg "
+                             f"- angle_backoff_deg = {cfg.angle_limit_deg - cfg.angle_backoff_deg:g} deg")
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
         P_N = x_tgt = None

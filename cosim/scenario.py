@@ -183,11 +183,13 @@ class Scenario:
 
 _TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller", "estimator",
         "measurement", "loss_of_control"}
+DEFAULT_TORQUE_UNCERTAINTY = 0.1   # [controller] torque_uncertainty of new scenarios (see parse_scenario)
 _CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": bool}   # the loop around the MPC
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
 _CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
                "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
-               "soft_constraints": bool, "slack_weight": float, "terminal_cost": bool}
+               "soft_constraints": bool, "slack_weight": float, "terminal_cost": bool,
+               "torque_uncertainty": float}
 _BASIS = {"n_e": (int, list), "alpha": (float, list), "beta": float}
 
 
@@ -404,6 +406,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
     common.setdefault("terminal_cost", est_kind == "kalman")
+    # and the angle margin for a plant with up to 10 % less torque per input than the model
+    # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.146 -> 4.980 deg)
+    common.setdefault("torque_uncertainty", DEFAULT_TORQUE_UNCERTAINTY if est_kind == "kalman" else 0.0)
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
     vi_common = c.typed(ctl.get("virtual_input", est_kind == "kalman"), bool, "controller.virtual_input")
