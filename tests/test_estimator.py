@@ -256,7 +256,7 @@ def _write(tmp_path, name, body):
 def test_psi_reference_across_pi_turns_the_short_way(fmu_path, tmp_path):
     f = _write(tmp_path, "wrap", """
         [scenario]
-        duration = 6.0
+        duration = 10.0
         [initial_state]
         psi = 3.1
         [reference.psi]
@@ -267,7 +267,9 @@ def test_psi_reference_across_pi_turns_the_short_way(fmu_path, tmp_path):
     turned = np.abs(r.x[:, 10] - 3.1).max()
     print(f"psi reference 3.1 -> -3.1 rad: the vehicle turned {turned:.3f} rad")
     assert r.completed and turned <= 0.2, turned
-    assert abs(wrap_angle(r.x[-1, 10] + 3.1)) < 0.01   # ends at -3.1 rad, the same heading as 3.18
+    # ends at -3.1 rad, the same heading as 3.18 (settled: 0.0025 rad at 10 s; without the terminal
+    # cost the yaw swings through the target, 0.009 rad at 6 s, 0.021 at 8 s, 0.013 at 10 s)
+    assert abs(wrap_angle(r.x[-1, 10] + 3.1)) < 0.01
 
 
 def test_paper_scenario_has_no_estimator_and_no_back_off(paper_runs, model):
