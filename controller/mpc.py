@@ -43,7 +43,10 @@ class MPCConfig:
 
     Limits left as None come from the plant parameters: u_max = omega_max, the rate limits
     from `rotor_rate_limits`. `angle_backoff_deg` tightens the predicted angle bound inside
-    the controller (the plant still has to keep the true bound)."""
+    the controller (the plant still has to keep the true bound). Beyond the paper, both off by
+    default: `terminal_cost` adds the LQR cost-to-go on the last predicted state (`terminal_weight`),
+    `torque_uncertainty` tightens the angle bound for a plant with less torque per input
+    (`angle_margin`)."""
 
     horizon: int = 50
     Q_y: Sequence[float] = (50.0, 50.0, 100.0, 100.0)

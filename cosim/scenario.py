@@ -184,6 +184,7 @@ class Scenario:
 _TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller", "estimator",
         "measurement", "loss_of_control"}
 DEFAULT_TORQUE_UNCERTAINTY = 0.1   # [controller] torque_uncertainty of new scenarios (see parse_scenario)
+KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
 _CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": bool}   # the loop around the MPC
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
 _CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
@@ -409,6 +410,11 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     # and the angle margin for a plant with up to 10 % less torque per input than the model
     # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.146 -> 4.980 deg)
     common.setdefault("torque_uncertainty", DEFAULT_TORQUE_UNCERTAINTY if est_kind == "kalman" else 0.0)
+    if est_kind == "kalman":
+        # the terminal cost's multipliers are larger: the exact angle penalty needs a larger weight
+        # (measured on 200 random flights: with 1e7 one full-MPC flight traded its angle bound for
+        # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg)
+        common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
     vi_common = c.typed(ctl.get("virtual_input", est_kind == "kalman"), bool, "controller.virtual_input")

@@ -149,7 +149,39 @@ def test_scenario_defaults_and_keys(tmp_path):
         assert not paper.mpc_config(kind).terminal_cost and paper.mpc_config(kind).torque_uncertainty == 0.0
         assert new.mpc_config(kind).terminal_cost and new.mpc_config(kind).torque_uncertainty == 0.1
         assert new.virtual_input[kind]                  # no per-scenario switch any more
+        assert paper.mpc_config(kind).slack_weight == 1e7 and new.mpc_config(kind).slack_weight == 1e9
     f = tmp_path / "bad.toml"
     f.write_text("[scenario]\nduration = 2.0\n[controller]\nterminal_cost = 1\n")
     with pytest.raises(ScenarioError, match="controller.terminal_cost"):
         load_scenario(f)
+
+
+FLIGHT_181 = {   # random flight 181 of `quadmpc robustness` (seed 1), full precision
+    "scenario": {"name": "random_181", "duration": 20.0, "tau_s": 0.05},
+    "plant": {"m": 0.49174806980595154, "Ixx": 0.003454947296087255, "Iyy": 0.002782802055658765,
+              "Izz": 0.008957792804518827},
+    "disturbance": [{"kind": k, "axis": a, "shape": "step", "start": 1.6146752326298253, "amplitude": v}
+                    for k, a, v in (("force", "x", -0.1455699525229907), ("force", "y", 0.17635302779884893),
+                                    ("force", "z", -0.4844839564044874), ("torque", "phi", -0.009302869002607614),
+                                    ("torque", "theta", -0.0029465147989774752),
+                                    ("torque", "psi", 0.0032343474680735524))],
+    "reference": {"x": {"initial": 0.0, "steps": [[2.1095618532258618, -10.294157663626123]]},
+                  "y": {"initial": 0.0, "steps": [[2.1095618532258618, 15.980834360686423]]},
+                  "z": {"initial": 10.0, "steps": [[2.1095618532258618, -5.30015711898991]]},
+                  "psi": {"initial": 0.0, "steps": [[2.1095618532258618, -0.9090325738781306]]}},
+}
+
+
+def test_angle_penalty_outweighs_the_terminal_cost(fmu_path):
+    """A 19 m trip at the angle limit with -27 % pitch inertia: with the paper's slack weight 1e7
+    the full MPC traded its angle bound for the cost-to-go of the remaining 13 m error and tilted
+    to 20.9 deg (measured; chaotic: rounding the flight's numbers to 6 digits gave 5.21 deg); the
+    default of new scenarios, 1e9, keeps the L-infinity penalty exact (5.18 deg measured)."""
+    from cosim.scenario import parse_scenario
+
+    sc = parse_scenario(FLIGHT_181, "flight 181")
+    assert sc.mpc_config("full").slack_weight == 1e9
+    r = run_scenario(fmu_path, sc, "full")
+    peak = np.degrees(np.abs(r.x[:, [6, 8]])).max()
+    print(f"flight 181, full MPC: max angle {peak:.3f} deg, largest slack {np.degrees(r.slack.max()):.3f} deg")
+    assert r.completed and peak < 5.5 and np.degrees(r.slack.max()) < 1.0
