@@ -36,13 +36,17 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
                      ) -> ControllerSetup:
     """The 'full' or 'parametrized' MPC of `scenario`: the FMU's parameters with the scenario's
     [model] overrides (a mismatch against [plant] is one line of the scenario), linearised at
-    hover and discretised at tau_s; offset-free, it predicts with the six estimated constant
+    hover (by CasADi, or with [model] source = "fmu" by the FMU's directional derivatives) and
+    discretised at tau_s; offset-free, it predicts with the six estimated constant
     disturbances and pays for the input away from their steady-state target."""
     if kind not in CONTROLLERS:
         raise ValueError(f"controller = {kind!r}: allowed {', '.join(CONTROLLERS)}")
     config = scenario.mpc_config(kind, solver)
     model = QuadrotorModel.from_fmu(fmu_path, scenario.model)
-    lin = model.discretize(scenario.tau_s)
+    if scenario.model_source == "fmu":  # linearised by the FMU's own directional derivatives
+        lin = LinearModel.from_fmu(fmu_path, scenario.tau_s, parameters=scenario.model)
+    else:
+        lin = model.discretize(scenario.tau_s)
     virtual = scenario.virtual_input[kind]
     omega_h = float(lin.u_eq[0]) if virtual else None
     if virtual:   # the same rotor limits, expressed on nu (controller.offset_free.to_virtual)
@@ -76,3 +80,33 @@ def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: st
     with Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
         return MasterAlgorithm(plant, setup.controller, scenario, name=kind, estimator=setup.estimator,
                                progress=progress).run()
+
+
+def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: str | Path | None = None,
+                     kind: str = "parametrized", progress: Callable[[int, int], None] | None = None):
+    """Fly `scenario` with the controller FMU in the loop (plant FMU <-> controller FMU): the
+    given FMU, or the `kind` MPC of the scenario exported into the cache on first use."""
+    from cosim.controller_fmu import ControllerFMU
+    from cosim.export import cached_controller_fmu
+    from cosim.fmu import Plant
+    from cosim.master import MasterAlgorithm
+
+    setup = build_controller(scenario, kind, fmu_path)
+    path = Path(controller_fmu) if controller_fmu else cached_controller_fmu(scenario, kind, fmu_path, setup)
+    with ControllerFMU(path, setup.mpc, scenario.tau_s) as ctrl, \
+            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+        return MasterAlgorithm(plant, ctrl, scenario, name="fmu", progress=progress).run()
+
+
+def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scenario, kind: str = "parametrized"):
+    """Our master on the exported SSP system's coupling (both FMUs stepped in parallel, each
+    command applied from the next sample on): the run libcosim's must reproduce."""
+    from cosim.controller_fmu import ControllerFMU, JacobiCoupling
+    from cosim.fmu import Plant
+    from cosim.master import MasterAlgorithm
+
+    setup = build_controller(scenario, kind, fmu_path)
+    with ControllerFMU(controller_fmu, setup.mpc, scenario.tau_s) as ctrl, \
+            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+        return MasterAlgorithm(plant, JacobiCoupling(ctrl, setup.lin.u_eq), scenario, name="system",
+                               progress=None).run()

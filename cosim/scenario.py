@@ -15,14 +15,17 @@ import numpy as np
 
 from controller import ExponentialBasis, MPCConfig
 from controller.model import STATE_NAMES, QuadrotorParameters
+from fmu_src.variables import PARAMETER_NAMES as FMU_PARAMETERS
+from fmu_src.variables import POSITIVE_PARAMETERS
 
 CHANNELS = ("x", "y", "z", "psi")
 UNITS = {"x": "m", "y": "m", "z": "m", "psi": "rad"}
 FORCE_AXES = ("x", "y", "z")
 TORQUE_AXES = ("phi", "theta", "psi")
 PARAMETER_NAMES = tuple(QuadrotorParameters.__dataclass_fields__)
-PLANT_ONLY = ("tau_rotor", "max_step")  # FMU parameters the controller's model does not have
-STRICTLY_POSITIVE = ("m", "l", "b", "Ixx", "Iyy", "Izz", "omega_max", "max_step")
+MODEL_SOURCES = ("casadi", "fmu")  # where the controller's linear model comes from
+PLANT_ONLY = tuple(n for n in FMU_PARAMETERS if n not in PARAMETER_NAMES)  # the controller's model has not these
+STRICTLY_POSITIVE = POSITIVE_PARAMETERS  # from the FMU's variable table (g included: the FMU refuses g <= 0)
 TAU_S_MIN = 1e-4            # s: the shortest sampling time a scenario may ask for
 MAX_FILE_BYTES = 1 << 20    # a scenario file is a page of TOML, never megabytes
 MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
@@ -117,6 +120,7 @@ class Scenario:
     parametrized_overrides: dict
     preview: bool = False
     source: str = ""
+    model_source: str = "casadi"  # [model] source: the controller's model from "casadi" or the "fmu" itself
     raw: dict = field(default_factory=dict, repr=False)
     estimator_kind: str = "none"          # "kalman" | "none"
     estimator: dict = field(default_factory=dict)   # EstimatorConfig fields
@@ -308,17 +312,21 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         lim = 80.0 * math.pi / 180 if k in ("phi", "theta") else 1e4
         x0[STATE_NAMES.index(k)] = c.number(v, f"initial_state.{k}", -lim, lim)
 
-    def params(section: str, allowed) -> dict:
-        tab = c.table(data.get(section, {}), section)
+    def params(section: str, allowed, tab: dict | None = None) -> dict:
+        tab = c.table(data.get(section, {}) if tab is None else tab, section)
         c.keys(tab, allowed, section)
         out = {}
         for k, v in tab.items():
             lo_open = k in STRICTLY_POSITIVE
-            out[k] = c.number(v, f"{section}.{k}", 0.0 if k != "g" else -100.0, 1e6, lo_open=lo_open)
+            out[k] = c.number(v, f"{section}.{k}", 0.0, 1e6, lo_open=lo_open)
         return out
 
     plant = params("plant", (*PARAMETER_NAMES, *PLANT_ONLY))
-    model = params("model", PARAMETER_NAMES)
+    model_tab = dict(c.table(data.get("model", {}), "model"))
+    model_source = model_tab.pop("source", "casadi")
+    if model_source not in MODEL_SOURCES:
+        c.fail("model.source", f"= {model_source!r}: allowed {', '.join(MODEL_SOURCES)}")
+    model = params("model", PARAMETER_NAMES, model_tab)
 
     refs_tab = c.table(data.get("reference", {}), "reference")
     c.keys(refs_tab, CHANNELS, "reference")
@@ -437,9 +445,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
                  parametrization=basis, full_overrides=full_o, parametrized_overrides=par_o,
-                 preview=preview, source=source, raw=data, estimator_kind=est_kind, estimator=est_fields,
-                 offset_free=offset_free, yaw_frame=yaw, virtual_input=virtual, measurement_std=m_std, measurement_seed=seed,
-                 loss_of_control=lc)
+                 preview=preview, source=source, model_source=model_source, raw=data, estimator_kind=est_kind,
+                 estimator=est_fields, offset_free=offset_free, yaw_frame=yaw, virtual_input=virtual,
+                 measurement_std=m_std, measurement_seed=seed, loss_of_control=lc)
     horizon = max(s.mpc_config(kind).horizon for kind in ("full", "parametrized"))  # all fields checked
     if est_kind == "kalman":
         s.estimator_config()
@@ -464,7 +472,7 @@ def parameter_ranges(fmu_path: str | Path) -> dict[str, tuple[float, float, floa
 
     out = {}
     for v in read_model_description(str(fmu_path)).modelVariables:
-        if v.causality == "parameter" and v.type == "Real" and v.start is not None:
+        if v.causality == "parameter" and v.type in ("Real", "Float64") and v.start is not None:  # FMI 2.0, 3.0
             out[v.name] = (float(v.start), -math.inf if v.min is None else float(v.min),
                            math.inf if v.max is None else float(v.max))
     return out

@@ -1,0 +1,52 @@
+/* The parametrized MPC step of the controller FMU: forms F(k) and B_ineq(k) from the measured
+ * state and the reference, solves the QP (qp.c), applies the first move or, when the QP fails,
+ * the shifted previous plan. All matrices come from the generated ctrl_data.h. */
+#ifndef QUADMPC_CONTROLLER_H
+#define QUADMPC_CONTROLLER_H
+
+#include "ctrl_config.h"
+#include "qp.h"
+
+typedef struct {
+    double angle_limit_deg;            /* parameter: enters the angle rows' bounds only */
+    double u_prev[CTRL_NU];            /* u(k-1) of the rate constraints, in the MPC's input */
+    double u[CTRL_NU];                 /* u(k) from the QP, in the MPC's input */
+    double omega[CTRL_NU];             /* the rotor speed commands output [rad/s] */
+    double z[CTRL_NZ];                 /* last QP solution (the plan) */
+    double f[CTRL_NZ];
+    double g[CTRL_NX + CTRL_NU];       /* [xi - x_eq; u(k-1) - u_eq] */
+    double gval[CTRL_NGU];             /* G g for the distinct rows of G */
+    double lo0[CTRL_NROWS], hi0[CTRL_NROWS];   /* constant parts of the scaled bounds */
+    double lo[CTRL_NROWS], hi[CTRL_NROWS];
+    double xhat[CTRL_NX];              /* estimate, deviation from x_eq, inertial frame (CTRL_EST) */
+    int have_estimate;
+    int have_plan, shift;              /* steps since the plan was computed */
+    int status, iterations;            /* of the last step (QP_* codes, 0 before the first) */
+    double slack;                      /* largest angle slack used [rad] */
+    QPWork qp;
+} Controller;
+
+/* Back to hover: u(k-1) = u_eq, no plan, cold solver. */
+void ctrl_reset(Controller *c);
+/* Set the angle limit [deg]; returns 0, or -1 (out of range: message in msg). */
+int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len);
+/* The MPC's state (CTRL_NX, absolute) from the measurement y (CTRL_NY): y itself without an
+ * estimator; with one (CTRL_EST), the steady-state filter on the exported linear model. */
+void ctrl_estimate(Controller *c, const double *y, double *x);
+/* One MPC iteration from the state x (CTRL_NX) and the reference r (CTRL_NREF). */
+void ctrl_step(Controller *c, const double *x, const double *r);
+/* The controller as the loop runs it (controller.offset_free.LoopController when CTRL_LOOP):
+ * yaw frame, input target, virtual input around ctrl_step; sets omega. */
+void ctrl_loop_step(Controller *c, const double *x, const double *r);
+/* x(k+1) predicted by the discrete model (eq. 2) from x(k) and the command applied over
+ * [t_k, t_k+1) (the last output): what an engine that applies each output one sample later needs. */
+void ctrl_predict(const Controller *c, const double *x, double *x_next);
+/* The reference of the embedded scenario table at sample k (held at the ends). */
+const double *ctrl_reference_at(long k);
+/* The QP alone, for tests: f (nz), bounds of [z; A z] as build_qp gives them (unscaled). */
+int ctrl_solve_qp(Controller *c, const double *f, const double *lo, const double *hi, double *z, int *iters);
+/* The active rows of the last QP as indices into [z; A z] and their sides (+1 upper, -1 lower). */
+int ctrl_active_set(const Controller *c, int *rows, int *sides);
+unsigned long ctrl_sizeof(void);
+
+#endif
