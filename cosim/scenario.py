@@ -521,6 +521,32 @@ def check_physics(sc: Scenario, fmu_path: str | Path) -> None:
                               for b in ("u_min", "u_max") if b in own or b in sc.controller]
                     c.fail(", ".join(bounds) or key("m", "g", "b"), f"the hover speed sqrt(m g / (4 b)) = {w_h:.6g} rad/s is outside the "
                                                f"{kind} controller's [u_min, u_max] = [{cfg.u_min:g}, {u_max:g}] rad/s")
+                if cfg.torque_uncertainty > 0:
+                    _check_angle_margin(c, sc, kind, cfg, fmu_path, u_max)
+
+
+def _check_angle_margin(c: "_Checker", sc: Scenario, kind: str, cfg: MPCConfig, fmu_path, u_max: float) -> None:
+    """torque_uncertainty's angle margin (controller.mpc.angle_margin on the controller's own model
+    and rate limits, on nu when virtual) must leave room inside the angle limit."""
+    from controller import QuadrotorModel, rotor_rate_limits
+    from controller.mpc import CONSTRAINED, angle_margin
+    from controller.offset_free import virtual_limits
+    from controller.qp import selection
+
+    lin = QuadrotorModel.from_fmu(fmu_path, sc.model).discretize(sc.tau_s)
+    d_lo, d_hi = rotor_rate_limits(lin.params, lin.tau_s)
+    d_lo = d_lo if cfg.delta_min is None else cfg.delta_min
+    d_hi = d_hi if cfg.delta_max is None else cfg.delta_max
+    if sc.virtual_input[kind]:
+        _, _, d_lo, d_hi = virtual_limits(cfg.u_min, u_max, d_lo, d_hi, float(lin.u_eq[0]))
+    margin = math.degrees(angle_margin(lin.B, selection(CONSTRAINED, 12), d_lo, d_hi, cfg.torque_uncertainty))
+    room = cfg.angle_limit_deg - cfg.angle_backoff_deg
+    if margin >= room:
+        own = sc.full_overrides if kind == "full" else sc.parametrized_overrides
+        name = f"controller.{kind}.torque_uncertainty" if "torque_uncertainty" in own else "controller.torque_uncertainty"
+        c.fail(name, f"= {cfg.torque_uncertainty:g} gives the {kind} controller an angle margin of {margin:.3g} deg, "
+                     f"which leaves no room inside angle_limit_deg - angle_backoff_deg = {room:g} deg "
+                     f"(allowed: below {cfg.torque_uncertainty * room / margin:.3g})")
 
 
 def packaged_scenarios() -> list[str]:

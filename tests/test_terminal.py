@@ -185,3 +185,14 @@ def test_angle_penalty_outweighs_the_terminal_cost(fmu_path):
     peak = np.degrees(np.abs(r.x[:, [6, 8]])).max()
     print(f"flight 181, full MPC: max angle {peak:.3f} deg, largest slack {np.degrees(r.slack.max()):.3f} deg")
     assert r.completed and peak < 5.5 and np.degrees(r.slack.max()) < 1.0
+
+
+def test_cli_refuses_a_margin_with_no_room_left(tmp_path, capsys):
+    from cosim import cli
+
+    f = tmp_path / "tight.toml"
+    f.write_text("[scenario]\nduration = 2.0\n[controller]\nangle_limit_deg = 1.0\ntorque_uncertainty = 0.9\n")
+    assert cli.main(["run", str(f), "--out", str(tmp_path / "out"), "--quiet", "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "controller.torque_uncertainty" in err[0] and "no room" in err[0], err
+    assert not (tmp_path / "out").exists()
