@@ -247,8 +247,9 @@ class MPC:
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
         P_N = x_tgt = None
         if cfg.terminal_cost:
-            P_N = terminal_weight(lin.A, lin.B, self.C_r, Q_y, Q_u)
-            x_tgt = None if u_target is None else state_target(lin.A, lin.B, self.C_r, u_target)
+            k = min(N_PLANT, n)                      # the plant's states; any beyond are disturbances
+            P_N = terminal_weight(lin.A, lin.B, self.C_r, Q_y, Q_u, k)
+            x_tgt = None if u_target is None else state_target(lin.A, lin.B, self.C_r, u_target, k)
         qp = build_qp(
             lin.A, lin.B, lin.x_eq, lin.u_eq, N, Q_y, Q_u,
             self.C_r, self.C_c, np.full(2, -lim), np.full(2, lim), np.full(m, cfg.u_min), np.full(m, u_max),
