@@ -187,7 +187,7 @@ class Scenario:
 
 _TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller", "estimator",
         "measurement", "loss_of_control"}
-DEFAULT_TORQUE_UNCERTAINTY = 0.1   # [controller] torque_uncertainty of new scenarios (see parse_scenario)
+DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
 KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
 _CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": bool}   # the loop around the MPC
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
@@ -415,13 +415,14 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
     common.setdefault("terminal_cost", est_kind == "kalman")
-    # and the angle margin for a plant with up to 10 % less torque per input than the model
-    # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.146 -> 4.980 deg)
+    # and the angle margin for a plant with up to 15 % less torque per input than the model
+    # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
+    # 0.1 gave 4.980 deg but 21 instead of 8 of 109 random flights above 5.05 deg)
     common.setdefault("torque_uncertainty", DEFAULT_TORQUE_UNCERTAINTY if est_kind == "kalman" else 0.0)
     if est_kind == "kalman":
         # the terminal cost's multipliers are larger: the exact angle penalty needs a larger weight
         # (measured on 200 random flights: with 1e7 one full-MPC flight traded its angle bound for
-        # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg)
+        # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg at torque_uncertainty 0.1, 8.27 deg at 0.15)
         common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")

@@ -147,7 +147,7 @@ def test_scenario_defaults_and_keys(tmp_path):
     new = load_scenario("heavy_windy")
     for kind in ("full", "parametrized"):
         assert not paper.mpc_config(kind).terminal_cost and paper.mpc_config(kind).torque_uncertainty == 0.0
-        assert new.mpc_config(kind).terminal_cost and new.mpc_config(kind).torque_uncertainty == 0.1
+        assert new.mpc_config(kind).terminal_cost and new.mpc_config(kind).torque_uncertainty == 0.15
         assert new.virtual_input[kind]                  # no per-scenario switch any more
         assert paper.mpc_config(kind).slack_weight == 1e7 and new.mpc_config(kind).slack_weight == 1e9
     f = tmp_path / "bad.toml"
@@ -176,7 +176,8 @@ def test_angle_penalty_outweighs_the_terminal_cost(fmu_path):
     """A 19 m trip at the angle limit with -27 % pitch inertia: with the paper's slack weight 1e7
     the full MPC traded its angle bound for the cost-to-go of the remaining 13 m error and tilted
     to 20.9 deg (measured; chaotic: rounding the flight's numbers to 6 digits gave 5.21 deg); the
-    default of new scenarios, 1e9, keeps the L-infinity penalty exact (5.18 deg measured)."""
+    default of new scenarios, 1e9, keeps the L-infinity penalty exact (5.18 deg measured with
+    torque_uncertainty 0.1, 5.09 deg with the default 0.15)."""
     from cosim.scenario import parse_scenario
 
     sc = parse_scenario(FLIGHT_181, "flight 181")
