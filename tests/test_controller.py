@@ -284,6 +284,36 @@ def test_soft_constraints_keep_flying_when_hard_is_infeasible(lin):
     assert u[2] < u[0]  # pitches back: rotor 3 slower than rotor 1
 
 
+def test_full_mpc_solves_the_hard_qp_first_with_the_soft_qps_answer(lin, loop_full):
+    """DAQP's hard_first (default on for the full MPC): the QP without slacks first, the soft one
+    only where that is infeasible; the same commands as solving the soft QP every step, fewer
+    active-set iterations in the worst step, and the soft answer outside the box."""
+    first = MPC(lin, MPCConfig(parametrization=None))
+    soft = MPC(lin, MPCConfig(parametrization=None, solver_options={"hard_first": 0}))
+    assert first.solver._hard is not None and soft.solver._hard is None
+    its = {"first": [], "soft": []}
+    for x, r, up in zip(*loop_full):
+        ua, ub = first.step(x, r, u_prev=up), soft.step(x, r, u_prev=up)
+        assert first.last.ok and soft.last.ok
+        np.testing.assert_allclose(ua, ub, atol=1e-8, rtol=0)
+        its["first"].append(first.last.iterations)
+        its["soft"].append(soft.last.iterations)
+    assert max(its["first"]) < max(its["soft"])
+    x = lin.x_eq.copy()
+    x[8], x[9] = 6 * DEG, 1.0                     # no hard solution exists: the soft QP decides
+    for m in (first, soft):
+        m.reset()
+    ua, ub = first.step(x, [0, 0, 10, 0]), soft.step(x, [0, 0, 10, 0])
+    assert first.last.ok and first.last.slack > 0
+    np.testing.assert_allclose(ua, ub, atol=1e-8, rtol=0)
+    assert first.last.slack == pytest.approx(soft.last.slack, abs=1e-10)
+
+
+def test_daqp_rejects_a_bad_hard_first_option(lin):
+    with pytest.raises(ValueError, match="hard_first"):
+        MPC(lin, MPCConfig(parametrization=None, solver_options={"hard_first": 2}))
+
+
 def test_fallback_applies_the_shifted_previous_plan(lin):
     mpc = MPC(lin, MPCConfig(soft_constraints=False))
     mpc.step(lin.x_eq, [1, 0, 10, 0])
@@ -477,8 +507,9 @@ def test_row_reduction_removes_only_implied_rows_and_keeps_every_command(lin, lo
 
 
 def test_daqp_layout_solves_the_unreduced_qp(lin, loop_full):
-    """The MPC's DAQP workspace (reduced rows, moving rows as upper bounds, one buffer) gives,
-    from a cold start, the command of a one-shot daqp.solve of the QP with all the paper's rows."""
+    """The MPC's DAQP workspace (reduced rows, moving rows as upper bounds, one buffer, the full
+    MPC's hard QP solved first) gives, from a cold start, the command of a one-shot DAQP solve of
+    the soft QP with all the paper's rows."""
     import daqp
 
     from controller.solvers.base import finite
@@ -491,8 +522,10 @@ def test_daqp_layout_solves_the_unreduced_qp(lin, loop_full):
             dx = x - lin.x_eq
             f = qp.Fd @ np.r_[dx, np.tile(r, 50)] + qp.f_c
             g = qp.G @ np.r_[dx, up - lin.u_eq]
-            z = daqp.solve(H, f, A, np.r_[finite(qp.z_ub), finite(qp.c_hi + g)],
-                           np.r_[finite(qp.z_lb), finite(qp.c_lo + g)])[0]
+            one = daqp.Model()                    # a one-shot solve at the MPC's primal_tol
+            one.setup(H, f, A, np.r_[finite(qp.z_ub), finite(qp.c_hi + g)], np.r_[finite(qp.z_lb), finite(qp.c_lo + g)])
+            one.settings = {"primal_tol": 1e-9}
+            z = one.solve()[0]
             mpc.reset()
             np.testing.assert_allclose(mpc.step(x, r, u_prev=up), lin.u_eq + qp.to_moves[:4] @ z, atol=1e-9, rtol=0)
 

@@ -18,11 +18,25 @@ def _known_settings() -> dict:
     return daqp.Model().settings
 
 
+# This back-end's own options next to DAQP's settings (same solver_options dict):
+# hard_first = 1: with soft angle limits, solve the QP without slacks first and the soft QP only
+# when that one is infeasible. Where the hard QP is feasible the exact penalty makes the soft
+# solution the hard one with zero slack (same u), and the hard QP has fewer variables and a
+# working set that is not perturbed by the slack bounds.
+# hard_first = -1 (default): on for QPs in more than HARD_FIRST_MIN_VARIABLES variables (the full
+# MPC, paper scenario: worst step 381 -> 137 iterations; the parametrized QP gains nothing).
+OWN_SETTINGS = {"hard_first": -1}
+HARD_FIRST_MIN_VARIABLES = 64
+# DAQP's default primal_tol 1e-6 lets warm- and cold-started solutions of the full MPC differ by
+# up to 5e-4 rad/s; at 1e-9 they agree to ~1e-11 for ~10 % more iterations on average.
+DEFAULT_SETTINGS = {"primal_tol": 1e-9}
+
+
 class DaqpSolver(QPSolver):
     name = "daqp"
 
     def __init__(self, **settings):
-        known = _known_settings()
+        known = {**_known_settings(), **OWN_SETTINGS}
         unknown = sorted(set(settings) - set(known))
         if unknown:
             raise ValueError(f"MPCConfig.solver_options: unknown DAQP setting(s) {', '.join(map(repr, unknown))} "
@@ -32,7 +46,12 @@ class DaqpSolver(QPSolver):
                 raise ValueError(f"MPCConfig.solver_options[{k!r}] = {v!r}: DAQP settings are finite numbers")
             if isinstance(known[k], int) and float(v) != int(v):
                 raise ValueError(f"MPCConfig.solver_options[{k!r}] = {v!r}: an integer")
-        self.settings = {k: (int(v) if isinstance(known[k], int) else float(v)) for k, v in settings.items()}
+        self.settings = {**DEFAULT_SETTINGS, **{k: (int(v) if isinstance(known[k], int) else float(v))
+                                                for k, v in settings.items() if k not in OWN_SETTINGS}}
+        hard = int(settings.get("hard_first", OWN_SETTINGS["hard_first"]))
+        if hard not in (-1, 0, 1):
+            raise ValueError(f"MPCConfig.solver_options['hard_first'] = {hard!r}: -1 (auto), 0 (off) or 1 (on)")
+        self.hard_first = hard
 
     def setup(self, qp: QPData) -> None:
         """Keep the QP; the workspace (the factorisation of H and A R^-1, the expensive part) is
@@ -42,7 +61,8 @@ class DaqpSolver(QPSolver):
         self._row_buffers(qp)
         self._model = None
         self._bound = False
-        self._cold = True
+        self._cold = self._cold_h = True
+        self._hard, self._hard_iterations, self._bl_h_stale = None, 0, False
 
     def _make(self, A: np.ndarray, bu: np.ndarray, bl: np.ndarray, f: np.ndarray) -> None:
         import daqp
@@ -88,6 +108,23 @@ class DaqpSolver(QPSolver):
         self._W, self._head = W, buf[:n_f + n + d1]
         self._make(A, buf[n_f:], bl, buf[:n_f])
         self._bound, self._bl_dirty = True, False
+        self._hard = None
+        ns = qp.n_slack
+        hard = self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)
+        if hard and ns and not np.any(qp.H[:n - ns, n - ns:]) and not np.any(A[d1:, n - ns:]):
+            import daqp
+
+            nh = n - ns                                # the slacks are the last ns variables
+            self._nh, self._ns = nh, ns
+            self._bu_h = np.concatenate([self._bu[:nh], self._bu[n:]])
+            self._bl_h = np.concatenate([self._bl[:nh], self._bl[n:]])
+            self._sense_h = np.zeros(self._bu_h.size, dtype=np.intc)
+            self._hard = daqp.Model()                  # dropping the slack columns leaves the hard rows
+            self._hard.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh], np.ascontiguousarray(A[:, :nh]),
+                             self._bu_h, self._bl_h, self._sense_h)
+            if self.settings:
+                self._hard.settings = dict(self.settings)
+            self._cold_h, self._bl_h_stale = True, False
 
     def solve_w(self, w, f_extra=None) -> QPResult:
         if w is not None:
@@ -97,9 +134,14 @@ class DaqpSolver(QPSolver):
                 self._bl[self.n + len(self._src):] = finite(self.qp.c_lo[self._d:])
                 self._model.update(blower=self._bl)
                 self._bl_dirty = False
+                self._bl_h_stale = True
         if f_extra is not None:
             self._f += f_extra
         t0 = time.perf_counter()
+        if self._hard is not None:
+            res = self._solve_hard(t0)
+            if res is not None:
+                return res
         if self._cold:          # an explicit empty working set: a cold start without a new setup
             self._model.update(f=self._f, bupper=self._bu, sense=self._sense)
             self._cold = False
@@ -109,7 +151,29 @@ class DaqpSolver(QPSolver):
         dt = time.perf_counter() - t0
         ok = flag > 0
         return QPResult(x if ok else None, ok, (_STATUS.get(flag) or f"exitflag {flag}"),
-                        info["iterations"], fval if ok else np.nan, dt)
+                        info["iterations"] + self._hard_iterations, fval if ok else np.nan, dt)
+
+    def _solve_hard(self, t0: float) -> QPResult | None:
+        """The QP without slacks, from the soft QP's buffers; None when it is infeasible (then
+        the soft QP is solved, its iterations counted on top)."""
+        nh, bu_h = self._nh, self._bu_h
+        bu_h[nh:] = self._bu[self.n:]
+        if self._bl_h_stale:
+            self._bl_h[nh:] = self._bl[self.n:]
+            self._hard.update(blower=self._bl_h)
+            self._bl_h_stale = False
+        if self._cold_h:
+            self._hard.update(f=self._f[:nh], bupper=bu_h, sense=self._sense_h)
+            self._cold_h = False
+        else:
+            self._hard.update(f=self._f[:nh], bupper=bu_h)
+        x, fval, flag, info = self._hard.solve()
+        self._hard_iterations = info["iterations"]
+        if flag > 0:
+            z = np.zeros(self.n)
+            z[:nh] = x
+            return QPResult(z, True, _STATUS[flag], info["iterations"], fval, time.perf_counter() - t0)
+        return None
 
     def solve(self, f, lo, hi) -> QPResult:
         if self._bound:         # the generic entry after bind: the row bounds into DAQP's layout
@@ -120,7 +184,7 @@ class DaqpSolver(QPSolver):
             self._bl[n + d1:] = finite(np.asarray(lo)[d:])
             self._f[:] = f
             self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
-            self._bl_dirty = True
+            self._bl_dirty = self._bl_h_stale = True
             return self.solve_w(None)
         if self._model is None:
             self._make(self.qp.A, np.concatenate([finite(self.qp.z_ub), self.hi]),
@@ -143,4 +207,4 @@ class DaqpSolver(QPSolver):
                         info["iterations"], fval if ok else np.nan, dt)
 
     def reset(self) -> None:
-        self._cold = True
+        self._cold = self._cold_h = True
