@@ -142,11 +142,14 @@ def cvxpy_row(mpc: MPC, ref_run: RunResult, idx: np.ndarray) -> dict:
             **_stats(np.array(times)), "fallbacks": fails, "max_u0_diff": float(np.max(diffs))}
 
 
-def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3) -> dict:
+def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Callable[[int], np.ndarray] | None = None,
+                     step_run: RunResult | None = None, case: str | None = None) -> dict:
     """The controller step against the solver's limit, side by side on the same states: a bare
     DAQP update + solve of the unreduced QP (all the paper's rows, vectors formed outside the
     timer) then `MPC.step`, interleaved over the closed loop's states, `repeats` times. Wall
-    and CPU time (thread_time) of each; the ratio of medians and its spread over the repeats."""
+    and CPU time (thread_time) of each; the ratio of medians and its spread over the repeats.
+    `step(k)`, if given, is timed instead of `MPC.step` (a whole loop controller: estimator,
+    wrapper and MPC) on the k-th step of `step_run`; its commands are compared with that run's."""
     import dataclasses as dc
 
     import daqp
@@ -165,6 +168,10 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3) -> dict:
     H, A = np.ascontiguousarray(bare.H), np.ascontiguousarray(bare.A)
     wall, cpu = time.perf_counter, time.thread_time
     reps = []
+    if step is None:
+        def step(k):
+            return mpc.step(ref_run.x[k], ref_run.ref[k], u_prev=u_prev[k])
+    step_run = step_run or ref_run
     for _ in range(repeats):
         model = daqp.Model()
         model.setup(H, F[0].copy(), A, BU[0].copy(), BL[0].copy())
@@ -178,15 +185,15 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3) -> dict:
             model.solve()
             t[0, k], t[1, k] = wall() - w0, cpu() - c0
             c0, w0 = cpu(), wall()
-            u = mpc.step(ref_run.x[k], ref_run.ref[k], u_prev=u_prev[k])
+            u = step(k)
             t[2, k], t[3, k] = wall() - w0, cpu() - c0
-            du = max(du, float(np.max(np.abs(u - ref_run.u[k]))))
+            du = max(du, float(np.max(np.abs(u - step_run.u[k]))))
         reps.append((t, du))
     t = np.hstack([r[0] for r in reps])
     ratios = [float(np.median(r[0][2]) / np.median(r[0][0])) for r in reps]
     med = lambda v: float(np.median(v))  # noqa: E731
     kind = "full" if mpc.P is None else "parametrized"
-    return {"case": f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)", "controller": kind,
+    return {"case": case or f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)", "controller": kind,
             "solver": "daqp", "mode": f"{repeats} x {K} replayed steps", "n_variables": mpc.n_variables,
             "rows": int(mpc.qp.A.shape[0]), "rows_unreduced": int(bare.A.shape[0]),
             **_stats(t[2]), "bare_median_s": med(t[0]), "bare_p99_s": float(np.percentile(t[0], 99)),
@@ -195,6 +202,44 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3) -> dict:
             "ratio_to_bare": float(np.median(ratios)), "ratio_spread": [min(ratios), max(ratios)],
             "medians_over_repeats_s": [med(r[0][2]) for r in reps],
             "max_u0_diff": max(r[1] for r in reps)}
+
+
+def with_estimator(sc: Scenario) -> Scenario:
+    """`sc` with [estimator] kind = "kalman": the Kalman filter, offset-free MPC and yaw frame
+    that new scenarios get by default (the paper scenario flies on the exact state without them)."""
+    from cosim.scenario import parse_scenario
+
+    raw = json.loads(json.dumps(sc.raw))          # a deep copy of the parsed TOML
+    raw.setdefault("estimator", {})["kind"] = "kalman"
+    raw.setdefault("scenario", {})["name"] = f"{sc.name}+kalman"
+    return parse_scenario(raw, f"{sc.source} with [estimator] kind = \"kalman\"")
+
+
+def estimator_rows(fmu_path: Path, sc: Scenario, kind: str, plain: MPC, plain_run: RunResult,
+                   repeats: int = 3) -> list[dict]:
+    """The loop controller with the Kalman filter (estimator update + yaw frame + offset-free
+    MPC, what the master times as one step): its closed loop, and its step replayed on that
+    loop's measurements interleaved with a bare DAQP solve of the paper's unreduced QP (the
+    same bare problem as the solver-limit rows, so the ratios compare)."""
+    sk = with_estimator(sc)
+    res = run_scenario(fmu_path, sk, kind)
+    loop = closed_loop_row(res, f"ours: {kind} MPC + Kalman estimator ({sk.name}), daqp")
+    setup = build_controller(sk, kind, fmu_path)
+    est, ctl, n = setup.estimator, setup.controller, setup.mpc.n
+
+    def step(k: int) -> np.ndarray:
+        if k == 0:
+            ctl.reset()
+            est.reset(res.x[0])
+            xh = est.estimate
+        else:
+            xh = est.update(res.x[k], res.u[k - 1])
+        return ctl.step(xh[:n], res.ref[k])
+
+    lim = solver_limit_row(plain, plain_run, repeats=repeats, step=step, step_run=res,
+                           case=f"solver limit: {kind} estimator + MPC step vs bare DAQP (paper's unreduced QP)")
+    lim["n_variables"], lim["rows"] = setup.mpc.n_variables, int(setup.mpc.qp.A.shape[0])
+    return [loop, lim]
 
 
 def build_time_row(lin, horizon: int = 200) -> dict:
@@ -331,6 +376,10 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         m = build_controller(sc, kind, fmu_path).mpc
         limits[kind] = solver_limit_row(m, ref_runs[kind], repeats=repeats or (1 if quick else 3))
         rows.append(limits[kind])
+    for kind in ("parametrized", "full"):
+        log(f"estimator in the loop: {kind} MPC + Kalman filter against a bare DAQP solve ...")
+        rows.extend(estimator_rows(fmu_path, sc, kind, build_controller(sc, kind, fmu_path).mpc, ref_runs[kind],
+                                   repeats=repeats or (1 if quick else 3)))
     rows.append(build_time_row(m.lin))
     log("replayed QPs: CVXPY full QP ...")
     m_full = build_controller(sc, "full", fmu_path).controller
@@ -354,6 +403,9 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         "parametrized_step_over_bare_daqp (median)": limits["parametrized"]["ratio_to_bare"],
         "full_step_over_bare_daqp (median)": limits["full"]["ratio_to_bare"],
     }
+    for r in rows:
+        if "ratio_to_bare" in r and "estimator" in r["case"]:
+            ratios[f"{r['controller']}_estimator_step_over_bare_daqp (median)"] = r["ratio_to_bare"]
     log("plant cost per step ...")
     report = {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
               "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios,
@@ -398,7 +450,9 @@ def table(report: dict) -> str:
                          f"step CPU median {_fmt(r['cpu_median_s'])}, p99 {_fmt(r['cpu_p99_s'])}, max "
                          f"{_fmt(r['cpu_max_s'])}; rows {r['rows']} of {r['rows_unreduced']}")
         elif r.get("mode") == "closed loop" and r.get("solver") == "daqp":
-            lim = next((x for x in report["rows"] if "ratio_to_bare" in x and x["controller"] == r["controller"]), None)
+            est = "estimator" in r["case"]
+            lim = next((x for x in report["rows"] if "ratio_to_bare" in x and x["controller"] == r["controller"]
+                        and ("estimator" in x["case"]) == est), None)
             if lim:
                 lines[-1] += f"  [{lim['ratio_to_bare']:.2f}x bare]"
     lines.append("fails: QPs the back-end did not solve (the MPC then applies its shifted plan); max|du0|: "

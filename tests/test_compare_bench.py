@@ -109,6 +109,12 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
         if "median_s" in r:
             assert 0 < r["median_s"] <= r["p99_s"] <= r["max_s"]
     assert report["ratios"]["full_over_parametrized (daqp, mean)"] > 1
+    for kind in ("parametrized", "full"):     # the loop with the Kalman filter, and its replay against bare DAQP
+        loop = next(r for r in report["rows"] if r["case"] == f"ours: {kind} MPC + Kalman estimator (paper+kalman), daqp")
+        assert loop["completed"] and loop["fallbacks"] == 0
+        lim = next(r for r in report["rows"] if r["case"].startswith(f"solver limit: {kind} estimator"))
+        assert lim["max_u0_diff"] <= 1e-9 and lim["ratio_to_bare"] > 0   # the replay flies the same commands
+        assert report["ratios"][f"{kind}_estimator_step_over_bare_daqp (median)"] == lim["ratio_to_bare"]
     assert report["paper"][0]["mean_s"] == 1.3 and report["paper"][1]["mean_s"] == 3.7e-3
     pc = report["plant_cost"]
     assert all(pc[k] > 0 for k in ("c_host_per_step_s", "fmpy_fmu2slave_per_step_s", "lean_plant_per_step_s"))
