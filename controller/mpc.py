@@ -19,6 +19,10 @@ MAX_HORIZON = 1000          # refused above: O(N^2) memory (N = 1000 parametrize
 MAX_HORIZON_FULL = 400      # full MPC: the dense solver setup grows as N^3 (DAQP: ~5 s at N = 400)
 MAX_WEIGHT = 1e8            # Q_y, Q_u entries
 MAX_SLACK_WEIGHT = 1e12     # the exact penalty needs only exceed the largest multiplier
+# The offset-free input-bound rows are reduced for targets this far inside [u_min, u_max] [rad/s]
+# (LoopController keeps its target 5 rad/s inside; at the edges the lifted polytope degenerates
+# and nothing can be dropped). Paper + Kalman, parametrized: 416 -> 232 rows.
+REDUCTION_TARGET_MARGIN = 2.5
 
 
 def rotor_rate_limits(params: QuadrotorParameters, tau_s: float) -> tuple[float, float]:
@@ -188,10 +192,27 @@ class MPC:
             np.full(m, self.delta_min), np.full(m, self.delta_max), P=self.P, soft=cfg.soft_constraints,
             slack_linear=cfg.slack_weight, u_target=u_target)
         _check_hessian(qp.H, cfg)
-        self.qp: QPData = reduce_rows(qp) if cfg.remove_redundant_rows else qp
+        # offset-free parametrized: the input-bound rows (eq. 20) move with the target s = u_s -
+        # u_eq = u_target @ dxi; their implied ones are dropped for s inside the rotor range less
+        # REDUCTION_TARGET_MARGIN, and a step whose target leaves it solves the unreduced QP (`_guard`)
+        params = None
+        if u_target is not None and self.P is not None:
+            T = np.hstack([np.asarray(u_target, float), np.zeros((m, m))])
+            params = (T, np.full(m, cfg.u_min + REDUCTION_TARGET_MARGIN) - lin.u_eq,
+                      np.full(m, u_max - REDUCTION_TARGET_MARGIN) - lin.u_eq)
+        self.qp: QPData = reduce_rows(qp, params) if cfg.remove_redundant_rows else qp
+        self._qp_all = qp
         self.solver = make_solver(cfg.solver, **cfg.solver_options)
         self.solver.setup(self.qp)
         self._stack_qp_maps()
+        self._solver_all = None
+        self._guard = None
+        if params is not None and cfg.remove_redundant_rows and self.qp.A.shape[0] < qp.A.shape[0]:
+            n_x = self._n_x
+            Tw = np.zeros((m, self._w.size))             # s = Tw @ w
+            Tw[:, :n_x] = params[0][:, :n_x]
+            Tw[:, -1] = -params[0][:, :n_x] @ self._x_eq
+            self._guard = (Tw, params[1], params[2], np.empty(m))
         self.last = SolveInfo()
         self.reset()
 
@@ -206,24 +227,11 @@ class MPC:
         bounds move (angles, first rate block). The back-end takes them (`bind`)."""
         qp, m, N = self.qp, self.m, self.N
         n_x = qp.G.shape[1] - m                     # the QP's state: xi - x_eq (and whatever is appended)
-        n_f = qp.Fd.shape[0]
         n_y = (qp.Fd.shape[1] - n_x) // N
-        nz = np.flatnonzero(np.any(qp.G != 0, axis=1))
-        d = int(nz[-1]) + 1 if len(nz) else 0       # the leading rows of A whose bounds move
         self._n_x, self._n_y = n_x, n_y
-        x_eq = self.lin.x_eq[:n_x] if n_x <= self.n else np.r_[self.lin.x_eq, np.zeros(n_x - self.n)]
+        self._x_eq = self.lin.x_eq[:n_x] if n_x <= self.n else np.r_[self.lin.x_eq, np.zeros(n_x - self.n)]
         Fy = qp.Fd[:, n_x:]
-        W = np.zeros((n_f, n_x + n_y + m + 1))       # f = W_f @ w
-        W[:, :n_x] = qp.Fd[:, :n_x]
-        W[:, n_x:n_x + n_y] = Fy.reshape(n_f, N, n_y).sum(axis=1)
-        W[:, -1] = qp.f_c - qp.Fd[:, :n_x] @ x_eq
-        # the bounds of the moving rows: hi = W_hi @ w, lo = W_lo @ w (infinite sides stay infinite)
-        W_b = np.zeros((2, d, n_x + n_y + m + 1))
-        W_b[:, :, :n_x] = qp.G[:d, :n_x]
-        W_b[:, :, n_x + n_y:-1] = qp.G[:d, n_x:]
-        g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
-        W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
-        self.solver.bind(W, W_b[0], W_b[1])           # the solver writes them into its own buffers
+        self._bind(qp, self.solver)
         self._Fy = np.ascontiguousarray(Fy)          # for a reference that varies over the horizon
         self._w = np.zeros(n_x + n_y + m + 1)
         self._w[-1] = 1.0
@@ -232,6 +240,33 @@ class MPC:
         self._first = np.ascontiguousarray(qp.to_moves[:m])
         n_z, ns = qp.H.shape[0], qp.n_slack
         self._slack_idx = range(n_z - ns, n_z)
+
+    def _bind(self, qp: QPData, solver) -> None:
+        """Give `solver` (set up with `qp`) the maps from w to f and to the moving row bounds."""
+        N, m, n_x, n_y, x_eq = self.N, self.m, self._n_x, self._n_y, self._x_eq
+        n_f = qp.Fd.shape[0]
+        nz = np.flatnonzero(np.any(qp.G != 0, axis=1))
+        d = int(nz[-1]) + 1 if len(nz) else 0       # the leading rows of A whose bounds move
+        W = np.zeros((n_f, n_x + n_y + m + 1))       # f = W_f @ w
+        W[:, :n_x] = qp.Fd[:, :n_x]
+        W[:, n_x:n_x + n_y] = qp.Fd[:, n_x:].reshape(n_f, N, n_y).sum(axis=1)
+        W[:, -1] = qp.f_c - qp.Fd[:, :n_x] @ x_eq
+        # the bounds of the moving rows: hi = W_hi @ w, lo = W_lo @ w (infinite sides stay infinite)
+        W_b = np.zeros((2, d, n_x + n_y + m + 1))
+        W_b[:, :, :n_x] = qp.G[:d, :n_x]
+        W_b[:, :, n_x + n_y:-1] = qp.G[:d, n_x:]
+        g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
+        W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
+        solver.bind(W, W_b[0], W_b[1])               # the solver writes them into its own buffers
+
+    def _unreduced_solver(self):
+        """The back-end on the QP with all its rows, for a target outside the range the row
+        reduction assumed (built on first use: a disturbance beyond what the rotors can hold)."""
+        if self._solver_all is None:
+            self._solver_all = make_solver(self.config.solver, **self.config.solver_options)
+            self._solver_all.setup(self._qp_all)
+            self._bind(self._qp_all, self._solver_all)
+        return self._solver_all
 
     @property
     def n_variables(self) -> int:
@@ -256,6 +291,8 @@ class MPC:
         self._z = None
         self._shift = 0
         self.solver.reset()
+        if getattr(self, "_solver_all", None) is not None:
+            self._solver_all.reset()
 
     @property
     def previous_command(self) -> np.ndarray:
@@ -294,7 +331,13 @@ class MPC:
         if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
             self._refuse(xi, y, u_prev)
         # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
-        res = self.solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
+        solver = self.solver
+        if self._guard is not None:                  # the reduced rows hold for a target inside the rotor range
+            Tw, s_lo, s_hi, s = self._guard
+            np.dot(Tw, w, out=s)
+            if not (s_lo <= s).all() or not (s <= s_hi).all():
+                solver = self._unreduced_solver()
+        res = solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
         u = None
         if res.ok:
             z = res.z

@@ -187,33 +187,49 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
                   to_moves=to_moves, n_slack=n_s, angle_rows=slice(0, n_ang_rows), Phi=Phi, Psi=Psi)
 
 
-def reduce_rows(qp: QPData) -> QPData:
+def reduce_rows(qp: QPData, params: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> QPData:
     """The same QP without the constant-bound rows (a zero row of G, outside the angle rows)
     that the other constant rows and the variable bounds imply, and without their implied
     sides (set to +-inf). The feasible set is unchanged for every state, so the solution is
     too; the solver works on fewer rows (parametrized paper QP: 600 -> 224). Redundancy is
     decided by interval arithmetic against the variable bounds, then (in few variables) by
-    DAQP's minimal-representation routine (one LP per row, in C)."""
+    DAQP's minimal-representation routine (one LP per row, in C).
+
+    `params` = (T, s_lo, s_hi): rows whose bounds move as c + G_i x with G_i = +-T_j (the
+    offset-free input bounds, moved by the input target s = T x) are decided too, on the polytope
+    lifted by s in the box [s_lo, s_hi]: a row dropped is implied for every s in that box, so the
+    caller must solve the unreduced QP when s leaves it (MPC does). Kept rows are ordered angle
+    rows, moving rows, constant rows."""
     import daqp
 
-    ang = np.zeros(qp.A.shape[0], dtype=bool)
+    n_rows = qp.A.shape[0]
+    ang = np.zeros(n_rows, dtype=bool)
     ang[qp.angle_rows] = True
-    const = ~ang & ~np.any(qp.G != 0, axis=1)
-    idx = np.flatnonzero(const)
+    moving = np.any(qp.G != 0, axis=1)
+    const = ~ang & ~moving
+    sel = np.zeros(n_rows, dtype=int)             # the parameter of a parametric row, +-(j + 1)
+    if params is not None:
+        T = np.asarray(params[0], float)
+        for j, t in enumerate(T):
+            if np.any(t):
+                sel[~ang & np.all(qp.G == t, axis=1)] = j + 1
+                sel[~ang & np.all(qp.G == -t, axis=1)] = -(j + 1)
+    idx = np.flatnonzero(const | (sel != 0))
     if idx.size == 0:
         return qp
+    par = sel[idx]
     cols = np.flatnonzero(np.any(qp.A[idx] != 0, axis=0))
     Ac = qp.A[np.ix_(idx, cols)]
     lo, hi = qp.c_lo[idx], qp.c_hi[idx]
-    zero = ~np.any(Ac != 0, axis=1)
+    zero = ~np.any(Ac != 0, axis=1) & (par == 0)
     up, dn = np.isfinite(hi) & ~zero, np.isfinite(lo) & ~zero
     lb, ub = qp.z_lb[cols], qp.z_ub[cols]
-    # sides the variable bounds alone imply (interval arithmetic: exact for a box)
+    # sides the variable bounds alone imply (interval arithmetic: exact for a box; constant rows)
     Ap, An = np.maximum(Ac, 0), np.minimum(Ac, 0)
     with np.errstate(invalid="ignore"):
         row_max = np.where(Ap != 0, Ap * ub, 0).sum(1) + np.where(An != 0, An * lb, 0).sum(1)
         row_min = np.where(Ap != 0, Ap * lb, 0).sum(1) + np.where(An != 0, An * ub, 0).sum(1)
-    box_hi, box_lo = row_max <= hi, row_min >= lo
+    box_hi, box_lo = (row_max <= hi) & (par == 0), (row_min >= lo) & (par == 0)
     up &= ~box_hi
     dn &= ~box_lo
     redundant = np.zeros(int(up.sum() + dn.sum()), dtype=bool)
@@ -222,10 +238,19 @@ def reduce_rows(qp: QPData) -> QPData:
         # minrep wants a bounded, nonempty polytope: the constant rows of the parametrized QP are
         # one (the input bounds on v = P p); one LP per row, so only for few columns (the full
         # QP's constant rows, rate limits between moves, are never implied: the rate range is
-        # narrower than the box)
-        eye = np.eye(cols.size)
-        rows = np.vstack([Ac[up], -Ac[dn], eye[bub], -eye[blb]])
-        rhs = np.concatenate([hi[up], -lo[dn], ub[bub], -lb[blb]])
+        # narrower than the box). A parametric row lo + c s_j <= a'z <= hi + c s_j is the row
+        # [a, -c e_j] of the lifted variables (z, s), with s_lo <= s <= s_hi.
+        k = 0 if params is None else len(params[1])
+        Al = np.zeros((idx.size, cols.size + k))
+        Al[:, :cols.size] = Ac
+        pr = np.flatnonzero(par)
+        Al[pr, cols.size + np.abs(par[pr]) - 1] = -np.sign(par[pr])
+        eye = np.eye(cols.size + k)
+        s_lo = np.asarray(params[1], float) if k else np.zeros(0)
+        s_hi = np.asarray(params[2], float) if k else np.zeros(0)
+        blb, bub = np.r_[blb, np.ones(k, bool)], np.r_[bub, np.ones(k, bool)]
+        rows = np.vstack([Al[up], -Al[dn], eye[bub], -eye[blb]])
+        rhs = np.concatenate([hi[up], -lo[dn], np.r_[ub, s_hi][bub], -np.r_[lb, s_lo][blb]])
         if rows.shape[0] and np.all(np.isfinite(rhs)):
             redundant = np.asarray(daqp.minrep(np.ascontiguousarray(rows), np.ascontiguousarray(rhs)),
                                    dtype=bool)
@@ -241,7 +266,11 @@ def reduce_rows(qp: QPData) -> QPData:
     c_lo, c_hi = qp.c_lo.copy(), qp.c_hi.copy()
     c_hi[idx[drop_hi]] = INF
     c_lo[idx[drop_lo]] = -INF
-    keep = np.ones(qp.A.shape[0], dtype=bool)
+    keep = np.ones(n_rows, dtype=bool)
     keep[idx[gone]] = False
-    return dataclasses.replace(qp, A=np.ascontiguousarray(qp.A[keep]), G=np.ascontiguousarray(qp.G[keep]),
-                               c_lo=c_lo[keep], c_hi=c_hi[keep], rows_removed=qp.rows_removed + int((~keep).sum()))
+    order = np.concatenate([np.flatnonzero(keep & ang), np.flatnonzero(keep & ~ang & moving),
+                            np.flatnonzero(keep & const)])   # the moving rows lead (one product forms them)
+    if not np.all(order[:qp.angle_rows.stop] == np.arange(qp.angle_rows.stop)):
+        raise ValueError("reduce_rows: the angle rows must lead the QP's rows")
+    return dataclasses.replace(qp, A=np.ascontiguousarray(qp.A[order]), G=np.ascontiguousarray(qp.G[order]),
+                               c_lo=c_lo[order], c_hi=c_hi[order], rows_removed=qp.rows_removed + int((~keep).sum()))

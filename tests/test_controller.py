@@ -577,3 +577,34 @@ def test_generic_solve_after_bind_matches_the_hot_path(lin):
     res = mpc.solver.solve(f, qp.c_lo + g, qp.c_hi + g)
     np.testing.assert_allclose(lin.u_eq + mpc.first_move @ res.z, u, atol=1e-9)
     np.testing.assert_allclose(mpc.step(x, r, u_prev=lin.u_eq), u, atol=1e-9)   # and back on the hot path
+
+
+def test_offset_free_input_bound_rows_reduced_for_a_moving_target(lin):
+    """The offset-free parametrized QP's input-bound rows move with the target u_s(d): the ones
+    implied for every target inside the rotor range are dropped (416 -> 232 rows); the commands
+    equal the unreduced QP's, and a target outside that range solves the unreduced QP."""
+    from controller.offset_free import augment, input_target
+
+    lin_a = augment(lin)
+    M = input_target(lin_a)
+    red = MPC(lin_a, MPCConfig(), u_target=M)
+    full = MPC(lin_a, MPCConfig(remove_redundant_rows=False), u_target=M)
+    assert red.qp.A.shape[0] < 0.6 * full.qp.A.shape[0] and red._guard is not None
+    rng = np.random.default_rng(3)
+    x = lin_a.x_eq.copy()
+    for k in range(60):                       # a wandering state and disturbance, warm-started
+        x[:12] = lin.x_eq + rng.normal(0, 0.02, 12) * (1 + k % 7)
+        x[12:] = rng.normal(0, 0.3, 6)
+        r = [rng.uniform(-5, 5), rng.uniform(-5, 5), 10 + rng.uniform(-5, 5), 0.0]
+        ua, ub = red.step(x, r, u_prev=lin.u_eq), full.step(x, r, u_prev=lin.u_eq)
+        assert red.last.ok and full.last.ok
+        np.testing.assert_allclose(ua, ub, atol=1e-7, rtol=0)
+    assert red._solver_all is None
+    x[12:] = 0.0
+    x[14] = -6.0                              # d_z_dd = -6 m/s^2: a target beyond the reduced range
+    du_s = M @ (x - lin_a.x_eq)
+    assert np.any(du_s > red.u_max - lin.u_eq - 2.5)
+    ua, ub = red.step(x, [0, 0, 10, 0], u_prev=lin.u_eq), full.step(x, [0, 0, 10, 0], u_prev=lin.u_eq)
+    assert red._solver_all is not None
+    assert red.last.ok == full.last.ok
+    np.testing.assert_allclose(ua, ub, atol=1e-7, rtol=0)
