@@ -212,7 +212,10 @@ class MPC:
             Tw = np.zeros((m, self._w.size))             # s = Tw @ w
             Tw[:, :n_x] = params[0][:, :n_x]
             Tw[:, -1] = -params[0][:, :n_x] @ self._x_eq
-            self._guard = (Tw, params[1], params[2], np.empty(m))
+            room = np.vstack([-Tw, Tw])                  # [s_hi - s; s - s_lo] = room @ w, all >= 0 inside
+            room[:m, -1] += params[2]
+            room[m:, -1] -= params[1]
+            self._guard = room
         self.last = SolveInfo()
         self.reset()
 
@@ -332,11 +335,8 @@ class MPC:
             self._refuse(xi, y, u_prev)
         # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
         solver = self.solver
-        if self._guard is not None:                  # the reduced rows hold for a target inside the rotor range
-            Tw, s_lo, s_hi, s = self._guard
-            np.dot(Tw, w, out=s)
-            if not (s_lo <= s).all() or not (s <= s_hi).all():
-                solver = self._unreduced_solver()
+        if self._guard is not None and self._guard.dot(w).min() < 0.0:
+            solver = self._unreduced_solver()        # the reduced rows hold for a target inside the rotor range
         res = solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
         u = None
         if res.ok:

@@ -1,6 +1,8 @@
 """The paper's Figures 2-5 from result CSVs: full MPC red, parametrized blue, references dotted."""
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import matplotlib
@@ -59,19 +61,64 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
     return path
 
 
-def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float = 250.0) -> list[Path]:
+def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float = 250.0,
+                 jobs: int | None = None) -> list[Path]:
     """Write fig2a_xy.png, fig2b_z_psi.png, fig3_angles.png, fig4_solve_time.png, fig5_rotors.png, and
-    fig6_disturbances.png when the runs had an estimator."""
+    fig6_disturbances.png when the runs had an estimator. With jobs = 2 (the default where fork
+    exists and there are 2 cores) a forked child draws half of them: Agg draws on one core."""
     out = Path(out)
     runs = _load(out)
-    files = [
-        _pair(runs, ["x", "y"], ["x [m]", "y [m]"], "Fig. 2a: positions x and y", out / "fig2a_xy.png"),
-        _pair(runs, ["z", "psi"], ["z [m]", "psi [deg]"], "Fig. 2b: altitude z and yaw psi",
-              out / "fig2b_z_psi.png", scales=(1.0, 180 / np.pi)),
-        _pair(runs, ["phi", "theta"], ["phi [deg]", "theta [deg]"],
-              f"Fig. 3: roll and pitch, limits +-{angle_limit_deg:g} deg dashed", out / "fig3_angles.png",
-              scales=(180 / np.pi, 180 / np.pi), limits=(-angle_limit_deg, angle_limit_deg), ref=False),
+    deg = 180 / np.pi
+    tasks = [
+        (out / "fig2a_xy.png", lambda p: _pair(runs, ["x", "y"], ["x [m]", "y [m]"], "Fig. 2a: positions x and y", p)),
+        (out / "fig2b_z_psi.png", lambda p: _pair(runs, ["z", "psi"], ["z [m]", "psi [deg]"],
+                                                  "Fig. 2b: altitude z and yaw psi", p, scales=(1.0, deg))),
+        (out / "fig3_angles.png", lambda p: _pair(runs, ["phi", "theta"], ["phi [deg]", "theta [deg]"],
+                                                  f"Fig. 3: roll and pitch, limits +-{angle_limit_deg:g} deg dashed", p,
+                                                  scales=(deg, deg), limits=(-angle_limit_deg, angle_limit_deg),
+                                                  ref=False)),
+        (out / "fig4_solve_time.png", lambda p: _solve_time(runs, p)),
+        (out / "fig5_rotors.png", lambda p: _rotors(runs, omega_max, p)),
     ]
+    if any("d_x_dd_hat" in tab for tab in runs.values()):
+        tasks.append((out / "fig6_disturbances.png", lambda p: _disturbances(runs, p)))
+    _draw(tasks, jobs)
+    return [p for p, _ in tasks]
+
+
+def _draw(tasks: list, jobs: int | None) -> None:
+    """Draw each (path, draw) task, every second one in a forked child when jobs > 1. A child
+    that fails leaves its figures to the parent, so an error surfaces here as without it."""
+    if jobs is None:
+        jobs = 2 if hasattr(os, "fork") and (os.cpu_count() or 1) > 1 else 1
+    if jobs < 2 or len(tasks) < 2:
+        for p, draw in tasks:
+            draw(p)
+        return
+    mine, theirs = tasks[::2], tasks[1::2]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:                                     # the child: draw, report by exit status only
+        code = 1
+        try:
+            for p, draw in theirs:
+                draw(p)
+            code = 0
+        finally:
+            os._exit(code)
+    try:
+        for p, draw in mine:
+            draw(p)
+    finally:
+        _, status = os.waitpid(pid, 0)
+    if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0):
+        for p, draw in theirs:                       # redraw here: the error, if any, is raised
+            draw(p)
+
+
+def _solve_time(runs, path: Path) -> Path:
+    """Fig. 4: the controller time per iteration, log scale."""
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for c, tab in runs.items():
         ax.semilogy(tab["time"], np.maximum(tab["step_time"], 1e-7) * 1e3, color=COLORS[c], lw=0.8,
@@ -83,10 +130,13 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     _layout(fig, 1)
-    fig.savefig(out / "fig4_solve_time.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    files.append(out / "fig4_solve_time.png")
+    return path
 
+
+def _rotors(runs, omega_max: float, path: Path) -> Path:
+    """Fig. 5: the four rotor speed commands with their limits."""
     fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
     for i, ax in enumerate(axes.ravel()):
         for c, tab in runs.items():
@@ -100,12 +150,9 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"Fig. 5: rotor speed commands, limits 0 and {omega_max:g} rad/s dashed")
     _layout(fig, 2, title_on_top=True)
-    fig.savefig(out / "fig5_rotors.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    files.append(out / "fig5_rotors.png")
-    if any("d_x_dd_hat" in tab for tab in runs.values()):
-        files.append(_disturbances(runs, out / "fig6_disturbances.png"))
-    return files
+    return path
 
 
 def _disturbances(runs, path: Path) -> Path:

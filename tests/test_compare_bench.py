@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -132,3 +133,33 @@ def test_quadmpc_console_script_runs(tmp_path):
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "bench" in out.stdout and "compare" in out.stdout
     np.testing.assert_equal(out.stderr, "")
+
+
+def test_figures_drawn_by_a_forked_child_equal_the_serial_ones(paper_dir, tmp_path, monkeypatch):
+    """plot_results(jobs=2) draws every second figure in a forked child: the same files, byte for
+    byte, as drawing all in this process; a child that fails leaves its figures to the parent."""
+    from cosim import figures
+
+    serial, forked = tmp_path / "serial", tmp_path / "forked"
+    shutil.copytree(paper_dir, serial)
+    shutil.copytree(paper_dir, forked)
+    files1 = figures.plot_results(serial, jobs=1)
+    files2 = figures.plot_results(forked, jobs=2)
+    assert [p.name for p in files1] == [p.name for p in files2] and len(files1) == 5
+    for a, b in zip(files1, files2):
+        assert a.read_bytes() == b.read_bytes()
+    for p in files2:
+        p.unlink()
+    pid, in_parent = os.getpid(), []
+    real = figures._solve_time
+
+    def child_fails(*args):
+        if os.getpid() != pid:
+            raise RuntimeError("drawing failed in the child")
+        in_parent.append(args[-1])
+        return real(*args)
+
+    monkeypatch.setattr(figures, "_solve_time", child_fails)   # fig4: the child's (tasks 1, 3, ...)
+    files3 = figures.plot_results(forked, jobs=2)
+    assert all(p.is_file() for p in files3) and in_parent == [forked / "fig4_solve_time.png"]
+    assert (forked / "fig4_solve_time.png").read_bytes() == (serial / "fig4_solve_time.png").read_bytes()
