@@ -116,12 +116,24 @@ class DaqpSolver(QPSolver):
 
             nh = n - ns                                # the slacks are the last ns variables
             self._nh, self._ns = nh, ns
-            self._bu_h = np.concatenate([self._bu[:nh], self._bu[n:]])
-            self._bl_h = np.concatenate([self._bl[:nh], self._bl[n:]])
+            # dropping the slack columns leaves the hard rows; an angle row's upper and (negated)
+            # lower copies become one two-sided row again (fewer rows for every iteration to check)
+            half = qp.angle_rows.stop // 2
+            where = {(int(i), int(sg)): j for j, (i, sg) in enumerate(self._src)}
+            pairs = [(where[(i, 1)], where[(i + half, -1)]) for i in range(half)
+                     if (i, 1) in where and (i + half, -1) in where and np.array_equal(qp.A[i, :nh], qp.A[i + half, :nh])]
+            paired = {j for pr in pairs for j in pr}
+            rest = [j for j in range(A.shape[0]) if j not in paired]
+            self._h_up = np.array([u for u, _ in pairs] + rest, dtype=np.intp)   # bu_h[nh:] = rows' bu[h_up]
+            self._h_neg = np.array([lo for _, lo in pairs], dtype=np.intp)       # bl_h of the pairs = -bu[h_neg]
+            self._h_rest = np.array(rest, dtype=np.intp)
+            rows_bu, rows_bl = self._bu[n:], self._bl[n:]
+            self._bu_h = np.concatenate([self._bu[:nh], rows_bu[self._h_up]])
+            self._bl_h = np.concatenate([self._bl[:nh], -rows_bu[self._h_neg], rows_bl[self._h_rest]])
             self._sense_h = np.zeros(self._bu_h.size, dtype=np.intc)
-            self._hard = daqp.Model()                  # dropping the slack columns leaves the hard rows
-            self._hard.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh], np.ascontiguousarray(A[:, :nh]),
-                             self._bu_h, self._bl_h, self._sense_h)
+            self._hard = daqp.Model()
+            self._hard.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh],
+                             np.ascontiguousarray(A[self._h_up, :nh]), self._bu_h, self._bl_h, self._sense_h)
             if self.settings:
                 self._hard.settings = dict(self.settings)
             self._cold_h, self._bl_h_stale = True, False
@@ -156,17 +168,20 @@ class DaqpSolver(QPSolver):
     def _solve_hard(self, t0: float) -> QPResult | None:
         """The QP without slacks, from the soft QP's buffers; None when it is infeasible (then
         the soft QP is solved, its iterations counted on top)."""
-        nh, bu_h = self._nh, self._bu_h
-        bu_h[nh:] = self._bu[self.n:]
+        nh, bu_h, bl_h = self._nh, self._bu_h, self._bl_h
+        rows_bu = self._bu[self.n:]
+        np.take(rows_bu, self._h_up, out=bu_h[nh:])
+        lo = bl_h[nh:nh + self._h_neg.size]
+        np.take(rows_bu, self._h_neg, out=lo)
+        np.negative(lo, out=lo)
         if self._bl_h_stale:
-            self._bl_h[nh:] = self._bl[self.n:]
-            self._hard.update(blower=self._bl_h)
+            np.take(self._bl[self.n:], self._h_rest, out=bl_h[nh + self._h_neg.size:])
             self._bl_h_stale = False
         if self._cold_h:
-            self._hard.update(f=self._f[:nh], bupper=bu_h, sense=self._sense_h)
+            self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=self._sense_h)
             self._cold_h = False
         else:
-            self._hard.update(f=self._f[:nh], bupper=bu_h)
+            self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h)
         x, fval, flag, info = self._hard.solve()
         self._hard_iterations = info["iterations"]
         if flag > 0:
