@@ -175,13 +175,15 @@ def controller_fmu_row(fmu_path: Path, sc: Scenario, ref_run: RunResult, repeats
 
 
 def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Callable[[int], np.ndarray] | None = None,
-                     step_run: RunResult | None = None, case: str | None = None) -> dict:
+                     step_run: RunResult | None = None, case: str | None = None, omega_h: float | None = None) -> dict:
     """The controller step against the solver's limit, side by side on the same states: a bare
     DAQP update + solve of the unreduced QP (all the paper's rows, vectors formed outside the
     timer) then `MPC.step`, interleaved over the closed loop's states, `repeats` times. Wall
     and CPU time (thread_time) of each; the ratio of medians and its spread over the repeats.
     `step(k)`, if given, is timed instead of `MPC.step` (a whole loop controller: estimator,
-    wrapper and MPC) on the k-th step of `step_run`; its commands are compared with that run's."""
+    wrapper and MPC) on the k-th step of `step_run`; its commands are compared with that run's.
+    omega_h: the MPC works on the virtual input nu (to_virtual): the run's rotor speeds are
+    turned into nu for u_prev and for the comparison."""
     import dataclasses as dc
 
     import daqp
@@ -190,7 +192,8 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
 
     bare = MPC(mpc.lin, dc.replace(mpc.config, remove_redundant_rows=False)).qp
     K = len(ref_run)
-    u_prev = np.vstack([mpc.lin.u_eq, ref_run.u[:-1]])
+    U = ref_run.u if omega_h is None else to_virtual(ref_run.u, omega_h)   # what the MPC takes and returns
+    u_prev = np.vstack([mpc.lin.u_eq, U[:-1]])
     dx = ref_run.x - mpc.lin.x_eq
     F = (bare.Fd[:, :dx.shape[1]] @ dx.T + bare.Fd[:, dx.shape[1]:].reshape(bare.Fd.shape[0], mpc.N, -1).sum(1)
          @ ref_run.ref.T).T + bare.f_c
@@ -219,7 +222,7 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
             c0, w0 = cpu(), wall()
             u = step(k)
             t[2, k], t[3, k] = wall() - w0, cpu() - c0
-            du = max(du, float(np.max(np.abs(u - step_run.u[k]))))
+            du = max(du, float(np.max(np.abs(u - (U[k] if step_run is ref_run else step_run.u[k])))))
         reps.append((t, du))
     t = np.hstack([r[0] for r in reps])
     ratios = [float(np.median(r[0][2]) / np.median(r[0][0])) for r in reps]
@@ -248,7 +251,7 @@ def with_estimator(sc: Scenario) -> Scenario:
 
 
 def estimator_rows(fmu_path: Path, sc: Scenario, kind: str, plain: MPC, plain_run: RunResult,
-                   repeats: int = 3) -> list[dict]:
+                   repeats: int = 3, plain_omega_h: float | None = None) -> list[dict]:
     """The loop controller with the Kalman filter (estimator update + yaw frame + offset-free
     MPC, what the master times as one step): its closed loop, and its step replayed on that
     loop's measurements interleaved with a bare DAQP solve of the paper's unreduced QP (the
@@ -268,7 +271,7 @@ def estimator_rows(fmu_path: Path, sc: Scenario, kind: str, plain: MPC, plain_ru
             xh = est.update(res.x[k], res.u[k - 1])
         return ctl.step(xh[:n], res.ref[k])
 
-    lim = solver_limit_row(plain, plain_run, repeats=repeats, step=step, step_run=res,
+    lim = solver_limit_row(plain, plain_run, repeats=repeats, step=step, step_run=res, omega_h=plain_omega_h,
                            case=f"solver limit: {kind} estimator + MPC step vs bare DAQP (paper's unreduced QP)")
     lim["n_variables"], lim["rows"] = setup.mpc.n_variables, int(setup.mpc.qp.A.shape[0])
     return [loop, lim]
@@ -405,13 +408,16 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
     limits = {}
     for kind in ("parametrized", "full"):
         log(f"solver limit: {kind} MPC.step against a bare DAQP solve ...")
-        m = build_controller(sc, kind, fmu_path).mpc
-        limits[kind] = solver_limit_row(m, ref_runs[kind], repeats=repeats or (1 if quick else 3))
+        setup = build_controller(sc, kind, fmu_path)
+        m = setup.mpc
+        limits[kind] = solver_limit_row(m, ref_runs[kind], repeats=repeats or (1 if quick else 3),
+                                        omega_h=getattr(setup.controller, "omega_h", None))
         rows.append(limits[kind])
     for kind in ("parametrized", "full"):
         log(f"estimator in the loop: {kind} MPC + Kalman filter against a bare DAQP solve ...")
-        rows.extend(estimator_rows(fmu_path, sc, kind, build_controller(sc, kind, fmu_path).mpc, ref_runs[kind],
-                                   repeats=repeats or (1 if quick else 3)))
+        setup = build_controller(sc, kind, fmu_path)
+        rows.extend(estimator_rows(fmu_path, sc, kind, setup.mpc, ref_runs[kind], repeats=repeats or (1 if quick else 3),
+                                   plain_omega_h=getattr(setup.controller, "omega_h", None)))
     rows.append(build_time_row(m.lin))
     log("controller FMU in the C host ...")
     rows.append(controller_fmu_row(fmu_path, sc, ref_runs["parametrized"], repeats=2 if quick else 5))
