@@ -202,6 +202,7 @@ class MPC:
                       np.full(m, u_max - REDUCTION_TARGET_MARGIN) - lin.u_eq)
         self.qp: QPData = reduce_rows(qp, params) if cfg.remove_redundant_rows else qp
         self._qp_all = qp
+        self._qp_every: QPData | None = None
         self.solver = make_solver(cfg.solver, **cfg.solver_options)
         self.solver.setup(self.qp)
         self._stack_qp_maps()
@@ -270,6 +271,17 @@ class MPC:
             self._solver_all.setup(self._qp_all)
             self._bind(self._qp_all, self._solver_all)
         return self._solver_all
+
+    @property
+    def qp_every_target(self) -> QPData:
+        """The QP that is exact at every state, for exporters that have no fallback: `qp`, unless
+        its rows were reduced for input targets inside the rotor range only; then the QP without
+        just the rows implied at any target (built on first use)."""
+        if self._guard is None:
+            return self.qp
+        if self._qp_every is None:
+            self._qp_every = reduce_rows(self._qp_all) if self.config.remove_redundant_rows else self._qp_all
+        return self._qp_every
 
     @property
     def n_variables(self) -> int:

@@ -82,7 +82,7 @@ class ControllerData:
 def _angle_derivative(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
     """How c_lo, c_hi move with the angle limit: only the angle rows' finite sides do, by -1 and
     +1 per rad (eqs. 14-15: -lim - C_c x_eq <= C_c dxi <= lim - C_c x_eq)."""
-    qp = mpc.qp
+    qp = mpc.qp_every_target
     d_lo, d_hi = np.zeros(qp.A.shape[0]), np.zeros(qp.A.shape[0])
     rows = np.zeros(qp.A.shape[0], dtype=bool)
     rows[qp.angle_rows] = True
@@ -92,8 +92,9 @@ def _angle_derivative(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
 
 
 def controller_data(mpc: MPC) -> ControllerData:
-    """The exported form of mpc.qp (the QP MPC.step solves) and of the MPC's step."""
-    qp = mpc.qp
+    """The exported form of the QP MPC.step solves (exact at every state: the C side has no
+    second QP to fall back on when an input target leaves the range a row reduction assumed)."""
+    qp = mpc.qp_every_target
     nz, m, N = qp.H.shape[0], mpc.m, mpc.N
     nx = qp.G.shape[1] - m
     nref = (qp.Fd.shape[1] - nx) // N
