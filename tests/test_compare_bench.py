@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -109,6 +110,15 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
         if "median_s" in r:
             assert 0 < r["median_s"] <= r["p99_s"] <= r["max_s"]
     assert report["ratios"]["full_over_parametrized (daqp, mean)"] > 1
+    for kind in ("parametrized", "full"):     # MPC.step replayed on its own closed loop (the full one on nu)
+        lim = next(r for r in report["rows"] if r["case"] == f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)")
+        assert lim["max_u0_diff"] <= 1e-6
+    for kind in ("parametrized", "full"):     # the loop with the Kalman filter, and its replay against bare DAQP
+        loop = next(r for r in report["rows"] if r["case"] == f"ours: {kind} MPC + Kalman estimator (paper+kalman), daqp")
+        assert loop["completed"] and loop["fallbacks"] == 0
+        lim = next(r for r in report["rows"] if r["case"].startswith(f"solver limit: {kind} estimator"))
+        assert lim["max_u0_diff"] <= 1e-9 and lim["ratio_to_bare"] > 0   # the replay flies the same commands
+        assert report["ratios"][f"{kind}_estimator_step_over_bare_daqp (median)"] == lim["ratio_to_bare"]
     assert report["paper"][0]["mean_s"] == 1.3 and report["paper"][1]["mean_s"] == 3.7e-3
     pc = report["plant_cost"]
     assert all(pc[k] > 0 for k in ("c_host_per_step_s", "fmpy_fmu2slave_per_step_s", "lean_plant_per_step_s"))
@@ -126,3 +136,33 @@ def test_quadmpc_console_script_runs(tmp_path):
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "bench" in out.stdout and "compare" in out.stdout
     np.testing.assert_equal(out.stderr, "")
+
+
+def test_figures_drawn_by_a_forked_child_equal_the_serial_ones(paper_dir, tmp_path, monkeypatch):
+    """plot_results(jobs=2) draws every second figure in a forked child: the same files, byte for
+    byte, as drawing all in this process; a child that fails leaves its figures to the parent."""
+    from cosim import figures
+
+    serial, forked = tmp_path / "serial", tmp_path / "forked"
+    shutil.copytree(paper_dir, serial)
+    shutil.copytree(paper_dir, forked)
+    files1 = figures.plot_results(serial, jobs=1)
+    files2 = figures.plot_results(forked, jobs=2)
+    assert [p.name for p in files1] == [p.name for p in files2] and len(files1) == 5
+    for a, b in zip(files1, files2):
+        assert a.read_bytes() == b.read_bytes()
+    for p in files2:
+        p.unlink()
+    pid, in_parent = os.getpid(), []
+    real = figures._solve_time
+
+    def child_fails(*args):
+        if os.getpid() != pid:
+            raise RuntimeError("drawing failed in the child")
+        in_parent.append(args[-1])
+        return real(*args)
+
+    monkeypatch.setattr(figures, "_solve_time", child_fails)   # fig4: the child's (tasks 1, 3, ...)
+    files3 = figures.plot_results(forked, jobs=2)
+    assert all(p.is_file() for p in files3) and in_parent == [forked / "fig4_solve_time.png"]
+    assert (forked / "fig4_solve_time.png").read_bytes() == (serial / "fig4_solve_time.png").read_bytes()
