@@ -357,7 +357,7 @@ def test_signal_during_the_second_controller_keeps_the_first_and_cleans_up(fmu_p
     # a real process and a real signal, sent once the first controller's CSV is on disk
     f = tmp_path / "long.toml"
     f.write_text("[scenario]\nduration = 300.0\n[reference.x]\nsteps = [[1.0, 1.0]]\n"
-                 "[controller.full]\nhorizon = 20\n")  # N <= 10 diverges (no terminal cost): lost control
+                 "[controller.full]\nhorizon = 20\n")  # a long run that stays cheap per step
     out, tmp = tmp_path / "out", tmp_path / "tmp"
     tmp.mkdir()
     env = dict(os.environ, TMPDIR=str(tmp))
