@@ -15,10 +15,15 @@ from controller.solvers import SOLVERS, make_solver
 
 REGULATED = (0, 2, 4, 10)   # x, y, z, psi: C_r (13 printed columns, erratum: 12 states)
 CONSTRAINED = (6, 8)        # phi, theta: C_c
+N_PLANT = 12               # the quadrotor's states; an augmented model appends its disturbances
 MAX_HORIZON = 1000          # refused above: O(N^2) memory (N = 1000 parametrized: 0.8 GB, 4.5 s to build)
 MAX_HORIZON_FULL = 400      # full MPC: the dense solver setup grows as N^3 (DAQP: ~5 s at N = 400)
 MAX_WEIGHT = 1e8            # Q_y, Q_u entries
 MAX_SLACK_WEIGHT = 1e12     # the exact penalty needs only exceed the largest multiplier
+# The offset-free input-bound rows are reduced for targets this far inside [u_min, u_max] [rad/s]
+# (LoopController keeps its target 5 rad/s inside; at the edges the lifted polytope degenerates
+# and nothing can be dropped). Paper + Kalman, parametrized: 416 -> 232 rows.
+REDUCTION_TARGET_MARGIN = 2.5
 
 
 def rotor_rate_limits(params: QuadrotorParameters, tau_s: float) -> tuple[float, float]:
@@ -42,7 +47,10 @@ class MPCConfig:
 
     Limits left as None come from the plant parameters: u_max = omega_max, the rate limits
     from `rotor_rate_limits`. `angle_backoff_deg` tightens the predicted angle bound inside
-    the controller (the plant still has to keep the true bound)."""
+    the controller (the plant still has to keep the true bound). Beyond the paper, both off by
+    default: `terminal_cost` adds the LQR cost-to-go on the last predicted state (`terminal_weight`),
+    `torque_uncertainty` tightens the angle bound for a plant with less torque per input
+    (`angle_margin`)."""
 
     horizon: int = 50
     Q_y: Sequence[float] = (50.0, 50.0, 100.0, 100.0)
@@ -59,6 +67,8 @@ class MPCConfig:
     soft_constraints: bool = True
     slack_weight: float = 1e7
     remove_redundant_rows: bool = True   # drop implied constant rows (same solution, faster solves)
+    terminal_cost: bool = False          # beyond the paper: LQR cost-to-go on x(k+N) (`terminal_weight`)
+    torque_uncertainty: float = 0.0      # beyond the paper: relative torque-per-input error (`angle_margin`)
 
     def validated(self) -> "MPCConfig":
         """self, after checking every field; ValueError names the field and the allowed range."""
@@ -101,6 +111,8 @@ class MPCConfig:
         number("angle_limit_deg", self.angle_limit_deg, "in (0, 85) degrees", lambda v: 0 < v < 85)
         number("angle_backoff_deg", self.angle_backoff_deg, f"in [0, angle_limit_deg = {self.angle_limit_deg})",
                lambda v: 0 <= v < self.angle_limit_deg)
+        number("torque_uncertainty", self.torque_uncertainty, "a fraction in [0, 1) of the torque per unit input "
+               "the plant may lack (inertia or rotor error)", lambda v: 0 <= v < 1)
         number("u_min", self.u_min, ">= 0 rad/s (rotors cannot reverse)", lambda v: v >= 0)
         if self.u_max is not None:
             number("u_max", self.u_max, f"a finite speed > u_min = {self.u_min} rad/s", lambda v: v > self.u_min)
@@ -116,12 +128,61 @@ class MPCConfig:
             bad("solver", self.solver, f"one of {', '.join(SOLVERS)}")
         if not isinstance(self.solver_options, dict) or not all(isinstance(k, str) for k in self.solver_options):
             bad("solver_options", self.solver_options, "a dict of the back-end's settings by name")
-        for name in ("soft_constraints", "remove_redundant_rows"):
+        for name in ("soft_constraints", "remove_redundant_rows", "terminal_cost"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 bad(name, getattr(self, name), "True or False")
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
         return self
+
+
+def terminal_weight(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, Q_y: np.ndarray, Q_u: np.ndarray,
+                    n_plant: int = N_PLANT) -> np.ndarray:
+    """P_N (n x n): the infinite-horizon LQR cost-to-go beyond step N of the first n_plant (plant)
+    states, P - C_r' Q_y C_r with P the DARE solution for the stage cost y' Q_y y + v' Q_u v
+    (the QP already pays y(k+N)). Beyond the paper: it makes short horizons stable."""
+    from scipy.linalg import solve_discrete_are
+
+    n, k = A.shape[0], n_plant
+    Cp = C_r[:, :k]
+    Q = Cp.T @ Q_y @ Cp
+    P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
+    P_N = np.zeros((n, n))
+    P_N[:k, :k] = 0.5 * ((P - Q) + (P - Q).T)
+    return P_N
+
+
+def state_target(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, u_target: np.ndarray,
+                 n_plant: int = N_PLANT) -> np.ndarray:
+    """X (n x n) with x_s - x_eq = X @ dxi: the plant states of the steady state that the input
+    target u_s - u_eq = u_target @ dxi holds under the constant disturbances (the states beyond
+    n_plant), with the regulated outputs at their reference: (A - I) x_s + A_d d + B u_s = 0."""
+    n, k = A.shape[0], n_plant
+    D = np.zeros((n - k, n))
+    D[:, k:] = np.eye(n - k)                           # the disturbances stay as they are
+    lhs = np.vstack([A[:k, :k] - np.eye(k), C_r[:, :k]])
+    rhs = np.vstack([-(A[:k, k:] @ D + B[:k] @ u_target), np.zeros((C_r.shape[0], n))])
+    X_p, *_ = np.linalg.lstsq(lhs, rhs, rcond=None)
+    if not np.allclose(lhs @ X_p, rhs, atol=1e-8):
+        raise ValueError("state_target: the input target holds no steady state of the model")
+    X = np.zeros((n, n))
+    X[:k] = X_p
+    X[k:] = D                                          # x_N's disturbances equal d: no terminal error
+    return X
+
+
+def angle_margin(B: np.ndarray, C_c: np.ndarray, delta_min: float, delta_max: float, uncertainty: float) -> float:
+    """Tightening [rad] of the predicted angle bound for a plant whose torque per unit input may be
+    short by the fraction `uncertainty` (inertia larger than the model's, weaker rotors): that
+    fraction of the largest angle change one sample of rate-limited input moves can cause,
+    max over v in [delta_min, delta_max]^m of |C_c B v| -- the one-step prediction error of the
+    angle; the loop measures the angle every sample, so the error does not build up further.
+    Beyond the paper (its model is exact)."""
+    if uncertainty == 0:
+        return 0.0
+    CB = C_c @ B
+    reach = np.maximum(CB * delta_max, CB * delta_min).sum(axis=1)   # per constrained angle, both signs alike
+    return float(uncertainty * reach.max())
 
 
 def _check_hessian(H: np.ndarray, cfg: MPCConfig) -> None:
@@ -179,19 +240,51 @@ class MPC:
             raise ValueError(f"the hover command {lin.u_eq.min():.1f} rad/s must lie inside "
                              f"[u_min, u_max] = [{cfg.u_min}, {u_max}]")
         self.u_min, self.u_max = cfg.u_min, u_max
-        lim = np.radians(cfg.angle_limit_deg - cfg.angle_backoff_deg)
         self.C_r, self.C_c = selection(REGULATED, n), selection(CONSTRAINED, n)
+        self.angle_margin = angle_margin(lin.B, self.C_c, self.delta_min, self.delta_max, cfg.torque_uncertainty)
+        lim = np.radians(cfg.angle_limit_deg - cfg.angle_backoff_deg) - self.angle_margin
+        if lim <= 0:
+            raise ValueError(f"MPCConfig.torque_uncertainty = {cfg.torque_uncertainty!r} is invalid: its angle "
+                             f"margin {np.degrees(self.angle_margin):.3g} deg leaves no room inside angle_limit_deg "
+                             f"- angle_backoff_deg = {cfg.angle_limit_deg - cfg.angle_backoff_deg:g} deg")
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
+        Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
+        P_N = x_tgt = None
+        if cfg.terminal_cost:
+            k = min(N_PLANT, n)                      # the plant's states; any beyond are disturbances
+            P_N = terminal_weight(lin.A, lin.B, self.C_r, Q_y, Q_u, k)
+            x_tgt = None if u_target is None else state_target(lin.A, lin.B, self.C_r, u_target, k)
         qp = build_qp(
-            lin.A, lin.B, lin.x_eq, lin.u_eq, N, _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u),
+            lin.A, lin.B, lin.x_eq, lin.u_eq, N, Q_y, Q_u,
             self.C_r, self.C_c, np.full(2, -lim), np.full(2, lim), np.full(m, cfg.u_min), np.full(m, u_max),
             np.full(m, self.delta_min), np.full(m, self.delta_max), P=self.P, soft=cfg.soft_constraints,
-            slack_linear=cfg.slack_weight, u_target=u_target)
+            slack_linear=cfg.slack_weight, u_target=u_target, P_N=P_N, x_target=x_tgt)
         _check_hessian(qp.H, cfg)
-        self.qp: QPData = reduce_rows(qp) if cfg.remove_redundant_rows else qp
+        # offset-free parametrized: the input-bound rows (eq. 20) move with the target s = u_s -
+        # u_eq = u_target @ dxi; their implied ones are dropped for s inside the rotor range less
+        # REDUCTION_TARGET_MARGIN, and a step whose target leaves it solves the unreduced QP (`_guard`)
+        params = None
+        if u_target is not None and self.P is not None:
+            T = np.hstack([np.asarray(u_target, float), np.zeros((m, m))])
+            params = (T, np.full(m, cfg.u_min + REDUCTION_TARGET_MARGIN) - lin.u_eq,
+                      np.full(m, u_max - REDUCTION_TARGET_MARGIN) - lin.u_eq)
+        self.qp: QPData = reduce_rows(qp, params) if cfg.remove_redundant_rows else qp
+        self._qp_all = qp
+        self._qp_every: QPData | None = None
         self.solver = make_solver(cfg.solver, **cfg.solver_options)
         self.solver.setup(self.qp)
         self._stack_qp_maps()
+        self._solver_all = None
+        self._guard = None
+        if params is not None and cfg.remove_redundant_rows and self.qp.A.shape[0] < qp.A.shape[0]:
+            n_x = self._n_x
+            Tw = np.zeros((m, self._w.size))             # s = Tw @ w
+            Tw[:, :n_x] = params[0][:, :n_x]
+            Tw[:, -1] = -params[0][:, :n_x] @ self._x_eq
+            room = np.vstack([-Tw, Tw])                  # [s_hi - s; s - s_lo] = room @ w, all >= 0 inside
+            room[:m, -1] += params[2]
+            room[m:, -1] -= params[1]
+            self._guard = room
         self.last = SolveInfo()
         self.reset()
 
@@ -206,24 +299,11 @@ class MPC:
         bounds move (angles, first rate block). The back-end takes them (`bind`)."""
         qp, m, N = self.qp, self.m, self.N
         n_x = qp.G.shape[1] - m                     # the QP's state: xi - x_eq (and whatever is appended)
-        n_f = qp.Fd.shape[0]
         n_y = (qp.Fd.shape[1] - n_x) // N
-        nz = np.flatnonzero(np.any(qp.G != 0, axis=1))
-        d = int(nz[-1]) + 1 if len(nz) else 0       # the leading rows of A whose bounds move
         self._n_x, self._n_y = n_x, n_y
-        x_eq = self.lin.x_eq[:n_x] if n_x <= self.n else np.r_[self.lin.x_eq, np.zeros(n_x - self.n)]
+        self._x_eq = self.lin.x_eq[:n_x] if n_x <= self.n else np.r_[self.lin.x_eq, np.zeros(n_x - self.n)]
         Fy = qp.Fd[:, n_x:]
-        W = np.zeros((n_f, n_x + n_y + m + 1))       # f = W_f @ w
-        W[:, :n_x] = qp.Fd[:, :n_x]
-        W[:, n_x:n_x + n_y] = Fy.reshape(n_f, N, n_y).sum(axis=1)
-        W[:, -1] = qp.f_c - qp.Fd[:, :n_x] @ x_eq
-        # the bounds of the moving rows: hi = W_hi @ w, lo = W_lo @ w (infinite sides stay infinite)
-        W_b = np.zeros((2, d, n_x + n_y + m + 1))
-        W_b[:, :, :n_x] = qp.G[:d, :n_x]
-        W_b[:, :, n_x + n_y:-1] = qp.G[:d, n_x:]
-        g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
-        W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
-        self.solver.bind(W, W_b[0], W_b[1])           # the solver writes them into its own buffers
+        self._bind(qp, self.solver)
         self._Fy = np.ascontiguousarray(Fy)          # for a reference that varies over the horizon
         self._w = np.zeros(n_x + n_y + m + 1)
         self._w[-1] = 1.0
@@ -232,6 +312,44 @@ class MPC:
         self._first = np.ascontiguousarray(qp.to_moves[:m])
         n_z, ns = qp.H.shape[0], qp.n_slack
         self._slack_idx = range(n_z - ns, n_z)
+
+    def _bind(self, qp: QPData, solver) -> None:
+        """Give `solver` (set up with `qp`) the maps from w to f and to the moving row bounds."""
+        N, m, n_x, n_y, x_eq = self.N, self.m, self._n_x, self._n_y, self._x_eq
+        n_f = qp.Fd.shape[0]
+        nz = np.flatnonzero(np.any(qp.G != 0, axis=1))
+        d = int(nz[-1]) + 1 if len(nz) else 0       # the leading rows of A whose bounds move
+        W = np.zeros((n_f, n_x + n_y + m + 1))       # f = W_f @ w
+        W[:, :n_x] = qp.Fd[:, :n_x]
+        W[:, n_x:n_x + n_y] = qp.Fd[:, n_x:].reshape(n_f, N, n_y).sum(axis=1)
+        W[:, -1] = qp.f_c - qp.Fd[:, :n_x] @ x_eq
+        # the bounds of the moving rows: hi = W_hi @ w, lo = W_lo @ w (infinite sides stay infinite)
+        W_b = np.zeros((2, d, n_x + n_y + m + 1))
+        W_b[:, :, :n_x] = qp.G[:d, :n_x]
+        W_b[:, :, n_x + n_y:-1] = qp.G[:d, n_x:]
+        g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
+        W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
+        solver.bind(W, W_b[0], W_b[1])               # the solver writes them into its own buffers
+
+    def _unreduced_solver(self):
+        """The back-end on the QP with all its rows, for a target outside the range the row
+        reduction assumed (built on first use: a disturbance beyond what the rotors can hold)."""
+        if self._solver_all is None:
+            self._solver_all = make_solver(self.config.solver, **self.config.solver_options)
+            self._solver_all.setup(self._qp_all)
+            self._bind(self._qp_all, self._solver_all)
+        return self._solver_all
+
+    @property
+    def qp_every_target(self) -> QPData:
+        """The QP that is exact at every state, for exporters that have no fallback: `qp`, unless
+        its rows were reduced for input targets inside the rotor range only; then the QP without
+        just the rows implied at any target (built on first use)."""
+        if self._guard is None:
+            return self.qp
+        if self._qp_every is None:
+            self._qp_every = reduce_rows(self._qp_all) if self.config.remove_redundant_rows else self._qp_all
+        return self._qp_every
 
     @property
     def n_variables(self) -> int:
@@ -256,6 +374,8 @@ class MPC:
         self._z = None
         self._shift = 0
         self.solver.reset()
+        if getattr(self, "_solver_all", None) is not None:
+            self._solver_all.reset()
 
     @property
     def previous_command(self) -> np.ndarray:
@@ -294,7 +414,10 @@ class MPC:
         if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
             self._refuse(xi, y, u_prev)
         # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
-        res = self.solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
+        solver = self.solver
+        if self._guard is not None and self._guard.dot(w).min() < 0.0:
+            solver = self._unreduced_solver()        # the reduced rows hold for a target inside the rotor range
+        res = solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
         u = None
         if res.ok:
             z = res.z

@@ -187,11 +187,14 @@ class Scenario:
 
 _TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller", "estimator",
         "measurement", "loss_of_control"}
+DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
+KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
 _CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": bool}   # the loop around the MPC
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
 _CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
                "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
-               "soft_constraints": bool, "slack_weight": float}
+               "soft_constraints": bool, "slack_weight": float, "terminal_cost": bool,
+               "torque_uncertainty": float}
 _BASIS = {"n_e": (int, list), "alpha": (float, list), "beta": float}
 
 
@@ -409,6 +412,18 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
 
     common = ctl_fields({k: v for k, v in ctl.items()
                          if k not in ("parametrization", "full", "parametrized", *_CONTROLLER_LOOP)}, "controller")
+    # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
+    # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
+    common.setdefault("terminal_cost", est_kind == "kalman")
+    # and the angle margin for a plant with up to 15 % less torque per input than the model
+    # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
+    # 0.1 gave 4.980 deg but 21 instead of 8 of 109 random flights above 5.05 deg)
+    common.setdefault("torque_uncertainty", DEFAULT_TORQUE_UNCERTAINTY if est_kind == "kalman" else 0.0)
+    if est_kind == "kalman":
+        # the terminal cost's multipliers are larger: the exact angle penalty needs a larger weight
+        # (measured on 200 random flights: with 1e7 one full-MPC flight traded its angle bound for
+        # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg at torque_uncertainty 0.1, 8.27 deg at 0.15)
+        common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
     vi_common = c.typed(ctl.get("virtual_input", est_kind == "kalman"), bool, "controller.virtual_input")
@@ -507,6 +522,32 @@ def check_physics(sc: Scenario, fmu_path: str | Path) -> None:
                               for b in ("u_min", "u_max") if b in own or b in sc.controller]
                     c.fail(", ".join(bounds) or key("m", "g", "b"), f"the hover speed sqrt(m g / (4 b)) = {w_h:.6g} rad/s is outside the "
                                                f"{kind} controller's [u_min, u_max] = [{cfg.u_min:g}, {u_max:g}] rad/s")
+                if cfg.torque_uncertainty > 0:
+                    _check_angle_margin(c, sc, kind, cfg, fmu_path, u_max)
+
+
+def _check_angle_margin(c: "_Checker", sc: Scenario, kind: str, cfg: MPCConfig, fmu_path, u_max: float) -> None:
+    """torque_uncertainty's angle margin (controller.mpc.angle_margin on the controller's own model
+    and rate limits, on nu when virtual) must leave room inside the angle limit."""
+    from controller import QuadrotorModel, rotor_rate_limits
+    from controller.mpc import CONSTRAINED, angle_margin
+    from controller.offset_free import virtual_limits
+    from controller.qp import selection
+
+    lin = QuadrotorModel.from_fmu(fmu_path, sc.model).discretize(sc.tau_s)
+    d_lo, d_hi = rotor_rate_limits(lin.params, lin.tau_s)
+    d_lo = d_lo if cfg.delta_min is None else cfg.delta_min
+    d_hi = d_hi if cfg.delta_max is None else cfg.delta_max
+    if sc.virtual_input[kind]:
+        _, _, d_lo, d_hi = virtual_limits(cfg.u_min, u_max, d_lo, d_hi, float(lin.u_eq[0]))
+    margin = math.degrees(angle_margin(lin.B, selection(CONSTRAINED, 12), d_lo, d_hi, cfg.torque_uncertainty))
+    room = cfg.angle_limit_deg - cfg.angle_backoff_deg
+    if margin >= room:
+        own = sc.full_overrides if kind == "full" else sc.parametrized_overrides
+        name = f"controller.{kind}.torque_uncertainty" if "torque_uncertainty" in own else "controller.torque_uncertainty"
+        c.fail(name, f"= {cfg.torque_uncertainty:g} gives the {kind} controller an angle margin of {margin:.3g} deg, "
+                     f"which leaves no room inside angle_limit_deg - angle_backoff_deg = {room:g} deg "
+                     f"(allowed: below {cfg.torque_uncertainty * room / margin:.3g})")
 
 
 def packaged_scenarios() -> list[str]:
