@@ -487,3 +487,14 @@ def test_replay_of_a_csv_without_the_commands(short_run, fmu_path, tmp_path, cap
         csv.writer(fh).writerows([[r[j] for j in keep] for r in rows])
     rc, err = _run_cli(["fmu", "replay", tmp_path / "cut.csv", "--fmu", fmu_path, "--work", tmp_path / "w"], capsys)
     assert rc == 2 and "cut.csv: no 'omega3' column" in _one_error_line(err)
+
+
+@pytest.mark.parametrize("argv", [["fmu", "build", "--fmi-version", "7"], ["run", "paper", "--controller", "fmux"],
+                                  ["robustness", "--seed", "abc"], ["run"], []])
+def test_argument_errors_are_one_line(argv, capsys):
+    """argparse's own refusals (bad choice, bad type, missing argument) follow the one-line rule too."""
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert line.startswith("quadmpc") and "error:" in line and "--help" in line
