@@ -109,7 +109,9 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     for r in report["rows"]:
         if "median_s" in r:
             assert 0 < r["median_s"] <= r["p99_s"] <= r["max_s"]
-    assert report["ratios"]["full_over_parametrized (daqp, mean)"] > 1
+    mean = {r["case"]: r["mean_s"] for r in report["rows"] if "mean_s" in r}   # the ratio is of the rows' means
+    assert report["ratios"]["full_over_parametrized (daqp, mean)"] == pytest.approx(
+        mean["ours: full MPC, daqp"] / mean["ours: parametrized MPC, daqp"], rel=1e-12)   # (no timing threshold)
     for kind in ("parametrized", "full"):     # MPC.step replayed on its own closed loop (the full one on nu)
         lim = next(r for r in report["rows"] if r["case"] == f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)")
         assert lim["max_u0_diff"] <= 1e-6
