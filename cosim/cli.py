@@ -53,12 +53,18 @@ def _fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = 
     try:
         from fmpy import read_model_description
 
-        names = {v.name for v in read_model_description(str(p)).modelVariables}
+        causality = {v.name: v.causality for v in read_model_description(str(p)).modelVariables}
     except Exception as exc:  # fmpy raises several kinds for a broken archive or XML
         raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {str(exc)[:120]})") from None
-    missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in names]
+    missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in causality]
     if missing:
         raise UsageError(f"{option} {p}: not the quadrotor plant FMU (it has no variable {missing[0]!r})")
+    # the controller FMU has the same names the other way round: states in, rotor speeds out
+    wrong = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES)
+             if causality[n] != ("input" if n in fmu.INPUT_NAMES else "output")]
+    if wrong:
+        raise UsageError(f"{option} {p}: not the quadrotor plant FMU ({wrong[0]!r} is an {causality[wrong[0]]}; "
+                         "the plant takes omega1..4 in and gives the states out)")
     return p
 
 
@@ -236,14 +242,18 @@ def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
 
 
 def _load_for_export(args):
-    from cosim import fmu
+    """The scenario, the plant FMU and the output file, each checked before anything is built."""
     from cosim.scenario import ScenarioError, load_scenario
 
     try:
         sc = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    return sc, fmu.ensure_fmu(args.fmu)
+    out = Path(args.output)
+    if out.is_dir():
+        raise UsageError(f"--output {out}: is a directory, give the file's name")
+    _writable_dir(out.parent, "--output")
+    return sc, _fmu_file(args.fmu)
 
 
 def _cmd_export_controller(args) -> int:

@@ -202,11 +202,30 @@ def test_fmu_that_is_missing_or_not_an_fmu(tmp_path, capsys):
     for says, bad in _not_an_fmu(tmp_path).items():
         for args, option in ((["run", f, "--out", tmp_path / "o", "--fmu", bad], "--fmu"),
                              (["fmu", "validate", bad], "validate"),
-                             (["fmu", "replay", f, "--fmu", bad, "--work", tmp_path / "w"], "--fmu")):
+                             (["fmu", "replay", f, "--fmu", bad, "--work", tmp_path / "w"], "--fmu"),
+                             (["export-controller", f, "--fmu", bad, "-o", tmp_path / "c.fmu"], "--fmu"),
+                             (["export-system", f, "--fmu", bad, "-o", tmp_path / "s.ssp"], "--fmu")):
             rc, err = _run_cli(args, capsys)
             line = _one_error_line(err)
             assert rc == 2 and f"{option} {bad}" in line and says in line, line
-    assert not (tmp_path / "o").exists()
+    assert not (tmp_path / "o").exists() and not (tmp_path / "c.fmu").exists()
+
+
+def test_export_refuses_the_controller_fmu_as_plant_and_a_directory_as_output(fmu_path, tmp_path, capsys):
+    """The controller FMU has the plant's variable names with the causalities swapped: refused by name."""
+    f = tmp_path / "s.toml"
+    f.write_text(SHORT)
+    ctrl = tmp_path / "c.fmu"
+    assert _run_cli(["export-controller", f, "--fmu", fmu_path, "-o", ctrl], capsys)[0] == 0
+    for args in (["export-system", f, "--fmu", ctrl, "-o", tmp_path / "s.ssp"],
+                 ["run", f, "--fmu", ctrl, "--out", tmp_path / "o"]):
+        rc, err = _run_cli(args, capsys)
+        line = _one_error_line(err)
+        assert rc == 2 and f"--fmu {ctrl}: not the quadrotor plant FMU ('x' is an input" in line, line
+    for cmd in ("export-controller", "export-system"):
+        rc, err = _run_cli([cmd, f, "--fmu", fmu_path, "-o", tmp_path], capsys)
+        assert rc == 2 and f"--output {tmp_path}: is a directory" in _one_error_line(err)
+    assert not (tmp_path / "s.ssp").exists() and not (tmp_path / "o").exists()
 
 
 def _header_only(path: Path, source: Path) -> Path:
