@@ -80,33 +80,3 @@ def run_scenario(fmu_path: str | Path, scenario: Scenario, kind: str, solver: st
     with Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
         return MasterAlgorithm(plant, setup.controller, scenario, name=kind, estimator=setup.estimator,
                                progress=progress).run()
-
-
-def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: str | Path | None = None,
-                     kind: str = "parametrized", progress: Callable[[int, int], None] | None = None):
-    """Fly `scenario` with the controller FMU in the loop (plant FMU <-> controller FMU): the
-    given FMU, or the `kind` MPC of the scenario exported into the cache on first use."""
-    from cosim.controller_fmu import ControllerFMU
-    from cosim.export import cached_controller_fmu
-    from cosim.fmu import Plant
-    from cosim.master import MasterAlgorithm
-
-    setup = build_controller(scenario, kind, fmu_path)
-    path = Path(controller_fmu) if controller_fmu else cached_controller_fmu(scenario, kind, fmu_path, setup)
-    with ControllerFMU(path, setup.mpc, scenario.tau_s) as ctrl, \
-            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
-        return MasterAlgorithm(plant, ctrl, scenario, name="fmu", progress=progress).run()
-
-
-def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scenario, kind: str = "parametrized"):
-    """Our master on the exported SSP system's coupling (both FMUs stepped in parallel, each
-    command applied from the next sample on): the run libcosim's must reproduce."""
-    from cosim.controller_fmu import ControllerFMU, JacobiCoupling
-    from cosim.fmu import Plant
-    from cosim.master import MasterAlgorithm
-
-    setup = build_controller(scenario, kind, fmu_path)
-    with ControllerFMU(controller_fmu, setup.mpc, scenario.tau_s) as ctrl, \
-            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
-        return MasterAlgorithm(plant, JacobiCoupling(ctrl, setup.lin.u_eq), scenario, name="system",
-                               progress=None).run()

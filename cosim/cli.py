@@ -231,7 +231,7 @@ def _cmd_run(args) -> int:
 
 def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
     """The parametrized MPC as its own FMU in the loop (exported into the cache unless given)."""
-    from cosim.build import run_scenario_fmu
+    from cosim.controller_fmu import run_scenario_fmu
     from cosim.controller_fmu import ControllerFMUError
     from cosim.export import ExportError
 

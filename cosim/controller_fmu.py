@@ -9,12 +9,14 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from controller.model import STATE_NAMES
 from controller.mpc import MPC, SolveInfo
 from cosim.export import COMMAND_NAMES, REFERENCE_NAMES
+from cosim.scenario import Scenario
 
 STATUS = {0: "not solved", 1: "optimal", -1: "infeasible", -4: "iteration_limit", -7: "not finite"}
 
@@ -184,3 +186,35 @@ class JacobiCoupling:
         u, self._next = self._next, self.c.step(xi, y_ref, u_prev)
         self.last = self.c.last
         return u
+
+
+# ---------------------------------------------------------------- the two-FMU loop
+
+def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: str | Path | None = None,
+                     kind: str = "parametrized", progress: Callable[[int, int], None] | None = None):
+    """Fly `scenario` with the controller FMU in the loop (plant FMU <-> controller FMU): the
+    given FMU, or the `kind` MPC of the scenario exported into the cache on first use."""
+    from cosim.build import build_controller
+    from cosim.export import cached_controller_fmu
+    from cosim.fmu import Plant
+    from cosim.master import MasterAlgorithm
+
+    setup = build_controller(scenario, kind, fmu_path)
+    path = Path(controller_fmu) if controller_fmu else cached_controller_fmu(scenario, kind, fmu_path, setup)
+    with ControllerFMU(path, setup.mpc, scenario.tau_s) as ctrl, \
+            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+        return MasterAlgorithm(plant, ctrl, scenario, name="fmu", progress=progress).run()
+
+
+def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scenario, kind: str = "parametrized"):
+    """Our master on the exported SSP system's coupling (both FMUs stepped in parallel, each
+    command applied from the next sample on): the run libcosim's must reproduce."""
+    from cosim.build import build_controller
+    from cosim.fmu import Plant
+    from cosim.master import MasterAlgorithm
+
+    setup = build_controller(scenario, kind, fmu_path)
+    with ControllerFMU(controller_fmu, setup.mpc, scenario.tau_s) as ctrl, \
+            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+        return MasterAlgorithm(plant, JacobiCoupling(ctrl, setup.lin.u_eq), scenario, name="system",
+                               progress=None).run()
