@@ -404,14 +404,17 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+MAX_FLIGHTS = 100_000
+
+
 def _cmd_robustness(args) -> int:
     import json
 
     from cosim import fmu
     from cosim.robustness import format_counts, run_flights
 
-    if args.flights < 1:
-        raise UsageError(f"--flights = {args.flights}: must be >= 1")
+    if not 1 <= args.flights <= MAX_FLIGHTS:  # outcomes are kept in memory; larger campaigns: quadmpc sweep
+        raise UsageError(f"--flights = {args.flights}: must be in [1, {MAX_FLIGHTS}] (larger campaigns: quadmpc sweep)")
     if not (2.0 < args.duration <= 600.0) or abs(args.duration / 0.05 - round(args.duration / 0.05)) > 1e-9:
         raise UsageError(f"--duration = {args.duration}: must be in (2, 600] s and a multiple of 0.05 s")
     rep = run_flights(fmu.ensure_fmu(args.fmu), n=args.flights, duration=args.duration, seed=args.seed,
@@ -573,7 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "and inertia +-30 %%), alternating the parametrized and full MPC with the default "
                                     "offset-free loop, and print the counts. Exit 1 on an exception, a NaN or an "
                                     "unreported loss of control.")
-    ro.add_argument("--flights", type=int, default=200, help="number of flights (default: %(default)s)")
+    ro.add_argument("--flights", type=int, default=200, help="number of flights, 1 to 100000 (default: %(default)s)")
     ro.add_argument("--duration", type=float, default=20.0, help="seconds per flight (default: %(default)s)")
     ro.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
     ro.add_argument("--out", help="also write the per-flight outcomes as JSON here")

@@ -517,3 +517,10 @@ def test_argument_errors_are_one_line(argv, capsys):
     assert exc.value.code == 2
     line = _one_error_line(capsys.readouterr().err)
     assert line.startswith("quadmpc") and "error:" in line and "--help" in line
+
+
+@pytest.mark.parametrize("flights", ["0", "100000000000"])
+def test_robustness_flight_count_is_bounded_before_anything_runs(flights, capsys):
+    assert cli.main(["robustness", "--flights", flights, "--quiet"]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "--flights" in line and "[1, 100000]" in line
