@@ -56,12 +56,18 @@ def _fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = 
     try:
         from fmpy import read_model_description
 
-        names = {v.name for v in read_model_description(str(p)).modelVariables}
+        causality = {v.name: v.causality for v in read_model_description(str(p)).modelVariables}
     except Exception as exc:  # fmpy raises several kinds for a broken archive or XML
         raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {str(exc)[:120]})") from None
-    missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in names]
+    missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in causality]
     if missing:
         raise UsageError(f"{option} {p}: not the quadrotor plant FMU (it has no variable {missing[0]!r})")
+    # the controller FMU has the same names the other way round: states in, rotor speeds out
+    wrong = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES)
+             if causality[n] != ("input" if n in fmu.INPUT_NAMES else "output")]
+    if wrong:
+        raise UsageError(f"{option} {p}: not the quadrotor plant FMU ({wrong[0]!r} is an {causality[wrong[0]]}; "
+                         "the plant takes omega1..4 in and gives the states out)")
     return p
 
 
@@ -228,7 +234,7 @@ def _cmd_run(args) -> int:
 
 def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
     """The parametrized MPC as its own FMU in the loop (exported into the cache unless given)."""
-    from cosim.build import run_scenario_fmu
+    from cosim.controller_fmu import run_scenario_fmu
     from cosim.controller_fmu import ControllerFMUError
     from cosim.export import ExportError
 
@@ -239,14 +245,18 @@ def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
 
 
 def _load_for_export(args):
-    from cosim import fmu
+    """The scenario, the plant FMU and the output file, each checked before anything is built."""
     from cosim.scenario import ScenarioError, load_scenario
 
     try:
         sc = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    return sc, fmu.ensure_fmu(args.fmu)
+    out = Path(args.output)
+    if out.is_dir():
+        raise UsageError(f"--output {out}: is a directory, give the file's name")
+    _writable_dir(out.parent, "--output")
+    return sc, _fmu_file(args.fmu)
 
 
 def _cmd_export_controller(args) -> int:
@@ -523,14 +533,17 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+MAX_FLIGHTS = 100_000
+
+
 def _cmd_robustness(args) -> int:
     import json
 
     from cosim import fmu
     from cosim.robustness import format_counts, run_flights
 
-    if args.flights < 1:
-        raise UsageError(f"--flights = {args.flights}: must be >= 1")
+    if not 1 <= args.flights <= MAX_FLIGHTS:  # outcomes are kept in memory; larger campaigns: quadmpc sweep
+        raise UsageError(f"--flights = {args.flights}: must be in [1, {MAX_FLIGHTS}] (larger campaigns: quadmpc sweep)")
     if not (2.0 < args.duration <= 600.0) or abs(args.duration / 0.05 - round(args.duration / 0.05)) > 1e-9:
         raise UsageError(f"--duration = {args.duration}: must be in (2, 600] s and a multiple of 0.05 s")
     rep = run_flights(fmu.ensure_fmu(args.fmu), n=args.flights, duration=args.duration, seed=args.seed,
@@ -565,8 +578,15 @@ def _cmd_fmu_replay(args) -> int:
     return 0 if ok else 1
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error form: one line on stderr, exit 2 (the usage is in --help)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="quadmpc", description=__doc__)
+    p = _Parser(prog="quadmpc", description=__doc__)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     f = sub.add_parser("fmu", help="build or validate the quadrotor plant FMU",
@@ -715,7 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "and inertia +-30 %%), alternating the parametrized and full MPC with the default "
                                     "offset-free loop, and print the counts. Exit 1 on an exception, a NaN or an "
                                     "unreported loss of control.")
-    ro.add_argument("--flights", type=int, default=200, help="number of flights (default: %(default)s)")
+    ro.add_argument("--flights", type=int, default=200, help="number of flights, 1 to 100000 (default: %(default)s)")
     ro.add_argument("--duration", type=float, default=20.0, help="seconds per flight (default: %(default)s)")
     ro.add_argument("--seed", type=int, default=1, help="random seed (default: %(default)s)")
     ro.add_argument("--out", help="also write the per-flight outcomes as JSON here")
