@@ -308,10 +308,6 @@ class MPC:
         self._w = np.zeros(n_x + n_y + m + 1)
         self._w[-1] = 1.0
         self._iu = slice(n_x + n_y, n_x + n_y + m)
-        # u(k) - u_eq from z (the first rows of to_moves), the slacks the last entries of z
-        self._first = np.ascontiguousarray(qp.to_moves[:m])
-        n_z, ns = qp.H.shape[0], qp.n_slack
-        self._slack_idx = range(n_z - ns, n_z)
 
     def _bind(self, qp: QPData, solver) -> None:
         """Give `solver` (set up with `qp`) the maps from w to f and to the moving row bounds."""
@@ -330,6 +326,7 @@ class MPC:
         g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
         W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
         solver.bind(W, W_b[0], W_b[1])               # the solver writes them into its own buffers
+        solver.bind_command(qp.to_moves[:m], self.lin.u_eq, qp.n_slack)   # u(k) - u_eq: the first move
 
     def _unreduced_solver(self):
         """The back-end on the QP with all its rows, for a target outside the range the row
@@ -417,15 +414,8 @@ class MPC:
         solver = self.solver
         if self._guard is not None and self._guard.dot(w).min() < 0.0:
             solver = self._unreduced_solver()        # the reduced rows hold for a target inside the rotor range
-        res = solver.solve_w(w, self._Fy @ y.ravel() if preview else None)
-        u = None
-        if res.ok:
-            z = res.z
-            if math.isfinite(z.dot(z)):              # then the command and the plan are finite too
-                u = self._first @ z                  # the first move u(k) - u_eq
-                u += self.lin.u_eq
-                self._z, self._shift = z, 0
-                slack = max(0.0, *map(z.item, self._slack_idx)) if self._slack_idx else 0.0
+        res = solver.command_w(w, self._Fy @ y.ravel() if preview else None)
+        u = res.u
         if u is None:
             # never fail mid-flight: apply the previous plan shifted by one step
             self._shift += 1
@@ -433,7 +423,8 @@ class MPC:
             info = SolveInfo(res.status if not res.ok else "non-finite solution", False, res.iterations,
                              res.solve_time, 0.0, float("nan"), 0.0, True)
         else:
-            info = SolveInfo(res.status, True, res.iterations, res.solve_time, 0.0, res.objective, slack, False)
+            self._z, self._shift = res.z, 0
+            info = SolveInfo(res.status, True, res.iterations, res.solve_time, 0.0, res.objective, res.slack, False)
         self._u_prev = u
         info.step_time = time.perf_counter() - t0
         self.last = info

@@ -20,7 +20,7 @@ import numpy as np
 
 from controller import MPC
 from controller.model import STATE_NAMES
-from controller.solvers.base import BIG
+from controller.solvers.native_solver import DEFAULT_MAX_ITER, DEFAULT_TOL_PRIMAL, LeastDistanceForm
 from cosim.fmu import FMUBuildError, cache_dir, fmi_headers_dir, platform_dir
 from cosim.scenario import Scenario
 from fmu_src.variables import INPUT_NAMES, STATE_UNITS
@@ -31,8 +31,8 @@ HEADER_FILES = ("qp.h", "controller.h")
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC")
 REFERENCE_NAMES = ("x_ref", "y_ref", "z_ref", "psi_ref")
 COMMAND_NAMES = INPUT_NAMES   # the controller's outputs carry the plant's input names
-MAX_ITER = 1000
-TOL_PRIMAL = 1e-11     # allowed violation of a unit-scaled row
+MAX_ITER = DEFAULT_MAX_ITER       # the FMU's QP: the in-process native back-end's defaults
+TOL_PRIMAL = DEFAULT_TOL_PRIMAL   # allowed violation of a unit-scaled row
 
 
 class ExportError(ValueError):
@@ -100,29 +100,15 @@ def controller_data(mpc: MPC) -> ControllerData:
     nref = (qp.Fd.shape[1] - nx) // N
     if nx + N * nref != qp.Fd.shape[1]:
         raise ExportError(f"Fd has {qp.Fd.shape[1]} columns: expected {nx} states + horizon {N} x references")
-    R = np.linalg.cholesky(qp.H).T                    # H = R'R, R upper
-    Rinv = np.linalg.solve(R, np.eye(nz))
-    Rinv = np.triu(Rinv)
+    form = LeastDistanceForm.of(qp)                   # the rows qp.c solves: unit rows in w = R z
     bound_rows = np.flatnonzero(np.isfinite(qp.z_lb) | np.isfinite(qp.z_ub))
-    A_full = np.vstack([np.eye(nz)[bound_rows], qp.A])
     G_full = np.vstack([np.zeros((len(bound_rows), qp.G.shape[1])), qp.G])
-    lo_full = np.concatenate([qp.z_lb[bound_rows], qp.c_lo])
-    hi_full = np.concatenate([qp.z_ub[bound_rows], qp.c_hi])
-    src = np.concatenate([bound_rows, nz + np.arange(qp.A.shape[0])])
     dlo, dhi = _angle_derivative(mpc)
     dlo_full = np.concatenate([np.zeros(len(bound_rows)), dlo])
     dhi_full = np.concatenate([np.zeros(len(bound_rows)), dhi])
-    M = A_full @ Rinv
-    norm = np.linalg.norm(M, axis=1)
-    keep = norm > 0
+    keep, scale = form.keep, form.scale
     if np.any(~keep & np.any(G_full != 0, axis=1)):
         raise ExportError("a constraint row without variables depends on the state")
-    scale = 1.0 / norm[keep]
-    M = M[keep] * scale[:, None]
-    has_lo = np.isfinite(lo_full[keep]) & (lo_full[keep] > -BIG)
-    has_hi = np.isfinite(hi_full[keep]) & (hi_full[keep] < BIG)
-    c_lo = np.where(has_lo, np.clip(lo_full[keep], -BIG, BIG), 0.0) * scale
-    c_hi = np.where(has_hi, np.clip(hi_full[keep], -BIG, BIG), 0.0) * scale
     G = G_full[keep] * scale[:, None]
     nzrow = np.flatnonzero(np.any(G != 0, axis=1))
     n_dyn = int(nzrow[-1]) + 1 if len(nzrow) else 0
@@ -131,10 +117,10 @@ def controller_data(mpc: MPC) -> ControllerData:
     G_u, G_row = np.unique(G[:n_dyn], axis=0, return_inverse=True)
     return ControllerData(
         nz=nz, nx=nx, nu=m, nref=nref, N=N, n_slack=qp.n_slack, n_dyn=n_dyn,
-        x_eq=np.concatenate([np.asarray(mpc.lin.x_eq, float), np.zeros(nx - len(mpc.lin.x_eq))]), u_eq=np.asarray(mpc.lin.u_eq, float), Rinv=Rinv, M=M,
-        c_lo=c_lo, c_hi=c_hi, dc_lo=dlo_full[keep] * scale, dc_hi=dhi_full[keep] * scale,
-        has_lo=has_lo.astype(np.uint8), has_hi=has_hi.astype(np.uint8), G=G_u, G_row=np.ravel(G_row), F_x=F_x, F_r=F_r,
-        f_c=qp.f_c, to_moves=qp.to_moves, row_src=src[keep], row_scale=scale)
+        x_eq=np.concatenate([np.asarray(mpc.lin.x_eq, float), np.zeros(nx - len(mpc.lin.x_eq))]), u_eq=np.asarray(mpc.lin.u_eq, float),
+        Rinv=form.Rinv, M=form.M, c_lo=form.c_lo, c_hi=form.c_hi, dc_lo=dlo_full[keep] * scale, dc_hi=dhi_full[keep] * scale,
+        has_lo=form.has_lo.astype(np.uint8), has_hi=form.has_hi.astype(np.uint8), G=G_u, G_row=np.ravel(G_row), F_x=F_x, F_r=F_r,
+        f_c=qp.f_c, to_moves=qp.to_moves, row_src=form.src, row_scale=scale)
 
 
 def _c_array(ctype: str, name: str, values, fmt: str = ".17g") -> str:

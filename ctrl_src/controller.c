@@ -32,7 +32,7 @@ void ctrl_reset(Controller *c) {
     c->slack = 0.0;
     memset(c->xhat, 0, sizeof(c->xhat));
     c->have_estimate = 0;
-    qp_reset(&c->qp);
+    qp_init(&c->qp, CTRL_NZ, CTRL_NROWS, c->qp_store.bytes);
 }
 
 int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len) {

@@ -23,10 +23,12 @@ typedef struct {
     int have_plan, shift;              /* steps since the plan was computed */
     int status, iterations;            /* of the last step (QP_* codes, 0 before the first) */
     double slack;                      /* largest angle slack used [rad] */
-    QPWork qp;
+    QPWork qp;                         /* points into qp_store (laid out by ctrl_reset) */
+    union { qreal align; unsigned char bytes[QP_WORK_BYTES(CTRL_NZ, CTRL_NROWS)]; } qp_store;
 } Controller;
 
-/* Back to hover: u(k-1) = u_eq, no plan, cold solver. */
+/* Back to hover: u(k-1) = u_eq, no plan, cold solver (also lays out the solver's workspace:
+ * call it before anything else). */
 void ctrl_reset(Controller *c);
 /* Set the angle limit [deg]; returns 0, or -1 (out of range: message in msg). */
 int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len);

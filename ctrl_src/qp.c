@@ -5,16 +5,16 @@
 
 #define DEPENDENT 1e-12   /* |projection|^2 of a unit row below this: linearly dependent */
 
-/* The row scan's dot product at the export's fixed size, in two interleaved sums (pairs of
- * lanes the compiler can keep in one SIMD register). */
-static double dot_row(const double *a, const double *b) {
+/* The row scan's dot product in two interleaved sums (pairs of lanes the compiler can keep in
+ * one SIMD register). */
+static double dot_row(const double *a, const double *b, int n) {
     double s0 = 0.0, s1 = 0.0;
     int i;
-    for (i = 0; i + 1 < CTRL_NZ; i += 2) {
+    for (i = 0; i + 1 < n; i += 2) {
         s0 += a[i] * b[i];
         s1 += a[i + 1] * b[i + 1];
     }
-    if (CTRL_NZ % 2) s0 += a[CTRL_NZ - 1] * b[CTRL_NZ - 1];
+    if (n % 2) s0 += a[n - 1] * b[n - 1];
     return s0 + s1;
 }
 
@@ -32,8 +32,31 @@ static qreal dotrr(const double *a, const double *b, int n) {
     return s;
 }
 
+void qp_init(QPWork *ws, int nz, int nrows, void *mem) {
+    qreal *r = (qreal *)mem;
+    double *dd;
+    int *ii;
+    ws->nz = nz;
+    ws->nrows = nrows;
+    ws->L = r;
+    r += (size_t)nz * nz;
+    ws->lam = r; r += nz;
+    ws->v = r; r += nz;
+    ws->w = r; r += nz;
+    ws->d = r; r += nz;
+    ws->q = r; r += nz;
+    ws->p = r; r += nz;
+    dd = (double *)r;
+    ws->wd = dd;
+    ii = (int *)(dd + nz);
+    ws->act = ii;
+    ws->sgn = (signed char *)(ii + nz);
+    ws->in_set = ws->sgn + nz;
+    qp_reset(ws);
+}
+
 void qp_reset(QPWork *ws) {
-    memset(ws->in_set, 0, sizeof(ws->in_set));
+    memset(ws->in_set, 0, (size_t)ws->nrows);
     ws->nact = 0;
 }
 
@@ -44,12 +67,12 @@ static int factor(const QPProblem *P, QPWork *ws) {
         const double *mi = P->M + (size_t)ws->act[i] * nz;
         for (j = 0; j <= i; j++) {
             qreal s = ws->sgn[i] * ws->sgn[j] * dotrr(mi, P->M + (size_t)ws->act[j] * nz, nz);
-            for (l = 0; l < j; l++) s -= ws->L[i * CTRL_NZ + l] * ws->L[j * CTRL_NZ + l];
+            for (l = 0; l < j; l++) s -= ws->L[i * nz + l] * ws->L[j * nz + l];
             if (i == j) {
                 if (!(s > DEPENDENT)) return 0;
-                ws->L[i * CTRL_NZ + i] = sqrtl(s);
+                ws->L[i * nz + i] = sqrtl(s);
             } else {
-                ws->L[i * CTRL_NZ + j] = s / ws->L[j * CTRL_NZ + j];
+                ws->L[i * nz + j] = s / ws->L[j * nz + j];
             }
         }
     }
@@ -58,20 +81,20 @@ static int factor(const QPProblem *P, QPWork *ws) {
 
 /* Solve L y = b in place (forward), and L' x = y (backward). */
 static void forward(const QPWork *ws, qreal *b) {
-    int i, l;
+    int i, l, nz = ws->nz;
     for (i = 0; i < ws->nact; i++) {
         qreal s = b[i];
-        for (l = 0; l < i; l++) s -= ws->L[i * CTRL_NZ + l] * b[l];
-        b[i] = s / ws->L[i * CTRL_NZ + i];
+        for (l = 0; l < i; l++) s -= ws->L[i * nz + l] * b[l];
+        b[i] = s / ws->L[i * nz + i];
     }
 }
 
 static void backward(const QPWork *ws, qreal *y) {
-    int i, l;
+    int i, l, nz = ws->nz;
     for (i = ws->nact - 1; i >= 0; i--) {
         qreal s = y[i];
-        for (l = i + 1; l < ws->nact; l++) s -= ws->L[l * CTRL_NZ + i] * y[l];
-        y[i] = s / ws->L[i * CTRL_NZ + i];
+        for (l = i + 1; l < ws->nact; l++) s -= ws->L[l * nz + i] * y[l];
+        y[i] = s / ws->L[i * nz + i];
     }
 }
 
@@ -157,7 +180,7 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
         for (r = 0; r < nrows; r++) {
             double val;
             if (ws->in_set[r]) continue;
-            val = dot_row(P->M + (size_t)r * CTRL_NZ, ws->wd);
+            val = dot_row(P->M + (size_t)r * nz, ws->wd, nz);
             if (P->has_hi[r] && val - hi[r] > worst) { worst = val - hi[r]; j = r; s = 1; }
             if (P->has_lo[r] && lo[r] - val > worst) { worst = lo[r] - val; j = r; s = -1; }
         }
@@ -200,8 +223,8 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
             lam_new += t;
             viol -= t * delta;
             if (t_full <= t_dual) {                            /* row j joins: extend the factor */
-                for (i = 0; i < k; i++) ws->L[k * CTRL_NZ + i] = ws->q[i];
-                ws->L[k * CTRL_NZ + k] = sqrtl(delta);
+                for (i = 0; i < k; i++) ws->L[k * nz + i] = ws->q[i];
+                ws->L[k * nz + k] = sqrtl(delta);
                 ws->act[k] = j;
                 ws->sgn[k] = (signed char)s;
                 ws->lam[k] = lam_new;

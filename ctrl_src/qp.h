@@ -5,11 +5,13 @@
  * solved as the least-distance problem in w = R z (H = R'R): every row is stored as
  * m_j = a_j' R^-1 / |a_j' R^-1| (unit norm, the bounds scaled alike), so one tolerance fits all
  * rows. Dual feasible throughout: starts from the previous solution's active set (warm start)
- * and adds the most violated row until none is violated. Fixed-size workspace, no allocation. */
+ * and adds the most violated row until none is violated. The sizes are runtime: the workspace points
+ * into storage its owner provides (the controller FMU: a fixed array of its export's sizes; the
+ * in-process back-end controller/solvers/native_solver.py: one block per problem), no allocation here. */
 #ifndef QUADMPC_QP_H
 #define QUADMPC_QP_H
 
-#include "ctrl_config.h"   /* CTRL_NZ, CTRL_NROWS: sizes of this export */
+#include <stddef.h>
 
 #define QP_OPTIMAL 1
 #define QP_INFEASIBLE (-1)
@@ -31,16 +33,26 @@ typedef struct {
 typedef long double qreal;
 
 typedef struct {
+    int nz, nrows;                   /* the sizes the storage was laid out for */
     int nact;                        /* active rows, their sides (+1 upper, -1 lower) */
-    int act[CTRL_NZ];
-    signed char sgn[CTRL_NZ];
-    qreal lam[CTRL_NZ];              /* multipliers >= 0 */
-    qreal L[CTRL_NZ * CTRL_NZ];      /* Cholesky factor of N_W N_W', row-major lower */
-    signed char in_set[CTRL_NROWS];  /* side of row j in the active set, 0 when inactive */
-    qreal v[CTRL_NZ], w[CTRL_NZ], d[CTRL_NZ], q[CTRL_NZ], p[CTRL_NZ];
-    double wd[CTRL_NZ];              /* w rounded to double, for the row scans */
+    int *act;                        /* nz */
+    signed char *sgn;                /* nz */
+    qreal *lam;                      /* nz: multipliers >= 0 */
+    qreal *L;                        /* nz x nz: Cholesky factor of N_W N_W', row-major lower */
+    signed char *in_set;             /* nrows: side of row j in the active set, 0 when inactive */
+    qreal *v, *w, *d, *q, *p;        /* nz each */
+    double *wd;                      /* nz: w rounded to double, for the row scans */
 } QPWork;
 
+/* Bytes of storage a workspace of nz variables and nrows rows needs (a constant expression, so a
+ * fixed-size owner can declare it): the long doubles first, then doubles, ints and chars, so
+ * every part is aligned when the block is aligned for long double. */
+#define QP_WORK_BYTES(nz, nrows) ((size_t)(nz) * ((nz) + 6) * sizeof(qreal) \
+    + (size_t)(nz) * (sizeof(double) + sizeof(int) + 1) + (size_t)(nrows))
+
+/* Lay the workspace out in mem (QP_WORK_BYTES(nz, nrows) bytes, aligned for long double) and
+ * reset it; the storage must outlive the workspace. */
+void qp_init(QPWork *ws, int nz, int nrows, void *mem);
 void qp_reset(QPWork *ws);
 /* Solve with the linear term f and scaled bounds lo, hi (nrows); z gets the solution.
  * Returns a QP_* status; *iterations counts active-set changes. */

@@ -1,4 +1,5 @@
-"""QP back-ends, selected by name: daqp (default), osqp, qpoases and qpoases_cold (CasADi).
+"""QP back-ends, selected by name: daqp (default), native (the project's own C dual active-set
+solver, ctrl_src/qp.c, compiled on first use), osqp, qpoases and qpoases_cold (CasADi).
 
 Tried and left out, measured on 120 closed-loop QPs of the paper's steps: CasADi's hpipm
 (its conic interface wants the OCP block structure of a sparse formulation and rejects this
@@ -8,7 +9,7 @@ from __future__ import annotations
 
 from controller.solvers.base import QPResult, QPSolver
 
-SOLVERS = ("daqp", "osqp", "qpoases", "qpoases_cold")
+SOLVERS = ("daqp", "native", "osqp", "qpoases", "qpoases_cold")
 
 
 def make_solver(name: str, **options) -> QPSolver:
@@ -17,6 +18,10 @@ def make_solver(name: str, **options) -> QPSolver:
         from controller.solvers.daqp_solver import DaqpSolver
 
         return DaqpSolver(**options)
+    if name == "native":
+        from controller.solvers.native_solver import NativeSolver
+
+        return NativeSolver(**options)
     if name == "osqp":
         from controller.solvers.osqp_solver import OsqpSolver
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -21,6 +22,8 @@ class QPResult:
     iterations: int
     objective: float
     solve_time: float  # seconds spent inside the solver call
+    u: np.ndarray | None = None  # from `command_w`: u(k) = u_eq + first z when z is optimal and finite
+    slack: float = 0.0           # from `command_w`: the largest slack in z (0 without slacks)
 
 
 class QPSolver:
@@ -63,6 +66,26 @@ class QPSolver:
         for W, buf in self._maps:
             np.dot(W, w, out=buf)
         return self.solve(self._f_w, self.lo, self.hi)
+
+    def bind_command(self, first: np.ndarray, u_eq: np.ndarray, n_slack: int) -> None:
+        """Take the map z -> u(k) = u_eq + first z (eq. 25: the first move) and the number of
+        slacks (the last entries of z), for `command_w`."""
+        self._first = np.ascontiguousarray(first, dtype=float)
+        self._u_eq = np.array(u_eq, dtype=float)
+        n_z = self._first.shape[1]
+        self._slack_idx = range(n_z - n_slack, n_z)
+
+    def command_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult:
+        """MPC.step's solver part: `solve_w`, then (z optimal and finite) u(k) and the largest slack."""
+        res = self.solve_w(w, f_extra)
+        if res.ok:
+            z = res.z
+            if math.isfinite(z.dot(z)):              # then the command and the plan are finite too
+                u = self._first @ z
+                u += self._u_eq
+                res.u = u
+                res.slack = max(0.0, *map(z.item, self._slack_idx)) if self._slack_idx else 0.0
+        return res
 
     def solve(self, f: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPResult:
         raise NotImplementedError

@@ -1,0 +1,114 @@
+"""The native QP library (ctrl_src/qp.c + native.c, the controller FMU's solver) compiled at first
+use into the cache (QUADMPC_CACHE, else ~/.cache/quadmpc), keyed by the sources' hash; parallel
+processes are safe (a lock, a temporary file, an atomic rename)."""
+from __future__ import annotations
+
+import ctypes
+import fcntl
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+SOURCES = ("qp.c", "native.c")
+HEADERS = ("qp.h",)
+CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC", "-shared")
+_loaded: dict[Path, ctypes.CDLL] = {}
+
+
+class NativeUnavailable(RuntimeError):
+    """solver = "native" cannot be used here (no C compiler, or the build failed): the message says why."""
+
+
+def source_dir() -> Path:
+    import ctrl_src
+
+    return Path(list(ctrl_src.__path__)[0])
+
+
+def cache_dir() -> Path:
+    """The same cache as the FMUs' (cosim.fmu.cache_dir; controller/ does not import cosim/)."""
+    return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
+
+
+def compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+def library_path() -> Path:
+    """Where the library of the installed sources lives once built."""
+    h = hashlib.sha256()
+    for name in (*SOURCES, *HEADERS):
+        h.update(name.encode() + b"\0" + (source_dir() / name).read_bytes())
+    h.update(" ".join(CFLAGS).encode())
+    return cache_dir() / f"libquadmpc_native-{h.hexdigest()[:16]}.so"
+
+
+def _build(out: Path) -> None:
+    cc = compiler()
+    if not cc:
+        raise NativeUnavailable('solver = "native" needs a C compiler to build its library on first use: '
+                                'install gcc (Debian/Ubuntu: apt-get install gcc) or set CC, or choose solver = "daqp"')
+    src = source_dir()
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".part", dir=out.parent)
+    os.close(fd)
+    try:
+        cmd = [cc, *CFLAGS, "-I", str(src), *(str(src / f) for f in SOURCES), "-o", tmp, "-lm"]
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+        except OSError as exc:
+            raise NativeUnavailable(f'solver = "native": the C compiler {cc!r} cannot run ({exc}): install gcc '
+                                    'or set CC to a working compiler, or choose solver = "daqp"') from None
+        if proc.returncode != 0:
+            raise NativeUnavailable(f'solver = "native": compiling its library failed:\n{" ".join(cmd)}\n{proc.stderr}')
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def ensure_library() -> Path:
+    """The compiled library of the installed sources, built on first use (one builder at a time)."""
+    path = library_path()
+    if path.is_file():
+        return path
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path.with_name(path.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                if not path.is_file():
+                    _build(path)
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+    except OSError as exc:
+        raise NativeUnavailable(f'solver = "native": cannot write its library into the cache {path.parent} '
+                                f'({exc.strerror or exc}): set QUADMPC_CACHE to a writable directory') from None
+    return path
+
+
+def load() -> ctypes.CDLL:
+    """The library with its argument types declared (once per process)."""
+    path = ensure_library()
+    lib = _loaded.get(path)
+    if lib is None:
+        lib = ctypes.CDLL(str(path))
+        p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+        lib.native_new.restype = p
+        lib.native_new.argtypes = [i, i, i, d, p, p, p, p, p, p, p, p]
+        lib.native_bind.restype = None
+        lib.native_bind.argtypes = [p, i, i, p, p, i, p, p, i, p, p]
+        lib.native_free.restype = None
+        lib.native_free.argtypes = [p]
+        lib.native_reset.restype = None
+        lib.native_reset.argtypes = [p]
+        lib.native_solve.restype = i
+        lib.native_solve.argtypes = [p, p]
+        lib.native_step.restype = i
+        lib.native_step.argtypes = [p, p, p]
+        lib.native_active_set.restype = i
+        lib.native_active_set.argtypes = [p, p, p]
+        _loaded[path] = lib
+    return lib

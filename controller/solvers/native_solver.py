@@ -1,0 +1,198 @@
+"""solver = "native": the project's own dual active-set QP (Goldfarb-Idnani on the least-distance
+form, ctrl_src/qp.c -- the controller FMU's solver) in process through ctypes. One C call per
+MPC.step forms f and the moving row bounds from w, solves warm and returns u(k) and the slack."""
+from __future__ import annotations
+
+import ctypes
+import math
+import time
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.qp import QPData
+from controller.solvers.base import BIG, QPResult, QPSolver
+
+DEFAULT_MAX_ITER = 1000      # active-set changes per solve
+DEFAULT_TOL_PRIMAL = 1e-11   # allowed violation of a unit-scaled row
+_STATUS = {1: "optimal", -1: "infeasible", -4: "iteration_limit", -7: "not_finite"}   # qp.h's QP_* codes
+
+
+@dataclass
+class LeastDistanceForm:
+    """The QP's rows [finite simple bounds; A] in w = R z (H = R'R), each scaled to unit norm, so
+    that kept row j reads lo_j <= M_j w <= hi_j; rows without variables are dropped (`keep`).
+    The form qp.c solves, for the controller FMU's export and for this back-end alike."""
+    Rinv: np.ndarray        # nz x nz, upper triangular: z = Rinv w
+    M: np.ndarray           # kept rows x nz, unit rows
+    keep: np.ndarray        # over [bound rows; A rows]: the row has variables
+    src: np.ndarray         # each kept row's index into [z; A z]
+    scale: np.ndarray       # 1 / |a_j' R^-1| of each kept row
+    has_lo: np.ndarray      # the side is finite
+    has_hi: np.ndarray
+    c_lo: np.ndarray        # the scaled constant bounds (0 where the side is absent)
+    c_hi: np.ndarray
+    n_bounds: int           # leading rows that are simple bounds on z
+
+    @classmethod
+    def of(cls, qp: QPData) -> "LeastDistanceForm":
+        nz = qp.H.shape[0]
+        R = np.linalg.cholesky(qp.H).T                    # H = R'R, R upper
+        Rinv = np.triu(np.linalg.solve(R, np.eye(nz)))
+        bound_rows = np.flatnonzero(np.isfinite(qp.z_lb) | np.isfinite(qp.z_ub))
+        A_full = np.vstack([np.eye(nz)[bound_rows], qp.A])
+        lo_full = np.concatenate([qp.z_lb[bound_rows], qp.c_lo])
+        hi_full = np.concatenate([qp.z_ub[bound_rows], qp.c_hi])
+        src = np.concatenate([bound_rows, nz + np.arange(qp.A.shape[0])])
+        M = A_full @ Rinv
+        norm = np.linalg.norm(M, axis=1)
+        keep = norm > 0
+        scale = 1.0 / norm[keep]
+        M = M[keep] * scale[:, None]
+        lo, hi = lo_full[keep], hi_full[keep]
+        has_lo = np.isfinite(lo) & (lo > -BIG)
+        has_hi = np.isfinite(hi) & (hi < BIG)
+        c_lo = np.where(has_lo, np.clip(lo, -BIG, BIG), 0.0) * scale
+        c_hi = np.where(has_hi, np.clip(hi, -BIG, BIG), 0.0) * scale
+        return cls(Rinv, M, keep, src[keep], scale, has_lo, has_hi, c_lo, c_hi, len(bound_rows))
+
+    def scaled(self, lo_full: np.ndarray, hi_full: np.ndarray, out_lo: np.ndarray, out_hi: np.ndarray) -> None:
+        """Bounds of [z; A z] (unscaled, as QPData holds them) into the kept rows' scaled bounds."""
+        out_lo[:] = np.where(self.has_lo, np.clip(lo_full[self.src], -BIG, BIG), 0.0) * self.scale
+        out_hi[:] = np.where(self.has_hi, np.clip(hi_full[self.src], -BIG, BIG), 0.0) * self.scale
+
+
+def _addr(a: np.ndarray) -> int:
+    return a.ctypes.data
+
+
+class NativeSolver(QPSolver):
+    """The C solver on one QP; `command_w` is MPC.step's whole solver part in one call."""
+
+    name = "native"
+
+    def __init__(self, max_iter: int = DEFAULT_MAX_ITER, tol_primal: float = DEFAULT_TOL_PRIMAL, **unknown):
+        if unknown:
+            raise ValueError(f"MPCConfig.solver_options: unknown native setting(s) {', '.join(map(repr, sorted(unknown)))} "
+                             "(known: 'max_iter', 'tol_primal')")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or not 1 <= max_iter <= 10**7:
+            raise ValueError(f"MPCConfig.solver_options['max_iter'] = {max_iter!r}: an integer in [1, 10000000]")
+        if (isinstance(tol_primal, bool) or not isinstance(tol_primal, (int, float, np.floating))
+                or not 0 < tol_primal <= 1e-3):
+            raise ValueError(f"MPCConfig.solver_options['tol_primal'] = {tol_primal!r}: in (0, 1e-3] (scaled rows)")
+        from controller.native import load
+
+        self._lib = load()
+        self.max_iter, self.tol_primal = int(max_iter), float(tol_primal)
+
+    def setup(self, qp: QPData) -> None:
+        """The least-distance form and the C workspace (the constant bounds written once)."""
+        self.qp = qp
+        self.form = form = LeastDistanceForm.of(qp)
+        nz, nrows = qp.H.shape[0], form.M.shape[0]
+        self._M, self._Rinv = np.ascontiguousarray(form.M), np.ascontiguousarray(form.Rinv)
+        self._has_lo, self._has_hi = form.has_lo.astype(np.uint8), form.has_hi.astype(np.uint8)
+        self._f, self._lo, self._hi = np.zeros(nz), form.c_lo.copy(), form.c_hi.copy()
+        self._info = np.zeros(3)
+        self._z, self._fx = np.zeros(nz), np.zeros(nz)
+        super().bind_command(np.zeros((0, nz)), np.zeros(0), qp.n_slack)   # until MPC gives its map
+        self._u = np.zeros(0)
+        lib = self._lib
+        q = lib.native_new(nz, nrows, self.max_iter, self.tol_primal, *map(_addr, (
+            self._M, self._Rinv, self._has_lo, self._has_hi, self._f, self._lo, self._hi, self._info)))
+        if not q:
+            raise MemoryError(f"solver = 'native': no memory for a workspace of {nz} variables and {nrows} rows")
+        self._q = q
+        weakref.finalize(self, lib.native_free, q)
+        self._step, self._fx_addr = lib.native_step, _addr(self._fx)
+        self._w_obj, self._w_addr = None, 0
+        self._bound, self._dirty = False, False
+        self._row_buffers(qp)
+
+    def bind(self, W_f: np.ndarray, W_hi: np.ndarray, W_lo: np.ndarray) -> None:
+        """One matrix W for f and the moving bounds in the scaled rows (W_hi, W_lo row i is A's row
+        i: a kept row's scale applied, its absent sides left out), and the rows they go to."""
+        form, nz = self.form, self.qp.H.shape[0]
+        pos = np.cumsum(form.keep) - 1                    # [bound rows; A rows] -> kept row
+        rows, move = [np.asarray(W_f, float)], []
+        for i in range(W_hi.shape[0]):
+            full = form.n_bounds + i
+            if not form.keep[full]:
+                if np.any(W_hi[i, :-1]) or np.any(W_lo[i, :-1]):
+                    raise ValueError("solver = 'native': a constraint row without variables depends on the state")
+                continue
+            j = int(pos[full])
+            for W, side, present in ((W_hi, 1, form.has_hi), (W_lo, -1, form.has_lo)):
+                if present[j] and np.isfinite(W[i, -1]):
+                    rows.append(W[i][None, :] * form.scale[j])
+                    move.append(j if side > 0 else -1 - j)
+        self._W = np.ascontiguousarray(np.vstack(rows))
+        self._move = np.array(move, dtype=np.intc)
+        self._nw = W_f.shape[1]
+        self._bind_c()
+
+    def bind_command(self, first: np.ndarray, u_eq: np.ndarray, n_slack: int) -> None:
+        super().bind_command(first, u_eq, n_slack)
+        self._u = np.zeros(self._first.shape[0])
+        if self._bound:
+            self._bind_c()
+
+    def _bind_c(self) -> None:
+        self._lib.native_bind(self._q, self._nw, self._move.size, _addr(self._W), _addr(self._move),
+                              self._first.shape[0], _addr(self._first), _addr(self._u_eq), self.qp.n_slack,
+                              _addr(self._z), _addr(self._u))
+        self._bound = True
+
+    def command_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult:
+        if w is not self._w_obj:                          # MPC.step passes the same buffer every step
+            if w.dtype != np.float64 or not w.flags.c_contiguous or w.shape != (self._nw,):
+                raise ValueError(f"solver 'native': w must be a contiguous float64 array of {self._nw} entries")
+            self._w_obj, self._w_addr = w, _addr(w)
+        if self._dirty:                                   # a generic solve() wrote the constant rows' bounds
+            self._lo[:], self._hi[:] = self.form.c_lo, self.form.c_hi
+            self._dirty = False
+        fx = None
+        if f_extra is not None:
+            self._fx[:] = f_extra
+            fx = self._fx_addr
+        t0 = time.perf_counter()
+        st = self._step(self._q, self._w_addr, fx)
+        dt = time.perf_counter() - t0
+        it, obj, slack = self._info.tolist()
+        if st == 1:
+            return QPResult(self._z, True, "optimal", int(it), obj, dt, self._u.copy(), slack)
+        return QPResult(None, False, _STATUS.get(st, f"status {st}"), int(it), math.nan, dt)
+
+    def solve_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult:
+        res = self.command_w(w, f_extra)
+        if res.z is not None:
+            res.z = res.z.copy()
+        return res
+
+    def solve(self, f: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPResult:
+        """The QP with linear term f and row bounds lo <= A z <= hi (the simple bounds the QP's;
+        a side is present where the QP's own is finite)."""
+        qp = self.qp
+        self._f[:] = f
+        self.form.scaled(np.concatenate([qp.z_lb, lo]), np.concatenate([qp.z_ub, hi]), self._lo, self._hi)
+        self._dirty = self._bound
+        z = np.zeros(qp.H.shape[0])
+        t0 = time.perf_counter()
+        st = self._lib.native_solve(self._q, _addr(z))
+        dt = time.perf_counter() - t0
+        it, obj, _ = self._info.tolist()
+        if st == 1:
+            return QPResult(z, True, "optimal", int(it), obj, dt)
+        return QPResult(None, False, _STATUS.get(st, f"status {st}"), int(it), math.nan, dt)
+
+    def reset(self) -> None:
+        self._lib.native_reset(self._q)
+
+    def active_set(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last optimal solve's active rows as indices into [z; A z] and their sides (+1 upper,
+        -1 lower), for certificates (KKT on that set)."""
+        nz = self.qp.H.shape[0]
+        rows, sides = np.zeros(nz, dtype=np.intc), np.zeros(nz, dtype=np.intc)
+        n = self._lib.native_active_set(self._q, _addr(rows), _addr(sides))
+        return self.form.src[rows[:n]], sides[:n].astype(int)

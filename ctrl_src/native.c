@@ -1,0 +1,133 @@
+/* The in-process QP back-end solver = "native" (controller/solvers/native_solver.py): the dual
+ * active-set solver of qp.c on one QP, and MPC.step's whole solver part in one call -- the QP's
+ * vectors from w = [xi; y_ref; u_prev; 1], the warm-started solve, u(k) and the largest slack.
+ * Built as a shared library by controller/native.py; the caller owns every array it passes (it
+ * keeps them alive), this side allocates only its workspace. */
+#include <stdlib.h>
+#include <string.h>
+#include "qp.h"
+
+typedef struct {
+    QPProblem P;
+    QPWork ws;
+    void *store;               /* the workspace's storage */
+    double *f, *lo, *hi;       /* nz, nrows, nrows: the QP's vectors (scaled bounds) */
+    double *info;              /* 3: iterations, objective 1/2 z'Hz + f'z, largest slack */
+    double *zt;                /* nz: the solver's point before it is known to be optimal */
+    /* the maps of native_bind: head = W w, f = head[:nz], then the moving scaled bounds */
+    int nw, nmove, nu, nslack;
+    const double *W;           /* (nz + nmove) x nw, row-major */
+    const int *move;           /* per moving bound: row j's upper bound as j, its lower as -1 - j */
+    const double *first;       /* nu x nz: u(k) - u_eq = first z (eq. 25: v = P p, first move) */
+    const double *u_eq;
+    double *z, *u;             /* nz, nu: the last optimal solution and its command */
+} NativeQP;
+
+void native_free(NativeQP *q) {
+    if (!q) return;
+    free(q->store);
+    free(q->zt);
+    free(q);
+}
+
+/* A solver for the least-distance form M (nrows x nz, unit rows), Rinv (nz x nz): see qp.h. */
+NativeQP *native_new(int nz, int nrows, int max_iter, double tol_primal, const double *M, const double *Rinv,
+                     const unsigned char *has_lo, const unsigned char *has_hi, double *f, double *lo, double *hi,
+                     double *info) {
+    NativeQP *q;
+    if (nz < 1 || nrows < 0) return NULL;
+    q = (NativeQP *)calloc(1, sizeof(NativeQP));
+    if (!q) return NULL;
+    q->store = malloc(QP_WORK_BYTES(nz, nrows));   /* malloc aligns for any type, long double too */
+    q->zt = (double *)malloc(sizeof(double) * (size_t)nz);
+    if (!q->store || !q->zt) {
+        native_free(q);
+        return NULL;
+    }
+    q->P.nz = nz;
+    q->P.nrows = nrows;
+    q->P.M = M;
+    q->P.Rinv = Rinv;
+    q->P.has_lo = has_lo;
+    q->P.has_hi = has_hi;
+    q->P.max_iter = max_iter;
+    q->P.tol_primal = tol_primal;
+    q->f = f;
+    q->lo = lo;
+    q->hi = hi;
+    q->info = info;
+    qp_init(&q->ws, nz, nrows, q->store);
+    return q;
+}
+
+/* The maps of MPC.step (see NativeQP); z and u receive each optimal step's solution and command. */
+void native_bind(NativeQP *q, int nw, int nmove, const double *W, const int *move, int nu, const double *first,
+                 const double *u_eq, int nslack, double *z, double *u) {
+    q->nw = nw;
+    q->nmove = nmove;
+    q->W = W;
+    q->move = move;
+    q->nu = nu;
+    q->first = first;
+    q->u_eq = u_eq;
+    q->nslack = nslack;
+    q->z = z;
+    q->u = u;
+}
+
+void native_reset(NativeQP *q) { qp_reset(&q->ws); }
+
+/* The QP of f, lo, hi into z when optimal (z untouched otherwise); its status (QP_*). */
+int native_solve(NativeQP *q, double *z) {
+    int i, it = 0, st, nz = q->P.nz;
+    qreal obj = 0.0L;
+    st = qp_solve(&q->P, &q->ws, q->f, q->lo, q->hi, q->zt, &it);
+    q->info[0] = (double)it;
+    if (st != QP_OPTIMAL) return st;
+    /* 1/2 z'Hz + f'z = 1/2 |w + v|^2 - 1/2 |v|^2 with w = R z, v = R^-T f (qp.c's least-distance form) */
+    for (i = 0; i < nz; i++) obj += q->ws.w[i] * (0.5L * q->ws.w[i] + q->ws.v[i]);
+    q->info[1] = (double)obj;
+    memcpy(z, q->zt, sizeof(double) * (size_t)nz);
+    return st;
+}
+
+/* One MPC.step: the QP of w (f_extra, if not NULL, added to f: a reference preview), solved
+ * warm; when optimal, z, u = u_eq + first z and the largest slack (info[2]). Its status (QP_*). */
+int native_step(NativeQP *q, const double *w, const double *f_extra) {
+    const int nz = q->P.nz, nw = q->nw;
+    int i, r, st;
+    for (i = 0; i < nz + q->nmove; i++) {       /* f (eq. 9, F(k)) and the moving bounds (eq. 17, B_ineq(k)) */
+        const double *row = q->W + (size_t)i * nw;
+        double s = 0.0;
+        for (r = 0; r < nw; r++) s += row[r] * w[r];
+        if (i < nz) {
+            q->f[i] = f_extra ? s + f_extra[i] : s;
+        } else {
+            int j = q->move[i - nz];
+            if (j >= 0) q->hi[j] = s;
+            else q->lo[-1 - j] = s;
+        }
+    }
+    st = native_solve(q, q->z);
+    if (st != QP_OPTIMAL) return st;
+    for (i = 0; i < q->nu; i++) {
+        const double *row = q->first + (size_t)i * nz;
+        double s = 0.0;
+        for (r = 0; r < nz; r++) s += row[r] * q->z[r];
+        q->u[i] = q->u_eq[i] + s;
+    }
+    q->info[2] = 0.0;
+    for (i = nz - q->nslack; i < nz; i++)
+        if (q->z[i] > q->info[2]) q->info[2] = q->z[i];
+    return st;
+}
+
+/* The active rows of the last solve (kept-row indices) and their sides (+1 upper, -1 lower). */
+int native_active_set(const NativeQP *q, int *rows, int *sides) {
+    int i;
+    for (i = 0; i < q->ws.nact; i++) {
+        rows[i] = q->ws.act[i];
+        sides[i] = q->ws.sgn[i];
+    }
+    return q->ws.nact;
+}
