@@ -229,7 +229,7 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
     med = lambda v: float(np.median(v))  # noqa: E731
     kind = "full" if mpc.P is None else "parametrized"
     return {"case": case or f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)", "controller": kind,
-            "solver": "daqp", "mode": f"{repeats} x {K} replayed steps", "n_variables": mpc.n_variables,
+            "solver": mpc.config.solver, "mode": f"{repeats} x {K} replayed steps", "n_variables": mpc.n_variables,
             "rows": int(mpc.qp.A.shape[0]), "rows_unreduced": int(bare.A.shape[0]),
             **_stats(t[2]), "bare_median_s": med(t[0]), "bare_p99_s": float(np.percentile(t[0], 99)),
             "bare_max_s": float(t[0].max()), "cpu_median_s": med(t[3]), "cpu_p99_s": float(np.percentile(t[3], 99)),
@@ -251,15 +251,15 @@ def with_estimator(sc: Scenario) -> Scenario:
 
 
 def estimator_rows(fmu_path: Path, sc: Scenario, kind: str, plain: MPC, plain_run: RunResult,
-                   repeats: int = 3, plain_omega_h: float | None = None) -> list[dict]:
+                   repeats: int = 3, plain_omega_h: float | None = None, solver: str = "daqp") -> list[dict]:
     """The loop controller with the Kalman filter (estimator update + yaw frame + offset-free
     MPC, what the master times as one step): its closed loop, and its step replayed on that
     loop's measurements interleaved with a bare DAQP solve of the paper's unreduced QP (the
-    same bare problem as the solver-limit rows, so the ratios compare)."""
+    same bare problem as the solver-limit rows, so the ratios compare). `solver`: the MPC's back-end."""
     sk = with_estimator(sc)
-    res = run_scenario(fmu_path, sk, kind)
-    loop = closed_loop_row(res, f"ours: {kind} MPC + Kalman estimator ({sk.name}), daqp")
-    setup = build_controller(sk, kind, fmu_path)
+    res = run_scenario(fmu_path, sk, kind, solver=solver)
+    loop = closed_loop_row(res, f"ours: {kind} MPC + Kalman estimator ({sk.name}), {solver}")
+    setup = build_controller(sk, kind, fmu_path, solver)
     est, ctl, n = setup.estimator, setup.controller, setup.mpc.n
 
     def step(k: int) -> np.ndarray:
@@ -272,8 +272,8 @@ def estimator_rows(fmu_path: Path, sc: Scenario, kind: str, plain: MPC, plain_ru
         return ctl.step(xh[:n], res.ref[k])
 
     lim = solver_limit_row(plain, plain_run, repeats=repeats, step=step, step_run=res, omega_h=plain_omega_h,
-                           case=f"solver limit: {kind} estimator + MPC step vs bare DAQP (paper's unreduced QP)")
-    lim["n_variables"], lim["rows"] = setup.mpc.n_variables, int(setup.mpc.qp.A.shape[0])
+                           case=f"solver limit: {kind} estimator + MPC step ({solver}) vs bare DAQP (paper's unreduced QP)")
+    lim["n_variables"], lim["rows"], lim["solver"] = setup.mpc.n_variables, int(setup.mpc.qp.A.shape[0]), solver
     return [loop, lim]
 
 
@@ -470,7 +470,7 @@ def sweep_lines(report: dict) -> list[str]:
     return lines
 
 
-def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "osqp"),
+def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "qpoases", "osqp"),
               log: Callable[[str], None] = print, scenario: Scenario | None = None, repeats: int | None = None,
               agreement: bool = False) -> dict:
     sc = scenario or load_scenario("paper")
@@ -510,6 +510,18 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         setup = build_controller(sc, kind, fmu_path)
         rows.extend(estimator_rows(fmu_path, sc, kind, setup.mpc, ref_runs[kind], repeats=repeats or (1 if quick else 3),
                                    plain_omega_h=getattr(setup.controller, "omega_h", None)))
+    if "native" in solvers:   # the project's own C solver: the same rows, side by side with the bare DAQP solve
+        for kind in ("parametrized", "full"):
+            log(f"solver limit: {kind} MPC.step with native against a bare DAQP solve ...")
+            setup = build_controller(sc, kind, fmu_path, "native")
+            omega_h = getattr(setup.controller, "omega_h", None)
+            limits[f"{kind}_native"] = solver_limit_row(
+                setup.mpc, ref_runs[kind], repeats=repeats or (1 if quick else 3), omega_h=omega_h,
+                case=f"solver limit: {kind} MPC.step (native) vs bare DAQP (unreduced QP)")
+            rows.append(limits[f"{kind}_native"])
+            log(f"estimator in the loop: {kind} MPC (native) + Kalman filter against a bare DAQP solve ...")
+            rows.extend(estimator_rows(fmu_path, sc, kind, setup.mpc, ref_runs[kind],
+                                       repeats=repeats or (1 if quick else 3), plain_omega_h=omega_h, solver="native"))
     rows.append(build_time_row(m.lin))
     log("controller FMU in the C host ...")
     rows.append(controller_fmu_row(fmu_path, sc, ref_runs["parametrized"], repeats=2 if quick else 5))
@@ -538,9 +550,13 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         "parametrized_step_over_bare_daqp (median)": limits["parametrized"]["ratio_to_bare"],
         "full_step_over_bare_daqp (median)": limits["full"]["ratio_to_bare"],
     }
+    for kind in ("parametrized", "full"):
+        if f"{kind}_native" in limits:
+            ratios[f"{kind}_native_step_over_bare_daqp (median)"] = limits[f"{kind}_native"]["ratio_to_bare"]
     for r in rows:
         if "ratio_to_bare" in r and "estimator" in r["case"]:
-            ratios[f"{r['controller']}_estimator_step_over_bare_daqp (median)"] = r["ratio_to_bare"]
+            tag = "" if r["solver"] == "daqp" else f"_{r['solver']}"
+            ratios[f"{r['controller']}{tag}_estimator_step_over_bare_daqp (median)"] = r["ratio_to_bare"]
     log("plant cost per step ...")
     report = {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
               "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios,
@@ -584,10 +600,12 @@ def table(report: dict) -> str:
                          f"median {_fmt(r['bare_median_s'])}, p99 {_fmt(r['bare_p99_s'])}, max {_fmt(r['bare_max_s'])}; "
                          f"step CPU median {_fmt(r['cpu_median_s'])}, p99 {_fmt(r['cpu_p99_s'])}, max "
                          f"{_fmt(r['cpu_max_s'])}; rows {r['rows']} of {r['rows_unreduced']}")
-        elif r.get("mode") == "closed loop" and r.get("solver") == "daqp":
+            lines.append(f"{'':<4}p99 / median: wall {r['p99_s'] / r['median_s']:.2f}, CPU (thread_time) "
+                         f"{r['cpu_p99_s'] / r['cpu_median_s']:.2f}")
+        elif r.get("mode") == "closed loop" and r.get("solver") in ("daqp", "native"):
             est = "estimator" in r["case"]
             lim = next((x for x in report["rows"] if "ratio_to_bare" in x and x["controller"] == r["controller"]
-                        and ("estimator" in x["case"]) == est), None)
+                        and ("estimator" in x["case"]) == est and x.get("solver", "daqp") == r["solver"]), None)
             if lim:
                 lines[-1] += f"  [{lim['ratio_to_bare']:.2f}x bare]"
     lines.append("fails: QPs the back-end did not solve (the MPC then applies its shifted plan); max|du0|: "

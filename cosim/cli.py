@@ -177,6 +177,16 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer) -> bool:
     return False
 
 
+def _native_available() -> None:
+    """solver = "native" compiles its library on first use: without a compiler, say so before any work."""
+    from controller.native import NativeUnavailable, ensure_library
+
+    try:
+        ensure_library()
+    except NativeUnavailable as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _cmd_run(args) -> int:
     from cosim.results import ResultWriter
     from cosim.scenario import ScenarioError, check_physics, load_scenario
@@ -196,6 +206,12 @@ def _cmd_run(args) -> int:
         raise UsageError(str(exc)) from None
     out = _writable_dir(Path(args.out) if args.out else Path("out") / sc.name, "--out")
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
+    try:
+        native = "native" in {args.solver or sc.mpc_config(k).solver for k in kinds if k != "fmu"}
+    except ScenarioError as exc:
+        raise UsageError(str(exc)) from None
+    if native:
+        _native_available()
     if args.controller_fmu and args.controller != "fmu":
         raise UsageError("--controller-fmu needs --controller fmu")
     if args.controller_fmu and not Path(args.controller_fmu).is_file():
@@ -505,6 +521,8 @@ def _cmd_bench(args) -> int:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
     if args.repeats is not None and args.repeats < 1:
         raise UsageError(f"--repeats {args.repeats}: at least 1")
+    if "native" in solvers:
+        _native_available()
     fmu_path = _fmu_file(args.fmu)
     out = _writable_dir(Path(args.out), "--out")  # checked before the long part
     log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
@@ -716,7 +734,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "the paper scenario for full and parametrized MPC with each back-end, qpOASES "
                                     "cold-started, CVXPY (optional extra 'bench'), the paper's figures and ratios.")
     be.add_argument("--quick", action="store_true", help="a short run (first 14 s of the scenario, few replays)")
-    be.add_argument("--solvers", default="daqp,qpoases,osqp", help="back-ends to run (default: %(default)s)")
+    be.add_argument("--solvers", default="daqp,native,qpoases,osqp", help="back-ends to run (default: %(default)s)")
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
     be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay (default: 3, quick 1)")

@@ -248,7 +248,7 @@ def versions(solver: str) -> dict:
         except metadata.PackageNotFoundError:
             return None
 
-    pkg = {"daqp": "daqp", "osqp": "osqp"}.get(solver, "casadi")
+    pkg = {"daqp": "daqp", "osqp": "osqp", "native": "quadmpc"}.get(solver, "casadi")   # native: ctrl_src/qp.c
     return {"quadmpc": ver("quadmpc"), "fmpy": ver("fmpy"), "casadi": ver("casadi"), "numpy": ver("numpy"),
             "solver": solver, "solver_package": pkg, "solver_version": ver(pkg), "python": platform.python_version(),
             "machine": platform.machine(), "processor": platform.processor() or None}

@@ -60,25 +60,6 @@ void qp_reset(QPWork *ws) {
     ws->nact = 0;
 }
 
-/* Cholesky factor of K = N_W N_W' (N_i = sgn_i m_i) from scratch; 0 if K is singular. */
-static int factor(const QPProblem *P, QPWork *ws) {
-    int i, j, l, k = ws->nact, nz = P->nz;
-    for (i = 0; i < k; i++) {
-        const double *mi = P->M + (size_t)ws->act[i] * nz;
-        for (j = 0; j <= i; j++) {
-            qreal s = ws->sgn[i] * ws->sgn[j] * dotrr(mi, P->M + (size_t)ws->act[j] * nz, nz);
-            for (l = 0; l < j; l++) s -= ws->L[i * nz + l] * ws->L[j * nz + l];
-            if (i == j) {
-                if (!(s > DEPENDENT)) return 0;
-                ws->L[i * nz + i] = sqrtl(s);
-            } else {
-                ws->L[i * nz + j] = s / ws->L[j * nz + j];
-            }
-        }
-    }
-    return 1;
-}
-
 /* Solve L y = b in place (forward), and L' x = y (backward). */
 static void forward(const QPWork *ws, qreal *b) {
     int i, l, nz = ws->nz;
@@ -98,15 +79,33 @@ static void backward(const QPWork *ws, qreal *y) {
     }
 }
 
+/* Active row i leaves; the Cholesky factor L of K = N_W N_W' follows in O(k^2): rows above i
+ * stay, the rows below lose column i, and their trailing block B gets the rank-one update
+ * B B' + c c' = B~ B~' (c: the column removed) by Givens rotations. Never singular: a subset of
+ * independent rows is independent. */
 static void remove_active(QPWork *ws, int i) {
-    int l;
+    int l, r, j, k = ws->nact, nz = ws->nz;
+    qreal *L = ws->L, *c = ws->d;                 /* d is free here: each iteration forms it anew */
     ws->in_set[ws->act[i]] = 0;
-    for (l = i + 1; l < ws->nact; l++) {
+    for (l = i + 1; l < k; l++) {
         ws->act[l - 1] = ws->act[l];
         ws->sgn[l - 1] = ws->sgn[l];
         ws->lam[l - 1] = ws->lam[l];
     }
-    ws->nact--;
+    for (r = i + 1; r < k; r++) {                 /* row r moves up to r - 1 without its column i */
+        c[r - i - 1] = L[r * nz + i];
+        for (l = 0; l < i; l++) L[(r - 1) * nz + l] = L[r * nz + l];
+        for (l = i; l < r; l++) L[(r - 1) * nz + l] = L[r * nz + l + 1];
+    }
+    for (j = i; j < k - 1; j++) {
+        qreal a = L[j * nz + j], b = c[j - i], h = sqrtl(a * a + b * b), ct = h / a, st = b / a;
+        L[j * nz + j] = h;
+        for (l = j + 1; l < k - 1; l++) {
+            L[l * nz + j] = (L[l * nz + j] + st * c[l - i]) / ct;
+            c[l - i] = ct * c[l - i] - st * L[l * nz + j];
+        }
+    }
+    ws->nact = k - 1;
 }
 
 /* The signed bound beta_i of active row i: N_i w <= beta_i. */
@@ -127,10 +126,10 @@ static void primal(const QPProblem *P, QPWork *ws) {
 }
 
 /* Multipliers of the equality problem on the active set: K lam = -(beta_W + N_W v). Rows whose
- * multiplier comes out negative leave (the most negative first) until all are >= 0. */
+ * multiplier comes out negative leave (the most negative first) until all are >= 0. L still
+ * factors K: the set is the previous solve's, and the rows M are the problem's constants. */
 static void warm_start(const QPProblem *P, QPWork *ws, const double *lo, const double *hi, int *iters) {
     int nz = P->nz;
-    if (ws->nact && !factor(P, ws)) qp_reset(ws);
     while (ws->nact) {
         int i, worst = -1;
         qreal most = 0.0L;
@@ -143,7 +142,6 @@ static void warm_start(const QPProblem *P, QPWork *ws, const double *lo, const d
         if (worst < 0) break;
         remove_active(ws, worst);
         ++*iters;
-        if (!factor(P, ws)) qp_reset(ws);
     }
 }
 
@@ -234,7 +232,6 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
                 break;
             }
             remove_active(ws, block);                          /* a multiplier reached 0 */
-            if (!factor(P, ws)) { qp_reset(ws); *iterations = iters; return QP_INFEASIBLE; }
         }
     }
     refine(P, ws, lo, hi);

@@ -51,7 +51,8 @@ typedef struct {
     + (size_t)(nz) * (sizeof(double) + sizeof(int) + 1) + (size_t)(nrows))
 
 /* Lay the workspace out in mem (QP_WORK_BYTES(nz, nrows) bytes, aligned for long double) and
- * reset it; the storage must outlive the workspace. */
+ * reset it; the storage must outlive the workspace. A workspace serves one problem (its factor of
+ * the active rows carries over from one solve to the next). */
 void qp_init(QPWork *ws, int nz, int nrows, void *mem);
 void qp_reset(QPWork *ws);
 /* Solve with the linear term f and scaled bounds lo, hi (nrows); z gets the solution.

@@ -21,6 +21,7 @@ from cosim.export import (ExportSettings, build_controller_host, build_controlle
                           export_system)
 from cosim.fmu import Plant
 from cosim.master import MasterAlgorithm
+from kkt import kkt_certificate
 
 # DAQP stops once no row is violated by more than primal_tol (default 1e-6): at the angle
 # bounds that moves p by up to 1e-3. The reference here is DAQP solving to 1e-12.
@@ -86,21 +87,6 @@ def _daqp(qp, f, lo, hi):
     return np.array(z), flag
 
 
-def _kkt_certificate(qp, f, LO, HI, rows, sides):
-    """The exact solution on an active set (KKT system, refined in long double): its largest
-    violation of any row and whether every multiplier has the sign of its side."""
-    A = np.vstack([np.eye(qp.H.shape[0]), qp.A])
-    Aw, b, k = A[rows], np.where(sides > 0, HI[rows], LO[rows]), len(rows)
-    K = np.block([[qp.H, Aw.T], [Aw, np.zeros((k, k))]])
-    rhs = np.concatenate([-f, b])
-    x = np.linalg.solve(K, rhs)
-    KL, rL = K.astype(np.longdouble), rhs.astype(np.longdouble)
-    for _ in range(4):
-        x = x + np.linalg.solve(K, (rL - KL @ x.astype(np.longdouble)).astype(float))
-    z, lam = x[:qp.H.shape[0]], x[qp.H.shape[0]:]
-    return z, float(np.max(np.maximum(LO - A @ z, A @ z - HI))), bool(np.all(lam * sides >= 0))
-
-
 def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
     """All 1,200 recorded QPs warm-started in sequence, plus soft (slack in use) and infeasible ones.
     Where they differ by more than 1e-8, DAQP's point violates a row (the QP is ill-conditioned
@@ -131,7 +117,7 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
             agree += 1
             continue
         n = lib.ctrl_active_set(work, rows, sides)
-        zx, viol, signs = _kkt_certificate(qp, f, LO, HI, np.array(rows[:n]), np.array(sides[:n], float))
+        zx, viol, signs = kkt_certificate(qp, f, LO, HI, np.array(rows[:n]), np.array(sides[:n], float))
         assert viol <= 1e-12 and signs and np.max(np.abs(zc - zx)) <= 1e-10
         assert np.max(np.maximum(LO - A @ zd, A @ zd - HI)) > 1e-12   # DAQP's point is the infeasible one
         assert np.max(np.abs(zc - zd)) <= 1e-7
