@@ -97,8 +97,8 @@ def load() -> ctypes.CDLL:
         lib = ctypes.CDLL(str(path))
         p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
         lib.native_new.restype = p
-        lib.native_new.argtypes = [i, i, i, d, p, p, p, p, p, p, p, p]
-        lib.native_bind.restype = None
+        lib.native_new.argtypes = [i, i, i, d, p, p, p, p, p, p, p, p, p]
+        lib.native_bind.restype = i
         lib.native_bind.argtypes = [p, i, i, p, p, i, p, p, i, p, p]
         lib.native_free.restype = None
         lib.native_free.argtypes = [p]

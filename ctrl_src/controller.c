@@ -6,7 +6,7 @@
 #include "ctrl_data.h"
 
 static const QPProblem problem = {
-    CTRL_NZ, CTRL_NROWS, ctrl_M, ctrl_Rinv, ctrl_has_lo, ctrl_has_hi, CTRL_MAX_ITER, CTRL_TOL_PRIMAL
+    CTRL_NZ, CTRL_NROWS, ctrl_M, ctrl_Rinv, ctrl_has_lo, ctrl_has_hi, CTRL_MAX_ITER, CTRL_TOL_PRIMAL, NULL
 };
 
 unsigned long ctrl_sizeof(void) { return (unsigned long)sizeof(Controller); }

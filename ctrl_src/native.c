@@ -16,7 +16,8 @@ typedef struct {
     double *zt;                /* nz: the solver's point before it is known to be optimal */
     /* the maps of native_bind: head = W w, f = head[:nz], then the moving scaled bounds */
     int nw, nmove, nu, nslack;
-    const double *W;           /* (nz + nmove) x nw, row-major */
+    const double *Wt;          /* nw x (nz + nmove): W column-major (head = W w as nw column sweeps) */
+    double *head;              /* nz + nmove */
     const int *move;           /* per moving bound: row j's upper bound as j, its lower as -1 - j */
     const double *first;       /* nu x nz: u(k) - u_eq = first z (eq. 25: v = P p, first move) */
     const double *u_eq;
@@ -27,13 +28,14 @@ void native_free(NativeQP *q) {
     if (!q) return;
     free(q->store);
     free(q->zt);
+    free(q->head);
     free(q);
 }
 
 /* A solver for the least-distance form M (nrows x nz, unit rows), Rinv (nz x nz): see qp.h. */
-NativeQP *native_new(int nz, int nrows, int max_iter, double tol_primal, const double *M, const double *Rinv,
-                     const unsigned char *has_lo, const unsigned char *has_hi, double *f, double *lo, double *hi,
-                     double *info) {
+NativeQP *native_new(int nz, int nrows, int max_iter, double tol_primal, const double *M, const double *Mt,
+                     const double *Rinv, const unsigned char *has_lo, const unsigned char *has_hi, double *f,
+                     double *lo, double *hi, double *info) {
     NativeQP *q;
     if (nz < 1 || nrows < 0) return NULL;
     q = (NativeQP *)calloc(1, sizeof(NativeQP));
@@ -47,6 +49,7 @@ NativeQP *native_new(int nz, int nrows, int max_iter, double tol_primal, const d
     q->P.nz = nz;
     q->P.nrows = nrows;
     q->P.M = M;
+    q->P.Mt = Mt;
     q->P.Rinv = Rinv;
     q->P.has_lo = has_lo;
     q->P.has_hi = has_hi;
@@ -60,12 +63,16 @@ NativeQP *native_new(int nz, int nrows, int max_iter, double tol_primal, const d
     return q;
 }
 
-/* The maps of MPC.step (see NativeQP); z and u receive each optimal step's solution and command. */
-void native_bind(NativeQP *q, int nw, int nmove, const double *W, const int *move, int nu, const double *first,
-                 const double *u_eq, int nslack, double *z, double *u) {
+/* The maps of MPC.step (see NativeQP); z and u receive each optimal step's solution and command.
+ * Returns 0, or -1 without memory. */
+int native_bind(NativeQP *q, int nw, int nmove, const double *Wt, const int *move, int nu, const double *first,
+                const double *u_eq, int nslack, double *z, double *u) {
+    free(q->head);
+    q->head = (double *)malloc(sizeof(double) * (size_t)(q->P.nz + nmove));
+    if (!q->head) return -1;
     q->nw = nw;
     q->nmove = nmove;
-    q->W = W;
+    q->Wt = Wt;
     q->move = move;
     q->nu = nu;
     q->first = first;
@@ -73,6 +80,7 @@ void native_bind(NativeQP *q, int nw, int nmove, const double *W, const int *mov
     q->nslack = nslack;
     q->z = z;
     q->u = u;
+    return 0;
 }
 
 void native_reset(NativeQP *q) { qp_reset(&q->ws); }
@@ -94,19 +102,22 @@ int native_solve(NativeQP *q, double *z) {
 /* One MPC.step: the QP of w (f_extra, if not NULL, added to f: a reference preview), solved
  * warm; when optimal, z, u = u_eq + first z and the largest slack (info[2]). Its status (QP_*). */
 int native_step(NativeQP *q, const double *w, const double *f_extra) {
-    const int nz = q->P.nz, nw = q->nw;
+    const int nz = q->P.nz, nw = q->nw, nh = q->P.nz + q->nmove;
     int i, r, st;
-    for (i = 0; i < nz + q->nmove; i++) {       /* f (eq. 9, F(k)) and the moving bounds (eq. 17, B_ineq(k)) */
-        const double *row = q->W + (size_t)i * nw;
-        double s = 0.0;
-        for (r = 0; r < nw; r++) s += row[r] * w[r];
-        if (i < nz) {
-            q->f[i] = f_extra ? s + f_extra[i] : s;
-        } else {
-            int j = q->move[i - nz];
-            if (j >= 0) q->hi[j] = s;
-            else q->lo[-1 - j] = s;
-        }
+    double *restrict h = q->head;
+    /* f (eq. 9, F(k)) and the moving bounds (eq. 17, B_ineq(k)): head = W w, column by column */
+    for (i = 0; i < nh; i++) h[i] = 0.0;
+    for (r = 0; r < nw; r++) {
+        const double *restrict col = q->Wt + (size_t)r * nh;
+        const double wr = w[r];
+        if (wr == 0.0) continue;
+        for (i = 0; i < nh; i++) h[i] += col[i] * wr;
+    }
+    for (i = 0; i < nz; i++) q->f[i] = f_extra ? h[i] + f_extra[i] : h[i];
+    for (i = 0; i < q->nmove; i++) {
+        int j = q->move[i];
+        if (j >= 0) q->hi[j] = h[nz + i];
+        else q->lo[-1 - j] = h[nz + i];
     }
     st = native_solve(q, q->z);
     if (st != QP_OPTIMAL) return st;

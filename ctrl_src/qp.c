@@ -18,6 +18,20 @@ static double dot_row(const double *a, const double *b, int n) {
     return s0 + s1;
 }
 
+/* val = M w for every row from the column-major copy: nz sweeps of independent lanes. */
+static void scan_columns(const QPProblem *P, QPWork *ws) {
+    const int nz = P->nz, nrows = P->nrows;
+    int c, r;
+    double *restrict val = ws->val;
+    const double w0 = ws->wd[0];
+    for (r = 0; r < nrows; r++) val[r] = P->Mt[r] * w0;
+    for (c = 1; c < nz; c++) {
+        const double *restrict col = P->Mt + (size_t)c * nrows;
+        const double wc = ws->wd[c];
+        for (r = 0; r < nrows; r++) val[r] += col[r] * wc;
+    }
+}
+
 static qreal dotl(const double *a, const qreal *b, int n) {
     qreal s = 0.0L;
     int i;
@@ -48,7 +62,8 @@ void qp_init(QPWork *ws, int nz, int nrows, void *mem) {
     ws->p = r; r += nz;
     dd = (double *)r;
     ws->wd = dd;
-    ii = (int *)(dd + nz);
+    ws->val = dd + nz;
+    ii = (int *)(dd + nz + nrows);
     ws->act = ii;
     ws->sgn = (signed char *)(ii + nz);
     ws->in_set = ws->sgn + nz;
@@ -175,10 +190,11 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
         qreal viol, lam_new = 0.0L;
         const double *mj;
         /* the most violated row (in scaled units) */
+        if (P->Mt) scan_columns(P, ws);
         for (r = 0; r < nrows; r++) {
             double val;
             if (ws->in_set[r]) continue;
-            val = dot_row(P->M + (size_t)r * nz, ws->wd, nz);
+            val = P->Mt ? ws->val[r] : dot_row(P->M + (size_t)r * nz, ws->wd, nz);
             if (P->has_hi[r] && val - hi[r] > worst) { worst = val - hi[r]; j = r; s = 1; }
             if (P->has_lo[r] && lo[r] - val > worst) { worst = lo[r] - val; j = r; s = -1; }
         }

@@ -25,6 +25,8 @@ typedef struct {
     const unsigned char *has_lo, *has_hi;   /* 0: that side is infinite */
     int max_iter;
     double tol_primal;       /* allowed violation in scaled units */
+    const double *Mt;        /* NULL, or M column-major (nz x nrows): the row scan as nz vectorisable
+                                column sweeps instead of nrows short dot products (other rounding) */
 } QPProblem;
 
 /* The small dense algebra (multipliers, Cholesky factor, the point w) runs in long double: the
@@ -42,13 +44,14 @@ typedef struct {
     signed char *in_set;             /* nrows: side of row j in the active set, 0 when inactive */
     qreal *v, *w, *d, *q, *p;        /* nz each */
     double *wd;                      /* nz: w rounded to double, for the row scans */
+    double *val;                     /* nrows: M w, when the scan sweeps Mt */
 } QPWork;
 
 /* Bytes of storage a workspace of nz variables and nrows rows needs (a constant expression, so a
  * fixed-size owner can declare it): the long doubles first, then doubles, ints and chars, so
  * every part is aligned when the block is aligned for long double. */
 #define QP_WORK_BYTES(nz, nrows) ((size_t)(nz) * ((nz) + 6) * sizeof(qreal) \
-    + (size_t)(nz) * (sizeof(double) + sizeof(int) + 1) + (size_t)(nrows))
+    + (size_t)(nz) * (sizeof(double) + sizeof(int) + 1) + (size_t)(nrows) * (sizeof(double) + 1))
 
 /* Lay the workspace out in mem (QP_WORK_BYTES(nz, nrows) bytes, aligned for long double) and
  * reset it; the storage must outlive the workspace. A workspace serves one problem (its factor of

@@ -92,6 +92,7 @@ class NativeSolver(QPSolver):
         self.form = form = LeastDistanceForm.of(qp)
         nz, nrows = qp.H.shape[0], form.M.shape[0]
         self._M, self._Rinv = np.ascontiguousarray(form.M), np.ascontiguousarray(form.Rinv)
+        self._Mt = np.ascontiguousarray(form.M.T)                 # the row scan sweeps columns
         self._has_lo, self._has_hi = form.has_lo.astype(np.uint8), form.has_hi.astype(np.uint8)
         self._f, self._lo, self._hi = np.zeros(nz), form.c_lo.copy(), form.c_hi.copy()
         self._info = np.zeros(3)
@@ -100,7 +101,7 @@ class NativeSolver(QPSolver):
         self._u = np.zeros(0)
         lib = self._lib
         q = lib.native_new(nz, nrows, self.max_iter, self.tol_primal, *map(_addr, (
-            self._M, self._Rinv, self._has_lo, self._has_hi, self._f, self._lo, self._hi, self._info)))
+            self._M, self._Mt, self._Rinv, self._has_lo, self._has_hi, self._f, self._lo, self._hi, self._info)))
         if not q:
             raise MemoryError(f"solver = 'native': no memory for a workspace of {nz} variables and {nrows} rows")
         self._q = q
@@ -127,7 +128,7 @@ class NativeSolver(QPSolver):
                 if present[j] and np.isfinite(W[i, -1]):
                     rows.append(W[i][None, :] * form.scale[j])
                     move.append(j if side > 0 else -1 - j)
-        self._W = np.ascontiguousarray(np.vstack(rows))
+        self._Wt = np.ascontiguousarray(np.vstack(rows).T)         # column-major for the C side
         self._move = np.array(move, dtype=np.intc)
         self._nw = W_f.shape[1]
         self._bind_c()
@@ -139,9 +140,10 @@ class NativeSolver(QPSolver):
             self._bind_c()
 
     def _bind_c(self) -> None:
-        self._lib.native_bind(self._q, self._nw, self._move.size, _addr(self._W), _addr(self._move),
-                              self._first.shape[0], _addr(self._first), _addr(self._u_eq), self.qp.n_slack,
-                              _addr(self._z), _addr(self._u))
+        if self._lib.native_bind(self._q, self._nw, self._move.size, _addr(self._Wt), _addr(self._move),
+                                 self._first.shape[0], _addr(self._first), _addr(self._u_eq), self.qp.n_slack,
+                                 _addr(self._z), _addr(self._u)):
+            raise MemoryError("solver = 'native': no memory for the step's vectors")
         self._bound = True
 
     def command_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult:
