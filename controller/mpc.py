@@ -285,6 +285,7 @@ class MPC:
             room[:m, -1] += params[2]
             room[m:, -1] -= params[1]
             self._guard = room
+            self.solver.bind_guard(room)              # outside it, the solver refuses and `step` takes the unreduced QP
         self.last = SolveInfo()
         self.reset()
 
@@ -411,10 +412,10 @@ class MPC:
         if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
             self._refuse(xi, y, u_prev)
         # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
-        solver = self.solver
-        if self._guard is not None and self._guard.dot(w).min() < 0.0:
-            solver = self._unreduced_solver()        # the reduced rows hold for a target inside the rotor range
-        res = solver.command_w(w, self._Fy @ y.ravel() if preview else None)
+        f_extra = self._Fy @ y.ravel() if preview else None
+        res = self.solver.command_w(w, f_extra)
+        if res is None:                              # the reduced rows hold for a target inside the rotor range
+            res = self._unreduced_solver().command_w(w, f_extra)
         u = res.u
         if u is None:
             # never fail mid-flight: apply the previous plan shifted by one step

@@ -7,6 +7,8 @@
 #include <string.h>
 #include "qp.h"
 
+#define NATIVE_OUTSIDE 2       /* native_step: a guard row is negative, nothing solved */
+
 typedef struct {
     QPProblem P;
     QPWork ws;
@@ -15,9 +17,9 @@ typedef struct {
     double *info;              /* 3: iterations, objective 1/2 z'Hz + f'z, largest slack */
     double *zt;                /* nz: the solver's point before it is known to be optimal */
     /* the maps of native_bind: head = W w, f = head[:nz], then the moving scaled bounds */
-    int nw, nmove, nu, nslack;
-    const double *Wt;          /* nw x (nz + nmove): W column-major (head = W w as nw column sweeps) */
-    double *head;              /* nz + nmove */
+    int nw, nmove, nguard, nu, nslack;
+    const double *Wt;          /* nw x nh: W column-major (head = W w as nw column sweeps) */
+    double *head;              /* nh = nz + nmove + nguard: f, the moving bounds, the guard rows */
     const int *move;           /* per moving bound: row j's upper bound as j, its lower as -1 - j */
     const double *first;       /* nu x nz: u(k) - u_eq = first z (eq. 25: v = P p, first move) */
     const double *u_eq;
@@ -64,14 +66,16 @@ NativeQP *native_new(int nz, int nrows, int max_iter, double tol_primal, const d
 }
 
 /* The maps of MPC.step (see NativeQP); z and u receive each optimal step's solution and command.
- * Returns 0, or -1 without memory. */
-int native_bind(NativeQP *q, int nw, int nmove, const double *Wt, const int *move, int nu, const double *first,
-                const double *u_eq, int nslack, double *z, double *u) {
+ * The last nguard rows of W are a guard: where one is negative at w, this QP does not hold (the
+ * MPC's rows were reduced for a range of w). Returns 0, or -1 without memory. */
+int native_bind(NativeQP *q, int nw, int nmove, int nguard, const double *Wt, const int *move, int nu,
+                const double *first, const double *u_eq, int nslack, double *z, double *u) {
     free(q->head);
-    q->head = (double *)malloc(sizeof(double) * (size_t)(q->P.nz + nmove));
+    q->head = (double *)malloc(sizeof(double) * (size_t)(q->P.nz + nmove + nguard));
     if (!q->head) return -1;
     q->nw = nw;
     q->nmove = nmove;
+    q->nguard = nguard;
     q->Wt = Wt;
     q->move = move;
     q->nu = nu;
@@ -100,19 +104,26 @@ int native_solve(NativeQP *q, double *z) {
 }
 
 /* One MPC.step: the QP of w (f_extra, if not NULL, added to f: a reference preview), solved
- * warm; when optimal, z, u = u_eq + first z and the largest slack (info[2]). Its status (QP_*). */
+ * warm; when optimal, z, u = u_eq + first z and the largest slack (info[2]). Its status (QP_*),
+ * or NATIVE_OUTSIDE when the guard says this QP does not hold at w. */
 int native_step(NativeQP *q, const double *w, const double *f_extra) {
-    const int nz = q->P.nz, nw = q->nw, nh = q->P.nz + q->nmove;
+    const int nz = q->P.nz, nw = q->nw, nh = q->P.nz + q->nmove + q->nguard;
     int i, r, st;
     double *restrict h = q->head;
     /* f (eq. 9, F(k)) and the moving bounds (eq. 17, B_ineq(k)): head = W w, column by column */
     for (i = 0; i < nh; i++) h[i] = 0.0;
-    for (r = 0; r < nw; r++) {
+    for (r = 0; r < nw; r++) {                  /* two rows at a time: one SIMD register at -O2 */
         const double *restrict col = q->Wt + (size_t)r * nh;
         const double wr = w[r];
         if (wr == 0.0) continue;
-        for (i = 0; i < nh; i++) h[i] += col[i] * wr;
+        for (i = 0; i + 1 < nh; i += 2) {
+            h[i] += col[i] * wr;
+            h[i + 1] += col[i + 1] * wr;
+        }
+        if (nh % 2) h[nh - 1] += col[nh - 1] * wr;
     }
+    for (i = nh - q->nguard; i < nh; i++)
+        if (h[i] < 0.0) return NATIVE_OUTSIDE;
     for (i = 0; i < nz; i++) q->f[i] = f_extra ? h[i] + f_extra[i] : h[i];
     for (i = 0; i < q->nmove; i++) {
         int j = q->move[i];

@@ -18,17 +18,22 @@ static double dot_row(const double *a, const double *b, int n) {
     return s0 + s1;
 }
 
-/* val = M w for every row from the column-major copy: nz sweeps of independent lanes. */
+/* val = M w for every row from the column-major copy: nz sweeps of independent lanes, two rows at
+ * a time (pairs the compiler packs into one SIMD register at -O2). */
 static void scan_columns(const QPProblem *P, QPWork *ws) {
     const int nz = P->nz, nrows = P->nrows;
     int c, r;
     double *restrict val = ws->val;
-    const double w0 = ws->wd[0];
-    for (r = 0; r < nrows; r++) val[r] = P->Mt[r] * w0;
-    for (c = 1; c < nz; c++) {
+    for (r = 0; r < nrows; r++) val[r] = 0.0;
+    for (c = 0; c < nz; c++) {
         const double *restrict col = P->Mt + (size_t)c * nrows;
         const double wc = ws->wd[c];
-        for (r = 0; r < nrows; r++) val[r] += col[r] * wc;
+        for (r = 0; r + 1 < nrows; r += 2) {
+            const double v0 = val[r] + col[r] * wc, v1 = val[r + 1] + col[r + 1] * wc;
+            val[r] = v0;
+            val[r + 1] = v1;
+        }
+        if (nrows % 2) val[nrows - 1] += col[nrows - 1] * wc;
     }
 }
 

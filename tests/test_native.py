@@ -151,6 +151,23 @@ def test_refusals_preview_infeasible_and_generic_solve(paper, fmu_path):
     np.testing.assert_allclose(nat.step(x_eq, r, u_prev=mpc.lin.u_eq), u, atol=1e-9)   # back on the hot path
 
 
+def test_target_outside_the_reduced_range_solves_the_unreduced_qp(paper, fmu_path):
+    """The offset-free parametrized MPC: the native step checks the reduction's guard in C and,
+    for a target beyond the rotor range it assumed, MPC.step solves the unreduced QP (natively
+    too), as DAQP does."""
+    mpc = build_controller(with_estimator(paper), "parametrized", fmu_path).mpc
+    nat, ref = _twins(mpc, input_target(mpc.lin))
+    x = mpc.lin.x_eq.copy()
+    x[14] = -6.0                              # d_z_dd = -6 m/s^2: the target leaves the reduced range
+    un, ud = nat.step(x, [0, 0, 10, 0], u_prev=mpc.lin.u_eq), ref.step(x, [0, 0, 10, 0], u_prev=mpc.lin.u_eq)
+    assert nat._solver_all is not None and nat._solver_all.name == "native" and ref._solver_all is not None
+    assert nat.last.ok == ref.last.ok and np.max(np.abs(un - ud)) <= 1e-6
+    assert nat.solver.command_w(nat._w) is None                     # the reduced QP refuses this w
+    x[14] = 0.0
+    un, ud = nat.step(x, [0, 0, 10, 0], u_prev=mpc.lin.u_eq), ref.step(x, [0, 0, 10, 0], u_prev=mpc.lin.u_eq)
+    assert nat.last.ok and nat.solver.command_w(nat._w) is not None and np.max(np.abs(un - ud)) <= 1e-6
+
+
 def test_unknown_options_and_missing_compiler(tmp_path, monkeypatch, paper, fmu_path):
     """solver_options are checked by name and range; without a compiler the error names solver =
     "native" and what to install, and `quadmpc run --solver native` says it in one line (exit 2)."""

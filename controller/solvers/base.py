@@ -36,6 +36,7 @@ class QPSolver:
     name = "base"
     lo: np.ndarray
     hi: np.ndarray
+    _guard: np.ndarray | None = None
 
     def setup(self, qp: QPData) -> None:
         raise NotImplementedError
@@ -75,8 +76,16 @@ class QPSolver:
         n_z = self._first.shape[1]
         self._slack_idx = range(n_z - n_slack, n_z)
 
-    def command_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult:
-        """MPC.step's solver part: `solve_w`, then (z optimal and finite) u(k) and the largest slack."""
+    def bind_guard(self, room: np.ndarray | None) -> None:
+        """Rows whose value room @ w must be >= 0 for this QP to hold (its rows were reduced for
+        that range of w); outside, `command_w` returns None and solves nothing."""
+        self._guard = room
+
+    def command_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult | None:
+        """MPC.step's solver part: `solve_w`, then (z optimal and finite) u(k) and the largest
+        slack; None when w is outside the guard's range (`bind_guard`)."""
+        if self._guard is not None and self._guard.dot(w).min() < 0.0:
+            return None
         res = self.solve_w(w, f_extra)
         if res.ok:
             z = res.z

@@ -17,6 +17,7 @@ from controller.solvers.base import BIG, QPResult, QPSolver
 DEFAULT_MAX_ITER = 1000      # active-set changes per solve
 DEFAULT_TOL_PRIMAL = 1e-11   # allowed violation of a unit-scaled row
 _STATUS = {1: "optimal", -1: "infeasible", -4: "iteration_limit", -7: "not_finite"}   # qp.h's QP_* codes
+_OUTSIDE = 2                 # native.c: a guard row is negative, nothing solved
 
 
 @dataclass
@@ -128,10 +129,16 @@ class NativeSolver(QPSolver):
                 if present[j] and np.isfinite(W[i, -1]):
                     rows.append(W[i][None, :] * form.scale[j])
                     move.append(j if side > 0 else -1 - j)
-        self._Wt = np.ascontiguousarray(np.vstack(rows).T)         # column-major for the C side
+        self._rows = np.vstack(rows)
         self._move = np.array(move, dtype=np.intc)
         self._nw = W_f.shape[1]
         self._bind_c()
+
+    def bind_guard(self, room: np.ndarray | None) -> None:
+        """The guard rows join W: the C step checks them before it solves."""
+        super().bind_guard(room)
+        if self._bound:
+            self._bind_c()
 
     def bind_command(self, first: np.ndarray, u_eq: np.ndarray, n_slack: int) -> None:
         super().bind_command(first, u_eq, n_slack)
@@ -140,7 +147,9 @@ class NativeSolver(QPSolver):
             self._bind_c()
 
     def _bind_c(self) -> None:
-        if self._lib.native_bind(self._q, self._nw, self._move.size, _addr(self._Wt), _addr(self._move),
+        guard = np.zeros((0, self._nw)) if self._guard is None else self._guard
+        self._Wt = np.ascontiguousarray(np.vstack([self._rows, guard]).T)   # column-major for the C side
+        if self._lib.native_bind(self._q, self._nw, self._move.size, guard.shape[0], _addr(self._Wt), _addr(self._move),
                                  self._first.shape[0], _addr(self._first), _addr(self._u_eq), self.qp.n_slack,
                                  _addr(self._z), _addr(self._u)):
             raise MemoryError("solver = 'native': no memory for the step's vectors")
@@ -164,10 +173,14 @@ class NativeSolver(QPSolver):
         it, obj, slack = self._info.tolist()
         if st == 1:
             return QPResult(self._z, True, "optimal", int(it), obj, dt, self._u.copy(), slack)
+        if st == _OUTSIDE:
+            return None
         return QPResult(None, False, _STATUS.get(st, f"status {st}"), int(it), math.nan, dt)
 
     def solve_w(self, w: np.ndarray, f_extra: np.ndarray | None = None) -> QPResult:
         res = self.command_w(w, f_extra)
+        if res is None:
+            raise ValueError("solver 'native': w lies outside the range its QP's rows were reduced for (bind_guard)")
         if res.z is not None:
             res.z = res.z.copy()
         return res
