@@ -18,37 +18,58 @@ static double dot_row(const double *a, const double *b, int n) {
     return s0 + s1;
 }
 
-/* val = M w for every row from the column-major copy: nz sweeps of independent lanes, two rows at
- * a time (pairs the compiler packs into one SIMD register at -O2). */
+/* val = M w for every row from the column-major copy: sweeps of independent lanes, two columns
+ * per sweep and two rows at a time (pairs the compiler packs into one SIMD register at -O2). */
 static void scan_columns(const QPProblem *P, QPWork *ws) {
     const int nz = P->nz, nrows = P->nrows;
     int c, r;
     double *restrict val = ws->val;
     for (r = 0; r < nrows; r++) val[r] = 0.0;
-    for (c = 0; c < nz; c++) {
-        const double *restrict col = P->Mt + (size_t)c * nrows;
-        const double wc = ws->wd[c];
-        for (r = 0; r + 1 < nrows; r += 2) {
-            const double v0 = val[r] + col[r] * wc, v1 = val[r + 1] + col[r + 1] * wc;
-            val[r] = v0;
-            val[r + 1] = v1;
+    for (c = 0; c < nz; c += 2) {
+        const double *restrict a = P->Mt + (size_t)c * nrows;
+        const double wa = ws->wd[c];
+        if (c + 1 < nz) {
+            const double *restrict b = a + nrows;
+            const double wb = ws->wd[c + 1];
+            for (r = 0; r + 1 < nrows; r += 2) {
+                const double v0 = val[r] + (a[r] * wa + b[r] * wb), v1 = val[r + 1] + (a[r + 1] * wa + b[r + 1] * wb);
+                val[r] = v0;
+                val[r + 1] = v1;
+            }
+            if (nrows % 2) val[nrows - 1] += a[nrows - 1] * wa + b[nrows - 1] * wb;
+        } else {
+            for (r = 0; r + 1 < nrows; r += 2) {
+                const double v0 = val[r] + a[r] * wa, v1 = val[r + 1] + a[r + 1] * wa;
+                val[r] = v0;
+                val[r + 1] = v1;
+            }
+            if (nrows % 2) val[nrows - 1] += a[nrows - 1] * wa;
         }
-        if (nrows % 2) val[nrows - 1] += col[nrows - 1] * wc;
     }
 }
 
+/* The long-double dot products in two interleaved sums: half the dependency chain (they set the
+ * pace of an iteration once many rows are active). */
 static qreal dotl(const double *a, const qreal *b, int n) {
-    qreal s = 0.0L;
+    qreal s0 = 0.0L, s1 = 0.0L;
     int i;
-    for (i = 0; i < n; i++) s += a[i] * b[i];
-    return s;
+    for (i = 0; i + 1 < n; i += 2) {
+        s0 += a[i] * b[i];
+        s1 += a[i + 1] * b[i + 1];
+    }
+    if (n % 2) s0 += a[n - 1] * b[n - 1];
+    return s0 + s1;
 }
 
 static qreal dotrr(const double *a, const double *b, int n) {
-    qreal s = 0.0L;
+    qreal s0 = 0.0L, s1 = 0.0L;
     int i;
-    for (i = 0; i < n; i++) s += (qreal)a[i] * b[i];
-    return s;
+    for (i = 0; i + 1 < n; i += 2) {
+        s0 += (qreal)a[i] * b[i];
+        s1 += (qreal)a[i + 1] * b[i + 1];
+    }
+    if (n % 2) s0 += (qreal)a[n - 1] * b[n - 1];
+    return s0 + s1;
 }
 
 void qp_init(QPWork *ws, int nz, int nrows, void *mem) {
@@ -133,15 +154,30 @@ static double beta(const QPWork *ws, int i, const double *lo, const double *hi) 
     return ws->sgn[i] > 0 ? hi[ws->act[i]] : -lo[ws->act[i]];
 }
 
+/* y += a N_W' c = a sum_i c_i sgn_i m_i over the active rows, four rows per sweep of y (fewer
+ * long-double loads and stores of y: with many rows active this sets the pace of an iteration). */
+static void add_active(const QPProblem *P, const QPWork *ws, const qreal *c, qreal a, qreal *y) {
+    const int nz = P->nz, k = ws->nact;
+    int i, r;
+    for (i = 0; i + 3 < k; i += 4) {
+        const double *m0 = P->M + (size_t)ws->act[i] * nz, *m1 = P->M + (size_t)ws->act[i + 1] * nz,
+                     *m2 = P->M + (size_t)ws->act[i + 2] * nz, *m3 = P->M + (size_t)ws->act[i + 3] * nz;
+        const qreal c0 = a * ws->sgn[i] * c[i], c1 = a * ws->sgn[i + 1] * c[i + 1],
+                    c2 = a * ws->sgn[i + 2] * c[i + 2], c3 = a * ws->sgn[i + 3] * c[i + 3];
+        for (r = 0; r < nz; r++) y[r] += (c0 * m0[r] + c1 * m1[r]) + (c2 * m2[r] + c3 * m3[r]);
+    }
+    for (; i < k; i++) {
+        const double *mi = P->M + (size_t)ws->act[i] * nz;
+        const qreal ci = a * ws->sgn[i] * c[i];
+        for (r = 0; r < nz; r++) y[r] += ci * mi[r];
+    }
+}
+
 /* w = -v - N_W' lam: the primal point of the current dual iterate (and its double copy). */
 static void primal(const QPProblem *P, QPWork *ws) {
-    int i, r, nz = P->nz;
+    int r, nz = P->nz;
     for (r = 0; r < nz; r++) ws->w[r] = -ws->v[r];
-    for (i = 0; i < ws->nact; i++) {
-        const double *mi = P->M + (size_t)ws->act[i] * nz;
-        qreal c = ws->sgn[i] * ws->lam[i];
-        for (r = 0; r < nz; r++) ws->w[r] -= c * mi[r];
-    }
+    add_active(P, ws, ws->lam, -1.0L, ws->w);
     for (r = 0; r < nz; r++) ws->wd[r] = (double)ws->w[r];
 }
 
@@ -220,11 +256,7 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
             for (i = 0; i < k; i++) ws->p[i] = -ws->q[i];
             backward(ws, ws->p);                               /* p = -K^-1 N_W n_j */
             for (r = 0; r < nz; r++) ws->d[r] = s * mj[r];     /* d = n_j + N_W' p */
-            for (i = 0; i < k; i++) {
-                const double *mi = P->M + (size_t)ws->act[i] * nz;
-                qreal c = ws->sgn[i] * ws->p[i];
-                for (r = 0; r < nz; r++) ws->d[r] += c * mi[r];
-            }
+            add_active(P, ws, ws->p, 1.0L, ws->d);
             t_full = delta > DEPENDENT ? viol / delta : HUGE_VALL;
             for (i = 0; i < k; i++)
                 if (ws->p[i] < 0.0L) {
