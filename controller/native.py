@@ -108,6 +108,8 @@ def load() -> ctypes.CDLL:
         lib.native_solve.argtypes = [p, p]
         lib.native_step.restype = i
         lib.native_step.argtypes = [p, p, p]
+        lib.native_step_hard_first.restype = i
+        lib.native_step_hard_first.argtypes = [p, p, p, p]
         lib.native_active_set.restype = i
         lib.native_active_set.argtypes = [p, p, p]
         _loaded[path] = lib

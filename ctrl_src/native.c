@@ -14,7 +14,8 @@ typedef struct {
     QPWork ws;
     void *store;               /* the workspace's storage */
     double *f, *lo, *hi;       /* nz, nrows, nrows: the QP's vectors (scaled bounds) */
-    double *info;              /* 3: iterations, objective 1/2 z'Hz + f'z, largest slack */
+    double *info;              /* 4: iterations, objective 1/2 z'Hz + f'z, largest slack, 1 when the
+                                  hard QP of native_step_hard_first solved it */
     double *zt;                /* nz: the solver's point before it is known to be optimal */
     /* the maps of native_bind: head = W w, f = head[:nz], then the moving scaled bounds */
     int nw, nmove, nguard, nu, nslack;
@@ -141,6 +142,30 @@ int native_step(NativeQP *q, const double *w, const double *f_extra) {
     q->info[2] = 0.0;
     for (i = nz - q->nslack; i < nz; i++)
         if (q->z[i] > q->info[2]) q->info[2] = q->z[i];
+    q->info[3] = 0.0;
+    return st;
+}
+
+/* One MPC.step on the soft QP, trying first its hard twin (the same QP without the slacks, the
+ * last variables of z, bound with the same w and f_extra): where that one is feasible, the exact
+ * penalty makes the soft solution the hard one with zero slack. Its iterations count on top when
+ * the soft QP is solved after all. Status as native_step's. */
+int native_step_hard_first(NativeQP *hard, NativeQP *soft, const double *w, const double *f_extra) {
+    int i, st = native_step(hard, w, f_extra);
+    double it;
+    if (st == QP_OPTIMAL) {
+        for (i = 0; i < soft->P.nz; i++) soft->z[i] = i < hard->P.nz ? hard->z[i] : 0.0;
+        for (i = 0; i < soft->nu; i++) soft->u[i] = hard->u[i];
+        soft->info[0] = hard->info[0];
+        soft->info[1] = hard->info[1];
+        soft->info[2] = 0.0;
+        soft->info[3] = 1.0;
+        return st;
+    }
+    if (st == NATIVE_OUTSIDE) return st;
+    it = hard->info[0];
+    st = native_step(soft, w, f_extra);
+    soft->info[0] += it;
     return st;
 }
 

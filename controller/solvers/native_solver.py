@@ -3,7 +3,7 @@ form, ctrl_src/qp.c -- the controller FMU's solver) in process through ctypes. O
 MPC.step forms f and the moving row bounds from w, solves warm and returns u(k) and the slack."""
 from __future__ import annotations
 
-import ctypes
+import dataclasses
 import math
 import time
 import weakref
@@ -13,6 +13,7 @@ import numpy as np
 
 from controller.qp import QPData
 from controller.solvers.base import BIG, QPResult, QPSolver
+from controller.solvers.daqp_solver import HARD_FIRST_MIN_VARIABLES
 
 DEFAULT_MAX_ITER = 1000      # active-set changes per solve
 DEFAULT_TOL_PRIMAL = 1e-11   # allowed violation of a unit-scaled row
@@ -73,10 +74,16 @@ class NativeSolver(QPSolver):
 
     name = "native"
 
-    def __init__(self, max_iter: int = DEFAULT_MAX_ITER, tol_primal: float = DEFAULT_TOL_PRIMAL, **unknown):
+    def __init__(self, max_iter: int = DEFAULT_MAX_ITER, tol_primal: float = DEFAULT_TOL_PRIMAL, hard_first: int = -1,
+                 **unknown):
+        """hard_first as DAQP's: 1 solve the QP without slacks first (the soft one only where that is
+        infeasible), 0 never, -1 (default) for QPs of more than HARD_FIRST_MIN_VARIABLES variables
+        (the full MPC, paper run: worst step 380 -> 137 iterations)."""
         if unknown:
             raise ValueError(f"MPCConfig.solver_options: unknown native setting(s) {', '.join(map(repr, sorted(unknown)))} "
-                             "(known: 'max_iter', 'tol_primal')")
+                             "(known: 'max_iter', 'tol_primal', 'hard_first')")
+        if hard_first not in (-1, 0, 1) or isinstance(hard_first, bool):
+            raise ValueError(f"MPCConfig.solver_options['hard_first'] = {hard_first!r}: -1 (auto), 0 (off) or 1 (on)")
         if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or not 1 <= max_iter <= 10**7:
             raise ValueError(f"MPCConfig.solver_options['max_iter'] = {max_iter!r}: an integer in [1, 10000000]")
         if (isinstance(tol_primal, bool) or not isinstance(tol_primal, (int, float, np.floating))
@@ -85,7 +92,7 @@ class NativeSolver(QPSolver):
         from controller.native import load
 
         self._lib = load()
-        self.max_iter, self.tol_primal = int(max_iter), float(tol_primal)
+        self.max_iter, self.tol_primal, self.hard_first = int(max_iter), float(tol_primal), int(hard_first)
 
     def setup(self, qp: QPData) -> None:
         """The least-distance form and the C workspace (the constant bounds written once)."""
@@ -96,7 +103,7 @@ class NativeSolver(QPSolver):
         self._Mt = np.ascontiguousarray(form.M.T)                 # the row scan sweeps columns
         self._has_lo, self._has_hi = form.has_lo.astype(np.uint8), form.has_hi.astype(np.uint8)
         self._f, self._lo, self._hi = np.zeros(nz), form.c_lo.copy(), form.c_hi.copy()
-        self._info = np.zeros(3)
+        self._info = np.zeros(4)
         self._z, self._fx = np.zeros(nz), np.zeros(nz)
         super().bind_command(np.zeros((0, nz)), np.zeros(0), qp.n_slack)   # until MPC gives its map
         self._u = np.zeros(0)
@@ -111,6 +118,24 @@ class NativeSolver(QPSolver):
         self._w_obj, self._w_addr = None, 0
         self._bound, self._dirty = False, False
         self._row_buffers(qp)
+        hard = self._hard_qp(qp)
+        self._hard = None
+        if hard is not None:
+            self._hard = NativeSolver(self.max_iter, self.tol_primal, hard_first=0)
+            self._hard.setup(hard)
+            self._step2 = lib.native_step_hard_first
+
+    def _hard_qp(self, qp: QPData) -> QPData | None:
+        """The QP without its slacks (the last n_slack variables), when hard_first asks for it."""
+        n, ns = qp.H.shape[0], qp.n_slack
+        if not ns or not (self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)):
+            return None
+        if np.any(qp.H[:n - ns, n - ns:]):
+            return None
+        nh = n - ns
+        return dataclasses.replace(qp, H=np.ascontiguousarray(qp.H[:nh, :nh]), Fd=qp.Fd[:nh], f_c=qp.f_c[:nh],
+                                   A=np.ascontiguousarray(qp.A[:, :nh]), z_lb=qp.z_lb[:nh], z_ub=qp.z_ub[:nh],
+                                   to_moves=qp.to_moves[:, :nh], n_slack=0)
 
     def bind(self, W_f: np.ndarray, W_hi: np.ndarray, W_lo: np.ndarray) -> None:
         """One matrix W for f and the moving bounds in the scaled rows (W_hi, W_lo row i is A's row
@@ -133,18 +158,24 @@ class NativeSolver(QPSolver):
         self._move = np.array(move, dtype=np.intc)
         self._nw = W_f.shape[1]
         self._bind_c()
+        if self._hard is not None:
+            self._hard.bind(W_f[:self._hard.qp.H.shape[0]], W_hi, W_lo)
 
     def bind_guard(self, room: np.ndarray | None) -> None:
         """The guard rows join W: the C step checks them before it solves."""
         super().bind_guard(room)
         if self._bound:
             self._bind_c()
+        if self._hard is not None:
+            self._hard.bind_guard(room)
 
     def bind_command(self, first: np.ndarray, u_eq: np.ndarray, n_slack: int) -> None:
         super().bind_command(first, u_eq, n_slack)
         self._u = np.zeros(self._first.shape[0])
         if self._bound:
             self._bind_c()
+        if self._hard is not None:
+            self._hard.bind_command(np.asarray(first)[:, :self._hard.qp.H.shape[0]], u_eq, 0)
 
     def _bind_c(self) -> None:
         guard = np.zeros((0, self._nw)) if self._guard is None else self._guard
@@ -168,9 +199,12 @@ class NativeSolver(QPSolver):
             self._fx[:] = f_extra
             fx = self._fx_addr
         t0 = time.perf_counter()
-        st = self._step(self._q, self._w_addr, fx)
+        if self._hard is None:
+            st = self._step(self._q, self._w_addr, fx)
+        else:
+            st = self._step2(self._hard._q, self._q, self._w_addr, fx)
         dt = time.perf_counter() - t0
-        it, obj, slack = self._info.tolist()
+        it, obj, slack, _ = self._info.tolist()
         if st == 1:
             return QPResult(self._z, True, "optimal", int(it), obj, dt, self._u.copy(), slack)
         if st == _OUTSIDE:
@@ -196,17 +230,24 @@ class NativeSolver(QPSolver):
         t0 = time.perf_counter()
         st = self._lib.native_solve(self._q, _addr(z))
         dt = time.perf_counter() - t0
-        it, obj, _ = self._info.tolist()
+        it, obj, _, _ = self._info.tolist()
+        self._info[3] = 0.0
         if st == 1:
             return QPResult(z, True, "optimal", int(it), obj, dt)
         return QPResult(None, False, _STATUS.get(st, f"status {st}"), int(it), math.nan, dt)
 
     def reset(self) -> None:
         self._lib.native_reset(self._q)
+        if self._hard is not None:
+            self._hard.reset()
 
     def active_set(self) -> tuple[np.ndarray, np.ndarray]:
         """The last optimal solve's active rows as indices into [z; A z] and their sides (+1 upper,
         -1 lower), for certificates (KKT on that set)."""
+        if self._info[3] == 1.0:                          # the hard twin solved it: its rows in this QP's indices
+            rows, sides = self._hard.active_set()
+            nh = self._hard.qp.H.shape[0]
+            return np.where(rows < nh, rows, rows - nh + self.qp.H.shape[0]), sides
         nz = self.qp.H.shape[0]
         rows, sides = np.zeros(nz, dtype=np.intc), np.zeros(nz, dtype=np.intc)
         n = self._lib.native_active_set(self._q, _addr(rows), _addr(sides))
