@@ -82,7 +82,11 @@ class KalmanDisturbanceEstimator:
         self._v = np.zeros(n_a + m + n)
         self._x_eq_list = lin_a.x_eq[:n].tolist()
         self._u_eq_list = lin_a.u_eq.tolist()
-        self._s = np.zeros(n_a)
+        from controller.loop_native import KalmanStep   # `update` in C (ctrl_src/loop.c)
+
+        self._native = KalmanStep(self._W, self.x_eq, self.u_eq, n, [q for pr in YAW_PAIRS for q in pr], 10,
+                                  self.omega_h)
+        self._s = self._native.s                     # the filter's state, shared with the C step
         self.reset()
 
     def reset(self, y0: np.ndarray | None = None) -> None:
@@ -99,6 +103,15 @@ class KalmanDisturbanceEstimator:
     def update(self, y: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """One filter step with the measurement y (12,) and the command applied since the last
         update u_prev (4,) [rad/s]; returns the estimate (18,) absolute, inertial frame.
+        The step runs in C (kf_update); `update_python` is the same in Python."""
+        k = self._native
+        k.y[:] = y
+        k.u[:] = u_prev
+        k()
+        return k.x.copy()
+
+    def update_python(self, y: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """`update` in Python, the reference the C step is tested against.
         (Plain floats for the few rotations and the input map: cheaper than numpy on 2-vectors.)"""
         n, n_a, m = self.n, self.n_a, self.m
         yl = y.tolist()

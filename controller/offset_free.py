@@ -152,6 +152,11 @@ class LoopController:
         self._r = np.empty(4)
         self._t_hi = (mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq).tolist()
         self._t_lo = (mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq).tolist()
+        from controller.loop_native import LoopStep   # the same steps in C (ctrl_src/loop.c)
+
+        self._native = LoopStep(n, mpc.m, yaw, self._pairs,
+                                None if self.input_offset is None else self._Md, self._t_lo, self._t_hi, 14,
+                                omega_h, mpc.u_min, mpc.u_max)
         self.reset_command()
 
     def __getattr__(self, name):          # config, N, n, n_variables, last, limits ...
@@ -202,6 +207,21 @@ class LoopController:
     def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
         """Absolute rotor speeds [rad/s] for the (estimated) state xi and reference y_ref;
         u_prev, if given, is the rotor command applied since the last step [rad/s]."""
+        nat = self._native
+        if u_prev is not None or np.shape(y_ref) != nat.r.shape:
+            return self.step_python(xi, y_ref, u_prev)
+        nat.x[:] = xi                      # loop_pre: yaw frame and input target (as step_python)
+        nat.r[:] = y_ref
+        nat.pre()
+        nat.v_mpc[:] = self.mpc.step(nat.xr, nat.rr, self._v_prev)
+        nat.post(self.mpc.last.fallback)   # loop_post: v = move + target, omega = from_virtual(v)
+        self._v_prev = nat.v.copy()
+        self._u_prev = u = nat.w.copy()
+        return u
+
+    def step_python(self, xi, y_ref, u_prev=None) -> np.ndarray:
+        """`step` in Python: for a given u_prev or a reference over the horizon, and the
+        reference the C loop (`step`) is tested against."""
         if self.yaw:
             xi, y_ref = self._turn(xi, y_ref)
         if u_prev is None:

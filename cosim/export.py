@@ -26,8 +26,8 @@ from cosim.scenario import Scenario
 from fmu_src.variables import INPUT_NAMES, STATE_UNITS
 
 MODEL_IDENTIFIER = "QuadMPC"
-SOURCE_FILES = ("qp.c", "controller.c", "fmi2Functions.c")
-HEADER_FILES = ("qp.h", "controller.h")
+SOURCE_FILES = ("qp.c", "loop.c", "controller.c", "fmi2Functions.c")
+HEADER_FILES = ("qp.h", "loop.h", "controller.h")
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC")
 REFERENCE_NAMES = ("x_ref", "y_ref", "z_ref", "psi_ref")
 COMMAND_NAMES = INPUT_NAMES   # the controller's outputs carry the plant's input names
@@ -402,8 +402,9 @@ def _data_header(data: ControllerData, ref_table: np.ndarray, A: np.ndarray, B: 
     parts.append(_c_array("int", "ctrl_row_src", d.row_src, fmt=""))
     parts.append(_c_array("int", "ctrl_G_row", d.G_row, fmt=""))
     if est is not None:
-        for name, arr in (("ctrl_est_A", est.A), ("ctrl_est_B", est.B), ("ctrl_est_C", est.C),
-                          ("ctrl_est_L", est.L), ("ctrl_est_y_eq", est.y_eq)):
+        ILC = np.eye(est.A.shape[0]) - est.L @ est.C      # predict-then-correct as one map (loop.h)
+        W = np.hstack([ILC @ est.A, ILC @ est.B, est.L])
+        for name, arr in (("ctrl_est_W", W), ("ctrl_est_y_eq", est.y_eq)):
             parts.append(_c_array("double", name, arr))
         if est.yaw_pairs:
             parts.append(_c_array("int", "ctrl_est_yaw_pairs", np.asarray(est.yaw_pairs).ravel(), fmt=""))

@@ -3,6 +3,7 @@
 #include <stdio.h>
 #include <string.h>
 #include "controller.h"
+#include "loop.h"
 #include "ctrl_data.h"
 
 static const QPProblem problem = {
@@ -121,64 +122,29 @@ void ctrl_step(Controller *c, const double *x, const double *ref) {
     memcpy(c->u_prev, c->u, sizeof(c->u));
 }
 
+#if CTRL_EST
+static const KalmanData kalman = {
+    CTRL_NX, CTRL_NY, CTRL_NU, CTRL_EST_NYAW,
+#if CTRL_EST_NYAW
+    ctrl_est_yaw_pairs, CTRL_EST_YAW_INDEX,
+#else
+    0, -1,
+#endif
+    ctrl_est_W, ctrl_x_eq, ctrl_est_y_eq, ctrl_u_eq, CTRL_EST_OMEGA_H
+};
+#endif
+
 void ctrl_estimate(Controller *c, const double *y, double *x) {
 #if CTRL_EST
-    /* Steady-state filter in deviations s = x - x_eq, in the frame turned by the measured psi:
-       s(k) = x-(k) + L (e - C x-(k)),  x-(k) = A R s(k-1) + B (v(k-1) - u_eq),  e = R (y(k) - y_eq),
-       R turning the listed pairs by -psi; the estimate is kept in the inertial frame (R' after).
-       v = u, or the virtual command (u^2 + w_h^2) / (2 w_h) when the model is in it. */
-    double sr[CTRL_NX], xm[CTRL_NX], e[CTRL_NY], du[CTRL_NU];
-    int i, r;
-#if CTRL_EST_NYAW
-    const double cp = cos(y[CTRL_EST_YAW_INDEX]), sp = sin(y[CTRL_EST_YAW_INDEX]);
-#endif
+    /* the steady-state filter (loop.c kf_update) on the rotor speeds output over the last sample */
+    int i;
     if (!c->have_estimate) {   /* the first sample: the measurement itself, no disturbance */
         for (i = 0; i < CTRL_NX; i++) c->xhat[i] = i < CTRL_NY ? y[i] - ctrl_est_y_eq[i] : 0.0;
         for (i = 0; i < CTRL_NX; i++) x[i] = ctrl_x_eq[i] + c->xhat[i];
         c->have_estimate = 1;
         return;
     }
-    memcpy(sr, c->xhat, sizeof(sr));
-    for (i = 0; i < CTRL_NY; i++) e[i] = y[i] - ctrl_est_y_eq[i];
-#if CTRL_EST_NYAW
-    for (i = 0; i < CTRL_EST_NYAW; i++) {
-        int a = ctrl_est_yaw_pairs[2 * i], b = ctrl_est_yaw_pairs[2 * i + 1];
-        sr[a] = cp * c->xhat[a] + sp * c->xhat[b];
-        sr[b] = -sp * c->xhat[a] + cp * c->xhat[b];
-        if (b < CTRL_NY) {
-            double ea = e[a], eb = e[b];
-            e[a] = cp * ea + sp * eb;
-            e[b] = -sp * ea + cp * eb;
-        }
-    }
-#endif
-    for (r = 0; r < CTRL_NU; r++) {
-        double u = c->omega[r];   /* the rotor speeds applied since the last sample */
-        du[r] = (CTRL_EST_OMEGA_H > 0.0 ? (u * u + CTRL_EST_OMEGA_H * CTRL_EST_OMEGA_H) / (2.0 * CTRL_EST_OMEGA_H)
-                 : u) - ctrl_u_eq[r];
-    }
-    for (i = 0; i < CTRL_NX; i++) {
-        double s = 0.0;
-        for (r = 0; r < CTRL_NX; r++) s += ctrl_est_A[i * CTRL_NX + r] * sr[r];
-        for (r = 0; r < CTRL_NU; r++) s += ctrl_est_B[i * CTRL_NU + r] * du[r];
-        xm[i] = s;
-    }
-    for (i = 0; i < CTRL_NY; i++)
-        for (r = 0; r < CTRL_NX; r++) e[i] -= ctrl_est_C[i * CTRL_NX + r] * xm[r];
-    for (i = 0; i < CTRL_NX; i++) {
-        double s = xm[i];
-        for (r = 0; r < CTRL_NY; r++) s += ctrl_est_L[i * CTRL_NY + r] * e[r];
-        c->xhat[i] = s;
-    }
-#if CTRL_EST_NYAW
-    for (i = 0; i < CTRL_EST_NYAW; i++) {           /* back to the inertial frame */
-        int a = ctrl_est_yaw_pairs[2 * i], b = ctrl_est_yaw_pairs[2 * i + 1];
-        double sa = c->xhat[a], sb = c->xhat[b];
-        c->xhat[a] = cp * sa - sp * sb;
-        c->xhat[b] = sp * sa + cp * sb;
-    }
-#endif
-    for (i = 0; i < CTRL_NX; i++) x[i] = ctrl_x_eq[i] + c->xhat[i];
+    kf_update(&kalman, c->xhat, y, c->omega, x);
 #else
     (void)c;
     memcpy(x, y, sizeof(double) * CTRL_NX);   /* the measured states are the MPC's state */
@@ -196,61 +162,31 @@ void ctrl_predict(const Controller *c, const double *x, double *x_next) {
     }
 }
 
-void ctrl_loop_step(Controller *c, const double *x, const double *ref) {
 #if CTRL_LOOP
-    double xr[CTRL_NX], rr[CTRL_NREF], du_s[CTRL_NU];
-    int i;
-    memcpy(xr, x, sizeof(xr));
-    memcpy(rr, ref, sizeof(rr));
+static const LoopData loop = {
+    CTRL_NX, CTRL_NU, CTRL_NREF, CTRL_LOOP_YAW, CTRL_LOOP_NYAW,
 #if CTRL_LOOP_YAW
-    {   /* the state and the reference seen from the frame turned by the state's psi; the psi
-           reference moved the short way round from psi */
-        const double psi = x[10], cp = cos(psi), sp = sin(psi), pi = 3.14159265358979323846;
-        double d;
-        for (i = 0; i < CTRL_LOOP_NYAW; i++) {
-            int a = ctrl_loop_yaw_pairs[2 * i], b = ctrl_loop_yaw_pairs[2 * i + 1];
-            xr[a] = cp * x[a] + sp * x[b];
-            xr[b] = -sp * x[a] + cp * x[b];
-        }
-        rr[0] = cp * ref[0] + sp * ref[1];
-        rr[1] = -sp * ref[0] + cp * ref[1];
-        d = fmod(ref[3] - psi + pi, 2.0 * pi);   /* Python's % : the result takes the divisor's sign */
-        if (d < 0.0) d += 2.0 * pi;
-        rr[3] = psi + (d - pi);
-    }
+    ctrl_loop_yaw_pairs,
+#else
+    0,
 #endif
 #if CTRL_LOOP_OFFSET
-    {   /* the input target u_s - u_eq = M_d d (the disturbances' steady state), pulled back inside
-           the rotor range with a margin when the rotors cannot hold it */
-        double k = 1.0;
-        int r;
-        for (i = 0; i < CTRL_NU; i++) {
-            double s = 0.0;
-            for (r = 0; r < CTRL_NX - CTRL_NY; r++) s += ctrl_loop_Md[i * (CTRL_NX - CTRL_NY) + r] * xr[CTRL_NY + r];
-            du_s[i] = s;
-            if (s > ctrl_loop_t_hi[i]) { if (ctrl_loop_t_hi[i] / s < k) k = ctrl_loop_t_hi[i] / s; }
-            else if (s < ctrl_loop_t_lo[i]) { if (ctrl_loop_t_lo[i] / s < k) k = ctrl_loop_t_lo[i] / s; }
-        }
-        if (k < 0.0) k = 0.0;
-        if (k < 1.0) {
-            for (r = CTRL_NY + 2; r < CTRL_NX; r++) xr[r] *= k;   /* d_z, d_phi, d_theta, d_psi */
-            for (i = 0; i < CTRL_NU; i++) {
-                double s = 0.0;
-                for (r = 0; r < CTRL_NX - CTRL_NY; r++) s += ctrl_loop_Md[i * (CTRL_NX - CTRL_NY) + r] * xr[CTRL_NY + r];
-                du_s[i] = s;
-            }
-        }
-    }
+    CTRL_NX - CTRL_NY, ctrl_loop_Md, ctrl_loop_t_lo, ctrl_loop_t_hi,
 #else
-    for (i = 0; i < CTRL_NU; i++) du_s[i] = 0.0;
+    0, 0, 0, 0,
 #endif
+    CTRL_NY + 2,   /* d_z, d_phi, d_theta, d_psi scale with the target's pull-back */
+    CTRL_LOOP_VIRTUAL ? CTRL_LOOP_OMEGA_H : 0.0, CTRL_U_MIN, CTRL_U_MAX
+};
+#endif
+
+void ctrl_loop_step(Controller *c, const double *x, const double *ref) {
+#if CTRL_LOOP
+    /* loop.c: yaw frame and input target before the MPC, target and virtual input after */
+    double xr[CTRL_NX], rr[CTRL_NREF], du_s[CTRL_NU];
+    loop_pre(&loop, x, ref, xr, rr, du_s);
     ctrl_step(c, xr, rr);
-    for (i = 0; i < CTRL_NU; i++) {
-        double v = c->u[i] + du_s[i];
-        if (c->status != QP_OPTIMAL) v = v < CTRL_U_MIN ? CTRL_U_MIN : (v > CTRL_U_MAX ? CTRL_U_MAX : v);
-        c->u_prev[i] = v;                  /* the MPC's previous input is what was applied */
-        c->omega[i] = from_virtual(v);
-    }
+    loop_post(&loop, c->u, du_s, c->status != QP_OPTIMAL, c->u_prev, c->omega);
 #else
     ctrl_step(c, x, ref);
     memcpy(c->omega, c->u, sizeof(c->omega));

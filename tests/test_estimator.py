@@ -170,6 +170,33 @@ def heavy_windy_noisy(fmu_path):
     return _fly(fmu_path, "heavy_windy_noisy")
 
 
+@pytest.mark.parametrize("kind", ["full", "parametrized"])
+def test_c_loop_equals_the_python_reference(heavy_windy, fmu_path, kind):
+    """The filter update and the offset-free wrapper run in C (ctrl_src/loop.c): on the heavy,
+    windy flight's measurements (mass error, wind, gust, yaw frame, virtual input) they give the
+    Python reference's estimates and commands to round-off."""
+    from cosim.build import build_controller
+
+    sc, runs = heavy_windy
+    r = runs[kind]
+    a, b = build_controller(sc, kind, fmu_path), build_controller(sc, kind, fmu_path)
+    n = a.mpc.n
+    a.estimator.reset(r.x[0])
+    b.estimator.reset(r.x[0])
+    worst_x = worst_u = 0.0
+    clipped = 0
+    for k in range(1, len(r)):
+        xa = a.estimator.update(r.x[k], r.u[k - 1])
+        xb = b.estimator.update_python(r.x[k], r.u[k - 1])
+        worst_x = max(worst_x, float(np.max(np.abs(xa - xb) / (1.0 + np.abs(xb)))))
+        ua = a.controller.step(xa[:n], r.ref[k])
+        ub = b.controller.step_python(xa[:n], r.ref[k])       # the same state into both wrappers
+        worst_u = max(worst_u, float(np.max(np.abs(ua - ub))))
+        clipped += int(a.mpc.last.fallback)
+    assert worst_x <= 1e-12 and worst_u <= 1e-9
+    assert abs(xa[14]) > 0.5 and clipped == 0     # the 20 % heavier plant shows as d_z_dd [m/s^2]
+
+
 def _hold_windows(sc):
     """(start, end, channel index) of each per-channel hold of at least HOLD seconds."""
     t = sc.times()

@@ -1,0 +1,162 @@
+"""The loop around the MPC in C (ctrl_src/loop.c, the controller FMU's own code) through ctypes:
+the Kalman filter update and the offset-free wrapper's yaw frame, input target and virtual
+input cost ~1 us a call here instead of ~8 us of Python on a few dozen floats.
+
+Each user packs its sizes, matrices and buffers once into the C struct (`KalmanStep`,
+`LoopStep`); a step is then a copy into an input buffer and one foreign call on fixed addresses."""
+from __future__ import annotations
+
+import ctypes
+import fcntl
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+SOURCES = ("loop.c",)
+HEADERS = ("loop.h",)
+CFLAGS = ("-std=c99", "-O2", "-fPIC", "-Wall", "-Wextra", "-Werror")
+_lib = None
+
+
+class NativeBuildError(RuntimeError):
+    """The loop's C code could not be compiled (no compiler, or it failed: the message says which)."""
+
+
+def _source_dir() -> Path:
+    import ctrl_src
+
+    return Path(list(ctrl_src.__path__)[0])
+
+
+def _cache_dir() -> Path:
+    # the FMU build's cache (cosim.fmu.cache_dir reads the same variable; controller/ stays below cosim/)
+    return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
+
+
+def library_path() -> Path:
+    """The compiled loop library in the cache, built on first use (keyed by the sources' hash;
+    safe when several processes build it at once: lock, temporary file, atomic rename)."""
+    src = _source_dir()
+    key = hashlib.sha256(" ".join(CFLAGS).encode())
+    for f in (*SOURCES, *HEADERS):
+        key.update((src / f).read_bytes())
+    out = _cache_dir() / f"libquadmpc_loop-{key.hexdigest()[:16]}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise NativeBuildError("the estimator and offset-free loop need a C compiler (the plant FMU's too): "
+                               "install gcc or set CC")
+    with open(out.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not out.exists():
+                fd, part = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent)
+                os.close(fd)
+                cmd = [cc, *CFLAGS, "-shared", "-I", str(src), *(str(src / f) for f in SOURCES), "-o", part, "-lm"]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    os.unlink(part)
+                    raise NativeBuildError(f"compiling the loop failed:\n{' '.join(cmd)}\n{proc.stderr}")
+                os.replace(part, out)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return out
+
+
+def library() -> ctypes.CDLL:
+    """The loaded library (once per process)."""
+    global _lib
+    if _lib is None:
+        lib = ctypes.CDLL(str(library_path()))
+        for name, n_args in (("kf_update", 5), ("loop_pre", 6), ("loop_post", 6)):
+            fn = getattr(lib, name)
+            fn.restype = None
+            fn.argtypes = [ctypes.c_void_p] * n_args if name != "loop_post" else \
+                [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
+        _lib = lib
+    return _lib
+
+
+def _c(a: np.ndarray, dtype=np.float64) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=dtype)
+
+
+class _KalmanData(ctypes.Structure):
+    _fields_ = [("n_a", ctypes.c_int), ("n_y", ctypes.c_int), ("n_u", ctypes.c_int), ("n_pairs", ctypes.c_int),
+                ("pairs", ctypes.c_void_p), ("yaw_index", ctypes.c_int), ("W", ctypes.c_void_p),
+                ("x_eq", ctypes.c_void_p), ("y_eq", ctypes.c_void_p), ("u_eq", ctypes.c_void_p),
+                ("omega_h", ctypes.c_double)]
+
+
+class _LoopData(ctypes.Structure):
+    _fields_ = [("n", ctypes.c_int), ("n_u", ctypes.c_int), ("n_ref", ctypes.c_int), ("yaw", ctypes.c_int),
+                ("n_pairs", ctypes.c_int), ("pairs", ctypes.c_void_p), ("n_d", ctypes.c_int), ("Md", ctypes.c_void_p),
+                ("t_lo", ctypes.c_void_p), ("t_hi", ctypes.c_void_p), ("scaled_from", ctypes.c_int),
+                ("omega_h", ctypes.c_double), ("u_min", ctypes.c_double), ("u_max", ctypes.c_double)]
+
+
+LOOP_MAX = 64   # loop.c's buffer size
+
+
+class KalmanStep:
+    """kf_update on fixed buffers: `y`, `u` are written by the caller, `s` is the filter's state
+    (deviations, inertial frame), `x` the absolute estimate after `__call__`."""
+
+    def __init__(self, W, x_eq, u_eq, n_y: int, pairs, yaw_index: int, omega_h: float | None):
+        self.W, self.x_eq, self.u_eq = _c(W), _c(x_eq), _c(u_eq)
+        n_a, n_u = self.x_eq.size, self.u_eq.size
+        if self.W.shape != (n_a, n_a + n_u + n_y) or max(n_a, n_y, n_u) > LOOP_MAX:
+            raise ValueError(f"KalmanStep: W has shape {self.W.shape}, expected ({n_a}, {n_a + n_u + n_y}) "
+                             f"with sizes up to {LOOP_MAX}")
+        self.pairs = _c(np.asarray(pairs, dtype=np.intc).ravel(), np.intc)
+        self.y_eq = _c(self.x_eq[:n_y])
+        self.s, self.y, self.u, self.x = np.zeros(n_a), np.zeros(n_y), np.zeros(n_u), np.zeros(n_a)
+        self._data = _KalmanData(n_a, n_y, n_u, self.pairs.size // 2, self.pairs.ctypes.data, yaw_index,
+                                 self.W.ctypes.data, self.x_eq.ctypes.data, self.y_eq.ctypes.data, self.u_eq.ctypes.data,
+                                 float(omega_h or 0.0))
+        self._fn = library().kf_update
+        self._args = (ctypes.addressof(self._data), self.s.ctypes.data, self.y.ctypes.data, self.u.ctypes.data,
+                      self.x.ctypes.data)
+
+    def __call__(self) -> None:
+        self._fn(*self._args)
+
+
+class LoopStep:
+    """loop_pre / loop_post on fixed buffers: the caller writes `x`, `r` (and later `v_mpc`);
+    `pre()` fills `xr`, `rr`, `du_s`; `post(fallback)` fills `v`, `w`."""
+
+    def __init__(self, n: int, n_u: int, yaw: bool, pairs, Md=None, t_lo=None, t_hi=None, scaled_from: int = 0,
+                 omega_h: float | None = None, u_min: float = 0.0, u_max: float = 0.0, n_ref: int = 4):
+        if max(n, n_u) > LOOP_MAX:
+            raise ValueError(f"LoopStep: sizes up to {LOOP_MAX}")
+        self.pairs = _c(np.asarray(pairs, dtype=np.intc).ravel(), np.intc)
+        n_d = 0 if Md is None else int(np.shape(Md)[1])
+        self.Md = _c(np.zeros((n_u, 0)) if Md is None else Md)
+        self.t_lo = _c(np.zeros(n_u) if t_lo is None else t_lo)
+        self.t_hi = _c(np.zeros(n_u) if t_hi is None else t_hi)
+        self.x, self.r, self.xr, self.rr = np.zeros(n), np.zeros(n_ref), np.zeros(n), np.zeros(n_ref)
+        self.du_s, self.v_mpc, self.v, self.w = np.zeros(n_u), np.zeros(n_u), np.zeros(n_u), np.zeros(n_u)
+        self._data = _LoopData(n, n_u, n_ref, int(bool(yaw)), self.pairs.size // 2, self.pairs.ctypes.data, n_d,
+                               self.Md.ctypes.data, self.t_lo.ctypes.data, self.t_hi.ctypes.data, scaled_from,
+                               float(omega_h or 0.0), float(u_min), float(u_max))
+        lib = library()
+        self._pre, self._post = lib.loop_pre, lib.loop_post
+        d = ctypes.addressof(self._data)
+        self._pre_args = (d, self.x.ctypes.data, self.r.ctypes.data, self.xr.ctypes.data, self.rr.ctypes.data,
+                          self.du_s.ctypes.data)
+        self._post_head = (d, self.v_mpc.ctypes.data, self.du_s.ctypes.data)
+        self._post_tail = (self.v.ctypes.data, self.w.ctypes.data)
+
+    def pre(self) -> None:
+        self._pre(*self._pre_args)
+
+    def post(self, fallback: bool) -> None:
+        self._post(*self._post_head, 1 if fallback else 0, *self._post_tail)
