@@ -152,11 +152,11 @@ class LoopStep:
         d = ctypes.addressof(self._data)
         self._pre_args = (d, self.x.ctypes.data, self.r.ctypes.data, self.xr.ctypes.data, self.rr.ctypes.data,
                           self.du_s.ctypes.data)
-        self._post_head = (d, self.v_mpc.ctypes.data, self.du_s.ctypes.data)
-        self._post_tail = (self.v.ctypes.data, self.w.ctypes.data)
+        self._post_args = [(d, self.v_mpc.ctypes.data, self.du_s.ctypes.data, fb, self.v.ctypes.data,
+                            self.w.ctypes.data) for fb in (0, 1)]
 
     def pre(self) -> None:
         self._pre(*self._pre_args)
 
     def post(self, fallback: bool) -> None:
-        self._post(*self._post_head, 1 if fallback else 0, *self._post_tail)
+        self._post(*self._post_args[1 if fallback else 0])

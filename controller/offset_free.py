@@ -208,7 +208,7 @@ class LoopController:
         """Absolute rotor speeds [rad/s] for the (estimated) state xi and reference y_ref;
         u_prev, if given, is the rotor command applied since the last step [rad/s]."""
         nat = self._native
-        if u_prev is not None or np.shape(y_ref) != nat.r.shape:
+        if u_prev is not None or getattr(y_ref, "shape", None) != nat.r.shape:
             return self.step_python(xi, y_ref, u_prev)
         nat.x[:] = xi                      # loop_pre: yaw frame and input target (as step_python)
         nat.r[:] = y_ref
