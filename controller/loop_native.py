@@ -7,67 +7,21 @@ Each user packs its sizes, matrices and buffers once into the C struct (`KalmanS
 from __future__ import annotations
 
 import ctypes
-import fcntl
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 SOURCES = ("loop.c",)
 HEADERS = ("loop.h",)
-CFLAGS = ("-std=c99", "-O2", "-fPIC", "-Wall", "-Wextra", "-Werror")
 _lib = None
 
 
-class NativeBuildError(RuntimeError):
-    """The loop's C code could not be compiled (no compiler, or it failed: the message says which)."""
-
-
-def _source_dir() -> Path:
-    import ctrl_src
-
-    return Path(list(ctrl_src.__path__)[0])
-
-
-def _cache_dir() -> Path:
-    # the FMU build's cache (cosim.fmu.cache_dir reads the same variable; controller/ stays below cosim/)
-    return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
-
-
 def library_path() -> Path:
-    """The compiled loop library in the cache, built on first use (keyed by the sources' hash;
-    safe when several processes build it at once: lock, temporary file, atomic rename)."""
-    src = _source_dir()
-    key = hashlib.sha256(" ".join(CFLAGS).encode())
-    for f in (*SOURCES, *HEADERS):
-        key.update((src / f).read_bytes())
-    out = _cache_dir() / f"libquadmpc_loop-{key.hexdigest()[:16]}.so"
-    if out.exists():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        raise NativeBuildError("the estimator and offset-free loop need a C compiler (the plant FMU's too): "
-                               "install gcc or set CC")
-    with open(out.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if not out.exists():
-                fd, part = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent)
-                os.close(fd)
-                cmd = [cc, *CFLAGS, "-shared", "-I", str(src), *(str(src / f) for f in SOURCES), "-o", part, "-lm"]
-                proc = subprocess.run(cmd, capture_output=True, text=True)
-                if proc.returncode != 0:
-                    os.unlink(part)
-                    raise NativeBuildError(f"compiling the loop failed:\n{' '.join(cmd)}\n{proc.stderr}")
-                os.replace(part, out)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-    return out
+    """The compiled loop library in the cache, built on first use (controller.native: keyed by the
+    sources' hash, safe when several processes build it at once)."""
+    from controller.native import ensure_library
+
+    return ensure_library("loop", SOURCES, HEADERS, user="the estimator and offset-free loop", other="")
 
 
 def library() -> ctypes.CDLL:

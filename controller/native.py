@@ -1,6 +1,7 @@
-"""The native QP library (ctrl_src/qp.c + native.c, the controller FMU's solver) compiled at first
+"""The controller's C libraries from ctrl_src/ (the controller FMU's own code) compiled at first
 use into the cache (QUADMPC_CACHE, else ~/.cache/quadmpc), keyed by the sources' hash; parallel
-processes are safe (a lock, a temporary file, an atomic rename)."""
+processes are safe (a lock, a temporary file, an atomic rename). Here the QP back-end solver =
+"native" (qp.c + native.c); controller.loop_native builds the estimator loop (loop.c) the same way."""
 from __future__ import annotations
 
 import ctypes
@@ -19,7 +20,8 @@ _loaded: dict[Path, ctypes.CDLL] = {}
 
 
 class NativeUnavailable(RuntimeError):
-    """solver = "native" cannot be used here (no C compiler, or the build failed): the message says why."""
+    """A C library of the controller cannot be built here (no C compiler, or the build failed):
+    the message says why and what needs it."""
 
 
 def source_dir() -> Path:
@@ -37,41 +39,42 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
-def library_path() -> Path:
-    """Where the library of the installed sources lives once built."""
-    h = hashlib.sha256()
-    for name in (*SOURCES, *HEADERS):
-        h.update(name.encode() + b"\0" + (source_dir() / name).read_bytes())
-    h.update(" ".join(CFLAGS).encode())
-    return cache_dir() / f"libquadmpc_native-{h.hexdigest()[:16]}.so"
+def library_path(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS) -> Path:
+    """Where the library `name` of the installed sources lives once built."""
+    h = hashlib.sha256(" ".join(CFLAGS).encode())
+    for f in (*sources, *headers):
+        h.update(f.encode() + b"\0" + (source_dir() / f).read_bytes())
+    return cache_dir() / f"libquadmpc_{name}-{h.hexdigest()[:16]}.so"
 
 
-def _build(out: Path) -> None:
+def _build(out: Path, sources: tuple[str, ...], user: str, other: str) -> None:
     cc = compiler()
     if not cc:
-        raise NativeUnavailable('solver = "native" needs a C compiler to build its library on first use: '
-                                'install gcc (Debian/Ubuntu: apt-get install gcc) or set CC, or choose solver = "daqp"')
+        raise NativeUnavailable(f'{user} needs a C compiler to build its library on first use: '
+                                f'install gcc (Debian/Ubuntu: apt-get install gcc) or set CC{other}')
     src = source_dir()
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".part", dir=out.parent)
     os.close(fd)
     try:
-        cmd = [cc, *CFLAGS, "-I", str(src), *(str(src / f) for f in SOURCES), "-o", tmp, "-lm"]
+        cmd = [cc, *CFLAGS, "-I", str(src), *(str(src / f) for f in sources), "-o", tmp, "-lm"]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True)
         except OSError as exc:
-            raise NativeUnavailable(f'solver = "native": the C compiler {cc!r} cannot run ({exc}): install gcc '
-                                    'or set CC to a working compiler, or choose solver = "daqp"') from None
+            raise NativeUnavailable(f'{user}: the C compiler {cc!r} cannot run ({exc}): install gcc or set CC '
+                                    f'to a working compiler{other}') from None
         if proc.returncode != 0:
-            raise NativeUnavailable(f'solver = "native": compiling its library failed:\n{" ".join(cmd)}\n{proc.stderr}')
+            raise NativeUnavailable(f'{user}: compiling its library failed:\n{" ".join(cmd)}\n{proc.stderr}')
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
 
 
-def ensure_library() -> Path:
-    """The compiled library of the installed sources, built on first use (one builder at a time)."""
-    path = library_path()
+def ensure_library(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS,
+                   user: str = 'solver = "native"', other: str = ', or choose solver = "daqp"') -> Path:
+    """The compiled library of the installed sources, built on first use (one builder at a time);
+    `user` names what needs it in the errors, `other` the way around it."""
+    path = library_path(name, sources, headers)
     if path.is_file():
         return path
     try:
@@ -80,11 +83,11 @@ def ensure_library() -> Path:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:
                 if not path.is_file():
-                    _build(path)
+                    _build(path, sources, user, other)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
     except OSError as exc:
-        raise NativeUnavailable(f'solver = "native": cannot write its library into the cache {path.parent} '
+        raise NativeUnavailable(f'{user}: cannot write its library into the cache {path.parent} '
                                 f'({exc.strerror or exc}): set QUADMPC_CACHE to a writable directory') from None
     return path
 
