@@ -102,7 +102,7 @@ def load() -> ctypes.CDLL:
         lib.native_new.restype = p
         lib.native_new.argtypes = [i, i, i, d, p, p, p, p, p, p, p, p, p]
         lib.native_bind.restype = i
-        lib.native_bind.argtypes = [p, i, i, i, p, p, i, p, p, i, p, p]
+        lib.native_bind.argtypes = [p, i, i, i, i, p, p, p, p, p, i, p, p, i, p, p]
         lib.native_free.restype = None
         lib.native_free.argtypes = [p]
         lib.native_reset.restype = None

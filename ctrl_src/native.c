@@ -18,10 +18,13 @@ typedef struct {
                                   hard QP of native_step_hard_first solved it */
     double *zt;                /* nz: the solver's point before it is known to be optimal */
     /* the maps of native_bind: head = W w, f = head[:nz], then the moving scaled bounds */
-    int nw, nmove, nguard, nu, nslack;
+    int nw, nmove, nuniq, nguard, nu, nslack;
     const double *Wt;          /* nw x nh: W column-major (head = W w as nw column sweeps) */
-    double *head;              /* nh = nz + nmove + nguard: f, the moving bounds, the guard rows */
+    double *head;              /* nh = nz + nuniq + nguard: f, the distinct state maps of the moving
+                                  bounds (an angle's two sides share theirs), the guard rows */
     const int *move;           /* per moving bound: row j's upper bound as j, its lower as -1 - j */
+    const int *uniq;           /* per moving bound: its state map, head[nz + uniq] */
+    const double *mscale, *mconst;   /* per moving bound: scaled bound = mscale head[nz + uniq] + mconst */
     const double *first;       /* nu x nz: u(k) - u_eq = first z (eq. 25: v = P p, first move) */
     const double *u_eq;
     double *z, *u;             /* nz, nu: the last optimal solution and its command */
@@ -69,16 +72,21 @@ NativeQP *native_new(int nz, int nrows, int max_iter, double tol_primal, const d
 /* The maps of MPC.step (see NativeQP); z and u receive each optimal step's solution and command.
  * The last nguard rows of W are a guard: where one is negative at w, this QP does not hold (the
  * MPC's rows were reduced for a range of w). Returns 0, or -1 without memory. */
-int native_bind(NativeQP *q, int nw, int nmove, int nguard, const double *Wt, const int *move, int nu,
-                const double *first, const double *u_eq, int nslack, double *z, double *u) {
+int native_bind(NativeQP *q, int nw, int nmove, int nuniq, int nguard, const double *Wt, const int *move,
+                const int *uniq, const double *mscale, const double *mconst, int nu, const double *first,
+                const double *u_eq, int nslack, double *z, double *u) {
     free(q->head);
-    q->head = (double *)malloc(sizeof(double) * (size_t)(q->P.nz + nmove + nguard));
+    q->head = (double *)malloc(sizeof(double) * (size_t)(q->P.nz + nuniq + nguard));
     if (!q->head) return -1;
     q->nw = nw;
     q->nmove = nmove;
+    q->nuniq = nuniq;
     q->nguard = nguard;
     q->Wt = Wt;
     q->move = move;
+    q->uniq = uniq;
+    q->mscale = mscale;
+    q->mconst = mconst;
     q->nu = nu;
     q->first = first;
     q->u_eq = u_eq;
@@ -108,7 +116,7 @@ int native_solve(NativeQP *q, double *z) {
  * warm; when optimal, z, u = u_eq + first z and the largest slack (info[2]). Its status (QP_*),
  * or NATIVE_OUTSIDE when the guard says this QP does not hold at w. */
 int native_step(NativeQP *q, const double *w, const double *f_extra) {
-    const int nz = q->P.nz, nw = q->nw, nh = q->P.nz + q->nmove + q->nguard;
+    const int nz = q->P.nz, nw = q->nw, nh = q->P.nz + q->nuniq + q->nguard;
     int i, r, st;
     double *restrict h = q->head;
     /* f (eq. 9, F(k)) and the moving bounds (eq. 17, B_ineq(k)): head = W w, column by column */
@@ -127,9 +135,10 @@ int native_step(NativeQP *q, const double *w, const double *f_extra) {
         if (h[i] < 0.0) return NATIVE_OUTSIDE;
     for (i = 0; i < nz; i++) q->f[i] = f_extra ? h[i] + f_extra[i] : h[i];
     for (i = 0; i < q->nmove; i++) {
-        int j = q->move[i];
-        if (j >= 0) q->hi[j] = h[nz + i];
-        else q->lo[-1 - j] = h[nz + i];
+        const int j = q->move[i];
+        const double b = q->mscale[i] * h[nz + q->uniq[i]] + q->mconst[i];
+        if (j >= 0) q->hi[j] = b;
+        else q->lo[-1 - j] = b;
     }
     st = native_solve(q, q->z);
     if (st != QP_OPTIMAL) return st;

@@ -138,11 +138,13 @@ class NativeSolver(QPSolver):
                                    to_moves=qp.to_moves[:, :nh], n_slack=0)
 
     def bind(self, W_f: np.ndarray, W_hi: np.ndarray, W_lo: np.ndarray) -> None:
-        """One matrix W for f and the moving bounds in the scaled rows (W_hi, W_lo row i is A's row
-        i: a kept row's scale applied, its absent sides left out), and the rows they go to."""
-        form, nz = self.form, self.qp.H.shape[0]
+        """f = W_f w, and each moving bound of the scaled rows (W_hi, W_lo row i is A's row i; a
+        kept row's absent sides left out) as scale (g w + c) with g the row's state map: the
+        distinct maps (an angle's upper and lower rows share theirs) are formed once per step."""
+        form = self.form
         pos = np.cumsum(form.keep) - 1                    # [bound rows; A rows] -> kept row
-        rows, move = [np.asarray(W_f, float)], []
+        maps: dict[bytes, int] = {}
+        uniq, move, uidx, mscale, mconst = [], [], [], [], []
         for i in range(W_hi.shape[0]):
             full = form.n_bounds + i
             if not form.keep[full]:
@@ -152,10 +154,18 @@ class NativeSolver(QPSolver):
             j = int(pos[full])
             for W, side, present in ((W_hi, 1, form.has_hi), (W_lo, -1, form.has_lo)):
                 if present[j] and np.isfinite(W[i, -1]):
-                    rows.append(W[i][None, :] * form.scale[j])
+                    g = np.r_[W[i, :-1], 0.0]
+                    k = maps.setdefault(g.tobytes(), len(uniq))
+                    if k == len(uniq):
+                        uniq.append(g)
                     move.append(j if side > 0 else -1 - j)
-        self._rows = np.vstack(rows)
-        self._move = np.array(move, dtype=np.intc)
+                    uidx.append(k)
+                    mscale.append(form.scale[j])
+                    mconst.append(form.scale[j] * W[i, -1])
+        self._rows = np.vstack([np.asarray(W_f, float), *uniq])
+        self._nuniq = len(uniq)
+        self._move, self._uidx = np.array(move, dtype=np.intc), np.array(uidx, dtype=np.intc)
+        self._mscale, self._mconst = np.array(mscale, dtype=float), np.array(mconst, dtype=float)
         self._nw = W_f.shape[1]
         self._bind_c()
         if self._hard is not None:
@@ -180,7 +190,8 @@ class NativeSolver(QPSolver):
     def _bind_c(self) -> None:
         guard = np.zeros((0, self._nw)) if self._guard is None else self._guard
         self._Wt = np.ascontiguousarray(np.vstack([self._rows, guard]).T)   # column-major for the C side
-        if self._lib.native_bind(self._q, self._nw, self._move.size, guard.shape[0], _addr(self._Wt), _addr(self._move),
+        if self._lib.native_bind(self._q, self._nw, self._move.size, self._nuniq, guard.shape[0], _addr(self._Wt),
+                                 *map(_addr, (self._move, self._uidx, self._mscale, self._mconst)),
                                  self._first.shape[0], _addr(self._first), _addr(self._u_eq), self.qp.n_slack,
                                  _addr(self._z), _addr(self._u)):
             raise MemoryError("solver = 'native': no memory for the step's vectors")
