@@ -42,6 +42,10 @@ class QPData:
     Phi: np.ndarray       # prediction matrices of eqs. 3-5, kept for MPC.predict
     Psi: np.ndarray
     rows_removed: int = 0  # constant rows dropped by reduce_rows (implied by the others)
+    # earlier[c]: constraint c (variable bounds 0..n_z-1, then row i of A as n_z + i) one horizon
+    # step earlier, -1 at the first step, c itself when it has no step (a slack's bound); None when
+    # the variables are not moves per step (parametrized). Shifts an active set by one step.
+    earlier: np.ndarray | None = None
 
 
 def selection(indices, n: int) -> np.ndarray:
@@ -196,8 +200,26 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     else:
         to_moves[:, :n_z_u] = P
     Hz = 0.5 * (Hz + Hz.T)
+    earlier = None if P is not None else _earlier(N, m, n_c, n_s, n_ang_rows // n_ang, n_rest // Nm)
     return QPData(H=Hz, Fd=Fz, f_c=fz_c, A=A_all, G=G_all, c_lo=c_lo, c_hi=c_hi, z_lb=z_lb, z_ub=z_ub,
-                  to_moves=to_moves, n_slack=n_s, angle_rows=slice(0, n_ang_rows), Phi=Phi, Psi=Psi)
+                  to_moves=to_moves, n_slack=n_s, angle_rows=slice(0, n_ang_rows), Phi=Phi, Psi=Psi,
+                  earlier=earlier)
+
+
+def _earlier(N: int, m: int, n_c: int, n_s: int, ang_blocks: int, move_blocks: int) -> np.ndarray:
+    """QPData.earlier of the full QP: bounds on the N m moves, n_s slack bounds, then
+    `ang_blocks` blocks of N n_c angle rows and `move_blocks` blocks of N m move rows (each
+    block step-major: the same constraint one step earlier sits n_c or m entries before)."""
+    def shifted(k: int, start: int) -> np.ndarray:
+        i = np.arange(N * k)
+        return np.where(i >= k, start + i - k, -1)
+    parts = [shifted(m, 0), N * m + np.arange(n_s)]   # move bounds; slack bounds (no step) onto themselves
+    start = N * m + n_s
+    for k, count in ((n_c, ang_blocks), (m, move_blocks)):
+        for _ in range(count):
+            parts.append(shifted(k, start))
+            start += N * k
+    return np.concatenate(parts)
 
 
 def reduce_rows(qp: QPData, params: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> QPData:
@@ -285,5 +307,14 @@ def reduce_rows(qp: QPData, params: tuple[np.ndarray, np.ndarray, np.ndarray] | 
                             np.flatnonzero(keep & const)])   # the moving rows lead (one product forms them)
     if not np.all(order[:qp.angle_rows.stop] == np.arange(qp.angle_rows.stop)):
         raise ValueError("reduce_rows: the angle rows must lead the QP's rows")
+    earlier = qp.earlier
+    if earlier is not None:                       # the shift map on the kept, reordered rows
+        n_z = qp.H.shape[0]
+        new = np.full(n_z + n_rows, -1)
+        new[:n_z] = np.arange(n_z)
+        new[n_z + order] = n_z + np.arange(order.size)
+        kept = np.concatenate([np.arange(n_z), n_z + order])
+        earlier = np.where(earlier[kept] >= 0, new[np.maximum(earlier[kept], 0)], -1)
     return dataclasses.replace(qp, A=np.ascontiguousarray(qp.A[order]), G=np.ascontiguousarray(qp.G[order]),
-                               c_lo=c_lo[order], c_hi=c_hi[order], rows_removed=qp.rows_removed + int((~keep).sum()))
+                               c_lo=c_lo[order], c_hi=c_hi[order], rows_removed=qp.rows_removed + int((~keep).sum()),
+                               earlier=earlier)

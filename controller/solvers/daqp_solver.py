@@ -25,7 +25,13 @@ def _known_settings() -> dict:
 # working set that is not perturbed by the slack bounds.
 # hard_first = -1 (default): on for QPs in more than HARD_FIRST_MIN_VARIABLES variables (the full
 # MPC, paper scenario: worst step 381 -> 137 iterations; the parametrized QP gains nothing).
-OWN_SETTINGS = {"hard_first": -1}
+# shifted_start = -1 (default): on when the QP says which constraint is which one a step earlier
+# (QPData.earlier: the full MPC). Each step starts DAQP from the last step's active set shifted one
+# step forward in the horizon (the plan moves on by a step), instead of the same set unshifted.
+# Paper scenario, full MPC: mean iterations 18.2 -> 4.9, none of the 80 steps after the 40 s
+# jump above 25 (were 60-165); the same solutions (DAQP finishes exactly from any start).
+# 0 = off (DAQP's own warm start), 1 = on (an error for a QP without the map).
+OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1}
 HARD_FIRST_MIN_VARIABLES = 64
 # DAQP's default primal_tol 1e-6 lets warm- and cold-started solutions of the full MPC differ by
 # up to 5e-4 rad/s; at 1e-9 they agree to ~1e-11 for ~10 % more iterations on average.
@@ -52,6 +58,10 @@ class DaqpSolver(QPSolver):
         if hard not in (-1, 0, 1):
             raise ValueError(f"MPCConfig.solver_options['hard_first'] = {hard!r}: -1 (auto), 0 (off) or 1 (on)")
         self.hard_first = hard
+        shift = int(settings.get("shifted_start", OWN_SETTINGS["shifted_start"]))
+        if shift not in (-1, 0, 1):
+            raise ValueError(f"MPCConfig.solver_options['shifted_start'] = {shift!r}: -1 (auto), 0 (off) or 1 (on)")
+        self.shifted_start = shift
 
     def setup(self, qp: QPData) -> None:
         """Keep the QP; the workspace (the factorisation of H and A R^-1, the expensive part) is
@@ -63,6 +73,8 @@ class DaqpSolver(QPSolver):
         self._bound = False
         self._cold = self._cold_h = True
         self._hard, self._hard_iterations, self._bl_h_stale = None, 0, False
+        self._next = self._next_h = None                # shifted-start maps (bind)
+        self._lam = self._lam_h = None                  # the last step's multipliers, per model
 
     def _make(self, A: np.ndarray, bu: np.ndarray, bl: np.ndarray, f: np.ndarray) -> None:
         import daqp
@@ -109,6 +121,18 @@ class DaqpSolver(QPSolver):
         self._make(A, buf[n_f:], bl, buf[:n_f])
         self._bound, self._bl_dirty = True, False
         self._hard = None
+        shift = self.shifted_start == 1 or (self.shifted_start == -1 and qp.earlier is not None)
+        if shift and qp.earlier is None:
+            raise ValueError("MPCConfig.solver_options['shifted_start'] = 1 needs a QP whose variables are the "
+                             "moves of each step (the full MPC, parametrization = None)")
+        # the side of a constraint of qp that each DAQP row's upper / lower bound stands for,
+        # as 2 c (+1 for a lower side), c = variable bound or n + row of qp.A
+        n_c = A.shape[0] - d1
+        sides_up = np.concatenate([2 * np.arange(n), 2 * (n + self._src[:, 0]) + (self._src[:, 1] < 0),
+                                   2 * (n + d + np.arange(n_c))])
+        sides_lo = np.concatenate([2 * np.arange(n) + 1, np.full(d1, -1), 2 * (n + d + np.arange(n_c)) + 1])
+        if shift:
+            self._next = self._shift_map(qp.earlier, sides_up, sides_lo)
         ns = qp.n_slack
         hard = self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)
         if hard and ns and not np.any(qp.H[:n - ns, n - ns:]) and not np.any(A[d1:, n - ns:]):
@@ -137,6 +161,42 @@ class DaqpSolver(QPSolver):
             if self.settings:
                 self._hard.settings = dict(self.settings)
             self._cold_h, self._bl_h_stale = True, False
+            if shift:   # a merged angle row: its upper side is row i's, its lower side row i + half's
+                rows_up, rows_lo = sides_up[n:], sides_lo[n:]
+                self._next_h = self._shift_map(
+                    qp.earlier, np.concatenate([sides_up[:nh], rows_up[self._h_up]]),
+                    np.concatenate([sides_lo[:nh], rows_up[self._h_neg], rows_lo[self._h_rest]]))
+
+    @staticmethod
+    def _shift_map(earlier: np.ndarray, up: np.ndarray, lo: np.ndarray) -> tuple:
+        """For each DAQP row of a model whose upper/lower bound stands for the constraint sides
+        `up`/`lo` (2 c + lower, -1 none): the row and sense (1 upper, 3 lower active) of that
+        side one horizon step earlier, row -1 where there is none (the first step)."""
+        rows = up.size
+        where = np.full(2 * earlier.size, -1)
+        sense = np.zeros(2 * earlier.size, dtype=np.intc)
+        for side, value in ((up, 1), (lo, 3)):
+            ok = side >= 0
+            where[side[ok]], sense[side[ok]] = np.arange(rows)[ok], value
+
+        def moved(side):
+            c = np.where(side >= 0, earlier[side // 2], -1)
+            t = np.where(c >= 0, 2 * c + side % 2, 0)
+            return np.where(c >= 0, where[t], -1), np.where(c >= 0, sense[t], 0).astype(np.intc)
+        (r_up, s_up), (r_lo, s_lo) = moved(up), moved(lo)
+        return r_up, s_up, r_lo, s_lo, np.zeros(rows, dtype=np.intc)
+
+    @staticmethod
+    def _seed(maps: tuple, lam: np.ndarray) -> np.ndarray:
+        """The working set of the last step's solution (multipliers `lam`) moved one step on."""
+        r_up, s_up, r_lo, s_lo, seed = maps
+        act = np.flatnonzero(lam)
+        up = lam[act] > 0
+        rows = np.where(up, r_up[act], r_lo[act])
+        seed[:] = 0
+        ok = rows >= 0
+        seed[rows[ok]] = np.where(up, s_up[act], s_lo[act])[ok]
+        return seed
 
     def solve_w(self, w, f_extra=None) -> QPResult:
         if w is not None:
@@ -150,22 +210,42 @@ class DaqpSolver(QPSolver):
         if f_extra is not None:
             self._f += f_extra
         t0 = time.perf_counter()
+        lam, lam_h = self._lam, self._lam_h            # a shifted start uses the previous step's only
+        self._lam = self._lam_h = None
         if self._hard is not None:
-            res = self._solve_hard(t0)
+            res = self._solve_hard(t0, lam_h)
             if res is not None:
                 return res
-        if self._cold:          # an explicit empty working set: a cold start without a new setup
-            self._model.update(f=self._f, bupper=self._bu, sense=self._sense)
-            self._cold = False
-        else:
-            self._model.update(f=self._f, bupper=self._bu)
-        x, fval, flag, info = self._model.solve()
+        x, fval, flag, info, its = self._start_and_solve(self._model, self._cold, self._next, lam,
+                                                         f=self._f, bupper=self._bu)
+        self._cold = False
         dt = time.perf_counter() - t0
         ok = flag > 0
+        if ok:
+            self._lam = info["lam"]
         return QPResult(x if ok else None, ok, (_STATUS.get(flag) or f"exitflag {flag}"),
-                        info["iterations"] + self._hard_iterations, fval if ok else np.nan, dt)
+                        its + self._hard_iterations, fval if ok else np.nan, dt)
 
-    def _solve_hard(self, t0: float) -> QPResult | None:
+    def _start_and_solve(self, model, cold: bool, maps, lam, **data):
+        """Update `model` with `data` and solve it, started from the empty working set (`cold`),
+        from the last step's active set shifted one step (`maps` and its multipliers `lam`), or else
+        from DAQP's own last working set. A shifted set DAQP cannot start from is dropped for the
+        empty one. Returns x, fval, flag, info and the iterations of all attempts."""
+        seeded = not cold and maps is not None and lam is not None
+        if cold:
+            data["sense"] = np.zeros(data["bupper"].size, dtype=np.intc)
+        elif seeded:
+            data["sense"] = self._seed(maps, lam)
+        model.update(**data)
+        x, fval, flag, info = model.solve()
+        its = info["iterations"]
+        if seeded and flag in (-2, -6):            # cycling / an overdetermined start: again from empty
+            model.update(sense=np.zeros(data["sense"].size, dtype=np.intc))
+            x, fval, flag, info = model.solve()
+            its += info["iterations"]
+        return x, fval, flag, info, its
+
+    def _solve_hard(self, t0: float, lam) -> QPResult | None:
         """The QP without slacks, from the soft QP's buffers; None when it is infeasible (then
         the soft QP is solved, its iterations counted on top)."""
         nh, bu_h, bl_h = self._nh, self._bu_h, self._bl_h
@@ -177,17 +257,15 @@ class DaqpSolver(QPSolver):
         if self._bl_h_stale:
             np.take(self._bl[self.n:], self._h_rest, out=bl_h[nh + self._h_neg.size:])
             self._bl_h_stale = False
-        if self._cold_h:
-            self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=self._sense_h)
-            self._cold_h = False
-        else:
-            self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h)
-        x, fval, flag, info = self._hard.solve()
-        self._hard_iterations = info["iterations"]
+        x, fval, flag, info, its = self._start_and_solve(self._hard, self._cold_h, self._next_h, lam,
+                                                         f=self._f[:nh], bupper=bu_h, blower=bl_h)
+        self._cold_h = False
+        self._hard_iterations = its
         if flag > 0:
+            self._lam_h = info["lam"]
             z = np.zeros(self.n)
             z[:nh] = x
-            return QPResult(z, True, _STATUS[flag], info["iterations"], fval, time.perf_counter() - t0)
+            return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
         return None
 
     def solve(self, f, lo, hi) -> QPResult:
@@ -200,6 +278,7 @@ class DaqpSolver(QPSolver):
             self._f[:] = f
             self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
             self._bl_dirty = self._bl_h_stale = True
+            self._lam = self._lam_h = None            # any QP: DAQP's own warm start, no shift
             return self.solve_w(None)
         if self._model is None:
             self._make(self.qp.A, np.concatenate([finite(self.qp.z_ub), self.hi]),
@@ -223,3 +302,4 @@ class DaqpSolver(QPSolver):
 
     def reset(self) -> None:
         self._cold = self._cold_h = True
+        self._lam = self._lam_h = None
