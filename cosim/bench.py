@@ -203,10 +203,12 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
     H, A = np.ascontiguousarray(bare.H), np.ascontiguousarray(bare.A)
     wall, cpu = time.perf_counter, time.thread_time
     reps = []
-    if step is None:
+    own = step is None                       # MPC.step itself: its iterations are mpc.last's
+    if own:
         def step(k):
             return mpc.step(ref_run.x[k], ref_run.ref[k], u_prev=u_prev[k])
     step_run = step_run or ref_run
+    its = np.zeros(K, dtype=int)
     for _ in range(repeats):
         model = daqp.Model()
         model.setup(H, F[0].copy(), A, BU[0].copy(), BL[0].copy())
@@ -222,12 +224,17 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
             c0, w0 = cpu(), wall()
             u = step(k)
             t[2, k], t[3, k] = wall() - w0, cpu() - c0
+            if own:
+                its[k] = mpc.last.iterations
             du = max(du, float(np.max(np.abs(u - (U[k] if step_run is ref_run else step_run.u[k])))))
         reps.append((t, du))
     t = np.hstack([r[0] for r in reps])
     ratios = [float(np.median(r[0][2]) / np.median(r[0][0])) for r in reps]
     med = lambda v: float(np.median(v))  # noqa: E731
     kind = "full" if mpc.P is None else "parametrized"
+    worst = int(np.argmax(t[3])) % K             # the step of the largest CPU time, over the repeats
+    iters = ({"worst_cpu_step": worst, "worst_cpu_iterations": int(its[worst]), "iterations_mean": float(its.mean()),
+              "iterations_max": int(its.max())} if own else {})
     return {"case": case or f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)", "controller": kind,
             "solver": "daqp", "mode": f"{repeats} x {K} replayed steps", "n_variables": mpc.n_variables,
             "rows": int(mpc.qp.A.shape[0]), "rows_unreduced": int(bare.A.shape[0]),
@@ -236,7 +243,7 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
             "cpu_max_s": float(t[3].max()), "bare_cpu_median_s": med(t[1]),
             "ratio_to_bare": float(np.median(ratios)), "ratio_spread": [min(ratios), max(ratios)],
             "medians_over_repeats_s": [med(r[0][2]) for r in reps],
-            "max_u0_diff": max(r[1] for r in reps)}
+            "max_u0_diff": max(r[1] for r in reps), **iters}
 
 
 def with_estimator(sc: Scenario) -> Scenario:
@@ -584,6 +591,10 @@ def table(report: dict) -> str:
                          f"median {_fmt(r['bare_median_s'])}, p99 {_fmt(r['bare_p99_s'])}, max {_fmt(r['bare_max_s'])}; "
                          f"step CPU median {_fmt(r['cpu_median_s'])}, p99 {_fmt(r['cpu_p99_s'])}, max "
                          f"{_fmt(r['cpu_max_s'])}; rows {r['rows']} of {r['rows_unreduced']}")
+            if "worst_cpu_step" in r:
+                lines.append(f"{'':<4}worst step CPU {_fmt(r['cpu_max_s'])} at step {r['worst_cpu_step']} "
+                             f"({r['worst_cpu_iterations']} DAQP iterations); iterations mean "
+                             f"{r['iterations_mean']:.1f}, max {r['iterations_max']}")
         elif r.get("mode") == "closed loop" and r.get("solver") == "daqp":
             est = "estimator" in r["case"]
             lim = next((x for x in report["rows"] if "ratio_to_bare" in x and x["controller"] == r["controller"]

@@ -31,11 +31,33 @@ def _known_settings() -> dict:
 # Paper scenario, full MPC: mean iterations 18.2 -> 4.9, none of the 80 steps after the 40 s
 # jump above 25 (were 60-165); the same solutions (DAQP finishes exactly from any start).
 # 0 = off (DAQP's own warm start), 1 = on (an error for a QP without the map).
-OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1}
+# working_steps = -1 (default): with the shifted start, 4 (WORKING_STEPS). The hard QP is solved first
+# with only the rows whose bounds move (the angles, the first rate limits) and the constraints of
+# the first `working_steps` horizon steps; the others (rotor bounds, later rate limits) are checked
+# at its solution and the QP with all rows is solved, from that active set, only when one is
+# violated. A relaxation's solution that satisfies every row is the solution, so the answer is
+# the same; DAQP's iterations cost in proportion to its rows (paper full MPC: 304 -> 120 rows;
+# at the t = 40 s jump 2.8 -> 1.4 ms). 0 = off.
+OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1, "working_steps": -1}
+WORKING_STEPS = 4     # paper full MPC: rate limits were active up to step 3, rotor bounds never
 HARD_FIRST_MIN_VARIABLES = 64
 # DAQP's default primal_tol 1e-6 lets warm- and cold-started solutions of the full MPC differ by
 # up to 5e-4 rad/s; at 1e-9 they agree to ~1e-11 for ~10 % more iterations on average.
 DEFAULT_SETTINGS = {"primal_tol": 1e-9}
+
+
+def _depths(earlier: np.ndarray) -> np.ndarray:
+    """The horizon step of each constraint: how often QPData.earlier can be applied to it
+    (0 for the first step and for constraints without a step)."""
+    me = np.arange(earlier.size)
+    depth = np.zeros(earlier.size, dtype=int)
+    e = earlier.copy()
+    live = (e >= 0) & (e != me)
+    while live.any():
+        depth += live
+        e = np.where(live, earlier[np.maximum(e, 0)], -1)
+        live &= e >= 0
+    return depth
 
 
 class DaqpSolver(QPSolver):
@@ -62,6 +84,11 @@ class DaqpSolver(QPSolver):
         if shift not in (-1, 0, 1):
             raise ValueError(f"MPCConfig.solver_options['shifted_start'] = {shift!r}: -1 (auto), 0 (off) or 1 (on)")
         self.shifted_start = shift
+        steps = int(settings.get("working_steps", OWN_SETTINGS["working_steps"]))
+        if steps < -1:
+            raise ValueError(f"MPCConfig.solver_options['working_steps'] = {steps!r}: -1 (auto), 0 (off) or a "
+                             "number of horizon steps >= 1")
+        self.working_steps = steps
 
     def setup(self, qp: QPData) -> None:
         """Keep the QP; the workspace (the factorisation of H and A R^-1, the expensive part) is
@@ -75,6 +102,8 @@ class DaqpSolver(QPSolver):
         self._hard, self._hard_iterations, self._bl_h_stale = None, 0, False
         self._next = self._next_h = None                # shifted-start maps (bind)
         self._lam = self._lam_h = None                  # the last step's multipliers, per model
+        self._work = None                               # the hard QP on its working rows (bind)
+        self.full_row_solves = 0                        # steps whose working-row solution violated a row
 
     def _make(self, A: np.ndarray, bu: np.ndarray, bl: np.ndarray, f: np.ndarray) -> None:
         import daqp
@@ -163,9 +192,42 @@ class DaqpSolver(QPSolver):
             self._cold_h, self._bl_h_stale = True, False
             if shift:   # a merged angle row: its upper side is row i's, its lower side row i + half's
                 rows_up, rows_lo = sides_up[n:], sides_lo[n:]
-                self._next_h = self._shift_map(
-                    qp.earlier, np.concatenate([sides_up[:nh], rows_up[self._h_up]]),
-                    np.concatenate([sides_lo[:nh], rows_up[self._h_neg], rows_lo[self._h_rest]]))
+                up_h = np.concatenate([sides_up[:nh], rows_up[self._h_up]])
+                lo_h = np.concatenate([sides_lo[:nh], rows_up[self._h_neg], rows_lo[self._h_rest]])
+                self._next_h = self._shift_map(qp.earlier, up_h, lo_h)
+                steps = WORKING_STEPS if self.working_steps == -1 else self.working_steps
+                if steps > 0:
+                    self._bind_working(qp, A[self._h_up, :nh], up_h, lo_h, self._h_up < d1, steps)
+
+    def _bind_working(self, qp: QPData, A_h: np.ndarray, up_h: np.ndarray, lo_h: np.ndarray,
+                      moving: np.ndarray, steps: int) -> None:
+        """The hard model on its working rows: those whose bounds move and the constraints of the
+        first `steps` horizon steps (variable bounds only as a leading block, as DAQP takes them)."""
+        import daqp
+
+        nh = self._nh
+        depth = _depths(qp.earlier)[up_h // 2]         # the horizon step of each hard constraint
+        keep = np.concatenate([np.zeros(nh, bool), moving]) | (depth < steps)
+        nb = int(keep[:nh].sum())
+        if not keep[:nb].all():                        # bounds not a leading block: keep them all
+            nb = nh
+        keep[:nb] = True
+        rows, lazy = np.flatnonzero(keep[nh:]), np.flatnonzero(~keep[nh:])
+        if lazy.size == 0 and nb == nh:
+            return
+        self._w_idx = np.concatenate([np.arange(nb), nh + rows])   # working entry -> hard entry
+        self._w_nb = nb
+        self._w_out = np.concatenate([np.arange(nb, nh), nh + lazy])   # the hard entries checked afterwards
+        self._A_lazy = np.ascontiguousarray(A_h[lazy])
+        self._bu_w, self._bl_w = self._bu_h[self._w_idx], self._bl_h[self._w_idx]
+        self._work = daqp.Model()
+        self._work.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh].copy(), np.ascontiguousarray(A_h[rows]),
+                         self._bu_w, self._bl_w, np.zeros(self._w_idx.size, dtype=np.intc))
+        if self.settings:
+            self._work.settings = dict(self.settings)
+        self._next_w = self._shift_map(qp.earlier, up_h[self._w_idx], lo_h[self._w_idx])
+        self._cold_w = True
+        self._tol = float(self.settings.get("primal_tol", _known_settings()["primal_tol"]))
 
     @staticmethod
     def _shift_map(earlier: np.ndarray, up: np.ndarray, lo: np.ndarray) -> tuple:
@@ -257,12 +319,53 @@ class DaqpSolver(QPSolver):
         if self._bl_h_stale:
             np.take(self._bl[self.n:], self._h_rest, out=bl_h[nh + self._h_neg.size:])
             self._bl_h_stale = False
+        if self._work is not None:
+            return self._solve_working(t0, lam)
         x, fval, flag, info, its = self._start_and_solve(self._hard, self._cold_h, self._next_h, lam,
                                                          f=self._f[:nh], bupper=bu_h, blower=bl_h)
         self._cold_h = False
         self._hard_iterations = its
         if flag > 0:
             self._lam_h = info["lam"]
+            z = np.zeros(self.n)
+            z[:nh] = x
+            return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
+        return None
+
+    def _solve_working(self, t0: float, lam) -> QPResult | None:
+        """The hard QP on its working rows; the other constraints checked at that solution, and
+        the hard QP with all rows solved from its active set (plus the violated ones) if needed."""
+        nh, bu_h, bl_h, idx = self._nh, self._bu_h, self._bl_h, self._w_idx
+        np.take(bu_h, idx, out=self._bu_w)
+        np.take(bl_h, idx, out=self._bl_w)
+        x, fval, flag, info, its = self._start_and_solve(self._work, self._cold_w, self._next_w, lam, f=self._f[:nh],
+                                                         bupper=self._bu_w, blower=self._bl_w)
+        self._cold_w = False
+        self._hard_iterations = its
+        if flag == -1:                                 # a relaxation infeasible: so is the hard QP
+            return None
+        if flag > 0:
+            out, tol = self._w_out, self._tol
+            v = np.concatenate([x[self._w_nb:], self._A_lazy @ x])
+            over, under = v > bu_h[out] + tol, v < bl_h[out] - tol
+            if not (over.any() or under.any()):
+                self._lam_h = info["lam"]
+                z = np.zeros(self.n)
+                z[:nh] = x
+                return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
+            seed = np.zeros(bu_h.size, dtype=np.intc)  # from the working set, with the violated sides
+            lam_w = info["lam"]
+            seed[idx[lam_w > 0]], seed[idx[lam_w < 0]] = 1, 3
+            seed[out[over]], seed[out[under]] = 1, 3
+        else:                                          # cycling etc.: the hard QP from the empty set
+            seed = np.zeros(bu_h.size, dtype=np.intc)
+        self.full_row_solves += 1
+        self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=seed)
+        x, fval, flag, info = self._hard.solve()
+        its += info["iterations"]
+        self._hard_iterations = its
+        if flag > 0:
+            self._lam_h = info["lam"][idx]             # the next step starts the working rows again
             z = np.zeros(self.n)
             z[:nh] = x
             return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
@@ -301,5 +404,5 @@ class DaqpSolver(QPSolver):
                         info["iterations"], fval if ok else np.nan, dt)
 
     def reset(self) -> None:
-        self._cold = self._cold_h = True
+        self._cold = self._cold_h = self._cold_w = True
         self._lam = self._lam_h = None
