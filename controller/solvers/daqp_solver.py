@@ -7,6 +7,7 @@ import numpy as np
 
 from controller.qp import QPData
 from controller.solvers.base import BIG, QPResult, QPSolver, finite
+from controller.solvers.daqp_start import ShiftedStart, depths
 
 _STATUS = {1: "optimal", 2: "optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
            -4: "iteration_limit", -5: "nonconvex", -6: "overdetermined_initial_active_set"}
@@ -44,20 +45,6 @@ HARD_FIRST_MIN_VARIABLES = 64
 # DAQP's default primal_tol 1e-6 lets warm- and cold-started solutions of the full MPC differ by
 # up to 5e-4 rad/s; at 1e-9 they agree to ~1e-11 for ~10 % more iterations on average.
 DEFAULT_SETTINGS = {"primal_tol": 1e-9}
-
-
-def _depths(earlier: np.ndarray) -> np.ndarray:
-    """The horizon step of each constraint: how often QPData.earlier can be applied to it
-    (0 for the first step and for constraints without a step)."""
-    me = np.arange(earlier.size)
-    depth = np.zeros(earlier.size, dtype=int)
-    e = earlier.copy()
-    live = (e >= 0) & (e != me)
-    while live.any():
-        depth += live
-        e = np.where(live, earlier[np.maximum(e, 0)], -1)
-        live &= e >= 0
-    return depth
 
 
 class DaqpSolver(QPSolver):
@@ -161,7 +148,7 @@ class DaqpSolver(QPSolver):
                                    2 * (n + d + np.arange(n_c))])
         sides_lo = np.concatenate([2 * np.arange(n) + 1, np.full(d1, -1), 2 * (n + d + np.arange(n_c)) + 1])
         if shift:
-            self._next = self._shift_map(qp.earlier, sides_up, sides_lo)
+            self._next = ShiftedStart(qp.earlier, sides_up, sides_lo)
         ns = qp.n_slack
         hard = self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)
         if hard and ns and not np.any(qp.H[:n - ns, n - ns:]) and not np.any(A[d1:, n - ns:]):
@@ -194,7 +181,7 @@ class DaqpSolver(QPSolver):
                 rows_up, rows_lo = sides_up[n:], sides_lo[n:]
                 up_h = np.concatenate([sides_up[:nh], rows_up[self._h_up]])
                 lo_h = np.concatenate([sides_lo[:nh], rows_up[self._h_neg], rows_lo[self._h_rest]])
-                self._next_h = self._shift_map(qp.earlier, up_h, lo_h)
+                self._next_h = ShiftedStart(qp.earlier, up_h, lo_h)
                 steps = WORKING_STEPS if self.working_steps == -1 else self.working_steps
                 if steps > 0:
                     self._bind_working(qp, A[self._h_up, :nh], up_h, lo_h, self._h_up < d1, steps)
@@ -206,7 +193,7 @@ class DaqpSolver(QPSolver):
         import daqp
 
         nh = self._nh
-        depth = _depths(qp.earlier)[up_h // 2]         # the horizon step of each hard constraint
+        depth = depths(qp.earlier)[up_h // 2]         # the horizon step of each hard constraint
         keep = np.concatenate([np.zeros(nh, bool), moving]) | (depth < steps)
         nb = int(keep[:nh].sum())
         if not keep[:nb].all():                        # bounds not a leading block: keep them all
@@ -225,40 +212,9 @@ class DaqpSolver(QPSolver):
                          self._bu_w, self._bl_w, np.zeros(self._w_idx.size, dtype=np.intc))
         if self.settings:
             self._work.settings = dict(self.settings)
-        self._next_w = self._shift_map(qp.earlier, up_h[self._w_idx], lo_h[self._w_idx])
+        self._next_w = ShiftedStart(qp.earlier, up_h[self._w_idx], lo_h[self._w_idx])
         self._cold_w = True
         self._tol = float(self.settings.get("primal_tol", _known_settings()["primal_tol"]))
-
-    @staticmethod
-    def _shift_map(earlier: np.ndarray, up: np.ndarray, lo: np.ndarray) -> tuple:
-        """For each DAQP row of a model whose upper/lower bound stands for the constraint sides
-        `up`/`lo` (2 c + lower, -1 none): the row and sense (1 upper, 3 lower active) of that
-        side one horizon step earlier, row -1 where there is none (the first step)."""
-        rows = up.size
-        where = np.full(2 * earlier.size, -1)
-        sense = np.zeros(2 * earlier.size, dtype=np.intc)
-        for side, value in ((up, 1), (lo, 3)):
-            ok = side >= 0
-            where[side[ok]], sense[side[ok]] = np.arange(rows)[ok], value
-
-        def moved(side):
-            c = np.where(side >= 0, earlier[side // 2], -1)
-            t = np.where(c >= 0, 2 * c + side % 2, 0)
-            return np.where(c >= 0, where[t], -1), np.where(c >= 0, sense[t], 0).astype(np.intc)
-        (r_up, s_up), (r_lo, s_lo) = moved(up), moved(lo)
-        return r_up, s_up, r_lo, s_lo, np.zeros(rows, dtype=np.intc)
-
-    @staticmethod
-    def _seed(maps: tuple, lam: np.ndarray) -> np.ndarray:
-        """The working set of the last step's solution (multipliers `lam`) moved one step on."""
-        r_up, s_up, r_lo, s_lo, seed = maps
-        act = np.flatnonzero(lam)
-        up = lam[act] > 0
-        rows = np.where(up, r_up[act], r_lo[act])
-        seed[:] = 0
-        ok = rows >= 0
-        seed[rows[ok]] = np.where(up, s_up[act], s_lo[act])[ok]
-        return seed
 
     def solve_w(self, w, f_extra=None) -> QPResult:
         if w is not None:
@@ -290,18 +246,18 @@ class DaqpSolver(QPSolver):
 
     def _start_and_solve(self, model, cold: bool, maps, lam, **data):
         """Update `model` with `data` and solve it, started from the empty working set (`cold`),
-        from the last step's active set shifted one step (`maps` and its multipliers `lam`), or else
-        from DAQP's own last working set. A shifted set DAQP cannot start from is dropped for the
+        from the last step's active set shifted one step (`maps`, a ShiftedStart, and the last
+        multipliers `lam`), or else from DAQP's own last working set. A shifted set DAQP cannot start from is dropped for the
         empty one. Returns x, fval, flag, info and the iterations of all attempts."""
-        seeded = not cold and maps is not None and lam is not None
+        seed = None if cold or maps is None or lam is None else maps.seed(lam)
         if cold:
             data["sense"] = np.zeros(data["bupper"].size, dtype=np.intc)
-        elif seeded:
-            data["sense"] = self._seed(maps, lam)
+        elif seed is not None:
+            data["sense"] = seed
         model.update(**data)
         x, fval, flag, info = model.solve()
         its = info["iterations"]
-        if seeded and flag in (-2, -6):            # cycling / an overdetermined start: again from empty
+        if seed is not None and flag in (-2, -6):            # cycling / an overdetermined start: again from empty
             model.update(sense=np.zeros(data["sense"].size, dtype=np.intc))
             x, fval, flag, info = model.solve()
             its += info["iterations"]
@@ -406,3 +362,6 @@ class DaqpSolver(QPSolver):
     def reset(self) -> None:
         self._cold = self._cold_h = self._cold_w = True
         self._lam = self._lam_h = None
+        for start in (self._next, self._next_h, getattr(self, "_next_w", None)):
+            if start is not None:
+                start.reset()
