@@ -86,7 +86,7 @@ class DaqpSolver(QPSolver):
         self._model = None
         self._bound = False
         self._cold = self._cold_h = True
-        self._hard, self._hard_iterations, self._bl_h_stale = None, 0, False
+        self._hard, self._hard_on, self._hard_iterations, self._bl_h_stale = None, False, 0, False
         self._next = self._next_h = None                # shifted-start maps (bind)
         self._lam = self._lam_h = None                  # the last step's multipliers, per model
         self._work = None                               # the hard QP on its working rows (bind)
@@ -136,7 +136,7 @@ class DaqpSolver(QPSolver):
         self._W, self._head = W, buf[:n_f + n + d1]
         self._make(A, buf[n_f:], bl, buf[:n_f])
         self._bound, self._bl_dirty = True, False
-        self._hard = None
+        self._hard, self._hard_on, self._work = None, False, None
         shift = self.shifted_start == 1 or (self.shifted_start == -1 and qp.earlier is not None)
         if shift and qp.earlier is None:
             raise ValueError("MPCConfig.solver_options['shifted_start'] = 1 needs a QP whose variables are the "
@@ -152,8 +152,6 @@ class DaqpSolver(QPSolver):
         ns = qp.n_slack
         hard = self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)
         if hard and ns and not np.any(qp.H[:n - ns, n - ns:]) and not np.any(A[d1:, n - ns:]):
-            import daqp
-
             nh = n - ns                                # the slacks are the last ns variables
             self._nh, self._ns = nh, ns
             # dropping the slack columns leaves the hard rows; an angle row's upper and (negated)
@@ -170,12 +168,8 @@ class DaqpSolver(QPSolver):
             rows_bu, rows_bl = self._bu[n:], self._bl[n:]
             self._bu_h = np.concatenate([self._bu[:nh], rows_bu[self._h_up]])
             self._bl_h = np.concatenate([self._bl[:nh], -rows_bu[self._h_neg], rows_bl[self._h_rest]])
-            self._sense_h = np.zeros(self._bu_h.size, dtype=np.intc)
-            self._hard = daqp.Model()
-            self._hard.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh],
-                             np.ascontiguousarray(A[self._h_up, :nh]), self._bu_h, self._bl_h, self._sense_h)
-            if self.settings:
-                self._hard.settings = dict(self.settings)
+            self._hard_on = True
+            self._H_h, self._A_h = np.ascontiguousarray(qp.H[:nh, :nh]), np.ascontiguousarray(A[self._h_up, :nh])
             self._cold_h, self._bl_h_stale = True, False
             if shift:   # a merged angle row: its upper side is row i's, its lower side row i + half's
                 rows_up, rows_lo = sides_up[n:], sides_lo[n:]
@@ -184,7 +178,21 @@ class DaqpSolver(QPSolver):
                 self._next_h = ShiftedStart(qp.earlier, up_h, lo_h)
                 steps = WORKING_STEPS if self.working_steps == -1 else self.working_steps
                 if steps > 0:
-                    self._bind_working(qp, A[self._h_up, :nh], up_h, lo_h, self._h_up < d1, steps)
+                    self._bind_working(qp, self._A_h, up_h, lo_h, self._h_up < d1, steps)
+            if self._work is None:   # with working rows, the hard QP with all rows is set up on first need
+                self._hard_model()
+
+    def _hard_model(self):
+        """The DAQP model of the hard QP with all its rows (set up once, on first use)."""
+        if self._hard is None:
+            import daqp
+
+            self._hard = daqp.Model()
+            self._hard.setup(self._H_h, self._f[:self._nh].copy(), self._A_h, self._bu_h.copy(), self._bl_h.copy(),
+                             np.zeros(self._bu_h.size, dtype=np.intc))
+            if self.settings:
+                self._hard.settings = dict(self.settings)
+        return self._hard
 
     def _bind_working(self, qp: QPData, A_h: np.ndarray, up_h: np.ndarray, lo_h: np.ndarray,
                       moving: np.ndarray, steps: int) -> None:
@@ -230,7 +238,7 @@ class DaqpSolver(QPSolver):
         t0 = time.perf_counter()
         lam, lam_h = self._lam, self._lam_h            # a shifted start uses the previous step's only
         self._lam = self._lam_h = None
-        if self._hard is not None:
+        if self._hard_on:
             res = self._solve_hard(t0, lam_h)
             if res is not None:
                 return res
@@ -316,8 +324,9 @@ class DaqpSolver(QPSolver):
         else:                                          # cycling etc.: the hard QP from the empty set
             seed = np.zeros(bu_h.size, dtype=np.intc)
         self.full_row_solves += 1
-        self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=seed)
-        x, fval, flag, info = self._hard.solve()
+        hard = self._hard_model()
+        hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=seed)
+        x, fval, flag, info = hard.solve()
         its += info["iterations"]
         self._hard_iterations = its
         if flag > 0:
