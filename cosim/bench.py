@@ -174,6 +174,10 @@ def controller_fmu_row(fmu_path: Path, sc: Scenario, ref_run: RunResult, repeats
     return row
 
 
+# the full MPC's DAQP start before issue 13: DAQP's own warm start, the hard QP with all its rows
+FULL_START_OFF = {"shifted_start": 0, "working_steps": 0}
+
+
 def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Callable[[int], np.ndarray] | None = None,
                      step_run: RunResult | None = None, case: str | None = None, omega_h: float | None = None) -> dict:
     """The controller step against the solver's limit, side by side on the same states: a bare
@@ -512,6 +516,13 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         limits[kind] = solver_limit_row(m, ref_runs[kind], repeats=repeats or (1 if quick else 3),
                                         omega_h=getattr(setup.controller, "omega_h", None))
         rows.append(limits[kind])
+        if kind == "full":   # what the shifted start and the working rows buy: the same row without them
+            log("solver limit: full MPC.step with DAQP's own warm start on all rows ...")
+            opts = {**m.config.solver_options, **FULL_START_OFF}
+            plain = MPC(m.lin, dataclasses.replace(m.config, solver_options=opts))
+            rows.append(solver_limit_row(plain, ref_runs[kind], repeats=repeats or (1 if quick else 3),
+                                         omega_h=getattr(setup.controller, "omega_h", None),
+                                         case="solver limit: full MPC.step, DAQP's own warm start, all rows"))
     for kind in ("parametrized", "full"):
         log(f"estimator in the loop: {kind} MPC + Kalman filter against a bare DAQP solve ...")
         setup = build_controller(sc, kind, fmu_path)

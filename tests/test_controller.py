@@ -290,7 +290,7 @@ def test_full_mpc_solves_the_hard_qp_first_with_the_soft_qps_answer(lin, loop_fu
     active-set iterations in the worst step, and the soft answer outside the box."""
     first = MPC(lin, MPCConfig(parametrization=None))
     soft = MPC(lin, MPCConfig(parametrization=None, solver_options={"hard_first": 0}))
-    assert first.solver._hard is not None and soft.solver._hard is None
+    assert first.solver._hard_on and not soft.solver._hard_on      # (the all-rows hard model is set up on first need)
     its = {"first": [], "soft": []}
     for x, r, up in zip(*loop_full):
         ua, ub = first.step(x, r, u_prev=up), soft.step(x, r, u_prev=up)
