@@ -116,3 +116,36 @@ def test_bad_start_options_are_refused(full, options, message):
 def test_shifted_start_needs_moves_per_step(full):
     with pytest.raises(ValueError, match="shifted_start"):
         MPC(full.mpc.lin, MPCConfig(solver_options={"shifted_start": 1}))   # parametrized: no step map
+
+
+class _Refuses:
+    """A DAQP model that answers 'overdetermined initial active set' (exit flag -6) once, to the
+    first solve started from a given working set."""
+
+    def __init__(self, model):
+        self.model, self.refused, self.seeded = model, False, False
+
+    def update(self, **data):
+        self.seeded = "sense" in data
+        return self.model.update(**data)
+
+    def solve(self):
+        x, fval, flag, info = self.model.solve()
+        if self.seeded and not self.refused:
+            self.refused = True
+            return x, fval, -6, info
+        return x, fval, flag, info
+
+
+def test_a_start_daqp_refuses_is_dropped_for_the_empty_set(full, paper_runs):
+    res = paper_runs["full"]
+    U = to_virtual(res.u, full.controller.omega_h)
+    u_prev = np.vstack([full.mpc.lin.u_eq, U[:-1]])
+    mpc = MPC(full.mpc.lin, full.mpc.config)
+    for k in range(JUMP + 1):
+        mpc.step(res.x[k], res.ref[k], u_prev=u_prev[k])
+    mpc.solver._work = refusing = _Refuses(mpc.solver._work)
+    u = mpc.step(res.x[JUMP + 1], res.ref[JUMP + 1], u_prev=u_prev[JUMP + 1])
+    assert refusing.refused and mpc.last.ok
+    assert mpc.solver.full_row_solves == 0           # retried on the working rows from the empty set
+    assert np.max(np.abs(u - U[JUMP + 1])) <= 1e-6
