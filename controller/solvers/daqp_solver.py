@@ -28,17 +28,18 @@ def _known_settings() -> dict:
 # MPC, paper scenario: worst step 381 -> 137 iterations; the parametrized QP gains nothing).
 # shifted_start = -1 (default): on when the QP says which constraint is which one a step earlier
 # (QPData.earlier: the full MPC). Each step starts DAQP from the last step's active set shifted one
-# step forward in the horizon (the plan moves on by a step), instead of the same set unshifted.
-# Paper scenario, full MPC: mean iterations 18.2 -> 4.9, none of the 80 steps after the 40 s
-# jump above 25 (were 60-165); the same solutions (DAQP finishes exactly from any start).
+# step forward in the horizon (the plan moves on by a step), instead of the same set unshifted;
+# a set that stood still over the last two steps keeps DAQP's own factorised working set.
+# Paper scenario, full MPC: mean iterations 18.2 -> 4.9, the 90 steps after the 40 s jump at most
+# 86 (were up to 165); the same solutions (DAQP finishes exactly from any start).
 # 0 = off (DAQP's own warm start), 1 = on (an error for a QP without the map).
 # working_steps = -1 (default): with the shifted start, 4 (WORKING_STEPS). The hard QP is solved first
 # with only the rows whose bounds move (the angles, the first rate limits) and the constraints of
 # the first `working_steps` horizon steps; the others (rotor bounds, later rate limits) are checked
 # at its solution and the QP with all rows is solved, from that active set, only when one is
 # violated. A relaxation's solution that satisfies every row is the solution, so the answer is
-# the same; DAQP's iterations cost in proportion to its rows (paper full MPC: 304 -> 120 rows;
-# at the t = 40 s jump 2.8 -> 1.4 ms). 0 = off.
+# the same; DAQP's iterations cost in proportion to its rows (paper full MPC: 304 -> 120 rows and
+# 200 -> 16 bounds; the t = 40 s jump 137 -> 113 iterations, 2.75 -> 1.87 ms CPU). 0 = off.
 OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1, "working_steps": -1}
 WORKING_STEPS = 4     # paper full MPC: rate limits were active up to step 3, rotor bounds never
 HARD_FIRST_MIN_VARIABLES = 64
