@@ -231,13 +231,20 @@ int qp_solve(const QPProblem *P, QPWork *ws, const double *f, const double *lo, 
         qreal viol, lam_new = 0.0L;
         const double *mj;
         /* the most violated row (in scaled units) */
-        if (P->Mt) scan_columns(P, ws);
-        for (r = 0; r < nrows; r++) {
-            double val;
-            if (ws->in_set[r]) continue;
-            val = P->Mt ? ws->val[r] : dot_row(P->M + (size_t)r * nz, ws->wd, nz);
-            if (P->has_hi[r] && val - hi[r] > worst) { worst = val - hi[r]; j = r; s = 1; }
-            if (P->has_lo[r] && lo[r] - val > worst) { worst = lo[r] - val; j = r; s = -1; }
+        if (P->Mt) {                 /* absent sides are infinite bounds here: one branch per row */
+            scan_columns(P, ws);
+            for (r = 0; r < nrows; r++) {
+                const double val = ws->val[r], eh = val - hi[r], el = lo[r] - val, e = eh > el ? eh : el;
+                if (e > worst && !ws->in_set[r]) { worst = e; j = r; s = eh > el ? 1 : -1; }
+            }
+        } else {
+            for (r = 0; r < nrows; r++) {
+                double val;
+                if (ws->in_set[r]) continue;
+                val = dot_row(P->M + (size_t)r * nz, ws->wd, nz);
+                if (P->has_hi[r] && val - hi[r] > worst) { worst = val - hi[r]; j = r; s = 1; }
+                if (P->has_lo[r] && lo[r] - val > worst) { worst = lo[r] - val; j = r; s = -1; }
+            }
         }
         if (j < 0) break;
         if (!isfinite(worst)) { qp_reset(ws); *iterations = iters; return QP_NOT_FINITE; }

@@ -26,7 +26,8 @@ typedef struct {
     int max_iter;
     double tol_primal;       /* allowed violation in scaled units */
     const double *Mt;        /* NULL, or M column-major (nz x nrows): the row scan as nz vectorisable
-                                column sweeps instead of nrows short dot products (other rounding) */
+                                column sweeps instead of nrows short dot products (other rounding);
+                                then an absent side is an infinite bound and has_lo/has_hi are unread */
 } QPProblem;
 
 /* The small dense algebra (multipliers, Cholesky factor, the point w) runs in long double: the

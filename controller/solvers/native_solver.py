@@ -102,7 +102,9 @@ class NativeSolver(QPSolver):
         self._M, self._Rinv = np.ascontiguousarray(form.M), np.ascontiguousarray(form.Rinv)
         self._Mt = np.ascontiguousarray(form.M.T)                 # the row scan sweeps columns
         self._has_lo, self._has_hi = form.has_lo.astype(np.uint8), form.has_hi.astype(np.uint8)
-        self._f, self._lo, self._hi = np.zeros(nz), form.c_lo.copy(), form.c_hi.copy()
+        # the scan over Mt reads an absent side as an infinite bound (qp.h)
+        self._c_lo, self._c_hi = np.where(form.has_lo, form.c_lo, -np.inf), np.where(form.has_hi, form.c_hi, np.inf)
+        self._f, self._lo, self._hi = np.zeros(nz), self._c_lo.copy(), self._c_hi.copy()
         self._info = np.zeros(4)
         self._z, self._fx = np.zeros(nz), np.zeros(nz)
         super().bind_command(np.zeros((0, nz)), np.zeros(0), qp.n_slack)   # until MPC gives its map
@@ -203,7 +205,7 @@ class NativeSolver(QPSolver):
                 raise ValueError(f"solver 'native': w must be a contiguous float64 array of {self._nw} entries")
             self._w_obj, self._w_addr = w, _addr(w)
         if self._dirty:                                   # a generic solve() wrote the constant rows' bounds
-            self._lo[:], self._hi[:] = self.form.c_lo, self.form.c_hi
+            self._lo[:], self._hi[:] = self._c_lo, self._c_hi
             self._dirty = False
         fx = None
         if f_extra is not None:
@@ -236,6 +238,7 @@ class NativeSolver(QPSolver):
         qp = self.qp
         self._f[:] = f
         self.form.scaled(np.concatenate([qp.z_lb, lo]), np.concatenate([qp.z_ub, hi]), self._lo, self._hi)
+        self._lo[~self.form.has_lo], self._hi[~self.form.has_hi] = -np.inf, np.inf
         self._dirty = self._bound
         z = np.zeros(qp.H.shape[0])
         t0 = time.perf_counter()
