@@ -10,9 +10,7 @@ import os
 from dataclasses import dataclass, fields, replace
 from typing import Mapping
 
-import casadi as ca
 import numpy as np
-from scipy.linalg import expm
 
 from fmu_src.variables import DISTURBANCE_NAMES, INPUT_NAMES, POSITIVE_PARAMETERS, STATE_NAMES
 
@@ -75,6 +73,8 @@ def zero_order_hold(Ac: np.ndarray, Bc: np.ndarray, tau_s: float) -> tuple[np.nd
     """Exact ZOH discretisation of (Ac, Bc) at tau_s (eq. 2): one matrix exponential."""
     if not (np.isfinite(tau_s) and tau_s > 0):
         raise ValueError(f"tau_s = {tau_s} must be > 0 s")
+    from scipy.linalg import expm  # here, not at import: a run whose linearisation is cached never loads scipy
+
     n, m = Bc.shape
     M = np.zeros((n + m, n + m))
     M[:n, :n], M[:n, n:] = Ac, Bc
@@ -137,7 +137,10 @@ class LinearModel:
         return cls(A=A, B=B, x_eq=x_eq, u_eq=u_eq, tau_s=float(tau_s), Ac=Ac, Bc=Bc, params=params)
 
 
-def _dynamics(p: QuadrotorParameters) -> ca.Function:
+def _dynamics(p: QuadrotorParameters):
+    """The CasADi function f(xi, omega, dist) -> xi_dot of eq. (1)."""
+    import casadi as ca
+
     x = ca.SX.sym("xi", N_STATES)
     w = ca.SX.sym("omega", N_INPUTS)
     dist = ca.SX.sym("dist", N_DISTURBANCES)
@@ -177,11 +180,24 @@ class QuadrotorModel:
 
     def __init__(self, params: QuadrotorParameters):
         self.params = params
-        self.f = _dynamics(params)
-        x, u = ca.SX.sym("x", N_STATES), ca.SX.sym("u", N_INPUTS)
-        d0 = ca.DM.zeros(N_DISTURBANCES)
-        fx = self.f(x, u, d0)
-        self._jac = ca.Function("f_jacobians", [x, u], [ca.jacobian(fx, x), ca.jacobian(fx, u)])
+        self._f = self._jacobians = None   # CasADi functions, made (and CasADi loaded) on first use
+
+    @property
+    def f(self):
+        """The CasADi function f(xi, omega, dist) -> xi_dot of eq. (1)."""
+        if self._f is None:
+            self._f = _dynamics(self.params)
+        return self._f
+
+    @property
+    def _jac(self):
+        if self._jacobians is None:
+            import casadi as ca
+
+            x, u = ca.SX.sym("x", N_STATES), ca.SX.sym("u", N_INPUTS)
+            fx = self.f(x, u, ca.DM.zeros(N_DISTURBANCES))
+            self._jacobians = ca.Function("f_jacobians", [x, u], [ca.jacobian(fx, x), ca.jacobian(fx, u)])
+        return self._jacobians
 
     @classmethod
     def from_fmu(cls, path: str | os.PathLike, overrides: Mapping[str, float] | None = None

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
 from controller.model import STATE_NAMES, LinearModel
 
@@ -32,6 +31,8 @@ YAW_PAIRS = ((0, 2), (1, 3), (12, 13))
 def augment(lin: LinearModel) -> LinearModel:
     """xi_a(k+1) = [[A, B_d], [0, I]] xi_a(k) + [B; 0] u(k): the hover model with six constant
     disturbances, zero-order hold of the continuous model (eq. 2) with d as held inputs."""
+    from scipy.linalg import expm  # on use: the paper's run never needs scipy
+
     n, m = lin.B.shape
     nd = len(DISTURBANCE_STATES)
     Bdc = np.zeros((n, nd))

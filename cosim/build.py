@@ -5,12 +5,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from controller import MPC, LinearModel, QuadrotorModel, rotor_rate_limits
-from controller.estimator import KalmanDisturbanceEstimator
 from controller.offset_free import LoopController, augment, input_target, virtual_limits
+from cosim.lincache import hover_linearisation
 from cosim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from controller.estimator import KalmanDisturbanceEstimator
 
 CONTROLLERS = ("full", "parametrized")
 
@@ -45,8 +48,8 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
     model = QuadrotorModel.from_fmu(fmu_path, scenario.model)
     if scenario.model_source == "fmu":  # linearised by the FMU's own directional derivatives
         lin = LinearModel.from_fmu(fmu_path, scenario.tau_s, parameters=scenario.model)
-    else:
-        lin = model.discretize(scenario.tau_s)
+    else:  # computed once per parameter set and tau_s, then read from the cache (cosim.lincache)
+        lin = hover_linearisation(model, scenario.tau_s)
     virtual = scenario.virtual_input[kind]
     omega_h = float(lin.u_eq[0]) if virtual else None
     if virtual:   # the same rotor limits, expressed on nu (controller.offset_free.to_virtual)
@@ -63,6 +66,8 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
         offset = M if config.parametrization is not None else None   # see build_qp's u_target
     else:
         mpc = MPC(lin, config)
+    if scenario.estimator_kind == "kalman":
+        from controller.estimator import KalmanDisturbanceEstimator  # scipy (DARE) only when used
     est = (KalmanDisturbanceEstimator(lin, scenario.estimator_config(), virtual_input=virtual)
            if scenario.estimator_kind == "kalman" else None)
     wrap = scenario.yaw_frame or offset is not None or virtual

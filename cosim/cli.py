@@ -117,6 +117,27 @@ def _cmd_fmu_validate(args) -> int:
     return 1 if problems else 0
 
 
+class Timing:
+    """--timing: where `quadmpc run`'s wall time went, one line on stderr (seconds since the
+    command started; the interpreter's start and the CLI's own import come before it)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.t0, self.last = enabled, time.perf_counter(), time.perf_counter()
+        self.parts: list[tuple[str, float]] = []
+
+    def mark(self, label: str) -> None:
+        now = time.perf_counter()
+        self.parts.append((label, now - self.last))
+        self.last = now
+
+    def report(self, loops: dict[str, float], processes: int) -> None:
+        if not self.enabled:
+            return
+        parts = [*self.parts, *((f"{k} loop", v) for k, v in loops.items()), ("total", time.perf_counter() - self.t0)]
+        print(f"timing [s, {processes} process{'es' if processes > 1 else ''}]: "
+              + ", ".join(f"{k} {v:.3f}" for k, v in parts), file=sys.stderr)
+
+
 class Progress:
     """A one-line progress bar on stderr (silent when stderr is not a terminal, unless forced)."""
 
@@ -143,27 +164,37 @@ class Progress:
         sys.stderr.flush()
 
 
-def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer) -> bool:
+def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> bool:
     """Fly the controllers in turn, each result on disk (via `writer`) before the next is set up.
     Returns True if a run failed or stopped; a signal (even one the master absorbed to keep its
-    partial run) is raised again as KeyboardInterrupt once the results so far are written."""
+    partial run) is raised again as KeyboardInterrupt once the results so far are written. With
+    `side` (a Sidecar) the last controller is flown by the forked child meanwhile: its result is
+    collected in the same order, so the files are those of the runs one after the other."""
     from cosim import interrupts
     from cosim.build import run_scenario
+    from cosim.sidecar import SidecarError, SidecarInterrupted
 
     for kind in kinds:
         progress = Progress(kind, enabled=not args.quiet and sys.stderr.isatty())
         try:
-            if kind == "fmu":
+            if side is not None and kind == kinds[-1]:
+                res = side.result()
+            elif kind == "fmu":
                 res = _run_controller_fmu(fmu_path, sc, args.controller_fmu, progress)
             else:
                 res = run_scenario(fmu_path, sc, kind, solver=args.solver, progress=progress)
+        except SidecarInterrupted as exc:   # a signal reached the child too: keep its partial run
+            if exc.args and exc.args[0] is not None:
+                writer.add(exc.args[0])
+            raise KeyboardInterrupt from None
         except (KeyboardInterrupt, UsageError):
             progress.end_line()
             raise
         except Exception as exc:  # outside the loop (building the controller): keep the cause
-            log = writer.add_error(kind, f"{kind}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}")
-            print(f"quadmpc: {kind} run failed before its first step: {type(exc).__name__}: {exc} "
-                  f"(traceback in {log})", file=sys.stderr)
+            forked = isinstance(exc, SidecarError)          # the child's text already names the type
+            what = str(exc) if forked else f"{type(exc).__name__}: {exc}"
+            log = writer.add_error(kind, f"{kind}: {what}\n\n{exc.log if forked else traceback.format_exc()}")
+            print(f"quadmpc: {kind} run failed before its first step: {what} (traceback in {log})", file=sys.stderr)
             return True
         progress.end_line()
         writer.add(res)
@@ -177,10 +208,41 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer) -> bool:
     return False
 
 
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _start_sidecar(sc, fmu_path: Path, kinds: list[str], args, figures: bool):
+    """With two controllers, fork (--jobs 2; by default when figures are drawn and 2 cores are
+    free to use) a child that flies the second one and then draws the figures; None: one after
+    the other in this process."""
+    jobs = args.jobs if args.jobs is not None else (2 if figures and _usable_cores() >= 2 else 1)
+    if jobs < 2 or len(kinds) != 2 or "fmu" in kinds or not hasattr(os, "fork"):
+        return None
+    from cosim.build import run_scenario
+    from cosim.sidecar import Sidecar
+
+    def prepare():
+        import cosim.figures  # noqa: F401  (matplotlib: about 0.4 s, hidden behind the other run)
+
+    def draw(**job):
+        from cosim.figures import plot_results
+
+        plot_results(**job)
+
+    return Sidecar(lambda: run_scenario(fmu_path, sc, kinds[-1], solver=args.solver),
+                   prepare if figures else None, draw if figures else None)
+
+
 def _cmd_run(args) -> int:
+    clock = Timing(args.timing)
     from cosim.results import ResultWriter
     from cosim.scenario import ScenarioError, check_physics, load_scenario
 
+    clock.mark("imports")
     try:
         sc = load_scenario(args.scenario)
         if args.solver:
@@ -200,27 +262,38 @@ def _cmd_run(args) -> int:
         raise UsageError("--controller-fmu needs --controller fmu")
     if args.controller_fmu and not Path(args.controller_fmu).is_file():
         raise UsageError(f"--controller-fmu: {args.controller_fmu}: no such file")
+    if args.jobs is not None and not 1 <= args.jobs <= 2:
+        raise UsageError(f"--jobs {args.jobs}: allowed 1 (one controller after the other) or 2")
     writer = ResultWriter(out, fmu_path)
+    clock.mark("scenario + FMU check")
+    side = _start_sidecar(sc, fmu_path, kinds, args, figures=not args.no_figures)
     try:
-        failed = _fly_each(sc, fmu_path, kinds, args, writer)
+        failed = _fly_each(sc, fmu_path, kinds, args, writer, side)
+        clock.mark("flights + files")
+        out, summary, results = writer.out, writer.summary, writer.results
+        if not args.no_figures and any(len(r) and r.controller in ("full", "parametrized") for r in results):
+            job = dict(out=out, angle_limit_deg=results[0].config["angle_limit_deg"],
+                       omega_max=results[0].config["u_max"])
+            if side is None or not side.draw(**job):  # drawn here if the child could not: its error shows
+                from cosim.figures import plot_results  # matplotlib only when figures are drawn
+
+                try:
+                    plot_results(**job)
+                except OSError as exc:
+                    failed = True
+                    print(f"quadmpc: figures not written: {exc}", file=sys.stderr)
+            clock.mark("figures")
     except KeyboardInterrupt:
         if writer.results:
             writer.flush()
             print(f"quadmpc: interrupted; results so far in {writer.out}/", file=sys.stderr)
         raise
     finally:
+        if side is not None:
+            side.close()
         if writer.fallback_reason:
             print(f"quadmpc: {writer.fallback_reason}; results written to {writer.out}/ instead", file=sys.stderr)
-    out, summary, results = writer.out, writer.summary, writer.results
-    if not args.no_figures and any(len(r) and r.controller in ("full", "parametrized") for r in results):
-        from cosim.figures import plot_results  # matplotlib only when figures are drawn
-
-        try:
-            plot_results(out, angle_limit_deg=results[0].config["angle_limit_deg"],
-                         omega_max=results[0].config["u_max"])
-        except OSError as exc:
-            failed = True
-            print(f"quadmpc: figures not written: {exc}", file=sys.stderr)
+    clock.report(loops={r.controller: r.wall_time for r in results}, processes=1 if side is None else 2)
     for kind, s in summary.get("controllers", {}).items():
         if s.get("steps", 0) == 0:
             continue
@@ -633,6 +706,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FMI version of the cached plant build (default: 2)")
     r.add_argument("--no-figures", action="store_true", help="write the CSV and JSON files only")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    r.add_argument("--jobs", "-j", type=int, help="2: the second controller flies in a forked process "
+                   "meanwhile, which then draws the figures; 1: one after the other, so neither run's step "
+                   "times share the machine with the other (default: 2 when figures are drawn and 2 cores "
+                   "are free, else 1)")
+    r.add_argument("--timing", action="store_true", help="print where the wall time went (imports, setup, "
+                   "flights and files, figures, each loop) on stderr")
     r.set_defaults(func=_cmd_run)
 
     ec = sub.add_parser("export-controller", help="export the scenario's MPC as an FMI 2.0 co-simulation FMU",

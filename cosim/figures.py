@@ -87,16 +87,32 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
     return [p for p, _ in tasks]
 
 
+# axes per figure: drawing time goes with the number of axes (their ticks and labels)
+AXES = {"fig2a_xy.png": 2, "fig2b_z_psi.png": 2, "fig3_angles.png": 2, "fig4_solve_time.png": 1,
+        "fig5_rotors.png": 4, "fig6_disturbances.png": 6}
+
+
+def _split(tasks: list) -> tuple[list, list]:
+    """Two lists of tasks with about equal numbers of axes (heaviest first to the lighter side)."""
+    sides: tuple[list, list] = ([], [])
+    load = [0, 0]
+    for task in sorted(tasks, key=lambda t: -AXES.get(t[0].name, 1)):
+        i = 0 if load[0] <= load[1] else 1
+        sides[i].append(task)
+        load[i] += AXES.get(task[0].name, 1)
+    return sides
+
+
 def _draw(tasks: list, jobs: int | None) -> None:
-    """Draw each (path, draw) task, every second one in a forked child when jobs > 1. A child
-    that fails leaves its figures to the parent, so an error surfaces here as without it."""
+    """Draw each (path, draw) task, about half of them (by axes) in a forked child when jobs > 1.
+    A child that fails leaves its figures to the parent, so an error surfaces here as without it."""
     if jobs is None:
         jobs = 2 if hasattr(os, "fork") and (os.cpu_count() or 1) > 1 else 1
     if jobs < 2 or len(tasks) < 2:
         for p, draw in tasks:
             draw(p)
         return
-    mine, theirs = tasks[::2], tasks[1::2]
+    mine, theirs = _split(tasks)
     sys.stdout.flush()
     sys.stderr.flush()
     pid = os.fork()

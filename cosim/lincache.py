@@ -1,0 +1,73 @@
+"""The hover linearisation + zero-order hold (eq. 2) of QuadrotorModel, kept in the FMU cache.
+
+It is a pure function of the plant parameters (read from the FMU, with the scenario's [model]
+overrides), tau_s and the code and libraries that compute it: the key hashes all of them, so a
+changed FMU, setting, model.py or CasADi/SciPy/NumPy version computes it afresh. A hit costs one
+small .npz read instead of loading CasADi and SciPy (0.15-0.2 s of a 1.5 s `quadmpc run paper`);
+the arrays are stored bit for bit, so a cached run writes the same files as an uncached one."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from controller import model as model_module
+from controller.model import LinearModel, QuadrotorModel
+
+ARRAYS = ("A", "B", "x_eq", "u_eq", "Ac", "Bc")
+
+
+def _fingerprint() -> str:
+    """The code and libraries the linearisation depends on."""
+    src = Path(model_module.__file__).read_bytes()
+    libs = []
+    for name in ("casadi", "scipy", "numpy"):
+        try:
+            libs.append(f"{name}={metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            libs.append(f"{name}=?")
+    return hashlib.sha256(src).hexdigest() + ";" + ";".join(libs)
+
+
+def key(model: QuadrotorModel, tau_s: float) -> str:
+    """A hash of everything `model.discretize(tau_s)` depends on."""
+    data = {"params": {k: repr(v) for k, v in dataclasses.asdict(model.params).items()},
+            "tau_s": repr(float(tau_s)), "code": _fingerprint()}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def hover_linearisation(model: QuadrotorModel, tau_s: float, cache: Path | None = None) -> LinearModel:
+    """`model.discretize(tau_s)` (hover), from the cache directory when it was computed before
+    with the same inputs; stored there otherwise. An unreadable entry is computed again."""
+    if cache is None:
+        from cosim.fmu import cache_dir
+
+        cache = cache_dir()
+    path = Path(cache) / f"lin-{key(model, tau_s)}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: np.array(z[k]) for k in ARRAYS}
+        return LinearModel(**arrays, tau_s=float(tau_s), params=model.params)
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        pass
+    lin = model.discretize(tau_s)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".lin-", suffix=".npz.part")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **{k: getattr(lin, k) for k in ARRAYS})
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError:
+        pass  # a read-only cache only costs the recomputation next time
+    return lin
