@@ -288,6 +288,52 @@ def build_time_row(lin, horizon: int = 200) -> dict:
             "build_cpu_s": time.process_time() - c0}
 
 
+def parse_timing(stderr: str) -> dict[str, float]:
+    """The `quadmpc run --timing` line as {phase: seconds}."""
+    line = next((ln for ln in stderr.splitlines() if ln.startswith("timing [s")), None)
+    if line is None:
+        raise RuntimeError(f"quadmpc run --timing printed no timing line: {stderr[-300:]!r}")
+    parts = line.split("]: ", 1)[1].split(", ")
+    return {name: float(v) for name, v in (p.rsplit(" ", 1) for p in parts)}
+
+
+def run_wall_row(fmu_path: Path, scenario: str = "paper", repeats: int = 3) -> dict:
+    """`quadmpc run SCENARIO` (both controllers, figures) as a user runs it: a fresh CLI process,
+    its wall time measured from outside, --jobs 2 (the default on 2 cores) and --jobs 1 interleaved
+    so the ratio is measured in one go; medians over `repeats`, with --timing's breakdown."""
+    import statistics
+    import subprocess
+    import sys
+    import tempfile
+
+    def once(jobs: int, out: Path, figures: bool = True) -> tuple[float, dict]:
+        cmd = [sys.executable, "-m", "cosim.cli", "run", scenario, "--fmu", str(fmu_path), "--out", str(out),
+               "--quiet", "--timing", "--jobs", str(jobs)] + ([] if figures else ["--no-figures"])
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if p.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr[-300:]}")
+        return wall, parse_timing(p.stderr)
+
+    with tempfile.TemporaryDirectory(prefix="quadmpc-bench-run-") as tmp:
+        once(1, Path(tmp) / "warm", figures=False)       # FMU and linearisation caches filled
+        walls: dict[int, list[float]] = {1: [], 2: []}
+        parts: dict[int, list[dict]] = {1: [], 2: []}
+        for i in range(repeats):
+            for jobs in (2, 1):
+                w, t = once(jobs, Path(tmp) / f"j{jobs}-{i}")
+                walls[jobs].append(w)
+                parts[jobs].append(t)
+    med = {j: statistics.median(v) for j, v in walls.items()}
+    breakdown = {j: {k: statistics.median(t[k] for t in parts[j]) for k in parts[j][0]} for j in parts}
+    return {"case": f"quadmpc run {scenario} (both controllers, figures), wall from outside", "controller": "both",
+            "solver": "daqp", "mode": "wall", "n_variables": 0, "run_wall_s": med[2], "run_wall_jobs1_s": med[1],
+            "run_wall_spread": [min(walls[2]), max(walls[2])], "run_wall_jobs1_spread": [min(walls[1]), max(walls[1])],
+            "jobs2_over_jobs1": med[2] / med[1], "breakdown_jobs2": breakdown[2], "breakdown_jobs1": breakdown[1],
+            "repeats": repeats}
+
+
 def osqp_agreement(fmu_path: Path, n: int = 200, log: Callable[[str], None] = print) -> dict:
     """All n closed-loop QPs of the paper's first steps (the x, y, z steps in 10 s), re-solved by
     OSQP and DAQP, full and parametrized: the largest |u0_OSQP - u0_DAQP| [rad/s] each (the test
@@ -511,6 +557,8 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         rows.extend(estimator_rows(fmu_path, sc, kind, setup.mpc, ref_runs[kind], repeats=repeats or (1 if quick else 3),
                                    plain_omega_h=getattr(setup.controller, "omega_h", None)))
     rows.append(build_time_row(m.lin))
+    log("quadmpc run paper: wall time of the command (--jobs 2 and 1) ...")
+    rows.append(run_wall_row(fmu_path, repeats=1 if quick else 3))
     log("controller FMU in the C host ...")
     rows.append(controller_fmu_row(fmu_path, sc, ref_runs["parametrized"], repeats=2 if quick else 5))
     log("replayed QPs: CVXPY full QP ...")
@@ -569,6 +617,9 @@ def table(report: dict) -> str:
         if "build_wall_s" in r:
             lines.append(f"{r['case']:<70} {r['n_variables']:>5} wall {_fmt(r['build_wall_s'])}, CPU {_fmt(r['build_cpu_s'])}")
             continue
+        if "run_wall_s" in r:
+            lines += run_wall_lines(r)
+            continue
         if "median_s" not in r:
             lines.append(f"{r['case']:<70} {r['mode']}")
             continue
@@ -614,6 +665,20 @@ def table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def run_wall_lines(r: dict) -> list[str]:
+    """The `quadmpc run` wall-time row and its breakdown (median seconds of --timing's phases)."""
+    def parts(b: dict) -> str:
+        return ", ".join(f"{k} {v:.2f}" for k, v in b.items() if k != "total")
+
+    lo, hi = r["run_wall_spread"]
+    lo1, hi1 = r["run_wall_jobs1_spread"]
+    return [f"{r['case'][:70]:<70} {'':>5} median {_fmt(r['run_wall_s'])} ({lo:.2f}..{hi:.2f} s over {r['repeats']}) "
+            f"with --jobs 2; {_fmt(r['run_wall_jobs1_s'])} ({lo1:.2f}..{hi1:.2f}) with --jobs 1: ratio "
+            f"{r['jobs2_over_jobs1']:.2f}",
+            f"{'':<4}--jobs 2 breakdown [s]: {parts(r['breakdown_jobs2'])}",
+            f"{'':<4}--jobs 1 breakdown [s]: {parts(r['breakdown_jobs1'])}"]
+
+
 def markdown_table(report: dict) -> str:
     """The table of README.md ("Computation time against the paper"), as bench.md."""
     def f(v):
@@ -630,6 +695,10 @@ def markdown_table(report: dict) -> str:
     for r in report["rows"]:
         if "build_wall_s" in r:
             lines.append(f"| {r['case']} | {r['n_variables']} | – | – | – | {f(r['build_wall_s'])} (wall) | – | – |")
+            continue
+        if "run_wall_s" in r:
+            lines.append(f"| {r['case']} | – | {f(r['run_wall_s'])} (wall, --jobs 2; --jobs 1: "
+                         f"{f(r['run_wall_jobs1_s'])}) | – | – | – | – | – |")
             continue
         if "median_s" not in r:
             lines.append(f"| {r['case']} | – | – | – | – | – | – | {r['mode']} |")
@@ -669,7 +738,7 @@ def write_report(report: dict, out: Path) -> list[Path]:
     keys = ["case", "controller", "solver", "mode", "n_variables", "median_s", "p99_s", "max_s", "mean_s", "first_s",
             "n", "iterations_mean", "iterations_max", "wall_s", "real_time_factor", "plant_median_s",
             "controller_share", "fallbacks", "max_u0_diff", "ratio_to_bare", "bare_median_s", "cpu_median_s",
-            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s"]
+            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s", "run_wall_s", "run_wall_jobs1_s"]
     with open(out / "bench.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([k + (" [s]" if k.endswith("_s") else "") for k in keys])

@@ -591,6 +591,23 @@ def _cmd_bench(args) -> int:
         (out / "sweep_throughput.json").write_text(json.dumps(report, indent=2))
         print(f"wrote {out / 'sweep_throughput.json'}")
         return 0
+    if args.wall_only:
+        import json
+
+        from cosim.bench import build_time_row, machine, run_wall_lines, run_wall_row
+        from cosim.build import build_controller
+        from cosim.scenario import load_scenario
+
+        log("build: full MPC at N = 200 ...")
+        lin = build_controller(load_scenario("paper"), "parametrized", fmu_path).lin
+        build = build_time_row(lin)
+        log("quadmpc run paper: wall time of the command (--jobs 2 and 1) ...")
+        wall = run_wall_row(fmu_path, repeats=args.repeats or (1 if args.quick else 3))
+        print(f"{build['case']}: wall {build['build_wall_s']:.3f} s, CPU {build['build_cpu_s']:.3f} s")
+        print("\n".join(run_wall_lines(wall)))
+        (out / "wall.json").write_text(json.dumps({"rows": [build, wall], "machine": machine()}, indent=2))
+        print(f"wrote {out / 'wall.json'}")
+        return 0
     report = run_bench(fmu_path, quick=args.quick, solvers=solvers, repeats=args.repeats,
                        agreement=args.agreement, log=log)
     if not args.no_sweep:
@@ -805,6 +822,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--quiet", "-q", action="store_true", help="no progress messages")
     be.add_argument("--no-sweep", action="store_true", help="leave out the sweep throughput (points per minute with "
                     "1 and 2 local workers and a 2-worker Dask LocalCluster)")
+    be.add_argument("--wall-only", action="store_true", help="only the full MPC's build at N = 200 and the wall "
+                    "time of `quadmpc run paper` (subprocesses, --jobs 2 and 1 interleaved, --repeats each; "
+                    "writes OUT/wall.json)")
     be.add_argument("--sweep-only", action="store_true", help="only the sweep throughput (writes "
                     "OUT/sweep_throughput.json)")
     be.set_defaults(func=_cmd_bench)

@@ -534,7 +534,9 @@ def _check_angle_margin(c: "_Checker", sc: Scenario, kind: str, cfg: MPCConfig, 
     from controller.offset_free import virtual_limits
     from controller.qp import selection
 
-    lin = QuadrotorModel.from_fmu(fmu_path, sc.model).discretize(sc.tau_s)
+    from cosim.lincache import hover_linearisation
+
+    lin = hover_linearisation(QuadrotorModel.from_fmu(fmu_path, sc.model), sc.tau_s)  # cached, as build's
     d_lo, d_hi = rotor_rate_limits(lin.params, lin.tau_s)
     d_lo = d_lo if cfg.delta_min is None else cfg.delta_min
     d_hi = d_hi if cfg.delta_max is None else cfg.delta_max
