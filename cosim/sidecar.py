@@ -109,7 +109,11 @@ class Sidecar:
         return outcome[1]
 
     def draw(self, **job) -> bool:
-        """Ask the child to draw; True if it did (exit status 0)."""
+        """Ask the child to draw; True if it did (exit status 0). If its result was never
+        collected (the first run failed), the child is ended instead and this is False."""
+        if self._res >= 0:          # a child blocked on sending a result nobody reads: let it go
+            self.close()
+            return False
         try:
             _write_all(self._job, pickle.dumps(job))
         except OSError:

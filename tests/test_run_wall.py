@@ -112,3 +112,30 @@ def test_a_cached_run_loads_neither_casadi_nor_scipy(fmu_path, tmp_path):
         assert p.returncode == 0, p.stderr
         loaded.append(p.stdout.strip().splitlines()[-1])
     assert loaded == ["['casadi', 'scipy']", "[]"]
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the child is forked")
+def test_a_first_run_that_stops_leaves_the_child_run_out_as_one_after_the_other(fmu_path, tmp_path, capsys,
+                                                                                 monkeypatch):
+    # one after the other, the second controller would never have flown: its result is dropped,
+    # the child (blocked on sending it) is ended, and the figures of the first run are drawn here
+    from controller import MPC
+
+    step, calls = MPC.step, []
+
+    def failing_full_step(self, *a, **k):
+        if self.config.parametrization is None:
+            calls.append(1)
+            if len(calls) > 5:
+                raise FloatingPointError("full MPC broke")
+        return step(self, *a, **k)
+
+    monkeypatch.setattr(MPC, "step", failing_full_step)
+    f = tmp_path / "s.toml"
+    f.write_text(SHORT.replace("1.5", "30.0"))   # a parametrized result bigger than a pipe's buffer
+    out = tmp_path / "out"
+    rc = cli.main(["run", str(f), "--out", str(out), "--fmu", str(fmu_path), "--quiet", "--jobs", "2"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "full run stopped at t = 0.25 s" in err and "FloatingPointError" in (out / "full.error.log").read_text()
+    assert set(json.loads((out / "summary.json").read_text())["controllers"]) == {"full"}
+    assert not (out / "parametrized.csv").exists() and (out / "fig3_angles.png").is_file()
