@@ -42,7 +42,26 @@ def machine() -> dict:
     except OSError:
         pass
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "system": platform.system(),
-            "machine": platform.machine()}
+            "machine": platform.machine(), "blas_threads": blas_threads()}
+
+
+def blas_threads() -> int | None:
+    """Threads of the BLAS numpy loaded, asked from the library itself (OpenBLAS, as bundled with
+    numpy's wheels or system-wide); None when it is another BLAS or cannot be found."""
+    import ctypes
+    import glob
+
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__) + ".libs", "*openblas*"))
+    for path in [*libs, None]:            # None: the symbols already loaded into this process
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                     "openblas_get_num_threads64_", "openblas_get_num_threads"):
+            if hasattr(lib, name):
+                return int(getattr(lib, name)())
+    return None
 
 
 def _stats(v: np.ndarray) -> dict:
@@ -661,7 +680,8 @@ def table(report: dict) -> str:
                      f"({_fmt(a['wall_s'])})")
     lines += sweep_lines(report)
     m = report["machine"]
-    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
+    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; BLAS threads in this process "
+                 f"{m.get('blas_threads') or '?'} (the CLI sets one unless OPENBLAS_NUM_THREADS/OMP_NUM_THREADS is set)")
     return "\n".join(lines)
 
 

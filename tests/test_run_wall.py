@@ -139,3 +139,23 @@ def test_a_first_run_that_stops_leaves_the_child_run_out_as_one_after_the_other(
     assert rc == 1 and "full run stopped at t = 0.25 s" in err and "FloatingPointError" in (out / "full.error.log").read_text()
     assert set(json.loads((out / "summary.json").read_text())["controllers"]) == {"full"}
     assert not (out / "parametrized.csv").exists() and (out / "fig3_angles.png").is_file()
+
+
+def test_the_command_line_runs_numpy_on_one_blas_thread_and_leaves_a_users_alone():
+    # asked from OpenBLAS itself, not from the environment variables
+    base = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                                             "MKL_NUM_THREADS")}
+
+    def threads(code, **env):
+        p = subprocess.run([sys.executable, "-c", code + "; from cosim.bench import blas_threads; print(blas_threads())"],
+                           env={**base, **env}, capture_output=True, text=True, check=True)
+        return p.stdout.split()[-1]
+
+    cli_first = "from cosim import cli; cli.one_blas_thread(); import numpy"
+    own = threads("import numpy")                 # a user's program: numpy's own choice
+    if own == "None":
+        pytest.skip("numpy's BLAS is not an OpenBLAS this test can ask")
+    assert threads(cli_first) == "1"
+    if int(own) > 1:                              # OpenBLAS caps a request at the cores it sees
+        assert threads(cli_first, OPENBLAS_NUM_THREADS="2") == "2"         # the user's setting wins
+    assert threads("import numpy; from cosim import cli; cli.one_blas_thread()") == own   # too late: unchanged
