@@ -889,5 +889,15 @@ def main(argv: list[str] | None = None) -> int:
             return _internal_error(exc)
 
 
+def command() -> None:
+    """The `quadmpc` program: main(), then exit without the interpreter's last garbage collection
+    over every object loaded (30-110 ms of a 1.5 s run; what needs cleaning is closed by then)."""
+    status = main()
+    import gc
+
+    gc.freeze()
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    command()

@@ -19,6 +19,7 @@ COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
 
 
+PNG = {"compress_level": 1}   # zlib's fastest: 13 instead of 18.5 ms a figure to encode, files ~20 % larger
 PLOTTED = ("time", "x", "y", "z", "psi", "phi", "theta", "step_time", *INPUT_NAMES)
 
 
@@ -57,7 +58,7 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
     axes[0].set_title(title, y=1.0)   # a fixed position: matplotlib skips measuring the axes for it
     axes[-1].set_xlabel("time [s]")
     _layout(fig, len(names))
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
 
@@ -147,7 +148,7 @@ def _solve_time(runs, path: Path) -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     _layout(fig, 1)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
 
@@ -167,7 +168,7 @@ def _rotors(runs, omega_max: float, path: Path) -> Path:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"Fig. 5: rotor speed commands, limits 0 and {omega_max:g} rad/s dashed")
     _layout(fig, 2, title_on_top=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
 
@@ -189,6 +190,6 @@ def _disturbances(runs, path: Path) -> Path:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Estimated disturbances: constant accelerations (x, y, z inertial; phi, theta, psi body)")
     _layout(fig, 3, title_on_top=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
