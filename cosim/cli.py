@@ -177,7 +177,7 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
     for kind in kinds:
         progress = Progress(kind, enabled=not args.quiet and sys.stderr.isatty())
         try:
-            if side is not None and kind == kinds[-1]:
+            if side is not None and len(kinds) == 2 and kind == kinds[-1]:
                 res = side.result()
             elif kind == "fmu":
                 res = _run_controller_fmu(fmu_path, sc, args.controller_fmu, progress)
@@ -216,11 +216,11 @@ def _usable_cores() -> int:
 
 
 def _start_sidecar(sc, fmu_path: Path, kinds: list[str], args, figures: bool):
-    """With two controllers, fork (--jobs 2; by default when figures are drawn and 2 cores are
-    free to use) a child that flies the second one and then draws the figures; None: one after
-    the other in this process."""
+    """Fork (--jobs 2; by default when figures are drawn and 2 cores are free to use) a child
+    that flies the second of two controllers, or none of one, while loading matplotlib, and then
+    draws the figures; None: everything one after the other in this process."""
     jobs = args.jobs if args.jobs is not None else (2 if figures and _usable_cores() >= 2 else 1)
-    if jobs < 2 or len(kinds) != 2 or "fmu" in kinds or not hasattr(os, "fork"):
+    if jobs < 2 or "fmu" in kinds or not hasattr(os, "fork") or (len(kinds) == 1 and not figures):
         return None
     from cosim.build import run_scenario
     from cosim.sidecar import Sidecar
@@ -233,8 +233,8 @@ def _start_sidecar(sc, fmu_path: Path, kinds: list[str], args, figures: bool):
 
         plot_results(**job)
 
-    return Sidecar(lambda: run_scenario(fmu_path, sc, kinds[-1], solver=args.solver),
-                   prepare if figures else None, draw if figures else None)
+    fly = (lambda: run_scenario(fmu_path, sc, kinds[-1], solver=args.solver)) if len(kinds) == 2 else None
+    return Sidecar(fly, prepare if figures else None, draw if figures else None)
 
 
 def _cmd_run(args) -> int:
@@ -723,10 +723,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FMI version of the cached plant build (default: 2)")
     r.add_argument("--no-figures", action="store_true", help="write the CSV and JSON files only")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    r.add_argument("--jobs", "-j", type=int, help="2: the second controller flies in a forked process "
-                   "meanwhile, which then draws the figures; 1: one after the other, so neither run's step "
-                   "times share the machine with the other (default: 2 when figures are drawn and 2 cores "
-                   "are free, else 1)")
+    r.add_argument("--jobs", "-j", type=int, help="2: a forked process flies the second controller meanwhile "
+                   "(with one controller: loads matplotlib meanwhile) and then draws the figures; 1: all one "
+                   "after the other, so no run's step times share the machine (default: 2 when figures are "
+                   "drawn and 2 cores are free, else 1)")
     r.add_argument("--timing", action="store_true", help="print where the wall time went (imports, setup, "
                    "flights and files, figures, each loop) on stderr")
     r.set_defaults(func=_cmd_run)

@@ -44,9 +44,10 @@ def _write_all(fd: int, data: bytes) -> None:
 
 class Sidecar:
     """Fork now; the child calls `fly()` (returning a RunResult), sends the result, runs
-    `prepare()` (e.g. importing matplotlib) and waits for `draw(job)`'s job: `drawer(**job)`."""
+    `prepare()` (e.g. importing matplotlib) and waits for `draw(job)`'s job: `drawer(**job)`.
+    With fly = None the child only prepares and draws (one controller: matplotlib loads meanwhile)."""
 
-    def __init__(self, fly: Callable[[], object], prepare: Callable[[], None] | None = None,
+    def __init__(self, fly: Callable[[], object] | None, prepare: Callable[[], None] | None = None,
                  drawer: Callable[..., object] | None = None):
         res_r, res_w = os.pipe()     # child -> parent: the pickled outcome of the run
         job_r, job_w = os.pipe()     # parent -> child: the pickled figure job, or EOF for none
@@ -59,6 +60,9 @@ class Sidecar:
             self._child(fly, prepare, drawer, res_w, job_r)   # never returns
         os.close(res_w)
         os.close(job_r)
+        if fly is None:                # nothing will come back but the exit status
+            os.close(res_r)
+            res_r = -1
         self.pid, self._res, self._job = pid, res_r, job_w
         self._status: int | None = None
 
@@ -70,6 +74,14 @@ class Sidecar:
         try:
             from cosim import interrupts
 
+            if fly is None:
+                os.close(res_w)
+                if prepare is not None:
+                    prepare()
+                job = _read_all(job_r)
+                if job and drawer is not None:
+                    drawer(**pickle.loads(job))
+                os._exit(0)
             try:
                 outcome = ("ok", fly())
                 if interrupts.received() is not None:

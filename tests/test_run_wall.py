@@ -159,3 +159,17 @@ def test_the_command_line_runs_numpy_on_one_blas_thread_and_leaves_a_users_alone
     if int(own) > 1:                              # OpenBLAS caps a request at the cores it sees
         assert threads(cli_first, OPENBLAS_NUM_THREADS="2") == "2"         # the user's setting wins
     assert threads("import numpy; from cosim import cli; cli.one_blas_thread()") == own   # too late: unchanged
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the child is forked")
+def test_one_controller_with_two_jobs_draws_in_the_child(fmu_path, tmp_path, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text(SHORT)
+    outs = {j: tmp_path / f"j{j}" for j in (1, 2)}
+    for j, out in outs.items():
+        assert cli.main(["run", str(f), "--controller", "parametrized", "--out", str(out), "--fmu", str(fmu_path),
+                         "--quiet", "--timing", "--jobs", str(j)]) == 0
+        assert f"timing [s, {j} process" in capsys.readouterr().err
+    assert _rows_without_timing(outs[1] / "parametrized.csv") == _rows_without_timing(outs[2] / "parametrized.csv")
+    assert sorted(p.name for p in outs[1].glob("*.png")) == sorted(p.name for p in outs[2].glob("*.png"))
+    assert len(list(outs[2].glob("*.png"))) == 6
