@@ -2,18 +2,19 @@
 
 It is a pure function of the plant parameters (read from the FMU, with the scenario's [model]
 overrides), tau_s and the code and libraries that compute it: the key hashes all of them, so a
-changed FMU, setting, model.py or CasADi/SciPy/NumPy version computes it afresh. A hit costs one
+changed FMU, setting, model.py or CasADi/SciPy/NumPy installation computes it afresh. A hit costs one
 small .npz read instead of loading CasADi and SciPy (0.15-0.2 s of a 1.5 s `quadmpc run paper`);
 the arrays are stored bit for bit, so a cached run writes the same files as an uncached one."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+import importlib.util
 import json
 import os
 import tempfile
 import zipfile
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -24,16 +25,21 @@ from controller.model import LinearModel, QuadrotorModel
 ARRAYS = ("A", "B", "x_eq", "u_eq", "Ac", "Bc")
 
 
+@functools.lru_cache(maxsize=1)
 def _fingerprint() -> str:
-    """The code and libraries the linearisation depends on."""
-    src = Path(model_module.__file__).read_bytes()
-    libs = []
+    """The code and libraries the linearisation depends on: model.py's bytes, and where each
+    library is installed with its __init__'s size and time (changed by any reinstall or upgrade;
+    found without importing it, and 100x cheaper than asking importlib.metadata for versions)."""
+    parts = [hashlib.sha256(Path(model_module.__file__).read_bytes()).hexdigest()]
     for name in ("casadi", "scipy", "numpy"):
+        spec = importlib.util.find_spec(name)
+        origin = getattr(spec, "origin", None)
         try:
-            libs.append(f"{name}={metadata.version(name)}")
-        except metadata.PackageNotFoundError:
-            libs.append(f"{name}=?")
-    return hashlib.sha256(src).hexdigest() + ";" + ";".join(libs)
+            st = os.stat(origin) if origin else None
+        except OSError:
+            st = None
+        parts.append(f"{name}:{origin}:{st.st_size if st else '?'}:{st.st_mtime_ns if st else '?'}")
+    return ";".join(parts)
 
 
 def key(model: QuadrotorModel, tau_s: float) -> str:
