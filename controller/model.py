@@ -194,8 +194,9 @@ class QuadrotorModel:
         if self._jacobians is None:
             import casadi as ca
 
+            f = self.f                     # made first, as before the laziness: the same expressions
             x, u = ca.SX.sym("x", N_STATES), ca.SX.sym("u", N_INPUTS)
-            fx = self.f(x, u, ca.DM.zeros(N_DISTURBANCES))
+            fx = f(x, u, ca.DM.zeros(N_DISTURBANCES))
             self._jacobians = ca.Function("f_jacobians", [x, u], [ca.jacobian(fx, x), ca.jacobian(fx, u)])
         return self._jacobians
 

@@ -66,10 +66,11 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
         offset = M if config.parametrization is not None else None   # see build_qp's u_target
     else:
         mpc = MPC(lin, config)
+    est = None
     if scenario.estimator_kind == "kalman":
         from controller.estimator import KalmanDisturbanceEstimator  # scipy (DARE) only when used
-    est = (KalmanDisturbanceEstimator(lin, scenario.estimator_config(), virtual_input=virtual)
-           if scenario.estimator_kind == "kalman" else None)
+
+        est = KalmanDisturbanceEstimator(lin, scenario.estimator_config(), virtual_input=virtual)
     wrap = scenario.yaw_frame or offset is not None or virtual
     return ControllerSetup(kind=kind, model=model, lin=lin, mpc=mpc, estimator=est,
                            controller=LoopController(mpc, scenario.yaw_frame, offset, omega_h) if wrap else mpc)
