@@ -215,11 +215,22 @@ def _usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def _idle_cores() -> float:
+    """Cores this process may use that other processes leave idle, by the 1-minute load average."""
+    try:
+        return _usable_cores() - os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return 0.0
+
+
 def _start_sidecar(sc, fmu_path: Path, kinds: list[str], args, figures: bool):
-    """Fork (--jobs 2; by default when figures are drawn and 2 cores are free to use) a child
-    that flies the second of two controllers, or none of one, while loading matplotlib, and then
-    draws the figures; None: everything one after the other in this process."""
-    jobs = args.jobs if args.jobs is not None else (2 if figures and _usable_cores() >= 2 else 1)
+    """Fork (--jobs 2; by default when figures are drawn and a second core is idle) a child that
+    flies the second of two controllers, or none of one, while loading matplotlib, and then draws
+    the figures; None: everything one after the other in this process. On a busy host the two
+    processes only share the cores the others leave (paper, load 2.5-3 on 2 cores: 3.8 s against
+    2.8 s one after the other), hence the load average in the default."""
+    jobs = args.jobs if args.jobs is not None else (2 if figures and _usable_cores() >= 2 and _idle_cores() >= 1
+                                                    else 1)
     if jobs < 2 or "fmu" in kinds or not hasattr(os, "fork") or (len(kinds) == 1 and not figures):
         return None
     from cosim.build import run_scenario
@@ -726,7 +737,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--jobs", "-j", type=int, help="2: a forked process flies the second controller meanwhile "
                    "(with one controller: loads matplotlib meanwhile) and then draws the figures; 1: all one "
                    "after the other, so no run's step times share the machine (default: 2 when figures are "
-                   "drawn and 2 cores are free, else 1)")
+                   "drawn and, by the load average, a second core is idle; else 1)")
     r.add_argument("--timing", action="store_true", help="print where the wall time went (imports, setup, "
                    "flights and files, figures, each loop) on stderr")
     r.set_defaults(func=_cmd_run)
