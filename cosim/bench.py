@@ -318,16 +318,17 @@ def parse_timing(stderr: str) -> dict[str, float]:
 
 def run_wall_row(fmu_path: Path, scenario: str = "paper", repeats: int = 3) -> dict:
     """`quadmpc run SCENARIO` (both controllers, figures) as a user runs it: a fresh CLI process,
-    its wall time measured from outside, --jobs 2 (the default on 2 cores) and --jobs 1 interleaved
-    so the ratio is measured in one go; medians over `repeats`, with --timing's breakdown."""
+    its wall time measured from outside, --jobs 2 (the default on 2 idle cores) and --jobs 1
+    interleaved so the ratio is measured in one go; medians over `repeats`, with --timing's
+    breakdown. The FMU and linearisation caches are those the bench has just used (warm)."""
     import statistics
     import subprocess
     import sys
     import tempfile
 
-    def once(jobs: int, out: Path, figures: bool = True) -> tuple[float, dict]:
+    def once(jobs: int, out: Path) -> tuple[float, dict]:
         cmd = [sys.executable, "-m", "cosim.cli", "run", scenario, "--fmu", str(fmu_path), "--out", str(out),
-               "--quiet", "--timing", "--jobs", str(jobs)] + ([] if figures else ["--no-figures"])
+               "--quiet", "--timing", "--jobs", str(jobs)]
         t0 = time.perf_counter()
         p = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
@@ -335,8 +336,7 @@ def run_wall_row(fmu_path: Path, scenario: str = "paper", repeats: int = 3) -> d
             raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr[-300:]}")
         return wall, parse_timing(p.stderr)
 
-    with tempfile.TemporaryDirectory(prefix="quadmpc-bench-run-") as tmp:
-        once(1, Path(tmp) / "warm", figures=False)       # FMU and linearisation caches filled
+    with tempfile.TemporaryDirectory(prefix="quadmpc-bench-run-") as tmp:  # caches warm: bench built before
         walls: dict[int, list[float]] = {1: [], 2: []}
         parts: dict[int, list[dict]] = {1: [], 2: []}
         for i in range(repeats):

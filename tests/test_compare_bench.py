@@ -127,8 +127,15 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     assert read_csv(out / "bench.csv")["median_s"].shape[0] == len(report["rows"]) + 2
     md = (out / "bench.md").read_text()
     assert md.startswith("| case | QP variables |") and "parametrized MPC, daqp" in md
+    wall = next(r for r in report["rows"] if r["mode"] == "wall")   # `quadmpc run paper` as a subprocess
+    for j in (1, 2):
+        assert {"imports", "flights + files", "figures", "full loop", "parametrized loop"} <= set(wall[f"breakdown_jobs{j}"])
+    assert wall["run_wall_s"] > wall["breakdown_jobs2"]["total"]   # from outside: the interpreter's start too
+    assert wall["jobs2_over_jobs1"] == pytest.approx(wall["run_wall_s"] / wall["run_wall_jobs1_s"], rel=1e-12)
     text = capsys.readouterr().out
-    assert "paper: full MPC" in text and "ratio full_over_parametrized" in text
+    assert "paper: full MPC" in text and "ratio full_over_parametrized" in text and "--jobs 2 breakdown" in text
+    blas = report["machine"]["blas_threads"]   # this test process loaded numpy before the CLI ran: its own count
+    assert f"BLAS threads in this process {blas or '?'} " in text and (blas is None or blas >= 1)
 
 
 def test_quadmpc_console_script_runs(tmp_path):
