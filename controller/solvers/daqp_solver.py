@@ -7,6 +7,7 @@ import numpy as np
 
 from controller.qp import QPData
 from controller.solvers.base import BIG, QPResult, QPSolver, finite
+from controller.solvers.daqp_start import ShiftedStart, depths
 
 _STATUS = {1: "optimal", 2: "optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
            -4: "iteration_limit", -5: "nonconvex", -6: "overdetermined_initial_active_set"}
@@ -25,7 +26,22 @@ def _known_settings() -> dict:
 # working set that is not perturbed by the slack bounds.
 # hard_first = -1 (default): on for QPs in more than HARD_FIRST_MIN_VARIABLES variables (the full
 # MPC, paper scenario: worst step 381 -> 137 iterations; the parametrized QP gains nothing).
-OWN_SETTINGS = {"hard_first": -1}
+# shifted_start = -1 (default): on when the QP says which constraint is which one a step earlier
+# (QPData.earlier: the full MPC). Each step starts DAQP from the last step's active set shifted one
+# step forward in the horizon (the plan moves on by a step), instead of the same set unshifted;
+# a set that stood still over the last two steps keeps DAQP's own factorised working set.
+# Paper scenario, full MPC: mean iterations 18.2 -> 4.9, the 90 steps after the 40 s jump at most
+# 86 (were up to 165); the same solutions (DAQP finishes exactly from any start).
+# 0 = off (DAQP's own warm start), 1 = on (an error for a QP without the map).
+# working_steps = -1 (default): with the shifted start, 4 (WORKING_STEPS). The hard QP is solved first
+# with only the rows whose bounds move (the angles, the first rate limits) and the constraints of
+# the first `working_steps` horizon steps; the others (rotor bounds, later rate limits) are checked
+# at its solution and the QP with all rows is solved, from that active set, only when one is
+# violated. A relaxation's solution that satisfies every row is the solution, so the answer is
+# the same; DAQP's iterations cost in proportion to its rows (paper full MPC: 304 -> 120 rows and
+# 200 -> 16 bounds; the t = 40 s jump 137 -> 113 iterations, 2.75 -> 1.87 ms CPU). 0 = off.
+OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1, "working_steps": -1}
+WORKING_STEPS = 4     # paper full MPC: rate limits were active up to step 3, rotor bounds never
 HARD_FIRST_MIN_VARIABLES = 64
 # DAQP's default primal_tol 1e-6 lets warm- and cold-started solutions of the full MPC differ by
 # up to 5e-4 rad/s; at 1e-9 they agree to ~1e-11 for ~10 % more iterations on average.
@@ -52,6 +68,15 @@ class DaqpSolver(QPSolver):
         if hard not in (-1, 0, 1):
             raise ValueError(f"MPCConfig.solver_options['hard_first'] = {hard!r}: -1 (auto), 0 (off) or 1 (on)")
         self.hard_first = hard
+        shift = int(settings.get("shifted_start", OWN_SETTINGS["shifted_start"]))
+        if shift not in (-1, 0, 1):
+            raise ValueError(f"MPCConfig.solver_options['shifted_start'] = {shift!r}: -1 (auto), 0 (off) or 1 (on)")
+        self.shifted_start = shift
+        steps = int(settings.get("working_steps", OWN_SETTINGS["working_steps"]))
+        if steps < -1:
+            raise ValueError(f"MPCConfig.solver_options['working_steps'] = {steps!r}: -1 (auto), 0 (off) or a "
+                             "number of horizon steps >= 1")
+        self.working_steps = steps
 
     def setup(self, qp: QPData) -> None:
         """Keep the QP; the workspace (the factorisation of H and A R^-1, the expensive part) is
@@ -62,7 +87,11 @@ class DaqpSolver(QPSolver):
         self._model = None
         self._bound = False
         self._cold = self._cold_h = True
-        self._hard, self._hard_iterations, self._bl_h_stale = None, 0, False
+        self._hard, self._hard_on, self._hard_iterations, self._bl_h_stale = None, False, 0, False
+        self._next = self._next_h = None                # shifted-start maps (bind)
+        self._lam = self._lam_h = None                  # the last step's multipliers, per model
+        self._work = None                               # the hard QP on its working rows (bind)
+        self.full_row_solves = 0                        # steps whose working-row solution violated a row
 
     def _make(self, A: np.ndarray, bu: np.ndarray, bl: np.ndarray, f: np.ndarray) -> None:
         import daqp
@@ -108,12 +137,22 @@ class DaqpSolver(QPSolver):
         self._W, self._head = W, buf[:n_f + n + d1]
         self._make(A, buf[n_f:], bl, buf[:n_f])
         self._bound, self._bl_dirty = True, False
-        self._hard = None
+        self._hard, self._hard_on, self._work = None, False, None
+        shift = self.shifted_start == 1 or (self.shifted_start == -1 and qp.earlier is not None)
+        if shift and qp.earlier is None:
+            raise ValueError("MPCConfig.solver_options['shifted_start'] = 1 needs a QP whose variables are the "
+                             "moves of each step (the full MPC, parametrization = None)")
+        # the side of a constraint of qp that each DAQP row's upper / lower bound stands for,
+        # as 2 c (+1 for a lower side), c = variable bound or n + row of qp.A
+        n_c = A.shape[0] - d1
+        sides_up = np.concatenate([2 * np.arange(n), 2 * (n + self._src[:, 0]) + (self._src[:, 1] < 0),
+                                   2 * (n + d + np.arange(n_c))])
+        sides_lo = np.concatenate([2 * np.arange(n) + 1, np.full(d1, -1), 2 * (n + d + np.arange(n_c)) + 1])
+        if shift:
+            self._next = ShiftedStart(qp.earlier, sides_up, sides_lo)
         ns = qp.n_slack
         hard = self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)
         if hard and ns and not np.any(qp.H[:n - ns, n - ns:]) and not np.any(A[d1:, n - ns:]):
-            import daqp
-
             nh = n - ns                                # the slacks are the last ns variables
             self._nh, self._ns = nh, ns
             # dropping the slack columns leaves the hard rows; an angle row's upper and (negated)
@@ -130,13 +169,61 @@ class DaqpSolver(QPSolver):
             rows_bu, rows_bl = self._bu[n:], self._bl[n:]
             self._bu_h = np.concatenate([self._bu[:nh], rows_bu[self._h_up]])
             self._bl_h = np.concatenate([self._bl[:nh], -rows_bu[self._h_neg], rows_bl[self._h_rest]])
-            self._sense_h = np.zeros(self._bu_h.size, dtype=np.intc)
+            self._hard_on = True
+            self._H_h, self._A_h = np.ascontiguousarray(qp.H[:nh, :nh]), np.ascontiguousarray(A[self._h_up, :nh])
+            self._cold_h, self._bl_h_stale = True, False
+            if shift:   # a merged angle row: its upper side is row i's, its lower side row i + half's
+                rows_up, rows_lo = sides_up[n:], sides_lo[n:]
+                up_h = np.concatenate([sides_up[:nh], rows_up[self._h_up]])
+                lo_h = np.concatenate([sides_lo[:nh], rows_up[self._h_neg], rows_lo[self._h_rest]])
+                self._next_h = ShiftedStart(qp.earlier, up_h, lo_h)
+                steps = WORKING_STEPS if self.working_steps == -1 else self.working_steps
+                if steps > 0:
+                    self._bind_working(qp, self._A_h, up_h, lo_h, self._h_up < d1, steps)
+            if self._work is None:   # with working rows, the hard QP with all rows is set up on first need
+                self._hard_model()
+
+    def _hard_model(self):
+        """The DAQP model of the hard QP with all its rows (set up once, on first use)."""
+        if self._hard is None:
+            import daqp
+
             self._hard = daqp.Model()
-            self._hard.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh],
-                             np.ascontiguousarray(A[self._h_up, :nh]), self._bu_h, self._bl_h, self._sense_h)
+            self._hard.setup(self._H_h, self._f[:self._nh].copy(), self._A_h, self._bu_h.copy(), self._bl_h.copy(),
+                             np.zeros(self._bu_h.size, dtype=np.intc))
             if self.settings:
                 self._hard.settings = dict(self.settings)
-            self._cold_h, self._bl_h_stale = True, False
+        return self._hard
+
+    def _bind_working(self, qp: QPData, A_h: np.ndarray, up_h: np.ndarray, lo_h: np.ndarray,
+                      moving: np.ndarray, steps: int) -> None:
+        """The hard model on its working rows: those whose bounds move and the constraints of the
+        first `steps` horizon steps (variable bounds only as a leading block, as DAQP takes them)."""
+        import daqp
+
+        nh = self._nh
+        depth = depths(qp.earlier)[up_h // 2]         # the horizon step of each hard constraint
+        keep = np.concatenate([np.zeros(nh, bool), moving]) | (depth < steps)
+        nb = int(keep[:nh].sum())
+        if not keep[:nb].all():                        # bounds not a leading block: keep them all
+            nb = nh
+        keep[:nb] = True
+        rows, lazy = np.flatnonzero(keep[nh:]), np.flatnonzero(~keep[nh:])
+        if lazy.size == 0 and nb == nh:
+            return
+        self._w_idx = np.concatenate([np.arange(nb), nh + rows])   # working entry -> hard entry
+        self._w_nb = nb
+        self._w_out = np.concatenate([np.arange(nb, nh), nh + lazy])   # the hard entries checked afterwards
+        self._A_lazy = np.ascontiguousarray(A_h[lazy])
+        self._bu_w, self._bl_w = self._bu_h[self._w_idx], self._bl_h[self._w_idx]
+        self._work = daqp.Model()
+        self._work.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh].copy(), np.ascontiguousarray(A_h[rows]),
+                         self._bu_w, self._bl_w, np.zeros(self._w_idx.size, dtype=np.intc))
+        if self.settings:
+            self._work.settings = dict(self.settings)
+        self._next_w = ShiftedStart(qp.earlier, up_h[self._w_idx], lo_h[self._w_idx])
+        self._cold_w = True
+        self._tol = float(self.settings.get("primal_tol", _known_settings()["primal_tol"]))
 
     def solve_w(self, w, f_extra=None) -> QPResult:
         if w is not None:
@@ -150,22 +237,42 @@ class DaqpSolver(QPSolver):
         if f_extra is not None:
             self._f += f_extra
         t0 = time.perf_counter()
-        if self._hard is not None:
-            res = self._solve_hard(t0)
+        lam, lam_h = self._lam, self._lam_h            # a shifted start uses the previous step's only
+        self._lam = self._lam_h = None
+        if self._hard_on:
+            res = self._solve_hard(t0, lam_h)
             if res is not None:
                 return res
-        if self._cold:          # an explicit empty working set: a cold start without a new setup
-            self._model.update(f=self._f, bupper=self._bu, sense=self._sense)
-            self._cold = False
-        else:
-            self._model.update(f=self._f, bupper=self._bu)
-        x, fval, flag, info = self._model.solve()
+        x, fval, flag, info, its = self._start_and_solve(self._model, self._cold, self._next, lam,
+                                                         f=self._f, bupper=self._bu)
+        self._cold = False
         dt = time.perf_counter() - t0
         ok = flag > 0
+        if ok:
+            self._lam = info["lam"]
         return QPResult(x if ok else None, ok, (_STATUS.get(flag) or f"exitflag {flag}"),
-                        info["iterations"] + self._hard_iterations, fval if ok else np.nan, dt)
+                        its + self._hard_iterations, fval if ok else np.nan, dt)
 
-    def _solve_hard(self, t0: float) -> QPResult | None:
+    def _start_and_solve(self, model, cold: bool, maps, lam, **data):
+        """Update `model` with `data` and solve it, started from the empty working set (`cold`),
+        from the last step's active set shifted one step (`maps`, a ShiftedStart, and the last
+        multipliers `lam`), or else from DAQP's own last working set. A shifted set DAQP cannot start from is dropped for the
+        empty one. Returns x, fval, flag, info and the iterations of all attempts."""
+        seed = None if cold or maps is None or lam is None else maps.seed(lam)
+        if cold:
+            data["sense"] = np.zeros(data["bupper"].size, dtype=np.intc)
+        elif seed is not None:
+            data["sense"] = seed
+        model.update(**data)
+        x, fval, flag, info = model.solve()
+        its = info["iterations"]
+        if seed is not None and flag in (-2, -6):            # cycling / an overdetermined start: again from empty
+            model.update(sense=np.zeros(data["sense"].size, dtype=np.intc))
+            x, fval, flag, info = model.solve()
+            its += info["iterations"]
+        return x, fval, flag, info, its
+
+    def _solve_hard(self, t0: float, lam) -> QPResult | None:
         """The QP without slacks, from the soft QP's buffers; None when it is infeasible (then
         the soft QP is solved, its iterations counted on top)."""
         nh, bu_h, bl_h = self._nh, self._bu_h, self._bl_h
@@ -177,17 +284,57 @@ class DaqpSolver(QPSolver):
         if self._bl_h_stale:
             np.take(self._bl[self.n:], self._h_rest, out=bl_h[nh + self._h_neg.size:])
             self._bl_h_stale = False
-        if self._cold_h:
-            self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=self._sense_h)
-            self._cold_h = False
-        else:
-            self._hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h)
-        x, fval, flag, info = self._hard.solve()
-        self._hard_iterations = info["iterations"]
+        if self._work is not None:
+            return self._solve_working(t0, lam)
+        x, fval, flag, info, its = self._start_and_solve(self._hard, self._cold_h, self._next_h, lam,
+                                                         f=self._f[:nh], bupper=bu_h, blower=bl_h)
+        self._cold_h = False
+        self._hard_iterations = its
         if flag > 0:
+            self._lam_h = info["lam"]
             z = np.zeros(self.n)
             z[:nh] = x
-            return QPResult(z, True, _STATUS[flag], info["iterations"], fval, time.perf_counter() - t0)
+            return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
+        return None
+
+    def _solve_working(self, t0: float, lam) -> QPResult | None:
+        """The hard QP on its working rows; the other constraints checked at that solution, and
+        the hard QP with all rows solved from its active set (plus the violated ones) if needed."""
+        nh, bu_h, bl_h, idx = self._nh, self._bu_h, self._bl_h, self._w_idx
+        np.take(bu_h, idx, out=self._bu_w)
+        np.take(bl_h, idx, out=self._bl_w)
+        x, fval, flag, info, its = self._start_and_solve(self._work, self._cold_w, self._next_w, lam, f=self._f[:nh],
+                                                         bupper=self._bu_w, blower=self._bl_w)
+        self._cold_w = False
+        self._hard_iterations = its
+        if flag == -1:                                 # a relaxation infeasible: so is the hard QP
+            return None
+        if flag > 0:
+            out, tol = self._w_out, self._tol
+            v = np.concatenate([x[self._w_nb:], self._A_lazy @ x])
+            over, under = v > bu_h[out] + tol, v < bl_h[out] - tol
+            if not (over.any() or under.any()):
+                self._lam_h = info["lam"]
+                z = np.zeros(self.n)
+                z[:nh] = x
+                return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
+            seed = np.zeros(bu_h.size, dtype=np.intc)  # from the working set, with the violated sides
+            lam_w = info["lam"]
+            seed[idx[lam_w > 0]], seed[idx[lam_w < 0]] = 1, 3
+            seed[out[over]], seed[out[under]] = 1, 3
+        else:                                          # cycling etc.: the hard QP from the empty set
+            seed = np.zeros(bu_h.size, dtype=np.intc)
+        self.full_row_solves += 1
+        hard = self._hard_model()
+        hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=seed)
+        x, fval, flag, info = hard.solve()
+        its += info["iterations"]
+        self._hard_iterations = its
+        if flag > 0:
+            self._lam_h = info["lam"][idx]             # the next step starts the working rows again
+            z = np.zeros(self.n)
+            z[:nh] = x
+            return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
         return None
 
     def solve(self, f, lo, hi) -> QPResult:
@@ -200,6 +347,7 @@ class DaqpSolver(QPSolver):
             self._f[:] = f
             self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
             self._bl_dirty = self._bl_h_stale = True
+            self._lam = self._lam_h = None            # any QP: DAQP's own warm start, no shift
             return self.solve_w(None)
         if self._model is None:
             self._make(self.qp.A, np.concatenate([finite(self.qp.z_ub), self.hi]),
@@ -222,4 +370,8 @@ class DaqpSolver(QPSolver):
                         info["iterations"], fval if ok else np.nan, dt)
 
     def reset(self) -> None:
-        self._cold = self._cold_h = True
+        self._cold = self._cold_h = self._cold_w = True
+        self._lam = self._lam_h = None
+        for start in (self._next, self._next_h, getattr(self, "_next_w", None)):
+            if start is not None:
+                start.reset()
