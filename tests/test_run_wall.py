@@ -24,10 +24,13 @@ def _rows_without_timing(path):
     return [[r[i] for i in keep] for r in rows]
 
 
+MEASURED = {"wall_time_s", "step_time_s", "solve_time_s", "plant_time_s", "first_step_time_s", "real_time_factor",
+            "mean_step_time_ratio", "fmu"}   # clocks, and where the FMU file lies
+
+
 def _summary_without_timing(path):
     def strip(d):
-        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items()
-                if "time" not in k and k not in ("fmu",)}
+        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k not in MEASURED}
     return strip(json.loads(path.read_text()))
 
 
