@@ -170,9 +170,11 @@ def test_one_controller_with_two_jobs_draws_in_the_child(fmu_path, tmp_path, cap
     f.write_text(SHORT)
     outs = {j: tmp_path / f"j{j}" for j in (1, 2)}
     for j, out in outs.items():
+        figures = [] if j == 2 else ["--no-figures"]
         assert cli.main(["run", str(f), "--controller", "parametrized", "--out", str(out), "--fmu", str(fmu_path),
-                         "--quiet", "--timing", "--jobs", str(j)]) == 0
+                         "--quiet", "--timing", "--jobs", str(j), *figures]) == 0
         assert f"timing [s, {j} process" in capsys.readouterr().err
     assert _rows_without_timing(outs[1] / "parametrized.csv") == _rows_without_timing(outs[2] / "parametrized.csv")
-    assert sorted(p.name for p in outs[1].glob("*.png")) == sorted(p.name for p in outs[2].glob("*.png"))
-    assert len(list(outs[2].glob("*.png"))) == 6
+    assert sorted(p.name for p in outs[2].glob("*.png")) == ["fig2a_xy.png", "fig2b_z_psi.png", "fig3_angles.png",
+                                                           "fig4_solve_time.png", "fig5_rotors.png",
+                                                           "fig6_disturbances.png"]
