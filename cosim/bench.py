@@ -337,23 +337,27 @@ def run_wall_row(fmu_path: Path, scenario: str = "paper", repeats: int = 3) -> d
     import sys
     import tempfile
 
-    def once(jobs: int, out: Path) -> tuple[float, dict]:
+    def once(jobs: int, out: Path) -> tuple[float, float, dict]:
+        """Wall time, CPU time of the command's processes (all of them), its --timing parts."""
         cmd = [sys.executable, "-m", "cosim.cli", "run", scenario, "--fmu", str(fmu_path), "--out", str(out),
                "--quiet", "--timing", "--jobs", str(jobs)]
-        t0 = time.perf_counter()
+        c0, t0 = os.times(), time.perf_counter()
         p = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
+        wall, c1 = time.perf_counter() - t0, os.times()
         if p.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr[-300:]}")
-        return wall, parse_timing(p.stderr)
+        cpu = c1.children_user + c1.children_system - c0.children_user - c0.children_system
+        return wall, cpu, parse_timing(p.stderr)
 
     with tempfile.TemporaryDirectory(prefix="quadmpc-bench-run-") as tmp:  # caches warm: bench built before
         walls: dict[int, list[float]] = {1: [], 2: []}
+        cpus: dict[int, list[float]] = {1: [], 2: []}
         parts: dict[int, list[dict]] = {1: [], 2: []}
         for i in range(repeats):
             for jobs in (2, 1):
-                w, t = once(jobs, Path(tmp) / f"j{jobs}-{i}")
+                w, c, t = once(jobs, Path(tmp) / f"j{jobs}-{i}")
                 walls[jobs].append(w)
+                cpus[jobs].append(c)
                 parts[jobs].append(t)
     med = {j: statistics.median(v) for j, v in walls.items()}
     breakdown = {j: {k: statistics.median(t[k] for t in parts[j]) for k in parts[j][0]} for j in parts}
@@ -361,6 +365,7 @@ def run_wall_row(fmu_path: Path, scenario: str = "paper", repeats: int = 3) -> d
             "solver": "daqp", "mode": "wall", "n_variables": 0, "run_wall_s": med[2], "run_wall_jobs1_s": med[1],
             "run_wall_spread": [min(walls[2]), max(walls[2])], "run_wall_jobs1_spread": [min(walls[1]), max(walls[1])],
             "jobs2_over_jobs1": med[2] / med[1], "breakdown_jobs2": breakdown[2], "breakdown_jobs1": breakdown[1],
+            "run_cpu_s": statistics.median(cpus[2]), "run_cpu_jobs1_s": statistics.median(cpus[1]),
             "repeats": repeats}
 
 
@@ -716,7 +721,7 @@ def run_wall_lines(r: dict) -> list[str]:
     lo1, hi1 = r["run_wall_jobs1_spread"]
     return [f"{r['case'][:70]:<70} {'':>5} median {_fmt(r['run_wall_s'])} ({lo:.2f}..{hi:.2f} s over {r['repeats']}) "
             f"with --jobs 2; {_fmt(r['run_wall_jobs1_s'])} ({lo1:.2f}..{hi1:.2f}) with --jobs 1: ratio "
-            f"{r['jobs2_over_jobs1']:.2f}",
+            f"{r['jobs2_over_jobs1']:.2f}; CPU of all its processes {r['run_cpu_s']:.2f} s / {r['run_cpu_jobs1_s']:.2f} s",
             f"{'':<4}--jobs 2 breakdown [s]: {parts(r['breakdown_jobs2'])}",
             f"{'':<4}--jobs 1 breakdown [s]: {parts(r['breakdown_jobs1'])}"]
 
@@ -780,7 +785,7 @@ def write_report(report: dict, out: Path) -> list[Path]:
     keys = ["case", "controller", "solver", "mode", "n_variables", "median_s", "p99_s", "max_s", "mean_s", "first_s",
             "n", "iterations_mean", "iterations_max", "wall_s", "real_time_factor", "plant_median_s",
             "controller_share", "fallbacks", "max_u0_diff", "ratio_to_bare", "bare_median_s", "cpu_median_s",
-            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s", "run_wall_s", "run_wall_jobs1_s"]
+            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s", "run_wall_s", "run_wall_jobs1_s", "run_cpu_s", "run_cpu_jobs1_s"]
     with open(out / "bench.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([k + (" [s]" if k.endswith("_s") else "") for k in keys])
