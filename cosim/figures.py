@@ -19,6 +19,7 @@ COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
 
 
+PNG = {"compress_level": 1}   # zlib's fastest: 13 instead of 18.5 ms a figure to encode, files ~20 % larger
 PLOTTED = ("time", "x", "y", "z", "psi", "phi", "theta", "step_time", *INPUT_NAMES)
 
 
@@ -57,7 +58,7 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
     axes[0].set_title(title, y=1.0)   # a fixed position: matplotlib skips measuring the axes for it
     axes[-1].set_xlabel("time [s]")
     _layout(fig, len(names))
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
 
@@ -87,16 +88,32 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
     return [p for p, _ in tasks]
 
 
+# axes per figure: drawing time goes with the number of axes (their ticks and labels)
+AXES = {"fig2a_xy.png": 2, "fig2b_z_psi.png": 2, "fig3_angles.png": 2, "fig4_solve_time.png": 1,
+        "fig5_rotors.png": 4, "fig6_disturbances.png": 6}
+
+
+def _split(tasks: list) -> tuple[list, list]:
+    """Two lists of tasks with about equal numbers of axes (heaviest first to the lighter side)."""
+    sides: tuple[list, list] = ([], [])
+    load = [0, 0]
+    for task in sorted(tasks, key=lambda t: -AXES.get(t[0].name, 1)):
+        i = 0 if load[0] <= load[1] else 1
+        sides[i].append(task)
+        load[i] += AXES.get(task[0].name, 1)
+    return sides
+
+
 def _draw(tasks: list, jobs: int | None) -> None:
-    """Draw each (path, draw) task, every second one in a forked child when jobs > 1. A child
-    that fails leaves its figures to the parent, so an error surfaces here as without it."""
+    """Draw each (path, draw) task, about half of them (by axes) in a forked child when jobs > 1.
+    A child that fails leaves its figures to the parent, so an error surfaces here as without it."""
     if jobs is None:
         jobs = 2 if hasattr(os, "fork") and (os.cpu_count() or 1) > 1 else 1
     if jobs < 2 or len(tasks) < 2:
         for p, draw in tasks:
             draw(p)
         return
-    mine, theirs = tasks[::2], tasks[1::2]
+    mine, theirs = _split(tasks)
     sys.stdout.flush()
     sys.stderr.flush()
     pid = os.fork()
@@ -131,7 +148,7 @@ def _solve_time(runs, path: Path) -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     _layout(fig, 1)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
 
@@ -151,7 +168,7 @@ def _rotors(runs, omega_max: float, path: Path) -> Path:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"Fig. 5: rotor speed commands, limits 0 and {omega_max:g} rad/s dashed")
     _layout(fig, 2, title_on_top=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
 
@@ -173,6 +190,6 @@ def _disturbances(runs, path: Path) -> Path:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Estimated disturbances: constant accelerations (x, y, z inertial; phi, theta, psi body)")
     _layout(fig, 3, title_on_top=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, pil_kwargs=PNG)
     plt.close(fig)
     return path
