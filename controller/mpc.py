@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -24,6 +24,12 @@ MAX_SLACK_WEIGHT = 1e12     # the exact penalty needs only exceed the largest mu
 # (LoopController keeps its target 5 rad/s inside; at the edges the lifted polytope degenerates
 # and nothing can be dropped). Paper + Kalman, parametrized: 416 -> 232 rows.
 REDUCTION_TARGET_MARGIN = 2.5
+# MPCConfig.solver = "auto" (the default): the back-end measured fastest for each controller on the
+# paper scenario (quadmpc bench, solver-limit rows). Parametrized: native, the step 0.6x a bare DAQP
+# solve against 1.3x with DAQP, same commands within 1e-8 of DAQP at 1e-12 (tests/test_native.py).
+# Full: DAQP, whose shifted start and working rows bound the worst step (1.8 ms CPU against 7-13 ms
+# for native on the same 202-variable QPs).
+AUTO_SOLVER = {"parametrized": "native", "full": "daqp"}
 
 
 def rotor_rate_limits(params: QuadrotorParameters, tau_s: float) -> tuple[float, float]:
@@ -62,7 +68,7 @@ class MPCConfig:
     delta_min: float | None = None
     delta_max: float | None = None
     parametrization: ExponentialBasis | None = field(default_factory=ExponentialBasis)
-    solver: str = "daqp"
+    solver: str = "auto"                 # native for the parametrized MPC, daqp for the full (AUTO_SOLVER)
     solver_options: dict = field(default_factory=dict)
     soft_constraints: bool = True
     slack_weight: float = 1e7
@@ -71,7 +77,8 @@ class MPCConfig:
     torque_uncertainty: float = 0.0      # beyond the paper: relative torque-per-input error (`angle_margin`)
 
     def validated(self) -> "MPCConfig":
-        """self, after checking every field; ValueError names the field and the allowed range."""
+        """self (solver "auto" resolved for this controller), after checking every field; ValueError names
+        the field and the allowed range."""
         def bad(name, value, allowed):
             raise ValueError(f"MPCConfig.{name} = {value!r} is invalid: {allowed}")
 
@@ -124,8 +131,8 @@ class MPCConfig:
             if not isinstance(self.parametrization, ExponentialBasis):
                 bad("parametrization", self.parametrization, "an ExponentialBasis or None (full MPC)")
             self.parametrization.per_input(4)   # per-rotor lists: one value or one per rotor
-        if not isinstance(self.solver, str) or self.solver not in SOLVERS:
-            bad("solver", self.solver, f"one of {', '.join(SOLVERS)}")
+        if not isinstance(self.solver, str) or self.solver not in (*SOLVERS, "auto"):
+            bad("solver", self.solver, f"one of auto, {', '.join(SOLVERS)}")
         if not isinstance(self.solver_options, dict) or not all(isinstance(k, str) for k in self.solver_options):
             bad("solver_options", self.solver_options, "a dict of the back-end's settings by name")
         for name in ("soft_constraints", "remove_redundant_rows", "terminal_cost"):
@@ -133,6 +140,8 @@ class MPCConfig:
                 bad(name, getattr(self, name), "True or False")
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
+        if self.solver == "auto":
+            return replace(self, solver=AUTO_SOLVER["full" if self.parametrization is None else "parametrized"])
         return self
 
 

@@ -580,11 +580,12 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "q
             rows.append(replay_row(m, ref, idx, f"ours: {kind} MPC, {label}", kind))
     limits = {}
     for kind in ("parametrized", "full"):
-        log(f"solver limit: {kind} MPC.step against a bare DAQP solve ...")
-        setup = build_controller(sc, kind, fmu_path)
+        log(f"solver limit: {kind} MPC.step (daqp) against a bare DAQP solve ...")
+        setup = build_controller(sc, kind, fmu_path, "daqp")
         m = setup.mpc
         limits[kind] = solver_limit_row(m, ref_runs[kind], repeats=repeats or (1 if quick else 3),
-                                        omega_h=getattr(setup.controller, "omega_h", None))
+                                        omega_h=getattr(setup.controller, "omega_h", None),
+                                        case=f"solver limit: {kind} MPC.step (daqp) vs bare DAQP (unreduced QP)")
         rows.append(limits[kind])
         if kind == "full":   # what the shifted start and the working rows buy: the same row without them
             log("solver limit: full MPC.step with DAQP's own warm start on all rows ...")
@@ -594,8 +595,8 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "q
                                          omega_h=getattr(setup.controller, "omega_h", None),
                                          case="solver limit: full MPC.step, DAQP's own warm start, all rows"))
     for kind in ("parametrized", "full"):
-        log(f"estimator in the loop: {kind} MPC + Kalman filter against a bare DAQP solve ...")
-        setup = build_controller(sc, kind, fmu_path)
+        log(f"estimator in the loop: {kind} MPC (daqp) + Kalman filter against a bare DAQP solve ...")
+        setup = build_controller(sc, kind, fmu_path, "daqp")
         rows.extend(estimator_rows(fmu_path, sc, kind, setup.mpc, ref_runs[kind], repeats=repeats or (1 if quick else 3),
                                    plain_omega_h=getattr(setup.controller, "omega_h", None)))
     if "native" in solvers:   # the project's own C solver: the same rows, side by side with the bare DAQP solve

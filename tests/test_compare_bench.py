@@ -113,7 +113,7 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     assert report["ratios"]["full_over_parametrized (daqp, mean)"] == pytest.approx(
         mean["ours: full MPC, daqp"] / mean["ours: parametrized MPC, daqp"], rel=1e-12)   # (no timing threshold)
     for kind in ("parametrized", "full"):     # MPC.step replayed on its own closed loop (the full one on nu)
-        lim = next(r for r in report["rows"] if r["case"] == f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)")
+        lim = next(r for r in report["rows"] if r["case"] == f"solver limit: {kind} MPC.step (daqp) vs bare DAQP (unreduced QP)")
         assert lim["max_u0_diff"] <= 1e-6
     for kind in ("parametrized", "full"):     # the loop with the Kalman filter, and its replay against bare DAQP
         loop = next(r for r in report["rows"] if r["case"] == f"ours: {kind} MPC + Kalman estimator (paper+kalman), daqp")

@@ -397,8 +397,10 @@ def test_selection_matrices_are_the_corrected_C_r_and_C_c():
     ({"delta_max": np.inf}, "delta_max"), ({"delta_min": -np.inf}, "delta_min"),
     ({"angle_backoff_deg": 5.0}, "angle_backoff_deg"), ({"soft_constraints": "yes"}, "soft_constraints"),
     ({"solver_options": ["iter_limit"]}, "solver_options"),
-    ({"solver_options": {"foo": 1}}, "unknown DAQP setting.*'foo'"),
-    ({"solver_options": {"iter_limit": "many"}}, r"solver_options\['iter_limit'\]"),
+    ({"solver": "daqp", "solver_options": {"foo": 1}}, "unknown DAQP setting.*'foo'"),
+    ({"solver": "daqp", "solver_options": {"iter_limit": "many"}}, r"solver_options\['iter_limit'\]"),
+    ({"solver_options": {"foo": 1}}, "unknown native setting.*'foo'"),     # auto: native for the parametrized MPC
+    ({"solver": "fastest"}, "solver.*one of auto, daqp, native"),
     ({"solver": "osqp", "solver_options": {"foo": 1}}, "solver_options.*OSQP.*foo"),
     ({"solver": "qpoases", "solver_options": {"foo": 1}}, "solver_options.*qpoases.*foo"),
 ])
@@ -440,7 +442,7 @@ def test_a_non_finite_solution_never_leaves_step(lin):
     replaced by the shifted previous plan and reported as a fallback."""
     from controller.solvers.base import QPResult
 
-    mpc = MPC(lin, MPCConfig())
+    mpc = MPC(lin, MPCConfig(solver="daqp"))    # (native checks its solution in C, tests/test_native.py)
     mpc.step(lin.x_eq, [1, 0, 10, 0])
     plan = mpc.plan.copy()
     nan = QPResult(np.full(mpc.n_variables, np.nan), True, "optimal", 1, 0.0, 0.0)

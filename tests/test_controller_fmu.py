@@ -42,7 +42,7 @@ def ctrl_fmu(setup, paper, fmu_path, tmp_path_factory):
 @pytest.fixture(scope="module")
 def python_run(setup, paper, fmu_path):
     """The paper run with the Python MPC (DAQP to 1e-12) and the QP of each of its steps."""
-    mpc = MPC(setup.lin, dataclasses.replace(setup.mpc.config, solver_options=TIGHT))
+    mpc = MPC(setup.lin, dataclasses.replace(setup.mpc.config, solver="daqp", solver_options=TIGHT))
     with Plant(fmu_path, parameters=paper.plant, initial_state=paper.initial_state) as plant:
         res = MasterAlgorithm(plant, mpc, paper, name="parametrized").run()
     assert res.completed and len(res) == 1200
@@ -149,7 +149,8 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
 
 def test_angle_limit_parameter_without_reexport(ctrl_fmu, setup, python_run, paper):
     _, res, _ = python_run
-    mpc4 = MPC(setup.lin, dataclasses.replace(setup.mpc.config, angle_limit_deg=4.0, solver_options=TIGHT))
+    mpc4 = MPC(setup.lin, dataclasses.replace(setup.mpc.config, angle_limit_deg=4.0, solver="daqp",
+                                              solver_options=TIGHT))
     idx = range(190, 330)   # the x step at 10 s drives the pitch to its limit
     with ControllerFMU(ctrl_fmu, setup.mpc, paper.tau_s) as c:
         c.set_angle_limit(4.0)
@@ -291,7 +292,7 @@ def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, p
     idx = range(180, 360)
     Y = res.x[list(idx)] + rng.normal(0.0, 1e-3, (len(idx), n))
     Y[:, 10] += 0.3                                    # a yaw angle, so that the frame turns
-    mpc = MPC(lin, dataclasses.replace(setup.mpc.config, solver_options=TIGHT))
+    mpc = MPC(lin, dataclasses.replace(setup.mpc.config, solver="daqp", solver_options=TIGHT))
     s, u_prev, u_py = np.zeros(n), lin.u_eq.copy(), []
 
     def turn(v, c, sn, pairs):
@@ -335,7 +336,7 @@ def test_kalman_offset_free_loop_in_the_fmu_equals_the_python_loop(fmu_path, tmp
     from cosim.scenario import load_scenario
 
     sc = dataclasses.replace(load_scenario("heavy_windy_noisy"), duration=25.0)
-    tight = dataclasses.replace(sc, controller={**sc.controller, "solver_options": TIGHT})
+    tight = dataclasses.replace(sc, controller={**sc.controller, "solver": "daqp", "solver_options": TIGHT})
     setup = build_controller(sc, "parametrized", fmu_path)
     assert setup.estimator is not None and setup.controller is not setup.mpc and setup.mpc.n == 18
     ctrl = export_controller(sc, "parametrized", fmu_path, tmp_path / "QuadMPC_of.fmu", setup=setup)

@@ -184,7 +184,7 @@ def test_unknown_options_and_missing_compiler(tmp_path, monkeypatch, paper, fmu_
     monkeypatch.delenv("CC", raising=False)
     with pytest.raises(NativeUnavailable, match=r'solver = "native" needs a C compiler.*install gcc'):
         ensure_library()
-    lin = build_controller(paper, "parametrized", fmu_path).lin
+    lin = build_controller(paper, "parametrized", fmu_path, "daqp").lin
     with pytest.raises(NativeUnavailable):
         MPC(lin, MPCConfig(solver="native"))
     code = cli.main(["run", "paper", "--solver", "native", "--fmu", str(fmu_path), "--out", str(tmp_path / "o"),
