@@ -78,7 +78,9 @@ class NativeSolver(QPSolver):
                  **unknown):
         """hard_first as DAQP's: 1 solve the QP without slacks first (the soft one only where that is
         infeasible), 0 never, -1 (default) for QPs of more than HARD_FIRST_MIN_VARIABLES variables
-        (the full MPC, paper run: worst step 380 -> 137 iterations)."""
+        (the full MPC, paper run: worst step 380 -> 137 iterations) or whose angle rows merge into
+        two-sided rows without the slacks (the parametrized MPC: 224 -> 124 rows; paper replay,
+        CPU p99 / median 3.9-4.1 -> 3.1-3.4 at load 2.6, same commands within 1e-6 rad/s)."""
         if unknown:
             raise ValueError(f"MPCConfig.solver_options: unknown native setting(s) {', '.join(map(repr, sorted(unknown)))} "
                              "(known: 'max_iter', 'tol_primal', 'hard_first')")
@@ -128,16 +130,39 @@ class NativeSolver(QPSolver):
             self._step2 = lib.native_step_hard_first
 
     def _hard_qp(self, qp: QPData) -> QPData | None:
-        """The QP without its slacks (the last n_slack variables), when hard_first asks for it."""
+        """The QP without its slacks (the last n_slack variables), when hard_first asks for it.
+        Without the slacks an angle's upper row and its (negated-slack) lower row are the same row:
+        they become one two-sided row (`_half` pairs), so every iteration scans fewer rows."""
         n, ns = qp.H.shape[0], qp.n_slack
-        if not ns or not (self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)):
-            return None
-        if np.any(qp.H[:n - ns, n - ns:]):
+        self._half = 0
+        if not ns or np.any(qp.H[:n - ns, n - ns:]):
             return None
         nh = n - ns
-        return dataclasses.replace(qp, H=np.ascontiguousarray(qp.H[:nh, :nh]), Fd=qp.Fd[:nh], f_c=qp.f_c[:nh],
-                                   A=np.ascontiguousarray(qp.A[:, :nh]), z_lb=qp.z_lb[:nh], z_ub=qp.z_ub[:nh],
-                                   to_moves=qp.to_moves[:, :nh], n_slack=0)
+        half = qp.angle_rows.stop // 2
+        A, G = qp.A[:, :nh], qp.G
+        pairs = (half > 0 and qp.angle_rows.start == 0 and np.array_equal(A[:half], A[half:2 * half])
+                 and np.array_equal(G[:half], G[half:2 * half]) and np.all(np.isinf(qp.c_lo[:half]))
+                 and np.all(np.isinf(qp.c_hi[half:2 * half])))
+        auto = n > HARD_FIRST_MIN_VARIABLES or pairs
+        if not (self.hard_first == 1 or (self.hard_first == -1 and auto)):
+            return None
+        hard = dataclasses.replace(qp, H=np.ascontiguousarray(qp.H[:nh, :nh]), Fd=qp.Fd[:nh], f_c=qp.f_c[:nh],
+                                   A=np.ascontiguousarray(A), z_lb=qp.z_lb[:nh], z_ub=qp.z_ub[:nh],
+                                   to_moves=qp.to_moves[:, :nh], n_slack=0, earlier=None)
+        if not pairs:
+            return hard
+        self._half = half
+        keep = np.r_[0:half, 2 * half:A.shape[0]]
+        return dataclasses.replace(hard, A=np.ascontiguousarray(A[keep]), G=G[keep], angle_rows=slice(0, half),
+                                   c_lo=np.r_[qp.c_lo[half:2 * half], qp.c_lo[2 * half:]], c_hi=qp.c_hi[keep])
+
+    def _hard_maps(self, W_hi: np.ndarray, W_lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The moving bounds' maps in the hard twin's rows (an angle pair's hi from its upper row,
+        its lo from its lower row)."""
+        h = self._half
+        if not h:
+            return W_hi, W_lo
+        return np.vstack([W_hi[:h], W_hi[2 * h:]]), np.vstack([W_lo[h:2 * h], W_lo[2 * h:]])
 
     def bind(self, W_f: np.ndarray, W_hi: np.ndarray, W_lo: np.ndarray) -> None:
         """f = W_f w, and each moving bound of the scaled rows (W_hi, W_lo row i is A's row i; a
@@ -171,7 +196,7 @@ class NativeSolver(QPSolver):
         self._nw = W_f.shape[1]
         self._bind_c()
         if self._hard is not None:
-            self._hard.bind(W_f[:self._hard.qp.H.shape[0]], W_hi, W_lo)
+            self._hard.bind(W_f[:self._hard.qp.H.shape[0]], *self._hard_maps(W_hi, W_lo))
 
     def bind_guard(self, room: np.ndarray | None) -> None:
         """The guard rows join W: the C step checks them before it solves."""
@@ -260,8 +285,13 @@ class NativeSolver(QPSolver):
         -1 lower), for certificates (KKT on that set)."""
         if self._info[3] == 1.0:                          # the hard twin solved it: its rows in this QP's indices
             rows, sides = self._hard.active_set()
-            nh = self._hard.qp.H.shape[0]
-            return np.where(rows < nh, rows, rows - nh + self.qp.H.shape[0]), sides
+            nh, h = self._hard.qp.H.shape[0], self._half
+            a = rows - nh                                 # row of the twin's A
+            a = np.where(a < h, np.where(sides > 0, a, a + h), a + h) if h else a
+            nz = self.qp.H.shape[0]                        # and the slacks held at their lower bound 0
+            slacks = np.arange(nh, nz)
+            return (np.r_[np.where(rows < nh, rows, a + nz), slacks],
+                    np.r_[sides, -np.ones(slacks.size, dtype=int)])
         nz = self.qp.H.shape[0]
         rows, sides = np.zeros(nz, dtype=np.intc), np.zeros(nz, dtype=np.intc)
         n = self._lib.native_active_set(self._q, _addr(rows), _addr(sides))
