@@ -83,10 +83,15 @@ class KalmanDisturbanceEstimator:
         self._x_eq_list = lin_a.x_eq[:n].tolist()
         self._u_eq_list = lin_a.u_eq.tolist()
         from controller.loop_native import KalmanStep   # `update` in C (ctrl_src/loop.c)
+        from controller.native import NativeUnavailable
 
-        self._native = KalmanStep(self._W, self.x_eq, self.u_eq, n, [q for pr in YAW_PAIRS for q in pr], 10,
-                                  self.omega_h)
-        self._s = self._native.s                     # the filter's state, shared with the C step
+        try:
+            self._native = KalmanStep(self._W, self.x_eq, self.u_eq, n, [q for pr in YAW_PAIRS for q in pr], 10,
+                                      self.omega_h)
+            self._s = self._native.s                 # the filter's state, shared with the C step
+        except NativeUnavailable:                    # no compiler or cache: the same filter in Python
+            self._native = None
+            self._s = np.zeros(n_a)
         self.reset()
 
     def reset(self, y0: np.ndarray | None = None) -> None:
@@ -103,8 +108,11 @@ class KalmanDisturbanceEstimator:
     def update(self, y: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """One filter step with the measurement y (12,) and the command applied since the last
         update u_prev (4,) [rad/s]; returns the estimate (18,) absolute, inertial frame.
-        The step runs in C (kf_update); `update_python` is the same in Python."""
+        The step runs in C (kf_update); `update_python` is the same in Python (and runs where the C
+        library cannot be built)."""
         k = self._native
+        if k is None:
+            return self.update_python(y, u_prev)
         k.y[:] = y
         k.u[:] = u_prev
         k()

@@ -28,7 +28,9 @@ def library() -> ctypes.CDLL:
     """The loaded library (once per process)."""
     global _lib
     if _lib is None:
-        lib = ctypes.CDLL(str(library_path()))
+        from controller.native import open_library
+
+        lib = open_library("loop", SOURCES, HEADERS, user="the estimator and offset-free loop", other="")
         for name, n_args in (("kf_update", 5), ("loop_pre", 6), ("loop_post", 6)):
             fn = getattr(lib, name)
             fn.restype = None

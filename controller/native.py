@@ -92,12 +92,38 @@ def ensure_library(name: str = "native", sources: tuple[str, ...] = SOURCES, hea
     return path
 
 
+def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS,
+                 user: str = 'solver = "native"', other: str = ', or choose solver = "daqp"') -> ctypes.CDLL:
+    """`ensure_library`'s library loaded; a cached file the loader refuses (truncated or corrupt) is
+    removed and built once more, so a damaged cache heals instead of failing every run."""
+    path = ensure_library(name, sources, headers, user, other)
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError as exc:
+        first = exc
+    try:
+        with open(path.with_name(path.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                path.unlink(missing_ok=True)
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+    except OSError as exc:
+        raise NativeUnavailable(f"{user}: the cached library {path} cannot be loaded ({first}) nor removed "
+                                f"({exc.strerror or exc}): delete it or set QUADMPC_CACHE to another directory") from None
+    path = ensure_library(name, sources, headers, user, other)
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError as exc:
+        raise NativeUnavailable(f"{user}: its freshly built library {path} cannot be loaded ({exc}){other}") from None
+
+
 def load() -> ctypes.CDLL:
     """The library with its argument types declared (once per process)."""
     path = ensure_library()
     lib = _loaded.get(path)
     if lib is None:
-        lib = ctypes.CDLL(str(path))
+        lib = open_library()
         p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
         lib.native_new.restype = p
         lib.native_new.argtypes = [i, i, i, d, p, p, p, p, p, p, p, p, p]

@@ -154,10 +154,14 @@ class LoopController:
         self._t_hi = (mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq).tolist()
         self._t_lo = (mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq).tolist()
         from controller.loop_native import LoopStep   # the same steps in C (ctrl_src/loop.c)
+        from controller.native import NativeUnavailable
 
-        self._native = LoopStep(n, mpc.m, yaw, self._pairs,
-                                None if self.input_offset is None else self._Md, self._t_lo, self._t_hi, 14,
-                                omega_h, mpc.u_min, mpc.u_max)
+        try:
+            self._native = LoopStep(n, mpc.m, yaw, self._pairs,
+                                    None if self.input_offset is None else self._Md, self._t_lo, self._t_hi, 14,
+                                    omega_h, mpc.u_min, mpc.u_max)
+        except NativeUnavailable:            # no compiler or cache: `step` runs `step_python`
+            self._native = None
         self.reset_command()
 
     def __getattr__(self, name):          # config, N, n, n_variables, last, limits ...
@@ -209,7 +213,7 @@ class LoopController:
         """Absolute rotor speeds [rad/s] for the (estimated) state xi and reference y_ref;
         u_prev, if given, is the rotor command applied since the last step [rad/s]."""
         nat = self._native
-        if u_prev is not None or getattr(y_ref, "shape", None) != nat.r.shape:
+        if nat is None or u_prev is not None or getattr(y_ref, "shape", None) != nat.r.shape:
             return self.step_python(xi, y_ref, u_prev)
         nat.x[:] = xi                      # loop_pre: yaw frame and input target (as step_python)
         nat.r[:] = y_ref
@@ -221,8 +225,8 @@ class LoopController:
         return u
 
     def step_python(self, xi, y_ref, u_prev=None) -> np.ndarray:
-        """`step` in Python: for a given u_prev or a reference over the horizon, and the
-        reference the C loop (`step`) is tested against."""
+        """`step` in Python: for a given u_prev or a reference over the horizon, where the C loop
+        cannot be built, and the reference the C loop (`step`) is tested against."""
         if self.yaw:
             xi, y_ref = self._turn(xi, y_ref)
         if u_prev is None:

@@ -269,8 +269,8 @@ def _cmd_run(args) -> int:
         if args.solver:
             from controller.solvers import SOLVERS
 
-            if args.solver not in SOLVERS:
-                raise UsageError(f"--solver {args.solver!r} is not known (choose one of: {', '.join(SOLVERS)})")
+            if args.solver not in (*SOLVERS, "auto"):   # auto: MPCConfig's default (controller.mpc.AUTO_SOLVER)
+                raise UsageError(f"--solver {args.solver!r} is not known (choose one of: auto, {', '.join(SOLVERS)})")
         if args.fmu and args.fmi_version is not None:
             raise UsageError("--fmi-version chooses the cached build; with --fmu the FMU's own version is used")
         fmu_path = _fmu_file(args.fmu, fmi_version=args.fmi_version)
@@ -280,7 +280,7 @@ def _cmd_run(args) -> int:
     out = _writable_dir(Path(args.out) if args.out else Path("out") / sc.name, "--out")
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
     try:
-        native = "native" in {args.solver or sc.mpc_config(k).solver for k in kinds if k != "fmu"}
+        native = "native" in {sc.mpc_config(k, args.solver).solver for k in kinds if k != "fmu"}   # auto resolved
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
     if native:
@@ -745,7 +745,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "with the plant FMU (default: %(default)s)")
     r.add_argument("--controller-fmu", help="with --controller fmu: this exported controller FMU "
                    "(default: export the scenario's into the cache)")
-    r.add_argument("--solver", help="QP back-end, overriding the scenario: daqp, osqp, qpoases, qpoases_cold")
+    r.add_argument("--solver", help="QP back-end, overriding the scenario: auto (native for the parametrized MPC, "
+                   "daqp for the full), daqp, native, osqp, qpoases, qpoases_cold")
     r.add_argument("--out", help="result directory (default: out/<scenario name>)")
     r.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
     r.add_argument("--fmi-version", type=int, choices=(2, 3), default=None,

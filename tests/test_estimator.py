@@ -197,6 +197,33 @@ def test_c_loop_equals_the_python_reference(heavy_windy, fmu_path, kind):
     assert abs(xa[14]) > 0.5 and clipped == 0     # the 20 % heavier plant shows as d_z_dd [m/s^2]
 
 
+def test_without_a_compiler_the_loop_runs_its_python_steps(fmu_path, tmp_path, monkeypatch, capsys):
+    """The C filter and wrapper are a speed-up: where loop.c cannot be built (no compiler), a DAQP run
+    with the Kalman filter, offset-free MPC and yaw frame flies on `update_python` / `step_python`
+    and writes the flight of the C loop (commands and estimates to round-off)."""
+    from controller import loop_native
+
+    f = tmp_path / "s.toml"
+    f.write_text("[scenario]\nduration = 1.5\n[reference.x]\nsteps = [[0.2, 1.0]]\n[reference.psi]\n"
+                 "steps = [[0.5, 0.6]]\n[controller]\nhorizon = 10\n")
+    args = ["run", str(f), "--solver", "daqp", "--fmu", str(fmu_path), "--no-figures", "--quiet"]
+    assert cli.main([*args, "--out", str(tmp_path / "c")]) == 0
+    monkeypatch.setenv("QUADMPC_CACHE", str(tmp_path / "empty"))
+    monkeypatch.setenv("PATH", str(tmp_path))                 # no cc, no gcc
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setattr(loop_native, "_lib", None)
+    assert cli.main([*args, "--out", str(tmp_path / "py")]) == 0
+    capsys.readouterr()
+    assert not list((tmp_path / "empty").glob("libquadmpc_loop*.so"))
+    for kind in ("full", "parametrized"):
+        a, b = read_csv(tmp_path / "c" / f"{kind}.csv"), read_csv(tmp_path / "py" / f"{kind}.csv")
+        assert len(a) == len(b) == 30 and a["psi"][-1] > 0.05         # turning towards psi = 0.6 rad
+        u = [f"omega{i}" for i in range(1, 5)]
+        est = [c.partition(" [")[0] for c in ESTIMATE_COLUMNS]
+        assert max(np.max(np.abs(a[c] - b[c])) for c in u) < 1e-8
+        assert max(np.max(np.abs(a[c] - b[c])) for c in est) < 1e-9
+
+
 def _hold_windows(sc):
     """(start, end, channel index) of each per-channel hold of at least HOLD seconds."""
     t = sc.times()

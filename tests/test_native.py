@@ -203,3 +203,25 @@ def test_parallel_first_builds_end_with_one_library(tmp_path):
     assert [p.name for p in tmp_path.iterdir() if p.suffix == ".so"] == [os.path.basename(outs[0])]
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".part")]
     assert library_path().name == os.path.basename(outs[0])   # keyed by the same sources' hash
+
+
+def test_a_corrupt_cached_library_is_built_again(tmp_path, monkeypatch, capsys, fmu_path):
+    """A truncated libquadmpc_*.so in the cache (the loader refuses it) is removed and built again
+    instead of failing every run; `--solver auto` is accepted and, resolved to native for the
+    parametrized MPC, checked for a compiler before any work (one line, exit 2)."""
+    from controller import loop_native
+    from cosim import cli
+
+    monkeypatch.setenv("QUADMPC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(loop_native, "_lib", None)              # loaded afresh from this cache
+    path = library_path("loop", loop_native.SOURCES, loop_native.HEADERS)
+    path.parent.mkdir()
+    path.write_bytes(b"\x7fELF" + bytes(60))                     # what a cut-off copy leaves
+    assert loop_native.library().kf_update is not None
+    assert path.stat().st_size > 1000                            # the library, built anew
+    monkeypatch.setenv("PATH", str(tmp_path))                    # no cc, no gcc
+    monkeypatch.delenv("CC", raising=False)
+    code = cli.main(["run", "paper", "--solver", "auto", "--controller", "parametrized", "--fmu", str(fmu_path),
+                     "--out", str(tmp_path / "o"), "--no-figures", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and 'solver = "native" needs a C compiler' in err and len(err.strip().splitlines()) == 1
