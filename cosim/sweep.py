@@ -8,12 +8,15 @@ tried again by a rerun), and a point that hangs past its timeout is cut by killi
 from __future__ import annotations
 
 import json
+import math
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
 import time
+import uuid
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -29,7 +32,8 @@ from cosim.sweepworker import one_thread_env
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
 STARTUP_LIMIT = 300.0  # s for a worker process to import its modules and report ready
 PREFETCH = 2  # tasks queued at each pool worker: the running one and the next
-POLL = 0.02  # s between looks for finished Dask points (and hung ones)
+RESEND = 2  # times the points of a Dask task that failed before flying any are sent again
+BATCH = 8  # points per Dask task at most (a worker that dies mid-batch: Dask may fly its finished points again; their rows are dropped)
 
 
 def hard_limit(timeout: float) -> float:
@@ -45,6 +49,7 @@ class SweepStats:
     counts: dict = field(default_factory=dict)
     startup_s: float = 0.0      # until every worker was ready
     run_s: float = 0.0          # from then to the last row written
+    run_cpu_s: float = 0.0      # CPU time of this (the coordinating) process over run_s, all its threads
     interrupted: bool = False
     where: list = field(default_factory=list)   # Dask: the scheduler's and the workers' addresses
 
@@ -136,7 +141,7 @@ class LocalPool:
         """Keep PREFETCH tasks queued at each worker (so it never waits for the parent between
         points); the worker reports when it starts one, so the parent always knows which point
         is running where, for the timeout and for a crash."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pending = deque(tasks)
         self.slots = [self._start() for _ in range(min(self.n, max(1, len(tasks))))]
         ready_at = None
@@ -161,7 +166,7 @@ class LocalPool:
                         if kind == "ready":
                             s["ready"] = True
                             if ready_at is None and all(x["ready"] for x in self.slots):
-                                ready_at = time.perf_counter()
+                                ready_at, c0 = time.perf_counter(), time.process_time()
                                 stats.startup_s = ready_at - t0
                             continue
                         if kind == "start":
@@ -202,6 +207,7 @@ class LocalPool:
                             self.slots[i] = self._start()
         finally:
             stats.run_s = time.perf_counter() - (ready_at or t0)   # to the last row, not the workers' exit
+            stats.run_cpu_s = time.process_time() - c0
             for s in self.slots:
                 self._stop(s, kill=bool(s["sent"]))
             self.slots = []
@@ -213,41 +219,41 @@ class LocalPool:
 QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s",
                  "distributed.worker.memory.monitor-interval": "1s",
                  "distributed.admin.system-monitor.interval": "2s"}
+# The LocalCluster's scheduler fails a task at once when its worker dies (as the local pool
+# records the point as crashed), rather than flying the same batch on up to three more workers:
+# the runner sends the batch's unflown points again itself.
+LOCAL_SCHEDULER = {"distributed.scheduler.allowed-failures": 0}
+
+
+def batches(tasks: list[dict], workers: int, size: int | None = None) -> list[list[dict]]:
+    """Consecutive points cut into Dask tasks of `size` points, or by default of falling size
+    (guided self-scheduling: half of what is left per worker, at most BATCH): long tasks
+    while there is plenty of work, single points at the end so the workers finish together."""
+    out, i = [], 0
+    while i < len(tasks):
+        n = size or max(1, min(BATCH, math.ceil((len(tasks) - i) / (2 * workers))))
+        out.append(tasks[i:i + n])
+        i += n
+    return out
 
 
 class DaskRunner:
     """The same tasks on a Dask distributed cluster: 'local' starts a LocalCluster on 127.0.0.1
     (N worker processes, one thread each); an address joins an existing scheduler, whose workers
-    need quadmpc installed (the FMU is sent to them). A point's timeout is enforced inside its
-    co-simulation loop; a point hung beyond that (inside C code) is cancelled and its worker
-    restarted."""
+    need quadmpc installed (the FMU is sent to them). Points go out in small batches (one Dask
+    task each); every finished point comes back at once as an event, so rows are appended point
+    by point. A point's timeout is enforced inside its co-simulation loop; a point hung beyond
+    that (inside C code) is cut here: its batch cancelled, its worker restarted, the batch's
+    points not yet flown sent again."""
 
-    def __init__(self, address: str, workers: int):
-        self.address, self.n = address, workers
-
-    @staticmethod
-    def _cut_hung(client, by_id: dict, started: dict, on_row: Callable[[dict], None]) -> None:
-        """A point past its hard limit (its loop did not stop itself: a hang inside C code) is
-        cancelled and its worker process told to exit (its nanny, where there is one, starts a
-        new one; a ctypes call releases the GIL, so the worker still hears); recorded as a timeout."""
-        now = time.perf_counter()
-        for pid, (t0, worker) in list(started.items()):
-            fut, task = by_id[pid]
-            if fut.done():
-                started.pop(pid, None)
-            elif task["timeout"] and now - t0 > hard_limit(task["timeout"]):
-                started.pop(pid, None)
-                client.cancel([fut])
-                try:
-                    client.run(sweepworker.end_soon, workers=[worker])
-                except Exception:  # it went already
-                    pass
-                on_row(_lost_row(task, "timeout", f"timeout: no result {now - t0:.0f} s after the start "
-                                                  f"(limit {task['timeout']:g} s); its Dask worker was ended"))
+    def __init__(self, address: str, workers: int, batch: int | None = None):
+        if batch is not None and batch < 1:
+            raise ValueError(f"batch = {batch}: need at least 1 point per Dask task")
+        self.address, self.n, self.batch = address, workers, batch
 
     def run(self, tasks: list[dict], on_row: Callable[[dict], None], stats: SweepStats) -> None:
         try:
-            from distributed import Client, LocalCluster, as_completed
+            from distributed import Client, LocalCluster
         except ImportError:
             raise RuntimeError("--dask needs the optional extra: pip install -e \".[dask]\"") from None
 
@@ -255,7 +261,7 @@ class DaskRunner:
         cluster = None
         import dask
 
-        with _child_env(one_thread_env()), dask.config.set(QUIET_WORKERS):
+        with _child_env(one_thread_env()), dask.config.set({**QUIET_WORKERS, **LOCAL_SCHEDULER}):
             if self.address == "local":
                 cluster = LocalCluster(n_workers=self.n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                        dashboard_address="127.0.0.1:0", env=one_thread_env())
@@ -271,36 +277,136 @@ class DaskRunner:
             stats.where = [client.scheduler.address, *client.scheduler_info()["workers"]]
             client.run(sweepworker.warm_up)   # imports before the clock starts, as the pool's workers do
             stats.startup_s = time.perf_counter() - t0
-            t1 = time.perf_counter()
-            blob = client.scatter(Path(tasks[0]["fmu"]).read_bytes(), broadcast=True)  # once per worker
-            started: dict = {}   # point id -> (time it started, worker address), from the workers' events
-            client.subscribe_topic(sweepworker.START_TOPIC,
-                                   lambda ev: started.setdefault(ev[1]["id"], (time.perf_counter(), ev[1]["worker"])))
-            futs = {client.submit(sweepworker.dask_point, t, blob, key=f"quadmpc-point-{t['id']}", pure=False): t
-                    for t in tasks}
-            by_id = {t["id"]: (f, t) for f, t in futs.items()}
-            ac = as_completed(futs)
-            try:
-                while not ac.is_empty():
-                    batch = ac.next_batch(block=False)
-                    for fut in batch:
-                        task = futs[fut]
-                        if fut.cancelled():
-                            continue   # cut for its timeout: recorded below
-                        try:
-                            on_row(fut.result())
-                        except Exception as exc:  # KilledWorker and the like: the point is lost, not the sweep
-                            on_row(_lost_row(task, "crashed", f"dask: {type(exc).__name__}: {exc}"))
-                    self._cut_hung(client, by_id, started, on_row)
-                    if not batch:
-                        time.sleep(POLL)
-            finally:
-                client.cancel(list(futs))
+            t1, c1 = time.perf_counter(), time.process_time()
+            _DaskSweep(client, tasks, on_row, max(1, len(client.scheduler_info()["workers"])), self.batch).run()
             stats.run_s = time.perf_counter() - t1
+            stats.run_cpu_s = time.process_time() - c1   # the client and, for 'local', the scheduler
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
+
+
+class _DaskSweep:
+    """One run_many call's points on a connected client. Everything the workers report (a
+    batch started, a point's row, a batch finished) arrives through one queue, which the
+    caller's thread waits on until the next hard deadline: no polling, and on_row is only ever
+    called from that thread."""
+
+    def __init__(self, client, tasks: list[dict], on_row: Callable[[dict], None], workers: int, batch: int | None):
+        self.client, self.tasks, self.on_row, self.workers, self.size = client, tasks, on_row, workers, batch
+        self.events: queue.Queue = queue.Queue()
+        self.recorded: set = set()       # point ids with a row in the table (a rerun batch's repeats are dropped)
+        self.running: dict = {}          # point id -> (time it started, worker address)
+        self.batch_of: dict = {}         # point id -> key of the Dask task that holds it
+        self.live: dict = {}             # task key -> (future, its points)
+        self.by_id = {t["id"]: t for t in tasks}
+        self.tries: dict = {}            # point id -> times its batch failed before the point started
+        self.blob = None
+
+    def submit(self, batches: list[list[dict]]) -> None:
+        """Send batches as Dask tasks in one message to the scheduler (one graph update)."""
+        keys = [f"quadmpc-points-{b[0]['id']}-{uuid.uuid4().hex[:8]}" for b in batches]
+        futs = self.client.map(sweepworker.dask_batch, batches, fmu_blob=self.blob, key=keys, pure=False)
+        for fut, batch in zip(futs, batches):
+            self.live[fut.key] = (fut, batch)
+            for t in batch:
+                self.batch_of[t["id"]] = fut.key
+            fut.add_done_callback(lambda f: self.events.put(("done", f.key)))
+
+    def record(self, row: dict) -> None:
+        if row["id"] in self.recorded:
+            return
+        self.recorded.add(row["id"])
+        self.running.pop(row["id"], None)
+        self.on_row(row)
+
+    def run(self) -> None:
+        client = self.client
+        self.blob = client.scatter(Path(self.tasks[0]["fmu"]).read_bytes(), broadcast=True)  # once per worker
+        client.subscribe_topic(sweepworker.START_TOPIC, lambda ev: self.events.put(("start", ev[1])))
+        client.subscribe_topic(sweepworker.ROW_TOPIC, lambda ev: self.events.put(("row", ev[1])))
+        try:
+            self.submit(batches(self.tasks, self.workers, self.size))
+            while len(self.recorded) < len(self.tasks):
+                try:
+                    kind, msg = self.events.get(timeout=self.wait_s())
+                except queue.Empty:
+                    kind, msg = None, None
+                now = time.perf_counter()
+                if kind == "start" and msg["id"] not in self.recorded:
+                    self.running[msg["id"]] = (now, msg["worker"])
+                elif kind == "row":
+                    self.record(msg["row"])
+                    if msg["next"] and msg["next"] not in self.recorded:
+                        self.running[msg["next"]] = (now, msg["worker"])
+                elif kind == "done":
+                    self.finished(msg)
+                self.cut_hung()
+        finally:
+            client.unsubscribe_topic(sweepworker.START_TOPIC)
+            client.unsubscribe_topic(sweepworker.ROW_TOPIC)
+            client.cancel([f for f, _ in self.live.values()])
+
+    def wait_s(self) -> float:
+        """Until the first running point passes its hard limit (at most a second)."""
+        now, by_id = time.perf_counter(), self.by_id
+        ends = [t0 + hard_limit(by_id[pid]["timeout"]) - now for pid, (t0, _) in self.running.items()
+                if by_id[pid]["timeout"]]
+        return min([1.0, *ends]) if ends else 1.0
+
+    def finished(self, key: str) -> None:
+        """A batch is over: its rows came as events (fetched now if any did not); a batch that
+        failed (its worker died, KilledWorker) costs the point it was flying, and the points it
+        never started are sent again (at most RESEND times for a batch that flew none: then they
+        carry its error)."""
+        fut, batch = self.live.pop(key, (None, None))
+        if fut is None or fut.cancelled():
+            return   # cut for a hung point: recorded there
+        if fut.status == "finished":
+            if any(t["id"] not in self.recorded for t in batch):
+                for row in fut.result():
+                    self.record(row)
+            return
+        exc = fut.exception()
+        why = f"dask: {type(exc).__name__}: {exc}"
+        started = [t for t in batch if t["id"] in self.running]
+        for t in started:
+            self.record(_lost_row(t, "crashed", why))
+        rest = [t for t in batch if t["id"] not in self.recorded]
+        if not started:   # queued on a worker that died, or failing before its first point: a few more tries
+            for t in rest:
+                self.tries[t["id"]] = self.tries.get(t["id"], 0) + 1
+                if self.tries[t["id"]] > RESEND:
+                    self.record(_lost_row(t, "crashed", why))
+            rest = [t for t in rest if t["id"] not in self.recorded]
+        if rest:
+            self.submit([rest])
+
+    def cut_hung(self) -> None:
+        """A point past its hard limit (its loop did not stop itself: a hang inside C code):
+        its batch is cancelled and its worker process told to exit (its nanny, where there is
+        one, starts a new one; a ctypes call releases the GIL, so the worker still hears); the
+        point is recorded as a timeout and the batch's points not yet flown are sent again."""
+        now, by_id = time.perf_counter(), self.by_id
+        for pid, (t0, worker) in list(self.running.items()):
+            task = by_id[pid]
+            if not task["timeout"] or now - t0 <= hard_limit(task["timeout"]):
+                continue
+            fut, batch = self.live.pop(self.batch_of[pid], (None, []))
+            if fut is not None:
+                self.client.cancel([fut])
+            try:
+                self.client.run(sweepworker.end_soon, workers=[worker])
+            except Exception:  # it went already
+                pass
+            self.record(_lost_row(task, "timeout", f"timeout: no result {now - t0:.0f} s after the start "
+                                                   f"(limit {task['timeout']:g} s); its Dask worker was ended"))
+            rest = [t for t in batch if t["id"] not in self.recorded]
+            for t in rest:
+                self.running.pop(t["id"], None)
+            if rest:
+                self.submit([rest])
 
 
 class Progress:
@@ -336,12 +442,14 @@ def _terminate_as_interrupt(signum, frame):
 
 def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axis_keys: list[str],
              workers: int = 1, dask: str | None = None, timeout: float | None = None, keep_runs: bool = False,
-             progress: Callable[[dict], None] | None = None, retry: tuple[str, ...] = ()) -> SweepStats:
+             progress: Callable[[dict], None] | None = None, retry: tuple[str, ...] = (),
+             dask_batch: int | None = None) -> SweepStats:
     """Fly every point not yet in OUT/sweep.csv and append its row there as it finishes.
     The FMU is built or located once by the caller: workers receive its path. Ctrl-C or
     SIGTERM stops the workers and returns with stats.interrupted set; the table keeps every
     finished point and a rerun of the same call resumes; `retry` names statuses to fly again
-    (their new rows follow the old ones; readers keep the last row of each id)."""
+    (their new rows follow the old ones; readers keep the last row of each id); `dask_batch`
+    fixes the points per Dask task (default: falling sizes, see `batches`)."""
     out = Path(out)
     points = list(points)
     table = out / "sweep.csv"
@@ -352,7 +460,7 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
         return stats
     keep_dir = out / "runs" if keep_runs else None
     tasks = [_task(p, Path(fmu_path).resolve(), timeout, keep_dir) for p in todo]
-    runner = DaskRunner(dask, workers) if dask else LocalPool(workers)
+    runner = DaskRunner(dask, workers, dask_batch) if dask else LocalPool(workers)
     # SIGTERM as Ctrl-C, unless the caller (a CLI signal guard) already handles it
     default = _main_thread() and signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None)
     old_term = signal.signal(signal.SIGTERM, _terminate_as_interrupt) if default else None

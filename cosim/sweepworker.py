@@ -226,17 +226,32 @@ def end_soon() -> None:
     threading.Timer(0.2, os._exit, (1,)).start()
 
 
-START_TOPIC = "quadmpc-sweep-start"   # Dask event: a point started on a worker (for its hard timeout)
+START_TOPIC = "quadmpc-sweep-start"   # Dask event: a batch's first point started on a worker (its hard timeout)
+ROW_TOPIC = "quadmpc-sweep-row"       # Dask event: a point's row, and which point of its batch starts next
 
 
-def dask_point(task: dict, fmu_blob: bytes) -> dict:
-    """The same point as a Dask task (the worker process keeps the module state between tasks);
-    the FMU travels with the tasks, so a remote worker needs no shared file system."""
+def _plain(row: dict) -> dict:
+    """The row with numpy scalars as Python numbers (Dask events travel as msgpack)."""
+    return {k: v.item() if hasattr(v, "item") else v for k, v in row.items()}
+
+
+def dask_batch(tasks: list[dict], fmu_blob: bytes) -> list[dict]:
+    """A few consecutive points as one Dask task (fewer scheduler round trips than a task per
+    point); each row is sent to the client as an event the moment its point is done, so the
+    table grows point by point and a worker that dies loses only the point it was flying. The
+    worker process keeps its plant and controllers between tasks; the FMU travels with the
+    tasks, so a remote worker needs no shared file system."""
     from distributed import get_worker
 
     worker = get_worker()
-    worker.log_event(START_TOPIC, {"id": task["id"], "worker": worker.address})
-    return run_point({**task, "fmu": local_fmu(fmu_blob)})
+    fmu = local_fmu(fmu_blob)
+    worker.log_event(START_TOPIC, {"id": tasks[0]["id"], "worker": worker.address})
+    rows = []
+    for i, task in enumerate(tasks):
+        rows.append(_plain(run_point({**task, "fmu": fmu})))
+        nxt = tasks[i + 1]["id"] if i + 1 < len(tasks) else None
+        worker.log_event(ROW_TOPIC, {"row": rows[-1], "next": nxt, "worker": worker.address})
+    return rows
 
 
 if __name__ == "__main__":  # started by cosim.sweep.LocalPool with the socket's descriptor
