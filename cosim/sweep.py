@@ -32,7 +32,7 @@ from cosim.sweepworker import one_thread_env
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
 STARTUP_LIMIT = 300.0  # s for a worker process to import its modules and report ready
 PREFETCH = 2  # tasks queued at each pool worker: the running one and the next
-RESEND = 2  # times the points of a Dask task that failed before flying any are sent again
+RESEND = 2  # more tries of the first point of a Dask task that failed before flying any
 BATCH = 8  # points per Dask task at most (a worker that dies mid-batch: Dask may fly its finished points again; their rows are dropped)
 
 
@@ -301,7 +301,7 @@ class _DaskSweep:
         self.batch_of: dict = {}         # point id -> key of the Dask task that holds it
         self.live: dict = {}             # task key -> (future, its points)
         self.by_id = {t["id"]: t for t in tasks}
-        self.tries: dict = {}            # point id -> times its batch failed before the point started
+        self.tries: dict = {}            # point id -> times its batch failed before flying any point
         self.blob = None
 
     def submit(self, batches: list[list[dict]]) -> None:
@@ -323,7 +323,9 @@ class _DaskSweep:
 
     def run(self) -> None:
         client = self.client
-        self.blob = client.scatter(Path(self.tasks[0]["fmu"]).read_bytes(), broadcast=True)  # once per worker
+        # the FMU's bytes go with every task (tens of kB), not scattered once: scattered data dies
+        # with the workers that hold it, and a restarted worker must still get the plant
+        self.blob = Path(self.tasks[0]["fmu"]).read_bytes()
         client.subscribe_topic(sweepworker.START_TOPIC, lambda ev: self.events.put(("start", ev[1])))
         client.subscribe_topic(sweepworker.ROW_TOPIC, lambda ev: self.events.put(("row", ev[1])))
         try:
@@ -358,28 +360,27 @@ class _DaskSweep:
     def finished(self, key: str) -> None:
         """A batch is over: its rows came as events (fetched now if any did not); a batch that
         failed (its worker died, KilledWorker) costs the point it was flying, and the points it
-        never started are sent again (at most RESEND times for a batch that flew none: then they
-        carry its error)."""
+        never started are sent again (a batch that flew none: its first point is tried RESEND more
+        times, then recorded with the batch's error)."""
         fut, batch = self.live.pop(key, (None, None))
-        if fut is None or fut.cancelled():
+        if fut is None:
             return   # cut for a hung point: recorded there
         if fut.status == "finished":
             if any(t["id"] not in self.recorded for t in batch):
                 for row in fut.result():
                     self.record(row)
             return
-        exc = fut.exception()
-        why = f"dask: {type(exc).__name__}: {exc}"
+        why = "dask: the cluster cancelled the task" if fut.cancelled() else \
+            f"dask: {type(fut.exception()).__name__}: {fut.exception()}"
         started = [t for t in batch if t["id"] in self.running]
         for t in started:
             self.record(_lost_row(t, "crashed", why))
         rest = [t for t in batch if t["id"] not in self.recorded]
-        if not started:   # queued on a worker that died, or failing before its first point: a few more tries
-            for t in rest:
-                self.tries[t["id"]] = self.tries.get(t["id"], 0) + 1
-                if self.tries[t["id"]] > RESEND:
-                    self.record(_lost_row(t, "crashed", why))
-            rest = [t for t in rest if t["id"] not in self.recorded]
+        if rest and not started:   # queued on a worker that died, or failing before its first point
+            first = rest[0]["id"]
+            self.tries[first] = self.tries.get(first, 0) + 1
+            if self.tries[first] > RESEND:
+                self.record(_lost_row(rest.pop(0), "crashed", why))
         if rest:
             self.submit([rest])
 

@@ -7,7 +7,7 @@ a pool of threads).
 
 Test-only hooks, read by the worker only and never set in normal use:
 QUADMPC_SWEEP_TEST_HANG=<point id> makes that point sleep for an hour (a hang the timeout
-must cut); QUADMPC_SWEEP_TEST_KILL=<point id> makes the worker SIGKILL itself on that point."""
+must cut); QUADMPC_SWEEP_TEST_KILL=<point id> makes the worker SIGKILL itself 0.2 s into that point."""
 from __future__ import annotations
 
 import json
@@ -88,6 +88,7 @@ def controller_key(data: dict, kind: str, fmu_path: str) -> str:
 
 def _test_hooks(point_id: str) -> None:
     if os.environ.get(KILL_ENV) == point_id:
+        time.sleep(0.2)   # mid-point: the previous point's row has left (a Dask worker ships events every few ms)
         os.kill(os.getpid(), signal.SIGKILL)
     if os.environ.get(HANG_ENV) == point_id:
         time.sleep(3600)

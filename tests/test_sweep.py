@@ -243,6 +243,40 @@ def test_dask_gives_the_pool_table_and_both_cut_a_hanging_point(fmu_path, tmp_pa
     assert len(rows) == 6 and {r["status"] for r in rows} == {"completed"}
 
 
+def test_dask_batches_stream_rows_and_lose_only_the_hung_and_the_killed_point(fmu_path, tmp_path, monkeypatch):
+    """Two Dask tasks of three points: in one the second point hangs, in the other the second
+    kills its worker. The first point of each comes back although its task never finishes (rows
+    stream as points end), the hung one is cut by its timeout, the killed one is recorded as
+    crashed, the third of each is sent again and flown; every point is in the table once."""
+    axes = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.49, 0.52]")
+    sw = load_sweep(sweep_file(tmp_path, axes))
+    hung, victim = sw.points[1].id, sw.points[4].id
+    monkeypatch.setenv(sweepworker.HANG_ENV, hung)
+    monkeypatch.setenv(sweepworker.KILL_ENV, victim)
+    order = []
+    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=2, dask="local", timeout=2.0,
+                  dask_batch=3, progress=lambda row: order.append((row["id"], row["status"])))
+    assert st.counts == {"completed": 4, "timeout": 1, "crashed": 1}
+    rows = raw_rows(tmp_path / "o" / "sweep.csv")
+    assert sorted(r["id"] for r in rows) == sorted(p.id for p in sw.points)     # each point exactly once
+    status = {r["id"]: r for r in rows}
+    assert status[hung]["status"] == "timeout" and "Dask worker was ended" in status[hung]["stop_reason"]
+    assert status[victim]["status"] == "crashed" and "KilledWorker" in status[victim]["stop_reason"]
+    ids = [i for i, _ in order]
+    assert ids.index(sw.points[0].id) < ids.index(hung)          # streamed before its task was cut
+    assert {status[p.id]["status"] for p in sw.points if p.id not in (hung, victim)} == {"completed"}
+
+
+def test_dask_batches_fall_to_single_points():
+    from cosim.sweep import BATCH, batches
+
+    tasks = list(range(240))
+    sizes = [len(b) for b in batches(tasks, 2)]
+    assert [x for b in batches(tasks, 2) for x in b] == tasks       # consecutive, none lost or repeated
+    assert max(sizes) == BATCH and sizes == sorted(sizes, reverse=True) and sizes[-2:] == [1, 1]
+    assert [len(b) for b in batches(tasks[:7], 2, size=3)] == [3, 3, 1]
+
+
 def test_killed_worker_loses_only_its_point_and_a_rerun_completes(fmu_path, tmp_path, monkeypatch):
     axes = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.49, 0.52]")
     sw = load_sweep(sweep_file(tmp_path, axes))
