@@ -378,6 +378,9 @@ def plant_cost(fmu_path: Path, steps: int = 3000) -> dict:
     return out
 
 
+SWEEP_POINTS = 240   # points of the bench's sweep (see sweep_throughput)
+
+
 def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], None] = print,
                      points: int | None = None, with_dask: bool = True) -> dict:
     """Points per minute of `quadmpc sweep` on the paper scenario (parametrized MPC, plant mass
@@ -389,15 +392,20 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
     from cosim.sweepfile import parse_sweep
     from cosim.sweeptable import as_float, read_rows
 
-    k = points or (8 if quick else 24)
+    # 240 points: a sweep of hundreds of points is what users run, and there the fixed costs
+    # (worker start, each worker's first controller build and FMU load, the cluster's first
+    # dispatch) weigh per point as little as they do for them; 24 points made the ratio a
+    # start-up race. About 10 s with 1 worker, 5 s with 2 (quiet host), x 3 repeats x 3 cases.
+    k = points or (8 if quick else SWEEP_POINTS)
     sw = parse_sweep({"sweep": {"name": "throughput", "scenario": "paper", "controller": "parametrized"},
                       "axis": [{"key": "plant.m", "start": 0.47, "stop": 0.50, "num": k}]})
     configs = [("local pool, 1 worker", 1, None), ("local pool, 2 workers", 2, None),
                ("Dask LocalCluster, 2 workers", 2, "local")][: 3 if with_dask else 2]
     best: dict = {}
+    every: dict = {c[0]: [] for c in configs}   # points/min of each repeat, in order
     one = None
     for rep in range(1 if quick else 3):   # interleaved, best of the repeats: load on a shared host only slows
-        for label, n, dask in configs:
+        for label, n, dask in (configs if rep % 2 == 0 else configs[::-1]):   # each order once: drift cancels
             log(f"sweep throughput: {k} points, {label} ({rep + 1}) ...")
             with tempfile.TemporaryDirectory() as tmp:
                 try:
@@ -412,7 +420,11 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
             row = {"case": label, "workers": n, "points": k, "completed": st.counts.get("completed", 0),
                    "startup_s": st.startup_s, "run_s": st.run_s, "points_per_minute": 60.0 * k / st.run_s,
                    "loop_mean_s": float(loop.mean()), "cpu_per_point_median_s": float(np.median(cpu)),
-                   "repeats": rep + 1}
+                   # what it costs beyond the points: the coordinating process (client, and for a
+                   # LocalCluster the scheduler), and the workers' time between points
+                   "coordinator_cpu_per_point_s": st.run_cpu_s / k,
+                   "workers_busy": float(point.sum() / (n * st.run_s)), "repeats": rep + 1}
+            every[label].append(row["points_per_minute"])
             if label in best and best[label].get("points_per_minute", 0) >= row["points_per_minute"]:
                 best[label]["repeats"] = rep + 1
                 continue
@@ -429,6 +441,10 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
                 one["overhead_fraction"] = one["overhead_per_point_s"] / one["loop_mean_s"]
                 one["all_in_fraction"] = one["all_in_per_point_s"] / one["loop_mean_s"]
     rows = [best[c[0]] for c in configs if c[0] in best]
+    for r in rows:
+        r["points_per_minute_each"] = every[r["case"]]
+    # the same ratio within each repeat (runs next to each other): its spread shows the host's load
+    paired = [d / p for d, p in zip(every.get("Dask LocalCluster, 2 workers", []), every["local pool, 2 workers"])]
     ppm = {r["case"]: r.get("points_per_minute") for r in rows}
     cpu = {r["case"]: r.get("cpu_per_point_median_s") for r in rows}
     p1, p2, d2 = (ppm.get(c) for c in ("local pool, 1 worker", "local pool, 2 workers", "Dask LocalCluster, 2 workers"))
@@ -437,6 +453,7 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
             "overhead": one, "ratios": {
                 "2 workers / 1 worker": p2 / p1 if p1 and p2 else None,
                 "Dask 2 workers / local pool 2 workers": d2 / p2 if d2 and p2 else None,
+                "Dask / local pool within each repeat": paired or None,
                 # what the CPU cost per point allows where each worker has a free core
                 "2 workers / 1 worker from CPU per point": 2 * c1 / c2 if c1 and c2 else None,
                 "Dask / local pool from CPU per point": c2 / cd if c2 and cd else None}}
@@ -453,11 +470,13 @@ def sweep_lines(report: dict) -> list[str]:
         if "points_per_minute" not in r:
             lines.append(f"  {r['case']:<30} not run: {r['note']}")
             continue
-        lines.append(f"  {r['case']:<30} {r['points_per_minute']:8.0f} points/min  (start-up {r['startup_s']:.2f} s, "
-                     f"{r['run_s']:.2f} s for the points, loop {r['loop_mean_s'] * 1e3:.0f} ms each, CPU "
-                     f"{r['cpu_per_point_median_s'] * 1e3:.0f} ms per point)")
+        lines.append(f"  {r['case']:<30} {r['points_per_minute']:8.0f} points/min  CPU {r['cpu_per_point_median_s'] * 1e3:.0f} "
+                     f"ms per point  (start-up {r['startup_s']:.2f} s, {r['run_s']:.2f} s for the points, loop "
+                     f"{r['loop_mean_s'] * 1e3:.0f} ms each; coordinator CPU {r['coordinator_cpu_per_point_s'] * 1e3:.1f} "
+                     f"ms per point, workers busy {100 * min(1.0, r['workers_busy']):.0f} %)")
     for k, v in sw["ratios"].items():
-        lines.append(f"  ratio {k}: {_fmt(v, '')}")
+        shown = ", ".join(f"{x:.3g}" for x in v) if isinstance(v, list) else _fmt(v, '')
+        lines.append(f"  ratio {k}: {shown}")
     lines.append("  (wall-clock loop time above its CPU time: the workers waited for a core, i.e. the host was busy)")
     o = sw.get("overhead")
     if o:
