@@ -419,6 +419,7 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
             cpu = np.array([as_float(r["point_cpu"]) for r in table])
             row = {"case": label, "workers": n, "points": k, "completed": st.counts.get("completed", 0),
                    "startup_s": st.startup_s, "run_s": st.run_s, "points_per_minute": 60.0 * k / st.run_s,
+                   "points_per_minute_with_startup": 60.0 * k / (st.startup_s + st.run_s),
                    "loop_mean_s": float(loop.mean()), "cpu_per_point_median_s": float(np.median(cpu)),
                    # what it costs beyond the points: the coordinating process (client, and for a
                    # LocalCluster the scheduler), and the workers' time between points
@@ -447,6 +448,7 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
     paired = [d / p for d, p in zip(every.get("Dask LocalCluster, 2 workers", []), every["local pool, 2 workers"])]
     ppm = {r["case"]: r.get("points_per_minute") for r in rows}
     cpu = {r["case"]: r.get("cpu_per_point_median_s") for r in rows}
+    allin = {r["case"]: r.get("points_per_minute_with_startup") for r in rows}
     p1, p2, d2 = (ppm.get(c) for c in ("local pool, 1 worker", "local pool, 2 workers", "Dask LocalCluster, 2 workers"))
     c1, c2, cd = (cpu.get(c) for c in ("local pool, 1 worker", "local pool, 2 workers", "Dask LocalCluster, 2 workers"))
     return {"points": k, "scenario": "paper (60 s), parametrized MPC, plant.m from 0.47 to 0.50 kg", "rows": rows,
@@ -454,6 +456,9 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
                 "2 workers / 1 worker": p2 / p1 if p1 and p2 else None,
                 "Dask 2 workers / local pool 2 workers": d2 / p2 if d2 and p2 else None,
                 "Dask / local pool within each repeat": paired or None,
+                "Dask / local pool with the start-up (workers, cluster) counted":
+                    allin.get("Dask LocalCluster, 2 workers") / allin["local pool, 2 workers"]
+                    if allin.get("Dask LocalCluster, 2 workers") and allin.get("local pool, 2 workers") else None,
                 # what the CPU cost per point allows where each worker has a free core
                 "2 workers / 1 worker from CPU per point": 2 * c1 / c2 if c1 and c2 else None,
                 "Dask / local pool from CPU per point": c2 / cd if c2 and cd else None}}
