@@ -323,9 +323,11 @@ class _DaskSweep:
 
     def run(self) -> None:
         client = self.client
-        # the FMU's bytes go with every task (tens of kB), not scattered once: scattered data dies
-        # with the workers that hold it, and a restarted worker must still get the plant
-        self.blob = Path(self.tasks[0]["fmu"]).read_bytes()
+        # the FMU's bytes as a task's result rather than scattered data: the scheduler computes
+        # it again if every worker that held it died (scattered data would be lost, and with it
+        # every batch waiting for it), and the graph holds one copy, not one per batch
+        data = Path(self.tasks[0]["fmu"]).read_bytes()
+        self.blob = client.submit(sweepworker.fmu_bytes, data, key=f"quadmpc-fmu-{uuid.uuid4().hex[:8]}")
         client.subscribe_topic(sweepworker.START_TOPIC, lambda ev: self.events.put(("start", ev[1])))
         client.subscribe_topic(sweepworker.ROW_TOPIC, lambda ev: self.events.put(("row", ev[1])))
         try:
@@ -348,7 +350,7 @@ class _DaskSweep:
         finally:
             client.unsubscribe_topic(sweepworker.START_TOPIC)
             client.unsubscribe_topic(sweepworker.ROW_TOPIC)
-            client.cancel([f for f, _ in self.live.values()])
+            client.cancel([f for f, _ in self.live.values()] + ([self.blob] if self.blob is not None else []))
 
     def wait_s(self) -> float:
         """Until the first running point passes its hard limit (at most a second)."""

@@ -236,6 +236,11 @@ def _plain(row: dict) -> dict:
     return {k: v.item() if hasattr(v, "item") else v for k, v in row.items()}
 
 
+def fmu_bytes(blob: bytes) -> bytes:
+    """The FMU's bytes as a Dask task's result (recomputed from the graph if its holders die)."""
+    return blob
+
+
 def dask_batch(tasks: list[dict], fmu_blob: bytes) -> list[dict]:
     """A few consecutive points as one Dask task (fewer scheduler round trips than a task per
     point); each row is sent to the client as an event the moment its point is done, so the
