@@ -307,7 +307,7 @@ class _DaskSweep:
     def submit(self, batches: list[list[dict]]) -> None:
         """Send batches as Dask tasks in one message to the scheduler (one graph update)."""
         keys = [f"quadmpc-points-{b[0]['id']}-{uuid.uuid4().hex[:8]}" for b in batches]
-        futs = self.client.map(sweepworker.dask_batch, batches, fmu_blob=self.blob, key=keys, pure=False)
+        futs = self.client.map(sweepworker.dask_batch, batches, keys, fmu_blob=self.blob, key=keys, pure=False)
         for fut, batch in zip(futs, batches):
             self.live[fut.key] = (fut, batch)
             for t in batch:
@@ -338,11 +338,13 @@ class _DaskSweep:
                 except queue.Empty:
                     kind, msg = None, None
                 now = time.perf_counter()
-                if kind == "start" and msg["id"] not in self.recorded:
+                # a start counts only from the task that now holds the point (not a late event
+                # from a batch that failed and was sent again); a row is a row from any task
+                if kind == "start" and msg["key"] in self.live and msg["id"] not in self.recorded:
                     self.running[msg["id"]] = (now, msg["worker"])
                 elif kind == "row":
                     self.record(msg["row"])
-                    if msg["next"] and msg["next"] not in self.recorded:
+                    if msg["next"] and msg["key"] in self.live and msg["next"] not in self.recorded:
                         self.running[msg["next"]] = (now, msg["worker"])
                 elif kind == "done":
                     self.finished(msg)

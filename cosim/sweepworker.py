@@ -241,22 +241,23 @@ def fmu_bytes(blob: bytes) -> bytes:
     return blob
 
 
-def dask_batch(tasks: list[dict], fmu_blob: bytes) -> list[dict]:
+def dask_batch(tasks: list[dict], key: str, fmu_blob: bytes) -> list[dict]:
     """A few consecutive points as one Dask task (fewer scheduler round trips than a task per
     point); each row is sent to the client as an event the moment its point is done, so the
     table grows point by point and a worker that dies loses only the point it was flying. The
     worker process keeps its plant and controllers between tasks; the FMU travels with the
-    tasks, so a remote worker needs no shared file system."""
+    tasks, so a remote worker needs no shared file system. `key` (the task's own) tags the
+    events, so the client can tell a rerun's from the current task's."""
     from distributed import get_worker
 
     worker = get_worker()
     fmu = local_fmu(fmu_blob)
-    worker.log_event(START_TOPIC, {"id": tasks[0]["id"], "worker": worker.address})
+    worker.log_event(START_TOPIC, {"id": tasks[0]["id"], "worker": worker.address, "key": key})
     rows = []
     for i, task in enumerate(tasks):
         rows.append(_plain(run_point({**task, "fmu": fmu})))
         nxt = tasks[i + 1]["id"] if i + 1 < len(tasks) else None
-        worker.log_event(ROW_TOPIC, {"row": rows[-1], "next": nxt, "worker": worker.address})
+        worker.log_event(ROW_TOPIC, {"row": rows[-1], "next": nxt, "worker": worker.address, "key": key})
     return rows
 
 
