@@ -435,6 +435,7 @@ def sweep_throughput(fmu_path: Path, quick: bool = False, log: Callable[[str], N
                    # what it costs beyond the points: the coordinating process (client, and for a
                    # LocalCluster the scheduler), and the workers' time between points
                    "coordinator_cpu_per_point_s": st.run_cpu_s / k,
+                   "in_worker_beyond_loop_median_s": float(np.median(point - loop)),   # parse, reset, cache, summary
                    "workers_busy": float(point.sum() / (n * st.run_s)), "repeats": rep + 1}
             every[label].append(row["points_per_minute"])
             if label in best and best[label].get("points_per_minute", 0) >= row["points_per_minute"]:
@@ -488,8 +489,9 @@ def sweep_lines(report: dict) -> list[str]:
             continue
         lines.append(f"  {r['case']:<30} {r['points_per_minute']:8.0f} points/min  CPU {r['cpu_per_point_median_s'] * 1e3:.0f} "
                      f"ms per point  (start-up {r['startup_s']:.2f} s, {r['run_s']:.2f} s for the points, loop "
-                     f"{r['loop_mean_s'] * 1e3:.0f} ms each; coordinator CPU {r['coordinator_cpu_per_point_s'] * 1e3:.1f} "
-                     f"ms per point, workers busy {100 * min(1.0, r['workers_busy']):.0f} %)")
+                     f"{r['loop_mean_s'] * 1e3:.0f} ms each + {r['in_worker_beyond_loop_median_s'] * 1e3:.1f} ms around it in "
+                     f"the worker; coordinator CPU {r['coordinator_cpu_per_point_s'] * 1e3:.1f} ms per point, workers busy "
+                     f"{100 * min(1.0, r['workers_busy']):.0f} %)")
     for k, v in sw["ratios"].items():
         shown = ", ".join(f"{x:.3g}" for x in v) if isinstance(v, list) else _fmt(v, '')
         lines.append(f"  ratio {k}: {shown}")

@@ -276,9 +276,11 @@ class DaskRunner:
                 client.wait_for_workers(self.n)
             stats.where = [client.scheduler.address, *client.scheduler_info()["workers"]]
             client.run(sweepworker.warm_up)   # imports before the clock starts, as the pool's workers do
+            sweep = _DaskSweep(client, tasks, on_row, max(1, len(client.scheduler_info()["workers"])), self.batch)
+            sweep.place_fmu()
             stats.startup_s = time.perf_counter() - t0
             t1, c1 = time.perf_counter(), time.process_time()
-            _DaskSweep(client, tasks, on_row, max(1, len(client.scheduler_info()["workers"])), self.batch).run()
+            sweep.run()
             stats.run_s = time.perf_counter() - t1
             stats.run_cpu_s = time.process_time() - c1   # the client and, for 'local', the scheduler
         finally:
@@ -321,13 +323,19 @@ class _DaskSweep:
         self.running.pop(row["id"], None)
         self.on_row(row)
 
+    def place_fmu(self) -> None:
+        """The FMU's bytes on every worker before the points go out (start-up, as the pool's
+        workers find the file). A task's result rather than scattered data: the scheduler
+        computes it again if every worker that held it died (scattered data would be lost, and
+        with it every batch waiting for it), and the graph holds one copy, not one per batch."""
+        data = Path(self.tasks[0]["fmu"]).read_bytes()
+        self.blob = self.client.submit(sweepworker.fmu_bytes, data, key=f"quadmpc-fmu-{uuid.uuid4().hex[:8]}")
+        self.client.replicate([self.blob])
+
     def run(self) -> None:
         client = self.client
-        # the FMU's bytes as a task's result rather than scattered data: the scheduler computes
-        # it again if every worker that held it died (scattered data would be lost, and with it
-        # every batch waiting for it), and the graph holds one copy, not one per batch
-        data = Path(self.tasks[0]["fmu"]).read_bytes()
-        self.blob = client.submit(sweepworker.fmu_bytes, data, key=f"quadmpc-fmu-{uuid.uuid4().hex[:8]}")
+        if self.blob is None:
+            self.place_fmu()
         client.subscribe_topic(sweepworker.START_TOPIC, lambda ev: self.events.put(("start", ev[1])))
         client.subscribe_topic(sweepworker.ROW_TOPIC, lambda ev: self.events.put(("row", ev[1])))
         try:
