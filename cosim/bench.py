@@ -42,7 +42,26 @@ def machine() -> dict:
     except OSError:
         pass
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "system": platform.system(),
-            "machine": platform.machine()}
+            "machine": platform.machine(), "blas_threads": blas_threads()}
+
+
+def blas_threads() -> int | None:
+    """Threads of the BLAS numpy loaded, asked from the library itself (OpenBLAS, as bundled with
+    numpy's wheels or system-wide); None when it is another BLAS or cannot be found."""
+    import ctypes
+    import glob
+
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__) + ".libs", "*openblas*"))
+    for path in [*libs, None]:            # None: the symbols already loaded into this process
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                     "openblas_get_num_threads64_", "openblas_get_num_threads"):
+            if hasattr(lib, name):
+                return int(getattr(lib, name)())
+    return None
 
 
 def _stats(v: np.ndarray) -> dict:
@@ -240,7 +259,7 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
     iters = ({"worst_cpu_step": worst, "worst_cpu_iterations": int(its[worst]), "iterations_mean": float(its.mean()),
               "iterations_max": int(its.max())} if own else {})
     return {"case": case or f"solver limit: {kind} MPC.step vs bare DAQP (unreduced QP)", "controller": kind,
-            "solver": "daqp", "mode": f"{repeats} x {K} replayed steps", "n_variables": mpc.n_variables,
+            "solver": mpc.config.solver, "mode": f"{repeats} x {K} replayed steps", "n_variables": mpc.n_variables,
             "rows": int(mpc.qp.A.shape[0]), "rows_unreduced": int(bare.A.shape[0]),
             **_stats(t[2]), "bare_median_s": med(t[0]), "bare_p99_s": float(np.percentile(t[0], 99)),
             "bare_max_s": float(t[0].max()), "cpu_median_s": med(t[3]), "cpu_p99_s": float(np.percentile(t[3], 99)),
@@ -262,15 +281,15 @@ def with_estimator(sc: Scenario) -> Scenario:
 
 
 def estimator_rows(fmu_path: Path, sc: Scenario, kind: str, plain: MPC, plain_run: RunResult,
-                   repeats: int = 3, plain_omega_h: float | None = None) -> list[dict]:
+                   repeats: int = 3, plain_omega_h: float | None = None, solver: str = "daqp") -> list[dict]:
     """The loop controller with the Kalman filter (estimator update + yaw frame + offset-free
     MPC, what the master times as one step): its closed loop, and its step replayed on that
     loop's measurements interleaved with a bare DAQP solve of the paper's unreduced QP (the
-    same bare problem as the solver-limit rows, so the ratios compare)."""
+    same bare problem as the solver-limit rows, so the ratios compare). `solver`: the MPC's back-end."""
     sk = with_estimator(sc)
-    res = run_scenario(fmu_path, sk, kind)
-    loop = closed_loop_row(res, f"ours: {kind} MPC + Kalman estimator ({sk.name}), daqp")
-    setup = build_controller(sk, kind, fmu_path)
+    res = run_scenario(fmu_path, sk, kind, solver=solver)
+    loop = closed_loop_row(res, f"ours: {kind} MPC + Kalman estimator ({sk.name}), {solver}")
+    setup = build_controller(sk, kind, fmu_path, solver)
     est, ctl, n = setup.estimator, setup.controller, setup.mpc.n
 
     def step(k: int) -> np.ndarray:
@@ -283,8 +302,8 @@ def estimator_rows(fmu_path: Path, sc: Scenario, kind: str, plain: MPC, plain_ru
         return ctl.step(xh[:n], res.ref[k])
 
     lim = solver_limit_row(plain, plain_run, repeats=repeats, step=step, step_run=res, omega_h=plain_omega_h,
-                           case=f"solver limit: {kind} estimator + MPC step vs bare DAQP (paper's unreduced QP)")
-    lim["n_variables"], lim["rows"] = setup.mpc.n_variables, int(setup.mpc.qp.A.shape[0])
+                           case=f"solver limit: {kind} estimator + MPC step ({solver}) vs bare DAQP (paper's unreduced QP)")
+    lim["n_variables"], lim["rows"], lim["solver"] = setup.mpc.n_variables, int(setup.mpc.qp.A.shape[0]), solver
     return [loop, lim]
 
 
@@ -297,6 +316,57 @@ def build_time_row(lin, horizon: int = 200) -> dict:
     return {"case": f"build: full MPC at N = {horizon} (QP + DAQP setup)", "controller": "full", "solver": "daqp",
             "mode": "build", "n_variables": m.n_variables, "build_wall_s": time.perf_counter() - w0,
             "build_cpu_s": time.process_time() - c0}
+
+
+def parse_timing(stderr: str) -> dict[str, float]:
+    """The `quadmpc run --timing` line as {phase: seconds}."""
+    line = next((ln for ln in stderr.splitlines() if ln.startswith("timing [s")), None)
+    if line is None:
+        raise RuntimeError(f"quadmpc run --timing printed no timing line: {stderr[-300:]!r}")
+    parts = line.split("]: ", 1)[1].split(", ")
+    return {name: float(v) for name, v in (p.rsplit(" ", 1) for p in parts)}
+
+
+def run_wall_row(fmu_path: Path, scenario: str = "paper", repeats: int = 3) -> dict:
+    """`quadmpc run SCENARIO` (both controllers, figures) as a user runs it: a fresh CLI process,
+    its wall time measured from outside, --jobs 2 (the default on 2 idle cores) and --jobs 1
+    interleaved so the ratio is measured in one go; medians over `repeats`, with --timing's
+    breakdown. The FMU and linearisation caches are those the bench has just used (warm)."""
+    import statistics
+    import subprocess
+    import sys
+    import tempfile
+
+    def once(jobs: int, out: Path) -> tuple[float, float, dict]:
+        """Wall time, CPU time of the command's processes (all of them), its --timing parts."""
+        cmd = [sys.executable, "-m", "cosim.cli", "run", scenario, "--fmu", str(fmu_path), "--out", str(out),
+               "--quiet", "--timing", "--jobs", str(jobs)]
+        c0, t0 = os.times(), time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        wall, c1 = time.perf_counter() - t0, os.times()
+        if p.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr[-300:]}")
+        cpu = c1.children_user + c1.children_system - c0.children_user - c0.children_system
+        return wall, cpu, parse_timing(p.stderr)
+
+    with tempfile.TemporaryDirectory(prefix="quadmpc-bench-run-") as tmp:  # caches warm: bench built before
+        walls: dict[int, list[float]] = {1: [], 2: []}
+        cpus: dict[int, list[float]] = {1: [], 2: []}
+        parts: dict[int, list[dict]] = {1: [], 2: []}
+        for i in range(repeats):
+            for jobs in (2, 1):
+                w, c, t = once(jobs, Path(tmp) / f"j{jobs}-{i}")
+                walls[jobs].append(w)
+                cpus[jobs].append(c)
+                parts[jobs].append(t)
+    med = {j: statistics.median(v) for j, v in walls.items()}
+    breakdown = {j: {k: statistics.median(t[k] for t in parts[j]) for k in parts[j][0]} for j in parts}
+    return {"case": f"quadmpc run {scenario} (both controllers, figures), wall from outside", "controller": "both",
+            "solver": "daqp", "mode": "wall", "n_variables": 0, "run_wall_s": med[2], "run_wall_jobs1_s": med[1],
+            "run_wall_spread": [min(walls[2]), max(walls[2])], "run_wall_jobs1_spread": [min(walls[1]), max(walls[1])],
+            "jobs2_over_jobs1": med[2] / med[1], "breakdown_jobs2": breakdown[2], "breakdown_jobs1": breakdown[1],
+            "run_cpu_s": statistics.median(cpus[2]), "run_cpu_jobs1_s": statistics.median(cpus[1]),
+            "repeats": repeats}
 
 
 def osqp_agreement(fmu_path: Path, n: int = 200, log: Callable[[str], None] = print) -> dict:
@@ -507,7 +577,7 @@ def sweep_lines(report: dict) -> list[str]:
     return lines
 
 
-def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "osqp"),
+def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "qpoases", "osqp"),
               log: Callable[[str], None] = print, scenario: Scenario | None = None, repeats: int | None = None,
               agreement: bool = False) -> dict:
     sc = scenario or load_scenario("paper")
@@ -554,7 +624,21 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         setup = build_controller(sc, kind, fmu_path)
         rows.extend(estimator_rows(fmu_path, sc, kind, setup.mpc, ref_runs[kind], repeats=repeats or (1 if quick else 3),
                                    plain_omega_h=getattr(setup.controller, "omega_h", None)))
+    if "native" in solvers:   # the project's own C solver: the same rows, side by side with the bare DAQP solve
+        for kind in ("parametrized", "full"):
+            log(f"solver limit: {kind} MPC.step with native against a bare DAQP solve ...")
+            setup = build_controller(sc, kind, fmu_path, "native")
+            omega_h = getattr(setup.controller, "omega_h", None)
+            limits[f"{kind}_native"] = solver_limit_row(
+                setup.mpc, ref_runs[kind], repeats=repeats or (1 if quick else 3), omega_h=omega_h,
+                case=f"solver limit: {kind} MPC.step (native) vs bare DAQP (unreduced QP)")
+            rows.append(limits[f"{kind}_native"])
+            log(f"estimator in the loop: {kind} MPC (native) + Kalman filter against a bare DAQP solve ...")
+            rows.extend(estimator_rows(fmu_path, sc, kind, setup.mpc, ref_runs[kind],
+                                       repeats=repeats or (1 if quick else 3), plain_omega_h=omega_h, solver="native"))
     rows.append(build_time_row(m.lin))
+    log("quadmpc run paper: wall time of the command (--jobs 2 and 1) ...")
+    rows.append(run_wall_row(fmu_path, repeats=1 if quick else 3))
     log("controller FMU in the C host ...")
     rows.append(controller_fmu_row(fmu_path, sc, ref_runs["parametrized"], repeats=2 if quick else 5))
     log("replayed QPs: CVXPY full QP ...")
@@ -582,9 +666,13 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "qpoases", "
         "parametrized_step_over_bare_daqp (median)": limits["parametrized"]["ratio_to_bare"],
         "full_step_over_bare_daqp (median)": limits["full"]["ratio_to_bare"],
     }
+    for kind in ("parametrized", "full"):
+        if f"{kind}_native" in limits:
+            ratios[f"{kind}_native_step_over_bare_daqp (median)"] = limits[f"{kind}_native"]["ratio_to_bare"]
     for r in rows:
         if "ratio_to_bare" in r and "estimator" in r["case"]:
-            ratios[f"{r['controller']}_estimator_step_over_bare_daqp (median)"] = r["ratio_to_bare"]
+            tag = "" if r["solver"] == "daqp" else f"_{r['solver']}"
+            ratios[f"{r['controller']}{tag}_estimator_step_over_bare_daqp (median)"] = r["ratio_to_bare"]
     log("plant cost per step ...")
     report = {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
               "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios,
@@ -613,6 +701,9 @@ def table(report: dict) -> str:
         if "build_wall_s" in r:
             lines.append(f"{r['case']:<70} {r['n_variables']:>5} wall {_fmt(r['build_wall_s'])}, CPU {_fmt(r['build_cpu_s'])}")
             continue
+        if "run_wall_s" in r:
+            lines += run_wall_lines(r)
+            continue
         if "median_s" not in r:
             lines.append(f"{r['case']:<70} {r['mode']}")
             continue
@@ -628,14 +719,16 @@ def table(report: dict) -> str:
                          f"median {_fmt(r['bare_median_s'])}, p99 {_fmt(r['bare_p99_s'])}, max {_fmt(r['bare_max_s'])}; "
                          f"step CPU median {_fmt(r['cpu_median_s'])}, p99 {_fmt(r['cpu_p99_s'])}, max "
                          f"{_fmt(r['cpu_max_s'])}; rows {r['rows']} of {r['rows_unreduced']}")
+            lines.append(f"{'':<4}p99 / median: wall {r['p99_s'] / r['median_s']:.2f}, CPU (thread_time) "
+                         f"{r['cpu_p99_s'] / r['cpu_median_s']:.2f}")
             if "worst_cpu_step" in r:
                 lines.append(f"{'':<4}worst step CPU {_fmt(r['cpu_max_s'])} at step {r['worst_cpu_step']} "
-                             f"({r['worst_cpu_iterations']} DAQP iterations); iterations mean "
+                             f"({r['worst_cpu_iterations']} {r['solver']} iterations); iterations mean "
                              f"{r['iterations_mean']:.1f}, max {r['iterations_max']}")
-        elif r.get("mode") == "closed loop" and r.get("solver") == "daqp":
+        elif r.get("mode") == "closed loop" and r.get("solver") in ("daqp", "native"):
             est = "estimator" in r["case"]
             lim = next((x for x in report["rows"] if "ratio_to_bare" in x and x["controller"] == r["controller"]
-                        and ("estimator" in x["case"]) == est), None)
+                        and ("estimator" in x["case"]) == est and x.get("solver", "daqp") == r["solver"]), None)
             if lim:
                 lines[-1] += f"  [{lim['ratio_to_bare']:.2f}x bare]"
     lines.append("fails: QPs the back-end did not solve (the MPC then applies its shifted plan); max|du0|: "
@@ -658,8 +751,23 @@ def table(report: dict) -> str:
                      f"({_fmt(a['wall_s'])})")
     lines += sweep_lines(report)
     m = report["machine"]
-    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
+    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; BLAS threads in this process "
+                 f"{m.get('blas_threads') or '?'} (the CLI sets one unless OPENBLAS_NUM_THREADS/OMP_NUM_THREADS is set)")
     return "\n".join(lines)
+
+
+def run_wall_lines(r: dict) -> list[str]:
+    """The `quadmpc run` wall-time row and its breakdown (median seconds of --timing's phases)."""
+    def parts(b: dict) -> str:
+        return ", ".join(f"{k} {v:.2f}" for k, v in b.items() if k != "total")
+
+    lo, hi = r["run_wall_spread"]
+    lo1, hi1 = r["run_wall_jobs1_spread"]
+    return [f"{r['case'][:70]:<70} {'':>5} median {_fmt(r['run_wall_s'])} ({lo:.2f}..{hi:.2f} s over {r['repeats']}) "
+            f"with --jobs 2; {_fmt(r['run_wall_jobs1_s'])} ({lo1:.2f}..{hi1:.2f}) with --jobs 1: ratio "
+            f"{r['jobs2_over_jobs1']:.2f}; CPU of all its processes {r['run_cpu_s']:.2f} s / {r['run_cpu_jobs1_s']:.2f} s",
+            f"{'':<4}--jobs 2 breakdown [s]: {parts(r['breakdown_jobs2'])}",
+            f"{'':<4}--jobs 1 breakdown [s]: {parts(r['breakdown_jobs1'])}"]
 
 
 def markdown_table(report: dict) -> str:
@@ -678,6 +786,10 @@ def markdown_table(report: dict) -> str:
     for r in report["rows"]:
         if "build_wall_s" in r:
             lines.append(f"| {r['case']} | {r['n_variables']} | – | – | – | {f(r['build_wall_s'])} (wall) | – | – |")
+            continue
+        if "run_wall_s" in r:
+            lines.append(f"| {r['case']} | – | {f(r['run_wall_s'])} (wall, --jobs 2; --jobs 1: "
+                         f"{f(r['run_wall_jobs1_s'])}) | – | – | – | – | – |")
             continue
         if "median_s" not in r:
             lines.append(f"| {r['case']} | – | – | – | – | – | – | {r['mode']} |")
@@ -717,7 +829,7 @@ def write_report(report: dict, out: Path) -> list[Path]:
     keys = ["case", "controller", "solver", "mode", "n_variables", "median_s", "p99_s", "max_s", "mean_s", "first_s",
             "n", "iterations_mean", "iterations_max", "wall_s", "real_time_factor", "plant_median_s",
             "controller_share", "fallbacks", "max_u0_diff", "ratio_to_bare", "bare_median_s", "cpu_median_s",
-            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s"]
+            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s", "run_wall_s", "run_wall_jobs1_s", "run_cpu_s", "run_cpu_jobs1_s"]
     with open(out / "bench.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([k + (" [s]" if k.endswith("_s") else "") for k in keys])

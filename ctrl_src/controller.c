@@ -7,7 +7,7 @@
 #include "ctrl_data.h"
 
 static const QPProblem problem = {
-    CTRL_NZ, CTRL_NROWS, ctrl_M, ctrl_Rinv, ctrl_has_lo, ctrl_has_hi, CTRL_MAX_ITER, CTRL_TOL_PRIMAL
+    CTRL_NZ, CTRL_NROWS, ctrl_M, ctrl_Rinv, ctrl_has_lo, ctrl_has_hi, CTRL_MAX_ITER, CTRL_TOL_PRIMAL, NULL
 };
 
 unsigned long ctrl_sizeof(void) { return (unsigned long)sizeof(Controller); }
@@ -33,7 +33,7 @@ void ctrl_reset(Controller *c) {
     c->slack = 0.0;
     memset(c->xhat, 0, sizeof(c->xhat));
     c->have_estimate = 0;
-    qp_reset(&c->qp);
+    qp_init(&c->qp, CTRL_NZ, CTRL_NROWS, c->qp_store.bytes);
 }
 
 int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len) {
