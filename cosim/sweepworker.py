@@ -7,7 +7,7 @@ a pool of threads).
 
 Test-only hooks, read by the worker only and never set in normal use:
 QUADMPC_SWEEP_TEST_HANG=<point id> makes that point sleep for an hour (a hang the timeout
-must cut); QUADMPC_SWEEP_TEST_KILL=<point id> makes the worker SIGKILL itself on that point."""
+must cut); QUADMPC_SWEEP_TEST_KILL=<point id> makes the worker SIGKILL itself 0.2 s into that point."""
 from __future__ import annotations
 
 import json
@@ -88,6 +88,7 @@ def controller_key(data: dict, kind: str, fmu_path: str) -> str:
 
 def _test_hooks(point_id: str) -> None:
     if os.environ.get(KILL_ENV) == point_id:
+        time.sleep(0.2)   # mid-point: the previous point's row has left (a Dask worker ships events every few ms)
         os.kill(os.getpid(), signal.SIGKILL)
     if os.environ.get(HANG_ENV) == point_id:
         time.sleep(3600)
@@ -226,17 +227,38 @@ def end_soon() -> None:
     threading.Timer(0.2, os._exit, (1,)).start()
 
 
-START_TOPIC = "quadmpc-sweep-start"   # Dask event: a point started on a worker (for its hard timeout)
+START_TOPIC = "quadmpc-sweep-start"   # Dask event: a batch's first point started on a worker (its hard timeout)
+ROW_TOPIC = "quadmpc-sweep-row"       # Dask event: a point's row, and which point of its batch starts next
 
 
-def dask_point(task: dict, fmu_blob: bytes) -> dict:
-    """The same point as a Dask task (the worker process keeps the module state between tasks);
-    the FMU travels with the tasks, so a remote worker needs no shared file system."""
+def _plain(row: dict) -> dict:
+    """The row with numpy scalars as Python numbers (Dask events travel as msgpack)."""
+    return {k: v.item() if hasattr(v, "item") else v for k, v in row.items()}
+
+
+def fmu_bytes(blob: bytes) -> bytes:
+    """The FMU's bytes as a Dask task's result (recomputed from the graph if its holders die)."""
+    return blob
+
+
+def dask_batch(tasks: list[dict], key: str, fmu_blob: bytes) -> list[dict]:
+    """A few consecutive points as one Dask task (fewer scheduler round trips than a task per
+    point); each row is sent to the client as an event the moment its point is done, so the
+    table grows point by point and a worker that dies loses only the point it was flying. The
+    worker process keeps its plant and controllers between tasks; the FMU travels with the
+    tasks, so a remote worker needs no shared file system. `key` (the task's own) tags the
+    events, so the client can tell a rerun's from the current task's."""
     from distributed import get_worker
 
     worker = get_worker()
-    worker.log_event(START_TOPIC, {"id": task["id"], "worker": worker.address})
-    return run_point({**task, "fmu": local_fmu(fmu_blob)})
+    fmu = local_fmu(fmu_blob)
+    worker.log_event(START_TOPIC, {"id": tasks[0]["id"], "worker": worker.address, "key": key})
+    rows = []
+    for i, task in enumerate(tasks):
+        rows.append(_plain(run_point({**task, "fmu": fmu})))
+        nxt = tasks[i + 1]["id"] if i + 1 < len(tasks) else None
+        worker.log_event(ROW_TOPIC, {"row": rows[-1], "next": nxt, "worker": worker.address, "key": key})
+    return rows
 
 
 if __name__ == "__main__":  # started by cosim.sweep.LocalPool with the socket's descriptor
