@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
+from cosim.interrupts import held  # noqa: E402
 from cosim.results import Table, read_csv  # noqa: E402
 from fmu_src.variables import INPUT_NAMES  # noqa: E402
 
@@ -84,7 +85,8 @@ def plot_results(out: str | Path, angle_limit_deg: float = 5.0, omega_max: float
     ]
     if any("d_x_dd_hat" in tab for tab in runs.values()):
         tasks.append((out / "fig6_disturbances.png", lambda p: _disturbances(runs, p)))
-    _draw(tasks, jobs)
+    with held():   # a Ctrl-C raised inside matplotlib's weakref callbacks is only printed and lost: after them
+        _draw(tasks, jobs)
     return [p for p, _ in tasks]
 
 

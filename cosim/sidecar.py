@@ -77,7 +77,8 @@ class Sidecar:
             if fly is None:
                 os.close(res_w)
                 if prepare is not None:
-                    prepare()
+                    with interrupts.held():    # a signal during the import: at its end, not inside it
+                        prepare()
                 job = _read_all(job_r)
                 if job and drawer is not None:
                     drawer(**pickle.loads(job))
@@ -92,7 +93,8 @@ class Sidecar:
                 outcome = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
             data = pickle.dumps(outcome, protocol=pickle.HIGHEST_PROTOCOL)
             if outcome[0] == "ok" and prepare is not None:
-                prepare()                      # before sending: the parent is still flying
+                with interrupts.held():        # before sending: the parent is still flying
+                    prepare()
             _write_all(res_w, data)
             os.close(res_w)
             job = _read_all(job_r)

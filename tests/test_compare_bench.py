@@ -175,3 +175,27 @@ def test_figures_drawn_by_a_forked_child_equal_the_serial_ones(paper_dir, tmp_pa
     files3 = figures.plot_results(forked, jobs=2)
     assert all(p.is_file() for p in files3) and in_parent == [forked / "fig4_solve_time.png"]
     assert (forked / "fig4_solve_time.png").read_bytes() == (serial / "fig4_solve_time.png").read_bytes()
+
+
+def test_a_signal_while_drawing_is_raised_once_the_figures_are_written(paper_dir, tmp_path, monkeypatch):
+    """Ctrl-C while the figures are drawn: raised inside matplotlib's weakref callbacks it would be
+    printed as a traceback and lost, so it waits for the figures and is raised after them."""
+    import signal
+
+    from cosim import figures
+    from cosim.interrupts import SignalGuard
+
+    out = tmp_path / "o"
+    shutil.copytree(paper_dir, out)
+    real = figures._solve_time
+
+    def interrupted(*args):              # fig4, not the last figure
+        os.kill(os.getpid(), signal.SIGINT)
+        return real(*args)
+
+    monkeypatch.setattr(figures, "_solve_time", interrupted)
+    with SignalGuard() as guard, pytest.raises(KeyboardInterrupt):
+        figures.plot_results(out, jobs=1)
+    assert guard.received == signal.SIGINT
+    assert sorted(p.name for p in out.glob("*.png")) == ["fig2a_xy.png", "fig2b_z_psi.png", "fig3_angles.png",
+                                                         "fig4_solve_time.png", "fig5_rotors.png"]
