@@ -1,5 +1,6 @@
-"""QP back-ends, selected by name: daqp (default), native (the project's own C dual active-set
-solver, ctrl_src/qp.c, compiled on first use), osqp, qpoases and qpoases_cold (CasADi).
+"""QP back-ends, selected by name (MPCConfig.solver = "auto", the default, picks native or daqp):
+daqp, native (the project's own C dual active-set solver, ctrl_src/qp.c, compiled on first use),
+osqp, qpoases and qpoases_cold (CasADi).
 
 Tried and left out, measured on 120 closed-loop QPs of the paper's steps: CasADi's hpipm
 (its conic interface wants the OCP block structure of a sparse formulation and rejects this
