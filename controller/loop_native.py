@@ -61,6 +61,12 @@ class _LoopData(ctypes.Structure):
 LOOP_MAX = 64   # loop.c's buffer size
 
 
+def _check_pairs(who: str, pairs: np.ndarray, n: int) -> None:
+    """The (x, y) index pairs the C side turns: whole pairs of indices into a vector of n."""
+    if pairs.size % 2 or np.any(pairs < 0) or np.any(pairs >= n):
+        raise ValueError(f"{who}: pairs {pairs.tolist()} must be (x, y) index pairs into the {n} states")
+
+
 class KalmanStep:
     """kf_update on fixed buffers: `y`, `u` are written by the caller, `s` is the filter's state
     (deviations, inertial frame), `x` the absolute estimate after `__call__`."""
@@ -72,6 +78,10 @@ class KalmanStep:
             raise ValueError(f"KalmanStep: W has shape {self.W.shape}, expected ({n_a}, {n_a + n_u + n_y}) "
                              f"with sizes up to {LOOP_MAX}")
         self.pairs = _c(np.asarray(pairs, dtype=np.intc).ravel(), np.intc)
+        _check_pairs("KalmanStep", self.pairs, n_a)
+        if not (n_y <= n_a and -1 <= yaw_index < n_y and np.all((self.pairs[1::2] >= n_y) | (self.pairs[::2] < n_y))):
+            raise ValueError(f"KalmanStep: n_y = {n_y} measured states must lead the {n_a} estimated ones, "
+                             f"yaw_index = {yaw_index} one of them (or -1), a pair measured in both or its second")
         self.y_eq = _c(self.x_eq[:n_y])
         self.s, self.y, self.u, self.x = np.zeros(n_a), np.zeros(n_y), np.zeros(n_u), np.zeros(n_a)
         self._data = _KalmanData(n_a, n_y, n_u, self.pairs.size // 2, self.pairs.ctypes.data, yaw_index,
@@ -94,10 +104,15 @@ class LoopStep:
         if max(n, n_u) > LOOP_MAX:
             raise ValueError(f"LoopStep: sizes up to {LOOP_MAX}")
         self.pairs = _c(np.asarray(pairs, dtype=np.intc).ravel(), np.intc)
+        _check_pairs("LoopStep", self.pairs, n)
         n_d = 0 if Md is None else int(np.shape(Md)[1])
         self.Md = _c(np.zeros((n_u, 0)) if Md is None else Md)
         self.t_lo = _c(np.zeros(n_u) if t_lo is None else t_lo)
         self.t_hi = _c(np.zeros(n_u) if t_hi is None else t_hi)
+        if (self.Md.shape != (n_u, n_d) or n_d > n or self.t_lo.shape != (n_u,) or self.t_hi.shape != (n_u,)
+                or not 0 <= scaled_from <= n or (yaw and (n <= 10 or n_ref < 4))):
+            raise ValueError(f"LoopStep: Md {self.Md.shape} must be ({n_u}, n_d <= {n}), t_lo / t_hi ({n_u},), "
+                             f"scaled_from in [0, {n}], and the yaw frame needs psi (index 10) and 4 references")
         self.x, self.r, self.xr, self.rr = np.zeros(n), np.zeros(n_ref), np.zeros(n), np.zeros(n_ref)
         self.du_s, self.v_mpc, self.v, self.w = np.zeros(n_u), np.zeros(n_u), np.zeros(n_u), np.zeros(n_u)
         self._data = _LoopData(n, n_u, n_ref, int(bool(yaw)), self.pairs.size // 2, self.pairs.ctypes.data, n_d,

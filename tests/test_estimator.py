@@ -224,6 +224,29 @@ def test_without_a_compiler_the_loop_runs_its_python_steps(fmu_path, tmp_path, m
         assert max(np.max(np.abs(a[c] - b[c])) for c in est) < 1e-9
 
 
+def test_the_c_steps_refuse_sizes_their_buffers_do_not_hold():
+    """KalmanStep / LoopStep hand addresses to C code that indexes by the sizes and pairs given:
+    an index pair outside the state, more measurements than states, or a yaw frame without psi or
+    four references is a ValueError here, not a read or write past an array there."""
+    from controller.loop_native import KalmanStep, LoopStep
+
+    W, x_eq, u_eq = np.zeros((18, 18 + 4 + 12)), np.zeros(18), np.zeros(4)
+    KalmanStep(W, x_eq, u_eq, 12, [0, 2, 1, 3, 12, 13], 10, None)          # the estimator's own
+    for pairs, n_y, yaw in (([0, 2, 12, 18], 12, 10), ([0, 2, 1], 12, 10), ([13, 2], 12, 10), ([0, 2], 12, 12)):
+        with pytest.raises(ValueError, match="KalmanStep"):
+            KalmanStep(W, x_eq, u_eq, n_y, pairs, yaw, None)
+    with pytest.raises(ValueError, match="KalmanStep"):
+        KalmanStep(np.zeros((10, 10 + 4 + 12)), np.zeros(10), u_eq, 12, [0, 2], 10, None)
+    LoopStep(18, 4, True, [0, 2, 1, 3, 12, 13], np.zeros((4, 6)), np.zeros(4), np.zeros(4), 14)
+    for kw in (dict(pairs=[0, 12]), dict(pairs=[0, 2], n=10), dict(pairs=[0, 2], n_ref=3),
+               dict(pairs=[0, 2], Md=np.zeros((4, 20))), dict(pairs=[0, 2], t_lo=np.zeros(3)),
+               dict(pairs=[0, 2], scaled_from=19)):
+        args = dict(n=12, n_u=4, yaw=True, Md=np.zeros((4, 6)), t_lo=np.zeros(4), t_hi=np.zeros(4), scaled_from=6)
+        args.update(kw)
+        with pytest.raises(ValueError, match="LoopStep"):
+            LoopStep(**args)
+
+
 def _hold_windows(sc):
     """(start, end, channel index) of each per-channel hold of at least HOLD seconds."""
     t = sc.times()
