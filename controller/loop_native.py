@@ -110,9 +110,9 @@ class LoopStep:
         self.t_lo = _c(np.zeros(n_u) if t_lo is None else t_lo)
         self.t_hi = _c(np.zeros(n_u) if t_hi is None else t_hi)
         if (self.Md.shape != (n_u, n_d) or n_d > n or self.t_lo.shape != (n_u,) or self.t_hi.shape != (n_u,)
-                or not 0 <= scaled_from <= n or (yaw and (n <= 10 or n_ref < 4))):
+                or scaled_from < 0 or (yaw and (n <= 10 or n_ref < 4))):
             raise ValueError(f"LoopStep: Md {self.Md.shape} must be ({n_u}, n_d <= {n}), t_lo / t_hi ({n_u},), "
-                             f"scaled_from in [0, {n}], and the yaw frame needs psi (index 10) and 4 references")
+                             f"scaled_from >= 0, and the yaw frame needs psi (index 10) and 4 references")
         self.x, self.r, self.xr, self.rr = np.zeros(n), np.zeros(n_ref), np.zeros(n), np.zeros(n_ref)
         self.du_s, self.v_mpc, self.v, self.w = np.zeros(n_u), np.zeros(n_u), np.zeros(n_u), np.zeros(n_u)
         self._data = _LoopData(n, n_u, n_ref, int(bool(yaw)), self.pairs.size // 2, self.pairs.ctypes.data, n_d,

@@ -96,7 +96,7 @@ def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, heade
                  user: str = 'solver = "native"', other: str = ', or choose solver = "daqp"') -> ctypes.CDLL:
     """`ensure_library`'s library loaded; a cached file the loader refuses (truncated or corrupt) is
     removed and built once more, so a damaged cache heals instead of failing every run."""
-    path = ensure_library(name, sources, headers, user, other)
+    path = ensure_library(name, sources, headers, user, other).absolute()   # a bare name would be searched for
     try:
         return ctypes.CDLL(str(path))
     except OSError as exc:
@@ -111,7 +111,7 @@ def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, heade
     except OSError as exc:
         raise NativeUnavailable(f"{user}: the cached library {path} cannot be loaded ({first}) nor removed "
                                 f"({exc.strerror or exc}): delete it or set QUADMPC_CACHE to another directory") from None
-    path = ensure_library(name, sources, headers, user, other)
+    path = ensure_library(name, sources, headers, user, other).absolute()
     try:
         return ctypes.CDLL(str(path))
     except OSError as exc:

@@ -240,7 +240,7 @@ def test_the_c_steps_refuse_sizes_their_buffers_do_not_hold():
     LoopStep(18, 4, True, [0, 2, 1, 3, 12, 13], np.zeros((4, 6)), np.zeros(4), np.zeros(4), 14)
     for kw in (dict(pairs=[0, 12]), dict(pairs=[0, 2], n=10), dict(pairs=[0, 2], n_ref=3),
                dict(pairs=[0, 2], Md=np.zeros((4, 20))), dict(pairs=[0, 2], t_lo=np.zeros(3)),
-               dict(pairs=[0, 2], scaled_from=19)):
+               dict(pairs=[0, 2], scaled_from=-1)):
         args = dict(n=12, n_u=4, yaw=True, Md=np.zeros((4, 6)), t_lo=np.zeros(4), t_hi=np.zeros(4), scaled_from=6)
         args.update(kw)
         with pytest.raises(ValueError, match="LoopStep"):

@@ -225,3 +225,16 @@ def test_a_corrupt_cached_library_is_built_again(tmp_path, monkeypatch, capsys, 
                      "--out", str(tmp_path / "o"), "--no-figures", "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and 'solver = "native" needs a C compiler' in err and len(err.strip().splitlines()) == 1
+
+
+def test_an_empty_cache_setting_loads_from_the_working_directory(tmp_path, monkeypatch):
+    """QUADMPC_CACHE="" puts the cache in the working directory (as the FMU's): the library is
+    loaded by its path there, not looked up by its bare name on the loader's search path."""
+    from controller import loop_native
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("QUADMPC_CACHE", "")
+    monkeypatch.setattr(loop_native, "_lib", None)
+    assert loop_native.library().kf_update is not None
+    assert [p.name for p in tmp_path.glob("libquadmpc_loop-*.so")] == [library_path("loop", loop_native.SOURCES,
+                                                                                    loop_native.HEADERS).name]
