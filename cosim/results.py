@@ -186,8 +186,8 @@ def timing_stats(v: np.ndarray) -> dict:
     """mean, median, p99 and max of per-iteration times (None for an empty run)."""
     if len(v) == 0:
         return {"mean": None, "median": None, "p99": None, "max": None}
-    return {"mean": float(np.mean(v)), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
-            "max": float(np.max(v))}
+    med, p99, top = np.percentile(v, (50, 99, 100))   # one partial sort for all three
+    return {"mean": float(np.mean(v)), "median": float(med), "p99": float(p99), "max": float(top)}
 
 
 def summarize(res: RunResult) -> dict:
