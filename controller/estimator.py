@@ -89,7 +89,10 @@ class KalmanDisturbanceEstimator:
             self._native = KalmanStep(self._W, self.x_eq, self.u_eq, n, [q for pr in YAW_PAIRS for q in pr], 10,
                                       self.omega_h)
             self._s = self._native.s                 # the filter's state, shared with the C step
-        except NativeUnavailable:                    # no compiler or cache: the same filter in Python
+        except NativeUnavailable as exc:             # no compiler or cache: the same filter in Python
+            from controller.native import fall_back
+
+            fall_back("the Kalman filter runs its Python update (slower, same results)", exc)
             self._native = None
             self._s = np.zeros(n_a)
         self.reset()

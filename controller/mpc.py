@@ -141,7 +141,15 @@ class MPCConfig:
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
         if self.solver == "auto":
-            return replace(self, solver=AUTO_SOLVER["full" if self.parametrization is None else "parametrized"])
+            solver = AUTO_SOLVER["full" if self.parametrization is None else "parametrized"]
+            if solver == "native":
+                from controller import native
+
+                why = native.available()
+                if why is not None:     # no compiler here: the next fastest, and say so once
+                    native.fall_back('solver = "auto": the parametrized MPC runs on daqp', why)
+                    solver = "daqp"
+            return replace(self, solver=solver)
         return self
 
 

@@ -118,6 +118,27 @@ def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, heade
         raise NativeUnavailable(f"{user}: its freshly built library {path} cannot be loaded ({exc}){other}") from None
 
 
+_said: set[str] = set()
+
+
+def fall_back(what: str, exc: NativeUnavailable) -> None:
+    """Say once per process that `what` runs without its C library, and why (first line)."""
+    if what not in _said:
+        _said.add(what)
+        import warnings
+
+        warnings.warn(f"{what} ({str(exc).splitlines()[0]})", RuntimeWarning, stacklevel=3)
+
+
+def available() -> NativeUnavailable | None:
+    """None when the native solver's library loads here, else why not (built on first call)."""
+    try:
+        load()
+    except NativeUnavailable as exc:
+        return exc
+    return None
+
+
 def load() -> ctypes.CDLL:
     """The library with its argument types declared (once per process)."""
     path = ensure_library()

@@ -160,7 +160,10 @@ class LoopController:
             self._native = LoopStep(n, mpc.m, yaw, self._pairs,
                                     None if self.input_offset is None else self._Md, self._t_lo, self._t_hi, 14,
                                     omega_h, mpc.u_min, mpc.u_max)
-        except NativeUnavailable:            # no compiler or cache: `step` runs `step_python`
+        except NativeUnavailable as exc:     # no compiler or cache: `step` runs `step_python`
+            from controller.native import fall_back
+
+            fall_back("the offset-free loop runs its Python step (slower, same results)", exc)
             self._native = None
         self.reset_command()
 

@@ -208,6 +208,9 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
     return False
 
 
+DEFAULT_BENCH_SOLVERS = "daqp,native,qpoases,osqp"
+
+
 def _native_available() -> None:
     """solver = "native" compiles its library on first use: without a compiler, say so before any work."""
     from controller.native import NativeUnavailable, ensure_library
@@ -595,7 +598,7 @@ def _compare_sweep_tables(a: Path, b: Path, args) -> int:
 def _cmd_bench(args) -> int:
     from cosim.bench import run_bench, table, write_report
 
-    solvers = tuple(s.strip() for s in args.solvers.split(","))
+    solvers = tuple(s.strip() for s in (args.solvers or DEFAULT_BENCH_SOLVERS).split(","))
     from controller.solvers import SOLVERS
 
     for s in solvers:
@@ -605,6 +608,13 @@ def _cmd_bench(args) -> int:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
     if args.repeats is not None and args.repeats < 1:
         raise UsageError(f"--repeats {args.repeats}: at least 1")
+    if "native" in solvers and args.solvers is None:   # by default: left out, with a warning, where it cannot build
+        from controller import native
+
+        why = native.available()
+        if why is not None:
+            native.fall_back("quadmpc bench: the native solver's rows are left out", why)
+            solvers = tuple(s for s in solvers if s != "native")
     if "native" in solvers:
         _native_available()
     fmu_path = _fmu_file(args.fmu)
@@ -842,7 +852,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "the paper scenario for full and parametrized MPC with each back-end, qpOASES "
                                     "cold-started, CVXPY (optional extra 'bench'), the paper's figures and ratios.")
     be.add_argument("--quick", action="store_true", help="a short run (first 14 s of the scenario, few replays)")
-    be.add_argument("--solvers", default="daqp,native,qpoases,osqp", help="back-ends to run (default: %(default)s)")
+    be.add_argument("--solvers", help=f"back-ends to run (default: {DEFAULT_BENCH_SOLVERS}; native left out "
+                    "with a warning where it cannot be built)")
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
     be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay (default: 3, quick 1)")
@@ -894,6 +905,9 @@ def main(argv: list[str] | None = None) -> int:
     from cosim.interrupts import SignalGuard
 
     one_blas_thread()
+    import warnings
+
+    warnings.formatwarning = lambda message, category, *args, **kwargs: f"quadmpc: warning: {message}\n"
     parser = build_parser()
     args = parser.parse_args(argv)
     with SignalGuard() as guard:

@@ -197,6 +197,7 @@ def test_c_loop_equals_the_python_reference(heavy_windy, fmu_path, kind):
     assert abs(xa[14]) > 0.5 and clipped == 0     # the 20 % heavier plant shows as d_z_dd [m/s^2]
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")   # the no-compiler fallbacks say so
 def test_without_a_compiler_the_loop_runs_its_python_steps(fmu_path, tmp_path, monkeypatch, capsys):
     """The C filter and wrapper are a speed-up: where loop.c cannot be built (no compiler), a DAQP run
     with the Kalman filter, offset-free MPC and yaw frame flies on `update_python` / `step_python`
@@ -212,7 +213,11 @@ def test_without_a_compiler_the_loop_runs_its_python_steps(fmu_path, tmp_path, m
     monkeypatch.setenv("PATH", str(tmp_path))                 # no cc, no gcc
     monkeypatch.delenv("CC", raising=False)
     monkeypatch.setattr(loop_native, "_lib", None)
-    assert cli.main([*args, "--out", str(tmp_path / "py")]) == 0
+    from controller import native
+
+    monkeypatch.setattr(native, "_said", set())
+    with pytest.warns(RuntimeWarning, match="runs its Python (update|step)"):    # said once each
+        assert cli.main([*args, "--out", str(tmp_path / "py")]) == 0
     capsys.readouterr()
     assert not list((tmp_path / "empty").glob("libquadmpc_loop*.so"))
     for kind in ("full", "parametrized"):
@@ -222,6 +227,12 @@ def test_without_a_compiler_the_loop_runs_its_python_steps(fmu_path, tmp_path, m
         est = [c.partition(" [")[0] for c in ESTIMATE_COLUMNS]
         assert max(np.max(np.abs(a[c] - b[c])) for c in u) < 1e-8
         assert max(np.max(np.abs(a[c] - b[c])) for c in est) < 1e-9
+    # solver "auto" (the default) picks native for the parametrized MPC: here it says once that it
+    # flies on daqp instead, and does
+    monkeypatch.setattr(native, "_said", set())
+    with pytest.warns(RuntimeWarning, match='solver = "auto": the parametrized MPC runs on daqp.*C compiler'):
+        assert cli.main([*args[:2], "--controller", "parametrized", *args[4:], "--out", str(tmp_path / "auto")]) == 0
+    assert read_summary(tmp_path / "auto")["controllers"]["parametrized"]["solver"] == "daqp"
 
 
 def test_the_c_steps_refuse_sizes_their_buffers_do_not_hold():

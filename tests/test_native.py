@@ -4,6 +4,7 @@ tightly, the closed loop, refusals and failures as with DAQP, and the library's 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -168,6 +169,7 @@ def test_target_outside_the_reduced_range_solves_the_unreduced_qp(paper, fmu_pat
     assert nat.last.ok and nat.solver.command_w(nat._w) is not None and np.max(np.abs(un - ud)) <= 1e-6
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")   # the no-compiler fallbacks say so
 def test_unknown_options_and_missing_compiler(tmp_path, monkeypatch, paper, fmu_path):
     """solver_options are checked by name and range; without a compiler the error names solver =
     "native" and what to install, and `quadmpc run --solver native` says it in one line (exit 2)."""
@@ -207,8 +209,8 @@ def test_parallel_first_builds_end_with_one_library(tmp_path):
 
 def test_a_corrupt_cached_library_is_built_again(tmp_path, monkeypatch, capsys, fmu_path):
     """A truncated libquadmpc_*.so in the cache (the loader refuses it) is removed and built again
-    instead of failing every run; `--solver auto` is accepted and, resolved to native for the
-    parametrized MPC, checked for a compiler before any work (one line, exit 2)."""
+    instead of failing every run; `--solver native` without a compiler is refused before any work
+    (one line, exit 2), and `--solver auto` then flies on daqp and says so once."""
     from controller import loop_native
     from cosim import cli
 
@@ -221,10 +223,17 @@ def test_a_corrupt_cached_library_is_built_again(tmp_path, monkeypatch, capsys, 
     assert path.stat().st_size > 1000                            # the library, built anew
     monkeypatch.setenv("PATH", str(tmp_path))                    # no cc, no gcc
     monkeypatch.delenv("CC", raising=False)
-    code = cli.main(["run", "paper", "--solver", "auto", "--controller", "parametrized", "--fmu", str(fmu_path),
-                     "--out", str(tmp_path / "o"), "--no-figures", "--quiet"])
+    args = ["run", "paper", "--controller", "parametrized", "--fmu", str(fmu_path), "--no-figures", "--quiet"]
+    code = cli.main([*args, "--solver", "native", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 2 and 'solver = "native" needs a C compiler' in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o" / "summary.json").exists()
+    from controller import native
+
+    monkeypatch.setattr(native, "_said", set())
+    with pytest.warns(RuntimeWarning, match='solver = "auto": the parametrized MPC runs on daqp'):
+        assert cli.main([*args, "--solver", "auto", "--out", str(tmp_path / "a")]) == 0
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["controllers"]["parametrized"]["solver"] == "daqp"
 
 
 def test_an_empty_cache_setting_loads_from_the_working_directory(tmp_path, monkeypatch):
