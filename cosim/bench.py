@@ -255,6 +255,9 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
     ratios = [float(np.median(r[0][2]) / np.median(r[0][0])) for r in reps]
     med = lambda v: float(np.median(v))  # noqa: E731
     kind = "full" if mpc.P is None else "parametrized"
+    # the same steps repeat with the same iterations: each step's least CPU time over the repeats
+    # keeps what the step costs and drops what the host added (a preempted cache, a busy sibling)
+    least = np.min([r[0][3] for r in reps], axis=0)
     worst = int(np.argmax(t[3])) % K             # the step of the largest CPU time, over the repeats
     iters = ({"worst_cpu_step": worst, "worst_cpu_iterations": int(its[worst]), "iterations_mean": float(its.mean()),
               "iterations_max": int(its.max())} if own else {})
@@ -264,6 +267,8 @@ def solver_limit_row(mpc: MPC, ref_run: RunResult, repeats: int = 3, step: Calla
             **_stats(t[2]), "bare_median_s": med(t[0]), "bare_p99_s": float(np.percentile(t[0], 99)),
             "bare_max_s": float(t[0].max()), "cpu_median_s": med(t[3]), "cpu_p99_s": float(np.percentile(t[3], 99)),
             "cpu_max_s": float(t[3].max()), "bare_cpu_median_s": med(t[1]),
+            "cpu_least_median_s": med(least), "cpu_least_p99_s": float(np.percentile(least, 99)),
+            "cpu_least_max_s": float(least.max()), "cpu_least_worst_step": int(np.argmax(least)),
             "ratio_to_bare": float(np.median(ratios)), "ratio_spread": [min(ratios), max(ratios)],
             "medians_over_repeats_s": [med(r[0][2]) for r in reps],
             "max_u0_diff": max(r[1] for r in reps), **iters}
@@ -721,7 +726,10 @@ def table(report: dict) -> str:
                          f"step CPU median {_fmt(r['cpu_median_s'])}, p99 {_fmt(r['cpu_p99_s'])}, max "
                          f"{_fmt(r['cpu_max_s'])}; rows {r['rows']} of {r['rows_unreduced']}")
             lines.append(f"{'':<4}p99 / median: wall {r['p99_s'] / r['median_s']:.2f}, CPU (thread_time) "
-                         f"{r['cpu_p99_s'] / r['cpu_median_s']:.2f}")
+                         f"{r['cpu_p99_s'] / r['cpu_median_s']:.2f}; each step's least CPU over the repeats "
+                         f"(host noise removed): median {_fmt(r['cpu_least_median_s'])}, p99 "
+                         f"{_fmt(r['cpu_least_p99_s'])} ({r['cpu_least_p99_s'] / r['cpu_least_median_s']:.2f}x), "
+                         f"max {_fmt(r['cpu_least_max_s'])} at step {r['cpu_least_worst_step']}")
             if "worst_cpu_step" in r:
                 lines.append(f"{'':<4}worst step CPU {_fmt(r['cpu_max_s'])} at step {r['worst_cpu_step']} "
                              f"({r['worst_cpu_iterations']} {r['solver']} iterations); iterations mean "
@@ -830,7 +838,8 @@ def write_report(report: dict, out: Path) -> list[Path]:
     keys = ["case", "controller", "solver", "mode", "n_variables", "median_s", "p99_s", "max_s", "mean_s", "first_s",
             "n", "iterations_mean", "iterations_max", "wall_s", "real_time_factor", "plant_median_s",
             "controller_share", "fallbacks", "max_u0_diff", "ratio_to_bare", "bare_median_s", "cpu_median_s",
-            "cpu_p99_s", "cpu_max_s", "build_wall_s", "build_cpu_s", "run_wall_s", "run_wall_jobs1_s", "run_cpu_s", "run_cpu_jobs1_s"]
+            "cpu_p99_s", "cpu_max_s", "cpu_least_median_s", "cpu_least_p99_s", "cpu_least_max_s", "build_wall_s",
+            "build_cpu_s", "run_wall_s", "run_wall_jobs1_s", "run_cpu_s", "run_cpu_jobs1_s"]
     with open(out / "bench.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([k + (" [s]" if k.endswith("_s") else "") for k in keys])

@@ -115,6 +115,8 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     for kind in ("parametrized", "full"):     # MPC.step replayed on its own closed loop (the full one on nu)
         lim = next(r for r in report["rows"] if r["case"] == f"solver limit: {kind} MPC.step (daqp) vs bare DAQP (unreduced QP)")
         assert lim["max_u0_diff"] <= 1e-6
+        # --quick replays once: each step's least CPU time over the repeats is its only one
+        assert (lim["cpu_least_median_s"], lim["cpu_least_max_s"]) == (lim["cpu_median_s"], lim["cpu_max_s"])
     for kind in ("parametrized", "full"):     # the loop with the Kalman filter, and its replay against bare DAQP
         loop = next(r for r in report["rows"] if r["case"] == f"ours: {kind} MPC + Kalman estimator (paper+kalman), daqp")
         assert loop["completed"] and loop["fallbacks"] == 0
