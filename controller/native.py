@@ -39,12 +39,19 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
+_keys: dict[tuple, str] = {}
+
+
 def library_path(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS) -> Path:
-    """Where the library `name` of the installed sources lives once built."""
-    h = hashlib.sha256(" ".join(CFLAGS).encode())
-    for f in (*sources, *headers):
-        h.update(f.encode() + b"\0" + (source_dir() / f).read_bytes())
-    return cache_dir() / f"libquadmpc_{name}-{h.hexdigest()[:16]}.so"
+    """Where the library `name` of the installed sources lives once built (the sources' hash is
+    taken once per process: every MPC and every scenario check asks)."""
+    key = (name, sources, headers, str(source_dir()))
+    if key not in _keys:
+        h = hashlib.sha256(" ".join(CFLAGS).encode())
+        for f in (*sources, *headers):
+            h.update(f.encode() + b"\0" + (source_dir() / f).read_bytes())
+        _keys[key] = h.hexdigest()[:16]
+    return cache_dir() / f"libquadmpc_{name}-{_keys[key]}.so"
 
 
 def _build(out: Path, sources: tuple[str, ...], user: str, other: str) -> None:

@@ -190,8 +190,10 @@ def timing_stats(v: np.ndarray) -> dict:
     return {"mean": float(np.mean(v)), "median": float(med), "p99": float(p99), "max": float(top)}
 
 
-def summarize(res: RunResult) -> dict:
-    """The numbers a reader of a run wants first (all SI, angles also in degrees)."""
+def summarize(res: RunResult, detail: bool = True) -> dict:
+    """The numbers a reader of a run wants first (all SI, angles also in degrees). detail=False
+    leaves out the per-hold errors, the psi step, the plant's timing, the final position and
+    estimate and the configuration (what a sweep's row does not hold: its cost per point)."""
     sc = res.scenario
     limit = float(res.config.get("angle_limit_deg", 5.0))
     out = {"controller": res.controller, "solver": res.solver, "n_variables": res.n_variables,
@@ -203,9 +205,10 @@ def summarize(res: RunResult) -> dict:
     out["rms_error"] = {c: float(np.sqrt(np.mean(e[:, i] ** 2))) for i, c in enumerate(("x", "y", "z", "psi"))}
     out["steps_response"] = {c: _step_metrics(res.t, res.x[:, [0, 2, 4, 10][i]], sc.references[c].step_events(),
                                               sc.duration)
-                             for i, c in enumerate(("x", "y", "z", "psi"))}
-    out["holds"] = holds(res.t, res.ref, res.x[:, [0, 2, 4, 10]], sc.duration, sc.tau_s)
-    if res.estimate is not None:
+                             for i, c in enumerate(("x", "y", "z", "psi")[:4 if detail else 3])}
+    if detail:
+        out["holds"] = holds(res.t, res.ref, res.x[:, [0, 2, 4, 10]], sc.duration, sc.tau_s)
+    if res.estimate is not None and detail:
         out["final_disturbance_estimate"] = {n: float(v) for n, v in zip(DISTURBANCE_NAMES, res.estimate[-1, 12:])}
     ang = np.degrees(np.abs(res.x[:, [6, 8]]))
     out["max_abs_phi_deg"] = float(ang[:, 0].max())
@@ -217,13 +220,15 @@ def summarize(res: RunResult) -> dict:
     out["max_rotor_speed"] = float(res.u.max())
     du = np.diff(res.u, axis=0)
     out["max_rate_per_step"] = float(np.abs(du).max()) if len(du) else 0.0
-    out["final_position"] = {"x": float(res.x[-1, 0]), "y": float(res.x[-1, 2]), "z": float(res.x[-1, 4])}
     out["step_time_s"] = timing_stats(res.step_time)
     out["solve_time_s"] = timing_stats(res.solve_time)
-    out["plant_time_s"] = timing_stats(res.plant_time)
-    out["first_step_time_s"] = float(res.step_time[0])
     out["soft_constraint_steps"] = int(np.count_nonzero(res.slack > 1e-9))
     out["fallback_steps"] = int(np.count_nonzero(res.fallback))
+    if not detail:
+        return out
+    out["final_position"] = {"x": float(res.x[-1, 0]), "y": float(res.x[-1, 2]), "z": float(res.x[-1, 4])}
+    out["plant_time_s"] = timing_stats(res.plant_time)
+    out["first_step_time_s"] = float(res.step_time[0])
     out["real_time_factor"] = float(res.t[-1] + sc.tau_s) / res.wall_time if res.wall_time > 0 else None
     out["config"] = _jsonable(res.config)
     return out

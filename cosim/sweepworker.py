@@ -101,7 +101,7 @@ def _metrics(res) -> dict:
     from cosim.results import summarize
     from cosim.sweeptable import STEADY_WINDOW
 
-    s = summarize(res)
+    s = summarize(res, detail=False)
     row = {"steps": s["steps"], "stop_time": s["stop_time"], "wall_time": s["wall_time_s"]}
     if not len(res):
         return row
