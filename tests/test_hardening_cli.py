@@ -306,7 +306,10 @@ def test_a_bug_in_the_loop_is_logged_with_its_traceback(fmu_path, tmp_path, caps
     assert len(list(csv.reader((out / "parametrized.csv").open()))) == 1 + 5  # the 5 good steps kept
 
 
-def test_a_failure_while_building_the_controller_keeps_the_first_run(fmu_path, tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("jobs", ["1", pytest.param("2", marks=pytest.mark.skipif(not hasattr(os, "fork"),
+                                                                                   reason="the child is forked"))])
+def test_a_failure_while_building_the_controller_keeps_the_first_run(fmu_path, tmp_path, capsys, monkeypatch, jobs):
+    """Also with --jobs 2, where the parametrized run is the forked child's: reported alike."""
     import cosim.build as build
 
     real = build.build_controller
@@ -320,9 +323,10 @@ def test_a_failure_while_building_the_controller_keeps_the_first_run(fmu_path, t
     f = tmp_path / "s.toml"
     f.write_text(SHORT)
     out = tmp_path / "out"
-    rc, err = _run_cli(["run", f, "--out", out, "--fmu", fmu_path, "--quiet", "--no-figures"], capsys)
+    rc, err = _run_cli(["run", f, "--out", out, "--fmu", fmu_path, "--quiet", "--no-figures", "--jobs", jobs], capsys)
     assert rc == 1 and "parametrized run failed before its first step: RuntimeError: basis exploded" in err
-    assert "broken_for_parametrized" in (out / "parametrized.error.log").read_text()
+    log = (out / "parametrized.error.log").read_text()
+    assert log.startswith("parametrized: RuntimeError: basis exploded") and "broken_for_parametrized" in log
     assert json.loads((out / "summary.json").read_text())["controllers"]["full"]["completed"]
 
 

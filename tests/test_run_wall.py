@@ -54,29 +54,6 @@ def test_two_jobs_write_the_files_of_one_after_the_other(fmu_path, tmp_path, cap
                                                            "fig6_disturbances.png"]   # a Kalman scenario
 
 
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="the child is forked")
-def test_a_failure_in_the_child_is_reported_like_one_in_the_parent(fmu_path, tmp_path, capsys, monkeypatch):
-    import cosim.build as build
-
-    real = build.build_controller
-
-    def broken_for_parametrized(sc, kind, *a, **k):
-        if kind == "parametrized":
-            raise RuntimeError("basis exploded")
-        return real(sc, kind, *a, **k)
-
-    monkeypatch.setattr(build, "build_controller", broken_for_parametrized)
-    f = tmp_path / "s.toml"
-    f.write_text(SHORT)
-    out = tmp_path / "out"
-    rc = cli.main(["run", str(f), "--out", str(out), "--fmu", str(fmu_path), "--quiet", "--no-figures", "--jobs", "2"])
-    err = capsys.readouterr().err
-    assert rc == 1 and "parametrized run failed before its first step: RuntimeError: basis exploded" in err
-    log = (out / "parametrized.error.log").read_text()
-    assert log.startswith("parametrized: RuntimeError: basis exploded") and "broken_for_parametrized" in log
-    assert json.loads((out / "summary.json").read_text())["controllers"]["full"]["completed"]
-
-
 def test_jobs_out_of_range_is_refused(fmu_path, tmp_path, capsys):
     rc = cli.main(["run", "paper", "--out", str(tmp_path), "--fmu", str(fmu_path), "--jobs", "3"])
     assert rc == 2 and "--jobs 3: allowed 1" in capsys.readouterr().err
