@@ -234,7 +234,7 @@ class PointChange:
 
 def is_sweep_table(p: str | Path) -> bool:
     """A sweep table (sweep.csv, or a directory holding one) rather than a run's results."""
-    from cosim.sweeptable import TableError, read_rows
+    from cosim.sweep.table import TableError, read_rows
 
     p = Path(p)
     if p.is_dir():
@@ -253,7 +253,7 @@ def compare_sweeps(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float
     """Points of two sweep tables matched by id (the hash of their settings): those whose
     status or any metric (timing excluded) differs beyond atol + rtol |B|, and the ids found
     on one side only. No point in common: CompareError."""
-    from cosim.sweeptable import METRIC_NAMES, TableError, as_float, read_rows
+    from cosim.sweep.table import METRIC_NAMES, TableError, as_float, read_rows
 
     def load(p):
         p = Path(p)

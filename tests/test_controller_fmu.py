@@ -15,8 +15,8 @@ import pytest
 from controller import MPC
 from controller.solvers.base import BIG
 from cosim.build import build_controller
-from cosim.controller_fmu import run_scenario_fmu, run_system
-from cosim.controller_fmu import ControllerFMU, ControllerFMUError
+from cosim.export.runtime import run_scenario_fmu, run_system
+from cosim.export.runtime import ControllerFMU, ControllerFMUError
 from cosim.export import (ExportSettings, build_controller_host, build_controller_library, export_controller,
                           export_system)
 from cosim.fmu import Plant

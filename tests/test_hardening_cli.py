@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from cosim import cli
+from cosim.cli import run as cli_run
 
 SHORT = "[scenario]\nduration = 1.0\n[controller]\nhorizon = 10\n"
 
@@ -423,7 +424,7 @@ def test_sigterm_in_the_loop_keeps_the_partial_run_and_exits_143(fmu_path, tmp_p
         def end_line(self):
             pass
 
-    monkeypatch.setattr(cli, "Progress", KillAt)
+    monkeypatch.setattr(cli_run, "Progress", KillAt)
     f = tmp_path / "s.toml"
     f.write_text(SHORT.replace("1.0", "3.0"))
     out = tmp_path / "out"

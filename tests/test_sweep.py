@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import sweepworker
+from cosim.sweep import worker as sweepworker
 from cosim.compare import compare_sweeps
 from cosim.sweep import check_same_plant, run_many
-from cosim.sweepfile import SweepError, load_sweep, parse_sweep
-from cosim.sweeptable import TableWriter, read_rows
+from cosim.sweep.file import SweepError, load_sweep, parse_sweep
+from cosim.sweep.table import TableWriter, read_rows
 
 SHORT = """
 [sweep]
@@ -384,7 +384,7 @@ def test_table_survives_a_half_written_line(tmp_path):
 
 
 def test_figures_mark_the_failed_points(tmp_path):
-    from cosim.sweepfigures import plot_sweep
+    from cosim.sweep.figures import plot_sweep
 
     _table(tmp_path / "sweep.csv", _rows(fail=2))
     files = plot_sweep(tmp_path)
@@ -417,7 +417,7 @@ def test_controller_cache_key_ignores_only_plant_side_settings():
 
 
 def test_one_writer_per_table(tmp_path):
-    from cosim.sweeptable import TableError
+    from cosim.sweep.table import TableError
 
     t = tmp_path / "sweep.csv"
     with TableWriter(t, ["plant.m"]):

@@ -20,7 +20,7 @@ from typing import Any
 
 from cosim.build import CONTROLLERS
 from cosim.scenario import ScenarioError, _read_text, parse_scenario
-from cosim.sweeptable import DEFAULT_MAPS, METRIC_NAMES
+from cosim.sweep.table import DEFAULT_MAPS, METRIC_NAMES
 
 CONTROLLER_KEY = "controller"   # the axis that picks the controller kind, not a scenario key
 SAMPLERS = ("uniform", "lhs")
@@ -134,7 +134,7 @@ def _base_data(sw: dict, base_over: dict, src: str, here: Path) -> tuple[dict, s
             raise SweepError(f"{src}: sweep.scenario: no such scenario file {p}")
         text, source = _text(p), str(p)
     else:
-        res = resources.files("cosim.scenarios") / f"{name}.toml"
+        res = resources.files("cosim.scenario.packaged") / f"{name}.toml"
         if not res.is_file():
             raise SweepError(f"{src}: sweep.scenario: no packaged scenario {name!r} and no file {p}")
         text, source = res.read_text(), f"{name}.toml"
@@ -380,14 +380,14 @@ def _text(p: Path) -> str:
 
 
 def packaged_sweeps() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files("cosim.sweeps").iterdir() if p.name.endswith(".toml"))
+    return sorted(p.name[:-5] for p in resources.files("cosim.sweep.packaged").iterdir() if p.name.endswith(".toml"))
 
 
 def load_sweep(path: str | Path) -> Sweep:
-    """A sweep file by path, or a packaged example by name (cosim/sweeps/NAME.toml)."""
+    """A sweep file by path, or a packaged example by name (cosim/sweep/packaged/NAME.toml)."""
     p = Path(path)
     if not p.is_file():
-        res = resources.files("cosim.sweeps") / f"{p.stem}.toml"
+        res = resources.files("cosim.sweep.packaged") / f"{p.stem}.toml"
         if p.suffix in ("", ".toml") and p.parent == Path(".") and not p.exists() and res.is_file():
             text, source, here = res.read_text(), f"{p.stem}.toml", Path(".")
         else:

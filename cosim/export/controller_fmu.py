@@ -1,7 +1,5 @@
-"""The controller FMU and the SSP system: turn a configured MPC into C data (the QP it solves),
-build an FMI 2.0 co-simulation FMU from ctrl_src/ around it, and package plant + controller
-as an SSP 1.0 system. Everything is generated from the QPData's shapes, never fixed sizes."""
-from __future__ import annotations
+"""The controller FMU: build an FMI 2.0 co-simulation FMU from ctrl_src/ around the controller's
+C data (cosim.export.data), with its modelDescription, sources and a cache of exports per scenario."""
 
 import dataclasses
 import hashlib
@@ -20,7 +18,20 @@ import numpy as np
 
 from controller import MPC
 from controller.model import STATE_NAMES
-from controller.solvers.native_solver import DEFAULT_MAX_ITER, DEFAULT_TOL_PRIMAL, LeastDistanceForm
+from controller.solvers.native_solver import (
+    DEFAULT_MAX_ITER,
+    DEFAULT_TOL_PRIMAL,
+)
+from cosim.export.data import (
+    ControllerData,
+    EstimatorData,
+    ExportError,
+    LoopData,
+    _c_array,
+    controller_data,
+    estimator_data,
+    loop_data,
+)
 from cosim.fmu import FMUBuildError, cache_dir, fmi_headers_dir, platform_dir
 from cosim.scenario import Scenario
 from fmu_src.variables import INPUT_NAMES, STATE_UNITS
@@ -35,10 +46,6 @@ MAX_ITER = DEFAULT_MAX_ITER       # the FMU's QP: the in-process native back-end
 TOL_PRIMAL = DEFAULT_TOL_PRIMAL   # allowed violation of a unit-scaled row
 
 
-class ExportError(ValueError):
-    """The scenario or controller cannot be exported (the message names the field)."""
-
-
 def source_dir() -> Path:
     """The controller FMU's hand-written C sources (a data package like fmu_src)."""
     import ctrl_src
@@ -46,93 +53,6 @@ def source_dir() -> Path:
     return Path(list(ctrl_src.__path__)[0])
 
 
-# ------------------------------------------------------------------ the QP as C data
-
-@dataclass
-class ControllerData:
-    """The constant arrays the C controller needs; rows are [finite simple bounds; A], unit-scaled
-    in w = R z (H = R'R), so that row j reads lo_j <= M_j w <= hi_j."""
-    nz: int
-    nx: int
-    nu: int
-    nref: int
-    N: int
-    n_slack: int
-    n_dyn: int
-    x_eq: np.ndarray
-    u_eq: np.ndarray
-    Rinv: np.ndarray
-    M: np.ndarray
-    c_lo: np.ndarray
-    c_hi: np.ndarray
-    dc_lo: np.ndarray     # d c / d angle limit [per rad]
-    dc_hi: np.ndarray
-    has_lo: np.ndarray
-    has_hi: np.ndarray
-    G: np.ndarray         # the distinct rows of G over the first n_dyn rows, n_gu x (nx + nu)
-    G_row: np.ndarray     # which of them each of the n_dyn rows uses
-    F_x: np.ndarray
-    F_r: np.ndarray       # the reference columns of Fd summed over the horizon (held reference)
-    f_c: np.ndarray
-    to_moves: np.ndarray
-    row_src: np.ndarray   # index into [z bounds; A rows] of each row (tests map QPs through it)
-    row_scale: np.ndarray
-
-
-def _angle_derivative(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
-    """How c_lo, c_hi move with the angle limit: only the angle rows' finite sides do, by -1 and
-    +1 per rad (eqs. 14-15: -lim - C_c x_eq <= C_c dxi <= lim - C_c x_eq)."""
-    qp = mpc.qp_every_target
-    d_lo, d_hi = np.zeros(qp.A.shape[0]), np.zeros(qp.A.shape[0])
-    rows = np.zeros(qp.A.shape[0], dtype=bool)
-    rows[qp.angle_rows] = True
-    d_lo[rows & np.isfinite(qp.c_lo)] = -1.0
-    d_hi[rows & np.isfinite(qp.c_hi)] = 1.0
-    return d_lo, d_hi
-
-
-def controller_data(mpc: MPC) -> ControllerData:
-    """The exported form of the QP MPC.step solves (exact at every state: the C side has no
-    second QP to fall back on when an input target leaves the range a row reduction assumed)."""
-    qp = mpc.qp_every_target
-    nz, m, N = qp.H.shape[0], mpc.m, mpc.N
-    nx = qp.G.shape[1] - m
-    nref = (qp.Fd.shape[1] - nx) // N
-    if nx + N * nref != qp.Fd.shape[1]:
-        raise ExportError(f"Fd has {qp.Fd.shape[1]} columns: expected {nx} states + horizon {N} x references")
-    form = LeastDistanceForm.of(qp)                   # the rows qp.c solves: unit rows in w = R z
-    bound_rows = np.flatnonzero(np.isfinite(qp.z_lb) | np.isfinite(qp.z_ub))
-    G_full = np.vstack([np.zeros((len(bound_rows), qp.G.shape[1])), qp.G])
-    dlo, dhi = _angle_derivative(mpc)
-    dlo_full = np.concatenate([np.zeros(len(bound_rows)), dlo])
-    dhi_full = np.concatenate([np.zeros(len(bound_rows)), dhi])
-    keep, scale = form.keep, form.scale
-    if np.any(~keep & np.any(G_full != 0, axis=1)):
-        raise ExportError("a constraint row without variables depends on the state")
-    G = G_full[keep] * scale[:, None]
-    nzrow = np.flatnonzero(np.any(G != 0, axis=1))
-    n_dyn = int(nzrow[-1]) + 1 if len(nzrow) else 0
-    F_x = qp.Fd[:, :nx]
-    F_r = qp.Fd[:, nx:].reshape(nz, N, nref).sum(axis=1)
-    G_u, G_row = np.unique(G[:n_dyn], axis=0, return_inverse=True)
-    return ControllerData(
-        nz=nz, nx=nx, nu=m, nref=nref, N=N, n_slack=qp.n_slack, n_dyn=n_dyn,
-        x_eq=np.concatenate([np.asarray(mpc.lin.x_eq, float), np.zeros(nx - len(mpc.lin.x_eq))]), u_eq=np.asarray(mpc.lin.u_eq, float),
-        Rinv=form.Rinv, M=form.M, c_lo=form.c_lo, c_hi=form.c_hi, dc_lo=dlo_full[keep] * scale, dc_hi=dhi_full[keep] * scale,
-        has_lo=form.has_lo.astype(np.uint8), has_hi=form.has_hi.astype(np.uint8), G=G_u, G_row=np.ravel(G_row), F_x=F_x, F_r=F_r,
-        f_c=qp.f_c, to_moves=qp.to_moves, row_src=form.src, row_scale=scale)
-
-
-def _c_array(ctype: str, name: str, values, fmt: str = ".17g") -> str:
-    v = np.asarray(values).ravel()
-    if v.size == 0:
-        v = np.zeros(1)
-    items = [format(float(x), fmt) if fmt else str(int(x)) for x in v]
-    lines = [", ".join(items[i:i + 6]) for i in range(0, len(items), 6)]
-    return f"static const {ctype} {name}[{v.size}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
-
-
-# ------------------------------------------------------------------ the FMU's variables
 
 @dataclass(frozen=True)
 class Variable:
@@ -145,93 +65,6 @@ class Variable:
     start: float | int | bool | None = None
     initial: str | None = None
     unit: str | None = None
-
-
-@dataclass
-class EstimatorData:
-    """A linear estimator as the controller FMU runs it, in deviations s = x - x_eq, in the frame
-    turned by the measured psi = y[yaw_index] (R: the `yaw_pairs` of s, and of y where both
-    indices are measured, turned by -psi), the estimate kept in the inertial frame:
-
-        x-(k) = A R s(k-1) + B (v(k-1) - u_eq),   s(k) = R'(x-(k) + L (R (y(k) - y_eq) - C x-(k)))
-
-    with v = u, or the virtual command (u^2 + omega_h^2) / (2 omega_h) when omega_h is given; the
-    first sample starts from the measurement (s = [y - y_eq; 0]), as the master's estimator.reset(y).
-    A steady-state Kalman filter on an augmented model (disturbances appended) has this form."""
-    A: np.ndarray          # nx x nx (nx: the MPC's state, the plant's 12 first)
-    B: np.ndarray          # nx x nu
-    C: np.ndarray          # ny x nx
-    L: np.ndarray          # nx x ny
-    y_eq: np.ndarray       # ny
-    yaw_pairs: tuple = ()  # ((i, j), ...) indices of s turned into the yaw frame
-    yaw_index: int = 10
-    omega_h: float | None = None
-    kind: str = "kalman"
-    settings: dict | None = None   # what it was designed from (noise covariances), for the record
-
-
-def _as_dict(config) -> dict | None:
-    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else None
-
-
-def estimator_data(estimator) -> EstimatorData:
-    """The matrices of an estimator: an EstimatorData, an object with `linear_form()`, or one
-    with the attributes A, B, C, L, x_eq (and optionally yaw_pairs, omega_h) of a steady-state
-    filter in predict-then-correct form."""
-    if isinstance(estimator, EstimatorData):
-        return estimator
-    form = getattr(estimator, "linear_form", None)
-    if form is not None:
-        return form()
-    if all(hasattr(estimator, k) for k in ("A", "B", "C", "L", "x_eq")):
-        ny = np.shape(estimator.C)[0]
-        pairs = getattr(estimator, "yaw_pairs", None)
-        if pairs is None:
-            try:
-                from controller.offset_free import YAW_PAIRS as pairs   # the estimator's own convention
-            except ImportError:
-                pairs = ()
-        nx = np.shape(estimator.A)[0]
-        return EstimatorData(A=np.asarray(estimator.A), B=np.asarray(estimator.B), C=np.asarray(estimator.C),
-                             L=np.asarray(estimator.L), y_eq=np.asarray(estimator.x_eq)[:ny],
-                             yaw_pairs=tuple((int(i), int(j)) for i, j in pairs if max(i, j) < nx),
-                             omega_h=getattr(estimator, "omega_h", None),
-                             settings=_as_dict(getattr(estimator, "config", None)))
-    raise ExportError(f"estimator {type(estimator).__name__} is not linear in a form the controller FMU "
-                      "runs (cosim.export.EstimatorData)")
-
-
-@dataclass
-class LoopData:
-    """What controller.offset_free.LoopController does around MPC.step: the yaw frame (the
-    state's `yaw_pairs` and the reference turned by the state's psi), the input target
-    u_s - u_eq = Md d (pulled inside [t_lo, t_hi]) added to the command, the virtual input."""
-    yaw: bool
-    yaw_pairs: tuple
-    Md: np.ndarray | None
-    t_lo: np.ndarray | None
-    t_hi: np.ndarray | None
-    omega_h: float | None
-
-
-def loop_data(controller, mpc: MPC) -> LoopData | None:
-    """The LoopController around `mpc` as data (None when the loop calls the MPC directly)."""
-    if controller is mpc:
-        return None
-    from controller.offset_free import TARGET_MARGIN, YAW_PAIRS, LoopController
-
-    if not isinstance(controller, LoopController) or controller.mpc is not mpc:
-        raise ExportError(f"the controller is a {type(controller).__name__} around another object: "
-                          "only MPC and LoopController(MPC) are exported")
-    n = len(mpc.lin.x_eq)
-    off = controller.input_offset
-    if off is not None and np.any(off[:, :12]):
-        raise ExportError("the input target depends on the plant states: not exported")
-    return LoopData(yaw=bool(controller.yaw), yaw_pairs=tuple(YAW_PAIRS[: 3 if n > 12 else 2]),
-                    Md=None if off is None else np.asarray(off, float)[:, 12:],
-                    t_lo=None if off is None else mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq,
-                    t_hi=None if off is None else mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq,
-                    omega_h=controller.omega_h)
 
 
 @dataclass
@@ -574,115 +407,3 @@ def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.Pat
     if not path.is_file():
         build_controller_fmu(setup.mpc, settings, path)
     return path
-
-
-# ------------------------------------------------------------------ the closed loop as SSP 1.0
-
-def _ssd(scenario: Scenario, plant_md, ctrl_md, plant_src: str, ctrl_src: str) -> str:
-    """SystemStructure.ssd: the plant's 12 states feed the controller, its 4 commands the plant."""
-    def connectors(md, names_kinds):
-        out = []
-        for name, kind in names_kinds:
-            out.append(f'          <ssd:Connector name="{name}" kind="{kind}"><ssc:Real/></ssd:Connector>')
-        return "\n".join(out)
-
-    plant_c = [(n, "output") for n in STATE_NAMES] + [(n, "input") for n in COMMAND_NAMES]
-    ctrl_c = [(n, "input") for n in STATE_NAMES] + [(n, "output") for n in COMMAND_NAMES]
-    conns = [("plant", n, "controller", n) for n in STATE_NAMES] + \
-            [("controller", n, "plant", n) for n in COMMAND_NAMES]
-    # the scenario's plant parameters, and the initial states that differ from the FMU's start
-    # values (some engines, libcosim among them, do not set outputs from a parameter set)
-    start = {v.name: float(v.start) for v in plant_md.modelVariables if v.start is not None and v.type == "Real"}
-    values = dict(scenario.plant)
-    values.update({k: float(x) for k, x in zip(STATE_NAMES, scenario.initial_state) if start.get(k) != float(x)})
-    params = "\n".join(f'                <ssv:Parameter name="{k}"><ssv:Real value="{float(v)!r}"/></ssv:Parameter>'
-                       for k, v in values.items())
-    bindings = "" if not values else f"""
-        <ssd:ParameterBindings>
-          <ssd:ParameterBinding>
-            <ssd:ParameterValues>
-              <ssv:ParameterSet version="1.0" name="scenario">
-                <ssv:Parameters>
-{params}
-                </ssv:Parameters>
-              </ssv:ParameterSet>
-            </ssd:ParameterValues>
-          </ssd:ParameterBinding>
-        </ssd:ParameterBindings>"""
-    lines = "\n".join(f'      <ssd:Connection startElement="{a}" startConnector="{b}" endElement="{c}" '
-                      f'endConnector="{d}"/>' for a, b, c, d in conns)
-    return f"""<?xml version="1.0" encoding="UTF-8"?>
-<ssd:SystemStructureDescription version="1.0" name={quoteattr(scenario.name)}
-  xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription"
-  xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon"
-  xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"
-  generationTool="quadmpc export-system">
-  <ssd:System name="closed_loop" description={quoteattr(f"quadrotor plant and parametrized MPC of scenario {scenario.name}, coupled every tau_s = {scenario.tau_s} s")}>
-    <ssd:Elements>
-      <ssd:Component name="plant" type="application/x-fmu-sharedlibrary" source="{plant_src}">
-        <ssd:Connectors>
-{connectors(plant_md, plant_c)}
-        </ssd:Connectors>{bindings}
-      </ssd:Component>
-      <ssd:Component name="controller" type="application/x-fmu-sharedlibrary" source="{ctrl_src}">
-        <ssd:Connectors>
-{connectors(ctrl_md, ctrl_c)}
-        </ssd:Connectors>
-      </ssd:Component>
-    </ssd:Elements>
-    <ssd:Connections>
-{lines}
-    </ssd:Connections>
-  </ssd:System>
-  <ssd:DefaultExperiment startTime="0" stopTime="{scenario.duration!r}"/>
-</ssd:SystemStructureDescription>
-"""
-
-
-def export_system(scenario: Scenario, plant_fmu: str | os.PathLike, output: str | os.PathLike,
-                  kind: str = "parametrized") -> Path:
-    """`quadmpc export-system`: plant FMU + controller FMU as an SSP 1.0 archive with
-    SystemStructure.ssd. The controller follows the scenario's references (embedded at tau_s) and
-    plans from the state predicted one sample ahead, since an engine stepping both FMUs in parallel
-    (Jacobi, as libcosim) applies each command one sample after it was computed."""
-    from fmpy import read_model_description
-
-    if scenario.disturbances:
-        raise ExportError("scenario [disturbance] entries cannot be exported: the system has no source for "
-                          "the plant's disturbance inputs")
-    output = Path(output)
-    with tempfile.TemporaryDirectory() as tmp:
-        ctrl = export_controller(scenario, kind, plant_fmu, Path(tmp) / f"{MODEL_IDENTIFIER}.fmu",
-                                 use_reference_table=True, predict_one_sample=True)
-        ssd = _ssd(scenario, read_model_description(str(plant_fmu)), read_model_description(str(ctrl)),
-                   "resources/Quadrotor.fmu", f"resources/{MODEL_IDENTIFIER}.fmu")
-        output.parent.mkdir(parents=True, exist_ok=True)
-        partial = output.with_name(output.name + ".part")
-        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
-            z.writestr("SystemStructure.ssd", ssd)
-            z.write(plant_fmu, "resources/Quadrotor.fmu")
-            z.write(ctrl, f"resources/{MODEL_IDENTIFIER}.fmu")
-        partial.replace(output)
-    return output
-
-
-def build_controller_host(controller_fmu: str | os.PathLike, workdir: str | os.PathLike) -> tuple[Path, Path, str]:
-    """Compile cosim/host/ctrl_host.c (dlopen + FMI 2 calls, no Python) and unpack the controller
-    FMU next to it. Returns (executable, shared library, GUID)."""
-    from fmpy import read_model_description
-
-    workdir = Path(workdir)
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        raise FMUBuildError("no C compiler found: install gcc or set CC")
-    with zipfile.ZipFile(controller_fmu) as z:
-        z.extractall(workdir)
-    exe = workdir / "ctrl_host"
-    src = Path(__file__).parent / "host" / "ctrl_host.c"
-    cmd = [cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra", "-Werror",
-           "-I", str(fmi_headers_dir()), str(src), "-o", str(exe), "-ldl", "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise FMUBuildError(f"compiling the controller host failed:\n{' '.join(cmd)}\n{proc.stderr}")
-    so = workdir / "binaries" / platform_dir(2) / f"{MODEL_IDENTIFIER}.so"
-    return exe, so, read_model_description(str(controller_fmu)).guid

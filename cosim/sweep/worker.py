@@ -99,7 +99,7 @@ def _metrics(res) -> dict:
     import numpy as np
 
     from cosim.results import summarize
-    from cosim.sweeptable import STEADY_WINDOW
+    from cosim.sweep.table import STEADY_WINDOW
 
     s = summarize(res, detail=False)
     row = {"steps": s["steps"], "stop_time": s["stop_time"], "wall_time": s["wall_time_s"]}
@@ -264,6 +264,6 @@ def dask_batch(tasks: list[dict], key: str, fmu_blob: bytes) -> list[dict]:
 if __name__ == "__main__":  # started by cosim.sweep.LocalPool with the socket's descriptor
     from multiprocessing.connection import Connection
 
-    from cosim.sweepworker import pool_main as _pool_main  # the importable module's state, not __main__'s
+    from cosim.sweep.worker import pool_main as _pool_main  # the importable module's state, not __main__'s
 
     _pool_main(Connection(int(sys.argv[1])))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.sweeptable import DEFAULT_MAPS, METRICS, TIMING_NAMES, as_float, read_rows
+from cosim.sweep.table import DEFAULT_MAPS, METRICS, TIMING_NAMES, as_float, read_rows
 
 LINE_METRICS = ("max_abs_phi_deg", "max_abs_theta_deg", "steady_error_x", "steady_error_z", "rms_error_z",
                 "settling_time_x")

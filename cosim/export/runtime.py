@@ -15,7 +15,7 @@ import numpy as np
 
 from controller.model import STATE_NAMES
 from controller.mpc import MPC, SolveInfo
-from cosim.export import COMMAND_NAMES, REFERENCE_NAMES
+from cosim.export.controller_fmu import COMMAND_NAMES, REFERENCE_NAMES
 from cosim.scenario import Scenario
 
 STATUS = {0: "not solved", 1: "optimal", -1: "infeasible", -4: "iteration_limit", -7: "not finite"}
@@ -33,8 +33,15 @@ class ControllerFMU:
 
     def __init__(self, path: str | os.PathLike, mpc: MPC, tau_s: float, instance_name: str = "controller"):
         from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave, calloc, free, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
-        from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+        from fmpy.fmi2 import (
+            FMU2Slave,
+            calloc,
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+            free,
+        )
 
         self.path = Path(path)
         try:
@@ -195,7 +202,7 @@ def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: s
     """Fly `scenario` with the controller FMU in the loop (plant FMU <-> controller FMU): the
     given FMU, or the `kind` MPC of the scenario exported into the cache on first use."""
     from cosim.build import build_controller
-    from cosim.export import cached_controller_fmu
+    from cosim.export.controller_fmu import cached_controller_fmu
     from cosim.fmu import Plant
     from cosim.master import MasterAlgorithm
 
