@@ -10,6 +10,7 @@ import numpy as np
 
 from controller.model import STATE_NAMES, QuadrotorParameters
 from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, Disturbance, Reference
+from cosim.scenario.schema import COMPUTED, CONTROLLER_KEYS, LOOP_KEYS, REQUIRED, SCHEMA, Key, names_in
 from cosim.scenario.spec import LossOfControl, Scenario, ScenarioError
 from fmu_src.variables import PARAMETER_NAMES as FMU_PARAMETERS
 from fmu_src.variables import POSITIVE_PARAMETERS
@@ -22,20 +23,17 @@ TAU_S_MIN = 1e-4            # s: the shortest sampling time a scenario may ask f
 MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
 
 
-_TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance", "controller", "estimator",
-        "measurement", "loss_of_control"}
 DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
 KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
-_CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": bool}   # the loop around the MPC
-_SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
-_CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
-               "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
-               "soft_constraints": bool, "slack_weight": float, "terminal_cost": bool,
-               "torque_uncertainty": float}
-_BASIS = {"n_e": (int, list), "alpha": (float, list), "beta": float}
+_CONTROLLER = {k.name: k for k in CONTROLLER_KEYS}   # MPCConfig fields, in [controller] and its overrides
+_CONTROLLER_LOOP = {k.name: k for k in LOOP_KEYS}    # the loop around the MPC
+_OVERRIDES = ("full", "parametrized")
 
 
 class _Checker:
+    """The checks of one file: each raises ScenarioError naming the file, the key and what is allowed.
+    `get` takes the key's type, default and range from the schema (cosim.scenario.schema)."""
+
     def __init__(self, source: str):
         self.source = source
 
@@ -47,20 +45,27 @@ class _Checker:
             self.fail(key, f"must be a table, got {type(value).__name__}")
         return value
 
+    def section(self, data: dict, section: str, shown: str | None = None) -> dict:
+        """data[last part of section] as a table whose keys are all in the schema."""
+        tab = self.table(data.get(section.rsplit(".", 1)[-1], {}), shown or section)
+        self.keys(tab, names_in(section), shown or section)
+        return tab
+
     def keys(self, table: dict, allowed, key: str):
         for k in table:
             if k not in allowed:
                 self.fail(f"{key}.{k}" if key else k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
-    def number(self, value, key: str, lo=-math.inf, hi=math.inf, lo_open=False, integer=False) -> float:
+    def number(self, value, key: str, lo=-math.inf, hi=math.inf, lo_open=False, integer=False,
+               hi_open=False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
             self.fail(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
         try:
             v = float(value)
         except OverflowError:  # a TOML integer such as 10**400 has no float
             v = math.inf if value > 0 else -math.inf
-        if not math.isfinite(v) or v < lo or v > hi or (lo_open and v <= lo):
-            rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        if not math.isfinite(v) or v < lo or v > hi or (lo_open and v <= lo) or (hi_open and v >= hi):
+            rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
             shown = repr(value) if len(repr(value)) <= 40 else f"{repr(value)[:12]}... ({len(repr(value))} digits)"
             self.fail(key, f"= {shown} is out of range {rng}")
         return int(value) if integer else v
@@ -78,19 +83,50 @@ class _Checker:
             self.fail(key, f"must be an array, got {value!r}")
         return value
 
+    def check(self, value, key: Key, shown: str):
+        """`value` of schema key `key` (shown to the user as `shown`), checked by the key's type and range."""
+        if key.type in ("number", "integer"):
+            return self.number(value, shown, key.low, key.high, key.low_open, key.type == "integer", key.high_open)
+        if key.type == "boolean":
+            return self.typed(value, bool, shown)
+        if key.type == "string":
+            self.typed(value, str, shown)
+            if key.choices and value not in key.choices:
+                self.fail(shown, f"= {value!r}: allowed {', '.join(key.choices)}")
+            return value
+        if key.type == "array":
+            return self.typed(value, list, shown)
+        return value   # "number or array" and the like: checked element by element by the caller
 
-def _reference(c: _Checker, tab: Any, ch: str, duration: float) -> Reference:
+    def get(self, tab: dict, path: str, shown: str | None = None, default=None):
+        """tab's value of the schema key `path` (or its default; `default` for a COMPUTED one), checked."""
+        key = SCHEMA[path]
+        shown = shown or path
+        if key.name not in tab:
+            if key.default is REQUIRED:
+                self.fail(shown, "is required")
+            value = default if key.default is COMPUTED else key.default
+            return value if key.default is COMPUTED else self.check(value, key, shown)
+        return self.check(tab[key.name], key, shown)
+
+    def numbers(self, values, key: Key, shown: str, size: int | None = None, what: str = "values") -> tuple:
+        """An array of numbers in key's range (of `size` entries when given), as a tuple."""
+        if not isinstance(values, list) or (size is not None and len(values) != size):
+            self.fail(shown, f"must be an array of {size} {what}")
+        return tuple(self.number(q, f"{shown}[{j}]", key.low, key.high, key.low_open, key.type.startswith("integer"),
+                                 key.high_open) for j, q in enumerate(values))
+
+
+def _reference(c: _Checker, refs: dict, ch: str, duration: float) -> Reference:
     key = f"reference.{ch}"
-    tab = c.table(tab, key)
-    c.keys(tab, {"type", "initial", "steps", "ramps", "waypoints"}, key)
-    kind = tab.get("type", "steps")
-    if kind not in ("steps", "ramps", "waypoints"):
-        c.fail(f"{key}.type", f"= {kind!r}: allowed steps, ramps, waypoints")
-    lim = (-1e4, 1e4) if ch != "psi" else (-2 * math.pi, 2 * math.pi)
-    initial = c.number(tab.get("initial", 10.0 if ch == "z" else 0.0), f"{key}.initial", *lim)
+    tab = c.section(refs, key)
+    kind = c.get(tab, f"{key}.type")
+    initial = c.get(tab, f"{key}.initial")
     for other in ("steps", "ramps", "waypoints"):
         if other != kind and other in tab:
             c.fail(f"{key}.{other}", f"does not go with type = {kind!r}")
+    vkey = SCHEMA[f"{key}.{kind}"]
+    lim = (vkey.low, vkey.high)
     raw = tab.get(kind, [])
     if not isinstance(raw, list):
         c.fail(f"{key}.{kind}", "must be an array of arrays")
@@ -117,177 +153,153 @@ def _reference(c: _Checker, tab: Any, ch: str, duration: float) -> Reference:
     return Reference(kind, initial, tuple(points))
 
 
+def _disturbance(c: _Checker, d: Any, i: int, duration: float) -> Disturbance:
+    key = f"disturbance[{i}]"
+    d = c.table(d, key)
+    c.keys(d, names_in("disturbance"), key)
+    if "kind" not in d:
+        c.fail(f"{key}.kind", "is required: allowed force (inertial frame, N), torque (body frame, N m)")
+    kind = c.get(d, "disturbance.kind", f"{key}.kind")
+    axes = FORCE_AXES if kind == "force" else TORQUE_AXES
+    axis = d.get("axis")
+    if axis not in axes:
+        c.fail(f"{key}.axis", f"= {axis!r}: allowed {', '.join(axes)} for a {kind}")
+    shape = c.get(d, "disturbance.shape", f"{key}.shape")
+    start = c.number(d.get("start", 0.0), f"{key}.start", 0.0, duration)
+    if shape == "gust" and "duration" not in d:
+        c.fail(f"{key}.duration", "is required for a gust")
+    dur = c.get(d, "disturbance.duration", f"{key}.duration", default=math.inf)
+    amp_lim = 20.0 if kind == "force" else 1.0
+    amp = c.number(d.get("amplitude", 0.0), f"{key}.amplitude", -amp_lim, amp_lim)
+    return Disturbance(kind, axis, shape, start, dur, amp)
+
+
+def _controller_fields(c: _Checker, tab: dict, shown: str) -> dict:
+    """The MPCConfig fields set in [controller] or one of its overrides, each checked."""
+    out = {}
+    for k, v in tab.items():
+        if k == "virtual_input":
+            continue
+        if k not in _CONTROLLER:
+            c.fail(f"{shown}.{k}", f"unknown key (allowed: {', '.join(sorted(_CONTROLLER))})")
+        key = _CONTROLLER[k]
+        if k in ("Q_y", "Q_u"):
+            c.check(v, key, f"{shown}.{k}")
+            if len(v) != 4:
+                c.fail(f"{shown}.{k}", f"needs 4 weights, got {len(v)}")
+            v = c.numbers(v, key, f"{shown}.{k}")
+        else:
+            v = c.check(v, key, f"{shown}.{k}")
+        out[k] = v
+    return out
+
+
+def _basis(c: _Checker, ctl: dict) -> dict:
+    basis = c.section(ctl, "controller.parametrization")
+    for k, v in basis.items():
+        key, shown = SCHEMA[f"controller.parametrization.{k}"], f"controller.parametrization.{k}"
+        if isinstance(v, list):
+            if len(v) not in (1, 4):
+                c.fail(shown, f"needs 1 value or 4 (one per rotor), got {len(v)}")
+            c.numbers(v, key, shown)
+        elif key.type == "number":
+            c.check(v, key, shown)
+        else:
+            c.numbers([v], key, shown)
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in basis.items()}
+
+
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     """Validate a parsed TOML document and build the Scenario."""
     c = _Checker(source)
-    c.keys(data, _TOP, "")
-    sc = c.table(data.get("scenario", {}), "scenario")
-    c.keys(sc, _SCENARIO, "scenario")
-    for k in ("duration",):
-        if k not in sc:
-            c.fail(f"scenario.{k}", "is required")
-    duration = c.number(sc["duration"], "scenario.duration", 0.0, 86400.0, lo_open=True)
-    tau_s = c.number(sc.get("tau_s", 0.05), "scenario.tau_s", 0.0, 1.0, lo_open=True)
+    c.keys(data, names_in(""), "")
+    sc = c.section(data, "scenario")
+    duration = c.get(sc, "scenario.duration")
+    tau_s = c.get(sc, "scenario.tau_s")
     if tau_s > duration:
         c.fail("scenario.tau_s", f"= {tau_s} is longer than scenario.duration = {duration}")
     if tau_s < TAU_S_MIN:
         c.fail("scenario.tau_s", f"= {tau_s:g} s is out of range [{TAU_S_MIN:g}, 1] s")
     if abs(duration / tau_s - round(duration / tau_s)) > 1e-9 * duration / tau_s:
         c.fail("scenario.duration", f"= {duration} is not a whole number of tau_s = {tau_s} steps")
-    name = c.typed(sc.get("name", Path(source).stem), str, "scenario.name")
+    name = c.get(sc, "scenario.name", default=Path(source).stem)
     if not name or name in (".", "..") or len(name) > 100 or any(ch in name for ch in '/\\\0'):
         c.fail("scenario.name", f"= {name[:40]!r}: it names the default result folder out/<name>, so 1-100 "
                                 "characters without / or \\")
-    desc = c.typed(sc.get("description", ""), str, "scenario.description")
-    preview = c.typed(sc.get("preview", False), bool, "scenario.preview")
+    desc = c.get(sc, "scenario.description")
+    preview = c.get(sc, "scenario.preview")
 
-    x0 = np.zeros(12)
-    x0[4] = 10.0
-    init = c.table(data.get("initial_state", {}), "initial_state")
-    c.keys(init, STATE_NAMES, "initial_state")
-    for k, v in init.items():
-        lim = 80.0 * math.pi / 180 if k in ("phi", "theta") else 1e4
-        x0[STATE_NAMES.index(k)] = c.number(v, f"initial_state.{k}", -lim, lim)
+    init = c.section(data, "initial_state")
+    x0 = np.array([c.get(init, f"initial_state.{k}") for k in STATE_NAMES])
 
-    def params(section: str, allowed, tab: dict | None = None) -> dict:
-        tab = c.table(data.get(section, {}) if tab is None else tab, section)
-        c.keys(tab, allowed, section)
-        out = {}
-        for k, v in tab.items():
-            lo_open = k in STRICTLY_POSITIVE
-            out[k] = c.number(v, f"{section}.{k}", 0.0, 1e6, lo_open=lo_open)
-        return out
+    def params(section: str, tab: dict) -> dict:
+        return {k: c.get(tab, f"{section}.{k}") for k in tab}
 
-    plant = params("plant", (*PARAMETER_NAMES, *PLANT_ONLY))
-    model_tab = dict(c.table(data.get("model", {}), "model"))
-    model_source = model_tab.pop("source", "casadi")
-    if model_source not in MODEL_SOURCES:
-        c.fail("model.source", f"= {model_source!r}: allowed {', '.join(MODEL_SOURCES)}")
-    model = params("model", PARAMETER_NAMES, model_tab)
+    plant = params("plant", c.section(data, "plant"))
+    model_tab = dict(c.section(data, "model"))
+    model_source = c.get(model_tab, "model.source")
+    model_tab.pop("source", None)
+    model = params("model", model_tab)
 
-    refs_tab = c.table(data.get("reference", {}), "reference")
-    c.keys(refs_tab, CHANNELS, "reference")
-    refs = {ch: _reference(c, refs_tab.get(ch, {}), ch, duration) for ch in CHANNELS}
+    refs_tab = c.section(data, "reference")
+    refs = {ch: _reference(c, refs_tab, ch, duration) for ch in CHANNELS}
 
-    dists = []
     raw_d = data.get("disturbance", [])
     if not isinstance(raw_d, list):
         c.fail("disturbance", "must be an array of tables ([[disturbance]])")
-    for i, d in enumerate(raw_d):
-        key = f"disturbance[{i}]"
-        d = c.table(d, key)
-        c.keys(d, {"kind", "axis", "shape", "start", "duration", "amplitude"}, key)
-        kind = d.get("kind")
-        if kind not in ("force", "torque"):
-            c.fail(f"{key}.kind", f"= {kind!r}: allowed force (inertial frame, N), torque (body frame, N m)")
-        axes = FORCE_AXES if kind == "force" else TORQUE_AXES
-        axis = d.get("axis")
-        if axis not in axes:
-            c.fail(f"{key}.axis", f"= {axis!r}: allowed {', '.join(axes)} for a {kind}")
-        shape = d.get("shape", "step")
-        if shape not in ("step", "gust"):
-            c.fail(f"{key}.shape", f"= {shape!r}: allowed step, gust")
-        start = c.number(d.get("start", 0.0), f"{key}.start", 0.0, duration)
-        if shape == "gust" and "duration" not in d:
-            c.fail(f"{key}.duration", "is required for a gust")
-        dur = c.number(d.get("duration", math.inf), f"{key}.duration", 0.0, math.inf, lo_open=True) \
-            if "duration" in d else math.inf
-        amp_lim = 20.0 if kind == "force" else 1.0
-        amp = c.number(d.get("amplitude", 0.0), f"{key}.amplitude", -amp_lim, amp_lim)
-        dists.append(Disturbance(kind, axis, shape, start, dur, amp))
+    dists = [_disturbance(c, d, i, duration) for i, d in enumerate(raw_d)]
 
-    ctl = c.table(data.get("controller", {}), "controller")
-    c.keys(ctl, {*_CONTROLLER, *_CONTROLLER_LOOP, "parametrization", "full", "parametrized"}, "controller")
-
-    est = c.table(data.get("estimator", {}), "estimator")
-    c.keys(est, {"kind", "measurement_std", "process_std", "disturbance_std"}, "estimator")
-    est_kind = est.get("kind", "kalman")
-    if est_kind not in ("kalman", "none"):
-        c.fail("estimator.kind", f"= {est_kind!r}: allowed kalman, none")
+    ctl = c.section(data, "controller")
+    est = c.section(data, "estimator")
+    est_kind = c.get(est, "estimator.kind")
+    kalman = est_kind == "kalman"
     est_fields = {}
     for k, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
         if k in est:
-            v = est[k]
-            if not isinstance(v, list) or len(v) != size:
-                c.fail(f"estimator.{k}", f"must be an array of {size} standard deviations")
-            est_fields[k] = tuple(c.number(q, f"estimator.{k}[{j}]", 0.0, 1e6, lo_open=True) for j, q in enumerate(v))
-    offset_free = c.typed(ctl.get("offset_free", est_kind == "kalman"), bool, "controller.offset_free")
-    if offset_free and est_kind != "kalman":
+            est_fields[k] = c.numbers(est[k], SCHEMA[f"estimator.{k}"], f"estimator.{k}", size,
+                                      "standard deviations")
+    offset_free = c.get(ctl, "controller.offset_free", default=kalman)
+    if offset_free and not kalman:
         c.fail("controller.offset_free", "= true needs the disturbance estimate: [estimator] kind = \"kalman\"")
-    yaw = c.typed(ctl.get("yaw_frame", est_kind == "kalman"), bool, "controller.yaw_frame")
+    yaw = c.get(ctl, "controller.yaw_frame", default=kalman)
 
-    meas = c.table(data.get("measurement", {}), "measurement")
-    c.keys(meas, {*(f"{n}_std" for n in STATE_NAMES), "seed"}, "measurement")
+    meas = c.section(data, "measurement")
     m_std = None
     if any(k != "seed" for k in meas):
-        m_std = tuple(c.number(meas.get(f"{nm}_std", 0.0), f"measurement.{nm}_std", 0.0, 100.0)
-                      for nm in STATE_NAMES)
-    seed = c.number(meas.get("seed", 0), "measurement.seed", 0, 2 ** 63 - 1, integer=True)
+        m_std = tuple(c.get(meas, f"measurement.{nm}_std") for nm in STATE_NAMES)
+    seed = c.get(meas, "measurement.seed")
 
-    loc = c.table(data.get("loss_of_control", {}), "loss_of_control")
-    c.keys(loc, {"attitude_deg", "position_error_m"}, "loss_of_control")
-    lc = LossOfControl(c.number(loc.get("attitude_deg", 60.0), "loss_of_control.attitude_deg", 0.0, 89.0, lo_open=True),
-                       c.number(loc.get("position_error_m", 50.0), "loss_of_control.position_error_m", 0.0, 1e6,
-                                lo_open=True))
+    loc = c.section(data, "loss_of_control")
+    lc = LossOfControl(c.get(loc, "loss_of_control.attitude_deg"), c.get(loc, "loss_of_control.position_error_m"))
 
-    def ctl_fields(tab: dict, key: str) -> dict:
-        out = {}
-        for k, v in tab.items():
-            if k == "virtual_input":
-                continue
-            if k not in _CONTROLLER:
-                c.fail(f"{key}.{k}", f"unknown key (allowed: {', '.join(sorted(_CONTROLLER))})")
-            v = c.typed(v, _CONTROLLER[k], f"{key}.{k}")
-            if k in ("Q_y", "Q_u"):
-                if len(v) != 4:
-                    c.fail(f"{key}.{k}", f"needs 4 weights, got {len(v)}")
-                v = tuple(c.number(q, f"{key}.{k}[{j}]", 0.0, 1e9) for j, q in enumerate(v))
-            if k == "horizon":
-                c.number(v, f"{key}.horizon", 1, 1000, integer=True)
-            out[k] = v
-        return out
-
-    common = ctl_fields({k: v for k, v in ctl.items()
-                         if k not in ("parametrization", "full", "parametrized", *_CONTROLLER_LOOP)}, "controller")
+    common = _controller_fields(c, {k: v for k, v in ctl.items()
+                                    if k not in ("parametrization", *_OVERRIDES, *_CONTROLLER_LOOP)}, "controller")
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
-    common.setdefault("terminal_cost", est_kind == "kalman")
+    common.setdefault("terminal_cost", kalman)
     # and the angle margin for a plant with up to 15 % less torque per input than the model
     # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
     # 0.1 gave 4.980 deg but 21 instead of 8 of 109 random flights above 5.05 deg)
-    common.setdefault("torque_uncertainty", DEFAULT_TORQUE_UNCERTAINTY if est_kind == "kalman" else 0.0)
-    if est_kind == "kalman":
+    common.setdefault("torque_uncertainty", DEFAULT_TORQUE_UNCERTAINTY if kalman else 0.0)
+    if kalman:
         # the terminal cost's multipliers are larger: the exact angle penalty needs a larger weight
         # (measured on 200 random flights: with 1e7 one full-MPC flight traded its angle bound for
         # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg at torque_uncertainty 0.1, 8.27 deg at 0.15)
         common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
-    full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
-    par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
-    vi_common = c.typed(ctl.get("virtual_input", est_kind == "kalman"), bool, "controller.virtual_input")
-    virtual = {kind: c.typed(ctl.get(kind, {}).get("virtual_input", vi_common), bool, f"controller.{kind}.virtual_input")
-               for kind in ("full", "parametrized")}
-    basis = c.table(ctl.get("parametrization", {}), "controller.parametrization")
-    c.keys(basis, _BASIS, "controller.parametrization")
-    for k, v in basis.items():
-        if isinstance(v, list) and len(v) not in (1, 4):
-            c.fail(f"controller.parametrization.{k}", f"needs 1 value or 4 (one per rotor), got {len(v)}")
-        if k == "beta":
-            c.number(v, "controller.parametrization.beta", 1.0, 1e3, lo_open=True)
-        elif k == "alpha":
-            for j, a in enumerate(v if isinstance(v, list) else [v]):
-                c.number(a, f"controller.parametrization.alpha[{j}]", 0.0, 100.0, lo_open=True)
-        elif k == "n_e":
-            for j, n in enumerate(v if isinstance(v, list) else [v]):
-                c.number(n, f"controller.parametrization.n_e[{j}]", 1, 20, integer=True)
-    basis = {k: (tuple(v) if isinstance(v, list) else v) for k, v in basis.items()}
+    overrides = {kind: _controller_fields(c, c.table(ctl.get(kind, {}), f"controller.{kind}"), f"controller.{kind}")
+                 for kind in _OVERRIDES}
+    vi_common = c.get(ctl, "controller.virtual_input", default=kalman)
+    virtual = {kind: c.get(ctl.get(kind, {}), "controller.virtual_input", f"controller.{kind}.virtual_input",
+                           default=vi_common) for kind in _OVERRIDES}
+    basis = _basis(c, ctl)
     s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
-                 parametrization=basis, full_overrides=full_o, parametrized_overrides=par_o,
+                 parametrization=basis, full_overrides=overrides["full"], parametrized_overrides=overrides["parametrized"],
                  preview=preview, source=source, model_source=model_source, raw=data, estimator_kind=est_kind,
                  estimator=est_fields, offset_free=offset_free, yaw_frame=yaw, virtual_input=virtual,
                  measurement_std=m_std, measurement_seed=seed, loss_of_control=lc)
-    horizon = max(s.mpc_config(kind).horizon for kind in ("full", "parametrized"))  # all fields checked
-    if est_kind == "kalman":
+    horizon = max(s.mpc_config(kind).horizon for kind in _OVERRIDES)  # all fields checked
+    if kalman:
         s.estimator_config()
     need = run_memory_bytes(s.n_steps, horizon, preview)
     if need > MEMORY_LIMIT:

@@ -1,0 +1,259 @@
+"""The scenario file's schema: every key with its type, default, allowed range and unit.
+
+The parser (cosim.scenario.parse) takes each key's type, default and range from here, and the
+documentation's scenario reference is generated from the same table, so the two cannot drift.
+Ranges that the MPC library enforces itself (controller.mpc) are its constants, imported."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from controller.mpc import MAX_HORIZON, MAX_SLACK_WEIGHT, MAX_WEIGHT
+from controller.model import QuadrotorParameters
+from fmu_src.variables import PARAMETERS, STATE_NAMES, STATE_UNITS
+
+REQUIRED = object()     # a key that has no default
+COMPUTED = object()     # a default that depends on other keys (see Key.default_doc)
+
+TYPES = ("number", "integer", "boolean", "string", "array", "table", "array of tables", "number or array",
+         "integer or array")
+
+
+@dataclass(frozen=True)
+class Key:
+    """One key of a scenario file. `low`/`high` bound a number (`low_open`: strictly above low);
+    `choices` the allowed strings; `default_doc` says how a COMPUTED default is found."""
+    path: str
+    type: str
+    default: Any = None
+    doc: str = ""
+    unit: str = ""
+    low: float = -math.inf
+    high: float = math.inf
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    default_doc: str = ""
+
+    @property
+    def section(self) -> str:
+        return self.path.rsplit(".", 1)[0] if "." in self.path else ""
+
+    @property
+    def name(self) -> str:
+        return self.path.rsplit(".", 1)[-1]
+
+    @property
+    def bounds(self) -> tuple[float, float, bool]:
+        """(low, high, low_open): what the parser's number check takes."""
+        return self.low, self.high, self.low_open
+
+    def range_text(self) -> str:
+        """The allowed values as the reference shows them."""
+        if self.choices:
+            return ", ".join(self.choices)
+        if math.isinf(self.low) and math.isinf(self.high):
+            return ""
+        lo = "(" if self.low_open or math.isinf(self.low) else "["
+        hi = ")" if self.high_open or math.isinf(self.high) else "]"
+        return f"{lo}{self.low:g}, {self.high:g}{hi}"
+
+    def default_text(self) -> str:
+        if self.default is REQUIRED:
+            return "required"
+        if self.default is COMPUTED:
+            return self.default_doc
+        if isinstance(self.default, bool):
+            return "true" if self.default else "false"
+        if isinstance(self.default, str):
+            return f'"{self.default}"'
+        return "" if self.default is None else f"{self.default!r}"
+
+
+SECTIONS = {  # top-level tables, in the order the reference shows them
+    "scenario": "what is flown: duration, sampling time, preview",
+    "initial_state": "the plant's state at t = 0 (default: hover at z = 10 m)",
+    "plant": "the plant FMU's parameters (default: the FMU's start values)",
+    "model": "the controller's model of the plant: its parameters where they differ from the plant's",
+    "reference": "the regulated outputs' references, one table per channel x, y, z, psi",
+    "disturbance": "external forces and torques on the plant, one [[disturbance]] table each",
+    "controller": "both MPCs' settings; [controller.full] and [controller.parametrized] override them",
+    "estimator": "the state and disturbance estimator",
+    "measurement": "noise added to what the plant reports",
+    "loss_of_control": "when a run stops as lost",
+}
+
+CHANNELS = ("x", "y", "z", "psi")
+POSITION_LIMIT = 1e4           # m: references and initial positions
+ANGLE_RANGE = 2 * math.pi      # rad: yaw references
+TILT_LIMIT = 80.0 * math.pi / 180  # rad: initial roll and pitch
+PARAMETER_LIMIT = 1e6          # [plant] and [model] values (then checked against the FMU's own ranges)
+
+_FMU_PARAMETERS = {p.name: p for p in PARAMETERS}
+MODEL_PARAMETERS = tuple(QuadrotorParameters.__dataclass_fields__)
+
+
+def _scenario() -> list[Key]:
+    return [
+        Key("scenario.name", "string", COMPUTED, "names the default result folder out/<name>: 1-100 characters "
+            "without / or \\", default_doc="the file's name without .toml"),
+        Key("scenario.description", "string", "", "free text, kept in summary.json"),
+        Key("scenario.duration", "number", REQUIRED, "length of the run, a whole number of tau_s", "s",
+            0.0, 86400.0, low_open=True),
+        Key("scenario.tau_s", "number", 0.05, "the controller's sampling time (the paper's 50 ms)", "s", 0.0, 1.0,
+            low_open=True),
+        Key("scenario.preview", "boolean", False, "give the controller the reference over its whole horizon "
+            "instead of its value now"),
+    ]
+
+
+def _initial_state() -> list[Key]:
+    out = []
+    for name, unit in zip(STATE_NAMES, STATE_UNITS):
+        lim = TILT_LIMIT if name in ("phi", "theta") else POSITION_LIMIT
+        out.append(Key(f"initial_state.{name}", "number", 10.0 if name == "z" else 0.0, f"{name} at t = 0", unit,
+                       -lim, lim))
+    return out
+
+
+def _parameters(section: str, names) -> list[Key]:
+    out = []
+    for n in names:
+        p = _FMU_PARAMETERS[n]
+        out.append(Key(f"{section}.{n}", "number", COMPUTED, p.description, p.unit, 0.0, PARAMETER_LIMIT,
+                       low_open=p.strict, default_doc="the plant FMU's start value" if section == "plant"
+                       else "the plant's value ([plant], else the FMU's)"))
+    return out
+
+
+def _reference() -> list[Key]:
+    out = []
+    for ch in CHANNELS:
+        unit, lim = ("rad", ANGLE_RANGE) if ch == "psi" else ("m", POSITION_LIMIT)
+        out += [
+            Key(f"reference.{ch}.type", "string", "steps", "the shape of the reference", choices=("steps", "ramps",
+                                                                                                   "waypoints")),
+            Key(f"reference.{ch}.initial", "number", 10.0 if ch == "z" else 0.0, "the value before the first "
+                "step, ramp or waypoint", unit, -lim, lim),
+            Key(f"reference.{ch}.steps", "array", [], "[[t, value], ...]: the reference jumps to value at t "
+                "(times in [0, duration], not decreasing)", unit, -lim, lim),
+            Key(f"reference.{ch}.ramps", "array", [], "[[t_start, t_end, value], ...]: linear from the previous "
+                "value to value over [t_start, t_end]", unit, -lim, lim),
+            Key(f"reference.{ch}.waypoints", "array", [], "[[t, value], ...]: linear between the points, held "
+                "after the last (at least one)", unit, -lim, lim),
+        ]
+    return out
+
+
+def _disturbance() -> list[Key]:
+    return [
+        Key("disturbance.kind", "string", REQUIRED, "force: inertial frame, N; torque: body frame, N m",
+            choices=("force", "torque")),
+        Key("disturbance.axis", "string", REQUIRED, "x, y, z for a force; phi, theta, psi for a torque",
+            choices=("x", "y", "z", "phi", "theta", "psi")),
+        Key("disturbance.shape", "string", "step", "step: constant over its duration; gust: 1 - cos over its "
+            "duration", choices=("step", "gust")),
+        Key("disturbance.start", "number", 0.0, "when it begins, in [0, duration]", "s", 0.0, math.inf),
+        Key("disturbance.duration", "number", COMPUTED, "how long it lasts (required for a gust)", "s", 0.0,
+            math.inf, low_open=True, default_doc="to the end of the run (a step)"),
+        Key("disturbance.amplitude", "number", 0.0, "the force [N] within +-20 or the torque [N m] within +-1",
+            "N or N m", -20.0, 20.0),
+    ]
+
+
+KALMAN_DEFAULT = "true with the Kalman filter ([estimator] kind = \"kalman\"), else false"
+CONTROLLER_KEYS = [  # the MPCConfig fields a scenario sets, for both controllers or one ([controller.full] ...)
+    Key("controller.horizon", "integer", 50, "prediction horizon N", "steps", 1, MAX_HORIZON),
+    Key("controller.Q_y", "array", [50.0, 50.0, 100.0, 100.0], "4 output weights on x, y, z, psi", "", 0.0,
+        MAX_WEIGHT),
+    Key("controller.Q_u", "array", [1.0, 1.0, 1.0, 1.0], "4 input weights (rotors 1-4), not all 0", "", 0.0,
+        MAX_WEIGHT),
+    Key("controller.angle_limit_deg", "number", 5.0, "the box on phi and theta at every predicted step", "deg",
+        0.0, 85.0, low_open=True, high_open=True),
+    Key("controller.angle_backoff_deg", "number", 0.0, "tightening of the predicted angle bound (below "
+        "angle_limit_deg)", "deg", 0.0, 85.0, high_open=True),
+    Key("controller.u_min", "number", 0.0, "lowest rotor speed command", "rad/s", 0.0, math.inf),
+    Key("controller.u_max", "number", COMPUTED, "highest rotor speed command (above u_min)", "rad/s", 0.0,
+        math.inf, low_open=True, default_doc="the model's omega_max"),
+    Key("controller.delta_min", "number", COMPUTED, "most negative change of a rotor command per step", "rad/s",
+        -math.inf, 0.0, high_open=True, default_doc="the rotor's drag-only deceleration over tau_s"),
+    Key("controller.delta_max", "number", COMPUTED, "largest change of a rotor command per step", "rad/s", 0.0,
+        math.inf, low_open=True, default_doc="the motor's acceleration at omega_max over tau_s"),
+    Key("controller.solver", "string", "auto", "QP back-end: auto (native for the parametrized MPC, daqp for the "
+        "full), daqp, native, osqp, qpoases, qpoases_cold"),
+    Key("controller.soft_constraints", "boolean", True, "angle rows with an exactly penalised slack"),
+    Key("controller.slack_weight", "number", COMPUTED, "weight of the slack's penalty", "", 0.0, MAX_SLACK_WEIGHT,
+        low_open=True, default_doc="1e9 with the Kalman filter, else 1e7"),
+    Key("controller.terminal_cost", "boolean", COMPUTED, "LQR cost-to-go on the last predicted state",
+        default_doc=KALMAN_DEFAULT),
+    Key("controller.torque_uncertainty", "number", COMPUTED, "fraction of torque per unit input the plant may lack "
+        "or exceed: tightens the angle bound", "", 0.0, 1.0, high_open=True,
+        default_doc="0.15 with the Kalman filter, else 0"),
+]
+LOOP_KEYS = [  # the loop around the MPC, [controller] only (virtual_input also per controller)
+    Key("controller.offset_free", "boolean", COMPUTED, "predict with the estimated disturbances and pay for the "
+        "input away from their steady-state target (needs the Kalman filter)", default_doc=KALMAN_DEFAULT),
+    Key("controller.yaw_frame", "boolean", COMPUTED, "solve in a frame turned by the measured yaw",
+        default_doc=KALMAN_DEFAULT),
+    Key("controller.virtual_input", "boolean", COMPUTED, "work on nu = (omega^2 + omega_h^2) / (2 omega_h), on "
+        "which thrust and torques are affine", default_doc=KALMAN_DEFAULT),
+]
+BASIS_KEYS = [
+    Key("controller.parametrization.n_e", "integer or array", 2, "exponentials per rotor (one, or one per rotor)",
+        "", 1, 20),
+    Key("controller.parametrization.alpha", "number or array", 0.1, "settling time of the first mode (one, or one "
+        "per rotor), eq. 23", "s", 0.0, 100.0, low_open=True),
+    Key("controller.parametrization.beta", "number", 2.0, "spread of the modes: mode l is ((l-1) beta + 1) times "
+        "slower than the first, eq. 23", "", 1.0, 1e3, low_open=True),
+]
+
+
+def _estimator() -> list[Key]:
+    return [
+        Key("estimator.kind", "string", "kalman", "kalman: steady-state Kalman filter of the state and six constant "
+            "disturbances; none: the controller gets the measured state", choices=("kalman", "none")),
+        Key("estimator.measurement_std", "array", COMPUTED, "12 standard deviations of the measured state", "SI",
+            0.0, 1e6, low_open=True, default_doc="1 cm, 1 cm/s, 0.1 deg, 0.1 deg/s, or [measurement]'s if larger"),
+        Key("estimator.process_std", "array", COMPUTED, "12 standard deviations of the state's process noise per step",
+            "SI", 0.0, 1e6, low_open=True, default_doc="1e-4 on positions and angles, 1e-3 on their rates (EstimatorConfig)"),
+        Key("estimator.disturbance_std", "array", COMPUTED, "6 standard deviations of the disturbances' random walk "
+            "per step", "m/s^2, rad/s^2", 0.0, 1e6, low_open=True,
+            default_doc="0.02 each (EstimatorConfig)"),
+    ]
+
+
+def _measurement() -> list[Key]:
+    out = [Key(f"measurement.{n}_std", "number", 0.0, f"standard deviation of the noise on {n}", u, 0.0, 100.0)
+           for n, u in zip(STATE_NAMES, STATE_UNITS)]
+    return out + [Key("measurement.seed", "integer", 0, "seed of the noise", "", 0, 2 ** 63 - 1)]
+
+
+def _loss_of_control() -> list[Key]:
+    return [
+        Key("loss_of_control.attitude_deg", "number", 60.0, "the run stops as lost when |phi| or |theta| leaves this",
+            "deg", 0.0, 89.0, low_open=True),
+        Key("loss_of_control.position_error_m", "number", 50.0, "... or the distance to the reference exceeds this",
+            "m", 0.0, 1e6, low_open=True),
+    ]
+
+
+KEYS: tuple[Key, ...] = (
+    *_scenario(), *_initial_state(), *_parameters("plant", [p.name for p in PARAMETERS]),
+    Key("model.source", "string", "casadi", "where the controller's linear model comes from: the CasADi model, "
+        "or the FMU's own directional derivatives", choices=("casadi", "fmu")),
+    *_parameters("model", MODEL_PARAMETERS), *_reference(), *_disturbance(), *CONTROLLER_KEYS, *LOOP_KEYS,
+    *BASIS_KEYS,
+    Key("controller.full", "table", {}, "the full MPC's own values of any key of CONTROLLER_KEYS, and virtual_input"),
+    Key("controller.parametrized", "table", {}, "the parametrized MPC's own values, likewise"),
+    *_estimator(), *_measurement(), *_loss_of_control(),
+)
+SCHEMA: dict[str, Key] = {k.path: k for k in KEYS}
+
+
+def names_in(section: str) -> tuple[str, ...]:
+    """The keys allowed directly inside `section` ('' for the top level)."""
+    if not section:
+        return tuple(SECTIONS)
+    return tuple(dict.fromkeys(k.path[len(section) + 1:].split(".")[0] for k in KEYS
+                               if k.path.startswith(section + ".")))
