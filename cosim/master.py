@@ -86,6 +86,7 @@ class MasterAlgorithm:
         lc = sc.loss_of_control
         env = np.radians(lc.attitude_deg)
         reason, completed, tb = "completed", True, ""
+        rotor_limits = self._rotor_limits()
         every = max(1, n // 100)
         wall0 = time.perf_counter()
         perf = time.perf_counter_ns
@@ -137,6 +138,7 @@ class MasterAlgorithm:
         cfg["estimator"] = sc.estimator_kind
         cfg["offset_free"], cfg["yaw_frame"] = sc.offset_free, sc.yaw_frame
         cfg["virtual_input"] = getattr(mpc, "omega_h", None) is not None   # limits above are then on nu
+        cfg["rotor_limits"] = rotor_limits            # what the plant saturates the commands to
         cfg["loss_of_control"] = dataclasses.asdict(lc)
         cfg["measurement_std"] = list(sc.measurement_std) if sc.measurement_std is not None else None
         return RunResult(controller=self.name, scenario=sc, solver=mpc.config.solver, t=t[:m], ref=ref[:m],
@@ -145,6 +147,14 @@ class MasterAlgorithm:
                          completed=completed, stop_reason=reason, stop_time=None if completed else float(m * tau),
                          wall_time=wall, n_variables=mpc.n_variables, config=cfg, traceback=tb,
                          estimate=None if E is None else E[:m])
+
+    def _rotor_limits(self) -> list[float] | None:
+        """[0, omega_max] of the plant FMU (its own parameter, [plant] overrides included), or None
+        for a plant that has no omega_max."""
+        try:
+            return [0.0, float(self.plant.get_real(["omega_max"])[0])]
+        except (AttributeError, KeyError, PlantError):
+            return None
 
     @staticmethod
     def _lost_control(x: np.ndarray, r: np.ndarray, envelope: float, max_err: float) -> str:

@@ -11,19 +11,38 @@ from cosim.scenario import ScenarioError, parse_scenario
 from cosim.scenario.schema import COMPUTED, KEYS, REQUIRED, SCHEMA, SECTIONS, names_in
 
 BASE = {"scenario": {"duration": 2.0}}
+OMIT = object()
+TRAJECTORIES = {  # the smallest trajectory of each type that a [trajectory] key belongs to
+    "circle": {"type": "circle", "centre": [0.0, 0.0, 10.0], "radius": 1.0, "period": 1.0},
+    "lemniscate": {"type": "lemniscate", "centre": [0.0, 0.0, 10.0], "amplitude": [1.0, 1.0, 0.0], "period": 1.0},
+    "minimum_snap": {"type": "minimum_snap", "waypoints": [[0.0, 0.0, 0.0, 10.0], [1.0, 1.0, 0.0, 10.0]]},
+}
 
 
-def _with(path: str, value) -> dict:
-    """BASE with `path` set to value (disturbance keys go into one force disturbance)."""
+def _trajectory_of(name: str) -> dict:
+    from cosim.scenario.trajectory import KEYS_OF_TYPE
+
+    kind = next(k for k in TRAJECTORIES if name in KEYS_OF_TYPE[k])
+    return dict(TRAJECTORIES[kind])
+
+
+def _with(path: str, value=OMIT) -> dict:
+    """BASE with `path` set to value, or left out with OMIT (disturbance keys go into one force
+    disturbance, trajectory keys into the smallest trajectory of a type they belong to)."""
     data = {"scenario": dict(BASE["scenario"])}
     parts = path.split(".")
     if parts[0] == "disturbance":
         data["disturbance"] = [{"kind": "force", "axis": "x", "shape": "gust", "duration": 1.0, parts[1]: value}]
         return data
+    if parts[0] == "trajectory":
+        data["trajectory"] = _trajectory_of(parts[1])
     tab = data
     for p in parts[:-1]:
         tab = tab.setdefault(p, {})
-    tab[parts[-1]] = value
+    if value is OMIT:
+        tab.pop(parts[-1], None)
+    else:
+        tab[parts[-1]] = value
     return data
 
 
@@ -44,7 +63,7 @@ SIMPLE_DEFAULTS = [k for k in KEYS if k.default not in (REQUIRED, COMPUTED) and 
 def test_documented_default_is_the_applied_default(key):
     """Writing a key's documented default gives the same scenario as leaving the key out."""
     given = parse_scenario(_with(key.path, key.default), "s.toml")
-    assert _fingerprint(given) == _fingerprint(parse_scenario(BASE, "s.toml"))
+    assert _fingerprint(given) == _fingerprint(parse_scenario(_with(key.path), "s.toml"))
 
 
 NUMERIC = [k for k in KEYS if k.type in ("number", "integer") and math.isfinite(k.high)

@@ -164,7 +164,7 @@ def _cmd_run(args) -> int:
         out, summary, results = writer.out, writer.summary, writer.results
         if not args.no_figures and any(len(r) and r.controller in ("full", "parametrized") for r in results):
             job = dict(out=out, angle_limit_deg=results[0].config["angle_limit_deg"],
-                       omega_max=results[0].config["u_max"])
+                       rotor_limits=results[0].config.get("rotor_limits"))
             if side is None or not side.draw(**job):  # drawn here if the child could not: its error shows
                 from cosim.figures import (
                     plot_results,  # matplotlib only when figures are drawn

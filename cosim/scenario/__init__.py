@@ -9,11 +9,12 @@ from cosim.scenario.parse import (DEFAULT_TORQUE_UNCERTAINTY, KALMAN_SLACK_WEIGH
                                   PARAMETER_NAMES, PLANT_ONLY, STRICTLY_POSITIVE, TAU_S_MIN, parse_scenario,
                                   run_memory_bytes)
 from cosim.scenario.physics import MAX_SUBSTEPS, check_physics, parameter_ranges
-from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, UNITS, Disturbance, Reference
+from cosim.scenario.signals import (CHANNELS, FORCE_AXES, TORQUE_AXES, UNITS, Disturbance, Reference,
+                                    TrajectoryChannel, TrajectoryReference)
 from cosim.scenario.spec import LossOfControl, Scenario, ScenarioError
 
 __all__ = ["CHANNELS", "DEFAULT_TORQUE_UNCERTAINTY", "FORCE_AXES", "KALMAN_SLACK_WEIGHT", "MAX_FILE_BYTES",
            "MAX_SUBSTEPS", "MEMORY_LIMIT", "MODEL_SOURCES", "PARAMETER_NAMES", "PLANT_ONLY", "STRICTLY_POSITIVE",
            "TAU_S_MIN", "TORQUE_AXES", "UNITS", "Disturbance", "LossOfControl", "Reference", "Scenario",
-           "ScenarioError", "_read_text", "check_physics", "load_scenario", "packaged_scenarios", "parameter_ranges",
+           "ScenarioError", "TrajectoryChannel", "TrajectoryReference", "_read_text", "check_physics", "load_scenario", "packaged_scenarios", "parameter_ranges",
            "parse_scenario", "run_memory_bytes"]

@@ -9,9 +9,10 @@ from typing import Any
 import numpy as np
 
 from controller.model import STATE_NAMES, QuadrotorParameters
-from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, Disturbance, Reference
+from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, Disturbance, Reference, TrajectoryChannel
 from cosim.scenario.schema import COMPUTED, CONTROLLER_KEYS, LOOP_KEYS, REQUIRED, SCHEMA, Key, names_in
 from cosim.scenario.spec import LossOfControl, Scenario, ScenarioError
+from cosim.scenario.trajectory import parse_trajectory
 from fmu_src.variables import PARAMETER_NAMES as FMU_PARAMETERS
 from fmu_src.variables import POSITIVE_PARAMETERS
 
@@ -227,7 +228,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         c.fail("scenario.name", f"= {name[:40]!r}: it names the default result folder out/<name>, so 1-100 "
                                 "characters without / or \\")
     desc = c.get(sc, "scenario.description")
-    preview = c.get(sc, "scenario.preview")
+    # a trajectory is flown with preview unless the file says otherwise: a moving reference held
+    # constant over the horizon is always behind
+    preview = c.get(sc, "scenario.preview", default="trajectory" in data)
 
     init = c.section(data, "initial_state")
     x0 = np.array([c.get(init, f"initial_state.{k}") for k in STATE_NAMES])
@@ -243,6 +246,13 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
 
     refs_tab = c.section(data, "reference")
     refs = {ch: _reference(c, refs_tab, ch, duration) for ch in CHANNELS}
+    traj = parse_trajectory(c, data["trajectory"], duration, tau_s) if "trajectory" in data else None
+    if traj is not None:
+        for ch in traj.channels:
+            if ch in refs_tab:
+                c.fail(f"reference.{ch}", f"{ch} follows [trajectory] (type = {traj.kind!r}): leave it out or drop "
+                                          "the trajectory")
+            refs[ch] = TrajectoryChannel(traj, ch)
 
     raw_d = data.get("disturbance", [])
     if not isinstance(raw_d, list):
@@ -297,7 +307,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                  parametrization=basis, full_overrides=overrides["full"], parametrized_overrides=overrides["parametrized"],
                  preview=preview, source=source, model_source=model_source, raw=data, estimator_kind=est_kind,
                  estimator=est_fields, offset_free=offset_free, yaw_frame=yaw, virtual_input=virtual,
-                 measurement_std=m_std, measurement_seed=seed, loss_of_control=lc)
+                 measurement_std=m_std, measurement_seed=seed, loss_of_control=lc, trajectory=traj)
     horizon = max(s.mpc_config(kind).horizon for kind in _OVERRIDES)  # all fields checked
     if kalman:
         s.estimator_config()

@@ -77,6 +77,7 @@ SECTIONS = {  # top-level tables, in the order the reference shows them
     "plant": "the plant FMU's parameters (default: the FMU's start values)",
     "model": "the controller's model of the plant: its parameters where they differ from the plant's",
     "reference": "the regulated outputs' references, one table per channel x, y, z, psi",
+    "trajectory": "a reference that moves x, y, z together (circle, figure-eight, smooth spline through waypoints)",
     "disturbance": "external forces and torques on the plant, one [[disturbance]] table each",
     "controller": "both MPCs' settings; [controller.full] and [controller.parametrized] override them",
     "estimator": "the state and disturbance estimator",
@@ -103,8 +104,8 @@ def _scenario() -> list[Key]:
             0.0, 86400.0, low_open=True),
         Key("scenario.tau_s", "number", 0.05, "the controller's sampling time (the paper's 50 ms)", "s", 0.0, 1.0,
             low_open=True),
-        Key("scenario.preview", "boolean", False, "give the controller the reference over its whole horizon "
-            "instead of its value now"),
+        Key("scenario.preview", "boolean", COMPUTED, "give the controller the reference over its whole horizon "
+            "instead of its value now", default_doc="true with a [trajectory], else false"),
     ]
 
 
@@ -144,6 +145,44 @@ def _reference() -> list[Key]:
                 "after the last (at least one)", unit, -lim, lim),
         ]
     return out
+
+
+TRAJECTORY_TYPES = ("circle", "lemniscate", "minimum_jerk", "minimum_snap")
+PERIODIC = "circle, lemniscate"
+SPLINES = "minimum_jerk, minimum_snap"
+MIN_PERIOD_STEPS = 4           # a trajectory's period is at least this many tau_s (fewer samples alias)
+MAX_WAYPOINTS = 10_000
+
+
+def _trajectory() -> list[Key]:
+    """[trajectory]: each key's doc starts with the types it belongs to (parse checks them per type)."""
+    return [
+        Key("trajectory.type", "string", REQUIRED, "the shape; x, y, z follow it together", choices=TRAJECTORY_TYPES),
+        Key("trajectory.centre", "array", REQUIRED, f"({PERIODIC}) [x, y, z]: the circle's centre, the eight's "
+            "centre crossing", "m", -POSITION_LIMIT, POSITION_LIMIT),
+        Key("trajectory.radius", "number", REQUIRED, "(circle) its radius", "m", 0.0, POSITION_LIMIT, low_open=True),
+        Key("trajectory.plane", "string", "xy", "(circle) the plane it lies in; phase_deg is measured from its "
+            "first axis towards its second", choices=("xy", "xz", "yz")),
+        Key("trajectory.phase_deg", "number", 0.0, "(circle) where on the circle it starts", "deg", -360.0, 360.0),
+        Key("trajectory.amplitude", "array", REQUIRED, "(lemniscate) [a_x, a_y, a_z], not all 0: axis i moves "
+            "a_i sin(harmonics_i theta)", "m", 0.0, POSITION_LIMIT),
+        Key("trajectory.harmonics", "array", [1, 2, 1], "(lemniscate) [k_x, k_y, k_z], integers: [1, 2, 1] is "
+            "Gerono's figure-eight in x-y, tilted by z", "", 1, 8),
+        Key("trajectory.period", "number", REQUIRED, f"({PERIODIC}) one turn at full speed (at least "
+            f"{MIN_PERIOD_STEPS} tau_s)", "s", 0.0, 1e5, low_open=True),
+        Key("trajectory.start", "number", 0.0, f"({PERIODIC}) it rests at its start point until then (before "
+            "scenario.duration)", "s", 0.0, 86400.0),
+        Key("trajectory.loops", "number", COMPUTED, f"({PERIODIC}) turns (fractional allowed), then to rest", "",
+            0.0, 1e6, low_open=True, default_doc="none: on to the end of the run"),
+        Key("trajectory.ramp", "number", COMPUTED, f"({PERIODIC}) the phase rate's smooth ramp from rest (and "
+            "back to rest after the loops), at most loops x period", "s", 0.0, 1e5, low_open=True,
+            default_doc="one period (or loops x period if shorter)"),
+        Key("trajectory.direction", "string", "ccw", f"({PERIODIC}) ccw: the phase increases (a circle turns "
+            "from the plane's first axis towards its second); cw: the other way", choices=("ccw", "cw")),
+        Key("trajectory.waypoints", "array", REQUIRED, f"({SPLINES}) [[t, x, y, z], ...] or [[t, x, y, z, psi], "
+            f"...] (psi then follows it too): 2 to {MAX_WAYPOINTS} rows, t increasing in [0, duration]; at rest at "
+            "the first and the last, held before and after", "s, m, rad", -POSITION_LIMIT, POSITION_LIMIT),
+    ]
 
 
 def _disturbance() -> list[Key]:
@@ -242,7 +281,7 @@ KEYS: tuple[Key, ...] = (
     *_scenario(), *_initial_state(), *_parameters("plant", [p.name for p in PARAMETERS]),
     Key("model.source", "string", "casadi", "where the controller's linear model comes from: the CasADi model, "
         "or the FMU's own directional derivatives", choices=("casadi", "fmu")),
-    *_parameters("model", MODEL_PARAMETERS), *_reference(), *_disturbance(), *CONTROLLER_KEYS, *LOOP_KEYS,
+    *_parameters("model", MODEL_PARAMETERS), *_reference(), *_trajectory(), *_disturbance(), *CONTROLLER_KEYS, *LOOP_KEYS,
     *BASIS_KEYS,
     Key("controller.full", "table", {}, "the full MPC's own values of any key of CONTROLLER_KEYS, and virtual_input"),
     Key("controller.parametrized", "table", {}, "the parametrized MPC's own values, likewise"),

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller import ExponentialBasis, MPCConfig
-from cosim.scenario.signals import CHANNELS
+from cosim.scenario.signals import CHANNELS, TrajectoryReference
 
 
 class ScenarioError(ValueError):
@@ -48,6 +48,7 @@ class Scenario:
     measurement_std: tuple | None = None  # 12 standard deviations (SI), None: exact measurement
     measurement_seed: int = 0
     loss_of_control: LossOfControl = field(default_factory=LossOfControl)
+    trajectory: TrajectoryReference | None = None   # [trajectory]; its channels' references are its TrajectoryChannels
 
     def measurement_noise(self, n: int) -> np.ndarray | None:
         """(n, 12) seeded Gaussian noise added to what the plant reports, or None."""
@@ -79,7 +80,25 @@ class Scenario:
 
     def reference_array(self, t: np.ndarray) -> np.ndarray:
         """(len(t), 4) references of x, y, z, psi."""
-        return np.stack([self.references[c](t) for c in CHANNELS], axis=1)
+        if self.trajectory is None:
+            return np.stack([self.references[c](t) for c in CHANNELS], axis=1)
+        return self.reference_derivatives(t)[:, :, 0]
+
+    def reference_derivatives(self, t: np.ndarray) -> np.ndarray:
+        """(len(t), 4, 5): the references of x, y, z [m] and psi [rad] (axis 1) with their time
+        derivatives of orders 0..4 (axis 2: value, velocity, acceleration, jerk, snap; SI), analytic
+        for every kind: a trajectory's own, zero for steps, piecewise-constant velocity for ramps
+        and waypoints. What a flatness feed-forward takes."""
+        t = np.asarray(t, dtype=float).ravel()
+        out = np.empty((len(t), len(CHANNELS), 5))
+        traj = self.trajectory
+        own = () if traj is None else traj.channels
+        for j, c in enumerate(CHANNELS):
+            if c not in own:
+                out[:, j] = self.references[c].derivatives(t)
+        if traj is not None:
+            out[:, [CHANNELS.index(c) for c in own]] = traj.derivatives(t)
+        return out
 
     def disturbance_array(self, t: np.ndarray) -> np.ndarray:
         """(len(t), 6): F_ext_x, F_ext_y, F_ext_z [N], tau_ext_phi, tau_ext_theta, tau_ext_psi [N m]."""
