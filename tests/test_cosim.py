@@ -95,7 +95,7 @@ tau_s = 0.05
     ("[scenario]\nduration = 2.0\ncolour = 'red'\n", r"scenario\.colour: unknown key"),
     ("[scenario]\nduration = 'long'\n", r"scenario\.duration: must be a number"),
     ("[scenario]\nduration = -1.0\n", r"scenario\.duration: = -1.0 is out of range"),
-    ("[scenario]\nduration = 2.0\ntau_s = 0.0\n", r"scenario\.tau_s: = 0.0 is out of range \(0, 1\]"),
+    ("[scenario]\nduration = 2.0\ntau_s = 0.0\n", r"scenario\.tau_s: = 0.0 is out of range \[0.0001, 1\]"),
     ("[scenario]\nduration = 2.03\n", r"scenario\.duration: .* whole number of tau_s"),
     (BASE + "[reference.x]\nsteps = [[1.0]]\n", r"reference\.x\.steps\[0\]: must be \[t, value\]"),
     (BASE + "[reference.x]\nsteps = [[5.0, 1.0]]\n", r"reference\.x\.steps\[0\] time: = 5.0 is out of range"),

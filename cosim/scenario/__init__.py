@@ -6,14 +6,14 @@ file's schema and checks, physics.py the checks against the plant FMU, files.py 
 the packaged scenarios (packaged/*.toml)."""
 from cosim.scenario.files import MAX_FILE_BYTES, _read_text, load_scenario, packaged_scenarios
 from cosim.scenario.parse import (DEFAULT_TORQUE_UNCERTAINTY, KALMAN_SLACK_WEIGHT, MEMORY_LIMIT, MODEL_SOURCES,
-                                  PARAMETER_NAMES, PLANT_ONLY, STRICTLY_POSITIVE, TAU_S_MIN, parse_scenario,
-                                  run_memory_bytes)
+                                  PARAMETER_NAMES, PLANT_ONLY, STRICTLY_POSITIVE, parse_scenario, run_memory_bytes)
 from cosim.scenario.physics import MAX_SUBSTEPS, check_physics, parameter_ranges
+from cosim.scenario.schema import SCHEMA, TAU_S_MIN, Key
 from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, UNITS, Disturbance, Reference
 from cosim.scenario.spec import LossOfControl, Scenario, ScenarioError
 
 __all__ = ["CHANNELS", "DEFAULT_TORQUE_UNCERTAINTY", "FORCE_AXES", "KALMAN_SLACK_WEIGHT", "MAX_FILE_BYTES",
-           "MAX_SUBSTEPS", "MEMORY_LIMIT", "MODEL_SOURCES", "PARAMETER_NAMES", "PLANT_ONLY", "STRICTLY_POSITIVE",
-           "TAU_S_MIN", "TORQUE_AXES", "UNITS", "Disturbance", "LossOfControl", "Reference", "Scenario",
-           "ScenarioError", "_read_text", "check_physics", "load_scenario", "packaged_scenarios", "parameter_ranges",
-           "parse_scenario", "run_memory_bytes"]
+           "MAX_SUBSTEPS", "MEMORY_LIMIT", "MODEL_SOURCES", "PARAMETER_NAMES", "PLANT_ONLY", "SCHEMA",
+           "STRICTLY_POSITIVE", "TAU_S_MIN", "TORQUE_AXES", "UNITS", "Disturbance", "Key", "LossOfControl", "Reference",
+           "Scenario", "ScenarioError", "_read_text", "check_physics", "load_scenario", "packaged_scenarios",
+           "parameter_ranges", "parse_scenario", "run_memory_bytes"]

@@ -2,9 +2,10 @@
 oversized files, then parsed."""
 from __future__ import annotations
 
-import tomllib
 from importlib import resources
 from pathlib import Path
+
+import tomllib
 
 from cosim.scenario.parse import parse_scenario
 from cosim.scenario.spec import Scenario, ScenarioError

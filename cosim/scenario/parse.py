@@ -9,8 +9,22 @@ from typing import Any
 import numpy as np
 
 from controller.model import STATE_NAMES, QuadrotorParameters
-from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, Disturbance, Reference
-from cosim.scenario.schema import COMPUTED, CONTROLLER_KEYS, LOOP_KEYS, REQUIRED, SCHEMA, Key, names_in
+from cosim.scenario.schema import (
+    COMPUTED,
+    CONTROLLER_KEYS,
+    LOOP_KEYS,
+    REQUIRED,
+    SCHEMA,
+    Key,
+    names_in,
+)
+from cosim.scenario.signals import (
+    CHANNELS,
+    FORCE_AXES,
+    TORQUE_AXES,
+    Disturbance,
+    Reference,
+)
 from cosim.scenario.spec import LossOfControl, Scenario, ScenarioError
 from fmu_src.variables import PARAMETER_NAMES as FMU_PARAMETERS
 from fmu_src.variables import POSITIVE_PARAMETERS
@@ -19,7 +33,6 @@ PARAMETER_NAMES = tuple(QuadrotorParameters.__dataclass_fields__)
 MODEL_SOURCES = ("casadi", "fmu")  # where the controller's linear model comes from
 PLANT_ONLY = tuple(n for n in FMU_PARAMETERS if n not in PARAMETER_NAMES)  # the controller's model has not these
 STRICTLY_POSITIVE = POSITIVE_PARAMETERS  # from the FMU's variable table (g included: the FMU refuses g <= 0)
-TAU_S_MIN = 1e-4            # s: the shortest sampling time a scenario may ask for
 MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
 
 
@@ -218,8 +231,6 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     tau_s = c.get(sc, "scenario.tau_s")
     if tau_s > duration:
         c.fail("scenario.tau_s", f"= {tau_s} is longer than scenario.duration = {duration}")
-    if tau_s < TAU_S_MIN:
-        c.fail("scenario.tau_s", f"= {tau_s:g} s is out of range [{TAU_S_MIN:g}, 1] s")
     if abs(duration / tau_s - round(duration / tau_s)) > 1e-9 * duration / tau_s:
         c.fail("scenario.duration", f"= {duration} is not a whole number of tau_s = {tau_s} steps")
     name = c.get(sc, "scenario.name", default=Path(source).stem)

@@ -78,7 +78,6 @@ def _check_angle_margin(c: "_Checker", sc: Scenario, kind: str, cfg: MPCConfig, 
     from controller.mpc import CONSTRAINED, angle_margin
     from controller.offset_free import virtual_limits
     from controller.qp import selection
-
     from cosim.lincache import hover_linearisation
 
     lin = hover_linearisation(QuadrotorModel.from_fmu(fmu_path, sc.model), sc.tau_s)  # cached, as build's

@@ -9,10 +9,11 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from controller.mpc import MAX_HORIZON, MAX_SLACK_WEIGHT, MAX_WEIGHT
 from controller.model import QuadrotorParameters
+from controller.mpc import MAX_HORIZON, MAX_SLACK_WEIGHT, MAX_WEIGHT
 from fmu_src.variables import PARAMETERS, STATE_NAMES, STATE_UNITS
 
+TAU_S_MIN = 1e-4            # s: the shortest sampling time a scenario may ask for
 REQUIRED = object()     # a key that has no default
 COMPUTED = object()     # a default that depends on other keys (see Key.default_doc)
 
@@ -101,8 +102,8 @@ def _scenario() -> list[Key]:
         Key("scenario.description", "string", "", "free text, kept in summary.json"),
         Key("scenario.duration", "number", REQUIRED, "length of the run, a whole number of tau_s", "s",
             0.0, 86400.0, low_open=True),
-        Key("scenario.tau_s", "number", 0.05, "the controller's sampling time (the paper's 50 ms)", "s", 0.0, 1.0,
-            low_open=True),
+        Key("scenario.tau_s", "number", 0.05, "the controller's sampling time (the paper's 50 ms)", "s", TAU_S_MIN,
+            1.0),
         Key("scenario.preview", "boolean", False, "give the controller the reference over its whole horizon "
             "instead of its value now"),
     ]
