@@ -9,10 +9,11 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from controller.mpc import MAX_HORIZON, MAX_SLACK_WEIGHT, MAX_WEIGHT
 from controller.model import QuadrotorParameters
+from controller.mpc import MAX_HORIZON, MAX_SLACK_WEIGHT, MAX_WEIGHT
 from fmu_src.variables import PARAMETERS, STATE_NAMES, STATE_UNITS
 
+TAU_S_MIN = 1e-4            # s: the shortest sampling time a scenario may ask for
 REQUIRED = object()     # a key that has no default
 COMPUTED = object()     # a default that depends on other keys (see Key.default_doc)
 
@@ -102,8 +103,8 @@ def _scenario() -> list[Key]:
         Key("scenario.description", "string", "", "free text, kept in summary.json"),
         Key("scenario.duration", "number", REQUIRED, "length of the run, a whole number of tau_s", "s",
             0.0, 86400.0, low_open=True),
-        Key("scenario.tau_s", "number", 0.05, "the controller's sampling time (the paper's 50 ms)", "s", 0.0, 1.0,
-            low_open=True),
+        Key("scenario.tau_s", "number", 0.05, "the controller's sampling time (the paper's 50 ms)", "s", TAU_S_MIN,
+            1.0),
         Key("scenario.preview", "boolean", COMPUTED, "give the controller the reference over its whole horizon "
             "instead of its value now", default_doc="true with a [trajectory], else false"),
     ]
@@ -157,7 +158,9 @@ MAX_WAYPOINTS = 10_000
 def _trajectory() -> list[Key]:
     """[trajectory]: each key's doc starts with the types it belongs to (parse checks them per type)."""
     return [
-        Key("trajectory.type", "string", REQUIRED, "the shape; x, y, z follow it together", choices=TRAJECTORY_TYPES),
+        Key("trajectory.type", "string", REQUIRED, "the shape: x, y, z follow it together, "
+            "starting from rest (psi follows [reference.psi] unless the waypoints carry it); with it "
+            "[reference.x], [reference.y], [reference.z] are not allowed", choices=TRAJECTORY_TYPES),
         Key("trajectory.centre", "array", REQUIRED, f"({PERIODIC}) [x, y, z]: the circle's centre, the eight's "
             "centre crossing", "m", -POSITION_LIMIT, POSITION_LIMIT),
         Key("trajectory.radius", "number", REQUIRED, "(circle) its radius", "m", 0.0, POSITION_LIMIT, low_open=True),
@@ -281,8 +284,8 @@ KEYS: tuple[Key, ...] = (
     *_scenario(), *_initial_state(), *_parameters("plant", [p.name for p in PARAMETERS]),
     Key("model.source", "string", "casadi", "where the controller's linear model comes from: the CasADi model, "
         "or the FMU's own directional derivatives", choices=("casadi", "fmu")),
-    *_parameters("model", MODEL_PARAMETERS), *_reference(), *_trajectory(), *_disturbance(), *CONTROLLER_KEYS, *LOOP_KEYS,
-    *BASIS_KEYS,
+    *_parameters("model", MODEL_PARAMETERS), *_reference(), *_trajectory(), *_disturbance(), *CONTROLLER_KEYS,
+    *LOOP_KEYS, *BASIS_KEYS,
     Key("controller.full", "table", {}, "the full MPC's own values of any key of CONTROLLER_KEYS, and virtual_input"),
     Key("controller.parametrized", "table", {}, "the parametrized MPC's own values, likewise"),
     *_estimator(), *_measurement(), *_loss_of_control(),
