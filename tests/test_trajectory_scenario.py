@@ -58,7 +58,8 @@ def test_per_channel_kinds_have_their_derivatives():
     sc = parse_scenario(doc(reference={"x": {"steps": [[1.0, 2.0]]},
                                        "y": {"type": "ramps", "ramps": [[1.0, 3.0, 4.0], [4.0, 5.0, -1.0]]},
                                        "z": {"type": "waypoints", "waypoints": [[1.0, 10.0], [2.0, 12.0], [4.0, 11.0]]},
-                                       "psi": {"type": "waypoints", "waypoints": [[0.0, 0.5], [2.0, 0.5], [2.0, 1.0]]}}),
+                                       "psi": {"type": "waypoints",
+                                               "waypoints": [[0.0, 0.5], [2.0, 0.5], [2.0, 1.0]]}}),
                         "p.toml")
     t = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.5, 5.5])
     D = sc.reference_derivatives(t)
@@ -131,7 +132,8 @@ BAD = [  # (trajectory table or whole document, what the message must name)
     (dict(EIGHT, harmonics=[1, 0, 1]), r"trajectory.harmonics\[1\]"),
     (dict(SNAP, waypoints=[[0.0, 0.0, 0.0, 10.0]]), "trajectory.waypoints: has 1 rows"),
     (dict(SNAP, waypoints=[[0.0, 0.0, 10.0], [1.0, 1.0, 10.0]]), r"trajectory.waypoints\[0\]: must be \[t, x, y, z\]"),
-    (dict(SNAP, waypoints=[[0.0, 0, 0, 10, 0], [1.0, 1, 0, 10]]), r"trajectory.waypoints\[1\]: must be \[t, x, y, z, psi\]"),
+    (dict(SNAP, waypoints=[[0.0, 0, 0, 10, 0], [1.0, 1, 0, 10]]),
+     r"trajectory.waypoints\[1\]: must be \[t, x, y, z, psi\]"),
     (dict(SNAP, waypoints=[[1.0, 0, 0, 10], [1.0, 1, 0, 10]]), r"trajectory.waypoints\[1\]: times must increase"),
     (dict(SNAP, waypoints=[[0.0, 0, 0, 10], [9.0, 1, 0, 10]]), r"trajectory.waypoints\[1\] time"),
     (dict(SNAP, waypoints=[[0.0, 0, 0, 10, 0], [1.0, 1, 0, 10, 7.0]]), r"trajectory.waypoints\[1\] psi"),
@@ -151,7 +153,8 @@ def test_bad_trajectory_keys_are_refused_naming_the_key(bad, names):
 
 
 @pytest.mark.parametrize("body, names", [
-    ("[trajectory]\ntype = 'circle'\ncentre = [0.0, 0.0, 10.0]\nperiod = 4.0\n", "t.toml: trajectory.radius: is required"),
+    ("[trajectory]\ntype = 'circle'\ncentre = [0.0, 0.0, 10.0]\nperiod = 4.0\n",
+     "t.toml: trajectory.radius: is required"),
     ("[trajectory]\ntype = 'lemniscate'\ncentre = [0.0, 0.0, 10.0]\namplitude = [1.0, 1.0]\nperiod = 4.0\n",
      "t.toml: trajectory.amplitude: must be an array of 3"),
     ("[trajectory]\ntype = 'minimum_jerk'\nwaypoints = [[0.0, 0.0, 0.0, 10.0], [0.5, 'a', 0.0, 10.0]]\n",
