@@ -1,6 +1,7 @@
 """Write the documentation's reference pages from the one source of each fact: the scenario
 schema (cosim.scenario.schema), the command-line parser (cosim.cli), the sweep file's schema
-(cosim.sweep.file) and the plant's variable table (fmu_src.variables). The pages are written into
+(cosim.sweep.file), the result files' column constants (cosim.results, cosim.sweep.table), the
+plant's variable table (fmu_src.variables) and the test files' docstrings (tests/). The pages are written into
 docs/reference/ by the docs build (docs/hooks.py) and never edited by hand."""
 from __future__ import annotations
 
@@ -102,11 +103,143 @@ def fmu_reference() -> str:
     return "\n".join(out) + "\n"
 
 
+def _key_table(keys, strip: str = "") -> list[str]:
+    rows = ["| key | type | default | range | unit | meaning |", "|---|---|---|---|---|---|"]
+    for k in keys:
+        rows.append(f"| `{k.path.removeprefix(strip)}` | {k.type} | {_cell(k.default_text())} | "
+                    f"{_cell(k.range_text())} | {_cell(k.unit)} | {_cell(k.doc)} |")
+    return rows
+
+
+def sweep_reference() -> str:
+    """Every key of a sweep file, from the table beside its parser (cosim.sweep.file.SWEEP_SCHEMA)."""
+    from cosim.sweep.file import SWEEP_SCHEMA
+
+    out = [GENERATED.format(source="cosim/sweep/file.py (SWEEP_SCHEMA)"), "# Sweep files\n",
+           "A sweep file (`quadmpc sweep FILE`, or a packaged name such as `mass_wind`) names a base scenario and "
+           "one or more axes over its keys; every point is edited into a copy of the scenario and checked by the "
+           "scenario validator before anything flies. It has three tables: `[sweep]`, an optional `[base]` (any "
+           "scenario tables, merged onto the base scenario before the axes: e.g. `[[base.disturbance]]`) and one "
+           "`[[axis]]` per swept key. Anything else is refused with the file, the axis and the key named.\n",
+           "\n## `[sweep]`\n", *_key_table([k for k in SWEEP_SCHEMA if k.section == "sweep"]),
+           "\n## `[[axis]]`\n",
+           "Each axis gives exactly one of `values = [...]`, `start`/`stop`/`num` or `sample`/`low`/`high`/`num`.\n",
+           *_key_table([k for k in SWEEP_SCHEMA if k.section == "axis"], strip="")]
+    return "\n".join(out) + "\n"
+
+
+SUMMARY_FIELDS = {  # summary.json: what each field holds (the names are checked against a run by tests/test_docs.py)
+    "scenario": "the scenario's name",
+    "scenario_source": "the file (or packaged name) it was read from",
+    "fmu": "the plant FMU flown",
+    "versions": "quadmpc, fmpy, casadi, numpy, the solver and its package's version, Python, machine, processor",
+    "controllers": "one entry per controller flown (full, parametrized or fmu), fields below",
+    "full_vs_parametrized": "with both controllers: max_abs_difference of x, y, z, psi between the two runs and "
+                            "mean_step_time_ratio (full / parametrized)",
+}
+CONTROLLER_FIELDS = {  # summary.json, controllers.<name>
+    "controller": "full, parametrized or fmu",
+    "solver": "the QP back-end that ran (auto resolved)",
+    "n_variables": "QP variables (moves or parameters, plus slacks)",
+    "completed": "false if the run stopped early (loss of control, plant error, interrupt)",
+    "stop_reason": "completed, or why it stopped",
+    "stop_time": "s: when it stopped (null if completed)",
+    "steps": "controller samples flown",
+    "wall_time_s": "s: wall time of the loop",
+    "rms_error": "m (psi: rad): RMS of x, y, z, psi minus their references",
+    "steps_response": "per channel, per reference step: time, from, to, rise_time (10-90 %), settling_time "
+                      "(within SETTLE_BAND of the new value until the next step; null: never), overshoot",
+    "holds": "per stretch of at least HOLD_MIN_S with constant references: start, end, reference, window_s and "
+             "max_abs_error per channel over its last HOLD_WINDOW_S",
+    "final_disturbance_estimate": "with an estimator: the six estimated disturbances at the end "
+                                  "(m/s^2, rad/s^2)",
+    "max_abs_phi_deg": "deg: largest |phi|",
+    "max_abs_theta_deg": "deg: largest |theta|",
+    "angle_limit_deg": "deg: the angle bound flown",
+    "max_angle_violation_deg": "deg: how far the larger peak went beyond the bound (0 if not)",
+    "constraints_held": "both peaks within the bound + 0.05 deg",
+    "min_rotor_speed": "rad/s: lowest commanded rotor speed",
+    "max_rotor_speed": "rad/s: highest commanded rotor speed",
+    "max_rate_per_step": "rad/s: largest change of a command from one sample to the next",
+    "step_time_s": "s: mean, median, p99, max of the controller's step (estimator, QP and all)",
+    "solve_time_s": "s: mean, median, p99, max of the QP solve alone",
+    "soft_constraint_steps": "samples where the angle slack was active (> 1e-9 rad)",
+    "fallback_steps": "samples where the shifted previous plan was applied",
+    "final_position": "m: x, y, z at the end",
+    "plant_time_s": "s: mean, median, p99, max of the plant FMU's step",
+    "first_step_time_s": "s: the first controller step (includes warm-up)",
+    "real_time_factor": "simulated time / wall time",
+    "config": "the controller's settings as flown (MPCConfig fields, estimator, rotor_limits, ...)",
+}
+
+
+def results_reference() -> str:
+    """The columns of the result CSVs and sweep tables (from their constants) and summary.json's fields."""
+    from cosim import results
+    from cosim.sweep import table
+
+    def columns(cols) -> str:
+        return ", ".join(f"`{c}`" for c in cols)
+
+    out = [GENERATED.format(source="cosim/results.py and cosim/sweep/table.py"), "# Result files\n",
+           "## `<controller>.csv` (`quadmpc run`)\n",
+           "One file per controller flown (`full.csv`, `parametrized.csv`, `fmu.csv`), one row per sample "
+           "(t = k tau_s), numbers written in full precision (`repr`), the unit in each header's brackets:\n",
+           "| group | columns |", "|---|---|",
+           f"| time | {columns(results.COLUMNS[:1])} |",
+           f"| references | {columns(results.REF_COLUMNS)} |",
+           f"| plant state (at t) | {columns(results.STATE_COLUMNS)} |",
+           f"| commands (applied over [t, t + tau_s)) | {columns(results.INPUT_COLUMNS)} |",
+           f"| controller step | {columns(results.INFO_COLUMNS)} |",
+           f"| with an estimator: its estimate after the update at t, then the disturbances | "
+           f"{columns(results.ESTIMATE_COLUMNS)} |",
+           "\n`status` is the solver's status word (`optimal` when solved), `fallback` 1 where the shifted previous plan was applied, "
+           "`slack` the angle constraint's slack. `cosim.results.read_csv(path)` reads a file back into columns by "
+           "name without the unit.\n",
+           "## `summary.json` (`quadmpc run`)\n", "| field | holds |", "|---|---|",
+           *(f"| `{k}` | {_cell(v)} |" for k, v in SUMMARY_FIELDS.items()),
+           "\nEach `controllers.<name>` entry:\n", "| field | holds |", "|---|---|",
+           *(f"| `{k}` | {_cell(v)} |" for k, v in CONTROLLER_FIELDS.items()),
+           f"\nSETTLE_BAND = {results.SETTLE_BAND:g} m, HOLD_MIN_S = {results.HOLD_MIN_S:g} s, HOLD_WINDOW_S = "
+           f"{results.HOLD_WINDOW_S:g} s (`cosim/results.py`).\n",
+           "## `sweep.csv` (`quadmpc sweep`)\n",
+           "One row per finished point, appended as it finishes (a rerun with `--retry` appends again; readers keep "
+           "the last row of each id). Columns in order:\n", "| group | columns |", "|---|---|",
+           f"| the point | {columns(table.HEAD)}, then one column per axis (its dotted key; not `controller`) |",
+           f"| outcome | {columns(table._label(n, u) for n, u in table.TAIL)}; status one of "
+           f"{', '.join(table.STATUS)} |",
+           f"| metrics (compared by `quadmpc compare`) | {columns(table._label(n, u) for n, u in table.METRICS)} |",
+           f"| timing (machine-dependent, never compared) | {columns(table._label(n, u) for n, u in table.TIMING)} |",
+           f"\nsteady_error_* is the mean of y - y_ref over the last {table.STEADY_WINDOW:g} s of the run. "
+           "`OUT/sweep.json` lists the points and their settings.\n"]
+    return "\n".join(out) + "\n"
+
+
+def tests_reference() -> str:
+    """What each test file of tests/ checks: its docstring and its tests' names (read, not imported)."""
+    import ast
+
+    root = Path(__file__).resolve().parent.parent / "tests"
+    out = [GENERATED.format(source="the docstrings of tests/test_*.py"), "# The test suite\n",
+           "`pytest` (what `.ci/run` runs) runs every file below; each file's docstring says what it shows and its "
+           "tests' names say how. Numbers quoted on these pages name the test that asserts them.\n"]
+    for path in sorted(root.glob("test_*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        names = [n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+                 and n.name.startswith("test_")]
+        doc = " ".join((ast.get_docstring(tree) or "").split())
+        out.append(f"\n## `tests/{path.name}`\n\n{doc}\n")
+        out.append(f'??? note "its {len(names)} tests"\n')
+        out.extend(f"    - `{n}`" for n in names)
+    return "\n".join(out) + "\n"
+
+
 def write_all(docs_dir: str | Path) -> list[Path]:
     """Write every generated reference page under docs_dir/reference/; returns their paths."""
     ref = Path(docs_dir) / "reference"
     ref.mkdir(parents=True, exist_ok=True)
-    pages = {"scenario.md": scenario_reference(), "cli.md": cli_reference(), "fmu.md": fmu_reference()}
+    pages = {"scenario.md": scenario_reference(), "sweep.md": sweep_reference(), "cli.md": cli_reference(),
+             "fmu.md": fmu_reference(), "results.md": results_reference(), "tests.md": tests_reference()}
     written = []
     for name, text in pages.items():
         p = ref / name

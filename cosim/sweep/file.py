@@ -396,3 +396,50 @@ def load_sweep(path: str | Path) -> Sweep:
     else:
         text, source, here = _text(p), str(p), p.parent
     return parse_sweep(_loads(text, source), source, here)
+
+
+# The sweep file's keys as the reference shows them (docs/gen_reference.py): types, defaults and
+# ranges of what parse_sweep above enforces; tests/test_docs.py checks the names against
+# _SWEEP_KEYS / _AXIS_KEYS and the ranges against the parser.
+def _sweep_schema() -> tuple:
+    from cosim.scenario.schema import COMPUTED, REQUIRED, Key
+
+    return (
+        Key("sweep.name", "string", COMPUTED, "names the default output folder out/sweeps/<name>: letters, digits, "
+            "'_', '-', '.'", default_doc="the file's name without .toml"),
+        Key("sweep.description", "string", "", "free text"),
+        Key("sweep.scenario", "string", COMPUTED, "the base scenario: a packaged name (paper) or a .toml path "
+            "relative to the sweep file", default_doc="required unless [base] is a whole scenario"),
+        Key("sweep.combine", "string", "grid", "how axes without a group combine: grid (every combination) or zip "
+            "(side by side, same lengths)", choices=("grid", "zip")),
+        Key("sweep.seed", "integer", 0, "seed of the sampled axes (each group draws from seed + its index)",
+            low=0.0),
+        Key("sweep.timeout", "number", COMPUTED, "seconds a point may run before it is cut (--timeout overrides)",
+            "s", 0.0, low_open=True, default_doc="600 (the command line's)"),
+        Key("sweep.controller", "string", "parametrized", "the controller of points that no `controller` axis "
+            "sets", choices=CONTROLLERS),
+        Key("sweep.maps", "array", list(DEFAULT_MAPS), "metrics of the table drawn as 2-D maps over the first two "
+            "numeric axes", choices=METRIC_NAMES),
+        Key("axis.key", "string", REQUIRED, "the swept scenario key as a dotted path into the scenario's TOML "
+            "(plant.m, disturbance.0.amplitude), or `controller` for the controller kind"),
+        Key("axis.values", "array", COMPUTED, "the values, as given (one of values, start/stop/num, sample)",
+            default_doc="one of values, start, sample"),
+        Key("axis.start", "number", COMPUTED, "first value of an evenly spaced range (with stop, num)",
+            default_doc="one of values, start, sample"),
+        Key("axis.stop", "number", COMPUTED, "last value of the range", default_doc="required with start"),
+        Key("axis.num", "integer", COMPUTED, "number of values of a range or of samples", "", 1.0, 100000.0,
+            default_doc="required with start or sample"),
+        Key("axis.log", "boolean", False, "geometric spacing (range) or log-uniform draws (sample); needs "
+            "values > 0"),
+        Key("axis.sample", "string", COMPUTED, "draw num values in [low, high]: lhs (one Latin hypercube over all "
+            "sampled axes of a group) or uniform", choices=SAMPLERS, default_doc="one of values, start, sample"),
+        Key("axis.low", "number", COMPUTED, "lower end of the sampled interval", default_doc="required with sample"),
+        Key("axis.high", "number", COMPUTED, "upper end of the sampled interval (above low)",
+            default_doc="required with sample"),
+        Key("axis.integer", "boolean", False, "round the range's or the samples' values to integers"),
+        Key("axis.group", "string", COMPUTED, "axes with the same group are zipped; groups combine as a grid",
+            default_doc="none (zip with combine = \"zip\")"),
+    )
+
+
+SWEEP_SCHEMA: tuple = _sweep_schema()
