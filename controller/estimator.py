@@ -20,6 +20,7 @@ from typing import Sequence
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+from controller.measurement import check_measurement
 from controller.model import LinearModel
 from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment, to_virtual
 
@@ -101,6 +102,7 @@ class KalmanDisturbanceEstimator:
         """Start from the measurement y0 (or hover) with no disturbance."""
         self._s[:] = 0.0
         if y0 is not None:
+            check_measurement(y0, "KalmanDisturbanceEstimator.reset")
             self._s[:self.n] = np.asarray(y0, float) - self.x_eq[:self.n]
 
     @property
@@ -112,7 +114,9 @@ class KalmanDisturbanceEstimator:
         """One filter step with the measurement y (12,) and the command applied since the last
         update u_prev (4,) [rad/s]; returns the estimate (18,) absolute, inertial frame.
         The step runs in C (kf_update); `update_python` is the same in Python (and runs where the C
-        library cannot be built)."""
+        library cannot be built). A measurement that is not finite or beyond its plausible bound
+        (controller.measurement) raises ImplausibleMeasurement, the estimate unchanged."""
+        check_measurement(y, "KalmanDisturbanceEstimator.update")
         k = self._native
         if k is None:
             return self.update_python(y, u_prev)

@@ -426,7 +426,8 @@ class MPC:
             if up.shape != (m,):
                 raise ValueError(f"u_prev = {u_prev!r}: expected {m} finite rotor speeds [rad/s]")
             w[self._iu] = up
-        if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
+        ww = w.dot(w)
+        if not ww <= 1e12:                           # NaN, inf, overflow or an entry beyond 1e6 somewhere
             self._refuse(xi, y, u_prev)
         # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
         f_extra = self._Fy @ y.ravel() if preview else None
@@ -449,8 +450,9 @@ class MPC:
         return u
 
     def _refuse(self, xi, y, u_prev) -> None:
-        """The inputs hold NaN or inf, or are so large that the QP's vectors overflow: say which
-        (off the hot path)."""
+        """The inputs hold NaN or inf, an implausible state (controller.measurement: a corrupt
+        measurement), or are so large that the QP's vectors overflow: say which (off the hot path);
+        large but plausible inputs return and are solved."""
         given = {"xi": xi, "y_ref": y, "u_prev": self._u_prev if u_prev is None else u_prev}
         arrays = {k: np.asarray(v, dtype=float).ravel() for k, v in given.items()}
         for name, v in arrays.items():
@@ -462,6 +464,11 @@ class MPC:
             if name == "xi":
                 raise ValueError(f"xi[{int(bad[0])}] = {v[bad[0]]} is not finite")
             raise ValueError("y_ref contains a non-finite value")
+        from controller.measurement import check_measurement
+
+        check_measurement(arrays["xi"][:N_PLANT], "MPC.step xi")   # a corrupt state, named (its bounds)
+        if math.isfinite(sum(float(v.dot(v)) for v in arrays.values())):
+            return                                   # large but plausible: the QP takes it
         big = max(arrays, key=lambda k: float(np.max(np.abs(arrays[k]))))
         raise ValueError(f"{big} is too large (largest |entry| {np.max(np.abs(arrays[big])):.3g}): the QP's "
                          "vectors F(k) and B_ineq(k) would overflow; states and references must be physically "

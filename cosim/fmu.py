@@ -178,6 +178,24 @@ def ensure_fmu(path: str | os.PathLike | None = None, fmi_version: int = DEFAULT
     return p
 
 
+def locked_build(path: Path, build, usable) -> Path:
+    """ensure_fmu's mechanism for any cached artefact: `path` when `usable(path)`, else built by
+    `build(path)` (which must write it atomically, as build_fmu does) by one process at a time per
+    entry: the others wait on the lock, then find the finished file. An unusable file (truncated,
+    empty, foreign) is rebuilt."""
+    if path.is_file() and usable(path):
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not (path.is_file() and usable(path)):
+                build(path)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return path
+
+
 def validate(path: str | os.PathLike, hover_seconds: float = 2.0) -> list[str]:
     """fmpy's validation of the model description plus a short hover simulation.
 

@@ -89,6 +89,7 @@ class MasterAlgorithm:
         every = max(1, n // 100)
         wall0 = time.perf_counter()
         perf = time.perf_counter_ns
+        streak = 0                                   # consecutive samples without a solved QP
         try:
             mpc.reset()
             for k in range(n):
@@ -115,6 +116,14 @@ class MasterAlgorithm:
                 step_t[k] = (c1 - c0) * 1e-9 if timed_outside else info.step_time
                 solve_t[k], iters[k] = info.solve_time, info.iterations
                 slack[k], fb[k], status[k] = info.slack, info.fallback, info.status
+                streak = streak + 1 if info.fallback else 0
+                if streak >= N:   # the shifted plan is used up: the command would freeze from here on
+                    m0 = k - streak + 1
+                    completed, reason = False, (f"controller failed at t = {k * tau:g} s: no QP solved for {streak} "
+                                                f"samples since t = {m0 * tau:g} s (last: {info.status}); the "
+                                                "previous plan is used up")
+                    U[k] = np.nan                    # not applied: the run keeps the rows before
+                    break
                 p0 = perf()
                 if dist_changes[k]:
                     plant.set_disturbance(dist[k])

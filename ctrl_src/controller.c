@@ -24,7 +24,7 @@ void ctrl_reset(Controller *c) {
     int i;
     memcpy(c->u_prev, ctrl_u_eq, sizeof(c->u_prev));
     memcpy(c->u, ctrl_u_eq, sizeof(c->u));
-    for (i = 0; i < CTRL_NU; i++) c->omega[i] = from_virtual(ctrl_u_eq[i]);
+    for (i = 0; i < CTRL_NU; i++) c->omega[i] = c->omega_before[i] = from_virtual(ctrl_u_eq[i]);
     memset(c->z, 0, sizeof(c->z));
     c->have_plan = 0;
     c->shift = 0;
@@ -71,6 +71,7 @@ static void apply_plan(Controller *c) {
     }
 }
 
+/* preview: ref is NULL and c->preview holds the reference over the horizon (N x nref, row-major) */
 void ctrl_step(Controller *c, const double *x, const double *ref) {
     double z[CTRL_NZ];
     int i, j, r, st;
@@ -82,7 +83,14 @@ void ctrl_step(Controller *c, const double *x, const double *ref) {
         double s = ctrl_f_c[i];
         const double *fx = ctrl_F_x + (size_t)i * CTRL_NX, *fr = ctrl_F_r + (size_t)i * CTRL_NREF;
         for (r = 0; r < CTRL_NX; r++) s += fx[r] * c->g[r];
-        for (r = 0; r < CTRL_NREF; r++) s += fr[r] * ref[r];
+        if (ref) {
+            for (r = 0; r < CTRL_NREF; r++) s += fr[r] * ref[r];
+        } else {
+#if CTRL_PREVIEW   /* F2 y_ref with the reference over the horizon (eq. 9) */
+            const double *fy = ctrl_F_y + (size_t)i * CTRL_N * CTRL_NREF;
+            for (r = 0; r < CTRL_N * CTRL_NREF; r++) s += fy[r] * c->preview[r];
+#endif
+        }
         c->f[i] = s;
     }
     /* B_ineq(k) = c + G1 xi(k) + G2 u(k-1) (eq. 17): only the leading rows depend on them, and
@@ -134,9 +142,9 @@ static const KalmanData kalman = {
 };
 #endif
 
-void ctrl_estimate(Controller *c, const double *y, double *x) {
+void ctrl_estimate(Controller *c, const double *y, const double *u_applied, double *x) {
 #if CTRL_EST
-    /* the steady-state filter (loop.c kf_update) on the rotor speeds output over the last sample */
+    /* the steady-state filter (loop.c kf_update) on the rotor speeds applied over the last sample */
     int i;
     if (!c->have_estimate) {   /* the first sample: the measurement itself, no disturbance */
         for (i = 0; i < CTRL_NX; i++) c->xhat[i] = i < CTRL_NY ? y[i] - ctrl_est_y_eq[i] : 0.0;
@@ -144,22 +152,50 @@ void ctrl_estimate(Controller *c, const double *y, double *x) {
         c->have_estimate = 1;
         return;
     }
-    kf_update(&kalman, c->xhat, y, c->omega, x);
+    kf_update(&kalman, c->xhat, y, u_applied, x);
 #else
     (void)c;
+    (void)u_applied;
     memcpy(x, y, sizeof(double) * CTRL_NX);   /* the measured states are the MPC's state */
 #endif
 }
 
-void ctrl_predict(const Controller *c, const double *x, double *x_next) {
-    int i, r;
-    for (i = 0; i < CTRL_NX; i++) {        /* xi(k+1) = x_eq + A (xi(k) - x_eq) + B (u(k) - u_eq), eq. 2 */
-        const double *a = ctrl_A + (size_t)i * CTRL_NX, *b = ctrl_B + (size_t)i * CTRL_NU;
-        double s = ctrl_x_eq[i];
-        for (r = 0; r < CTRL_NX; r++) s += a[r] * (x[r] - ctrl_x_eq[r]);
-        for (r = 0; r < CTRL_NU; r++) s += b[r] * (c->u[r] - ctrl_u_eq[r]);
-        x_next[i] = s;
+static void turn(double *v, double cs, double sn) {
+    /* the (x, y) pairs of the yaw frame: a' = c a + s b, b' = -s a + c b (sn = -sin: back) */
+#if CTRL_PRED_NYAW
+    int i;
+    for (i = 0; i < CTRL_PRED_NYAW; i++) {
+        const int a = ctrl_pred_yaw_pairs[2 * i], b = ctrl_pred_yaw_pairs[2 * i + 1];
+        const double pa = v[a], pb = v[b];
+        v[a] = cs * pa + sn * pb;
+        v[b] = -sn * pa + cs * pb;
     }
+#else
+    (void)v; (void)cs; (void)sn;
+#endif
+}
+
+void ctrl_predict(const Controller *c, const double *x, double *x_next) {
+    /* s(k+1) = A s(k) + B (v(k) - u_eq), eq. 2, in the frame of x's psi where the hover model
+       holds; v(k) the last output on the model's input (nu = (w^2 + w_h^2) / (2 w_h) if virtual) */
+    double s[CTRL_NX], v[CTRL_NU];
+    const double cs = cos(x[10]), sn = sin(x[10]), h = CTRL_PRED_OMEGA_H;
+    int i, r;
+    for (i = 0; i < CTRL_NX; i++) s[i] = x[i] - ctrl_x_eq[i];
+    turn(s, cs, sn);
+    for (i = 0; i < CTRL_NU; i++) {
+        const double w = c->omega[i];
+        v[i] = (h > 0.0 ? (w * w + h * h) / (2.0 * h) : w) - ctrl_u_eq[i];
+    }
+    for (i = 0; i < CTRL_NX; i++) {
+        const double *a = ctrl_A + (size_t)i * CTRL_NX, *b = ctrl_B + (size_t)i * CTRL_NU;
+        double acc = 0.0;
+        for (r = 0; r < CTRL_NX; r++) acc += a[r] * s[r];
+        for (r = 0; r < CTRL_NU; r++) acc += b[r] * v[r];
+        x_next[i] = acc;
+    }
+    turn(x_next, cs, -sn);
+    for (i = 0; i < CTRL_NX; i++) x_next[i] += ctrl_x_eq[i];
 }
 
 #if CTRL_LOOP
@@ -181,15 +217,30 @@ static const LoopData loop = {
 #endif
 
 void ctrl_loop_step(Controller *c, const double *x, const double *ref) {
+    ctrl_loop_step_at(c, x, ref, -1);
+}
+
+void ctrl_loop_step_at(Controller *c, const double *x, const double *ref, long k) {
+    const int preview = CTRL_PREVIEW && k >= 0;
+    memcpy(c->omega_before, c->omega, sizeof(c->omega));
 #if CTRL_LOOP
-    /* loop.c: yaw frame and input target before the MPC, target and virtual input after */
-    double xr[CTRL_NX], rr[CTRL_NREF], du_s[CTRL_NU];
-    loop_pre(&loop, x, ref, xr, rr, du_s);
-    ctrl_step(c, xr, rr);
-    loop_post(&loop, c->u, du_s, c->status != QP_OPTIMAL, c->u_prev, c->omega);
+    {   /* loop.c: yaw frame and input target before the MPC, target and virtual input after */
+        double xr[CTRL_NX], rr[CTRL_NREF], du_s[CTRL_NU];
+        long i;
+        loop_pre(&loop, x, ref, xr, rr, du_s);
+        for (i = 0; preview && i < CTRL_N; i++)   /* rows k+1 .. k+N, each into the yaw frame */
+            loop_pre(&loop, x, ctrl_reference_at(k + 1 + i), xr, c->preview + i * CTRL_NREF, du_s);
+        ctrl_step(c, xr, preview ? NULL : rr);
+        loop_post(&loop, c->u, du_s, c->status != QP_OPTIMAL, c->u_prev, c->omega);
+    }
 #else
-    ctrl_step(c, x, ref);
-    memcpy(c->omega, c->u, sizeof(c->omega));
+    {
+        long i;
+        for (i = 0; preview && i < CTRL_N; i++)
+            memcpy(c->preview + i * CTRL_NREF, ctrl_reference_at(k + 1 + i), sizeof(double) * CTRL_NREF);
+        ctrl_step(c, x, preview ? NULL : ref);
+        memcpy(c->omega, c->u, sizeof(c->omega));
+    }
 #endif
 }
 

@@ -12,12 +12,14 @@ typedef struct {
     double u_prev[CTRL_NU];            /* u(k-1) of the rate constraints, in the MPC's input */
     double u[CTRL_NU];                 /* u(k) from the QP, in the MPC's input */
     double omega[CTRL_NU];             /* the rotor speed commands output [rad/s] */
+    double omega_before[CTRL_NU];      /* the output before that (what a Jacobi engine applies now) */
     double z[CTRL_NZ];                 /* last QP solution (the plan) */
     double f[CTRL_NZ];
     double g[CTRL_NX + CTRL_NU];       /* [xi - x_eq; u(k-1) - u_eq] */
     double gval[CTRL_NGU];             /* G g for the distinct rows of G */
     double lo0[CTRL_NROWS], hi0[CTRL_NROWS];   /* constant parts of the scaled bounds */
     double lo[CTRL_NROWS], hi[CTRL_NROWS];
+    double preview[CTRL_PREVIEW ? CTRL_N * CTRL_NREF : 1];   /* the reference over the horizon */
     double xhat[CTRL_NX];              /* estimate, deviation from x_eq, inertial frame (CTRL_EST) */
     int have_estimate;
     int have_plan, shift;              /* steps since the plan was computed */
@@ -33,15 +35,22 @@ void ctrl_reset(Controller *c);
 /* Set the angle limit [deg]; returns 0, or -1 (out of range: message in msg). */
 int ctrl_set_angle_limit(Controller *c, double deg, char *msg, int len);
 /* The MPC's state (CTRL_NX, absolute) from the measurement y (CTRL_NY): y itself without an
- * estimator; with one (CTRL_EST), the steady-state filter on the exported linear model. */
-void ctrl_estimate(Controller *c, const double *y, double *x);
-/* One MPC iteration from the state x (CTRL_NX) and the reference r (CTRL_NREF). */
+ * estimator; with one (CTRL_EST), the steady-state filter on the exported linear model, whose
+ * time update uses the rotor speeds u_applied (CTRL_NU) applied since the last sample. */
+void ctrl_estimate(Controller *c, const double *y, const double *u_applied, double *x);
+/* One MPC iteration from the state x (CTRL_NX) and the reference r (CTRL_NREF, held over the
+ * horizon), or with r NULL the reference over the horizon in c->preview (CTRL_PREVIEW). */
 void ctrl_step(Controller *c, const double *x, const double *r);
 /* The controller as the loop runs it (controller.offset_free.LoopController when CTRL_LOOP):
  * yaw frame, input target, virtual input around ctrl_step; sets omega. */
 void ctrl_loop_step(Controller *c, const double *x, const double *r);
+/* The same for the plan of sample k of the embedded reference table: with CTRL_PREVIEW the
+ * reference over the horizon is its rows k+1 .. k+N (held at the end; k < 0: r held). */
+void ctrl_loop_step_at(Controller *c, const double *x, const double *r, long k);
 /* x(k+1) predicted by the discrete model (eq. 2) from x(k) and the command applied over
- * [t_k, t_k+1) (the last output): what an engine that applies each output one sample later needs. */
+ * [t_k, t_k+1) (the last output), in the yaw frame of x's psi and on the model's input (the
+ * virtual one when the loop or the estimator uses it): what an engine that applies each output
+ * one sample later needs. */
 void ctrl_predict(const Controller *c, const double *x, double *x_next);
 /* The reference of the embedded scenario table at sample k (held at the ends). */
 const double *ctrl_reference_at(long k);

@@ -33,15 +33,6 @@ class ControllerFMU:
 
     def __init__(self, path: str | os.PathLike, mpc: MPC, tau_s: float, instance_name: str = "controller"):
         from fmpy import extract, read_model_description
-        from fmpy.fmi2 import (
-            FMU2Slave,
-            calloc,
-            fmi2CallbackAllocateMemoryTYPE,
-            fmi2CallbackFreeMemoryTYPE,
-            fmi2CallbackFunctions,
-            fmi2CallbackLoggerTYPE,
-            free,
-        )
 
         self.path = Path(path)
         try:
@@ -54,6 +45,7 @@ class ControllerFMU:
         if missing or self.md.coSimulation is None:
             raise ControllerFMUError(f"{self.path} is not a controller FMU exported by quadmpc "
                                      f"(no variable {missing[0] if missing else 'for co-simulation'})")
+        self.fmi_version = int(self.md.fmiVersion.split(".")[0])
         start = {v.name: v.start for v in self.md.modelVariables}
         if abs(float(start["tau_s"]) - tau_s) > 1e-12 * tau_s:
             raise ControllerFMUError(f"{self.path} samples at tau_s = {start['tau_s']} s, the scenario at {tau_s} s")
@@ -64,40 +56,19 @@ class ControllerFMU:
         self.tau_s = tau_s
         self.log: list[tuple[int, str]] = []
         self._dir = extract(str(self.path))
-        self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._dir,
-                                modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=instance_name)
         self._closed = False
-
-        def logger(env, instance, status, category, message):
-            self.log.append((int(status), (message or b"").decode(errors="replace")))
-
-        self._callbacks = fmi2CallbackFunctions()
-        self._callbacks.logger = fmi2CallbackLoggerTYPE(logger)
-        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         try:
-            self._slave.instantiate(callbacks=self._callbacks)
+            self._instantiate(instance_name)
         except Exception as exc:
-            self._slave.freeLibrary()
             shutil.rmtree(self._dir, ignore_errors=True)
             self._closed = True
             raise ControllerFMUError(f"cannot instantiate {self.path}: {exc}") from None
-        dll, self._c = self._slave.dll, self._slave.component
-        vrp, dp, ip = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
-        self._set = dll["fmi2SetReal"]
-        self._get = dll["fmi2GetReal"]
-        self._geti = dll["fmi2GetInteger"]
-        self._do = dll["fmi2DoStep"]
-        self._set.argtypes = self._get.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
-        self._geti.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, ip]
-        self._do.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
-        for f in (self._set, self._get, self._geti, self._do):
-            f.restype = ctypes.c_int
         ins = [*STATE_NAMES, *REFERENCE_NAMES]
         outs = [*COMMAND_NAMES, "slack"]
         self._vr_in = (ctypes.c_uint * len(ins))(*[self.vr[n] for n in ins])
         self._vr_out = (ctypes.c_uint * len(outs))(*[self.vr[n] for n in outs])
         self._vr_int = (ctypes.c_uint * 2)(self.vr["status"], self.vr["iterations"])
+        dp = ctypes.POINTER(ctypes.c_double)
         self._in, self._out = np.zeros(len(ins)), np.zeros(len(outs))
         self._int = (ctypes.c_int * 2)()
         self._in_p, self._out_p = self._in.ctypes.data_as(dp), self._out.ctypes.data_as(dp)
@@ -106,6 +77,79 @@ class ControllerFMU:
         self.last = SolveInfo()
         self._initialise()
 
+    @staticmethod
+    def check_readable(path: Path) -> None:
+        """Raise ControllerFMUError unless `path` is a controller FMU exported by quadmpc."""
+        from fmpy import read_model_description
+
+        try:
+            md = read_model_description(str(path))
+        except Exception as exc:
+            raise ControllerFMUError(f"{path}: not a readable FMU ({exc})") from None
+        names = {v.name for v in md.modelVariables}
+        missing = [n for n in (*STATE_NAMES, *REFERENCE_NAMES, *COMMAND_NAMES, "status", "tau_s") if n not in names]
+        if missing or md.coSimulation is None:
+            raise ControllerFMUError(f"{path} is not a controller FMU exported by quadmpc "
+                                     f"(no variable {missing[0] if missing else 'for co-simulation'})")
+
+    def _instantiate(self, instance_name: str) -> None:
+        """Load and instantiate (FMI 2.0 or 3.0), and bind the per-sample calls with ctypes."""
+        vrp, dp, ip = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
+        ident = self.md.coSimulation.modelIdentifier
+
+        def record(status, message):
+            self.log.append((int(status), (message or b"").decode(errors="replace")))
+
+        if self.fmi_version == 2:
+            from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                                   fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, free)
+
+            self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._dir, modelIdentifier=ident,
+                                    instanceName=instance_name)
+            self._callbacks = fmi2CallbackFunctions()
+            self._callbacks.logger = fmi2CallbackLoggerTYPE(lambda env, inst, st, cat, msg: record(st, msg))
+            self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            try:
+                self._slave.instantiate(callbacks=self._callbacks)
+            except Exception:
+                self._slave.freeLibrary()
+                raise
+            dll = self._slave.dll
+            set_, get, geti, do = dll["fmi2SetReal"], dll["fmi2GetReal"], dll["fmi2GetInteger"], dll["fmi2DoStep"]
+            set_.argtypes = get.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp]
+            geti.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, ip]
+            do.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+            self._set = lambda c, vr, n, v: set_(c, vr, n, v)
+            self._get = lambda c, vr, n, v: get(c, vr, n, v)
+            self._geti = lambda c, vr, n, v: geti(c, vr, n, v)
+            self._do = lambda c, t, h: do(c, t, h, 1)
+        else:
+            from fmpy.fmi3 import FMU3Slave
+
+            self._slave = FMU3Slave(guid=self.md.guid, unzipDirectory=self._dir, modelIdentifier=ident,
+                                    instanceName=instance_name)
+            try:
+                self._slave.instantiate(logMessage=lambda env, st, cat, msg: record(st, msg))
+            except Exception:
+                self._slave.freeLibrary()
+                raise
+            dll = self._slave.dll
+            set_, get, geti, do = dll["fmi3SetFloat64"], dll["fmi3GetFloat64"], dll["fmi3GetInt32"], dll["fmi3DoStep"]
+            set_.argtypes = get.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp, ctypes.c_size_t]
+            geti.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, ip, ctypes.c_size_t]
+            bp = ctypes.POINTER(ctypes.c_bool)
+            do.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool, bp, bp, bp, dp]
+            flags, last = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool()), ctypes.c_double()
+            refs = [ctypes.byref(f) for f in flags] + [ctypes.byref(last)]
+            self._set = lambda c, vr, n, v: set_(c, vr, n, v, n)
+            self._get = lambda c, vr, n, v: get(c, vr, n, v, n)
+            self._geti = lambda c, vr, n, v: geti(c, vr, n, v, n)
+            self._do = lambda c, t, h: do(c, t, h, True, *refs)
+        for f in (set_, get, geti, do):
+            f.restype = ctypes.c_int
+        self._c = self._slave.component
+
     def _check(self, status: int, call: str) -> None:
         if status > 1:
             errs = [m for s, m in self.log if s >= 3]
@@ -113,8 +157,11 @@ class ControllerFMU:
 
     def _initialise(self) -> None:
         s = self._slave
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
+        if self.fmi_version == 2:
+            s.setupExperiment(startTime=0.0)
+            s.enterInitializationMode()
+        else:
+            s.enterInitializationMode(startTime=0.0)
         s.exitInitializationMode()
         self.time, self._stepped = 0.0, False
         self._k = 0
@@ -122,7 +169,8 @@ class ControllerFMU:
     def set_angle_limit(self, deg: float) -> None:
         """The one parameter that changes without re-export (it scales the angle rows' bounds)."""
         vr = (ctypes.c_uint * 1)(self.vr["angle_limit_deg"])
-        self._check(self._set(self._c, vr, 1, (ctypes.c_double * 1)(deg)), "fmi2SetReal(angle_limit_deg)")
+        self._check(self._set(self._c, vr, 1, (ctypes.c_double * 1)(deg)),
+                    f"fmi{self.fmi_version}SetReal(angle_limit_deg)")
 
     def reset(self) -> None:
         """Back to hover, cold solver: fmi2Reset and a new initialisation."""
@@ -141,11 +189,12 @@ class ControllerFMU:
         t0 = time.perf_counter()
         self._in[:self._n_x] = xi
         self._in[self._n_x:] = y_ref
-        self._check(self._set(self._c, self._vr_in, self._n_in, self._in_p), "fmi2SetReal")
+        v = self.fmi_version
+        self._check(self._set(self._c, self._vr_in, self._n_in, self._in_p), f"fmi{v}SetReal")
         t_next = (self._k + 1) * self.tau_s
-        self._check(self._do(self._c, self.time, t_next - self.time, 1), "fmi2DoStep")
-        self._check(self._get(self._c, self._vr_out, self._n_out, self._out_p), "fmi2GetReal")
-        self._check(self._geti(self._c, self._vr_int, 2, self._int), "fmi2GetInteger")
+        self._check(self._do(self._c, self.time, t_next - self.time), f"fmi{v}DoStep")
+        self._check(self._get(self._c, self._vr_out, self._n_out, self._out_p), f"fmi{v}GetReal")
+        self._check(self._geti(self._c, self._vr_int, 2, self._int), f"fmi{v}GetInteger")
         self.time, self._k, self._stepped = t_next, self._k + 1, True
         st = int(self._int[0])
         self.last = SolveInfo(status=STATUS.get(st, f"status {st}"), ok=st == 1, iterations=int(self._int[1]),
@@ -198,16 +247,27 @@ class JacobiCoupling:
 # ---------------------------------------------------------------- the two-FMU loop
 
 def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: str | Path | None = None,
-                     kind: str = "parametrized", progress: Callable[[int, int], None] | None = None):
+                     kind: str = "parametrized", progress: Callable[[int, int], None] | None = None,
+                     fmi_version: int | None = None):
     """Fly `scenario` with the controller FMU in the loop (plant FMU <-> controller FMU): the
-    given FMU, or the `kind` MPC of the scenario exported into the cache on first use."""
+    given FMU (checked to compute this scenario's control law), or the `kind` MPC of the scenario
+    exported into the cache on first use (of the plant's FMI version unless fmi_version is given)."""
     from cosim.build import build_controller
-    from cosim.export.controller_fmu import cached_controller_fmu
+    from cosim.export.controller_fmu import cached_controller_fmu, check_exported_for
     from cosim.fmu import Plant
     from cosim.master import MasterAlgorithm
 
     setup = build_controller(scenario, kind, fmu_path)
-    path = Path(controller_fmu) if controller_fmu else cached_controller_fmu(scenario, kind, fmu_path, setup)
+    if controller_fmu:
+        path = Path(controller_fmu)
+        ControllerFMU.check_readable(path)
+        check_exported_for(path, scenario, kind, fmu_path, setup)
+    else:
+        if fmi_version is None:
+            from fmpy import read_model_description
+
+            fmi_version = int(read_model_description(str(fmu_path)).fmiVersion.split(".")[0])
+        path = cached_controller_fmu(scenario, kind, fmu_path, setup, fmi_version=fmi_version)
     with ControllerFMU(path, setup.mpc, scenario.tau_s) as ctrl, \
             Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
         return MasterAlgorithm(plant, ctrl, scenario, name="fmu", progress=progress).run()
