@@ -2,6 +2,7 @@
  * at tau_s (generated into signals_data.h from the scenario: the plant's disturbance inputs and
  * the measurement noise), output at t the row of the last sample t_k <= t, the last row held
  * after the end. No inputs: its outputs at a communication point are its values there. */
+#include <stddef.h>
 #include "block.h"
 #include "signals_data.h"
 

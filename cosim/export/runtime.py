@@ -6,6 +6,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import os
+from dataclasses import dataclass
 import shutil
 import time
 from pathlib import Path
@@ -186,16 +187,21 @@ class ControllerFMU:
         """One controller sample: state xi (12,), reference y_ref (4,); returns u(k) [rad/s]."""
         if u_prev is not None:
             raise ValueError("the controller FMU keeps u(k-1) itself (its last output): u_prev cannot be given")
+        return self.advance(xi, y_ref, (self._k + 1) * self.tau_s)
+
+    def advance(self, xi, y_ref, t_end: float) -> np.ndarray:
+        """Set the inputs, doStep from the FMU's time to t_end (the samples in between taken at their
+        own instants on these inputs) and return the command it then outputs [rad/s]."""
         t0 = time.perf_counter()
         self._in[:self._n_x] = xi
         self._in[self._n_x:] = y_ref
         v = self.fmi_version
         self._check(self._set(self._c, self._vr_in, self._n_in, self._in_p), f"fmi{v}SetReal")
-        t_next = (self._k + 1) * self.tau_s
-        self._check(self._do(self._c, self.time, t_next - self.time), f"fmi{v}DoStep")
+        self._check(self._do(self._c, self.time, t_end - self.time), f"fmi{v}DoStep")
         self._check(self._get(self._c, self._vr_out, self._n_out, self._out_p), f"fmi{v}GetReal")
         self._check(self._geti(self._c, self._vr_int, 2, self._int), f"fmi{v}GetInteger")
-        self.time, self._k, self._stepped = t_next, self._k + 1, True
+        self.time, self._stepped = t_end, True
+        self._k = int(round(t_end / self.tau_s))
         st = int(self._int[0])
         self.last = SolveInfo(status=STATUS.get(st, f"status {st}"), ok=st == 1, iterations=int(self._int[1]),
                               step_time=time.perf_counter() - t0, slack=float(self._out[self.m]),
@@ -273,15 +279,58 @@ def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: s
         return MasterAlgorithm(plant, ctrl, scenario, name="fmu", progress=progress).run()
 
 
-def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scenario, kind: str = "parametrized"):
-    """Our master on the exported SSP system's coupling (both FMUs stepped in parallel, each
-    command applied from the next sample on): the run libcosim's must reproduce."""
+@dataclass
+class SystemRun:
+    """The exported system's loop as a Jacobi engine runs it: the plant's state at each sample
+    time t_k (n, 12) and the command the controller output after its sample k (n, 4)."""
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    completed: bool
+    stop_reason: str = "completed"
+
+
+def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scenario, kind: str = "parametrized",
+               steps_per_sample: int = 10) -> SystemRun:
+    """The exported SSP system's coupling replayed by us (cosim.export.ssp): plant and controller
+    stepped in parallel at tau_s / steps_per_sample and their values exchanged after each step,
+    the scenario's signals held at each sample (the source FMU's table): the run libcosim's, ecos'
+    and OMSimulator's must reproduce."""
     from cosim.build import build_controller
     from cosim.fmu import Plant
-    from cosim.master import MasterAlgorithm
 
     setup = build_controller(scenario, kind, fmu_path)
-    with ControllerFMU(controller_fmu, setup.mpc, scenario.tau_s) as ctrl, \
+    n, M, tau = scenario.n_steps, int(steps_per_sample), scenario.tau_s
+    ref = scenario.reference_array(scenario.times())
+    dist = scenario.disturbance_array(scenario.times())
+    noise = scenario.measurement_noise(n)
+    X, U = np.full((n, 12), np.nan), np.full((n, 4), np.nan)
+    completed, reason = True, "completed"
+    with ControllerFMU(controller_fmu, setup.mpc, tau) as ctrl, \
             Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
-        return MasterAlgorithm(plant, JacobiCoupling(ctrl, setup.lin.u_eq), scenario, name="system",
-                               progress=None).run()
+        u_applied = _initial_command(ctrl)
+        try:
+            for j in range(n * M):
+                k, first = divmod(j, M)[0], j % M == 0
+                x = plant.state().copy()
+                if first:
+                    X[k] = x
+                    plant.set_disturbance(dist[k])
+                y = x + noise[k] if noise is not None else x
+                u_next = ctrl.advance(y, ref[k], (j + 1) * tau / M)
+                if first:
+                    U[k] = u_next
+                plant.step_to(u_applied, (j + 1) * tau / M)
+                u_applied = u_next
+        except Exception as exc:  # noqa: BLE001 - the run keeps what it has and says why it stopped
+            completed, reason = False, f"{type(exc).__name__}: {exc}"
+    m = int(np.count_nonzero(~np.isnan(U[:, 0])))
+    return SystemRun(t=scenario.times()[:m], x=X[:m], u=U[:m], completed=completed, stop_reason=reason)
+
+
+def _initial_command(ctrl: ControllerFMU) -> np.ndarray:
+    """The controller FMU's outputs after initialisation (what an engine applies before its first sample)."""
+    vr = (ctypes.c_uint * 4)(*[ctrl.vr[n] for n in COMMAND_NAMES])
+    out = (ctypes.c_double * 4)()
+    ctrl._check(ctrl._get(ctrl._c, vr, 4, out), "GetReal")
+    return np.array(out[:])
