@@ -188,6 +188,13 @@ def _structure_lists():
     return outputs, derivatives, initial
 
 
+def output_dependencies(v: V.Variable) -> tuple[str, ...]:
+    """The inputs an output depends on directly at a communication point: none for a state (it
+    changes only by integration), the rotor's own command for an effective rotor speed (saturated,
+    and with tau_rotor = 0 not lagged). Declared, so that importers see no algebraic loop."""
+    return () if v.group == "state" else tuple(d for d in v.depends_on if V.BY_NAME[d].group == "rotor")
+
+
 def model_description(fmi_version: int, directional: bool = True) -> str:
     """modelDescription.xml of the FMI 2.0 or 3.0 FMU (co-simulation and model exchange)."""
     if fmi_version == 2:
@@ -257,7 +264,7 @@ def _md2(directional: bool) -> str:
 
   <ModelStructure>
     <Outputs>
-{chr(10).join(u(v) for v in outputs)}
+{chr(10).join(u(v, output_dependencies(v)) for v in outputs)}
     </Outputs>
     <Derivatives>
 {chr(10).join(u(v, v.depends_on) for v in derivatives)}
@@ -315,7 +322,7 @@ def _md3(directional: bool) -> str:
   </ModelVariables>
 
   <ModelStructure>
-{chr(10).join(f'    <Output valueReference="{V.VR[v.name]}"/>' for v in outputs)}
+{chr(10).join(f'    <Output valueReference="{V.VR[v.name]}" dependencies="{" ".join(str(V.VR[d]) for d in output_dependencies(v))}"/>' for v in outputs)}
 {chr(10).join(f'    <ContinuousStateDerivative valueReference="{V.VR[v.name]}" dependencies="{deps(v)}"/>' for v in derivatives)}
 {chr(10).join(f'    <InitialUnknown valueReference="{V.VR[v.name]}"/>' for v in initial)}
   </ModelStructure>
