@@ -17,6 +17,7 @@ from fmu_src.variables import DISTURBANCE_NAMES, INPUT_NAMES, POSITIVE_PARAMETER
 N_STATES = len(STATE_NAMES)  # the paper's state order, from the plant's variable table
 N_INPUTS = len(INPUT_NAMES)
 N_DISTURBANCES = len(DISTURBANCE_NAMES)
+DERIVATIVE_RTOL = 1e-5   # LinearModel.from_fmu: FMU Jacobian against central differences, per column's scale
 
 
 @dataclass(frozen=True)
@@ -96,38 +97,45 @@ class LinearModel:
 
     @classmethod
     def from_fmu(cls, fmu: str | os.PathLike, tau_s: float, trim: tuple | None = None,
-                 parameters: Mapping[str, float] | None = None, inputs: tuple[str, ...] | None = INPUT_NAMES,
-                 tol: float = 1e-9) -> "LinearModel":
+                 parameters: Mapping[str, float] | None = None, inputs: tuple[str, ...] | None = None,
+                 tol: float = 1e-9, check_derivatives: bool = True,
+                 derivative_rtol: float = DERIVATIVE_RTOL) -> "LinearModel":
         """Linearise any FMU with model exchange and directional derivatives at a trim point and
         discretise it with zero-order hold (eq. 2), without knowing its equations.
 
-        trim = (x_eq, u_eq) is checked to be an equilibrium; None finds one: x_eq = the FMU's
-        start state, u_eq by Gauss-Newton on f(x_eq, u) = 0 from the inputs' start values (for the
-        quadrotor: hover). `inputs` are the manipulated inputs (None: all inputs of the FMU).
-        `params` holds the quadrotor parameters when the FMU declares them (else None)."""
+        `inputs` are the manipulated inputs; None: the quadrotor's rotor inputs when the FMU has
+        them all (its other inputs are disturbances), else every input of the FMU. trim =
+        (x_eq, u_eq) is checked to be an equilibrium; None finds one from the FMU's start values:
+        u_eq by Gauss-Newton on f(x_eq, u) = 0 with x_eq the start state (for the quadrotor:
+        hover), or, for an FMU without inputs, x_eq by Newton on f(x) = 0. The FMU's directional
+        derivatives are compared with central finite differences at the trim point
+        (`check_derivatives`): a RuntimeWarning names the largest relative difference above
+        `derivative_rtol`. `params` holds the quadrotor parameters when the FMU declares them."""
         from fmpy import read_model_description
 
-        from controller.fmu_model import FMUModel
+        from controller.fmu_model import FMUModel, FMUModelError
 
         md = read_model_description(str(fmu))
         start = {v.name: v.start for v in md.modelVariables}
-        with FMUModel(fmu, parameters=parameters, inputs=list(inputs) if inputs is not None else None) as f:
+        if inputs is None:
+            declared = [v.name for v in md.modelVariables if v.causality == "input"]
+            inputs = INPUT_NAMES if all(n in declared for n in INPUT_NAMES) else tuple(declared)
+        with FMUModel(fmu, parameters=parameters, inputs=list(inputs)) as f:
             if trim is None:
-                x_eq = np.array([float(start[n] or 0.0) for n in f.state_names])
-                u_eq = np.array([float(start[n] or 0.0) for n in f.input_names])
-                for _ in range(30):  # Gauss-Newton on the derivatives: quadratic near the solution
-                    r = f.derivatives(x_eq, u_eq)
-                    if np.max(np.abs(r)) <= 1e-13:
-                        break
-                    _, Bc = f.jacobians(x_eq, u_eq)
-                    u_eq = u_eq - np.linalg.lstsq(Bc, r, rcond=None)[0]
+                x_eq, u_eq = _find_trim(f, start, fmu)
             else:
                 x_eq, u_eq = (np.asarray(v, float) for v in trim)
-            res = float(np.max(np.abs(f.derivatives(x_eq, u_eq))))
+                if x_eq.shape != (f.nx,) or u_eq.shape != (f.nu,):
+                    raise FMUModelError(f"{fmu}: trim = (x_eq, u_eq) must have {f.nx} states "
+                                        f"({', '.join(f.state_names)}) and {f.nu} inputs, got {x_eq.shape} and "
+                                        f"{u_eq.shape}")
+            res = float(np.max(np.abs(f.derivatives(x_eq, u_eq)), initial=0.0))
             if not res <= tol:
                 raise ValueError(f"{fmu}: (x_eq, u_eq) is not an equilibrium: |f| = {res:.3g} > {tol:g}; "
                                  "give trim = (x_eq, u_eq) with f = 0")
             Ac, Bc = f.jacobians(x_eq, u_eq)
+            if check_derivatives:
+                _check_jacobians(f, x_eq, u_eq, Ac, Bc, derivative_rtol, fmu)
         A, B = zero_order_hold(Ac, Bc, tau_s)
         try:
             params = QuadrotorParameters.from_fmu(fmu, {k: v for k, v in (parameters or {}).items()
@@ -135,6 +143,59 @@ class LinearModel:
         except ValueError:
             params = None  # not a quadrotor FMU
         return cls(A=A, B=B, x_eq=x_eq, u_eq=u_eq, tau_s=float(tau_s), Ac=Ac, Bc=Bc, params=params)
+
+
+def _find_trim(f, start: Mapping, fmu) -> tuple[np.ndarray, np.ndarray]:
+    """An equilibrium from the FMU's start values: Gauss-Newton on the inputs, or on the states
+    of an FMU without inputs (quadratic near the solution; a clear error where it finds none)."""
+    x = np.array([float(start.get(n) or 0.0) for n in f.state_names])
+    u = np.array([float(start.get(n) or 0.0) for n in f.input_names])
+    on_inputs = f.nu > 0
+    for _ in range(50):
+        r = f.derivatives(x, u)
+        if np.max(np.abs(r), initial=0.0) <= 1e-13:
+            return x, u
+        Ac, Bc = f.jacobians(x, u)
+        step = np.linalg.lstsq(Bc if on_inputs else Ac, r, rcond=None)[0]
+        if on_inputs:
+            u = u - step
+        else:
+            x = x - step
+        if not np.all(np.isfinite(np.r_[x, u])):
+            break
+    r = f.derivatives(x, u)
+    if np.max(np.abs(r), initial=0.0) <= 1e-9:
+        return x, u
+    what = "inputs " + ", ".join(f.input_names) if on_inputs else "states (the FMU has no inputs)"
+    raise ValueError(f"{fmu}: no equilibrium found from the FMU's start values by solving for its {what}: "
+                     f"|f| = {np.max(np.abs(r)):.3g}; give trim = (x_eq, u_eq) with f(x_eq, u_eq) = 0")
+
+
+def _check_jacobians(f, x: np.ndarray, u: np.ndarray, Ac: np.ndarray, Bc: np.ndarray, rtol: float, fmu) -> None:
+    """Warn when the FMU's directional derivatives differ from central differences of its own f."""
+    import warnings
+
+    z = np.r_[x, u]
+    J = np.hstack([Ac, Bc])
+    worst, where = 0.0, None
+    for j in range(z.size):
+        h = 1e-6 * max(1.0, abs(z[j]))
+        zp, zm = z.copy(), z.copy()
+        zp[j] += h
+        zm[j] -= h
+        col = (f.derivatives(zp[:f.nx], zp[f.nx:]) - f.derivatives(zm[:f.nx], zm[f.nx:])) / (2 * h)
+        scale = max(float(np.max(np.abs(col), initial=0.0)), float(np.max(np.abs(J[:, j]), initial=0.0)), 1e-12)
+        err = np.abs(J[:, j] - col) / scale
+        i = int(np.argmax(err)) if err.size else 0
+        if err.size and err[i] > worst:
+            worst, where = float(err[i]), (i, j)
+    if worst > rtol and where is not None:
+        names = [*f.state_names, *f.input_names]
+        i, j = where
+        warnings.warn(f"{fmu}: the FMU's directional derivatives differ from central finite differences at the "
+                      f"trim point by up to {worst:.3g} (relative; d der({f.state_names[i]}) / d {names[j]}), above "
+                      f"derivative_rtol = {rtol:g}: its Jacobian may be wrong (check_derivatives=False skips this)",
+                      RuntimeWarning, stacklevel=3)
 
 
 def _dynamics(p: QuadrotorParameters):

@@ -393,7 +393,8 @@ def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.Pat
     first use, by one process at a time (cosim.fmu.locked_build), and again when the cached file
     does not read back whole."""
     refuse_unexportable(scenario)
-    settings = export_settings(scenario, kind, plant_fmu, setup, use_reference_table=use_reference_table,
+    settings = export_settings(scenario, kind, plant_fmu, setup,   # a preview needs the embedded references
+                               use_reference_table=use_reference_table or bool(scenario.preview),
                                fmi_version=check_fmi_version(fmi_version))
     files = generate_sources(setup.mpc, settings)
     digest = _digest(*files.values())[:16]
@@ -416,7 +417,7 @@ def read_guid(model_description_xml: str) -> str:
 
 def expected_record(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, setup) -> dict:
     """The record a controller FMU exported for this run would carry (its control law's hash)."""
-    settings = export_settings(scenario, kind, plant_fmu, setup)
+    settings = export_settings(scenario, kind, plant_fmu, setup, use_reference_table=bool(scenario.preview))
     data = controller_data(setup.mpc)
     est = settings.estimator
     A, B = (setup.mpc.lin.A, setup.mpc.lin.B) if est is None else (est.A, est.B)

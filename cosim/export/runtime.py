@@ -194,7 +194,8 @@ class ControllerFMU:
         own instants on these inputs) and return the command it then outputs [rad/s]."""
         t0 = time.perf_counter()
         self._in[:self._n_x] = xi
-        self._in[self._n_x:] = y_ref
+        r = np.asarray(y_ref, dtype=float)
+        self._in[self._n_x:] = r[0] if r.ndim == 2 else r   # a preview: the FMU reads its embedded table
         v = self.fmi_version
         self._check(self._set(self._c, self._vr_in, self._n_in, self._in_p), f"fmi{v}SetReal")
         self._check(self._do(self._c, self.time, t_end - self.time), f"fmi{v}DoStep")
