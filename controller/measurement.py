@@ -10,10 +10,11 @@ import numpy as np
 
 from controller.model import STATE_NAMES
 
-# |state| bound per measured state, in the order and units of STATE_NAMES: positions 1000 km,
-# speeds 1 km/s, roll and pitch one turn (a wrapped Euler angle never exceeds it), yaw 1e6 rad
-# (it may wind up over many turns), body rates 1000 rad/s
-STATE_BOUNDS = (1e6, 1e3, 1e6, 1e3, 1e6, 1e3, 2 * math.pi, 1e3, 2 * math.pi, 1e3, 1e6, 1e3)
+# |state| bound per measured state, in the order and units of STATE_NAMES: orders of magnitude
+# beyond any flight (positions 1000 km, speeds 100 km/s, angles 1e4 rad, rates 1e4 rad/s) yet far
+# below what breaks the QP's arithmetic (a 1e9 glitch, 1e50): wide enough for the linear model's
+# open-loop test trajectories, which reach 100 rad and 6.5 km/s
+STATE_BOUNDS = (1e6, 1e5, 1e6, 1e5, 1e6, 1e5, 1e4, 1e4, 1e4, 1e4, 1e4, 1e4)
 STATE_UNITS = ("m", "m/s", "m", "m/s", "m", "m/s", "rad", "rad/s", "rad", "rad/s", "rad", "rad/s")
 _INV_SQ = 1.0 / np.square(np.asarray(STATE_BOUNDS))
 

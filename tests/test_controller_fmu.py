@@ -207,11 +207,12 @@ def test_ssp_system_in_libcosim_matches_our_master(fmu_path, paper, tmp_path, py
 
     from controller.model import STATE_NAMES
 
-    ssp = export_system(paper, fmu_path, tmp_path / "System.ssp")
+    ssp = export_system(paper, fmu_path, tmp_path / "System.ssp", steps_per_sample=1)   # plans one sample ahead
     with zipfile.ZipFile(ssp) as z:
         names = z.namelist()
         z.extractall(tmp_path / "sys")
-    assert {"SystemStructure.ssd", "resources/Quadrotor.fmu", "resources/QuadMPC.fmu"} <= set(names)
+    assert {"SystemStructure.ssd", "resources/Quadrotor.fmu", "resources/QuadMPC.fmu",
+            "resources/QuadSignals.fmu"} <= set(names)
     log_output_level(CosimLogLevel.ERROR)
     ex = CosimExecution.from_ssp_file(str(tmp_path / "sys"), step_size=int(round(paper.tau_s * 1e9)))
     obs = CosimObserver.create_last_value()
@@ -220,12 +221,12 @@ def test_ssp_system_in_libcosim_matches_our_master(fmu_path, paper, tmp_path, py
     vr = {v.name.decode(): v.reference for v in ex.slave_variables(p)}
     refs = [vr[n] for n in STATE_NAMES]
     X = []
-    for _ in range(paper.n_steps):
+    for _ in range(paper.n_steps - 1):
         assert ex.step(1)
         X.append(obs.last_real_values(p, refs))
-    ours = run_system(fmu_path, tmp_path / "sys" / "resources" / "QuadMPC.fmu", paper)
+    ours = run_system(fmu_path, tmp_path / "sys" / "resources" / "QuadMPC.fmu", paper, steps_per_sample=1)
     assert ours.completed
-    assert np.max(np.abs(np.array(X)[:-1] - ours.x[1:])) <= 1e-9
+    assert np.max(np.abs(np.array(X) - ours.x[1:])) <= 1e-9
     # and it is the paper's flight: the one-sample prediction keeps it close to the undelayed loop
     _, res, _ = python_run
     assert np.max(np.abs(ours.x[:, [0, 2, 4]] - res.x[:, [0, 2, 4]])) < 0.02
