@@ -384,3 +384,19 @@ def test_from_fmu_defaults_come_from_the_fmu_and_its_derivatives_are_checked(tmp
         LinearModel.from_fmu(wrong, 0.1, check_derivatives=False)
     with pytest.raises(ValueError, match=r"trim = \(x_eq, u_eq\) must have 2 states \(p, v\) and 1 inputs"):
         LinearModel.from_fmu(osc, 0.1, trim=(np.zeros(3), np.zeros(1)))
+
+
+def test_export_cli_options_are_checked(tmp_path, capsys, fmu_path):
+    from cosim.cli import main
+
+    for bad in ("0", "1001", "x"):
+        with pytest.raises(SystemExit) as exc:
+            main(["export-system", "paper", "--steps-per-sample", bad, "-o", str(tmp_path / "S.ssp")])
+        assert exc.value.code == 2
+        assert "--steps-per-sample" in capsys.readouterr().err
+    assert main(["export-system", "paper", "--fmi-version", "3", "--fmu", str(fmu_path),
+                 "-o", str(tmp_path / "S.ssp")]) == 2
+    err = capsys.readouterr().err
+    assert "is an FMI 2.0 FMU" in err and "Traceback" not in err
+    assert main(["export-controller", "paper", "--fmi-version", "3", "-o", str(tmp_path / "Q3.fmu")]) == 0
+    assert b'fmiVersion="3.0"' in zipfile.ZipFile(tmp_path / "Q3.fmu").read("modelDescription.xml")
