@@ -227,30 +227,6 @@ class ControllerFMU:
         self.close()
 
 
-class JacobiCoupling:
-    """The controller as an engine that steps plant and controller in parallel sees it (libcosim's
-    fixed-step algorithm): the command computed at sample k is applied over sample k+1, and over
-    the first sample the controller's initial output u_eq. Lets MasterAlgorithm run the exported
-    SSP system the way such an engine does."""
-
-    def __init__(self, controller: ControllerFMU, u_initial):
-        self.c = controller
-        self.config, self.N, self.m, self.n = controller.config, controller.N, controller.m, controller.n
-        self.n_variables = controller.n_variables
-        self.delta_min, self.delta_max, self.u_max = controller.delta_min, controller.delta_max, controller.u_max
-        self.u0 = np.asarray(u_initial, dtype=float).copy()
-        self.reset()
-
-    def reset(self) -> None:
-        self.c.reset()
-        self._next = self.u0.copy()
-
-    def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
-        u, self._next = self._next, self.c.step(xi, y_ref, u_prev)
-        self.last = self.c.last
-        return u
-
-
 # ---------------------------------------------------------------- the two-FMU loop
 
 def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: str | Path | None = None,
