@@ -400,3 +400,35 @@ def test_export_cli_options_are_checked(tmp_path, capsys, fmu_path):
     assert "is an FMI 2.0 FMU" in err and "Traceback" not in err
     assert main(["export-controller", "paper", "--fmi-version", "3", "-o", str(tmp_path / "Q3.fmu")]) == 0
     assert b'fmiVersion="3.0"' in zipfile.ZipFile(tmp_path / "Q3.fmu").read("modelDescription.xml")
+
+
+def test_omsimulator_runs_the_system_like_our_replay(fmu_path, paper, tmp_path):
+    """Where OMSimulator is installed (it is not on PyPI): it loads the SSP through its
+    FixedStepMaster annotation and reproduces our replay of the coupling."""
+    import csv
+    import os
+
+    exe = shutil.which("OMSimulator") or next((p for p in ("/work/tools/opt/omsimulator/bin/OMSimulator",)
+                                               if Path(p).is_file()), None)
+    if not exe:
+        pytest.skip("OMSimulator is not installed")
+    sc = dataclasses.replace(load_scenario("heavy_windy"), duration=8.0)
+    ssp = export_system(sc, fmu_path, tmp_path / "hw.ssp")
+    env = {**os.environ, "LD_LIBRARY_PATH": str(Path(exe).parent.parent / "lib")}
+    proc = subprocess.run([exe, str(ssp), f"--stopTime={sc.duration}", "--resultFile=hw.csv"], cwd=tmp_path,
+                          capture_output=True, text=True, env=env, timeout=300)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0 and "warning:" not in out and "error:" not in out, out[-1500:]
+    with open(tmp_path / "hw.csv") as f:
+        rows = list(csv.reader(f))
+    head, data = rows[0], np.array(rows[1:], dtype=float)
+    cols = [head.index(f"{sc.name}.closed_loop.plant.{n}") for n in STATE_NAMES]
+    last = {int(round(t / sc.tau_s)): r for t, r in zip(data[:, 0], data[:, cols])
+            if abs(t / sc.tau_s - round(t / sc.tau_s)) < 1e-6 and round(t / sc.tau_s) < sc.n_steps}
+    with zipfile.ZipFile(ssp) as z:
+        z.extract("resources/QuadMPC.fmu", tmp_path)
+    ours = run_system(fmu_path, tmp_path / "resources" / "QuadMPC.fmu", sc)
+    k = sorted(last)
+    d = float(np.max(np.abs(np.array([last[i] for i in k]) - ours.x[k])))
+    print(f"OMSimulator vs our replay: {d:.2e} over {len(k)} samples")
+    assert len(k) == sc.n_steps and d <= 1e-9

@@ -115,7 +115,7 @@ def _ssd(scenario: Scenario, plant_md, signals: tuple[str, ...], plant_src: str,
     <ssd:Annotations>
       <ssc:Annotation type="org.openmodelica">
         <oms:Annotations>
-          <oms:SimulationInformation resultFile="{scenario.name}_res.csv" loggingInterval="{scenario.tau_s!r}" bufferSize="1"/>
+          <oms:SimulationInformation resultFile="{scenario.name}_res.csv" bufferSize="1"/>
         </oms:Annotations>
       </ssc:Annotation>
     </ssd:Annotations>
