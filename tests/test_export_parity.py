@@ -95,7 +95,10 @@ def test_heavy_windy_system_in_libcosim_and_ecos_matches_the_fmu_loop(fmu_path, 
     assert d_pos <= 0.03 and d_ang <= 0.5
     assert np.max(np.abs(fmu_run.x[:, 0] - 5.0)[-100:]) < 0.05    # it is the flight: x holds its 5 m
 
-    ecospy = pytest.importorskip("ecospy")
+    try:
+        import ecospy   # its wheel's engine needs the TBB runtime (Debian: libtbb12; .ci/run installs it)
+    except (ImportError, OSError) as exc:
+        pytest.skip(f"ecos is not usable here: {exc}")
     ecospy.EcosLib.set_log_level("warn")
     sim = ecospy.EcosSimulation(ssp_path=str(ssp), step_size=sc.tau_s / M)
     sim.init(parameter_set="scenario")               # ecos applies a named parameter set only
