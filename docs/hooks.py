@@ -45,7 +45,7 @@ MARKERS = ("not run", "needs", "file", "test", "timeout")
 DEFAULT_TIMEOUT = 180.0
 OUTPUT_MARKER = "<!-- output -->"
 MAX_OUTPUT_LINES = 60
-COPIED = ("tests/baselines",)   # repository files the pages' commands refer to, copied into each working dir
+COPIED = ("tests/baselines", "tests/fmus")   # repository files the pages' commands use, copied into their working dirs
 
 log = logging.getLogger("mkdocs.hooks.quadmpc")
 _FENCE = re.compile(r"^(?P<indent>[ ]*)(?P<fence>`{3,}|~{3,})\s*(?P<lang>[A-Za-z0-9_+-]*)[^`]*$")
