@@ -193,9 +193,9 @@ def results_reference() -> str:
            f"| controller step | {columns(results.INFO_COLUMNS)} |",
            f"| with an estimator: its estimate after the update at t, then the disturbances | "
            f"{columns(results.ESTIMATE_COLUMNS)} |",
-           "\n`status` is the solver's status word (`optimal` when solved), `fallback` 1 where the shifted previous plan was applied, "
-           "`slack` the angle constraint's slack. `cosim.results.read_csv(path)` reads a file back into columns by "
-           "name without the unit.\n",
+           "\n`status` is the solver's status word (`optimal` when solved), `fallback` 1 where the shifted previous "
+           "plan was applied, `slack` the angle constraint's slack. `cosim.results.read_csv(path)` reads a file "
+           "back into columns by name without the unit.\n",
            "## `summary.json` (`quadmpc run`)\n", "| field | holds |", "|---|---|",
            *(f"| `{k}` | {_cell(v)} |" for k, v in SUMMARY_FIELDS.items()),
            "\nEach `controllers.<name>` entry:\n", "| field | holds |", "|---|---|",

@@ -256,14 +256,16 @@ def test_malformed_markers_fail_naming_the_page_and_line(page, message):
 
 
 def test_a_failing_block_fails_its_page_naming_the_line_and_the_output(tmp_path):
-    page = "# x\n\n```sh\necho first\n```\n\n```python\nprint('before')\nraise SystemExit(3)\n```\n\n```sh\necho never\n```\n"
+    page = ("# x\n\n```sh\necho first\n```\n\n```python\nprint('before')\nraise SystemExit(3)\n```\n\n"
+            "```sh\necho never\n```\n")
     run = hooks.run_page("x.md", page, tmp_path)
     assert run.failure is not None and len(run.results) == 2
     assert "x.md:7 (```python block), exit status 3" in run.failure and "before" in run.failure
 
 
 def test_a_published_file_must_be_written_by_the_page(tmp_path):
-    page = "```sh\necho hi > a.png\n```\n<!-- publish: a.png as generated/a.png -->\n<!-- publish: b.png as generated/b.png -->\n"
+    page = ("```sh\necho hi > a.png\n```\n<!-- publish: a.png as generated/a.png -->\n"
+            "<!-- publish: b.png as generated/b.png -->\n")
     run = hooks.run_page("f.md", page, tmp_path)
     assert "wrote no b.png" in run.failure
 
