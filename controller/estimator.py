@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 from controller.model import LinearModel
 from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment, to_virtual
@@ -27,6 +26,32 @@ from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment, to_virtu
 DEFAULT_MEASUREMENT_STD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01,
                            math.radians(0.1), math.radians(0.1), math.radians(0.1), math.radians(0.1),
                            math.radians(0.1), math.radians(0.1))
+
+
+# The allowed standard deviations, found by measurement (scratch/est_box.py: the corners of this
+# box and 2,160 log-uniform points inside it, per entry, at tau_s = 1e-4 ... 1 s on three
+# vehicles): the Riccati equation solves and the filter is stable at every one. Outside,
+# process_std = 1e6 leaves no finite solution, disturbance_std below 1e-13 an unstable filter
+# (its variance underflows), and ratios like process 100 : disturbance 1e-6 fail at small tau_s.
+STD_RANGES = {"measurement_std": (1e-5, 100.0), "process_std": (1e-8, 10.0), "disturbance_std": (1e-5, 100.0)}
+STD_SIZES = {"measurement_std": 12, "process_std": 12, "disturbance_std": 6}
+
+
+def filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The steady-state prediction covariance P = A P A' - A P C'(C P C' + R)^-1 C P A' + Q.
+    SciPy's solver with balancing, else without (balancing is what fails on some well-posed
+    cases: 1 in ~2,300 of the measured box); ValueError when neither gives a finite solution."""
+    from scipy.linalg import solve_discrete_are   # SciPy only where a filter is built (not to parse a scenario)
+
+    for balanced in (True, False):
+        try:
+            P = solve_discrete_are(A.T, C.T, Q, R, balanced=balanced)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        if np.all(np.isfinite(P)):
+            return P
+    raise ValueError("KalmanDisturbanceEstimator: the filter's Riccati equation has no finite solution with "
+                     "these covariances (EstimatorConfig.measurement_std, process_std, disturbance_std)")
 
 
 @dataclass(frozen=True)
@@ -42,11 +67,19 @@ class EstimatorConfig:
     disturbance_std: Sequence[float] = (0.02, 0.02, 0.02, 0.02, 0.02, 0.02)
 
     def validated(self) -> "EstimatorConfig":
-        for name, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
-            v = np.asarray(getattr(self, name), dtype=float)
-            if v.shape != (size,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+        for name, size in STD_SIZES.items():
+            lo, hi = STD_RANGES[name]
+            try:
+                v = np.asarray(getattr(self, name), dtype=float)
+            except (TypeError, ValueError):
+                v = None
+            if v is None or v.shape != (size,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"EstimatorConfig.{name} = {getattr(self, name)!r}: "
-                                 f"expected {size} finite standard deviations > 0")
+                                 f"expected {size} finite standard deviations in [{lo:g}, {hi:g}]")
+            out = np.flatnonzero((v < lo) | (v > hi))
+            if out.size:
+                raise ValueError(f"EstimatorConfig.{name}[{out[0]}] = {v[out[0]]:g} is out of range [{lo:g}, {hi:g}] "
+                                 "(outside it the filter's Riccati equation fails or the filter is not stable)")
         return self
 
 
@@ -68,13 +101,14 @@ class KalmanDisturbanceEstimator:
         self.Q = np.diag(np.concatenate([cfg.process_std, cfg.disturbance_std]) ** 2)
         self.R = np.diag(np.asarray(cfg.measurement_std, float) ** 2)
         # steady-state prediction covariance P = A P A' - A P C'(C P C' + R)^-1 C P A' + Q
-        P = solve_discrete_are(self.A.T, self.C.T, self.Q, self.R)
+        P = filter_riccati(self.A, self.C, self.Q, self.R)
         self.P = P
         self.L = P @ self.C.T @ np.linalg.inv(self.C @ P @ self.C.T + self.R)   # filter gain
         ILC = np.eye(n_a) - self.L @ self.C
         self.A_L, self.B_L = ILC @ self.A, ILC @ self.B
         if np.max(np.abs(np.linalg.eigvals(self.A_L))) >= 1.0:
-            raise ValueError("KalmanDisturbanceEstimator: the filter is not stable (check the covariances)")
+            raise ValueError("KalmanDisturbanceEstimator: the filter is not stable with these covariances "
+                             "(EstimatorConfig.measurement_std, process_std, disturbance_std)")
         # one matvec per update: s = W @ [s; du; y - x_eq]
         self._W = np.ascontiguousarray(np.hstack([self.A_L, self.B_L, self.L]))
         self.x_eq, self.u_eq = lin_a.x_eq, lin_a.u_eq

@@ -4,12 +4,28 @@ instead of knowing its equations. FMI 2.0 and 3.0, loaded with fmpy (the control
 FMU; it never runs a co-simulation)."""
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import shutil
 from typing import Mapping, Sequence
 
 import numpy as np
+
+
+@contextlib.contextmanager
+def kept_cwd():
+    """Restore the working directory around fmpy's library loading: fmpy changes into the FMU's
+    binaries folder to load it and, when the load fails, stays there (a folder removed next)."""
+    try:
+        cwd = os.getcwd()
+    except OSError:   # already in a removed folder: nothing to keep
+        cwd = None
+    try:
+        yield
+    finally:
+        if cwd is not None and os.getcwd() != cwd:
+            os.chdir(cwd)
 
 
 def _provides_directional_derivatives(path: str, fmi_version: int, me) -> bool:
@@ -60,7 +76,8 @@ class FMUModel:
         self.parameters = dict(parameters or {})
         self._dir = extract(self.path)
         try:
-            self._open(md, by_name)
+            with kept_cwd():
+                self._open(md, by_name)
         except Exception:
             shutil.rmtree(self._dir, ignore_errors=True)
             raise

@@ -264,6 +264,8 @@ class MPC:
             raise ValueError(f"MPCConfig.torque_uncertainty = {cfg.torque_uncertainty!r} is invalid: its angle "
                              f"margin {np.degrees(self.angle_margin):.3g} deg leaves no room inside angle_limit_deg "
                              f"- angle_backoff_deg = {cfg.angle_limit_deg - cfg.angle_backoff_deg:g} deg")
+        if cfg.parametrization is not None:
+            cfg.parametrization.check(N, lin.tau_s, m)   # collinear or vanishing modes: BasisError names the field
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
         P_N = x_tgt = None

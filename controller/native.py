@@ -1,7 +1,9 @@
 """The controller's C libraries from ctrl_src/ (the controller FMU's own code) compiled at first
 use into the cache (QUADMPC_CACHE, else ~/.cache/quadmpc), keyed by the sources' hash; parallel
-processes are safe (a lock, a temporary file, an atomic rename). Here the QP back-end solver =
-"native" (qp.c + native.c); controller.loop_native builds the estimator loop (loop.c) the same way."""
+processes are safe (a lock, a temporary file, an atomic rename). Each build carries its key as
+the string `quadmpc_library_key`: a cached file that is not the build of the installed sources
+(truncated, another library copied over it) is rebuilt instead of loaded. Here the QP back-end
+solver = "native" (qp.c + native.c); controller.loop_native builds the estimator loop (loop.c)."""
 from __future__ import annotations
 
 import ctypes
@@ -30,9 +32,48 @@ def source_dir() -> Path:
     return Path(list(ctrl_src.__path__)[0])
 
 
+CACHE_VARIABLE = "QUADMPC_CACHE"
+STAMP = "quadmpc_library_key"   # the string in every library built here: its file name's key
+
+
+class CacheError(RuntimeError):
+    """The cache directory cannot be created or written: the message names QUADMPC_CACHE and the fix."""
+
+
 def cache_dir() -> Path:
-    """The same cache as the FMUs' (cosim.fmu.cache_dir; controller/ does not import cosim/)."""
-    return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
+    """The build cache of the FMUs, the controller's libraries and the linearisations: the
+    directory QUADMPC_CACHE names (made absolute), else, when it is unset or empty (as
+    XDG_CACHE_HOME is read), ~/.cache/quadmpc. cosim.fmu.cache_dir is this one."""
+    value = os.environ.get(CACHE_VARIABLE, "")
+    if value:
+        return Path(value).expanduser().absolute()
+    try:
+        return Path.home() / ".cache" / "quadmpc"
+    except RuntimeError:   # no HOME and no user database entry
+        raise CacheError(f"no home directory for the default cache ~/.cache/quadmpc: set {CACHE_VARIABLE} "
+                         "to a writable directory") from None
+
+
+def cache_problem(exc: OSError) -> CacheError:
+    """A CacheError for `exc`, met while creating or writing the cache: names QUADMPC_CACHE and the fix."""
+    d = cache_dir()
+    value = os.environ.get(CACHE_VARIABLE, "")
+    where = f"{CACHE_VARIABLE}={value}" if value else f"the cache {d} ({CACHE_VARIABLE} unset)"
+    what = ("is a file, not a directory" if d.is_file() else
+            f"cannot be {'written' if d.is_dir() else 'created'} ({exc.strerror or exc})")
+    return CacheError(f"{where}: {what}; set {CACHE_VARIABLE} to a writable directory")
+
+
+def usable_cache() -> Path:
+    """The cache directory, created if need be and checked to be writable: CacheError otherwise."""
+    d = cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        if not os.access(d, os.W_OK | os.X_OK):
+            raise PermissionError(13, "Permission denied", str(d))
+    except OSError as exc:
+        raise cache_problem(exc) from None
+    return d
 
 
 def compiler() -> str | None:
@@ -62,8 +103,11 @@ def _build(out: Path, sources: tuple[str, ...], user: str, other: str) -> None:
     src = source_dir()
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".part", dir=out.parent)
     os.close(fd)
+    stamp = tmp[:-len(".part")] + ".key.c"
     try:
-        cmd = [cc, *CFLAGS, "-I", str(src), *(str(src / f) for f in sources), "-o", tmp, "-lm"]
+        with open(stamp, "w") as f:   # the library's key, checked by every process that loads it
+            f.write(f'const char {STAMP}[] = "{out.stem}";\n')
+        cmd = [cc, *CFLAGS, "-I", str(src), *(str(src / f) for f in sources), stamp, "-o", tmp, "-lm"]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True)
         except OSError as exc:
@@ -71,10 +115,12 @@ def _build(out: Path, sources: tuple[str, ...], user: str, other: str) -> None:
                                     f'to a working compiler{other}') from None
         if proc.returncode != 0:
             raise NativeUnavailable(f'{user}: compiling its library failed:\n{" ".join(cmd)}\n{proc.stderr}')
+        os.chmod(tmp, 0o755)
         os.replace(tmp, out)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for f in (tmp, stamp):
+            if os.path.exists(f):
+                os.unlink(f)
 
 
 def ensure_library(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS,
@@ -94,9 +140,37 @@ def ensure_library(name: str = "native", sources: tuple[str, ...] = SOURCES, hea
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
     except OSError as exc:
-        raise NativeUnavailable(f'{user}: cannot write its library into the cache {path.parent} '
-                                f'({exc.strerror or exc}): set QUADMPC_CACHE to a writable directory') from None
+        raise NativeUnavailable(f'{user}: cannot write its library into the cache: {cache_problem(exc)}') from None
     return path
+
+
+def _intact(path: Path) -> bool:
+    """The file holds this build's key (cheap, before the loader maps a foreign file)."""
+    try:
+        return path.stem.encode() in path.read_bytes()
+    except OSError:
+        return False
+
+
+def _load(path: Path) -> tuple[ctypes.CDLL | None, str]:
+    """The library at `path` if it loads and is the build of the installed sources, else (None, why)."""
+    if not _intact(path):
+        return None, "not a build of the installed sources (truncated or another file)"
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as exc:
+        return None, str(exc)
+    want = path.stem.encode()
+    try:   # a char array (not a pointer): read as many bytes as the key has, and its terminator
+        key = (ctypes.c_char * (len(want) + 1)).in_dll(lib, STAMP).value
+    except ValueError:
+        key = None
+    if key != want:
+        import _ctypes
+
+        _ctypes.dlclose(lib._handle)   # unmapped, so that the rebuilt file is loaded, not this one again
+        return None, f"its {STAMP} is {key!r}, not {path.stem!r}"
+    return lib, ""
 
 
 def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS,
@@ -104,25 +178,25 @@ def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, heade
     """`ensure_library`'s library loaded; a cached file the loader refuses (truncated or corrupt) is
     removed and built once more, so a damaged cache heals instead of failing every run."""
     path = ensure_library(name, sources, headers, user, other).absolute()   # a bare name would be searched for
-    try:
-        return ctypes.CDLL(str(path))
-    except OSError as exc:
-        first = exc
+    lib, first = _load(path)
+    if lib is not None:
+        return lib
     try:
         with open(path.with_name(path.name + ".lock"), "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:
-                path.unlink(missing_ok=True)
+                if not _intact(path):   # another process may have rebuilt it meanwhile
+                    path.unlink(missing_ok=True)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
     except OSError as exc:
         raise NativeUnavailable(f"{user}: the cached library {path} cannot be loaded ({first}) nor removed "
                                 f"({exc.strerror or exc}): delete it or set QUADMPC_CACHE to another directory") from None
     path = ensure_library(name, sources, headers, user, other).absolute()
-    try:
-        return ctypes.CDLL(str(path))
-    except OSError as exc:
-        raise NativeUnavailable(f"{user}: its freshly built library {path} cannot be loaded ({exc}){other}") from None
+    lib, why = _load(path)
+    if lib is None:
+        raise NativeUnavailable(f"{user}: its freshly built library {path} cannot be loaded ({why}){other}")
+    return lib
 
 
 _said: set[str] = set()

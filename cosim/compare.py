@@ -232,19 +232,42 @@ class PointChange:
     metrics: list              # (name, A, B, A - B) beyond tolerance
 
 
-def is_sweep_table(p: str | Path) -> bool:
-    """A sweep table (sweep.csv, or a directory holding one) rather than a run's results."""
+class _NotSweepTable(CompareError):
+    """Not a sweep table at all (no id and status columns, or not a CSV): maybe a run's CSV."""
+
+
+def _sweep_rows(p: Path) -> tuple[list[str], list[dict]]:
+    """cosim.sweep.table.read_rows, with any file that is not a sweep table (not UTF-8, a field
+    beyond the csv module's limit, no index column) a CompareError naming it."""
     from cosim.sweep.table import TableError, read_rows
 
+    try:
+        names, rows = read_rows(p)
+    except TableError as exc:
+        raise _NotSweepTable(str(exc)) from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise _NotSweepTable(f"{p}: not a sweep table ({str(exc)[:80]})") from None
+    except KeyError as exc:   # a header with id and status but not the other columns rows are keyed by
+        raise CompareError(f"{p}: not a sweep table (no {exc.args[0]} column)") from None
+    missing = [c for c in ("index", "id", "status", "controller") if c not in names]
+    if missing:
+        raise CompareError(f"{p}: not a sweep table (no {missing[0]} column)")
+    return names, rows
+
+
+def is_sweep_table(p: str | Path) -> bool:
+    """A sweep table (sweep.csv, or a directory holding one) rather than a run's results."""
     p = Path(p)
     if p.is_dir():
         p = p / "sweep.csv"
     if not p.is_file():
         return False
     try:
-        read_rows(p)
-    except TableError:
+        _sweep_rows(p)
+    except _NotSweepTable:
         return False
+    except CompareError:   # a sweep table's header with something missing: compare_sweeps says what
+        return True
     return True
 
 
@@ -253,14 +276,11 @@ def compare_sweeps(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float
     """Points of two sweep tables matched by id (the hash of their settings): those whose
     status or any metric (timing excluded) differs beyond atol + rtol |B|, and the ids found
     on one side only. No point in common: CompareError."""
-    from cosim.sweep.table import METRIC_NAMES, TableError, as_float, read_rows
+    from cosim.sweep.table import METRIC_NAMES, as_float
 
     def load(p):
         p = Path(p)
-        try:
-            return read_rows(p / "sweep.csv" if p.is_dir() else p)
-        except TableError as exc:
-            raise CompareError(str(exc)) from None
+        return _sweep_rows(p / "sweep.csv" if p.is_dir() else p)
 
     (na, ra), (nb, rb) = load(a), load(b)
     da, db = {r["id"]: r for r in ra}, {r["id"]: r for r in rb}

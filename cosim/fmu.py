@@ -19,6 +19,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from controller.fmu_model import kept_cwd
 from cosim.interrupts import held
 from fmu_src import generate
 from fmu_src.variables import DISTURBANCE_NAMES, INPUT_NAMES, STATE_NAMES  # the one table
@@ -147,7 +148,10 @@ def build_c_host(fmu_path: str | os.PathLike, workdir: str | os.PathLike) -> tup
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("QUADMPC_CACHE", Path.home() / ".cache" / "quadmpc"))
+    """QUADMPC_CACHE, else (unset or empty) ~/.cache/quadmpc: controller.native.cache_dir, the one rule."""
+    from controller.native import cache_dir as controller_cache
+
+    return controller_cache()
 
 
 def default_fmu_path(fmi_version: int = DEFAULT_FMI_VERSION) -> Path:
@@ -163,19 +167,67 @@ def ensure_fmu(path: str | os.PathLike | None = None, fmi_version: int = DEFAULT
         if not p.is_file():
             raise FileNotFoundError(f"FMU not found: {p}")
         return p
+    from controller.native import cache_problem
+
     p = default_fmu_path(fmi_version)
-    if p.is_file():
+    if intact(p, fmi_version):
         return p
-    p.parent.mkdir(parents=True, exist_ok=True)
-    # one builder at a time per cache entry; the others wait, then find the finished FMU
-    with open(p.with_name(p.name + ".lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if not p.is_file():
-                build_fmu(p, fmi_version=fmi_version)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        # one builder at a time per cache entry; the others wait, then find the finished FMU; a
+        # damaged one (truncated, emptied, overwritten) is built again in its place
+        with open(p.with_name(p.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                if not intact(p, fmi_version):
+                    build_fmu(p, fmi_version=fmi_version)
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+    except OSError as exc:
+        raise cache_problem(exc) from None
     return p
+
+
+def _machine() -> bytes | None:
+    """ELF class, byte order and machine of this process (to match a binary against), or None."""
+    try:
+        with open("/proc/self/exe", "rb") as f:
+            head = f.read(20)
+    except OSError:
+        return None
+    return head[4:6] + head[18:20] if head[:4] == b"\x7fELF" else None
+
+
+def binary_problem(path: str | os.PathLike, fmi_version: int, identifier: str = MODEL_IDENTIFIER) -> str | None:
+    """Why the FMU's co-simulation library for this platform cannot be what the loader needs
+    (missing, damaged in the archive, not an ELF shared object of this machine), or None.
+    Reading the member whole checks its CRC."""
+    binary = f"binaries/{platform_dir(fmi_version)}/{identifier}.so"
+    try:
+        with zipfile.ZipFile(path) as z:
+            if binary not in z.namelist():
+                return f"it has no {binary} (no binary for this platform)"
+            head = z.read(binary)[:20]
+    except Exception as exc:   # whatever a damaged archive raises (BadZipFile, OSError, EOFError, zlib.error, ...)
+        return f"its archive is damaged ({type(exc).__name__}: {str(exc)[:80]})"
+    machine = _machine()
+    if head[:4] != b"\x7fELF" or head[16:18] not in (b"\x03\x00", b"\x00\x03"):
+        return f"its {binary} is not a shared library"
+    if machine is not None and head[4:6] + head[18:20] != machine:
+        return f"its {binary} is built for another machine"
+    return None
+
+
+def intact(path: str | os.PathLike, fmi_version: int = DEFAULT_FMI_VERSION) -> bool:
+    """A cached FMU is whole: a zip with a modelDescription of this FMI version naming Quadrotor
+    and this platform's binary for this machine, both passing their CRC."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            md = z.read("modelDescription.xml")
+    except Exception:   # whatever a damaged archive raises
+        return False
+    return (f'fmiVersion="{fmi_version}.0"'.encode() in md and f'"{MODEL_IDENTIFIER}"'.encode() in md
+            and binary_problem(path, fmi_version) is None)
 
 
 def validate(path: str | os.PathLike, hover_seconds: float = 2.0) -> list[str]:
@@ -245,7 +297,8 @@ class Plant:
             self._unzipdir = tempfile.mkdtemp(prefix="quadmpc-fmu-")
         extract(str(self.path), unzipdir=self._unzipdir)
         try:
-            self._instantiate(instance_name)
+            with kept_cwd():
+                self._instantiate(instance_name)
         except Exception as exc:
             raise PlantError(f"cannot instantiate {self.path}: {exc}; {self.last_message()}") from None
         self._c = self._slave.component

@@ -14,7 +14,6 @@ import importlib.util
 import json
 import os
 import tempfile
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,22 @@ from controller import model as model_module
 from controller.model import LinearModel, QuadrotorModel
 
 ARRAYS = ("A", "B", "x_eq", "u_eq", "Ac", "Bc")
+SHAPES = {"A": (12, 12), "B": (12, 4), "x_eq": (12,), "u_eq": (4,), "Ac": (12, 12), "Bc": (12, 4)}
+
+
+def _read(path: Path) -> dict[str, np.ndarray] | None:
+    """The cached arrays, or None when the entry is missing, unreadable (truncated, emptied,
+    random bytes: any error of the archive) or not the hover linearisation (shapes, float64,
+    finite): then it is computed and written again."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: np.array(z[k]) for k in ARRAYS}
+    except Exception:   # whatever a damaged archive raises (OSError, BadZipFile, EOFError, zlib.error, ...)
+        return None
+    for k, a in arrays.items():
+        if a.shape != SHAPES[k] or a.dtype != np.float64 or not np.all(np.isfinite(a)):
+            return None
+    return arrays
 
 
 @functools.lru_cache(maxsize=1)
@@ -57,12 +72,9 @@ def hover_linearisation(model: QuadrotorModel, tau_s: float, cache: Path | None 
 
         cache = cache_dir()
     path = Path(cache) / f"lin-{key(model, tau_s)}.npz"
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: np.array(z[k]) for k in ARRAYS}
+    arrays = _read(path)
+    if arrays is not None:
         return LinearModel(**arrays, tau_s=float(tau_s), params=model.params)
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
-        pass
     lin = model.discretize(tau_s)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -70,6 +82,7 @@ def hover_linearisation(model: QuadrotorModel, tau_s: float, cache: Path | None 
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, **{k: getattr(lin, k) for k in ARRAYS})
+            os.chmod(tmp, 0o644)   # readable like the cache's FMUs and libraries (mkstemp makes 0600)
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):

@@ -355,6 +355,8 @@ class ResultWriter:
             if r.controller not in self._written:
                 write_csv(r, self.out / f"{r.controller}.csv")
                 self._written.add(r.controller)
+                if r.controller not in self.logs:   # an earlier run's log would be taken for this one's
+                    self.error_log(r.controller).unlink(missing_ok=True)
         for c, text in self.logs.items():
             if f"{c}.error.log" not in self._written:
                 with _atomic(self.error_log(c)) as f:

@@ -236,14 +236,17 @@ def test_a_corrupt_cached_library_is_built_again(tmp_path, monkeypatch, capsys, 
     assert json.loads((tmp_path / "a" / "summary.json").read_text())["controllers"]["parametrized"]["solver"] == "daqp"
 
 
-def test_an_empty_cache_setting_loads_from_the_working_directory(tmp_path, monkeypatch):
-    """QUADMPC_CACHE="" puts the cache in the working directory (as the FMU's): the library is
-    loaded by its path there, not looked up by its bare name on the loader's search path."""
+def test_an_empty_cache_setting_means_the_default_cache(tmp_path, monkeypatch):
+    """QUADMPC_CACHE="" is read as unset (as XDG_CACHE_HOME is): the default ~/.cache/quadmpc, not
+    the working directory; the library is loaded by its path there, not by its bare name."""
     from controller import loop_native
 
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
     monkeypatch.setenv("QUADMPC_CACHE", "")
     monkeypatch.setattr(loop_native, "_lib", None)
     assert loop_native.library().kf_update is not None
-    assert [p.name for p in tmp_path.glob("libquadmpc_loop-*.so")] == [library_path("loop", loop_native.SOURCES,
-                                                                                    loop_native.HEADERS).name]
+    default = tmp_path / "home" / ".cache" / "quadmpc"
+    assert [p.name for p in default.glob("libquadmpc_loop-*.so")] == [library_path("loop", loop_native.SOURCES,
+                                                                                   loop_native.HEADERS).name]
+    assert not list(tmp_path.glob("libquadmpc_*"))

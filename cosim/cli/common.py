@@ -37,7 +37,8 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
     try:
         from fmpy import read_model_description
 
-        causality = {v.name: v.causality for v in read_model_description(str(p)).modelVariables}
+        md = read_model_description(str(p))
+        causality = {v.name: v.causality for v in md.modelVariables}
     except Exception as exc:  # fmpy raises several kinds for a broken archive or XML
         raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {str(exc)[:120]})") from None
     missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in causality]
@@ -49,6 +50,12 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
     if wrong:
         raise UsageError(f"{option} {p}: not the quadrotor plant FMU ({wrong[0]!r} is an {causality[wrong[0]]}; "
                          "the plant takes omega1..4 in and gives the states out)")
+    version = int(str(md.fmiVersion).split(".")[0]) if str(md.fmiVersion)[:1].isdigit() else 0
+    if md.coSimulation is None or version not in fmu.FMI_VERSIONS:
+        raise UsageError(f"{option} {p}: not a co-simulation FMU of FMI 2.0 or 3.0 (fmiVersion {md.fmiVersion})")
+    why = fmu.binary_problem(p, version, md.coSimulation.modelIdentifier)
+    if why:
+        raise UsageError(f"{option} {p}: cannot be loaded here: {why}")
     return p
 
 

@@ -25,6 +25,7 @@ def one_blas_thread() -> None:
 
 
 COMMANDS = ("fmu", "run", "export", "plot", "compare", "sweep", "bench", "robustness")  # modules of cosim.cli, in --help order
+CACHE_COMMANDS = ("run", "export", "sweep", "bench", "robustness")   # they build into QUADMPC_CACHE on first use
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,6 +57,17 @@ def _internal_error(exc: Exception) -> int:
     return 1
 
 
+def _quiet_broken_pipe() -> int:
+    """The Python documentation's way out after EPIPE on stdout: point stdout at /dev/null so the
+    flush at exit raises nothing, and exit 1 without a traceback."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Exit status: 0 success, 1 a failed run or check (differ, problems), 2 unusable input,
     130 / 143 interrupted by SIGINT / SIGTERM (results so far kept)."""
@@ -66,13 +78,25 @@ def main(argv: list[str] | None = None) -> int:
 
     warnings.formatwarning = lambda message, category, *args, **kwargs: f"quadmpc: warning: {message}\n"
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except BrokenPipeError:   # `quadmpc --help | head`
+        return _quiet_broken_pipe()
+    from controller.native import CacheError, usable_cache
+
     with SignalGuard() as guard:
         try:
+            if args.command in CACHE_COMMANDS:
+                usable_cache()   # an unusable QUADMPC_CACHE is said before any work, naming it
             return int(args.func(args) or 0)
         except UsageError as exc:
             print(f"quadmpc: error: {exc}", file=sys.stderr)
             return 2
+        except CacheError as exc:
+            print(f"quadmpc: error: {exc}", file=sys.stderr)
+            return 2
+        except BrokenPipeError:   # the reader of our output went away (`quadmpc ... | head`)
+            return _quiet_broken_pipe()
         except Failure as exc:
             print(f"quadmpc: {exc}", file=sys.stderr)
             return 1
@@ -94,6 +118,10 @@ def command() -> None:
     """The `quadmpc` program: main(), then exit without the interpreter's last garbage collection
     over every object loaded (30-110 ms of a 1.5 s run; what needs cleaning is closed by then)."""
     status = main()
+    try:
+        sys.stdout.flush()   # inside the guard: a reader gone at the last buffered line is EPIPE here
+    except BrokenPipeError:
+        status = _quiet_broken_pipe()
     import gc
 
     gc.freeze()

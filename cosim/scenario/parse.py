@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.estimator import STD_RANGES, STD_SIZES
 from controller.model import STATE_NAMES, QuadrotorParameters
 from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, Disturbance, Reference
 from cosim.scenario.spec import LossOfControl, Scenario, ScenarioError
@@ -205,12 +206,12 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if est_kind not in ("kalman", "none"):
         c.fail("estimator.kind", f"= {est_kind!r}: allowed kalman, none")
     est_fields = {}
-    for k, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
+    for k, size in STD_SIZES.items():
         if k in est:
             v = est[k]
             if not isinstance(v, list) or len(v) != size:
                 c.fail(f"estimator.{k}", f"must be an array of {size} standard deviations")
-            est_fields[k] = tuple(c.number(q, f"estimator.{k}[{j}]", 0.0, 1e6, lo_open=True) for j, q in enumerate(v))
+            est_fields[k] = tuple(c.number(q, f"estimator.{k}[{j}]", *STD_RANGES[k]) for j, q in enumerate(v))
     offset_free = c.typed(ctl.get("offset_free", est_kind == "kalman"), bool, "controller.offset_free")
     if offset_free and est_kind != "kalman":
         c.fail("controller.offset_free", "= true needs the disturbance estimate: [estimator] kind = \"kalman\"")

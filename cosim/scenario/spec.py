@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller import ExponentialBasis, MPCConfig
+from controller.basis import BasisError
 from cosim.scenario.signals import CHANNELS
 
 
@@ -96,6 +97,12 @@ class Scenario:
             fields_["solver"] = solver
         try:
             par = ExponentialBasis(**self.parametrization) if kind == "parametrized" else None
-            return MPCConfig(parametrization=par, **fields_).validated()
+            cfg = MPCConfig(parametrization=par, **fields_).validated()
         except ValueError as exc:
             raise ScenarioError(f"{self.source}: [controller] {exc}") from None
+        if par is not None:
+            try:
+                par.check(cfg.horizon, self.tau_s)
+            except BasisError as exc:   # collinear or vanishing modes at this horizon and tau_s
+                raise ScenarioError(f"{self.source}: controller.parametrization.{exc.field} {exc.detail}") from None
+        return cfg
