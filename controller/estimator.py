@@ -37,10 +37,44 @@ STD_RANGES = {"measurement_std": (1e-5, 100.0), "process_std": (1e-8, 10.0), "di
 STD_SIZES = {"measurement_std": 12, "process_std": 12, "disturbance_std": 6}
 
 
+def _residual(A, C, Q, R, P) -> float:
+    """Relative residual of the filter's Riccati equation at P."""
+    S = C @ P @ C.T + R
+    res = A @ P @ A.T - A @ P @ C.T @ np.linalg.solve(S, C @ P @ A.T) + Q - P
+    return float(np.linalg.norm(res) / max(np.linalg.norm(P), 1e-300))
+
+
+def _doubling(A, C, Q, R, max_iter: int = 100) -> np.ndarray | None:
+    """The same equation by the structure-preserving doubling iteration (on the dual control
+    form A', C'): A_k+1 = A_k W^-1 A_k, G_k+1 = G_k + A_k W^-1 G_k A_k', H_k+1 = H_k + A_k' H_k W^-1 A_k,
+    W = I + G_k H_k, from A', C' R^-1 C, Q; H_k converges quadratically to P. None if it does not."""
+    n = A.shape[0]
+    Ak, Gk, Hk = A.T.copy(), C.T @ np.linalg.solve(R, C), Q.copy()
+    eye = np.eye(n)
+    with np.errstate(all="ignore"):
+        for _ in range(max_iter):
+            try:
+                W = eye + Gk @ Hk
+                WiA, WiG = np.linalg.solve(W, Ak), np.linalg.solve(W, Gk)
+            except np.linalg.LinAlgError:
+                return None
+            H_next = Hk + Ak.T @ Hk @ WiA
+            Gk = Gk + Ak @ WiG @ Ak.T
+            Ak = Ak @ WiA
+            H_next = 0.5 * (H_next + H_next.T)
+            if not np.all(np.isfinite(H_next)):
+                return None
+            if np.linalg.norm(H_next - Hk, 1) <= 1e-14 * np.linalg.norm(H_next, 1):
+                return H_next
+            Hk = H_next
+    return None
+
+
 def filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     """The steady-state prediction covariance P = A P A' - A P C'(C P C' + R)^-1 C P A' + Q.
-    SciPy's solver with balancing, else without (balancing is what fails on some well-posed
-    cases: 1 in ~2,300 of the measured box); ValueError when neither gives a finite solution."""
+    SciPy's solver with balancing, else without, else the doubling iteration: SciPy's Schur
+    reordering fails on some well-posed cases (3 of 6,048 filters of the measured box, where
+    one of the other two always worked). ValueError when none gives an accurate finite solution."""
     from scipy.linalg import solve_discrete_are   # SciPy only where a filter is built (not to parse a scenario)
 
     for balanced in (True, False):
@@ -50,6 +84,9 @@ def filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -
             continue
         if np.all(np.isfinite(P)):
             return P
+    P = _doubling(A, C, Q, R)
+    if P is not None and _residual(A, C, Q, R, P) < 1e-8:
+        return P
     raise ValueError("KalmanDisturbanceEstimator: the filter's Riccati equation has no finite solution with "
                      "these covariances (EstimatorConfig.measurement_std, process_std, disturbance_std)")
 

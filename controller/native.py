@@ -145,11 +145,16 @@ def ensure_library(name: str = "native", sources: tuple[str, ...] = SOURCES, hea
 
 
 def _intact(path: Path) -> bool:
-    """The file holds this build's key (cheap, before the loader maps a foreign file)."""
+    """The file is a whole shared library of this machine holding this build's key: checked
+    before the loader maps it (a cut-off library crashes the process there, a foreign one has
+    other symbols)."""
+    from controller import elf
+
     try:
-        return path.stem.encode() in path.read_bytes()
+        data = path.read_bytes()
     except OSError:
         return False
+    return path.stem.encode() in data and elf.problem(data) is None
 
 
 def _load(path: Path) -> tuple[ctypes.CDLL | None, str]:

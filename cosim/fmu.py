@@ -188,34 +188,22 @@ def ensure_fmu(path: str | os.PathLike | None = None, fmi_version: int = DEFAULT
     return p
 
 
-def _machine() -> bytes | None:
-    """ELF class, byte order and machine of this process (to match a binary against), or None."""
-    try:
-        with open("/proc/self/exe", "rb") as f:
-            head = f.read(20)
-    except OSError:
-        return None
-    return head[4:6] + head[18:20] if head[:4] == b"\x7fELF" else None
-
-
 def binary_problem(path: str | os.PathLike, fmi_version: int, identifier: str = MODEL_IDENTIFIER) -> str | None:
-    """Why the FMU's co-simulation library for this platform cannot be what the loader needs
-    (missing, damaged in the archive, not an ELF shared object of this machine), or None.
-    Reading the member whole checks its CRC."""
+    """Why the FMU's co-simulation library for this platform cannot be loaded here (missing,
+    damaged in the archive, not a whole ELF shared library of this machine: a cut-off one would
+    crash the process in the loader), or None. Reading the member whole checks its CRC."""
+    from controller import elf
+
     binary = f"binaries/{platform_dir(fmi_version)}/{identifier}.so"
     try:
         with zipfile.ZipFile(path) as z:
             if binary not in z.namelist():
                 return f"it has no {binary} (no binary for this platform)"
-            head = z.read(binary)[:20]
+            data = z.read(binary)
     except Exception as exc:   # whatever a damaged archive raises (BadZipFile, OSError, EOFError, zlib.error, ...)
         return f"its archive is damaged ({type(exc).__name__}: {str(exc)[:80]})"
-    machine = _machine()
-    if head[:4] != b"\x7fELF" or head[16:18] not in (b"\x03\x00", b"\x00\x03"):
-        return f"its {binary} is not a shared library"
-    if machine is not None and head[4:6] + head[18:20] != machine:
-        return f"its {binary} is built for another machine"
-    return None
+    why = elf.problem(data)
+    return f"its {binary} is {why}" if why else None
 
 
 def intact(path: str | os.PathLike, fmi_version: int = DEFAULT_FMI_VERSION) -> bool:

@@ -40,7 +40,8 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
         md = read_model_description(str(p))
         causality = {v.name: v.causality for v in md.modelVariables}
     except Exception as exc:  # fmpy raises several kinds for a broken archive or XML
-        raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {str(exc)[:120]})") from None
+        why = " ".join(str(exc).split())   # fmpy's validation lists its problems one a line: one line here
+        raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {why[:160]})") from None
     missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in causality]
     if missing:
         raise UsageError(f"{option} {p}: not the quadrotor plant FMU (it has no variable {missing[0]!r})")

@@ -1,0 +1,184 @@
+"""Inputs inside the old documented ranges that failed deep inside (issue 18, items 16-19): the
+exponential basis checked for collinear or vanishing modes, the estimator's standard deviations
+narrowed to where the filter exists, compare's unreadable tables, broken pipes and the
+robustness command's options, each one line naming the field or file and exit 2."""
+from __future__ import annotations
+
+import itertools
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from controller import MPC, ExponentialBasis, MPCConfig
+from controller.estimator import EstimatorConfig, KalmanDisturbanceEstimator
+from cosim import cli
+from cosim.scenario import ScenarioError, parse_scenario
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "internal error" not in err and "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def lin(model):
+    return model.discretize(0.05)
+
+
+def _doc(**sections) -> dict:
+    doc = {"scenario": {"duration": 1.0}, "estimator": {"kind": "none"}}
+    doc.update(sections)
+    return doc
+
+
+# ---------------------------------------------------------------- the exponential basis (item 18)
+
+@pytest.mark.parametrize("controller,field,allowed", [
+    ({"horizon": 5, "parametrization": {"n_e": 20}}, "n_e", "allowed n_e in [1, 5] at horizon N = 5"),
+    ({"parametrization": {"alpha": 1e-6}}, "alpha", "allowed alpha in [0.0028, 1e+02] s at horizon N = 50"),
+    ({"parametrization": {"n_e": 12}}, "n_e", "allowed n_e in [1, 8] at horizon N = 50"),
+])
+def test_a_degenerate_basis_names_its_field_and_range(controller, field, allowed):
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(_doc(controller=controller), "s.toml")
+    msg = str(exc.value)
+    assert f"s.toml: controller.parametrization.{field} = " in msg and allowed in msg, msg
+    assert "Q_y" not in msg
+
+
+def test_the_basis_check_guards_the_library_too(lin):
+    from controller.basis import BasisError
+
+    with pytest.raises(BasisError, match=r"ExponentialBasis.n_e: = 20: more modes per rotor than the horizon"):
+        MPC(lin, MPCConfig(horizon=5, parametrization=ExponentialBasis(n_e=20)))
+    with pytest.raises(BasisError, match="ExponentialBasis.alpha"):
+        MPC(lin, MPCConfig(parametrization=ExponentialBasis(n_e=[1, 2, 2, 2], alpha=[0.1, 0.1, 1e-6, 0.1])))
+
+
+@pytest.mark.parametrize("N,n_e,alpha", [(5, 5, 0.1), (50, 8, 0.1), (50, 2, 0.0028), (20, 2, 100.0)])
+def test_the_edges_of_the_allowed_ranges_build_and_solve(lin, N, n_e, alpha):
+    """What the messages allow is real: at the edge the basis is within MAX_CONDITION, the QP's
+    Hessian is positive definite and a step solves (measured: every basis below 1e6 flew)."""
+    from controller.basis import MAX_CONDITION, condition
+
+    b = ExponentialBasis(n_e=n_e, alpha=alpha)
+    assert condition(n_e, alpha, 2.0, N, 0.05) <= MAX_CONDITION
+    mpc = MPC(lin, MPCConfig(horizon=N, parametrization=b, solver="daqp"))
+    u = mpc.step(lin.x_eq, [1.0, 0.0, 10.0, 0.0])
+    assert mpc.last.ok and np.all(np.isfinite(u))
+
+
+def test_the_basis_condition_sees_collinear_and_vanishing_modes():
+    from controller.basis import condition
+
+    assert condition(2, 0.1, 2.0, 50, 0.05) < 10                     # the paper's basis
+    assert condition(6, 0.1, 2.0, 5, 0.05) == np.inf                 # more modes than steps
+    assert condition(2, 1e-6, 2.0, 50, 0.05) == np.inf               # both equal the first move
+    assert condition(1, 1e-6, 2.0, 50, 0.05) == 1.0                  # one such mode alone is a basis
+
+
+# ---------------------------------------------------------------- the estimator (item 19)
+
+@pytest.mark.parametrize("field,value", [("process_std", 1e6), ("disturbance_std", 1e-300),
+                                         ("measurement_std", 1e6), ("disturbance_std", 1e-13)])
+def test_estimator_deviations_outside_the_working_range_name_the_field(field, value):
+    from controller.estimator import STD_RANGES
+
+    n = 6 if field == "disturbance_std" else 12
+    lo, hi = STD_RANGES[field]
+    with pytest.raises(ScenarioError, match=rf"s.toml: estimator.{field}\[0\]: = .* is out of range \[{lo:g}, {hi:g}\]"):
+        parse_scenario({"scenario": {"duration": 1.0}, "estimator": {field: [value] * n}}, "s.toml")
+    with pytest.raises(ValueError, match=rf"EstimatorConfig.{field}\[0\]"):
+        EstimatorConfig(**{field: (value,) * n}).validated()
+
+
+def test_the_corners_of_the_allowed_ranges_give_a_stable_filter(lin):
+    """Every corner of the box (each field's entries all at one end), at the default tau_s."""
+    from controller.estimator import STD_RANGES
+
+    sizes = {"measurement_std": 12, "process_std": 12, "disturbance_std": 6}
+    for corner in itertools.product((0, 1), repeat=3):
+        cfg = EstimatorConfig(**{f: (STD_RANGES[f][c],) * sizes[f] for f, c in zip(sizes, corner)})
+        est = KalmanDisturbanceEstimator(lin, cfg)
+        assert np.all(np.isfinite(est.L)) and np.max(np.abs(np.linalg.eigvals(est.A_L))) < 1.0
+
+
+def test_the_doubling_fallback_solves_the_same_riccati_equation(lin):
+    from controller.estimator import _doubling
+
+    est = KalmanDisturbanceEstimator(lin)
+    P = _doubling(est.A, est.C, est.Q, est.R)
+    assert P is not None and np.allclose(P, est.P, rtol=1e-8, atol=1e-14 * np.abs(est.P).max())
+
+
+# ---------------------------------------------------------------- compare (item 16)
+
+def test_compare_of_unreadable_tables_is_one_line(tmp_path, capsys):
+    cases = {
+        "latin1.csv": b"time,x\n0,\xe9\n",
+        "binary.csv": bytes(range(256)) * 8,
+        "huge-field.csv": b"time,x\n0," + b"1" * 140_000 + b"\n",
+        "no-index.csv": b"id,controller,status,x\na,full,completed,1\n",
+        "sweep-huge.csv": b"index,id,controller,status\n0,a,full," + b"x" * 140_000 + b"\n",
+    }
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        rc = cli.main(["compare", str(tmp_path / name), str(tmp_path / name)])
+        line = _one_line(capsys.readouterr().err)
+        assert rc == 2 and str(tmp_path / name) in line, line
+    assert "no index column" in (cli.main(["compare", str(tmp_path / "no-index.csv"), str(tmp_path / "no-index.csv")]),
+                                 capsys.readouterr().err)[1]
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path):
+    """`quadmpc compare ... | head`: the pipe closes before the output is written."""
+    a = tmp_path / "a.csv"
+    a.write_text("time,x\n" + "".join(f"{k * 0.05!r},{k}\n" for k in range(20)))
+    for argv in (["compare", str(a), str(a), "-v"], ["--help"]):
+        proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", *argv], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)
+        proc.stdout.close()                     # the reader is gone before the first line
+        err = proc.stderr.read().decode()
+        assert proc.wait(timeout=60) in (0, 1) and "Traceback" not in err and "internal error" not in err, err
+        assert "BrokenPipe" not in err and "Exception ignored" not in err
+
+
+# ---------------------------------------------------------------- robustness (item 17)
+
+@pytest.mark.parametrize("args,says", [
+    (["--seed", "-1"], "--seed = -1"),
+    (["--seed", str(2 ** 64)], "--seed = "),
+    (["--fmu", "MISSING"], "--fmu MISSING: no such file"),
+    (["--fmu", "TEXT"], "--fmu TEXT: not an FMU"),
+    (["--fmu", "DIR"], "--fmu DIR: is a directory"),
+    (["--out", "/proc/quadmpc.json"], "--out /proc/quadmpc.json"),
+    (["--out", "DIR"], "--out DIR: is a directory"),
+    (["--out", "TEXT/x.json"], "--out TEXT/x.json"),
+])
+def test_robustness_options_are_checked_before_any_flight(args, says, tmp_path, capsys, monkeypatch):
+    import cosim.bench.robustness as rob
+
+    monkeypatch.setattr(rob, "run_flights", lambda *a, **k: pytest.fail("flew before checking its options"))
+    (tmp_path / "t.txt").write_text("not an FMU")
+    subst = {"MISSING": str(tmp_path / "missing.fmu"), "TEXT": str(tmp_path / "t.txt"), "DIR": str(tmp_path)}
+
+    def fill(s: str) -> str:
+        for k, v in subst.items():
+            s = s.replace(k, v)
+        return s
+
+    rc = cli.main(["robustness", "--flights", "1", "--duration", "3", *map(fill, args)])
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2 and fill(says) in line, line
+
+
+def test_robustness_writes_its_outcomes_to_a_relative_out(fmu_path, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc = cli.main(["robustness", "--flights", "1", "--duration", "2.5", "--fmu", str(fmu_path), "--out",
+                   "new/r.json", "--quiet"])
+    assert rc in (0, 1) and (tmp_path / "new" / "r.json").is_file()
+    assert "internal error" not in capsys.readouterr().err
