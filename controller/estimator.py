@@ -79,7 +79,8 @@ def filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -
 
     for balanced in (True, False):
         try:
-            P = solve_discrete_are(A.T, C.T, Q, R, balanced=balanced)
+            with np.errstate(invalid="ignore", over="ignore"):   # failures raise; their warnings say nothing more
+                P = solve_discrete_are(A.T, C.T, Q, R, balanced=balanced)
         except (np.linalg.LinAlgError, ValueError):
             continue
         if np.all(np.isfinite(P)):

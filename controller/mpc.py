@@ -163,7 +163,8 @@ def terminal_weight(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, Q_y: np.ndarr
     n, k = A.shape[0], n_plant
     Cp = C_r[:, :k]
     Q = Cp.T @ Q_y @ Cp
-    P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
+    with np.errstate(invalid="ignore", over="ignore"):   # a model without a finite solution raises, not warns
+        P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
     P_N = np.zeros((n, n))
     P_N[:k, :k] = 0.5 * ((P - Q) + (P - Q).T)
     return P_N

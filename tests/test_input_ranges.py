@@ -182,3 +182,40 @@ def test_robustness_writes_its_outcomes_to_a_relative_out(fmu_path, tmp_path, ca
                    "new/r.json", "--quiet"])
     assert rc in (0, 1) and (tmp_path / "new" / "r.json").is_file()
     assert "internal error" not in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- found by the probe
+
+@pytest.mark.parametrize("value", ["Ixx = 1e-300", "m = 1e-300", "g = 1e-300"])
+def test_a_model_the_controller_cannot_be_built_on_is_one_line_naming_it(value, fmu_path, tmp_path, capsys):
+    """[model] values inside their ranges on which the linearisation, the input target or the
+    terminal cost's Riccati equation fail numerically: exit 2 naming the [model] key, no log."""
+    (tmp_path / "m.toml").write_text(f"[scenario]\nduration = 0.5\n[controller]\nhorizon = 10\n[model]\n{value}\n")
+    rc = cli.main(["run", str(tmp_path / "m.toml"), "--fmu", str(fmu_path), "--out", str(tmp_path / "o"),
+                   "--quiet", "--no-figures", "--jobs", "1"])
+    line = _one_line(capsys.readouterr().err)
+    assert rc == 2 and f"m.toml: model.{value.split()[0]}: the full controller cannot be built" in line, line
+
+
+def test_compare_refuses_a_tolerance_for_no_signal_and_a_directory_as_figure(fmu_path, tmp_path, capsys):
+    a = tmp_path / "a.csv"
+    a.write_text("time,x\n0.0,1.0\n0.05,2.0\n")
+    for args, says in ((["--tol", "nosuch=1"], "--tol nosuch: no such signal"), (["--tol", "=1"], "--tol '=1'"),
+                       (["--figure", str(tmp_path)], f"--figure {tmp_path}: is a directory")):
+        rc = cli.main(["compare", str(a), str(a), *args])
+        line = _one_line(capsys.readouterr().err)
+        assert rc == 2 and says in line, line
+
+
+def test_bench_repeats_and_special_files_are_refused_up_front(tmp_path, capsys):
+    import os
+
+    rc = cli.main(["bench", "--quick", "--repeats", "1000000000", "--out", str(tmp_path / "b")])
+    assert rc == 2 and "--repeats 1000000000: must be in [1, 1000]" in _one_line(capsys.readouterr().err)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for args, says in ((["run", str(fifo)], "not a regular file"),
+                       (["robustness", "--fmu", str(fifo)], f"--fmu {fifo}: not a regular file")):
+        rc = cli.main(args)
+        line = _one_line(capsys.readouterr().err)
+        assert rc == 2 and says in line, line

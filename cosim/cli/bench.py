@@ -7,6 +7,7 @@ from pathlib import Path
 from cosim.cli.common import UsageError, fmu_file, native_available, writable_dir
 
 DEFAULT_BENCH_SOLVERS = "daqp,native,qpoases,osqp"
+MAX_REPEATS = 1000   # a repeat is seconds per solver: more is hours, not a benchmark
 
 
 def _cmd_bench(args) -> int:
@@ -20,8 +21,9 @@ def _cmd_bench(args) -> int:
             raise UsageError(f"--solvers: {s!r} is not known (choose from {', '.join(SOLVERS)})")
     if "daqp" not in solvers:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
-    if args.repeats is not None and args.repeats < 1:
-        raise UsageError(f"--repeats {args.repeats}: at least 1")
+    if args.repeats is not None and not 1 <= args.repeats <= MAX_REPEATS:
+        raise UsageError(f"--repeats {args.repeats}: must be in [1, {MAX_REPEATS}] (each repeat replays the "
+                         "paper scenario's steps for every solver)")
     if "native" in solvers and args.solvers is None:   # by default: left out, with a warning, where it cannot build
         from controller import native
 
@@ -86,7 +88,7 @@ def add_parser(sub) -> None:
                     "with a warning where it cannot be built)")
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
-    be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay (default: 3, quick 1)")
+    be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay, 1 to 1000 (default: 3, quick 1)")
     be.add_argument("--agreement", action="store_true",
                     help="also re-solve all 200 closed-loop QPs with OSQP and DAQP (full and parametrized, "
                          "a few minutes) and check they agree within 1e-3 rad/s (exit 1 if not)")

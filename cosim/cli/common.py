@@ -31,7 +31,8 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
             raise Failure(f"cannot build the plant FMU: {str(exc).splitlines()[0]}") from None
     p = Path(arg)
     if not p.is_file():
-        raise UsageError(f"{option} {p}: {'is a directory, not an FMU' if p.is_dir() else 'no such file'}")
+        what = "is a directory, not an FMU" if p.is_dir() else "not a regular file" if p.exists() else "no such file"
+        raise UsageError(f"{option} {p}: {what}")
     if not zipfile.is_zipfile(p):
         raise UsageError(f"{option} {p}: not an FMU (an FMU is a zip archive)")
     try:

@@ -13,14 +13,14 @@ def _figure_file(arg: str) -> Path:
     from matplotlib.backend_bases import FigureCanvasBase
 
     p = Path(arg)
+    if p.is_dir():
+        raise UsageError(f"--figure {p}: is a directory (give the image's file name, e.g. {p / 'overlay.png'})")
     formats = FigureCanvasBase.get_supported_filetypes()
     if p.suffix.lstrip(".").lower() not in formats:
         raise UsageError(f"--figure {p}: unknown image format {p.suffix!r} (allowed: {', '.join(sorted(formats))})")
     folder = p.parent
     if not folder.is_dir():
         raise UsageError(f"--figure {p}: {folder} is not a directory")
-    if p.is_dir():
-        raise UsageError(f"--figure {p}: is a directory")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise UsageError(f"--figure {p}: {folder} is not writable")
     return p
@@ -58,6 +58,8 @@ def _cmd_compare(args) -> int:
     for item in args.tol or []:
         name, _, val = item.partition("=")
         try:
+            if not name.strip():
+                raise ValueError
             per[name] = tolerance(float(val), f"--tol {name}")
         except ValueError:
             raise UsageError(f"--tol {item!r}: expected SIGNAL=VALUE, e.g. x=1e-6") from None
@@ -70,6 +72,10 @@ def _cmd_compare(args) -> int:
     except CompareError as exc:
         print(f"quadmpc compare: unusable input: {exc}", file=sys.stderr)
         return 2
+    unknown = sorted(set(per) - {d.signal for d in diffs})
+    if unknown:   # a misspelt signal would silently keep the default tolerance
+        raise UsageError(f"--tol {unknown[0]}: no such signal in A and B (signals: "
+                         f"{', '.join(sorted({d.signal for d in diffs}))})")
     bad = [d for d in diffs if not d.ok]
     shown = diffs if args.verbose else (bad or sorted(diffs, key=lambda d: -d.max_abs)[:8])
     print(f"{'run':<13} {'signal':<12} {'max |A-B|':>12} {'at t [s]':>9} {'tolerance':>10}")

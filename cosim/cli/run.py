@@ -44,8 +44,11 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
     partial run) is raised again as KeyboardInterrupt once the results so far are written. With
     `side` (a Sidecar) the last controller is flown by the forked child meanwhile: its result is
     collected in the same order, so the files are those of the runs one after the other."""
+    import numpy as np
+
     from cosim import interrupts
     from cosim.build import run_scenario
+    from cosim.scenario import ScenarioError
     from cosim.sidecar import SidecarError, SidecarInterrupted
 
     for kind in kinds:
@@ -66,6 +69,13 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
             raise
         except Exception as exc:  # outside the loop (building the controller): keep the cause
             forked = isinstance(exc, SidecarError)          # the child's text already names the type
+            if not forked and (isinstance(exc, ScenarioError) or
+                               (sc.model and isinstance(exc, (np.linalg.LinAlgError, ValueError)))):
+                progress.end_line()   # the scenario's own values, not a failure of the program: exit 2
+                if isinstance(exc, ScenarioError):
+                    raise UsageError(str(exc)) from None
+                raise UsageError(f"{sc.source}: {', '.join(f'model.{k}' for k in sc.model)}: the {kind} controller "
+                                 f"cannot be built on this model ({type(exc).__name__}: {exc})") from None
             what = str(exc) if forked else f"{type(exc).__name__}: {exc}"
             log = writer.add_error(kind, f"{kind}: {what}\n\n{exc.log if forked else traceback.format_exc()}")
             print(f"quadmpc: {kind} run failed before its first step: {what} (traceback in {log})", file=sys.stderr)

@@ -29,7 +29,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         text, source = res.read_text(), f"{name_or_path}.toml"
     else:
         if not p.is_file():
-            raise ScenarioError(f"{p}: {'is a directory, not a' if p.is_dir() else 'no such'} scenario file")
+            what = ("is a directory, not a scenario file" if p.is_dir() else
+                    "not a regular file (a scenario is a .toml file)" if p.exists() else "no such scenario file")
+            raise ScenarioError(f"{p}: {what}")
         text, source = _read_text(p), str(p)
     try:
         data = tomllib.loads(text)
