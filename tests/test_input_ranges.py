@@ -219,3 +219,29 @@ def test_bench_repeats_and_special_files_are_refused_up_front(tmp_path, capsys):
         rc = cli.main(args)
         line = _one_line(capsys.readouterr().err)
         assert rc == 2 and says in line, line
+
+
+def test_spline_waypoints_too_close_to_solve_name_the_key():
+    doc = {"scenario": {"duration": 2.0}, "estimator": {"kind": "none"},
+           "trajectory": {"type": "minimum_snap", "waypoints": [[0.0, 0.0, 0.0, 10.0], [1e-300, 1.0, 0.0, 10.0],
+                                                                 [1.0, 0.0, 0.0, 10.0]]}}
+    with _no_warnings():
+        with pytest.raises(ScenarioError, match=r"s.toml: trajectory.waypoints: .*singular.*1e-300 s apart"):
+            parse_scenario(doc, "s.toml")
+
+
+class _no_warnings:
+    """No warning escapes the block (a CLI would print it as a second line)."""
+
+    def __enter__(self):
+        import warnings
+
+        self._cm = warnings.catch_warnings(record=True)
+        self.caught = self._cm.__enter__()
+        warnings.simplefilter("always")
+        return self
+
+    def __exit__(self, *exc):
+        self._cm.__exit__(*exc)
+        assert not self.caught, [str(w.message) for w in self.caught]
+        return False

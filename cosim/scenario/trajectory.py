@@ -2,6 +2,10 @@
 and built by controller.trajectory."""
 from __future__ import annotations
 
+import warnings
+
+import numpy as np
+
 from controller import trajectory as tr
 from cosim.scenario.schema import (ANGLE_RANGE, MAX_WAYPOINTS, MIN_PERIOD_STEPS, POSITION_LIMIT, SCHEMA,
                                    TRAJECTORY_TYPES)
@@ -77,4 +81,11 @@ def _spline(c, tab: dict, kind: str, duration: float) -> TrajectoryReference:
         times.append(t)
         values.append([c.number(q, f"{k} {n}", -lim, lim)
                        for q, n, lim in zip(p[1:], names, (POSITION_LIMIT,) * 3 + (ANGLE_RANGE,))])
-    return TrajectoryReference(kind, tr.Spline.through(times, values, kind, names), names)
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):   # a failure raises; its warnings add nothing
+            warnings.simplefilter("ignore")
+            spline = tr.Spline.through(times, values, kind, names)
+    except ValueError as exc:   # e.g. a singular system: rows closer in time than it can resolve
+        gap = min(b - a for a, b in zip(times, times[1:]))
+        c.fail(key, f"{exc} (the closest rows are {gap:.3g} s apart)")
+    return TrajectoryReference(kind, spline, names)
