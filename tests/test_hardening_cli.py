@@ -257,7 +257,7 @@ def test_compare_refuses_bad_time_column_corrupt_summary_and_unwritable_figure(s
     rc, err = _run_cli(["compare", a, b], capsys)
     assert rc == 2 and f"{b / 'summary.json'}: not valid JSON" in _one_error_line(err)
     shutil.copy(a / "summary.json", b / "summary.json")
-    for fig, says in ((tmp_path / "nowhere" / "f.png", "is not a directory"), (tmp_path, "unknown image format"),
+    for fig, says in ((tmp_path / "nowhere" / "f.png", "is not a directory"), (tmp_path, "is a directory"),
                       (tmp_path / "f.xyz", "unknown image format")):
         rc, err = _run_cli(["compare", a, b, "--figure", fig], capsys)
         assert rc == 2 and f"--figure {fig}" in _one_error_line(err) and says in err, err

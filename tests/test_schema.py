@@ -89,8 +89,10 @@ def test_mpc_library_accepts_the_whole_documented_controller_ranges():
               "controller.horizon": [1, 60]}
     for path, values in inside.items():
         for v in values:
-            parse_scenario(_with(path, v), "s.toml").mpc_config("full" if path != "controller.horizon" else
-                                                                "parametrized")
+            doc = _with(path, v)
+            if path == "controller.horizon" and v < 2:   # the default basis has 2 modes: n_e <= horizon
+                doc["controller"]["parametrization"] = {"n_e": 1}
+            parse_scenario(doc, "s.toml").mpc_config("full" if path != "controller.horizon" else "parametrized")
 
 
 def test_every_section_and_key_is_in_the_schema():
