@@ -172,6 +172,7 @@ def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
     zero-order hold written as two rows at every switching time (fmpy applies the value after
     such an event), so no interpolation blends neighbouring commands."""
     t = _read(run_csv, REPLAYED)
+    _check_fixed_steps(run_csv, t["time"])
     U = np.column_stack([t[f"omega{i}"] for i in range(1, 5)]).tolist()
     times = t["time"].tolist()
     with open(path, "w", newline="") as f:
@@ -183,6 +184,20 @@ def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
             w.writerow([repr(tk), *map(repr, U[k])])
     tau = float(t["time"][1] - t["time"][0]) if len(t) > 1 else 0.05
     return tau, float(t["time"][-1] + tau)
+
+
+def _check_fixed_steps(run_csv: Path, time: np.ndarray) -> None:
+    """A replay holds each command for one tau_s: the times must be finite and evenly spaced."""
+    if len(time) < 2:
+        return
+    with np.errstate(all="ignore"):
+        steps = np.diff(time)
+        tau = float(steps[0])
+        bad = np.flatnonzero(~(np.abs(steps - tau) <= 1e-6 * abs(tau)) | ~(steps > 0))
+    if bad.size or not np.all(np.isfinite(time)):
+        k = int(bad[0]) + 1 if bad.size else int(np.flatnonzero(~np.isfinite(time))[0])
+        raise CompareError(f"{run_csv}: column 'time', row {k + 1}: {time[k]:g} s after {time[k - 1]:g} s breaks the "
+                           f"fixed steps of {tau:g} s from the first rows (a replay holds each command one step)")
 
 
 def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
@@ -206,8 +221,9 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
                "--output-interval", repr(tau), "--stop-time", repr(stop), "--output-file", str(outp),
                "--start-values", *start]
         proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise CompareError(f"fmpy simulate failed: {proc.stderr.strip()[-500:]}")
+    if proc.returncode != 0:   # its last line: the exception (the traceback above it is fmpy's)
+        last = (proc.stderr.strip().splitlines() or ["no message"])[-1]
+        raise CompareError(f"fmpy simulate failed on {run_csv}: {last[:300]}")
     with open(outp) as f:
         rows = list(csv.reader(f))
     head = [h.strip('"') for h in rows[0]]
@@ -215,7 +231,10 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
     worst = 0.0
     for n in STATE_NAMES:
         col = data[:len(t), head.index(n)]
-        worst = max(worst, float(np.max(np.abs(col - t[n][:len(col)]))))
+        ref = t[n][:len(col)]
+        d = np.abs(col - ref)
+        d = np.where(np.isnan(col) & np.isnan(ref), 0.0, np.where(np.isnan(d), np.inf, d))   # NaN on one side differs
+        worst = max(worst, float(np.max(d)) if d.size else 0.0)
     return worst
 
 

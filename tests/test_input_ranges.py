@@ -245,3 +245,41 @@ class _no_warnings:
         self._cm.__exit__(*exc)
         assert not self.caught, [str(w.message) for w in self.caught]
         return False
+
+
+def test_outputs_are_never_renamed_over_a_device_or_fifo(tmp_path, capsys, fmu_path):
+    """An output written beside its name and renamed over it must not replace a special file
+    (as root, `quadmpc fmu build -o /dev/null` replaced /dev/null with the FMU)."""
+    import os
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for args in (["fmu", "build", "-o", str(fifo)], ["robustness", "--flights", "1", "--out", str(fifo)],
+                 ["export-controller", "paper", "--fmu", str(fmu_path), "-o", str(fifo)]):
+        rc = cli.main(args)
+        line = _one_line(capsys.readouterr().err)
+        assert rc == 2 and f"{fifo}: not a regular file" in line, line
+        assert not fifo.is_file() and fifo.exists()
+
+
+def test_replay_refuses_uneven_times_and_counts_a_nan_as_a_difference(tmp_path, fmu_path, capsys):
+    import csv
+
+    run = tmp_path / "r"
+    assert cli.main(["run", "paper", "--controller", "parametrized", "--fmu", str(fmu_path), "--out", str(run),
+                     "--quiet", "--no-figures"]) == 0
+    rows = list(csv.reader(open(run / "parametrized.csv")))[:30]
+    for name, edit in (("dup", lambda r: r[3].__setitem__(0, r[2][0])), ("huge", lambda r: r[3].__setitem__(0, "1e308"))):
+        bad = [list(r) for r in rows]
+        edit(bad)
+        with open(tmp_path / f"{name}.csv", "w", newline="") as f:
+            csv.writer(f).writerows(bad)
+        rc = cli.main(["fmu", "replay", str(tmp_path / f"{name}.csv"), "--fmu", str(fmu_path), "--work", str(tmp_path / "w")])
+        line = _one_line(capsys.readouterr().err)
+        assert rc == 2 and "column 'time', row 3" in line, line
+    nan = [list(r) for r in rows]
+    nan[5][rows[0].index("x [m]")] = "nan"
+    with open(tmp_path / "nan.csv", "w", newline="") as f:
+        csv.writer(f).writerows(nan)
+    rc = cli.main(["fmu", "replay", str(tmp_path / "nan.csv"), "--fmu", str(fmu_path), "--work", str(tmp_path / "w")])
+    assert rc == 1 and "largest state difference inf" in capsys.readouterr().out

@@ -61,6 +61,14 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
     return p
 
 
+def regular_output(path: Path, option: str) -> Path:
+    """An output file is written beside its name and renamed over it: refuse a name that is a
+    device, FIFO or socket (as root the rename would replace /dev/null itself)."""
+    if (path.exists() or path.is_symlink()) and not path.is_dir() and not path.is_file():
+        raise UsageError(f"{option} {path}: not a regular file (a device, FIFO or socket is not replaced)")
+    return path
+
+
 def writable_dir(path: Path, option: str) -> Path:
     """Create `path` and prove a file can be written there, before anything long runs."""
     if path.exists() and not path.is_dir():

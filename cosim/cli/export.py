@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cosim.cli.common import UsageError, fmu_file, writable_dir
+from cosim.cli.common import UsageError, fmu_file, regular_output, writable_dir
 
 
 def _load_for_export(args):
@@ -14,7 +14,7 @@ def _load_for_export(args):
         sc = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    out = Path(args.output)
+    out = regular_output(Path(args.output), "--output")
     if out.is_dir():
         raise UsageError(f"--output {out}: is a directory, give the file's name")
     writable_dir(out.parent, "--output")

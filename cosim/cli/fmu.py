@@ -3,13 +3,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cosim.cli.common import Failure, UsageError, fmu_file, tolerance, writable_dir
+from cosim.cli.common import Failure, UsageError, fmu_file, regular_output, tolerance, writable_dir
 
 
 def _cmd_fmu_build(args) -> int:
     from cosim import fmu
 
-    out = Path(args.output)
+    out = regular_output(Path(args.output), "--output")
     writable_dir(out.parent, "--output")
     if out.is_dir():
         raise UsageError(f"--output {out}: is a directory, give the FMU's file name")

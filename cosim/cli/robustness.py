@@ -5,7 +5,7 @@ import os
 import sys
 from pathlib import Path
 
-from cosim.cli.common import Progress, UsageError, fmu_file, writable_dir
+from cosim.cli.common import Progress, UsageError, fmu_file, regular_output, writable_dir
 
 MAX_FLIGHTS = 100_000
 MAX_SEED = 2 ** 63 - 1
@@ -13,7 +13,7 @@ MAX_SEED = 2 ** 63 - 1
 
 def _out_file(arg: str) -> Path:
     """--out: a file (not a directory) in a folder that exists or can be made, and takes files."""
-    out = Path(arg)
+    out = regular_output(Path(arg), "--out")
     if out.is_dir():
         raise UsageError(f"--out {out}: is a directory (give a file name, e.g. {out / 'robustness.json'})")
     writable_dir(out.parent, f"--out {out}: its folder")
