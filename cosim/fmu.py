@@ -170,22 +170,12 @@ def ensure_fmu(path: str | os.PathLike | None = None, fmi_version: int = DEFAULT
     from controller.native import cache_problem
 
     p = default_fmu_path(fmi_version)
-    if intact(p, fmi_version):
-        return p
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        # one builder at a time per cache entry; the others wait, then find the finished FMU; a
-        # damaged one (truncated, emptied, overwritten) is built again in its place
-        with open(p.with_name(p.name + ".lock"), "a") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                if not intact(p, fmi_version):
-                    build_fmu(p, fmi_version=fmi_version)
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
+    try:   # a damaged cached FMU (truncated, emptied, overwritten) is built again in its place
+        return locked_build(p, lambda q: build_fmu(q, fmi_version=fmi_version), lambda q: intact(q, fmi_version))
     except OSError as exc:
+        if exc.filename is not None and not str(exc.filename).startswith(str(p.parent)):
+            raise   # not the cache's (e.g. CC naming no program)
         raise cache_problem(exc) from None
-    return p
 
 
 def binary_problem(path: str | os.PathLike, fmi_version: int, identifier: str = MODEL_IDENTIFIER) -> str | None:
@@ -216,6 +206,24 @@ def intact(path: str | os.PathLike, fmi_version: int = DEFAULT_FMI_VERSION) -> b
         return False
     return (f'fmiVersion="{fmi_version}.0"'.encode() in md and f'"{MODEL_IDENTIFIER}"'.encode() in md
             and binary_problem(path, fmi_version) is None)
+
+
+def locked_build(path: Path, build, usable) -> Path:
+    """ensure_fmu's mechanism for any cached artefact: `path` when `usable(path)`, else built by
+    `build(path)` (which must write it atomically, as build_fmu does) by one process at a time per
+    entry: the others wait on the lock, then find the finished file. An unusable file (truncated,
+    empty, foreign) is rebuilt."""
+    if path.is_file() and usable(path):
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not (path.is_file() and usable(path)):
+                build(path)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return path
 
 
 def validate(path: str | os.PathLike, hover_seconds: float = 2.0) -> list[str]:
