@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 from controller.measurement import check_measurement
 from controller.model import LinearModel
@@ -28,6 +27,70 @@ from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment, to_virtu
 DEFAULT_MEASUREMENT_STD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01,
                            math.radians(0.1), math.radians(0.1), math.radians(0.1), math.radians(0.1),
                            math.radians(0.1), math.radians(0.1))
+
+
+# The allowed standard deviations, found by measurement (scratch/est_box.py: the corners of this
+# box and 2,160 log-uniform points inside it, per entry, at tau_s = 1e-4 ... 1 s on three
+# vehicles): the Riccati equation solves and the filter is stable at every one. Outside,
+# process_std = 1e6 leaves no finite solution, disturbance_std below 1e-13 an unstable filter
+# (its variance underflows), and ratios like process 100 : disturbance 1e-6 fail at small tau_s.
+STD_RANGES = {"measurement_std": (1e-5, 100.0), "process_std": (1e-8, 10.0), "disturbance_std": (1e-5, 100.0)}
+STD_SIZES = {"measurement_std": 12, "process_std": 12, "disturbance_std": 6}
+
+
+def _residual(A, C, Q, R, P) -> float:
+    """Relative residual of the filter's Riccati equation at P."""
+    S = C @ P @ C.T + R
+    res = A @ P @ A.T - A @ P @ C.T @ np.linalg.solve(S, C @ P @ A.T) + Q - P
+    return float(np.linalg.norm(res) / max(np.linalg.norm(P), 1e-300))
+
+
+def _doubling(A, C, Q, R, max_iter: int = 100) -> np.ndarray | None:
+    """The same equation by the structure-preserving doubling iteration (on the dual control
+    form A', C'): A_k+1 = A_k W^-1 A_k, G_k+1 = G_k + A_k W^-1 G_k A_k', H_k+1 = H_k + A_k' H_k W^-1 A_k,
+    W = I + G_k H_k, from A', C' R^-1 C, Q; H_k converges quadratically to P. None if it does not."""
+    n = A.shape[0]
+    Ak, Gk, Hk = A.T.copy(), C.T @ np.linalg.solve(R, C), Q.copy()
+    eye = np.eye(n)
+    with np.errstate(all="ignore"):
+        for _ in range(max_iter):
+            try:
+                W = eye + Gk @ Hk
+                WiA, WiG = np.linalg.solve(W, Ak), np.linalg.solve(W, Gk)
+            except np.linalg.LinAlgError:
+                return None
+            H_next = Hk + Ak.T @ Hk @ WiA
+            Gk = Gk + Ak @ WiG @ Ak.T
+            Ak = Ak @ WiA
+            H_next = 0.5 * (H_next + H_next.T)
+            if not np.all(np.isfinite(H_next)):
+                return None
+            if np.linalg.norm(H_next - Hk, 1) <= 1e-14 * np.linalg.norm(H_next, 1):
+                return H_next
+            Hk = H_next
+    return None
+
+
+def filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The steady-state prediction covariance P = A P A' - A P C'(C P C' + R)^-1 C P A' + Q.
+    SciPy's solver with balancing, else without, else the doubling iteration: SciPy's Schur
+    reordering fails on some well-posed cases (3 of 6,048 filters of the measured box, where
+    one of the other two always worked). ValueError when none gives an accurate finite solution."""
+    from scipy.linalg import solve_discrete_are   # SciPy only where a filter is built (not to parse a scenario)
+
+    for balanced in (True, False):
+        try:
+            with np.errstate(invalid="ignore", over="ignore"):   # failures raise; their warnings say nothing more
+                P = solve_discrete_are(A.T, C.T, Q, R, balanced=balanced)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        if np.all(np.isfinite(P)):
+            return P
+    P = _doubling(A, C, Q, R)
+    if P is not None and _residual(A, C, Q, R, P) < 1e-8:
+        return P
+    raise ValueError("KalmanDisturbanceEstimator: the filter's Riccati equation has no finite solution with "
+                     "these covariances (EstimatorConfig.measurement_std, process_std, disturbance_std)")
 
 
 @dataclass(frozen=True)
@@ -43,11 +106,19 @@ class EstimatorConfig:
     disturbance_std: Sequence[float] = (0.02, 0.02, 0.02, 0.02, 0.02, 0.02)
 
     def validated(self) -> "EstimatorConfig":
-        for name, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
-            v = np.asarray(getattr(self, name), dtype=float)
-            if v.shape != (size,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+        for name, size in STD_SIZES.items():
+            lo, hi = STD_RANGES[name]
+            try:
+                v = np.asarray(getattr(self, name), dtype=float)
+            except (TypeError, ValueError):
+                v = None
+            if v is None or v.shape != (size,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"EstimatorConfig.{name} = {getattr(self, name)!r}: "
-                                 f"expected {size} finite standard deviations > 0")
+                                 f"expected {size} finite standard deviations in [{lo:g}, {hi:g}]")
+            out = np.flatnonzero((v < lo) | (v > hi))
+            if out.size:
+                raise ValueError(f"EstimatorConfig.{name}[{out[0]}] = {v[out[0]]:g} is out of range [{lo:g}, {hi:g}] "
+                                 "(outside it the filter's Riccati equation fails or the filter is not stable)")
         return self
 
 
@@ -69,13 +140,14 @@ class KalmanDisturbanceEstimator:
         self.Q = np.diag(np.concatenate([cfg.process_std, cfg.disturbance_std]) ** 2)
         self.R = np.diag(np.asarray(cfg.measurement_std, float) ** 2)
         # steady-state prediction covariance P = A P A' - A P C'(C P C' + R)^-1 C P A' + Q
-        P = solve_discrete_are(self.A.T, self.C.T, self.Q, self.R)
+        P = filter_riccati(self.A, self.C, self.Q, self.R)
         self.P = P
         self.L = P @ self.C.T @ np.linalg.inv(self.C @ P @ self.C.T + self.R)   # filter gain
         ILC = np.eye(n_a) - self.L @ self.C
         self.A_L, self.B_L = ILC @ self.A, ILC @ self.B
         if np.max(np.abs(np.linalg.eigvals(self.A_L))) >= 1.0:
-            raise ValueError("KalmanDisturbanceEstimator: the filter is not stable (check the covariances)")
+            raise ValueError("KalmanDisturbanceEstimator: the filter is not stable with these covariances "
+                             "(EstimatorConfig.measurement_std, process_std, disturbance_std)")
         # one matvec per update: s = W @ [s; du; y - x_eq]
         self._W = np.ascontiguousarray(np.hstack([self.A_L, self.B_L, self.L]))
         self.x_eq, self.u_eq = lin_a.x_eq, lin_a.u_eq

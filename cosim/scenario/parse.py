@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.estimator import STD_SIZES
 from controller.model import STATE_NAMES, QuadrotorParameters
 from cosim.scenario.schema import (
     COMPUTED,
@@ -276,7 +277,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     est_kind = c.get(est, "estimator.kind")
     kalman = est_kind == "kalman"
     est_fields = {}
-    for k, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
+    for k, size in STD_SIZES.items():
         if k in est:
             est_fields[k] = c.numbers(est[k], SCHEMA[f"estimator.{k}"], f"estimator.{k}", size,
                                       "standard deviations")
