@@ -24,8 +24,8 @@ def kept_cwd():
     try:
         yield
     finally:
-        if cwd is not None and os.getcwd() != cwd:
-            os.chdir(cwd)
+        if cwd is not None:
+            os.chdir(cwd)   # unconditionally: the folder fmpy left may itself be gone (getcwd would raise)
 
 
 def _provides_directional_derivatives(path: str, fmi_version: int, me) -> bool:

@@ -8,6 +8,7 @@ import dataclasses
 import shutil
 import subprocess
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -348,3 +349,20 @@ def test_kalman_offset_free_loop_in_the_fmu_equals_the_python_loop(fmu_path, tmp
     assert np.max(np.abs(fr.x - py.x)) <= 1e-6
     md = zipfile.ZipFile(ctrl).read("modelDescription.xml").decode()
     assert '"estimator": "kalman"' in md and '"input_target": true' in md
+
+
+def test_controller_fmu_whose_library_cannot_load_keeps_the_working_directory(ctrl_fmu, setup, paper, tmp_path,
+                                                                                monkeypatch):
+    """fmpy changes into the FMU's binaries folder to load it and stays there when loading fails
+    (a folder removed next): the caller's working directory must survive (issue 18, item 15)."""
+    broken = tmp_path / "broken.fmu"
+    with zipfile.ZipFile(ctrl_fmu) as src, zipfile.ZipFile(broken, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item)
+            dst.writestr(item, b"not a shared library" if item.filename.endswith(".so") else data)
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    with pytest.raises(ControllerFMUError, match="cannot instantiate"):
+        ControllerFMU(broken, setup.mpc, paper.tau_s)
+    assert Path.cwd() == here

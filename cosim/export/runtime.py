@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from controller.fmu_model import kept_cwd
 from controller.model import STATE_NAMES
 from controller.mpc import MPC, SolveInfo
 from cosim.export.controller_fmu import COMMAND_NAMES, REFERENCE_NAMES
@@ -59,7 +60,8 @@ class ControllerFMU:
         self._dir = extract(str(self.path))
         self._closed = False
         try:
-            self._instantiate(instance_name)
+            with kept_cwd():          # fmpy changes into the binaries folder and stays there if loading fails
+                self._instantiate(instance_name)
         except Exception as exc:
             shutil.rmtree(self._dir, ignore_errors=True)
             self._closed = True
