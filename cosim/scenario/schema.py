@@ -9,6 +9,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from controller.estimator import STD_RANGES   # where the filter exists (measured)
 from controller.model import QuadrotorParameters
 from controller.mpc import MAX_HORIZON, MAX_SLACK_WEIGHT, MAX_WEIGHT
 from fmu_src.variables import PARAMETERS, STATE_NAMES, STATE_UNITS
@@ -242,8 +243,9 @@ LOOP_KEYS = [  # the loop around the MPC, [controller] only (virtual_input also 
         "which thrust and torques are affine", default_doc=KALMAN_DEFAULT),
 ]
 BASIS_KEYS = [
-    Key("controller.parametrization.n_e", "integer or array", 2, "exponentials per rotor (one, or one per rotor)",
-        "", 1, 20),
+    Key("controller.parametrization.n_e", "integer or array", 2, "exponentials per rotor (one, or one per rotor); "
+        "with alpha and beta they must stay apart over the horizon (at most horizon modes, basis condition number "
+        "<= 1e6: the error names the range allowed at that horizon and tau_s)", "", 1, 20),
     Key("controller.parametrization.alpha", "number or array", 0.1, "settling time of the first mode (one, or one "
         "per rotor), eq. 23", "s", 0.0, 100.0, low_open=True),
     Key("controller.parametrization.beta", "number", 2.0, "spread of the modes: mode l is ((l-1) beta + 1) times "
@@ -256,11 +258,12 @@ def _estimator() -> list[Key]:
         Key("estimator.kind", "string", "kalman", "kalman: steady-state Kalman filter of the state and six constant "
             "disturbances; none: the controller gets the measured state", choices=("kalman", "none")),
         Key("estimator.measurement_std", "array", COMPUTED, "12 standard deviations of the measured state", "SI",
-            0.0, 1e6, low_open=True, default_doc="1 cm, 1 cm/s, 0.1 deg, 0.1 deg/s, or [measurement]'s if larger"),
+            *STD_RANGES["measurement_std"], default_doc="1 cm, 1 cm/s, 0.1 deg, 0.1 deg/s, or [measurement]'s if larger"),
         Key("estimator.process_std", "array", COMPUTED, "12 standard deviations of the state's process noise per step",
-            "SI", 0.0, 1e6, low_open=True, default_doc="1e-4 on positions and angles, 1e-3 on their rates (EstimatorConfig)"),
+            "SI", *STD_RANGES["process_std"],
+            default_doc="1e-4 on positions and angles, 1e-3 on their rates (EstimatorConfig)"),
         Key("estimator.disturbance_std", "array", COMPUTED, "6 standard deviations of the disturbances' random walk "
-            "per step", "m/s^2, rad/s^2", 0.0, 1e6, low_open=True,
+            "per step", "m/s^2, rad/s^2", *STD_RANGES["disturbance_std"],
             default_doc="0.02 each (EstimatorConfig)"),
     ]
 
