@@ -30,6 +30,7 @@ import numpy as np
 from controller.basis import ExponentialBasis
 from controller.ltv_model import DEFAULT_SUBSTEPS, DiscreteModel
 from controller.model import N_INPUTS, N_STATES, LinearModel, QuadrotorModel
+from controller.native import NativeUnavailable, fall_back
 from controller.mpc import (CONSTRAINED, REGULATED, MPCConfig, SolveInfo, angle_margin, rotor_rate_limits,
                             terminal_weight)
 from controller.offset_free import wrap_angle
@@ -114,6 +115,8 @@ class LTVMPC:
         self.E = None if cfg.parametrization is None else _basis_blocks(cfg.parametrization, self.N, lin.tau_s)
         self.n_z_u = N_INPUTS * self.N if self.E is None else self.E.shape[2]
         self.n_slack = 2 if cfg.soft_constraints else 0
+        self._compiled = None               # controller.ltv_native's C linearisation, made on first use
+        self._setup_qp()
         self.last = SolveInfo()
         self.reset()
 
@@ -137,6 +140,7 @@ class LTVMPC:
         self._u_prev = np.full(N_INPUTS, self.model.params.omega_hover)
         self._plan = None
         self._shift = 0
+        self._sense = None
 
     def step(self, xi, y_ref, u_prev=None, feedforward: FeedforwardWindow | None = None) -> np.ndarray:
         """One real-time iteration: state xi (12, or 18 with d_hat), reference y_ref (4,) held or
@@ -235,99 +239,143 @@ class LTVMPC:
             return zu.reshape(self.N, N_INPUTS)
         return self.E @ zu
 
-    def build(self, x0, d, r, ff: FeedforwardWindow, u_prev, U_bar) -> LTVQP:
-        """The condensed QP of one sample, linearised along (x0, U_bar)."""
-        N, m, n = self.N, N_INPUTS, N_STATES
-        X = np.empty((N + 1, n))
+    def _linearised(self, x0, U_bar, d, du):
+        """X_bar (N + 1, 12) and the sensitivities G (N, 12, 1 + n_z_u): column 0 the response of
+        x_1..x_N to du (N, 4), the others to the decision variables; compiled where possible."""
+        N = self.N
+        if self._compiled is None:
+            try:
+                from controller.ltv_native import CompiledLinearisation
+
+                self._compiled = CompiledLinearisation(N, self.dm.p, self.tau_s, self.dm.substeps,
+                                                       None if self.E is None else 1 + self.E.shape[2])
+            except NativeUnavailable as exc:
+                fall_back('prediction = "ltv" linearises in CasADi\'s virtual machine (slower, same model)', exc)
+                self._compiled = False
+        if self._compiled:
+            c = self._compiled
+            if c.linearise(x0, U_bar, d):
+                raise FloatingPointError("the linearisation trajectory is not finite")
+            if self.E is None:
+                return c.X, c.propagate_full(du)
+            self._Ein[:, :, 0] = du
+            return c.X, c.propagate(self._Ein)
+        X = np.empty((N + 1, N_STATES))
         X[0] = x0
         X[1:] = self.dm.rollout(x0, U_bar, d)
         _, A, B = self.dm.jacobians(X[:-1], U_bar, d)
-        u_t, x_t = self.targets(ff, d)
-        if self.E is None:
-            u_base, Ez = U_bar, None
-        else:
-            u_base, Ez = u_t, self.E                         # (N, 4), (N, 4, n_p)
-        nz = self.n_z_u
-        # x_i = X_i + g_i + S_i z: g the response to u_base - U_bar, S to the decision variables
-        S = np.zeros((N + 1, n, nz))
-        g = np.zeros((N + 1, n))
-        du = u_base - U_bar
+        nc = 1 + self.n_z_u
+        G = np.zeros((N, N_STATES, nc))
+        g = np.zeros((N_STATES, nc))
         for i in range(N):                                   # the recursion of the time-varying eqs. 3-5
-            g[i + 1] = A[i] @ g[i] + B[i] @ du[i]
-            S[i + 1] = A[i] @ S[i]
-            if Ez is None:
-                S[i + 1][:, i * m:(i + 1) * m] += B[i]
+            Ein = np.zeros((N_INPUTS, nc))
+            Ein[:, 0] = du[i]
+            if self.E is None:
+                Ein[:, 1 + 4 * i:5 + 4 * i] = np.eye(N_INPUTS)
             else:
-                S[i + 1] += B[i] @ Ez[i]
-        x_hat = X[1:] + g[1:]
-        S = S[1:]
-        Cr, Cc = self.C_r, self.C_c
-        R = np.einsum("rn,inz->irz", Cr, S).reshape(N * 4, nz)          # C_r S_i stacked
-        e = (x_hat @ Cr.T - r).ravel()                                  # C_r x_hat_i - r_i
-        psi_rows = np.arange(3, 4 * N, 4)
-        Qbig = np.kron(np.eye(N), self.Q_y)
-        H = 2.0 * R.T @ Qbig @ R
-        f = 2.0 * R.T @ (Qbig @ e)
+                Ein[:, 1:] = self.E[i]
+            g = A[i] @ g + B[i] @ Ein
+            G[i] = g
+        return X, G
+
+    def build(self, x0, d, r, ff: FeedforwardWindow, u_prev, U_bar) -> LTVQP:
+        """The condensed QP of one sample, linearised along (x0, U_bar)."""
+        N, m = self.N, N_INPUTS
+        u_t, x_t = self.targets(ff, d)
+        u_base = U_bar if self.E is None else u_t           # full: moves about U_bar; parametrized: about u_t
+        X, G = self._linearised(x0, U_bar, d, u_base - U_bar)
+        nz = self.n_z_u
+        x_hat = X[1:] + G[:, :, 0]                           # x_i = x_hat_i + S_i z
+        S = G[:, :, 1:]
+        R = S[:, REGULATED, :].reshape(N * 4, nz)            # C_r S_i stacked
+        e = (x_hat[:, REGULATED] - r).ravel()                # C_r x_hat_i - r_i
+        QR = self._qy[:, None] * R
+        H = R.T @ QR
+        f = QR.T @ e
         # the input paid away from the target (eq. 10's Q_u term about u_tgt instead of u_eq)
         w = (u_base - u_t).ravel()
-        if Ez is None:
-            H += 2.0 * np.kron(np.eye(N), self.Q_u)
-            f += 2.0 * (np.kron(np.eye(N), self.Q_u) @ w)
-            Emat = None
-        else:
-            Emat = Ez.reshape(N * m, nz)
-            QE = np.kron(np.eye(N), self.Q_u) @ Emat
-            H += 2.0 * Emat.T @ QE
-            f += 2.0 * QE.T @ w
+        H += self._Hu
+        f += self._Fu @ w
         if self.P_N is not None:                             # terminal cost, turned into the terminal yaw
             T = _yaw_turn(x_t[10])
-            P = T.T @ self.P_N @ T
-            H += 2.0 * S[-1].T @ P @ S[-1]
-            f += 2.0 * S[-1].T @ P @ (x_hat[-1] - x_t)
-        del psi_rows
+            PS = (T.T @ self.P_N @ T) @ S[-1]
+            H += S[-1].T @ PS
+            f += PS.T @ (x_hat[-1] - x_t)
+        H *= 2.0
+        f *= 2.0
         # constraints: angles (eqs. 14-15), soft with one slack per angle
         ns = self.n_slack
-        A_ang = np.einsum("cn,inz->icz", Cc, S).reshape(N * 2, nz)
-        c_ang = (x_hat @ Cc.T).ravel()
+        A_all = self._A_all
+        n_ang = 2 * N
+        A_all[:n_ang, :nz] = S[:, CONSTRAINED, :].reshape(n_ang, nz)
+        c_ang = x_hat[:, CONSTRAINED].ravel()
+        lo, hi = self._lo, self._hi
         lim = self.limit
-        rows, lo, hi = [], [], []
-        Sl = np.tile(np.eye(2), (N, 1))
         if ns:
-            rows += [np.hstack([A_ang, -Sl]), np.hstack([A_ang, Sl])]
-            lo += [np.full(2 * N, -BIG), -lim - c_ang]
-            hi += [lim - c_ang, np.full(2 * N, BIG)]
+            A_all[n_ang:2 * n_ang, :nz] = A_all[:n_ang, :nz]
+            hi[:n_ang] = lim - c_ang
+            lo[n_ang:2 * n_ang] = -lim - c_ang
+            r0 = 2 * n_ang
         else:
-            rows.append(A_ang)
-            lo.append(-lim - c_ang)
-            hi.append(lim - c_ang)
-        # rates (eq. 16, 19): D u - [u_prev; 0] in [delta_min, delta_max]
+            lo[:n_ang], hi[:n_ang] = -lim - c_ang, lim - c_ang
+            r0 = n_ang
+        # rates (eqs. 16, 19): D u - [u_prev; 0] in [delta_min, delta_max]
         ub_flat = u_base.ravel()
         Du = ub_flat.copy()
         Du[m:] -= ub_flat[:-m]
         Du[:m] -= u_prev
-        if Ez is None:
+        if self.E is None:
+            self._lb[:nz], self._ub[:nz] = self.u_min - ub_flat, self.u_max - ub_flat
+        else:                                                # rotor bounds (eq. 20) as rows on u_base + E p
+            lo[r0:r0 + N * m], hi[r0:r0 + N * m] = self.u_min - ub_flat, self.u_max - ub_flat
+            r0 += N * m
+        lo[r0:], hi[r0:] = self.delta_min - Du, self.delta_max - Du
+        Hs = self._Hs
+        Hs[:nz, :nz] = H
+        Hs[:nz, :nz] += H.T
+        Hs[:nz, :nz] *= 0.5
+        self._fs[:nz] = f
+        return LTVQP(H=Hs, f=self._fs, A=A_all, lo=lo, hi=hi, lb=self._lb, ub=self._ub,
+                     x_hat=x_hat, S=S, u_base=u_base, n_slack=ns)
+
+    def _setup_qp(self) -> None:
+        """The constant parts of every sample's QP: the input-cost Hessian, the slack columns, the
+        rotor-bound and rate rows of the decision variables, buffers."""
+        N, m, nz, ns = self.N, N_INPUTS, self.n_z_u, self.n_slack
+        self._qy = np.tile(np.diag(self.Q_y), N) if np.allclose(self.Q_y, np.diag(np.diag(self.Q_y))) else None
+        if self._qy is None:
+            raise ValueError('prediction = "ltv" takes diagonal Q_y weights')
+        QU = np.kron(np.eye(N), self.Q_u)
+        if self.E is None:
+            self._Hu, self._Fu = QU.copy(), QU.copy()
             D = np.eye(N * m)
             D[np.arange(m, N * m), np.arange(N * m - m)] = -1.0
-            lb = np.r_[self.u_min - ub_flat, np.zeros(ns)]
-            ubd = np.r_[self.u_max - ub_flat, np.full(ns, BIG)]
+            blocks = []
         else:
+            Emat = self.E.reshape(N * m, nz)
+            self._Hu, self._Fu = Emat.T @ QU @ Emat, Emat.T @ QU
             D = Emat.copy()
             D[m:] -= Emat[:-m]
-            # rotor bounds (eq. 20) as rows on u_base + E p
-            rows.append(np.hstack([Emat, np.zeros((N * m, ns))]))
-            lo.append(self.u_min - ub_flat)
-            hi.append(self.u_max - ub_flat)
-            lb = np.r_[np.full(nz, -BIG), np.zeros(ns)]
-            ubd = np.r_[np.full(nz, BIG), np.full(ns, BIG)]
-        rows.append(np.hstack([D, np.zeros((N * m, ns))]))
-        lo.append(self.delta_min - Du)
-        hi.append(self.delta_max - Du)
-        Hs = np.zeros((nz + ns, nz + ns))
-        Hs[:nz, :nz] = 0.5 * (H + H.T)
-        Hs[nz:, nz:] = SLACK_QUADRATIC * np.eye(ns)
-        fs = np.r_[f, np.full(ns, self.config.slack_weight)]
-        return LTVQP(H=Hs, f=fs, A=np.vstack(rows), lo=np.concatenate(lo), hi=np.concatenate(hi), lb=lb, ub=ubd,
-                     x_hat=x_hat, S=S, u_base=u_base, n_slack=ns)
+            blocks = [Emat]
+        n_ang = 2 * N
+        n_rows = (2 * n_ang if ns else n_ang) + sum(b.shape[0] for b in blocks) + N * m
+        self._A_all = np.zeros((n_rows, nz + ns))
+        self._lo, self._hi = np.full(n_rows, -BIG), np.full(n_rows, BIG)
+        if ns:
+            Sl = np.tile(np.eye(2), (N, 1))
+            self._A_all[:n_ang, nz:] = -Sl
+            self._A_all[n_ang:2 * n_ang, nz:] = Sl
+        r0 = 2 * n_ang if ns else n_ang
+        for b in blocks + [D]:
+            self._A_all[r0:r0 + b.shape[0], :nz] = b
+            r0 += b.shape[0]
+        self._lb = np.r_[np.full(nz, -BIG), np.zeros(ns)]
+        self._ub = np.full(nz + ns, BIG)
+        self._Hs = np.zeros((nz + ns, nz + ns))
+        self._Hs[nz:, nz:] = SLACK_QUADRATIC * np.eye(ns)
+        self._fs = np.r_[np.zeros(nz), np.full(ns, self.config.slack_weight)]
+        self._Ein = None if self.E is None else np.concatenate([np.zeros((N, m, 1)), self.E], axis=2)
+        self._sense = None
 
     def _solve(self, qp: LTVQP):
         import daqp
@@ -335,10 +383,20 @@ class LTVMPC:
         t0 = time.perf_counter()
         bu = np.r_[qp.ub, qp.hi]
         bl = np.r_[qp.lb, qp.lo]
-        x, fval, flag, info = daqp.solve(qp.H, qp.f, qp.A, bu, bl, np.zeros(bu.size, dtype=np.intc),
-                                         primal_tol=1e-9)
+        sense = self._sense if self._sense is not None else np.zeros(bu.size, dtype=np.intc)
+        x, fval, flag, info = daqp.solve(qp.H, qp.f, qp.A, bu, bl, sense.copy(), primal_tol=1e-9)
+        if flag in (-2, -6) and self._sense is not None:     # a warm start DAQP cannot use: from empty
+            x, fval, flag, info = daqp.solve(qp.H, qp.f, qp.A, bu, bl, np.zeros(bu.size, dtype=np.intc),
+                                             primal_tol=1e-9)
         dt = time.perf_counter() - t0
         ok = flag > 0 and np.all(np.isfinite(x))
+        if ok:                                                # the next sample starts from this active set
+            lam = np.asarray(info["lam"])
+            seed = np.zeros(bu.size, dtype=np.intc)
+            seed[lam > 0], seed[lam < 0] = 1, 3
+            self._sense = seed
+        else:
+            self._sense = None
         slack = float(max(0.0, *x[-qp.n_slack:])) if ok and qp.n_slack else 0.0
         status = "optimal" if ok else f"exitflag {flag}"
         return (np.asarray(x) if ok else None), SolveInfo(status, bool(ok), int(info["iterations"]), dt, 0.0,
