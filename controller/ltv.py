@@ -2,10 +2,13 @@
 each sample (a real-time iteration: one QP per sample, warm-started from the last plan).
 
 Each step, from the measured (estimated) state x0:
-1. the linearisation inputs U_bar: the last optimal plan shifted one sample (the first step, and
-   after `reset`, the reference's feed-forward from differential flatness);
-2. X_bar: x0 simulated under U_bar by the discrete model (controller.ltv_model, RK4 of eq. 1),
-   and A_i, B_i its exact Jacobians along (X_bar, U_bar): the time-varying eq. (2);
+1. the linearisation trajectory (X_bar, U_bar): the last optimal plan's states and inputs shifted
+   one sample (the first step, and after `reset`, the reference's feed-forward from differential
+   flatness, controller.flatness);
+2. at each of its points the discrete model (controller.ltv_model, RK4 of eq. 1) and its exact
+   Jacobians A_i, B_i: the time-varying eq. (2), in multiple-shooting form (the defects
+   F(X_bar_i, U_bar_i) - X_bar_i+1 carried in the prediction, so no open-loop simulation of an
+   old plan can run away);
 3. the condensed prediction x_i = x_hat_i + S_i z (the time-varying eqs. 3-5), with
    - the full MPC: u_i = U_bar_i + z_i (N m moves),
    - the parametrized MPC: u_i = u_tgt_i + sum_l e^{lambda_l i tau_s} p_l (eq. 22 about the
@@ -116,6 +119,8 @@ class LTVMPC:
         self.n_z_u = N_INPUTS * self.N if self.E is None else self.E.shape[2]
         self.n_slack = 2 if cfg.soft_constraints else 0
         self._compiled = None               # controller.ltv_native's C linearisation, made on first use
+        import os
+        self.iterations = int(os.environ.get("LTV_IT", "1"))
         self._setup_qp()
         self.last = SolveInfo()
         self.reset()
@@ -138,9 +143,9 @@ class LTVMPC:
         """Back to hover: previous command hover, no plan (the next step linearises along the
         feed-forward)."""
         self._u_prev = np.full(N_INPUTS, self.model.params.omega_hover)
-        self._plan = None
+        self._plan = self._plan_x = None
         self._shift = 0
-        self._sense = None
+        self._sense: dict = {}
 
     def step(self, xi, y_ref, u_prev=None, feedforward: FeedforwardWindow | None = None) -> np.ndarray:
         """One real-time iteration: state xi (12, or 18 with d_hat), reference y_ref (4,) held or
@@ -148,17 +153,25 @@ class LTVMPC:
         the horizon's feed-forward (default: hover at the reference). Returns u(k) [rad/s]."""
         t0 = time.perf_counter()
         x0, d, r, ff, up = self._inputs(xi, y_ref, u_prev, feedforward)
-        U_bar = self._linearisation_inputs(ff, d)
-        qp = self.build(x0, d, r, ff, up, U_bar)
+        X_bar, U_bar = self._linearisation_trajectory(ff, d)
+        qp = self.build(x0, d, r, ff, up, X_bar, U_bar)
         z, info = self._solve(qp)
-        if z is None:
+        for _ in range(self.iterations - 1):
+            if z is None:
+                break
+            self._keep(x0, qp, z)
+            X_bar, U_bar = self._plan_x[:-1], self._plan
+            qp = self.build(x0, d, r, ff, up, X_bar, U_bar)
+            z, info2 = self._solve(qp)
+            info2.iterations += info.iterations
+            info2.solve_time += info.solve_time
+            info = info2
+        if z is None:                                        # never fail mid-flight: the plan shifted on
             self._shift += 1
             u = np.clip(U_bar[0], self.u_min, self.u_max)
-            self._plan = None if self._plan is None else U_bar
         else:
-            plan = qp.u_base + self._moves(z)
-            self._plan, self._shift = plan, 0
-            u = plan[0].copy()
+            self._keep(x0, qp, z)
+            u = self._plan[0].copy()
         self._u_prev = u
         info.step_time = time.perf_counter() - t0
         self.last = info
@@ -170,18 +183,17 @@ class LTVMPC:
         largest move below tol rad/s): the nonlinear MPC's solution (sequential QP, Gauss-Newton).
         Returns the plan (N, 4) and the iterations; the controller's plan is left at it."""
         x0, d, r, ff, up = self._inputs(xi, y_ref, u_prev, feedforward)
-        U_bar = self._linearisation_inputs(ff, d)
+        X_bar, U_bar = self._linearisation_trajectory(ff, d)
         for it in range(1, max_iter + 1):
-            qp = self.build(x0, d, r, ff, up, U_bar)
+            qp = self.build(x0, d, r, ff, up, X_bar, U_bar)
             z, _ = self._solve(qp)
             if z is None:
                 raise RuntimeError("solve_converged: a QP failed")
-            plan = qp.u_base + self._moves(z)
-            change = float(np.max(np.abs(plan - U_bar)))
-            U_bar = plan
+            self._keep(x0, qp, z)
+            change = float(np.max(np.abs(self._plan - U_bar)))
+            X_bar, U_bar = self._plan_x[:-1], self._plan
             if change < tol:
                 break
-        self._plan, self._shift = U_bar, 0
         return U_bar.copy(), it
 
     # ------------------------------------------------------------------ the pieces
@@ -222,15 +234,21 @@ class LTVMPC:
         x_t = ff.x[-1] if ff.dx_dd is None or not np.any(d) else ff.x[-1] + ff.dx_dd[-1] @ d
         return np.clip(u_t, self.u_min + TARGET_MARGIN, self.u_max - TARGET_MARGIN), x_t
 
-    def _linearisation_inputs(self, ff: FeedforwardWindow, d: np.ndarray) -> np.ndarray:
-        """U_bar: the last plan shifted by the samples since, its tail the target; else the target."""
+    def _linearisation_trajectory(self, ff: FeedforwardWindow, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(X_bar, U_bar) (N, 12), (N, 4): the last plan's states and inputs shifted by the samples
+        since, the tail from the feed-forward; without a plan, the feed-forward itself."""
         u_t, _ = self.targets(ff, d)
-        if self._plan is None:
-            return u_t.copy()
-        k = self._shift + 1
-        if k >= self.N:
-            return u_t.copy()
-        return np.vstack([self._plan[k:], u_t[self.N - k:]])
+        N, k = self.N, self._shift + 1
+        if self._plan is None or k >= N:
+            return ff.x[:N], u_t
+        return (np.vstack([self._plan_x[k:], ff.x[N + 1 - k:N]]),
+                np.vstack([self._plan[k:], u_t[N - k:]]))
+
+    def _keep(self, x0: np.ndarray, qp: "LTVQP", z: np.ndarray) -> None:
+        """The solution's plan: inputs (N, 4) and predicted states x(k..k+N) (N + 1, 12)."""
+        self._plan = qp.u_base + self._moves(z)
+        self._plan_x = np.vstack([x0, qp.x_hat + qp.S @ z[:self.n_z_u]])
+        self._shift = 0
 
     def _moves(self, z: np.ndarray) -> np.ndarray:
         """u - u_base (N, 4) of the QP's solution z."""
@@ -239,9 +257,11 @@ class LTVMPC:
             return zu.reshape(self.N, N_INPUTS)
         return self.E @ zu
 
-    def _linearised(self, x0, U_bar, d, du):
-        """X_bar (N + 1, 12) and the sensitivities G (N, 12, 1 + n_z_u): column 0 the response of
-        x_1..x_N to du (N, 4), the others to the decision variables; compiled where possible."""
+    def _linearised(self, x0, X_bar, U_bar, d, du):
+        """Multiple shooting along (X_bar, U_bar): the nominal next states Xn (N, 12) (X_bar_1..N-1
+        and F(X_bar_N-1, U_bar_N-1)) and the sensitivities G (N, 12, 1 + n_z_u) with x_i = Xn_i +
+        G_i [1; z]: column 0 the response to x0 - X_bar_0, the defects F(X_bar_i, U_bar_i) -
+        X_bar_i+1 and du (N, 4), the others to the decision variables; compiled where possible."""
         N = self.N
         if self._compiled is None:
             try:
@@ -252,21 +272,25 @@ class LTVMPC:
             except NativeUnavailable as exc:
                 fall_back('prediction = "ltv" linearises in CasADi\'s virtual machine (slower, same model)', exc)
                 self._compiled = False
+        g0 = x0 - X_bar[0]
         if self._compiled:
             c = self._compiled
-            if c.linearise(x0, U_bar, d):
+            if c.linearise(X_bar, U_bar, d):
                 raise FloatingPointError("the linearisation trajectory is not finite")
+            Fx = c.Fx
+        else:
+            Fx, A, B = self.dm.jacobians(X_bar, U_bar, d)
+        Xn = np.vstack([X_bar[1:], Fx[-1:]])
+        defect = Fx - Xn
+        if self._compiled:
             if self.E is None:
-                return c.X, c.propagate_full(du)
+                return Xn, c.propagate_full(du, g0, defect)
             self._Ein[:, :, 0] = du
-            return c.X, c.propagate(self._Ein)
-        X = np.empty((N + 1, N_STATES))
-        X[0] = x0
-        X[1:] = self.dm.rollout(x0, U_bar, d)
-        _, A, B = self.dm.jacobians(X[:-1], U_bar, d)
+            return Xn, c.propagate(self._Ein, g0, defect)
         nc = 1 + self.n_z_u
         G = np.zeros((N, N_STATES, nc))
         g = np.zeros((N_STATES, nc))
+        g[:, 0] = g0
         for i in range(N):                                   # the recursion of the time-varying eqs. 3-5
             Ein = np.zeros((N_INPUTS, nc))
             Ein[:, 0] = du[i]
@@ -275,32 +299,41 @@ class LTVMPC:
             else:
                 Ein[:, 1:] = self.E[i]
             g = A[i] @ g + B[i] @ Ein
+            g[:, 0] += defect[i]
             G[i] = g
-        return X, G
+        return Xn, G
 
-    def build(self, x0, d, r, ff: FeedforwardWindow, u_prev, U_bar) -> LTVQP:
-        """The condensed QP of one sample, linearised along (x0, U_bar)."""
+    def build(self, x0, d, r, ff: FeedforwardWindow, u_prev, X_bar, U_bar) -> LTVQP:
+        """The condensed QP of one sample, linearised along (X_bar, U_bar) from x0."""
         N, m = self.N, N_INPUTS
         u_t, x_t = self.targets(ff, d)
         u_base = U_bar if self.E is None else u_t           # full: moves about U_bar; parametrized: about u_t
-        X, G = self._linearised(x0, U_bar, d, u_base - U_bar)
+        Xn, G = self._linearised(x0, X_bar, U_bar, d, u_base - U_bar)
         nz = self.n_z_u
-        x_hat = X[1:] + G[:, :, 0]                           # x_i = x_hat_i + S_i z
+        x_hat = Xn + G[:, :, 0]                              # x_i = x_hat_i + S_i z
         S = G[:, :, 1:]
-        R = S[:, REGULATED, :].reshape(N * 4, nz)            # C_r S_i stacked
-        e = (x_hat[:, REGULATED] - r).ravel()                # C_r x_hat_i - r_i
-        QR = self._qy[:, None] * R
-        H = R.T @ QR
-        f = QR.T @ e
-        # the input paid away from the target (eq. 10's Q_u term about u_tgt instead of u_eq)
-        w = (u_base - u_t).ravel()
-        H += self._Hu
-        f += self._Fu @ w
+        P_t = None
         if self.P_N is not None:                             # terminal cost, turned into the terminal yaw
             T = _yaw_turn(x_t[10])
-            PS = (T.T @ self.P_N @ T) @ S[-1]
-            H += S[-1].T @ PS
-            f += PS.T @ (x_hat[-1] - x_t)
+            P_t = T.T @ self.P_N @ T
+        w = (u_base - u_t).ravel()                           # the input paid away from the target (eq. 10)
+        if self.E is None and self._compiled:                # O(N^2) backward recursion in C (ltv_condense_full)
+            q = x_hat @ self._W - r @ self._CQ               # W x_hat_i - C_r' Q_y r_i
+            if P_t is not None:
+                q[-1] += P_t @ (x_hat[-1] - x_t)
+            Ht, ft = self._compiled.condense_full(self._W, self._zero12 if P_t is None else P_t, q)
+            H = Ht + self._Hu
+            f = ft + self._Fu @ w
+        else:
+            R = S[:, REGULATED, :].reshape(N * 4, nz)        # C_r S_i stacked
+            e = (x_hat[:, REGULATED] - r).ravel()            # C_r x_hat_i - r_i
+            QR = self._qy[:, None] * R
+            H = R.T @ QR + self._Hu
+            f = QR.T @ e + self._Fu @ w
+            if P_t is not None:
+                PS = P_t @ S[-1]
+                H += S[-1].T @ PS
+                f += PS.T @ (x_hat[-1] - x_t)
         H *= 2.0
         f *= 2.0
         # constraints: angles (eqs. 14-15), soft with one slack per angle
@@ -345,6 +378,9 @@ class LTVMPC:
         self._qy = np.tile(np.diag(self.Q_y), N) if np.allclose(self.Q_y, np.diag(np.diag(self.Q_y))) else None
         if self._qy is None:
             raise ValueError('prediction = "ltv" takes diagonal Q_y weights')
+        self._W = self.C_r.T @ self.Q_y @ self.C_r           # the stage weight on the state
+        self._CQ = (self.C_r.T @ self.Q_y).T                 # r_i -> C_r' Q_y r_i (as r @ _CQ)
+        self._zero12 = np.zeros((N_STATES, N_STATES))
         QU = np.kron(np.eye(N), self.Q_u)
         if self.E is None:
             self._Hu, self._Fu = QU.copy(), QU.copy()
@@ -375,32 +411,42 @@ class LTVMPC:
         self._Hs[nz:, nz:] = SLACK_QUADRATIC * np.eye(ns)
         self._fs = np.r_[np.zeros(nz), np.full(ns, self.config.slack_weight)]
         self._Ein = None if self.E is None else np.concatenate([np.zeros((N, m, 1)), self.E], axis=2)
-        self._sense = None
+        self._sense: dict = {}
 
     def _solve(self, qp: LTVQP):
-        import daqp
-
+        """DAQP on the soft QP, warm from the last active set (measured: solving the hard QP first,
+        as the hover MPC does, costs more here: its setup is redone every sample anyway)."""
         t0 = time.perf_counter()
+        ns = qp.n_slack
+        its = 0
         bu = np.r_[qp.ub, qp.hi]
         bl = np.r_[qp.lb, qp.lo]
-        sense = self._sense if self._sense is not None else np.zeros(bu.size, dtype=np.intc)
-        x, fval, flag, info = daqp.solve(qp.H, qp.f, qp.A, bu, bl, sense.copy(), primal_tol=1e-9)
-        if flag in (-2, -6) and self._sense is not None:     # a warm start DAQP cannot use: from empty
-            x, fval, flag, info = daqp.solve(qp.H, qp.f, qp.A, bu, bl, np.zeros(bu.size, dtype=np.intc),
-                                             primal_tol=1e-9)
+        x, fval, flag, info = self._daqp(qp.H, qp.f, qp.A, bu, bl, "soft")
+        its += int(info["iterations"])
         dt = time.perf_counter() - t0
         ok = flag > 0 and np.all(np.isfinite(x))
-        if ok:                                                # the next sample starts from this active set
-            lam = np.asarray(info["lam"])
-            seed = np.zeros(bu.size, dtype=np.intc)
-            seed[lam > 0], seed[lam < 0] = 1, 3
-            self._sense = seed
-        else:
-            self._sense = None
-        slack = float(max(0.0, *x[-qp.n_slack:])) if ok and qp.n_slack else 0.0
+        slack = float(max(0.0, *x[-ns:])) if ok and ns else 0.0
         status = "optimal" if ok else f"exitflag {flag}"
-        return (np.asarray(x) if ok else None), SolveInfo(status, bool(ok), int(info["iterations"]), dt, 0.0,
+        return (np.asarray(x) if ok else None), SolveInfo(status, bool(ok), its, dt, 0.0,
                                                            float(fval) if ok else float("nan"), slack, not ok)
+
+    def _daqp(self, H, f, A, bu, bl, which: str):
+        """daqp.solve started from the last active set of this QP (`which`), else from empty."""
+        import daqp
+
+        seed = self._sense.get(which)
+        sense = seed.copy() if seed is not None and seed.size == bu.size else np.zeros(bu.size, dtype=np.intc)
+        x, fval, flag, info = daqp.solve(H, f, A, bu, bl, sense, primal_tol=1e-9)
+        if flag in (-2, -6) and seed is not None:            # a start DAQP cannot use: from the empty set
+            x, fval, flag, info = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.intc), primal_tol=1e-9)
+        if flag > 0:
+            lam = np.asarray(info["lam"])
+            new = np.zeros(bu.size, dtype=np.intc)
+            new[lam > 0], new[lam < 0] = 1, 3
+            self._sense[which] = new
+        else:
+            self._sense.pop(which, None)
+        return x, fval, flag, info
 
 
 def _basis_blocks(basis: ExponentialBasis, N: int, tau_s: float) -> np.ndarray:

@@ -89,9 +89,11 @@ def load(substeps: int) -> ctypes.CDLL:
     lib.ltv_linearise.restype = i
     lib.ltv_linearise.argtypes = [i, p, p, p, p, dbl, p, p, p]
     lib.ltv_propagate.restype = None
-    lib.ltv_propagate.argtypes = [i, i, p, p, p, p]
+    lib.ltv_propagate.argtypes = [i, i, p, p, p, p, p, p]
     lib.ltv_propagate_full.restype = None
-    lib.ltv_propagate_full.argtypes = [i, p, p, p, p]
+    lib.ltv_propagate_full.argtypes = [i, p, p, p, p, p, p]
+    lib.ltv_condense_full.restype = None
+    lib.ltv_condense_full.argtypes = [i, p, p, p, p, p, p, p, p, p]
     if not lib.ltv_work_ok():
         raise NativeUnavailable(f"{USER}: the generated function needs larger work vectors than ctrl_src/ltv.c has")
     _libs[path] = lib
@@ -109,28 +111,43 @@ class CompiledLinearisation:
         """n_columns: the parametrized MPC's sensitivity columns (1 + n_p); None: the full MPC's."""
         self.lib = load(substeps)
         self.N, self.p, self.tau = N, np.ascontiguousarray(p, dtype=float), float(tau_s)
-        self.X = np.zeros((N + 1, 12))
+        self.Fx = np.zeros((N, 12))
         self.A = np.zeros((N, 12, 12))
         self.B = np.zeros((N, 12, 4))
         self.nc = 1 + 4 * N if n_columns is None else n_columns
         self.G = np.zeros((N, 12, self.nc))
-        self._x0, self._U, self._d = np.zeros(12), np.zeros((N, 4)), np.zeros(6)
+        self._X, self._U, self._d = np.zeros((N, 12)), np.zeros((N, 4)), np.zeros(6)
         self._E = np.zeros((N, 4, self.nc))
-        self._du = np.zeros((N, 4))
+        self._du, self._g0, self._c = np.zeros((N, 4)), np.zeros(12), np.zeros((N, 12))
 
-    def linearise(self, x0: np.ndarray, U: np.ndarray, d: np.ndarray) -> int:
-        self._x0[:], self._U[:], self._d[:] = x0, U, d
-        return self.lib.ltv_linearise(self.N, _a(self._x0), _a(self._U), _a(self._d), _a(self.p), self.tau,
-                                      _a(self.X), _a(self.A), _a(self.B))
+    def linearise(self, X: np.ndarray, U: np.ndarray, d: np.ndarray) -> int:
+        """Fx_i = F(X_i, U_i, d), A_i, B_i at the N points; 0, or 1 + the first non-finite point."""
+        self._X[:], self._U[:], self._d[:] = X, U, d
+        return self.lib.ltv_linearise(self.N, _a(self._X), _a(self._U), _a(self._d), _a(self.p), self.tau,
+                                      _a(self.Fx), _a(self.A), _a(self.B))
 
-    def propagate(self, E: np.ndarray) -> np.ndarray:
-        """G (N, 12, nc) for the input columns E (N, 4, nc)."""
-        self._E[:] = E
-        self.lib.ltv_propagate(self.N, self.nc, _a(self.A), _a(self.B), _a(self._E), _a(self.G))
+    def propagate(self, E: np.ndarray, g0: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """G (N, 12, nc) for the input columns E (N, 4, nc); column 0 from g0 with the defects c."""
+        self._E[:], self._g0[:], self._c[:] = E, g0, c
+        self.lib.ltv_propagate(self.N, self.nc, _a(self.A), _a(self.B), _a(self._E), _a(self._g0), _a(self._c),
+                               _a(self.G))
         return self.G
 
-    def propagate_full(self, du: np.ndarray) -> np.ndarray:
-        """G (N, 12, 1 + 4 N): column 0 the response to du (N, 4), then to each move."""
-        self._du[:] = du
-        self.lib.ltv_propagate_full(self.N, _a(self.A), _a(self.B), _a(self._du), _a(self.G))
+    def propagate_full(self, du: np.ndarray, g0: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """G (N, 12, 1 + 4 N): column 0 the affine response (du (N, 4), g0, c), then each move's."""
+        self._du[:], self._g0[:], self._c[:] = du, g0, c
+        self.lib.ltv_propagate_full(self.N, _a(self.A), _a(self.B), _a(self._du), _a(self._g0), _a(self._c),
+                                    _a(self.G))
         return self.G
+
+    def condense_full(self, W: np.ndarray, P: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Half the full MPC's tracking Hessian (4N x 4N) and gradient (4N) from the last
+        `propagate_full`: stage weight W, terminal weight P (12 x 12), gradient weights q (N, 12)."""
+        if not hasattr(self, "_H"):
+            n = 4 * self.N
+            self._H, self._f, self._work = np.zeros((n, n)), np.zeros(n), np.zeros(2 * 144 + 12)
+            self._W, self._P, self._q = np.zeros((12, 12)), np.zeros((12, 12)), np.zeros((self.N, 12))
+        self._W[:], self._P[:], self._q[:] = W, P, q
+        self.lib.ltv_condense_full(self.N, _a(self.A), _a(self.B), _a(self.G), _a(self._W), _a(self._P), _a(self._q),
+                                   _a(self._H), _a(self._f), _a(self._work))
+        return self._H, self._f

@@ -1,0 +1,238 @@
+"""prediction = "ltv": the flatness feed-forward, the relinearised discrete model, the real-time
+iteration against an independent IPOPT solution, and short flights on the plant FMU."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from controller import ExponentialBasis, MPCConfig, QuadrotorModel
+from controller.flatness import Flatness
+from controller.ltv import LTVMPC, FeedforwardWindow
+from controller.ltv_model import DiscreteModel, dynamics, parameter_vector
+from controller.offset_free import DISTURBANCE_STATES
+
+TAU = 0.05
+
+
+def circle_jets(t, R=5.0, period=7.0, z0=10.0, psi_amp=0.0):
+    """(n, 4, 5): a horizontal circle about (-R, 0, z0) (starting at the origin) and psi = psi_amp sin(t/2)."""
+    w = 2 * np.pi / period
+    t = np.asarray(t, float)
+    J = np.zeros((t.size, 4, 5))
+    for k in range(5):
+        J[:, 0, k] = R * w ** k * np.cos(w * t + k * np.pi / 2)
+        J[:, 1, k] = R * w ** k * np.sin(w * t + k * np.pi / 2)
+        J[:, 3, k] = psi_amp * 0.5 ** k * np.sin(0.5 * t + k * np.pi / 2)
+    J[:, 0, 0] -= R
+    J[:, 2, 0] = z0
+    return J
+
+
+def eight_jets(t, ax=5.0, ay=2.5, az=2.0, period=10.0, z0=10.0):
+    """(n, 4, 5): the issue's figure-eight x = 5 sin(wt), y = 2.5 sin(2wt), z = 10 + 2 sin(wt), period 10 s."""
+    w = 2 * np.pi / period
+    t = np.asarray(t, float)
+    J = np.zeros((t.size, 4, 5))
+    for k in range(5):
+        J[:, 0, k] = ax * w ** k * np.sin(w * t + k * np.pi / 2)
+        J[:, 1, k] = ay * (2 * w) ** k * np.sin(2 * w * t + k * np.pi / 2)
+        J[:, 2, k] = az * w ** k * np.sin(w * t + k * np.pi / 2)
+    J[:, 2, 0] += z0
+    return J
+
+
+@pytest.fixture(scope="module")
+def drag_model(model):
+    return QuadrotorModel(replace(model.params, A_x=5.567e-4, A_y=5.567e-4, A_z=6.354e-4))
+
+
+@pytest.mark.parametrize("jets", [circle_jets, eight_jets])
+@pytest.mark.parametrize("with_drag", [False, True])
+def test_flatness_feedforward_flies_the_reference_exactly(model, drag_model, jets, with_drag):
+    """f(x_ff, u_ff) + B_d d equals the feed-forward states' time derivative along the reference
+    (residual ~1e-12), and that derivative is the states' own (central differences in time)."""
+    mdl = drag_model if with_drag else model
+    fl = Flatness(mdl.params)
+    t = np.linspace(0.0, 10.0, 41)
+    J = jets(t) if jets is eight_jets else jets(t, psi_amp=0.6)
+    d = np.array([0.1, -0.2, 0.3, 0.5, -0.4, 0.2])
+    for dist in (None, d):
+        ff = fl(J, dist)
+        f = mdl.derivatives(ff.x, ff.u)
+        if dist is not None:
+            f[:, list(DISTURBANCE_STATES)] += dist
+        assert np.max(np.abs(f - ff.xdot)) < 1e-9
+        assert np.degrees(np.max(np.abs(ff.x[:, [6, 8]]))) > (20 if jets is eight_jets else 5)   # not a hover
+    h = 1e-5
+    tp = J if jets is eight_jets else None
+    a = fl(jets(t + h) if tp is not None else jets(t + h, psi_amp=0.6))
+    b = fl(jets(t - h) if tp is not None else jets(t - h, psi_amp=0.6))
+    assert np.max(np.abs((a.x - b.x) / (2 * h) - fl(J).xdot)) < 1e-6
+
+
+def test_flatness_disturbance_sensitivities_match_finite_differences(model):
+    fl = Flatness(model.params)
+    J = eight_jets(np.linspace(0, 10, 11))
+    d = np.array([0.1, -0.2, 0.3, 0.5, -0.4, 0.2])
+    ff = fl(J, d, sensitivities=True)
+    for j in range(6):
+        e = np.zeros(6)
+        e[j] = 1e-6
+        a, b = fl(J, d + e), fl(J, d - e)
+        assert np.allclose((a.u - b.u) / 2e-6, ff.du_dd[:, :, j], atol=1e-5)
+        assert np.allclose((a.x - b.x) / 2e-6, ff.dx_dd[:, :, j], atol=1e-7)
+
+
+def test_flatness_refuses_a_reference_beyond_the_rotors(model):
+    fl = Flatness(model.params)
+    J = circle_jets(np.linspace(0, 1, 5), R=5.0, period=1.0)     # 197 m/s^2: far beyond the thrust
+    with pytest.raises(ValueError, match="cannot be flown at t = 0 s"):
+        fl(J).check(model.params, np.linspace(0, 1, 5))
+
+
+def test_newton_euler_prediction_model_equals_the_euler_lagrange_model(model, drag_model):
+    """ltv_model.dynamics (the plant's form) and QuadrotorModel.f (Euler-Lagrange) are the same eq. (1)."""
+    import casadi as ca
+
+    rng = np.random.default_rng(3)
+    for mdl in (model, drag_model):
+        p = parameter_vector(mdl.params)
+        for _ in range(20):
+            x = rng.normal(size=12) * 0.6
+            u = 200 + 20 * rng.normal(size=4)
+            d = rng.normal(size=6)
+            f_ne = np.asarray(ca.evalf(dynamics(ca.DM(x), ca.DM(u), ca.DM(d), ca.DM(p)))).ravel()
+            f_el = mdl.derivatives(x, u)
+            f_el[list(DISTURBANCE_STATES)] += d
+            assert np.allclose(f_ne, f_el, rtol=0, atol=1e-11 * max(1.0, np.abs(f_el).max()))
+
+
+def test_discrete_jacobians_equal_finite_differences_and_the_compiled_ones(model, fmu_path):
+    """A_i, B_i along a rollout: the CasADi functions against central differences of F, and the C
+    library (generated code) against the CasADi functions; F itself against the plant FMU."""
+    from controller.ltv_native import CompiledLinearisation
+    from cosim.fmu import Plant
+
+    dm = DiscreteModel(model, TAU)
+    rng = np.random.default_rng(1)
+    N = 6
+    x0 = np.r_[0, 0.5, 0, -0.3, 10, 0.1, 0.2, 0.8, -0.1, -0.6, 0.3, 0.4]
+    U = 200 + 8 * rng.normal(size=(N, 4))
+    d = 0.1 * rng.normal(size=6)
+    X = np.vstack([x0, dm.rollout(x0, U, d)])
+    _, A, B = dm.jacobians(X[:-1], U, d)
+    h = 1e-6
+    for i in (0, N - 1):
+        for j in range(12):
+            e = np.zeros(12)
+            e[j] = h
+            fd = (dm.step(X[i] + e, U[i], d) - dm.step(X[i] - e, U[i], d)) / (2 * h)
+            assert np.allclose(fd, A[i][:, j], atol=1e-7)
+        for j in range(4):
+            e = np.zeros(4)
+            e[j] = h * 100
+            fd = (dm.step(X[i], U[i] + e, d) - dm.step(X[i], U[i] - e, d)) / (200 * h)
+            assert np.allclose(fd, B[i][:, j], atol=1e-8)
+    c = CompiledLinearisation(N, dm.p, TAU, dm.substeps, 3)
+    assert c.linearise(x0, U, d) == 0
+    assert np.allclose(c.X, X, atol=1e-12) and np.allclose(c.A, A, atol=1e-12) and np.allclose(c.B, B, atol=1e-12)
+    E = rng.normal(size=(N, 4, 3))
+    g, ref = np.zeros((12, 3)), []
+    for i in range(N):
+        g = A[i] @ g + B[i] @ E[i]
+        ref.append(g)
+    assert np.allclose(c.propagate(E), np.array(ref), atol=1e-12)
+    # one sample of F against the plant's own RK4 at 1 ms (no disturbance)
+    with Plant(fmu_path, initial_state=x0) as plant:
+        plant.step_to(U[0], TAU)
+        assert np.max(np.abs(plant.state() - dm.step(x0, U[0]))) < 1e-4
+
+
+@pytest.fixture(scope="module")
+def eight_ff(model):
+    return Flatness(model.params)
+
+
+@pytest.mark.parametrize("kind", ["full", "parametrized"])
+@pytest.mark.parametrize("terminal", [False, True])
+def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, kind, terminal):
+    """On fixed states along the figure-eight (perturbed; and one with a 6 m jump of the reference
+    where the angle box and the rate limits bind), the RTI repeated at the same state lands on
+    the nonlinear MPC's solution by IPOPT (same cost, constraints and discrete model, multiple
+    shooting) within 1e-6 rad/s; one RTI step's first move is printed beside it."""
+    from ipopt_nmpc import ipopt_plan
+
+    N = 20
+    cfg = MPCConfig(horizon=N, angle_limit_deg=30.0, solver="daqp", terminal_cost=terminal,
+                    parametrization=ExponentialBasis() if kind == "parametrized" else None)
+    lin = model.discretize(TAU)
+    mpc = LTVMPC(model, lin, cfg)
+    for k0, pert, jump in ((10, np.r_[0.3, 0, -0.2, 0.5, 0.1, 0, 0.05, 0, -0.05, 0.2, 0.1, 0], 0.0),
+                           (40, np.zeros(12), 6.0)):
+        t = (k0 + np.arange(N + 1)) * TAU
+        J = eight_jets(t)
+        ff = eight_ff(J)
+        w = FeedforwardWindow(ff.x, ff.u[:N])
+        r = J[1:, :, 0] + np.array([jump, 0, 0, 0])
+        x0, u_prev = ff.x[0] + pert, ff.u[0]
+        mpc.reset()
+        u_one = mpc.step(x0, r, u_prev=u_prev, feedforward=w)
+        mpc.reset()
+        plan, its = mpc.solve_converged(x0, r, u_prev=u_prev, feedforward=w, tol=1e-11, max_iter=60)
+        u_t, x_t = mpc.targets(w, np.zeros(6))
+        ref = ipopt_plan(mpc, x0, r, u_t, x_t, u_prev)
+        gap = float(np.max(np.abs(plan[0] - ref[0])))
+        print(f"{kind} terminal={terminal} k0={k0}: converged RTI ({its} QPs) - IPOPT first move {gap:.2e} rad/s; "
+              f"one RTI step {np.max(np.abs(u_one - ref[0])):.3g} rad/s")
+        assert gap < 1e-6
+        if jump:    # the constraints bind there: the check covers the active-set case
+            assert np.max(np.abs(np.diff(np.vstack([u_prev, ref]), axis=0))) > 0.99 * min(-mpc.delta_min, mpc.delta_max)
+
+
+def _fly(fmu_path, model, kind, jets, duration, angle=30.0):
+    """Fly the LTV MPC with preview and the flatness feed-forward on the plant FMU; returns t, X, reference."""
+    from cosim.fmu import Plant
+
+    N = 50
+    cfg = MPCConfig(angle_limit_deg=angle, solver="daqp",
+                    parametrization=ExponentialBasis() if kind == "parametrized" else None)
+    mpc = LTVMPC(model, model.discretize(TAU), cfg)
+    n = int(round(duration / TAU))
+    J = jets(np.arange(n + N + 1) * TAU)
+    ff = Flatness(model.params)(J)
+    X = np.zeros((n, 12))
+    with Plant(fmu_path, initial_state=ff.x[0]) as plant:
+        for k in range(n):
+            X[k] = plant.state()
+            u = mpc.step(X[k], J[k + 1:k + 1 + N, :, 0], feedforward=FeedforwardWindow(ff.x[k:k + N + 1], ff.u[k:k + N]))
+            assert mpc.last.ok
+            plant.step_to(u, (k + 1) * TAU)
+    return np.arange(n) * TAU, X, J[:n, :, 0]
+
+
+@pytest.mark.parametrize("kind", ["parametrized", "full"])
+def test_ltv_tracks_the_figure_eight_on_the_plant(fmu_path, model, kind):
+    """Short version of the issue's figure-eight at 30 deg (1.5 periods, RMS over the second half
+    period on): far inside 0.10 m (full) / 0.20 m (parametrized); the tilt stays <= 30.1 deg."""
+    t, X, ref = _fly(fmu_path, model, kind, eight_jets, 12.0 if kind == "parametrized" else 7.0)
+    e = np.linalg.norm(X[:, [0, 2, 4]] - ref[:, :3], axis=1)
+    rms = float(np.sqrt(np.mean(e[t >= 2.0] ** 2)))
+    assert rms < (0.2 if kind == "parametrized" else 0.1) / 4, rms
+    assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) <= 30.1
+
+
+def test_ltv_parametrized_step_at_30_degrees(fmu_path, model):
+    """20 m x + y and +5 m z at once with a 30 deg box: <= 30.1 deg, |psi| <= 0.2 rad, within 0.05 m
+    of the target at the end of the hold."""
+    def steps(t):
+        J = np.zeros((t.size, 4, 5))
+        on = t >= 1.0
+        J[:, 0, 0], J[:, 1, 0], J[:, 2, 0] = 20.0 * on, 20.0 * on, 10.0 + 5.0 * on
+        return J
+    t, X, ref = _fly(fmu_path, model, "parametrized", steps, 11.0)
+    assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) <= 30.1
+    assert np.max(np.abs(X[:, 10])) <= 0.2
+    assert np.max(np.linalg.norm(X[t >= 10.0][:, [0, 2, 4]] - ref[t >= 10.0][:, :3], axis=1)) <= 0.05
+    assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) > 20     # it did use the larger box
