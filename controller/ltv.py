@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -90,7 +90,7 @@ class LTVMPC:
                  offset_free: bool = False, substeps: int = DEFAULT_SUBSTEPS):
         """`lin` is the hover linearisation (12 states) at the same tau_s: its discrete model gives
         the terminal cost (rotated into the terminal yaw) and the angle margin, as for MPC."""
-        self.config = cfg = (config or MPCConfig()).validated()
+        self.config = cfg = replace(config or MPCConfig(), prediction="ltv").validated()
         self.model, self.lin = model, lin
         self.offset_free = bool(offset_free)
         p = model.params

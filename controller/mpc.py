@@ -30,6 +30,7 @@ REDUCTION_TARGET_MARGIN = 2.5
 # Full: DAQP, whose shifted start and working rows bound the worst step (1.8 ms CPU against 7-13 ms
 # for native on the same 202-variable QPs).
 AUTO_SOLVER = {"parametrized": "native", "full": "daqp"}
+PREDICTIONS = ("hover", "ltv")  # MPCConfig.prediction: MPC (this module) or controller.ltv.LTVMPC
 
 
 def rotor_rate_limits(params: QuadrotorParameters, tau_s: float) -> tuple[float, float]:
@@ -75,6 +76,7 @@ class MPCConfig:
     remove_redundant_rows: bool = True   # drop implied constant rows (same solution, faster solves)
     terminal_cost: bool = False          # beyond the paper: LQR cost-to-go on x(k+N) (`terminal_weight`)
     torque_uncertainty: float = 0.0      # beyond the paper: relative torque-per-input error (`angle_margin`)
+    prediction: str = "hover"            # "hover": the paper's model (MPC); "ltv": relinearised each sample (LTVMPC)
 
     def validated(self) -> "MPCConfig":
         """self (solver "auto" resolved for this controller), after checking every field; ValueError names
@@ -138,8 +140,16 @@ class MPCConfig:
         for name in ("soft_constraints", "remove_redundant_rows", "terminal_cost"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 bad(name, getattr(self, name), "True or False")
+        if self.prediction not in PREDICTIONS:
+            bad("prediction", self.prediction, f"one of {', '.join(PREDICTIONS)} (hover: the paper's model linearised "
+                "at hover; ltv: relinearised along the plan each sample, controller.ltv.LTVMPC)")
+        if self.prediction == "ltv" and self.solver not in ("auto", "daqp"):
+            bad("solver", self.solver, 'auto or daqp with prediction = "ltv" (its QP changes every sample; '
+                "controller.ltv.LTVMPC solves it with DAQP)")
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
+        if self.prediction == "ltv":
+            return replace(self, solver="daqp")
         if self.solver == "auto":
             solver = AUTO_SOLVER["full" if self.parametrization is None else "parametrized"]
             if solver == "native":
@@ -244,6 +254,9 @@ class MPC:
         """`lin` may be the disturbance-augmented model of controller.offset_free (then the state
         passed to `step` is [xi; d_hat]) with `u_target` its steady-state input map (input_target)."""
         self.config = cfg = (config or MPCConfig()).validated()
+        if cfg.prediction != "hover":
+            raise ValueError(f'MPCConfig.prediction = {cfg.prediction!r}: MPC predicts with the hover model; '
+                             'use controller.ltv.LTVMPC for prediction = "ltv"')
         self.lin = lin
         p = lin.params
         n, m = lin.B.shape

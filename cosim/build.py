@@ -41,7 +41,9 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
     [model] overrides (a mismatch against [plant] is one line of the scenario), linearised at
     hover (by CasADi, or with [model] source = "fmu" by the FMU's directional derivatives) and
     discretised at tau_s; offset-free, it predicts with the six estimated constant
-    disturbances and pays for the input away from their steady-state target."""
+    disturbances and pays for the input away from their steady-state target. With [controller]
+    prediction = "ltv" the MPC is controller.ltv.LTVMPC (relinearised along its plan every sample,
+    the reference's flatness feed-forward as its input target); it handles psi itself."""
     if kind not in CONTROLLERS:
         raise ValueError(f"controller = {kind!r}: allowed {', '.join(CONTROLLERS)}")
     config = scenario.mpc_config(kind, solver)
@@ -58,6 +60,16 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
                               d_lo if config.delta_min is None else config.delta_min,
                               d_hi if config.delta_max is None else config.delta_max, omega_h)
         config = replace(config, u_min=lims[0], u_max=lims[1], delta_min=lims[2], delta_max=lims[3])
+    if config.prediction == "ltv":       # relinearised along its plan: no hover-frame wrapper around it
+        from controller.ltv import LTVMPC
+
+        mpc = LTVMPC(model, lin, config, offset_free=scenario.offset_free)
+        est = None
+        if scenario.estimator_kind == "kalman":
+            from controller.estimator import KalmanDisturbanceEstimator
+
+            est = KalmanDisturbanceEstimator(lin, scenario.estimator_config(), virtual_input=False)
+        return ControllerSetup(kind=kind, model=model, lin=lin, mpc=mpc, estimator=est, controller=mpc)
     offset = None
     if scenario.offset_free:
         lin_a = augment(lin)

@@ -50,6 +50,20 @@ class RunResult:
         return len(self.t)
 
 
+@dataclass(frozen=True)
+class FeedforwardRun:
+    """The flatness feed-forward of a whole run; `window(k, N)` the horizon's slice at step k (views)."""
+    ff: object     # controller.flatness.Feedforward
+
+    def window(self, k: int, N: int):
+        from controller.ltv import FeedforwardWindow
+
+        f = self.ff
+        return FeedforwardWindow(f.x[k:k + N + 1], f.u[k:k + N],
+                                 None if f.dx_dd is None else f.dx_dd[k:k + N + 1],
+                                 None if f.du_dd is None else f.du_dd[k:k + N])
+
+
 class MasterAlgorithm:
     """Co-simulate one scenario: every tau_s read the plant's states, ask the controller for
     rotor speeds, hold them over the step. Only the loop: the plant (an initialised instance,
@@ -71,6 +85,7 @@ class MasterAlgorithm:
         if sc.preview:  # the reference over the horizon: rows k+1..k+N, held at the end
             t_prev = (np.arange(n)[:, None] + np.arange(1, N + 1)[None, :]) * tau
             ref_prev = sc.reference_array(t_prev.ravel()).reshape(n, N, 4)
+        feedforward = self._feedforward(t) if getattr(mpc, "prediction", "hover") == "ltv" and sc.preview else None
         dist = sc.disturbance_array(t)
         # set the FMU's disturbance inputs only when they change
         dist_changes = np.r_[np.any(dist[0] != 0), np.any(dist[1:] != dist[:-1], axis=1)]
@@ -107,7 +122,10 @@ class MasterAlgorithm:
                         xh = est.update(y, U[k - 1])
                     E[k] = xh
                     y = xh[:n_ctl]
-                u = mpc.step(y, ref_prev[k] if sc.preview else ref[k])
+                if feedforward is None:
+                    u = mpc.step(y, ref_prev[k] if sc.preview else ref[k])
+                else:
+                    u = mpc.step(y, ref_prev[k], feedforward=feedforward.window(k, N))
                 c1 = perf()
                 info = mpc.last
                 U[k] = u
@@ -145,6 +163,19 @@ class MasterAlgorithm:
                          completed=completed, stop_reason=reason, stop_time=None if completed else float(m * tau),
                          wall_time=wall, n_variables=mpc.n_variables, config=cfg, traceback=tb,
                          estimate=None if E is None else E[:m])
+
+    def _feedforward(self, t: np.ndarray):
+        """The reference's flatness feed-forward at t_0 .. t_{n-1+N} (controller.flatness), for a
+        prediction that uses it: from the scenario's reference derivatives where it has them, else
+        from the reference held still at each point (steps, ramps and waypoints)."""
+        from controller.flatness import Flatness, hover_jets
+
+        sc, N = self.scenario, self.mpc.N
+        tt = (np.arange(len(t) + N + 1)) * sc.tau_s
+        derivs = getattr(sc, "reference_derivatives", None)
+        jets = derivs(tt) if derivs is not None else hover_jets(sc.reference_array(tt))
+        return FeedforwardRun(Flatness(self.mpc.model.params)(np.asarray(jets, float),
+                                                              sensitivities=getattr(self.mpc, "offset_free", False)))
 
     @staticmethod
     def _lost_control(x: np.ndarray, r: np.ndarray, envelope: float, max_err: float) -> str:

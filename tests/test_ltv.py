@@ -136,14 +136,36 @@ def test_discrete_jacobians_equal_finite_differences_and_the_compiled_ones(model
             fd = (dm.step(X[i], U[i] + e, d) - dm.step(X[i], U[i] - e, d)) / (200 * h)
             assert np.allclose(fd, B[i][:, j], atol=1e-8)
     c = CompiledLinearisation(N, dm.p, TAU, dm.substeps, 3)
-    assert c.linearise(x0, U, d) == 0
-    assert np.allclose(c.X, X, atol=1e-12) and np.allclose(c.A, A, atol=1e-12) and np.allclose(c.B, B, atol=1e-12)
+    assert c.linearise(X[:-1], U, d) == 0
+    assert np.allclose(c.Fx, X[1:], atol=1e-12) and np.allclose(c.A, A, atol=1e-12) and np.allclose(c.B, B, atol=1e-12)
     E = rng.normal(size=(N, 4, 3))
+    g0, defect = rng.normal(size=12), rng.normal(size=(N, 12))
     g, ref = np.zeros((12, 3)), []
+    g[:, 0] = g0
     for i in range(N):
         g = A[i] @ g + B[i] @ E[i]
+        g[:, 0] += defect[i]
         ref.append(g)
-    assert np.allclose(c.propagate(E), np.array(ref), atol=1e-12)
+    assert np.allclose(c.propagate(E, g0, defect), np.array(ref), atol=1e-12)
+    # the full MPC's block-triangular prediction and its O(N^2) condensed cost against dense products
+    cf = CompiledLinearisation(N, dm.p, TAU, dm.substeps, None)
+    cf.linearise(X[:-1], U, d)
+    du = rng.normal(size=(N, 4))
+    G = cf.propagate_full(du, g0, defect).copy()
+    Psi = np.zeros((N, 12, 4 * N))
+    for i in range(N):
+        Psi[i] = (A[i] @ Psi[i - 1] if i else 0) + np.eye(12)[:, :12] @ np.zeros((12, 4 * N))
+        Psi[i][:, 4 * i:4 * i + 4] = B[i]
+    assert np.allclose(G[:, :, 1:], Psi, atol=1e-12)
+    W = np.diag(rng.uniform(0, 2, 12))
+    P = rng.normal(size=(12, 12))
+    P = P @ P.T
+    q = rng.normal(size=(N, 12))
+    H, f = cf.condense_full(W, P, q)
+    Wi = [W] * (N - 1) + [W + P]
+    H_ref = sum(Psi[i].T @ Wi[i] @ Psi[i] for i in range(N))
+    f_ref = sum(Psi[i].T @ q[i] for i in range(N))
+    assert np.allclose(H, H_ref, atol=1e-10) and np.allclose(f, f_ref, atol=1e-10)
     # one sample of F against the plant's own RK4 at 1 ms (no disturbance)
     with Plant(fmu_path, initial_state=x0) as plant:
         plant.step_to(U[0], TAU)
@@ -191,13 +213,13 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
             assert np.max(np.abs(np.diff(np.vstack([u_prev, ref]), axis=0))) > 0.99 * min(-mpc.delta_min, mpc.delta_max)
 
 
-def _fly(fmu_path, model, kind, jets, duration, angle=30.0):
+def _fly(fmu_path, model, kind, jets, duration, angle=30.0, **config):
     """Fly the LTV MPC with preview and the flatness feed-forward on the plant FMU; returns t, X, reference."""
     from cosim.fmu import Plant
 
     N = 50
     cfg = MPCConfig(angle_limit_deg=angle, solver="daqp",
-                    parametrization=ExponentialBasis() if kind == "parametrized" else None)
+                    parametrization=ExponentialBasis() if kind == "parametrized" else None, **config)
     mpc = LTVMPC(model, model.discretize(TAU), cfg)
     n = int(round(duration / TAU))
     J = jets(np.arange(n + N + 1) * TAU)
@@ -225,14 +247,16 @@ def test_ltv_tracks_the_figure_eight_on_the_plant(fmu_path, model, kind):
 
 def test_ltv_parametrized_step_at_30_degrees(fmu_path, model):
     """20 m x + y and +5 m z at once with a 30 deg box: <= 30.1 deg, |psi| <= 0.2 rad, within 0.05 m
-    of the target at the end of the hold."""
+    of the target at the end of the hold. Q_u = 0.1 (measured on the 20 m steps: with the paper's
+    Q_u = 1 the rotor effort that holds psi at 30 deg of roll costs more than the yaw error, and the
+    full MPC yaws by 0.6-1.1 rad; at 0.1 both stay within 8.5 deg)."""
     def steps(t):
         J = np.zeros((t.size, 4, 5))
         on = t >= 1.0
         J[:, 0, 0], J[:, 1, 0], J[:, 2, 0] = 20.0 * on, 20.0 * on, 10.0 + 5.0 * on
         return J
-    t, X, ref = _fly(fmu_path, model, "parametrized", steps, 11.0)
+    t, X, ref = _fly(fmu_path, model, "parametrized", steps, 9.0, Q_u=(0.1,) * 4)
     assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) <= 30.1
     assert np.max(np.abs(X[:, 10])) <= 0.2
-    assert np.max(np.linalg.norm(X[t >= 10.0][:, [0, 2, 4]] - ref[t >= 10.0][:, :3], axis=1)) <= 0.05
+    assert np.max(np.linalg.norm(X[t >= 7.0][:, [0, 2, 4]] - ref[t >= 7.0][:, :3], axis=1)) <= 0.05
     assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) > 20     # it did use the larger box

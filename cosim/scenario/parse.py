@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from controller.model import STATE_NAMES, QuadrotorParameters
+from controller.mpc import PREDICTIONS
 from cosim.scenario.signals import CHANNELS, FORCE_AXES, TORQUE_AXES, Disturbance, Reference
 from cosim.scenario.spec import LossOfControl, Scenario, ScenarioError
 from fmu_src.variables import PARAMETER_NAMES as FMU_PARAMETERS
@@ -26,12 +27,13 @@ _TOP = {"scenario", "initial_state", "plant", "model", "reference", "disturbance
         "measurement", "loss_of_control"}
 DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
 KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
+DEFAULT_PREDICTION = "hover"       # [controller] prediction of new scenarios (README, "Predictions")
 _CONTROLLER_LOOP = {"offset_free": bool, "yaw_frame": bool, "virtual_input": bool}   # the loop around the MPC
 _SCENARIO = {"name": str, "description": str, "duration": float, "tau_s": float, "preview": bool}
 _CONTROLLER = {"horizon": int, "Q_y": list, "Q_u": list, "angle_limit_deg": float, "angle_backoff_deg": float,
                "u_min": float, "u_max": float, "delta_min": float, "delta_max": float, "solver": str,
                "soft_constraints": bool, "slack_weight": float, "terminal_cost": bool,
-               "torque_uncertainty": float}
+               "torque_uncertainty": float, "prediction": str}
 _BASIS = {"n_e": (int, list), "alpha": (float, list), "beta": float}
 
 
@@ -244,6 +246,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                 v = tuple(c.number(q, f"{key}.{k}[{j}]", 0.0, 1e9) for j, q in enumerate(v))
             if k == "horizon":
                 c.number(v, f"{key}.horizon", 1, 1000, integer=True)
+            if k == "prediction" and v not in PREDICTIONS:
+                c.fail(f"{key}.prediction", f"= {v!r}: allowed {', '.join(PREDICTIONS)} (hover: the paper's model "
+                                            "linearised at hover; ltv: relinearised along the plan every sample)")
             out[k] = v
         return out
 
@@ -252,6 +257,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
     common.setdefault("terminal_cost", est_kind == "kalman")
+    # the prediction of new scenarios (README, "Predictions"); the paper's is the hover model
+    common.setdefault("prediction", DEFAULT_PREDICTION if est_kind == "kalman" else "hover")
     # and the angle margin for a plant with up to 15 % less torque per input than the model
     # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
     # 0.1 gave 4.980 deg but 21 instead of 8 of 109 random flights above 5.05 deg)
@@ -263,9 +270,16 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
     full_o = ctl_fields(c.table(ctl.get("full", {}), "controller.full"), "controller.full")
     par_o = ctl_fields(c.table(ctl.get("parametrized", {}), "controller.parametrized"), "controller.parametrized")
-    vi_common = c.typed(ctl.get("virtual_input", est_kind == "kalman"), bool, "controller.virtual_input")
-    virtual = {kind: c.typed(ctl.get(kind, {}).get("virtual_input", vi_common), bool, f"controller.{kind}.virtual_input")
-               for kind in ("full", "parametrized")}
+    vi_given = ctl.get("virtual_input")
+    virtual = {}
+    for kind, own in (("full", full_o), ("parametrized", par_o)):
+        ltv = own.get("prediction", common["prediction"]) == "ltv"
+        given = ctl.get(kind, {}).get("virtual_input", vi_given)
+        key = f"controller.{kind}.virtual_input" if "virtual_input" in ctl.get(kind, {}) else "controller.virtual_input"
+        virtual[kind] = c.typed(given if given is not None else (est_kind == "kalman" and not ltv), bool, key)
+        if ltv and virtual[kind]:
+            c.fail(key, f'= true does not go with the {kind} controller\'s prediction = "ltv": the virtual input makes '
+                        "the hover model exact in thrust; the ltv prediction is exact in the rotor speeds already")
     basis = c.table(ctl.get("parametrization", {}), "controller.parametrization")
     c.keys(basis, _BASIS, "controller.parametrization")
     for k, v in basis.items():
