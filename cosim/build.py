@@ -65,10 +65,10 @@ def build_controller(scenario: Scenario, kind: str, fmu_path: str | Path, solver
 
         mpc = LTVMPC(model, lin, config, offset_free=scenario.offset_free)
         est = None
-        if scenario.estimator_kind == "kalman":
-            from controller.estimator import KalmanDisturbanceEstimator
+        if scenario.estimator_kind == "kalman":   # the Kalman gain, predicting with the LTV MPC's own model
+            from controller.ltv_estimator import NonlinearDisturbanceEstimator
 
-            est = KalmanDisturbanceEstimator(lin, scenario.estimator_config(), virtual_input=False)
+            est = NonlinearDisturbanceEstimator(model, lin, scenario.estimator_config())
         return ControllerSetup(kind=kind, model=model, lin=lin, mpc=mpc, estimator=est, controller=mpc)
     offset = None
     if scenario.offset_free:
