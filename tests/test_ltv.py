@@ -260,3 +260,83 @@ def test_ltv_parametrized_step_at_30_degrees(fmu_path, model):
     assert np.max(np.abs(X[:, 10])) <= 0.2
     assert np.max(np.linalg.norm(X[t >= 7.0][:, [0, 2, 4]] - ref[t >= 7.0][:, :3], axis=1)) <= 0.05
     assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) > 20     # it did use the larger box
+
+
+def test_prediction_is_validated_and_the_hover_mpc_refuses_ltv(model):
+    from controller import MPC
+
+    with pytest.raises(ValueError, match=r"MPCConfig.prediction = 'lpv' is invalid: one of hover, ltv"):
+        MPCConfig(prediction="lpv").validated()
+    with pytest.raises(ValueError, match=r"MPCConfig.solver = 'osqp' is invalid: auto or daqp with prediction = \"ltv\""):
+        MPCConfig(prediction="ltv", solver="osqp").validated()
+    assert MPCConfig(prediction="ltv").validated().solver == "daqp"
+    with pytest.raises(ValueError, match="use controller.ltv.LTVMPC"):
+        MPC(model.discretize(TAU), MPCConfig(prediction="ltv"))
+
+
+def _scenario(text: str):
+    import tomllib
+
+    from cosim.scenario.parse import parse_scenario
+
+    return parse_scenario(tomllib.loads(text), "t.toml")
+
+
+@pytest.mark.parametrize("text, match", [
+    ('[scenario]\nduration = 1.0\n[controller]\nprediction = "lpv"\n',
+     r"t.toml: controller.prediction: = 'lpv': allowed hover, ltv"),
+    ('[scenario]\nduration = 1.0\n[controller.full]\nprediction = 1\n', r"controller.full.prediction: must be a string"),
+    ('[scenario]\nduration = 1.0\n[controller]\nprediction = "ltv"\nvirtual_input = true\n',
+     r"controller.virtual_input: = true does not go with the full controller's prediction = \"ltv\""),
+    ('[scenario]\nduration = 1.0\n[controller]\n[controller.parametrized]\nprediction = "ltv"\nvirtual_input = true\n',
+     r"controller.parametrized.virtual_input: = true does not go with the parametrized"),
+])
+def test_prediction_key_errors_name_the_key(text, match):
+    from cosim.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match=match):
+        _scenario(text)
+
+
+def test_prediction_defaults_keep_the_paper_on_hover():
+    from cosim.scenario import load_scenario
+
+    paper = load_scenario("paper")
+    assert {paper.mpc_config(k).prediction for k in ("full", "parametrized")} == {"hover"}
+    sc = _scenario('[scenario]\nduration = 1.0\n[controller.parametrized]\nprediction = "ltv"\n')
+    assert sc.mpc_config("parametrized").prediction == "ltv" and sc.mpc_config("full").prediction == "hover"
+    assert sc.virtual_input == {"full": True, "parametrized": False}   # the Kalman default, off with ltv
+
+
+def test_ltv_scenario_flies_through_the_master_with_the_kalman_filter(fmu_path):
+    """[controller] prediction = "ltv" in a scenario file: the build makes the LTV MPC and the
+    estimator predicting with its model, the master passes the feed-forward; a 20 m + 5 m step in a
+    30 deg box completes within 30.1 deg (short version of step30)."""
+    from controller.ltv import LTVMPC
+    from controller.ltv_estimator import NonlinearDisturbanceEstimator
+    from cosim.build import build_controller, run_scenario
+
+    sc = _scenario("""
+[scenario]
+duration = 6.0
+preview = true
+[reference.x]
+steps = [[1.0, 20.0]]
+[reference.y]
+steps = [[1.0, 20.0]]
+[reference.z]
+initial = 10.0
+steps = [[1.0, 15.0]]
+[controller]
+prediction = "ltv"
+angle_limit_deg = 30.0
+Q_u = [0.1, 0.1, 0.1, 0.1]
+""")
+    setup = build_controller(sc, "parametrized", fmu_path)
+    assert isinstance(setup.controller, LTVMPC) and isinstance(setup.estimator, NonlinearDisturbanceEstimator)
+    res = run_scenario(fmu_path, sc, "parametrized")
+    assert res.completed and not res.fallback.any()
+    assert res.config["prediction"] == "ltv" and res.config["virtual_input"] is False
+    assert 20 < np.degrees(np.max(np.abs(res.x[:, [6, 8]]))) <= 30.1
+    assert np.max(np.abs(res.x[:, 10])) <= 0.2
+    assert np.max(np.abs(res.estimate[-20:, 12:])) < 0.05      # d_hat holds what the model misses: nothing
