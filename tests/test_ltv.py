@@ -184,7 +184,7 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
     where the angle box and the rate limits bind), the RTI repeated at the same state lands on
     the nonlinear MPC's solution by IPOPT (same cost, constraints and discrete model, multiple
     shooting) within 1e-6 rad/s; one RTI step's first move is printed beside it."""
-    from ipopt_nmpc import ipopt_plan
+    from controller.nmpc import ipopt_plan
 
     N = 20
     cfg = MPCConfig(horizon=N, angle_limit_deg=30.0, solver="daqp", terminal_cost=terminal,

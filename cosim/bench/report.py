@@ -40,7 +40,7 @@ PAPER = [  # section 5 and the conclusion: Simulink + qpOASES on an Intel i7 2.4
 
 def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "qpoases", "osqp"),
               log: Callable[[str], None] = print, scenario: Scenario | None = None, repeats: int | None = None,
-              agreement: bool = False) -> dict:
+              agreement: bool = False, ltv: bool = True) -> dict:
     sc = scenario or load_scenario("paper")
     if quick:  # the first x step only, a few seconds of work
         sc = dataclasses.replace(sc, duration=14.0)
@@ -135,6 +135,12 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "q
         if "ratio_to_bare" in r and "estimator" in r["case"]:
             tag = "" if r["solver"] == "daqp" else f"_{r['solver']}"
             ratios[f"{r['controller']}{tag}_estimator_step_over_bare_daqp (median)"] = r["ratio_to_bare"]
+    if ltv:   # prediction = "ltv" beside "hover" (cosim.bench.ltv)
+        from cosim.bench.ltv import ltv_rows
+
+        more, more_ratios = ltv_rows(fmu_path, sc, quick, log)
+        rows.extend(more)
+        ratios.update(more_ratios)
     log("plant cost per step ...")
     report = {"scenario": sc.name, "duration_s": sc.duration, "quick": quick, "machine": machine(),
               "versions": versions("daqp"), "paper": PAPER, "rows": rows, "ratios": ratios,
@@ -167,6 +173,12 @@ def table(report: dict) -> str:
         lines.append(f"{name[:70]:<70} {r['n_variables']:>5} {_fmt(r['median_s']):>10} {_fmt(r['p99_s']):>10} "
                      f"{_fmt(r['max_s']):>10} {_fmt(r['mean_s']):>10} {_fmt(r['first_s']):>10} {rtf:>7} "
                      f"{r.get('fallbacks', 0):>5} {du:>9}")
+        if "rms_position_error_m" in r:
+            lines.append(f"{'':<4}{r['stop_reason']}; RMS position error {r['rms_position_error_m']:.3f} m, tilt "
+                         f"{r['max_tilt_deg']:.2f} deg, |psi| {r['max_abs_psi_rad']:.3f} rad")
+        if "ipopt_over_rti (median)" in r:
+            lines.append(f"{'':<4}one RTI step (CPU, same states) median {_fmt(r['rti_cpu_median_s'])}: IPOPT / RTI "
+                         f"{r['ipopt_over_rti (median)']:.0f}x; max|du0| = one RTI's u(k) against IPOPT's first move")
         if "ratio_to_bare" in r:
             lo, hi = r["ratio_spread"]
             lines.append(f"{'':<4}ratio to bare DAQP {r['ratio_to_bare']:.2f} (repeats {lo:.2f}..{hi:.2f}); bare "

@@ -44,6 +44,19 @@ def _cmd_bench(args) -> int:
         (out / "sweep_throughput.json").write_text(json.dumps(report, indent=2))
         print(f"wrote {out / 'sweep_throughput.json'}")
         return 0
+    if args.ltv_only:
+        import json
+
+        from cosim.bench import machine, table
+        from cosim.bench.ltv import ltv_rows
+        from cosim.scenario import load_scenario
+
+        rows, ratios = ltv_rows(fmu_path, load_scenario("paper"), quick=args.quick, log=log)
+        report = {"paper": [], "rows": rows, "ratios": ratios, "machine": machine()}
+        print(table(report))
+        (out / "ltv.json").write_text(json.dumps(report, indent=2))
+        print(f"wrote {out / 'ltv.json'}")
+        return 0
     if args.wall_only:
         import json
 
@@ -98,4 +111,7 @@ def add_parser(sub) -> None:
                     "writes OUT/wall.json)")
     be.add_argument("--sweep-only", action="store_true", help="only the sweep throughput (writes "
                     "OUT/sweep_throughput.json)")
+    be.add_argument("--ltv-only", action="store_true", help="only the rows of prediction = \"ltv\" beside \"hover\" "
+                    "(paper scenario and the figure-eight, both controllers; the LTV step's CPU time; one IPOPT "
+                    "solve beside one real-time iteration; writes OUT/ltv.json)")
     be.set_defaults(func=_cmd_bench)
