@@ -102,7 +102,7 @@ def test_replay_through_fmpy_simulate_reproduces_the_run(paper_dir, fmu_path, tm
 def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     out = tmp_path / "bench"
     assert cli.main(["bench", "--quick", "--solvers", "daqp,qpoases", "--out", str(out), "--fmu", str(fmu_path),
-                     "--quiet", "--no-sweep"]) == 0   # the sweep section: tests/test_sweep.py
+                     "--quiet", "--no-sweep", "--no-ltv"]) == 0   # the sweep section: tests/test_sweep.py; LTV: test_ltv.py
     report = json.loads((out / "bench.json").read_text())
     cases = {r["case"] for r in report["rows"]}
     assert {"ours: parametrized MPC, daqp", "ours: full MPC, daqp", "ours: parametrized MPC, qpoases"} <= cases

@@ -340,3 +340,23 @@ Q_u = [0.1, 0.1, 0.1, 0.1]
     assert 20 < np.degrees(np.max(np.abs(res.x[:, [6, 8]]))) <= 30.1
     assert np.max(np.abs(res.x[:, 10])) <= 0.2
     assert np.max(np.abs(res.estimate[-20:, 12:])) < 0.05      # d_hat holds what the model misses: nothing
+
+
+def test_bench_rows_put_ltv_beside_hover_and_one_ipopt_solve_beside_one_rti(fmu_path):
+    """cosim.bench.ltv on the paper's first x step (parametrized): hover and ltv closed loops, the
+    LTV step's CPU replay flying the same commands, and IPOPT beside one RTI at 3 states."""
+    from cosim.bench.ltv import ltv_rows
+    from cosim.scenario import load_scenario
+
+    rows, ratios = ltv_rows(fmu_path, load_scenario("paper"), quick=True, log=lambda m: None,
+                            kinds=("parametrized",), quick_s=(11.0, 6.0))
+    by = {r["case"]: r for r in rows if "paper" in r["case"]}
+    hover, ltv = by["ours: parametrized MPC, prediction hover, paper"], by["ours: parametrized MPC, prediction ltv, paper"]
+    assert hover["completed"] and ltv["completed"] and ltv["fallbacks"] == 0
+    assert ltv["max_tilt_deg"] <= 5.05
+    cpu = by["ours: parametrized MPC, prediction ltv, paper, step CPU"]
+    assert cpu["max_u0_diff"] <= 1e-9 and cpu["n"] == 220       # the replay flies the same commands
+    ip = next(r for r in rows if r["solver"] == "ipopt")
+    assert ip["n"] == 3 and ip["median_s"] > 0 and ip["rti_cpu_median_s"] > 0
+    assert ip["max_u0_diff"] < 1.0                               # one RTI step is near the converged NMPC
+    assert ratios["ltv_over_hover_parametrized_paper (step median)"] == pytest.approx(ltv["median_s"] / hover["median_s"])

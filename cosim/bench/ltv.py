@@ -97,8 +97,10 @@ def ipopt_row(kind: str, run: RunResult, replay, cpu: np.ndarray, idx: np.ndarra
             "max_u0_diff": float(np.max(gaps)), "note": "max_u0_diff: one RTI step's u(k) against IPOPT's first move"}
 
 
-def ltv_rows(fmu_path: Path, paper: Scenario, quick: bool = False, log: Callable[[str], None] = print) -> tuple[list, dict]:
-    """The LTV rows and their ratios to the hover rows (see the module's docstring)."""
+def ltv_rows(fmu_path: Path, paper: Scenario, quick: bool = False, log: Callable[[str], None] = print,
+             kinds: tuple[str, ...] = KINDS, quick_s: tuple[float, float] = (14.0, 22.0)) -> tuple[list, dict]:
+    """The LTV rows and their ratios to the hover rows (see the module's docstring); `quick`: the
+    first quick_s seconds of the paper scenario and of the eight, 3 IPOPT solves."""
     rows, ratios = [], {}
     scenarios = [paper]
     try:
@@ -106,8 +108,8 @@ def ltv_rows(fmu_path: Path, paper: Scenario, quick: bool = False, log: Callable
     except ScenarioError:
         log("no packaged scenario 'eight' here: the LTV rows on the figure-eight are left out")
     for base in scenarios:
-        short = (14.0 if base is paper else 22.0) if quick else None
-        for kind in KINDS:
+        short = (quick_s[0] if base is paper else quick_s[1]) if quick else None
+        for kind in kinds:
             res = {}
             for pred in ("hover", "ltv"):
                 log(f"prediction {pred}: {kind} MPC on {base.name} ...")

@@ -75,7 +75,7 @@ def _cmd_bench(args) -> int:
         print(f"wrote {out / 'wall.json'}")
         return 0
     report = run_bench(fmu_path, quick=args.quick, solvers=solvers, repeats=args.repeats,
-                       agreement=args.agreement, log=log)
+                       agreement=args.agreement, log=log, ltv=not args.no_ltv)
     if not args.no_sweep:
         from cosim.bench import sweep_throughput
 
@@ -111,6 +111,7 @@ def add_parser(sub) -> None:
                     "writes OUT/wall.json)")
     be.add_argument("--sweep-only", action="store_true", help="only the sweep throughput (writes "
                     "OUT/sweep_throughput.json)")
+    be.add_argument("--no-ltv", action="store_true", help="leave out the rows of prediction = \"ltv\"")
     be.add_argument("--ltv-only", action="store_true", help="only the rows of prediction = \"ltv\" beside \"hover\" "
                     "(paper scenario and the figure-eight, both controllers; the LTV step's CPU time; one IPOPT "
                     "solve beside one real-time iteration; writes OUT/ltv.json)")
