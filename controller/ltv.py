@@ -119,8 +119,6 @@ class LTVMPC:
         self.n_z_u = N_INPUTS * self.N if self.E is None else self.E.shape[2]
         self.n_slack = 2 if cfg.soft_constraints else 0
         self._compiled = None               # controller.ltv_native's C linearisation, made on first use
-        import os
-        self.iterations = int(os.environ.get("LTV_IT", "1"))
         self._setup_qp()
         self.last = SolveInfo()
         self.reset()
@@ -156,16 +154,6 @@ class LTVMPC:
         X_bar, U_bar = self._linearisation_trajectory(ff, d)
         qp = self.build(x0, d, r, ff, up, X_bar, U_bar)
         z, info = self._solve(qp)
-        for _ in range(self.iterations - 1):
-            if z is None:
-                break
-            self._keep(x0, qp, z)
-            X_bar, U_bar = self._plan_x[:-1], self._plan
-            qp = self.build(x0, d, r, ff, up, X_bar, U_bar)
-            z, info2 = self._solve(qp)
-            info2.iterations += info.iterations
-            info2.solve_time += info.solve_time
-            info = info2
         if z is None:                                        # never fail mid-flight: the plan shifted on
             self._shift += 1
             u = np.clip(U_bar[0], self.u_min, self.u_max)
