@@ -360,3 +360,12 @@ def test_bench_rows_put_ltv_beside_hover_and_one_ipopt_solve_beside_one_rti(fmu_
     assert ip["n"] == 3 and ip["median_s"] > 0 and ip["rti_cpu_median_s"] > 0
     assert ip["max_u0_diff"] < 1.0                               # one RTI step is near the converged NMPC
     assert ratios["ltv_over_hover_parametrized_paper (step median)"] == pytest.approx(ltv["median_s"] / hover["median_s"])
+
+
+def test_the_controller_fmu_export_refuses_the_ltv_prediction(fmu_path, tmp_path):
+    from cosim.export import ExportError
+    from cosim.export.controller_fmu import export_controller
+
+    sc = _scenario('[scenario]\nduration = 1.0\n[controller]\nprediction = "ltv"\n')
+    with pytest.raises(ExportError, match='prediction = "ltv": the controller FMU exports the hover prediction only'):
+        export_controller(sc, "parametrized", fmu_path, tmp_path / "c.fmu")

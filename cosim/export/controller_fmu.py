@@ -378,6 +378,13 @@ def build_controller_library(mpc: MPC, settings: ExportSettings, workdir: str | 
     return lib
 
 
+def _hover_only(setup) -> None:
+    """The controller FMU carries the hover prediction's constant QP: refuse prediction = "ltv"."""
+    if getattr(setup.mpc, "prediction", "hover") != "hover":
+        raise ExportError(f'[controller] prediction = "{setup.mpc.prediction}": the controller FMU exports the '
+                          'hover prediction only (its QP is constant); use prediction = "hover" for the export')
+
+
 def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, output: str | os.PathLike,
                       use_reference_table: bool = False, predict_one_sample: bool = False, setup=None,
                       estimator=None) -> Path:
@@ -386,6 +393,7 @@ def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLik
     from cosim.build import build_controller
 
     setup = setup or build_controller(scenario, kind, plant_fmu)
+    _hover_only(setup)
     est = estimator if estimator is not None else setup.estimator
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
                               use_reference_table=use_reference_table, predict_one_sample=predict_one_sample,
@@ -397,6 +405,7 @@ def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLik
 def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, setup,
                           use_reference_table: bool = False) -> Path:
     """The controller FMU of this scenario and MPC from the cache (QUADMPC_CACHE), exported on first use."""
+    _hover_only(setup)
     settings = ExportSettings(scenario=scenario, kind=kind, plant_fmu=Path(plant_fmu).name,
                               use_reference_table=use_reference_table,
                               estimator=None if setup.estimator is None else estimator_data(setup.estimator),
