@@ -42,6 +42,9 @@ from controller.qp import selection
 SLACK_QUADRATIC = 1e2      # as controller.qp.build_qp: the soft angle rows' slack price (+ slack_weight)
 TARGET_MARGIN = 5.0        # rad/s kept between the input target and the rotor limits (as LoopController)
 BIG = 1e20
+# DAQP's cycle test: with its default 10, the full MPC's QP right after step30's 20 m + 5 m jump
+# ended "cycling" after 638 iterations (4 fallbacks on the shifted plan); at 100 it is solved in 483
+DAQP_CYCLE_TOL = 100
 
 
 @dataclass(frozen=True)
@@ -424,9 +427,9 @@ class LTVMPC:
 
         seed = self._sense.get(which)
         sense = seed.copy() if seed is not None and seed.size == bu.size else np.zeros(bu.size, dtype=np.intc)
-        x, fval, flag, info = daqp.solve(H, f, A, bu, bl, sense, primal_tol=1e-9)
+        x, fval, flag, info = daqp.solve(H, f, A, bu, bl, sense, primal_tol=1e-9, cycle_tol=DAQP_CYCLE_TOL)
         if flag in (-2, -6) and seed is not None:            # a start DAQP cannot use: from the empty set
-            x, fval, flag, info = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.intc), primal_tol=1e-9)
+            x, fval, flag, info = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.intc), primal_tol=1e-9, cycle_tol=DAQP_CYCLE_TOL)
         if flag > 0:
             lam = np.asarray(info["lam"])
             new = np.zeros(bu.size, dtype=np.intc)
