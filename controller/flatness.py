@@ -31,8 +31,9 @@ NEWTON_STEPS = 4           # on the rotors' alternating sum (quadratic: 1e-16 af
 @dataclass(frozen=True)
 class Feedforward:
     """States x (n, 12), rotor speeds u (n, 4) [rad/s] and squared speeds w2 (n, 4) that fly the
-    reference exactly, and the states' time derivative along it xdot (n, 12) (= f(x, u)); `dx_dd`, `du_dd` (n, 12, 6), (n, 4, 6): their derivatives with respect to
-    the offset-free disturbances (None when not asked for)."""
+    reference exactly, and the states' time derivative along it xdot (n, 12) (= f(x, u));
+    `dx_dd`, `du_dd` (n, 12, 6), (n, 4, 6): their derivatives with respect to the offset-free
+    disturbances (None when not asked for)."""
     x: np.ndarray
     u: np.ndarray
     w2: np.ndarray
@@ -48,7 +49,8 @@ class Feedforward:
             k = int(bad[0])
             when = f"t = {t[k]:g} s" if t is not None else f"point {k}"
             raise ValueError(f"the reference cannot be flown at {when}: it needs rotor speeds^2 "
-                             f"{np.round(self.w2[k], 1).tolist()} (allowed 0 .. omega_max^2 = {params.omega_max ** 2:g})")
+                             f"{np.round(self.w2[k], 1).tolist()} (allowed 0 .. omega_max^2 = "
+                             f"{params.omega_max ** 2:g})")
 
 
 def _function(p: QuadrotorParameters):

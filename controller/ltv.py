@@ -429,7 +429,8 @@ class LTVMPC:
         sense = seed.copy() if seed is not None and seed.size == bu.size else np.zeros(bu.size, dtype=np.intc)
         x, fval, flag, info = daqp.solve(H, f, A, bu, bl, sense, primal_tol=1e-9, cycle_tol=DAQP_CYCLE_TOL)
         if flag in (-2, -6) and seed is not None:            # a start DAQP cannot use: from the empty set
-            x, fval, flag, info = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.intc), primal_tol=1e-9, cycle_tol=DAQP_CYCLE_TOL)
+            x, fval, flag, info = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.intc), primal_tol=1e-9,
+                                             cycle_tol=DAQP_CYCLE_TOL)
         if flag > 0:
             lam = np.asarray(info["lam"])
             new = np.zeros(bu.size, dtype=np.intc)

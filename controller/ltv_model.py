@@ -11,13 +11,16 @@ Euler-Lagrange form) to rounding. The IPOPT check in the tests and the real-time
 the same discrete map, so they solve the same problem."""
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 
 from controller.model import N_INPUTS, N_STATES, QuadrotorModel, QuadrotorParameters
 from controller.offset_free import DISTURBANCE_STATES
 
 N_DIST = len(DISTURBANCE_STATES)
-PARAMETERS = ("m", "l", "b", "d", "Ixx", "Iyy", "Izz", "Jr", "g", "A_x", "A_y", "A_z")
+# the generated functions' parameter vector: QuadrotorParameters' physical fields, in their order
+PARAMETERS = tuple(f.name for f in fields(QuadrotorParameters) if f.name != "omega_max")
 # RK4 sub-steps per sample. Measured one sample (50 ms) from perturbed states along the figure-eight
 # against 50 RK4 steps of 1 ms (the plant's): 1 sub-step is within 4e-7 m, 3e-5 m/s, 5e-6 rad,
 # 1.1e-4 rad/s; 2 within 3.5e-8 m, 7e-6 rad/s at 2.5x the cost; the explicit midpoint rule (half
@@ -34,7 +37,10 @@ def dynamics(x, w, d, p):
     """x_dot = f(x, w) + B_d d of eq. (1) on CasADi symbols; p indexable in the order of PARAMETERS."""
     import casadi as ca
 
-    m, l, b, dr, Ixx, Iyy, Izz, Jr, g, Ax, Ay, Az = (p[i] for i in range(len(PARAMETERS)))
+    q = {k: p[i] for i, k in enumerate(PARAMETERS)}
+    m, l, b, dr, g, Jr = q["m"], q["l"], q["b"], q["d"], q["g"], q["Jr"]
+    Ixx, Iyy, Izz = q["Ixx"], q["Iyy"], q["Izz"]
+    Ax, Ay, Az = q["A_x"], q["A_y"], q["A_z"]
     w2 = w * w
     T = b * (w2[0] + w2[1] + w2[2] + w2[3])
     tau0 = l * b * (w2[3] - w2[1])

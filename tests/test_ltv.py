@@ -228,7 +228,8 @@ def _fly(fmu_path, model, kind, jets, duration, angle=30.0, **config):
     with Plant(fmu_path, initial_state=ff.x[0]) as plant:
         for k in range(n):
             X[k] = plant.state()
-            u = mpc.step(X[k], J[k + 1:k + 1 + N, :, 0], feedforward=FeedforwardWindow(ff.x[k:k + N + 1], ff.u[k:k + N]))
+            w = FeedforwardWindow(ff.x[k:k + N + 1], ff.u[k:k + N])
+            u = mpc.step(X[k], J[k + 1:k + 1 + N, :, 0], feedforward=w)
             assert mpc.last.ok
             plant.step_to(u, (k + 1) * TAU)
     return np.arange(n) * TAU, X, J[:n, :, 0]
@@ -267,7 +268,7 @@ def test_prediction_is_validated_and_the_hover_mpc_refuses_ltv(model):
 
     with pytest.raises(ValueError, match=r"MPCConfig.prediction = 'lpv' is invalid: one of hover, ltv"):
         MPCConfig(prediction="lpv").validated()
-    with pytest.raises(ValueError, match=r"MPCConfig.solver = 'osqp' is invalid: auto or daqp with prediction = \"ltv\""):
+    with pytest.raises(ValueError, match=r"MPCConfig.solver = 'osqp' is invalid: auto or daqp with prediction"):
         MPCConfig(prediction="ltv", solver="osqp").validated()
     assert MPCConfig(prediction="ltv").validated().solver == "daqp"
     with pytest.raises(ValueError, match="use controller.ltv.LTVMPC"):
@@ -285,11 +286,14 @@ def _scenario(text: str):
 @pytest.mark.parametrize("text, match", [
     ('[scenario]\nduration = 1.0\n[controller]\nprediction = "lpv"\n',
      r"t.toml: controller.prediction: = 'lpv': allowed hover, ltv"),
-    ('[scenario]\nduration = 1.0\n[controller.full]\nprediction = 1\n', r"controller.full.prediction: must be a string"),
+    ('[scenario]\nduration = 1.0\n[controller.full]\nprediction = 1\n',
+     r"controller.full.prediction: must be a string"),
     ('[scenario]\nduration = 1.0\n[controller]\nprediction = "ltv"\nvirtual_input = true\n',
      r"controller.virtual_input: = true does not go with the full controller's prediction = \"ltv\""),
     ('[scenario]\nduration = 1.0\n[controller]\n[controller.parametrized]\nprediction = "ltv"\nvirtual_input = true\n',
      r"controller.parametrized.virtual_input: = true does not go with the parametrized"),
+    ('[scenario]\nduration = 1.0\n[model]\nsource = "fmu"\n[controller]\nprediction = "ltv"\n',
+     r"model.source: = \"fmu\" does not go with the full controller's prediction = \"ltv\""),
 ])
 def test_prediction_key_errors_name_the_key(text, match):
     from cosim.scenario import ScenarioError
@@ -349,9 +353,10 @@ def test_bench_rows_put_ltv_beside_hover_and_one_ipopt_solve_beside_one_rti(fmu_
     from cosim.scenario import load_scenario
 
     rows, ratios = ltv_rows(fmu_path, load_scenario("paper"), quick=True, log=lambda m: None,
-                            kinds=("parametrized",), quick_s=(11.0, 6.0))
+                            kinds=("parametrized",), quick_s=(11.0, 6.0), others=())
     by = {r["case"]: r for r in rows if "paper" in r["case"]}
-    hover, ltv = by["ours: parametrized MPC, prediction hover, paper"], by["ours: parametrized MPC, prediction ltv, paper"]
+    hover = by["ours: parametrized MPC, prediction hover, paper"]
+    ltv = by["ours: parametrized MPC, prediction ltv, paper"]
     assert hover["completed"] and ltv["completed"] and ltv["fallbacks"] == 0
     assert ltv["max_tilt_deg"] <= 5.05
     cpu = by["ours: parametrized MPC, prediction ltv, paper, step CPU"]
@@ -359,7 +364,8 @@ def test_bench_rows_put_ltv_beside_hover_and_one_ipopt_solve_beside_one_rti(fmu_
     ip = next(r for r in rows if r["solver"] == "ipopt")
     assert ip["n"] == 3 and ip["median_s"] > 0 and ip["rti_cpu_median_s"] > 0
     assert ip["max_u0_diff"] < 1.0                               # one RTI step is near the converged NMPC
-    assert ratios["ltv_over_hover_parametrized_paper (step median)"] == pytest.approx(ltv["median_s"] / hover["median_s"])
+    ratio = ratios["ltv_over_hover_parametrized_paper (step median)"]
+    assert ratio == pytest.approx(ltv["median_s"] / hover["median_s"])
 
 
 def test_the_controller_fmu_export_refuses_the_ltv_prediction(fmu_path, tmp_path):

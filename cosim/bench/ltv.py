@@ -93,20 +93,24 @@ def ipopt_row(kind: str, run: RunResult, replay, cpu: np.ndarray, idx: np.ndarra
     rti = cpu[idx]
     return {"case": case, "controller": kind, "solver": "ipopt", "mode": f"{len(idx)} closed-loop states",
             "n_variables": 4 * mpc.N if kind == "full" else mpc.n_z_u, **_stats(np.array(times)),
-            "rti_cpu_median_s": float(np.median(rti)), "ipopt_over_rti (median)": float(np.median(times) / np.median(rti)),
+            "rti_cpu_median_s": float(np.median(rti)),
+            "ipopt_over_rti (median)": float(np.median(times) / np.median(rti)),
             "max_u0_diff": float(np.max(gaps)), "note": "max_u0_diff: one RTI step's u(k) against IPOPT's first move"}
 
 
 def ltv_rows(fmu_path: Path, paper: Scenario, quick: bool = False, log: Callable[[str], None] = print,
-             kinds: tuple[str, ...] = KINDS, quick_s: tuple[float, float] = (14.0, 22.0)) -> tuple[list, dict]:
-    """The LTV rows and their ratios to the hover rows (see the module's docstring); `quick`: the
-    first quick_s seconds of the paper scenario and of the eight, 3 IPOPT solves."""
+             kinds: tuple[str, ...] = KINDS, quick_s: tuple[float, float] = (14.0, 22.0),
+             others: tuple[str, ...] = ("eight",)) -> tuple[list, dict]:
+    """The LTV rows and their ratios to the hover rows (see the module's docstring) on the paper
+    scenario and the packaged `others`; `quick`: their first quick_s seconds, 3 IPOPT solves (on the
+    last scenario)."""
     rows, ratios = [], {}
     scenarios = [paper]
-    try:
-        scenarios.append(load_scenario("eight"))
-    except ScenarioError:
-        log("no packaged scenario 'eight' here: the LTV rows on the figure-eight are left out")
+    for name in others:
+        try:
+            scenarios.append(load_scenario(name))
+        except ScenarioError:
+            log(f"no packaged scenario {name!r} here: its LTV rows are left out")
     for base in scenarios:
         short = (quick_s[0] if base is paper else quick_s[1]) if quick else None
         for kind in kinds:

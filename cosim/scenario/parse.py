@@ -316,6 +316,10 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     virtual = {}
     for kind in _OVERRIDES:    # the virtual input serves the hover prediction only
         ltv = overrides[kind].get("prediction", common["prediction"]) == "ltv"
+        if ltv and model_source == "fmu":
+            c.fail("model.source", f'= "fmu" does not go with the {kind} controller\'s prediction = "ltv": it '
+                                   "relinearises the model's own equations every sample (compiled from CasADi), "
+                                   "not the FMU's")
         vi_common = c.get(ctl, "controller.virtual_input", default=kalman and not ltv)
         own = ctl.get(kind, {})
         virtual[kind] = c.get(own, "controller.virtual_input", f"controller.{kind}.virtual_input", default=vi_common)

@@ -234,7 +234,8 @@ CONTROLLER_KEYS = [  # the MPCConfig fields a scenario sets, for both controller
         default_doc="0.15 with the Kalman filter, else 0"),
     Key("controller.prediction", "string", COMPUTED, "the MPC's prediction model: hover (the paper's, linearised "
         "at hover) or ltv (relinearised along its plan every sample, with the reference's flatness feed-forward; "
-        "no virtual_input)", choices=("hover", "ltv"), default_doc="hover"),
+        "exact at any psi, so yaw_frame is not used; no virtual_input, no [model] source = \"fmu\")",
+        choices=("hover", "ltv"), default_doc="hover"),
 ]
 LOOP_KEYS = [  # the loop around the MPC, [controller] only (virtual_input also per controller)
     Key("controller.offset_free", "boolean", COMPUTED, "predict with the estimated disturbances and pay for the "
