@@ -75,12 +75,30 @@ class LTVQP:
     n_slack: int
 
 
-def hover_window(model: QuadrotorModel, y_ref: np.ndarray) -> FeedforwardWindow:
-    """The feed-forward of a reference held still at each row of y_ref ((N + 1, 4)): hover there."""
+def hover_window(model: QuadrotorModel, y_ref: np.ndarray, sensitivities: tuple | None = None
+                 ) -> FeedforwardWindow:
+    """The feed-forward of a reference held still at each row of y_ref ((N + 1, 4)): hover there;
+    with `sensitivities` (hover_sensitivities), their derivatives with respect to the disturbances."""
     N1 = y_ref.shape[0]
     x = np.zeros((N1, N_STATES))
     x[:, list(REGULATED)] = y_ref
-    return FeedforwardWindow(x=x, u=np.full((N1 - 1, N_INPUTS), model.params.omega_hover))
+    u = np.full((N1 - 1, N_INPUTS), model.params.omega_hover)
+    if sensitivities is None:
+        return FeedforwardWindow(x=x, u=u)
+    dx0, du0 = sensitivities
+    c, s = math.cos(y_ref[-1, 3]), math.sin(y_ref[-1, 3])
+    dx = dx0.copy()                                  # the tilt that holds d_x, d_y turns with psi
+    dx[:, :2] = dx0[:, :2] @ np.array([[c, s], [-s, c]])
+    return FeedforwardWindow(x=x, u=u, dx_dd=np.broadcast_to(dx, (N1, N_STATES, 6)),
+                             du_dd=np.broadcast_to(du0, (N1 - 1, N_INPUTS, 6)))
+
+
+def hover_sensitivities(model: QuadrotorModel) -> tuple[np.ndarray, np.ndarray]:
+    """d(x, u)/dd (12 x 6, 4 x 6) of the hover feed-forward at psi = 0 (controller.flatness)."""
+    from controller.flatness import Flatness, hover_jets
+
+    ff = Flatness(model.params)(hover_jets(np.array([[0.0, 0.0, 10.0, 0.0]])), sensitivities=True)
+    return ff.dx_dd[0], ff.du_dd[0]
 
 
 class LTVMPC:
@@ -122,6 +140,7 @@ class LTVMPC:
         self.n_z_u = N_INPUTS * self.N if self.E is None else self.E.shape[2]
         self.n_slack = 2 if cfg.soft_constraints else 0
         self._compiled = None               # controller.ltv_native's C linearisation, made on first use
+        self._hover_dd = hover_sensitivities(model) if self.offset_free else None
         self._setup_qp()
         self.last = SolveInfo()
         self.reset()
@@ -207,7 +226,7 @@ class LTVMPC:
             raise ValueError("y_ref contains a non-finite value")
         x0[10] = r[0, 3] + wrap_angle(x0[10] - r[0, 3])     # psi the short way to its reference
         if feedforward is None:
-            ff = hover_window(self.model, np.vstack([r[:1], r]))
+            ff = hover_window(self.model, np.vstack([r[:1], r]), self._hover_dd)
         else:
             ff = feedforward
             if ff.x.shape != (self.N + 1, N_STATES) or ff.u.shape != (self.N, N_INPUTS):
@@ -220,8 +239,14 @@ class LTVMPC:
 
     def targets(self, ff: FeedforwardWindow, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Input target (N, 4) and terminal state target (12,): the feed-forward, corrected to first
-        order for the disturbance d, the input kept TARGET_MARGIN inside the rotor range."""
-        u_t = ff.u if ff.du_dd is None or not np.any(d) else ff.u + ff.du_dd @ d
+        order for the disturbance d (the rotor speeds through their squares: exact for a vertical
+        force at hover, where the first order in omega left 0.9 rad/s and 8 m of height at 24 % of
+        mass error), the input kept TARGET_MARGIN inside the rotor range."""
+        if ff.du_dd is None or not np.any(d):
+            u_t = ff.u
+        else:   # to first order in the squared speeds, which thrust and torques are linear in
+            w2 = ff.u * (ff.u + 2.0 * (ff.du_dd @ d))
+            u_t = np.sqrt(np.maximum(w2, 0.0))
         x_t = ff.x[-1] if ff.dx_dd is None or not np.any(d) else ff.x[-1] + ff.dx_dd[-1] @ d
         return np.clip(u_t, self.u_min + TARGET_MARGIN, self.u_max - TARGET_MARGIN), x_t
 

@@ -375,3 +375,30 @@ def test_the_controller_fmu_export_refuses_the_ltv_prediction(fmu_path, tmp_path
     sc = _scenario('[scenario]\nduration = 1.0\n[controller]\nprediction = "ltv"\n')
     with pytest.raises(ExportError, match='prediction = "ltv": the controller FMU exports the hover prediction only'):
         export_controller(sc, "parametrized", fmu_path, tmp_path / "c.fmu")
+
+
+def test_ltv_offset_free_holds_a_heavier_plant_without_preview(fmu_path):
+    """Kalman filter, no preview (the feed-forward is hover at the held reference): a plant 24 %
+    heavier than the model. The input target must include the estimated disturbance (exactly, in
+    the squared rotor speeds); without it the parametrized MPC's modes decayed to the model's hover
+    and it held 8 m off the target."""
+    from cosim.build import run_scenario
+
+    sc = _scenario("""
+[scenario]
+duration = 12.0
+[plant]
+m = 0.6024
+[reference.y]
+steps = [[1.0, -3.0]]
+[reference.z]
+initial = 10.0
+steps = [[1.0, 11.0]]
+[controller]
+prediction = "ltv"
+""")
+    res = run_scenario(fmu_path, sc, "parametrized")
+    assert res.completed
+    err = np.linalg.norm(res.x[-20:, [0, 2, 4]] - res.ref[-20:, :3], axis=1)
+    assert err.max() < 0.02, err.max()
+    assert res.estimate[-1, 14] == pytest.approx(-9.81 * (0.6024 / 0.486 - 1), abs=0.05)   # d_z_dd: T/m_p - T/m
