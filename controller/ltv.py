@@ -427,14 +427,31 @@ class LTVMPC:
         self._Hs[nz:, nz:] = SLACK_QUADRATIC * np.eye(ns)
         self._fs = np.r_[np.zeros(nz), np.full(ns, self.config.slack_weight)]
         self._Ein = None if self.E is None else np.concatenate([np.zeros((N, m, 1)), self.E], axis=2)
+        # the hard QP's rows (controller without slacks): the angles (filled per sample), then the rest
+        self._A_hard = np.ascontiguousarray(np.vstack([np.zeros((n_ang, nz)),
+                                                       self._A_all[(2 * n_ang if ns else n_ang):, :nz]]))
         self._sense: dict = {}
 
     def _solve(self, qp: LTVQP):
-        """DAQP on the soft QP, warm from the last active set (measured: solving the hard QP first,
-        as the hover MPC does, costs more here: its setup is redone every sample anyway)."""
+        """DAQP on the hard QP first (no slacks, each angle's two rows one two-sided row), warm from
+        the last active set; where it is infeasible, on the soft QP (the exact penalty makes the two
+        agree wherever the hard one is feasible). The slacks' price makes the soft QP hard work for
+        DAQP: on the eight's full-MPC QPs 4.25 ms against 0.83 ms for the hard one (CPU, median)."""
         t0 = time.perf_counter()
-        ns = qp.n_slack
+        ns, nz, N = qp.n_slack, self.n_z_u, self.N
         its = 0
+        if ns:
+            n_ang = 2 * N
+            A_h = self._A_hard
+            A_h[:n_ang] = qp.A[n_ang:2 * n_ang, :nz]         # the rest of its rows never change
+            bu = np.r_[qp.ub[:nz], qp.hi[:n_ang], qp.hi[2 * n_ang:]]
+            bl = np.r_[qp.lb[:nz], qp.lo[n_ang:2 * n_ang], qp.lo[2 * n_ang:]]
+            x, fval, flag, info = self._daqp(np.ascontiguousarray(qp.H[:nz, :nz]), qp.f[:nz].copy(), A_h, bu, bl,
+                                             "hard")
+            its += int(info["iterations"])
+            if flag > 0 and np.all(np.isfinite(x)):
+                return np.r_[x, np.zeros(ns)], SolveInfo("optimal", True, its, time.perf_counter() - t0, 0.0,
+                                                         float(fval), 0.0, False)
         bu = np.r_[qp.ub, qp.hi]
         bl = np.r_[qp.lb, qp.lo]
         x, fval, flag, info = self._daqp(qp.H, qp.f, qp.A, bu, bl, "soft")
@@ -452,6 +469,7 @@ class LTVMPC:
 
         seed = self._sense.get(which)
         sense = seed.copy() if seed is not None and seed.size == bu.size else np.zeros(bu.size, dtype=np.intc)
+        H, A = np.ascontiguousarray(H), np.ascontiguousarray(A)    # the wrapper reads raw row-major memory
         x, fval, flag, info = daqp.solve(H, f, A, bu, bl, sense, primal_tol=1e-9, cycle_tol=DAQP_CYCLE_TOL)
         if flag in (-2, -6) and seed is not None:            # a start DAQP cannot use: from the empty set
             x, fval, flag, info = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.intc), primal_tol=1e-9,
