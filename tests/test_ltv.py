@@ -373,8 +373,11 @@ def test_the_controller_fmu_export_refuses_the_ltv_prediction(fmu_path, tmp_path
     from cosim.export.controller_fmu import export_controller
 
     sc = _scenario('[scenario]\nduration = 1.0\n[controller]\nprediction = "ltv"\n')
-    with pytest.raises(ExportError, match='prediction = "ltv": the controller FMU exports the hover prediction only'):
+    with pytest.raises(ExportError, match="prediction = 'ltv': the controller FMU predicts with the hover model only"):
         export_controller(sc, "parametrized", fmu_path, tmp_path / "c.fmu")
+    one = _scenario('[scenario]\nduration = 1.0\n[controller.parametrized]\nprediction = "ltv"\n')
+    with pytest.raises(ExportError, match='prediction = "ltv": the controller FMU exports the hover prediction only'):
+        export_controller(one, "parametrized", fmu_path, tmp_path / "c.fmu")
 
 
 def test_ltv_offset_free_holds_a_heavier_plant_without_preview(fmu_path):
