@@ -116,8 +116,15 @@ def test_every_packaged_scenario_exports_and_preview_flies_from_the_table(fmu_pa
     from cosim.build import run_scenario
     from cosim.scenario.files import packaged_scenarios as packaged_names
 
+    from cosim.export import ExportError
+
     for name in packaged_names():
-        ssp = export_system(load_scenario(name), fmu_path, tmp_path / f"{name}.ssp")
+        sc = load_scenario(name)
+        if sc.prediction == "ltv":              # circle, eight, step30: no C side for it, said in one line
+            with pytest.raises(ExportError, match="prediction = 'ltv': the controller FMU predicts with the hover"):
+                export_system(sc, fmu_path, tmp_path / f"{name}.ssp")
+            continue
+        ssp = export_system(sc, fmu_path, tmp_path / f"{name}.ssp")
         assert zipfile.is_zipfile(ssp)
     # preview: the controller FMU previews its embedded references as the Python MPC does
     sc = dataclasses.replace(paper, duration=14.0, preview=True)
