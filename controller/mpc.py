@@ -173,7 +173,8 @@ def terminal_weight(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, Q_y: np.ndarr
     n, k = A.shape[0], n_plant
     Cp = C_r[:, :k]
     Q = Cp.T @ Q_y @ Cp
-    P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
+    with np.errstate(invalid="ignore", over="ignore"):   # a model without a finite solution raises, not warns
+        P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
     P_N = np.zeros((n, n))
     P_N[:k, :k] = 0.5 * ((P - Q) + (P - Q).T)
     return P_N
@@ -277,6 +278,8 @@ class MPC:
             raise ValueError(f"MPCConfig.torque_uncertainty = {cfg.torque_uncertainty!r} is invalid: its angle "
                              f"margin {np.degrees(self.angle_margin):.3g} deg leaves no room inside angle_limit_deg "
                              f"- angle_backoff_deg = {cfg.angle_limit_deg - cfg.angle_backoff_deg:g} deg")
+        if cfg.parametrization is not None:
+            cfg.parametrization.check(N, lin.tau_s, m)   # collinear or vanishing modes: BasisError names the field
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
         P_N = x_tgt = None
