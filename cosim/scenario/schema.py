@@ -233,6 +233,10 @@ CONTROLLER_KEYS = [  # the MPCConfig fields a scenario sets, for both controller
     Key("controller.torque_uncertainty", "number", COMPUTED, "fraction of torque per unit input the plant may lack "
         "or exceed: tightens the angle bound", "", 0.0, 1.0, high_open=True,
         default_doc="0.15 with the Kalman filter, else 0"),
+    Key("controller.prediction", "string", COMPUTED, "the MPC's prediction model: hover (the paper's, linearised "
+        "at hover) or ltv (relinearised along its plan every sample, with the reference's flatness feed-forward; "
+        "exact at any psi, so yaw_frame is not used; no virtual_input, no [model] source = \"fmu\")",
+        choices=("hover", "ltv"), default_doc="hover"),
 ]
 LOOP_KEYS = [  # the loop around the MPC, [controller] only (virtual_input also per controller)
     Key("controller.offset_free", "boolean", COMPUTED, "predict with the estimated disturbances and pay for the "
@@ -240,7 +244,8 @@ LOOP_KEYS = [  # the loop around the MPC, [controller] only (virtual_input also 
     Key("controller.yaw_frame", "boolean", COMPUTED, "solve in a frame turned by the measured yaw",
         default_doc=KALMAN_DEFAULT),
     Key("controller.virtual_input", "boolean", COMPUTED, "work on nu = (omega^2 + omega_h^2) / (2 omega_h), on "
-        "which thrust and torques are affine", default_doc=KALMAN_DEFAULT),
+        "which thrust and torques are affine (not with prediction = \"ltv\")",
+        default_doc=KALMAN_DEFAULT + ", false with prediction = \"ltv\""),
 ]
 BASIS_KEYS = [
     Key("controller.parametrization.n_e", "integer or array", 2, "exponentials per rotor (one, or one per rotor); "

@@ -73,6 +73,12 @@ class Scenario:
             raise ScenarioError(f"{self.source}: [estimator] {exc}") from None
 
     @property
+    def prediction(self) -> str:
+        """[controller] prediction shared by both controllers ("hover" or "ltv"; an override in
+        [controller.full] / [controller.parametrized] is in that controller's mpc_config)."""
+        return self.controller.get("prediction", "hover")
+
+    @property
     def n_steps(self) -> int:
         return int(round(self.duration / self.tau_s))
 
