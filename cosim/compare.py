@@ -147,7 +147,8 @@ def overlay_figure(a: Path, b: Path, path: Path) -> Path:
 
 
 def update_baseline(run_dir: Path, baseline_dir: Path) -> list[Path]:
-    """Store a run's physical signals (no timing) as the baseline, at 12 significant digits."""
+    """Store a run's physical signals (no timing) as the baseline, in full precision (repr, the
+    shortest exact round trip), so that a run of unchanged code compares equal at --atol 0."""
     baseline_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for src in sorted(Path(run_dir).glob("*.csv")):
@@ -158,7 +159,7 @@ def update_baseline(run_dir: Path, baseline_dir: Path) -> list[Path]:
             w.writerow(keep)
             cols = [t[c.partition(" [")[0]] for c in keep]
             for row in zip(*cols):
-                w.writerow([f"{v:.12g}" for v in row])
+                w.writerow([repr(float(v)) for v in row])
         written.append(baseline_dir / src.name)
     if (Path(run_dir) / "summary.json").is_file():
         shutil.copy(Path(run_dir) / "summary.json", baseline_dir / "summary.json")
