@@ -39,6 +39,9 @@ from controller.mpc import (CONSTRAINED, REGULATED, MPCConfig, SolveInfo, angle_
 from controller.offset_free import wrap_angle
 from controller.qp import selection
 
+# controller.ltv_step's flags and qp.h's statuses (here: the step reads them every sample)
+_FEEDFORWARD, _SENSITIVITIES, _UPREV = 1, 2, 8
+_QP_STATUS = {-1: "infeasible", -4: "iteration_limit", -7: "not_finite"}
 SLACK_QUADRATIC = 1e2      # as controller.qp.build_qp: the soft angle rows' slack price (+ slack_weight)
 TARGET_MARGIN = 5.0        # rad/s kept between the input target and the rotor limits (as LoopController)
 BIG = 1e20
@@ -139,9 +142,16 @@ class LTVMPC:
         self.E = None if cfg.parametrization is None else _basis_blocks(cfg.parametrization, self.N, lin.tau_s)
         self.n_z_u = N_INPUTS * self.N if self.E is None else self.E.shape[2]
         self.n_slack = 2 if cfg.soft_constraints else 0
-        self._compiled = None               # controller.ltv_native's C linearisation, made on first use
+        self._compiled = None               # controller.ltv_native's C linearisation (solver = "daqp")
         self._hover_dd = hover_sensitivities(model) if self.offset_free else None
         self._setup_qp()
+        self._native = None                 # solver = "native": the whole step in C (controller.ltv_step)
+        if cfg.solver == "native":
+            from controller.ltv_step import NativeLTVStep
+
+            self._native = NativeLTVStep(self, **_native_options(cfg.solver_options))
+        else:
+            self._compile()
         self.last = SolveInfo()
         self.reset()
 
@@ -157,6 +167,8 @@ class LTVMPC:
     @property
     def plan(self) -> np.ndarray | None:
         """The last optimal plan u(k..k+N-1) (N, 4) [rad/s], or None before the first solve."""
+        if self._native is not None:
+            return self._native.plan.copy() if self._native.has_plan else None
         return None if self._plan is None else self._plan.copy()
 
     def reset(self) -> None:
@@ -166,12 +178,20 @@ class LTVMPC:
         self._plan = self._plan_x = None
         self._shift = 0
         self._sense: dict = {}
+        if self._native is not None:
+            self._native.reset()
 
     def step(self, xi, y_ref, u_prev=None, feedforward: FeedforwardWindow | None = None) -> np.ndarray:
         """One real-time iteration: state xi (12, or 18 with d_hat), reference y_ref (4,) held or
         (N, 4) over k+1..k+N, previous command u_prev (4,) [rad/s] (default: the last returned),
         the horizon's feed-forward (default: hover at the reference). Returns u(k) [rad/s]."""
         t0 = time.perf_counter()
+        if self._native is not None:
+            u, info = self._native_step(xi, y_ref, u_prev, feedforward)
+            self._u_prev = u
+            info.step_time = time.perf_counter() - t0
+            self.last = info
+            return u
         x0, d, r, ff, up = self._inputs(xi, y_ref, u_prev, feedforward)
         X_bar, U_bar = self._linearisation_trajectory(ff, d)
         qp = self.build(x0, d, r, ff, up, X_bar, U_bar)
@@ -192,6 +212,17 @@ class LTVMPC:
         """The real-time iteration repeated at the same state until the plan stops changing (its
         largest move below tol rad/s): the nonlinear MPC's solution (sequential QP, Gauss-Newton).
         Returns the plan (N, 4) and the iterations; the controller's plan is left at it."""
+        if self._native is not None:
+            from controller.ltv_step import ITERATE, SOLVED
+
+            c = self._native
+            flags = self._native_inputs(xi, y_ref, u_prev, feedforward)
+            for it in range(1, max_iter + 1):
+                if c.run(flags | (ITERATE if it > 1 else 0)) != SOLVED:
+                    raise RuntimeError("solve_converged: a QP failed")
+                if c.info[5] < tol:                          # the largest move of the plan
+                    break
+            return c.plan.copy(), it
         x0, d, r, ff, up = self._inputs(xi, y_ref, u_prev, feedforward)
         X_bar, U_bar = self._linearisation_trajectory(ff, d)
         for it in range(1, max_iter + 1):
@@ -205,6 +236,73 @@ class LTVMPC:
             if change < tol:
                 break
         return U_bar.copy(), it
+
+    # ------------------------------------------------------------------ the C step (solver = "native")
+    def _native_inputs(self, xi, y_ref, u_prev, feedforward) -> int:
+        """The step's inputs copied into the C step's buffers (shapes checked here, finiteness there);
+        its flags."""
+        c, N = self._native, self.N
+        if getattr(xi, "shape", None) != (self.n,):
+            xi = np.asarray(xi, float)
+            if xi.shape != (self.n,):
+                raise ValueError(f"xi has shape {xi.shape}: expected ({self.n},)")
+        c.xi[:] = xi
+        shape = getattr(y_ref, "shape", None)
+        if shape != (N, 4) and shape != (4,):
+            y_ref = np.asarray(y_ref, float)
+            if y_ref.shape != (4,) and y_ref.shape != (N, 4):
+                raise ValueError(f"y_ref has shape {y_ref.shape}: expected (4,) or (horizon={N}, 4)")
+        c.r[:] = y_ref
+        flags = _UPREV
+        if feedforward is not None:
+            ff = feedforward
+            if ff.x.shape != (N + 1, N_STATES) or ff.u.shape != (N, N_INPUTS):
+                raise ValueError(f"feedforward: x {ff.x.shape}, u {ff.u.shape}; expected ({N + 1}, 12), ({N}, 4)")
+            c.ffx[:] = ff.x
+            c.ffu[:] = ff.u
+            flags |= _FEEDFORWARD
+            if self.offset_free and ff.du_dd is not None and ff.dx_dd is not None:
+                c.dxdd[:] = ff.dx_dd[-1]
+                c.dudd[:] = ff.du_dd
+                flags |= _SENSITIVITIES
+        if u_prev is None:
+            c.uprev[:] = self._u_prev
+        else:
+            if getattr(u_prev, "shape", None) != (N_INPUTS,):
+                u_prev = np.asarray(u_prev, float)
+                if u_prev.shape != (N_INPUTS,):
+                    raise ValueError(f"u_prev = {u_prev!r}: expected {N_INPUTS} finite rotor speeds [rad/s]")
+            c.uprev[:] = u_prev
+        return flags
+
+    def _native_step(self, xi, y_ref, u_prev, feedforward) -> tuple[np.ndarray, SolveInfo]:
+        """One real-time iteration in C: u(k) and what it did."""
+        c = self._native
+        flags = self._native_inputs(xi, y_ref, u_prev, feedforward)
+        t0 = time.perf_counter()
+        st = c.run(flags)
+        dt = time.perf_counter() - t0
+        u = c.u.copy()
+        if st == 0:                                          # ltv_step.SOLVED
+            _, its, obj, slack = c.info[:4].tolist()
+            return u, SolveInfo("optimal", True, int(its), dt, 0.0, obj, slack, False)
+        code = int(c.info[7])
+        return u, SolveInfo(_QP_STATUS.get(code, f"status {code}"), False, int(c.info[1]), dt, 0.0, math.nan, 0.0,
+                            True)
+
+    def _compile(self) -> None:
+        """controller.ltv_native's C linearisation for the Python step, or CasADi's virtual machine
+        where no compiler is (said once)."""
+        if self._compiled is not None:
+            return
+        try:
+            from controller.ltv_native import CompiledLinearisation
+
+            self._compiled = CompiledLinearisation(self.N, self.dm.p, self.tau_s, self.dm.substeps,
+                                                   None if self.E is None else 1 + self.E.shape[2])
+        except NativeUnavailable as exc:
+            fall_back('prediction = "ltv" linearises in CasADi\'s virtual machine (slower, same model)', exc)
+            self._compiled = False
 
     # ------------------------------------------------------------------ the pieces
     def _inputs(self, xi, y_ref, u_prev, feedforward):
@@ -279,15 +377,7 @@ class LTVMPC:
         G_i [1; z]: column 0 the response to x0 - X_bar_0, the defects F(X_bar_i, U_bar_i) -
         X_bar_i+1 and du (N, 4), the others to the decision variables; compiled where possible."""
         N = self.N
-        if self._compiled is None:
-            try:
-                from controller.ltv_native import CompiledLinearisation
-
-                self._compiled = CompiledLinearisation(N, self.dm.p, self.tau_s, self.dm.substeps,
-                                                       None if self.E is None else 1 + self.E.shape[2])
-            except NativeUnavailable as exc:
-                fall_back('prediction = "ltv" linearises in CasADi\'s virtual machine (slower, same model)', exc)
-                self._compiled = False
+        self._compile()
         g0 = x0 - X_bar[0]
         if self._compiled:
             c = self._compiled
@@ -482,6 +572,22 @@ class LTVMPC:
         else:
             self._sense.pop(which, None)
         return x, fval, flag, info
+
+
+def _native_options(options: dict) -> dict:
+    """solver_options of solver = "native" with prediction = "ltv": max_iter, tol_primal (as the
+    hover MPC's native back-end)."""
+    unknown = set(options) - {"max_iter", "tol_primal"}
+    if unknown:
+        raise ValueError(f"MPCConfig.solver_options: unknown native setting(s) {', '.join(map(repr, sorted(unknown)))} "
+                         "with prediction = 'ltv' (known: 'max_iter', 'tol_primal')")
+    out = dict(options)
+    it, tol = out.get("max_iter", 1000), out.get("tol_primal", 1e-11)
+    if isinstance(it, bool) or not isinstance(it, (int, np.integer)) or not 1 <= it <= 10**7:
+        raise ValueError(f"MPCConfig.solver_options['max_iter'] = {it!r}: an integer in [1, 10000000]")
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)) or not 0 < tol <= 1e-3:
+        raise ValueError(f"MPCConfig.solver_options['tol_primal'] = {tol!r}: in (0, 1e-3] (scaled rows)")
+    return out
 
 
 def _basis_blocks(basis: ExponentialBasis, N: int, tau_s: float) -> np.ndarray:

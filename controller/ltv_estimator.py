@@ -54,7 +54,7 @@ class NonlinearDisturbanceEstimator:
 
     def _predict(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
         if self._c is not None:
-            self._c.linearise(x[None, :], u[None, :], d)
+            self._c.linearise(x[None, :], u[None, :], d, jacobians=False)
             return self._c.Fx[0].copy()
         return self.dm.step(x, u, d)
 

@@ -1,103 +1,56 @@
-"""The compiled linearisation of prediction = "ltv": CasADi generates C for the discrete model and
-its Jacobians (controller.ltv_model.rk4_functions) into the cache, where it is compiled with
-ctrl_src/ltv.c into one library (QUADMPC_CACHE, keyed by the generator's and ltv.c's sources, the
-CasADi version and the sub-steps: the generated code is never committed, and its parameters are
-inputs, so one library serves every vehicle). Built on first use under a lock, then renamed into
-place atomically, like controller.native's libraries."""
+"""The compiled side of prediction = "ltv": one C library from ctrl_src/ (ltv_model.c: RK4 of eq. 1
+and its directional derivatives carried through the stages, hand-written; ltv.c: the Jacobians
+along a trajectory, the full MPC's sensitivities and condensed cost; ltv_step.c: the parametrized
+MPC's whole real-time iteration, solved by qp.c's dual active-set QP). Built on first use into the
+cache like the other controller libraries (controller.native: keyed by the sources' hash, carrying
+its key, checked as a whole ELF file before it is loaded and rebuilt when it is not)."""
 from __future__ import annotations
 
 import ctypes
-import fcntl
-import hashlib
-import os
-import subprocess
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
-from controller.native import CFLAGS, NativeUnavailable, cache_dir, compiler, source_dir
+from controller.ltv_model import PARAMETERS
 
-GENERATED_CFLAGS = ("-std=c99", "-O2", "-fPIC", "-w")   # the generator's code: its unused temporaries are not ours
-USER = 'prediction = "ltv" (compiled linearisation)'
-_libs: dict[Path, ctypes.CDLL] = {}
-
-
-def library_path(substeps: int) -> Path:
-    import casadi
-
-    h = hashlib.sha256(" ".join((*CFLAGS, *GENERATED_CFLAGS, casadi.__version__, str(substeps))).encode())
-    for f in (source_dir() / "ltv.c", Path(__file__).with_name("ltv_model.py")):
-        h.update(f.read_bytes())
-    return cache_dir() / f"libquadmpc_ltv-{h.hexdigest()[:16]}.so"
+SOURCES = ("ltv_model.c", "ltv.c", "ltv_step.c", "qp.c")
+HEADERS = ("ltv_model.h", "ltv_step.h", "qp.h")
+USER = 'prediction = "ltv" (its compiled model and step)'
+# ltv_model.h's parameter order (enum LTV_M ...): the C side reads the vector by these positions
+C_PARAMETERS = ("m", "l", "b", "d", "Ixx", "Iyy", "Izz", "Jr", "g", "A_x", "A_y", "A_z")
+if PARAMETERS != C_PARAMETERS:   # pragma: no cover - a field added to QuadrotorParameters
+    raise ImportError(f"controller.ltv_model.PARAMETERS {PARAMETERS} differ from ctrl_src/ltv_model.h's {C_PARAMETERS}")
+_lib: ctypes.CDLL | None = None
 
 
-def _run(cmd: list[str]) -> None:
-    try:
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-    except OSError as exc:
-        raise NativeUnavailable(f"{USER}: the C compiler cannot run ({exc}): install gcc or set CC") from None
-    if proc.returncode != 0:
-        raise NativeUnavailable(f"{USER}: compiling its library failed:\n{' '.join(cmd)}\n{proc.stderr}")
+def library_path():
+    """The library in the cache, built on first use (NativeUnavailable says why not)."""
+    from controller.native import ensure_library
+
+    return ensure_library("ltv", SOURCES, HEADERS, user=USER, other="")
 
 
-def _build(out: Path, substeps: int) -> None:
-    from controller.ltv_model import rk4_functions
+def library() -> ctypes.CDLL:
+    """The loaded library with its functions' types (once per process)."""
+    global _lib
+    if _lib is None:
+        from controller.native import open_library
 
-    cc = compiler()
-    if not cc:
-        raise NativeUnavailable(f"{USER} needs a C compiler to build its library on first use: install gcc "
-                                "(Debian/Ubuntu: apt-get install gcc) or set CC")
-    with tempfile.TemporaryDirectory(dir=out.parent, prefix=out.name + ".") as tmp:
-        _, FJ = rk4_functions(substeps)
-        gen = "ltv_gen.c"
-        cwd = os.getcwd()
-        try:                                   # CasADi writes into the working directory
-            os.chdir(tmp)
-            FJ.generate(gen, {"with_header": False, "casadi_int": "long long"})
-        finally:
-            os.chdir(cwd)
-        obj = str(Path(tmp) / "ltv_gen.o")
-        _run([cc, *GENERATED_CFLAGS, "-c", str(Path(tmp) / gen), "-o", obj])
-        part = str(Path(tmp) / "lib.so")
-        _run([cc, *CFLAGS, str(source_dir() / "ltv.c"), obj, "-o", part, "-lm"])
-        os.replace(part, out)
-
-
-def load(substeps: int) -> ctypes.CDLL:
-    """The library for `substeps` RK4 sub-steps, built on first use (NativeUnavailable says why not)."""
-    path = library_path(substeps).absolute()
-    lib = _libs.get(path)
-    if lib is not None:
-        return lib
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if not path.is_file():
-            with open(path.with_name(path.name + ".lock"), "a") as lock:
-                fcntl.flock(lock, fcntl.LOCK_EX)
-                try:
-                    if not path.is_file():
-                        _build(path, substeps)
-                finally:
-                    fcntl.flock(lock, fcntl.LOCK_UN)
-        lib = ctypes.CDLL(str(path))
-    except OSError as exc:
-        raise NativeUnavailable(f"{USER}: cannot build or load its library in the cache {path.parent} "
-                                f"({exc.strerror or exc}): set QUADMPC_CACHE to a writable directory") from None
-    p, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-    lib.ltv_work_ok.restype = i
-    lib.ltv_linearise.restype = i
-    lib.ltv_linearise.argtypes = [i, p, p, p, p, dbl, p, p, p]
-    lib.ltv_propagate.restype = None
-    lib.ltv_propagate.argtypes = [i, i, p, p, p, p, p, p]
-    lib.ltv_propagate_full.restype = None
-    lib.ltv_propagate_full.argtypes = [i, p, p, p, p, p, p]
-    lib.ltv_condense_full.restype = None
-    lib.ltv_condense_full.argtypes = [i, p, p, p, p, p, p, p, p, p]
-    if not lib.ltv_work_ok():
-        raise NativeUnavailable(f"{USER}: the generated function needs larger work vectors than ctrl_src/ltv.c has")
-    _libs[path] = lib
-    return lib
+        lib = open_library("ltv", SOURCES, HEADERS, user=USER, other="")
+        p, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+        for name, res, args in (
+                ("ltv_linearise", i, [i, p, p, p, p, dbl, i, p, p, p]),
+                ("ltv_propagate", None, [i, i, p, p, p, p, p, p]),
+                ("ltv_propagate_full", None, [i, p, p, p, p, p, p]),
+                ("ltv_condense_full", None, [i, p, p, p, p, p, p, p, p, p]),
+                ("ltv_step_new", p, [p, p, dbl, i, p, p, p, p, p]),
+                ("ltv_step_free", None, [p]),
+                ("ltv_step_reset", None, [p]),
+                ("ltv_step_bind", None, [p] * 12),
+                ("ltv_step_run", i, [p, i])):
+            fn = getattr(lib, name)
+            fn.restype, fn.argtypes = res, args
+        _lib = lib
+    return _lib
 
 
 def _a(x: np.ndarray) -> int:
@@ -109,8 +62,8 @@ class CompiledLinearisation:
 
     def __init__(self, N: int, p: np.ndarray, tau_s: float, substeps: int, n_columns: int | None):
         """n_columns: the parametrized MPC's sensitivity columns (1 + n_p); None: the full MPC's."""
-        self.lib = load(substeps)
-        self.N, self.p, self.tau = N, np.ascontiguousarray(p, dtype=float), float(tau_s)
+        self.lib = library()
+        self.N, self.p, self.tau, self.substeps = N, np.ascontiguousarray(p, dtype=float), float(tau_s), int(substeps)
         self.Fx = np.zeros((N, 12))
         self.A = np.zeros((N, 12, 12))
         self.B = np.zeros((N, 12, 4))
@@ -119,12 +72,15 @@ class CompiledLinearisation:
         self._X, self._U, self._d = np.zeros((N, 12)), np.zeros((N, 4)), np.zeros(6)
         self._E = np.zeros((N, 4, self.nc))
         self._du, self._g0, self._c = np.zeros((N, 4)), np.zeros(12), np.zeros((N, 12))
+        self._addr = tuple(map(_a, (self._X, self._U, self._d, self.p, self.Fx, self.A, self.B)))
 
-    def linearise(self, X: np.ndarray, U: np.ndarray, d: np.ndarray) -> int:
-        """Fx_i = F(X_i, U_i, d), A_i, B_i at the N points; 0, or 1 + the first non-finite point."""
+    def linearise(self, X: np.ndarray, U: np.ndarray, d: np.ndarray, jacobians: bool = True) -> int:
+        """Fx_i = F(X_i, U_i, d) and (jacobians) A_i, B_i at the N points; 0, or 1 + the first
+        non-finite point."""
         self._X[:], self._U[:], self._d[:] = X, U, d
-        return self.lib.ltv_linearise(self.N, _a(self._X), _a(self._U), _a(self._d), _a(self.p), self.tau,
-                                      _a(self.Fx), _a(self.A), _a(self.B))
+        X_, U_, d_, p_, F_, A_, B_ = self._addr
+        return self.lib.ltv_linearise(self.N, X_, U_, d_, p_, self.tau, self.substeps, F_,
+                                      A_ if jacobians else None, B_ if jacobians else None)
 
     def propagate(self, E: np.ndarray, g0: np.ndarray, c: np.ndarray) -> np.ndarray:
         """G (N, 12, nc) for the input columns E (N, 4, nc); column 0 from g0 with the defects c."""

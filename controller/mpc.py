@@ -143,13 +143,29 @@ class MPCConfig:
         if self.prediction not in PREDICTIONS:
             bad("prediction", self.prediction, f"one of {', '.join(PREDICTIONS)} (hover: the paper's model linearised "
                 "at hover; ltv: relinearised along the plan each sample, controller.ltv.LTVMPC)")
-        if self.prediction == "ltv" and self.solver not in ("auto", "daqp"):
-            bad("solver", self.solver, 'auto or daqp with prediction = "ltv" (its QP changes every sample; '
-                "controller.ltv.LTVMPC solves it with DAQP)")
+        if self.prediction == "ltv" and self.solver not in ("auto", "daqp", "native"):
+            bad("solver", self.solver, 'auto or daqp with prediction = "ltv", or native for its parametrized MPC '
+                "(its QP changes every sample: controller.ltv.LTVMPC forms it and solves it with DAQP, or all of "
+                "its step in C)")
+        if self.prediction == "ltv" and self.solver == "native" and self.parametrization is None:
+            bad("solver", self.solver, 'auto or daqp for the full MPC with prediction = "ltv" (native runs the '
+                "parametrized one's whole step in C; the full one's 4 N moves are solved by DAQP)")
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
         if self.prediction == "ltv":
-            return replace(self, solver="daqp")
+            solver = self.solver
+            if solver == "auto":
+                solver = "daqp" if self.parametrization is None else "native"
+                if solver == "native":
+                    from controller.native import NativeUnavailable, fall_back
+                    from controller.ltv_native import library
+
+                    try:
+                        library()
+                    except NativeUnavailable as why:   # no compiler here: the Python step on DAQP, said once
+                        fall_back('solver = "auto": the parametrized LTV MPC runs on daqp', why)
+                        solver = "daqp"
+            return replace(self, solver=solver)
         if self.solver == "auto":
             solver = AUTO_SOLVER["full" if self.parametrization is None else "parametrized"]
             if solver == "native":

@@ -15,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from controller import MPC
+from controller.ltv import LTVMPC
 from cosim.fmu import Plant, PlantError
 from cosim.scenario import Scenario
 
@@ -97,7 +98,7 @@ class MasterAlgorithm:
         E = np.full((n, len(est.names)), np.nan) if est is not None else None
         n_ctl = int(mpc.n)
         noise = sc.measurement_noise(n)              # (n, 12) or None, seeded
-        timed_outside = est is not None or not isinstance(mpc, MPC)
+        timed_outside = est is not None or not isinstance(mpc, (MPC, LTVMPC))
         lc = sc.loss_of_control
         env = np.radians(lc.attitude_deg)
         reason, completed, tb = "completed", True, ""

@@ -1,54 +1,48 @@
 /* The linearisation of prediction = "ltv" (controller/ltv.py) in C: the nonlinear model's sample map
- * and its discrete Jacobians at every point of the linearisation trajectory (the function
- * ltv_FJ that CasADi generates from controller/ltv_model.py into the cache, compiled with this
- * file by controller/ltv_native.py), and the time-varying prediction's sensitivities
- * G_{i+1} = A_i G_i + B_i E_i (O(N) for the parametrized MPC's few columns), with the free
- * response from the measured state and the multiple-shooting defects in column 0. Row-major arrays
- * owned by the caller; no allocation beyond the generated function's small work vectors. */
+ * and its discrete Jacobians at every point of the linearisation trajectory (ltv_model.c: RK4 of
+ * eq. 1 with its tangents carried through the stages), and the time-varying prediction's
+ * sensitivities G_{i+1} = A_i G_i + B_i E_i (O(N) for the parametrized MPC's few columns), with the
+ * free response from the measured state and the multiple-shooting defects in column 0; the full
+ * MPC's condensed cost. Row-major arrays owned by the caller, no allocation. The parametrized MPC's
+ * whole step is ltv_step.c. */
 #include <string.h>
+#include "ltv_model.h"
 
-typedef long long ltv_int;   /* the generator's casadi_int (controller/ltv_native.py sets it) */
-int ltv_FJ(const double **arg, double **res, ltv_int *iw, double *w, int mem);
-int ltv_FJ_work(ltv_int *sz_arg, ltv_int *sz_res, ltv_int *sz_iw, ltv_int *sz_w);
+#define NX LTV_NX
+#define NU LTV_NU
+#define LD 14             /* the directions of A and B: the 9 states positions do not drive, 4 inputs */
 
-#define NX 12
-#define NU 4
-#define NW_MAX 1024       /* the generated function's work vector (checked by ltv_work_ok) */
-
-/* 1 when the generated function's work vectors fit the fixed ones here. */
-int ltv_work_ok(void) {
-    ltv_int a, r, i, w;
-    ltv_FJ_work(&a, &r, &i, &w);
-    return a <= 5 && r <= 3 && i <= 64 && w <= NW_MAX;
-}
+static const int SEED_STATES[9] = {1, 3, 5, 6, 7, 8, 9, 10, 11};
 
 /* At each point (X_i, U_i) of the linearisation trajectory (N x 12, N x 4): Fx_i = F(X_i, U_i, d)
- * (N x 12), A_i, B_i its Jacobians (N x 12 x 12, N x 12 x 4). p: the model's parameters, tau:
- * the sample. Returns 0, or i + 1 for the first point where F is not finite. */
+ * (N x 12) and, when A is not NULL, its Jacobians A_i, B_i (N x 12 x 12, N x 12 x 4). p: the
+ * model's parameters (LTV_NP, ltv_model.h's order), tau: the sample, substeps: RK4 steps in it.
+ * Returns 0, or i + 1 for the first point where F is not finite. */
 int ltv_linearise(int N, const double *X, const double *U, const double *d, const double *p, double tau,
-                  double *Fx, double *A, double *B) {
-    double w[NW_MAX];
-    ltv_int iw[64];
-    double Acm[NX * NX], Bcm[NX * NU];
-    const double *arg[5];
-    double *res[3];
+                  int substeps, double *Fx, double *A, double *B) {
+    LTVModel mdl;
+    double dx[NX * LD], du[NU * LD], dxn[NX * LD];
     int i, r, c;
-    arg[2] = d;
-    arg[3] = p;
-    arg[4] = &tau;
-    res[1] = Acm;
-    res[2] = Bcm;
+    ltv_model_init(&mdl, p, tau, substeps);
+    memset(dx, 0, sizeof dx);
+    memset(du, 0, sizeof du);
+    for (c = 0; c < 9; c++) dx[SEED_STATES[c] * LD + c] = 1.0;
+    for (c = 0; c < NU; c++) du[c * LD + 9 + c] = 1.0;
     for (i = 0; i < N; i++) {
-        arg[0] = X + (size_t)i * NX;
-        arg[1] = U + (size_t)i * NU;
-        res[0] = Fx + (size_t)i * NX;
-        ltv_FJ(arg, res, iw, w, 0);
-        for (r = 0; r < NX; r++) {            /* the generator writes column-major */
-            for (c = 0; c < NX; c++) A[(size_t)i * NX * NX + r * NX + c] = Acm[c * NX + r];
-            for (c = 0; c < NU; c++) B[(size_t)i * NX * NU + r * NU + c] = Bcm[c * NX + r];
-        }
+        double *Fi = Fx + (size_t)i * NX;
+        ltv_rk4(&mdl, X + (size_t)i * NX, U + (size_t)i * NU, d, A ? 13 : 0, LD, dx, du, NULL, Fi, dxn);
         for (r = 0; r < NX; r++)
-            if (!(Fx[(size_t)i * NX + r] - Fx[(size_t)i * NX + r] == 0.0)) return i + 1;
+            if (!(Fi[r] - Fi[r] == 0.0)) return i + 1;
+        if (!A) continue;
+        for (r = 0; r < NX; r++) {
+            double *Ar = A + (size_t)i * NX * NX + r * NX;
+            for (c = 0; c < NX; c++) Ar[c] = 0.0;
+            for (c = 0; c < 9; c++) Ar[SEED_STATES[c]] = dxn[r * LD + c];
+            for (c = 0; c < NU; c++) B[(size_t)i * NX * NU + r * NU + c] = dxn[r * LD + 9 + c];
+        }
+        A[(size_t)i * NX * NX + 0 * NX + 0] = 1.0;            /* positions: x_next moves with them, exactly */
+        A[(size_t)i * NX * NX + 2 * NX + 2] = 1.0;
+        A[(size_t)i * NX * NX + 4 * NX + 4] = 1.0;
     }
     return 0;
 }

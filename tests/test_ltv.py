@@ -270,7 +270,11 @@ def test_prediction_is_validated_and_the_hover_mpc_refuses_ltv(model):
         MPCConfig(prediction="lpv").validated()
     with pytest.raises(ValueError, match=r"MPCConfig.solver = 'osqp' is invalid: auto or daqp with prediction"):
         MPCConfig(prediction="ltv", solver="osqp").validated()
-    assert MPCConfig(prediction="ltv").validated().solver == "daqp"
+    # auto: the parametrized MPC's whole step in C (controller.ltv_step), the full one's QP on DAQP
+    assert MPCConfig(prediction="ltv").validated().solver == "native"
+    assert MPCConfig(prediction="ltv", parametrization=None).validated().solver == "daqp"
+    with pytest.raises(ValueError, match=r"MPCConfig.solver = 'native' is invalid: auto or daqp for the full MPC"):
+        MPCConfig(prediction="ltv", solver="native", parametrization=None).validated()
     with pytest.raises(ValueError, match="use controller.ltv.LTVMPC"):
         MPC(model.discretize(TAU), MPCConfig(prediction="ltv"))
 

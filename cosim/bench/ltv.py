@@ -68,8 +68,9 @@ def replay_cpu(fmu_path: Path, sc: Scenario, kind: str, run: RunResult) -> tuple
     du = 0.0
     for k in range(n):
         up = run.u[k - 1] if k else None
+        r, w = ref(k), ff(k)                     # the master's reference and feed-forward: not the step's work
         c0 = time.thread_time()
-        u = mpc.step(ys[k], ref(k), u_prev=up, feedforward=ff(k))
+        u = mpc.step(ys[k], r, u_prev=up, feedforward=w)
         t[k] = time.thread_time() - c0
         du = max(du, float(np.max(np.abs(u - run.u[k]))))
     return t, du, (setup, ref, ff, ys)
