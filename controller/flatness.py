@@ -143,12 +143,13 @@ class Flatness:
         dd = np.zeros(N_DIST) if d is None else np.asarray(d, float).reshape(N_DIST)
         J = jets.transpose(1, 0, 2).reshape(N_CHANNELS, n * N_JET)             # points side by side
         D = np.tile(dd[:, None], (1, n))
-        x, u, w2, xdot = (np.asarray(v).T for v in self._mapped(self.f, n)(J, D))
+        # row-major copies (CasADi's results are column-major): a horizon's window is then one block
+        x, u, w2, xdot = (np.ascontiguousarray(np.asarray(v).T) for v in self._mapped(self.f, n)(J, D))
         dx = du = None
         if sensitivities:
             jx, ju = self._mapped(self._jac, n)(J, D)
-            dx = np.asarray(jx).reshape(N_STATES, n, N_DIST).transpose(1, 0, 2)
-            du = np.asarray(ju).reshape(N_INPUTS, n, N_DIST).transpose(1, 0, 2)
+            dx = np.ascontiguousarray(np.asarray(jx).reshape(N_STATES, n, N_DIST).transpose(1, 0, 2))
+            du = np.ascontiguousarray(np.asarray(ju).reshape(N_INPUTS, n, N_DIST).transpose(1, 0, 2))
         return Feedforward(x=x, u=u, w2=w2, xdot=xdot, dx_dd=dx, du_dd=du)
 
 

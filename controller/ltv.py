@@ -40,7 +40,7 @@ from controller.offset_free import wrap_angle
 from controller.qp import selection
 
 # controller.ltv_step's flags and qp.h's statuses (here: the step reads them every sample)
-_FEEDFORWARD, _SENSITIVITIES, _UPREV = 1, 2, 8
+_FEEDFORWARD, _SENSITIVITIES, _UPREV, _MIDPOINT = 1, 2, 8, 16
 _QP_STATUS = {-1: "infeasible", -4: "iteration_limit", -7: "not_finite"}
 SLACK_QUADRATIC = 1e2      # as controller.qp.build_qp: the soft angle rows' slack price (+ slack_weight)
 TARGET_MARGIN = 5.0        # rad/s kept between the input target and the rotor limits (as LoopController)
@@ -149,7 +149,12 @@ class LTVMPC:
         if cfg.solver == "native":
             from controller.ltv_step import NativeLTVStep
 
-            self._native = NativeLTVStep(self, **_native_options(cfg.solver_options))
+            options = _native_options(cfg.solver_options)
+            # the real-time step's sensitivities: the sample's midpoint partials at all four RK4 stages
+            # (1e-4 of A, B off on the eight, a quarter of the partials' cost) unless asked exact;
+            # solve_converged is always exact
+            self._native_flags = _UPREV | (_MIDPOINT if options.pop("jacobians", "midpoint") == "midpoint" else 0)
+            self._native = NativeLTVStep(self, **options)
         else:
             self._compile()
         self.last = SolveInfo()
@@ -187,11 +192,7 @@ class LTVMPC:
         the horizon's feed-forward (default: hover at the reference). Returns u(k) [rad/s]."""
         t0 = time.perf_counter()
         if self._native is not None:
-            u, info = self._native_step(xi, y_ref, u_prev, feedforward)
-            self._u_prev = u
-            info.step_time = time.perf_counter() - t0
-            self.last = info
-            return u
+            return self._native_step(t0, xi, y_ref, u_prev, feedforward)
         x0, d, r, ff, up = self._inputs(xi, y_ref, u_prev, feedforward)
         X_bar, U_bar = self._linearisation_trajectory(ff, d)
         qp = self.build(x0, d, r, ff, up, X_bar, U_bar)
@@ -216,7 +217,7 @@ class LTVMPC:
             from controller.ltv_step import ITERATE, SOLVED
 
             c = self._native
-            flags = self._native_inputs(xi, y_ref, u_prev, feedforward)
+            flags = self._native_inputs(xi, y_ref, u_prev, feedforward) & ~_MIDPOINT   # exact sensitivities
             for it in range(1, max_iter + 1):
                 if c.run(flags | (ITERATE if it > 1 else 0)) != SOLVED:
                     raise RuntimeError("solve_converged: a QP failed")
@@ -253,7 +254,7 @@ class LTVMPC:
             if y_ref.shape != (4,) and y_ref.shape != (N, 4):
                 raise ValueError(f"y_ref has shape {y_ref.shape}: expected (4,) or (horizon={N}, 4)")
         c.r[:] = y_ref
-        flags = _UPREV
+        flags = self._native_flags
         if feedforward is not None:
             ff = feedforward
             if ff.x.shape != (N + 1, N_STATES) or ff.u.shape != (N, N_INPUTS):
@@ -275,20 +276,26 @@ class LTVMPC:
             c.uprev[:] = u_prev
         return flags
 
-    def _native_step(self, xi, y_ref, u_prev, feedforward) -> tuple[np.ndarray, SolveInfo]:
-        """One real-time iteration in C: u(k) and what it did."""
+    def _native_step(self, t0: float, xi, y_ref, u_prev, feedforward) -> np.ndarray:
+        """`step` in C (one foreign call on the buffers): u(k), what it did in `last`."""
         c = self._native
         flags = self._native_inputs(xi, y_ref, u_prev, feedforward)
-        t0 = time.perf_counter()
-        st = c.run(flags)
-        dt = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        st = c.call(c.handle, flags)
+        t2 = time.perf_counter()
+        if st < 0:
+            c.raise_for(st)
         u = c.u.copy()
+        self._u_prev = u
         if st == 0:                                          # ltv_step.SOLVED
             _, its, obj, slack = c.info[:4].tolist()
-            return u, SolveInfo("optimal", True, int(its), dt, 0.0, obj, slack, False)
-        code = int(c.info[7])
-        return u, SolveInfo(_QP_STATUS.get(code, f"status {code}"), False, int(c.info[1]), dt, 0.0, math.nan, 0.0,
-                            True)
+            self.last = SolveInfo("optimal", True, int(its), t2 - t1, t2 - t0, obj, slack, False)
+        else:
+            code = int(c.info[7])
+            self.last = SolveInfo(_QP_STATUS.get(code, f"status {code}"), False, int(c.info[1]), t2 - t1, t2 - t0,
+                                  math.nan, 0.0, True)
+        c.has_plan |= st == 0
+        return u
 
     def _compile(self) -> None:
         """controller.ltv_native's C linearisation for the Python step, or CasADi's virtual machine
@@ -576,12 +583,16 @@ class LTVMPC:
 
 def _native_options(options: dict) -> dict:
     """solver_options of solver = "native" with prediction = "ltv": max_iter, tol_primal (as the
-    hover MPC's native back-end)."""
-    unknown = set(options) - {"max_iter", "tol_primal"}
+    hover MPC's native back-end) and jacobians ("midpoint", the default, or "exact": the real-time
+    step's sensitivities)."""
+    unknown = set(options) - {"max_iter", "tol_primal", "jacobians"}
     if unknown:
         raise ValueError(f"MPCConfig.solver_options: unknown native setting(s) {', '.join(map(repr, sorted(unknown)))} "
-                         "with prediction = 'ltv' (known: 'max_iter', 'tol_primal')")
+                         "with prediction = 'ltv' (known: 'max_iter', 'tol_primal', 'jacobians')")
     out = dict(options)
+    if out.get("jacobians", "midpoint") not in ("midpoint", "exact"):
+        raise ValueError(f"MPCConfig.solver_options['jacobians'] = {out['jacobians']!r}: 'midpoint' (the sample's "
+                         "midpoint partials at every RK4 stage, the default) or 'exact'")
     it, tol = out.get("max_iter", 1000), out.get("tol_primal", 1e-11)
     if isinstance(it, bool) or not isinstance(it, (int, np.integer)) or not 1 <= it <= 10**7:
         raise ValueError(f"MPCConfig.solver_options['max_iter'] = {it!r}: an integer in [1, 10000000]")

@@ -64,7 +64,7 @@ class NativeLTVStep:
         self.plan, self.planx = np.zeros((N, 4)), np.zeros((N + 1, 12))
         lib.ltv_step_bind(q, *(a.ctypes.data for a in (self.xi, self.r, self.ffx, self.ffu, self.dxdd, self.dudd,
                                                        self.uprev, self.u, self.info, self.plan, self.planx)))
-        self._run = lib.ltv_step_run
+        self.call, self.handle = lib.ltv_step_run, q      # the step's foreign call: call(handle, flags)
         self.has_plan = False
 
     def reset(self) -> None:
@@ -72,17 +72,21 @@ class NativeLTVStep:
         self.has_plan = False
 
     def run(self, flags: int) -> int:
-        """One iteration on the buffers' inputs (flags as ltv_step.h); SOLVED or FALLBACK, ValueError
-        naming a non-finite input, FloatingPointError for a trajectory the model cannot follow."""
-        st = self._run(self._q, flags)
+        """One iteration on the buffers' inputs (flags as ltv_step.h); SOLVED or FALLBACK."""
+        st = self.call(self.handle, flags)
         if st < 0:
-            what = BAD[st]
-            if what == "xi":
-                raise ValueError(f"xi[{int(self.info[1])}] is not finite")
-            if what == "trajectory":
-                raise FloatingPointError("the linearisation trajectory is not finite")
-            raise ValueError(f"{'y_ref or the feed-forward' if what == 'reference' else 'u_prev'} contains a "
-                             "non-finite value")
+            self.raise_for(st)
         if st == SOLVED:
             self.has_plan = True
         return st
+
+    def raise_for(self, st: int) -> None:
+        """ValueError naming the non-finite input of status st, FloatingPointError for a trajectory the
+        model cannot follow."""
+        what = BAD[st]
+        if what == "xi":
+            raise ValueError(f"xi[{int(self.info[1])}] is not finite")
+        if what == "trajectory":
+            raise FloatingPointError("the linearisation trajectory is not finite")
+        raise ValueError(f"{'y_ref or the feed-forward' if what == 'reference' else 'u_prev'} contains a "
+                         "non-finite value")

@@ -5,8 +5,12 @@
  * direction: the tangents cost about 45 multiply-adds per direction and stage. */
 #include <math.h>
 #include <string.h>
-#include <stdlib.h>
 #include "ltv_model.h"
+
+/* The stage whose partials serve all four with LTVModel.frozen: the third, at x + h/2 k_2 (measured
+ * on the eight and step30's closed loops against the exact A, B: 1.2e-4 and 2.4e-6 of them off in
+ * the median, 4e-3 at worst; the first stage's, 5e-3 and 1.6e-4, 0.18 at worst) */
+#define FROZEN_STAGE 2
 
 /* The nonzero partial derivatives of f at one point (besides the identity rows x_dot = v). */
 typedef struct {
@@ -189,53 +193,11 @@ static void broadcast(const Partials *J, Pairs *V) {
     }
 }
 #define PAIR_PARTIALS Pairs
-/* The stage's tangent derivatives k (velocities' and rates' rows; the positions' and angles' are
- * the stage's velocity and rate tangents) from the stage tangents s and the input's. */
-#define JVP(P)                                                                                           \
-    do {                                                                                                 \
-        if (one >= 0) {                          /* one input: its column of J_u */                     \
-            dT = (P)->Tu[one] * vo;                                                                      \
-            e0 = (P)->ju[0][one] * vo;                                                                   \
-            e1 = (P)->ju[1][one] * vo;                                                                   \
-            e2 = (P)->ju[2][one] * vo;                                                                   \
-        } else {                                                                                         \
-            dT = (P)->Tu[0] * v0 + (P)->Tu[1] * v1 + (P)->Tu[2] * v2_ + (P)->Tu[3] * v3;                 \
-            e0 = (P)->ju[0][0] * v0 + (P)->ju[0][1] * v1 + (P)->ju[0][2] * v2_ + (P)->ju[0][3] * v3;     \
-            e1 = (P)->ju[1][0] * v0 + (P)->ju[1][1] * v1 + (P)->ju[1][2] * v2_ + (P)->ju[1][3] * v3;     \
-            e2 = (P)->ju[2][0] * v0 + (P)->ju[2][1] * v1 + (P)->ju[2][2] * v2_ + (P)->ju[2][3] * v3;     \
-        }                                                                                                \
-        k1 = (P)->kT[0] * dT + (P)->ka[0][0] * s6 + (P)->ka[0][1] * s8 + (P)->ka[0][2] * s10 + (P)->kv[0] * s1; \
-        k3 = (P)->kT[1] * dT + (P)->ka[1][0] * s6 + (P)->ka[1][1] * s8 + (P)->ka[1][2] * s10 + (P)->kv[1] * s3; \
-        k5 = (P)->kT[2] * dT + (P)->ka[2][0] * s6 + (P)->ka[2][1] * s8 + (P)->kv[2] * s5;               \
-        k7 = e0 + (P)->ja[0][0] * s6 + (P)->ja[0][1] * s8 + (P)->ja[0][2] * s7 + (P)->ja[0][3] * s9      \
-             + (P)->ja[0][4] * s11;                                                                      \
-        k9 = e1 + (P)->ja[1][0] * s6 + (P)->ja[1][1] * s8 + (P)->ja[1][2] * s7 + (P)->ja[1][3] * s9      \
-             + (P)->ja[1][4] * s11;                                                                      \
-        k11 = e2 + (P)->ja[2][0] * s6 + (P)->ja[2][1] * s8 + (P)->ja[2][2] * s7 + (P)->ja[2][3] * s9     \
-              + (P)->ja[2][4] * s11;                                                                     \
-    } while (0)
-
-/* The next stage's tangents at x + c k: the angles move with this stage's rates (before those are
- * replaced), the velocities and rates with k. */
-#define NEXT(c)                                                                                          \
-    do {                                                                                                 \
-        s6 = x6 + (c) * s7;                                                                              \
-        s8 = x8 + (c) * s9;                                                                              \
-        s10 = x10 + (c) * s11;                                                                           \
-        s1 = x1 + (c) * k1;                                                                              \
-        s3 = x3 + (c) * k3;                                                                              \
-        s5 = x5 + (c) * k5;                                                                              \
-        s7 = x7 + (c) * k7;                                                                              \
-        s9 = x9 + (c) * k9;                                                                              \
-        s11 = x11 + (c) * k11;                                                                           \
-    } while (0)
-
-/* Stages 1-4 unrolled: with k_q the velocities' and rates' derivative tangents, RK4 gives
- * dxn_v = x_v + h/6 (k_1 + 2 (k_2 + k_3) + k_4) for them and, for the positions and angles whose
- * derivative is the stage's velocity or rate (x_v + c k_{q-1}), dxn_p = x_p + h x_v + h^2/6 (k_1 +
- * k_2 + k_3): so only k_1 and t = k_2 + k_3 are kept. */
-static void tangent_pair(const Pairs *J, double h, const double *dx, const double *du, int one, int ld,
+/* (Unrolling the four stages, with only k_1 and k_2 + k_3 kept, measured 10 % slower at -O2: the
+ * compiler spills more.) */
+static void tangent_pair(const Pairs *const *J, double h, const double *dx, const double *du, int one, int ld,
                          double *dxn) {
+    static const double wts[4] = {1.0, 2.0, 2.0, 1.0}, cs[3] = {0.5, 0.5, 1.0};
     const v2 z = {0.0, 0.0};
     const v2 x1 = ld2(dx + ld), x3 = ld2(dx + 3 * ld), x5 = ld2(dx + 5 * ld), x6 = ld2(dx + 6 * ld);
     const v2 x7 = ld2(dx + 7 * ld), x8 = ld2(dx + 8 * ld), x9 = ld2(dx + 9 * ld), x10 = ld2(dx + 10 * ld);
@@ -243,39 +205,77 @@ static void tangent_pair(const Pairs *J, double h, const double *dx, const doubl
     const v2 v0 = du && one < 0 ? ld2(du) : z, v1 = du && one < 0 ? ld2(du + ld) : z;
     const v2 v2_ = du && one < 0 ? ld2(du + 2 * ld) : z, v3 = du && one < 0 ? ld2(du + 3 * ld) : z;
     const v2 vo = du && one >= 0 ? ld2(du + one * ld) : z;
-    const double hh = 0.5 * h, h6 = h / 6.0, hh6 = h * h / 6.0;
     v2 s1 = x1, s3 = x3, s5 = x5, s6 = x6, s7 = x7, s8 = x8, s9 = x9, s10 = x10, s11 = x11;
-    v2 dT, e0, e1, e2, k1, k3, k5, k7, k9, k11;
-    v2 a1, a3, a5, a7, a9, a11, t1, t3, t5, t7, t9, t11;
-    JVP(J);
-    a1 = k1, a3 = k3, a5 = k5, a7 = k7, a9 = k9, a11 = k11;
-    NEXT(hh);
-    JVP(J + 1);
-    t1 = k1, t3 = k3, t5 = k5, t7 = k7, t9 = k9, t11 = k11;
-    NEXT(hh);
-    JVP(J + 2);
-    t1 += k1, t3 += k3, t5 += k5, t7 += k7, t9 += k9, t11 += k11;
-    NEXT(h);
-    JVP(J + 3);
-    st2(dxn, ld2(dx) + h * x1 + hh6 * (a1 + t1));
-    st2(dxn + 2 * ld, ld2(dx + 2 * ld) + h * x3 + hh6 * (a3 + t3));
-    st2(dxn + 4 * ld, ld2(dx + 4 * ld) + h * x5 + hh6 * (a5 + t5));
-    st2(dxn + 6 * ld, x6 + h * x7 + hh6 * (a7 + t7));
-    st2(dxn + 8 * ld, x8 + h * x9 + hh6 * (a9 + t9));
-    st2(dxn + 10 * ld, x10 + h * x11 + hh6 * (a11 + t11));
-    st2(dxn + ld, x1 + h6 * (a1 + (t1 + t1) + k1));
-    st2(dxn + 3 * ld, x3 + h6 * (a3 + (t3 + t3) + k3));
-    st2(dxn + 5 * ld, x5 + h6 * (a5 + (t5 + t5) + k5));
-    st2(dxn + 7 * ld, x7 + h6 * (a7 + (t7 + t7) + k7));
-    st2(dxn + 9 * ld, x9 + h6 * (a9 + (t9 + t9) + k9));
-    st2(dxn + 11 * ld, x11 + h6 * (a11 + (t11 + t11) + k11));
+    v2 q0 = z, q1 = z, q2 = z, q3 = z, q4 = z, q5 = z, q6 = z, q7 = z, q8 = z, q9 = z, q10 = z, q11 = z;
+    int q;
+    for (q = 0; q < 4; q++) {
+        const Pairs *P = J[q];
+        const double w = wts[q];
+        v2 dT, e0, e1, e2, k1, k3, k5, k7, k9, k11;
+        if (one >= 0) {                          /* one input: its column of J_u */
+            dT = P->Tu[one] * vo;
+            e0 = P->ju[0][one] * vo;
+            e1 = P->ju[1][one] * vo;
+            e2 = P->ju[2][one] * vo;
+        } else {
+            dT = P->Tu[0] * v0 + P->Tu[1] * v1 + P->Tu[2] * v2_ + P->Tu[3] * v3;
+            e0 = P->ju[0][0] * v0 + P->ju[0][1] * v1 + P->ju[0][2] * v2_ + P->ju[0][3] * v3;
+            e1 = P->ju[1][0] * v0 + P->ju[1][1] * v1 + P->ju[1][2] * v2_ + P->ju[1][3] * v3;
+            e2 = P->ju[2][0] * v0 + P->ju[2][1] * v1 + P->ju[2][2] * v2_ + P->ju[2][3] * v3;
+        }
+        k1 = P->kT[0] * dT + P->ka[0][0] * s6 + P->ka[0][1] * s8 + P->ka[0][2] * s10 + P->kv[0] * s1;
+        k3 = P->kT[1] * dT + P->ka[1][0] * s6 + P->ka[1][1] * s8 + P->ka[1][2] * s10 + P->kv[1] * s3;
+        k5 = P->kT[2] * dT + P->ka[2][0] * s6 + P->ka[2][1] * s8 + P->kv[2] * s5;
+        k7 = e0 + P->ja[0][0] * s6 + P->ja[0][1] * s8 + P->ja[0][2] * s7 + P->ja[0][3] * s9 + P->ja[0][4] * s11;
+        k9 = e1 + P->ja[1][0] * s6 + P->ja[1][1] * s8 + P->ja[1][2] * s7 + P->ja[1][3] * s9 + P->ja[1][4] * s11;
+        k11 = e2 + P->ja[2][0] * s6 + P->ja[2][1] * s8 + P->ja[2][2] * s7 + P->ja[2][3] * s9 + P->ja[2][4] * s11;
+        /* the stage's tangent: positions' rows are the velocities', the angles' the rates' */
+        q0 += w * s1;
+        q1 += w * k1;
+        q2 += w * s3;
+        q3 += w * k3;
+        q4 += w * s5;
+        q5 += w * k5;
+        q6 += w * s7;
+        q7 += w * k7;
+        q8 += w * s9;
+        q9 += w * k9;
+        q10 += w * s11;
+        q11 += w * k11;
+        if (q == 3) break;
+        {
+            const double c = cs[q] * h;
+            s6 = x6 + c * s7;                    /* this stage's rate tangents, before they are replaced */
+            s8 = x8 + c * s9;
+            s10 = x10 + c * s11;
+            s1 = x1 + c * k1;
+            s3 = x3 + c * k3;
+            s5 = x5 + c * k5;
+            s7 = x7 + c * k7;
+            s9 = x9 + c * k9;
+            s11 = x11 + c * k11;
+        }
+    }
+    {
+        const double w = h / 6.0;
+        st2(dxn, ld2(dx) + w * q0);
+        st2(dxn + ld, x1 + w * q1);
+        st2(dxn + 2 * ld, ld2(dx + 2 * ld) + w * q2);
+        st2(dxn + 3 * ld, x3 + w * q3);
+        st2(dxn + 4 * ld, ld2(dx + 4 * ld) + w * q4);
+        st2(dxn + 5 * ld, x5 + w * q5);
+        st2(dxn + 6 * ld, x6 + w * q6);
+        st2(dxn + 7 * ld, x7 + w * q7);
+        st2(dxn + 8 * ld, x8 + w * q8);
+        st2(dxn + 9 * ld, x9 + w * q9);
+        st2(dxn + 10 * ld, x10 + w * q10);
+        st2(dxn + 11 * ld, x11 + w * q11);
+    }
 }
-#undef JVP
-#undef NEXT
 #else
 #define PAIR_PARTIALS Partials
 static void broadcast(const Partials *J, Partials *V) { *V = *J; }
-static void tangent_pair(const Partials *J, double h, const double *dx, const double *du, int one, int ld,
+static void tangent_pair(const Partials *const *J, double h, const double *dx, const double *du, int one, int ld,
                          double *dxn) {
     static const double wts[4] = {1.0, 2.0, 2.0, 1.0}, cs[3] = {0.5, 0.5, 1.0};
     int j, q, r;
@@ -285,7 +285,7 @@ static void tangent_pair(const Partials *J, double h, const double *dx, const do
         if (du)
             for (r = 0; r < LTV_NU; r++) v[r] = one < 0 || r == one ? du[r * ld + j] : 0.0;
         for (q = 0; q < 4; q++) {
-            const Partials *P = J + q;
+            const Partials *P = J[q];
             const double dT = P->Tu[0] * v[0] + P->Tu[1] * v[1] + P->Tu[2] * v[2] + P->Tu[3] * v[3];
             double k[LTV_NX];
             k[0] = s[1];
@@ -318,7 +318,7 @@ void ltv_model_init(LTVModel *mdl, const double *p, double tau, int substeps) {
     mdl->inv[1] = 1.0 / p[LTV_IXX];
     mdl->inv[2] = 1.0 / p[LTV_IYY];
     mdl->inv[3] = 1.0 / p[LTV_IZZ];
-    mdl->frozen = getenv("LTV_FROZEN") != NULL;
+    mdl->frozen = 0;
 }
 
 void ltv_rk4(const LTVModel *mdl, const double *x, const double *u, const double *d, int nd, int ld,
@@ -328,6 +328,7 @@ void ltv_rk4(const LTVModel *mdl, const double *x, const double *u, const double
     double xc[LTV_NX], xs[LTV_NX], k[LTV_NX], ksum[LTV_NX], t0[6], t[6];
     Partials J;
     PAIR_PARTIALS JP[4];
+    const PAIR_PARTIALS *Jq[4];          /* each stage's partials (all the third's when frozen) */
     int sub, q, r, c;
     memcpy(xc, x, sizeof xc);
     for (sub = 0; sub < mdl->substeps; sub++) {
@@ -339,12 +340,11 @@ void ltv_rk4(const LTVModel *mdl, const double *x, const double *u, const double
             t0[2 * r + 1] = t[2 * r + 1] = cos(xc[6 + 2 * r]);
         }
         for (q = 0; q < 4; q++) {             /* the nominal stages and their partials */
-            if (nd && (q == 0 || !mdl->frozen)) {
+            if (nd && (!mdl->frozen || q == FROZEN_STAGE)) {
                 model_f(mdl, xs, u, d, t, k, &J);
                 broadcast(&J, JP + q);
             } else {
                 model_f(mdl, xs, u, d, t, k, NULL);
-                if (nd) JP[q] = JP[0];
             }
             for (r = 0; r < LTV_NX; r++) ksum[r] += wts[q] * k[r];
             if (q == 3) break;
@@ -353,8 +353,9 @@ void ltv_rk4(const LTVModel *mdl, const double *x, const double *u, const double
                 turn(t0[2 * r], t0[2 * r + 1], xc[6 + 2 * r], cs[q] * h * k[6 + 2 * r], t + 2 * r, t + 2 * r + 1);
         }
         for (r = 0; r < LTV_NX; r++) xc[r] += h / 6.0 * ksum[r];
+        for (q = 0; q < 4; q++) Jq[q] = JP + (mdl->frozen ? FROZEN_STAGE : q);
         for (c = 0; c < nd; c += 2)           /* each pair of directions through the four stages */
-            tangent_pair(JP, h, src + c, du ? du + c : NULL, pair_in ? pair_in[c / 2] : -1, ld, dxn + c);
+            tangent_pair(Jq, h, src + c, du ? du + c : NULL, pair_in ? pair_in[c / 2] : -1, ld, dxn + c);
     }
     memcpy(xn, xc, sizeof xc);
 }

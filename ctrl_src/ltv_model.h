@@ -18,7 +18,9 @@ typedef struct {
     double tau;              /* the sample [s] */
     int substeps;            /* RK4 steps per sample */
     double inv[4];           /* 1/m, 1/Ixx, 1/Iyy, 1/Izz (ltv_model_init) */
-    int frozen;              /* EXPERIMENT: the tangents with the first stage's partials throughout */
+    int frozen;              /* 0: the tangents exact (each stage's partials); 1: with the third stage's
+                                partials at all four (the sample's midpoint: 1e-4 of A, B off, a quarter
+                                of the partials' cost) */
 } LTVModel;
 
 /* The model of parameters p (LTV_NP), sample tau and RK4 sub-steps into mdl. */

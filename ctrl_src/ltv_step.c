@@ -46,6 +46,7 @@ typedef struct {
     double *clo, *chi;           /* their bounds this sample */
     unsigned char *ckeep;        /* kept this sample (not implied by the others) */
     int pcol[2 * NU];            /* each rotor's two basis columns (-1: not two; its rows all kept) */
+    double *pw;                  /* 2 per constant row: it as w1 (a_0 p) + w2 (a_1 p) of its rotor */
     double *arow;                /* np + 2: a soft row */
     double *tS, *tW;             /* 12 x ld each: the terminal cost's T S_N and P_N T S_N */
     /* the caller's buffers */
@@ -271,6 +272,7 @@ void ltv_step_free(LTVStep *s) {
     free(s->clo);
     free(s->chi);
     free(s->ckeep);
+    free(s->pw);
     free(s->arow);
     free(s->tS);
     free(s->tW);
@@ -322,6 +324,7 @@ LTVStep *ltv_step_new(const LTVStepConfig *cfg, const double *p, double tau, int
     s->clo = (double *)calloc((size_t)8 * N, sizeof(double));
     s->chi = (double *)calloc((size_t)8 * N, sizeof(double));
     s->ckeep = (unsigned char *)calloc((size_t)8 * N, 1);
+    s->pw = (double *)calloc((size_t)16 * N, sizeof(double));
     s->arow = (double *)calloc((size_t)np + 2, sizeof(double));
     s->tS = (double *)calloc((size_t)NX * s->ld, sizeof(double));
     s->tW = (double *)calloc((size_t)NX * s->ld, sizeof(double));
@@ -335,7 +338,7 @@ LTVStep *ltv_step_new(const LTVStepConfig *cfg, const double *p, double tau, int
     s->G = (double *)calloc((size_t)N * NX * s->ld, sizeof(double));
     s->Ein = (double *)calloc((size_t)N * NU * s->ld, sizeof(double));
     s->dx0 = (double *)calloc((size_t)NX * s->ld, sizeof(double));
-    if (!s->E || !s->Hu || !s->PN || !s->cnnz || !s->ccol || !s->cval || !s->clo || !s->chi || !s->ckeep
+    if (!s->E || !s->Hu || !s->PN || !s->cnnz || !s->ccol || !s->cval || !s->clo || !s->chi || !s->ckeep || !s->pw
         || !s->arow || !s->tS || !s->tW || !s->pair_in || !s->hx || !s->hu || !s->ut || !s->Xb
         || !s->Ub || !s->xhat || !s->G || !s->Ein || !s->dx0
         || ldp_new(&s->hard, np, 10 * N, cfg->max_iter, cfg->tol_primal)
@@ -393,6 +396,24 @@ LTVStep *ltv_step_new(const LTVStepConfig *cfg, const double *p, double tau, int
         }
         s->pcol[2 * q] = n == 2 ? c1 : -1;
         s->pcol[2 * q + 1] = n == 2 ? c2 : -1;
+        if (n == 2 && N >= 3) {           /* each row of the rotor as w1 (a_0 p) + w2 (a_1 p) */
+            const double *e0 = E + (size_t)q * np, *e1 = E + ((size_t)NU + q) * np;
+            const double a0x = e0[c1], a0y = e0[c2], a1x = e1[c1], a1y = e1[c2], det = a0x * a1y - a0y * a1x;
+            if (!(fabs(det) > 1e-12)) {
+                s->pcol[2 * q] = s->pcol[2 * q + 1] = -1;
+                continue;
+            }
+            for (i = 0; i < N; i++) {
+                const double *ei = E + ((size_t)i * NU + q) * np, *ep = i ? ei - (size_t)NU * np : NULL;
+                int side;
+                for (side = 0; side < 2; side++) {
+                    const int rw = side ? 4 * N + i * NU + q : i * NU + q;
+                    const double vx = side && ep ? ei[c1] - ep[c1] : ei[c1], vy = side && ep ? ei[c2] - ep[c2] : ei[c2];
+                    s->pw[2 * rw] = (vx * a1y - vy * a1x) / det;
+                    s->pw[2 * rw + 1] = (vy * a0x - vx * a0y) / det;
+                }
+            }
+        }
     }
     ltv_step_reset(s);
     return s;
@@ -477,26 +498,22 @@ static void cost(LTVStep *s) {
     const int N = s->c.N, np = s->c.np, ld = s->ld;
     LDP *q = &s->hard;
     double *H = q->H, *f = q->f;
-    int i, k, a, b;
+    int i, a, b;
     for (a = 0; a < np; a++) {
         f[a] = 0.0;
         for (b = a; b < np; b++) H[a * np + b] = s->Hu[a * np + b];
     }
-    for (i = 0; i < N; i++) {
+    for (i = 0; i < N; i++) {                /* H += R_i' Q_y R_i, R_i = S_i's regulated rows: 4 at once */
         const double *Gi = s->G + (size_t)i * NX * ld, *xh = s->xhat + (size_t)i * NX, *ri = s->r + (size_t)i * 4;
-        for (k = 0; k < 4; k++) {
-            const double *Sr = Gi + (size_t)REGULATED[k] * ld, w = s->c.qy[k];
-            const double e = w * (xh[REGULATED[k]] - ri[k]);
-            for (a = 0; a < np; a++) {           /* the upper triangle from an even column: pairs */
-                const double wa = w * Sr[a];
-                double *Ha = H + a * np;
-                f[a] += e * Sr[a];
-                for (b = a & ~1; b + 1 < np; b += 2) {
-                    Ha[b] += wa * Sr[b];
-                    Ha[b + 1] += wa * Sr[b + 1];
-                }
-                if (b < np) Ha[b] += wa * Sr[b];
-            }
+        const double *R0 = Gi + 0 * ld, *R1 = Gi + 2 * ld, *R2 = Gi + 4 * ld, *R3 = Gi + 10 * ld;
+        const double w0 = s->c.qy[0], w1 = s->c.qy[1], w2 = s->c.qy[2], w3 = s->c.qy[3];
+        const double e0 = w0 * (xh[0] - ri[0]), e1 = w1 * (xh[2] - ri[1]), e2 = w2 * (xh[4] - ri[2]),
+                     e3 = w3 * (xh[10] - ri[3]);
+        for (a = 0; a < np; a++) {
+            const double q0 = w0 * R0[a], q1 = w1 * R1[a], q2 = w2 * R2[a], q3 = w3 * R3[a];
+            double *Ha = H + a * np;
+            f[a] += e0 * R0[a] + e1 * R1[a] + e2 * R2[a] + e3 * R3[a];
+            for (b = a; b < np; b++) Ha[b] += q0 * R0[b] + q1 * R1[b] + q2 * R2[b] + q3 * R3[b];
         }
     }
     if (s->c.terminal) {          /* the terminal cost in the terminal yaw's frame: x' T' P_N T x, T x cheap */
@@ -549,7 +566,7 @@ static void cost(LTVStep *s) {
  * bound its (p_1, p_2) in a parallelogram, and a later row that holds over all of it is implied
  * (dropping it leaves the QP and its solution as they are; on the paper's basis ~90 % of them). */
 static void constant_bounds(LTVStep *s, const double *up) {
-    const int N = s->c.N, np = s->c.np;
+    const int N = s->c.N;
     const double eps = 1e-6;       /* rad/s: a row this close to binding over the parallelogram stays */
     int row, q, i;
     for (row = 0; row < 8 * N; row++) {
@@ -567,28 +584,23 @@ static void constant_bounds(LTVStep *s, const double *up) {
     }
     if (N < 3) return;
     for (q = 0; q < NU; q++) {
-        const int c1 = s->pcol[2 * q], c2 = s->pcol[2 * q + 1];
-        const double *e0 = s->E + (size_t)q * np, *e1 = s->E + ((size_t)NU + q) * np;
-        const double a0x = e0[c1], a0y = e0[c2], a1x = e1[c1], a1y = e1[c2], det = a0x * a1y - a0y * a1x;
         const int b0 = q, b1 = NU + q, r0 = 4 * N + q, r1 = 4 * N + NU + q;
-        double L1, U1, L2, U2, id;
-        if (c1 < 0 || !(fabs(det) > 1e-12)) continue;
-        id = 1.0 / det;
-        L1 = fmax(s->clo[b0], s->clo[r0]);       /* both rows along a_0: the rate row 0 is E_0 too */
-        U1 = fmin(s->chi[b0], s->chi[r0]);
-        L2 = fmax(s->clo[b1], s->clo[r1] + L1);  /* (a_1 - a_0) p and a_0 p bound a_1 p */
-        U2 = fmin(s->chi[b1], s->chi[r1] + U1);
+        double L1, U1, L2, U2;
+        if (s->pcol[2 * q] < 0) continue;
+        L1 = s->clo[b0] > s->clo[r0] ? s->clo[b0] : s->clo[r0];   /* both rows along a_0: the rate row 0 is E_0 */
+        U1 = s->chi[b0] < s->chi[r0] ? s->chi[b0] : s->chi[r0];
+        L2 = s->clo[r1] + L1;                                    /* (a_1 - a_0) p and a_0 p bound a_1 p */
+        U2 = s->chi[r1] + U1;
+        if (s->clo[b1] > L2) L2 = s->clo[b1];
+        if (s->chi[b1] < U2) U2 = s->chi[b1];
         if (!(L1 <= U1 && L2 <= U2)) continue;   /* no room: the QP says so */
-        for (i = 0; i < N; i++) {
-            const double *ei = s->E + ((size_t)i * NU + q) * np, *ep = i ? ei - (size_t)NU * np : NULL;
+        for (i = 2; i < N; i++) {                /* the rows of steps 0, 1 make the parallelogram */
             int side;
             for (side = 0; side < 2; side++) {
                 const int rw = side ? 4 * N + i * NU + q : i * NU + q;
-                const double vx = side && ep ? ei[c1] - ep[c1] : ei[c1], vy = side && ep ? ei[c2] - ep[c2] : ei[c2];
-                const double w1 = (vx * a1y - vy * a1x) * id, w2 = (vy * a0x - vx * a0y) * id;
+                const double w1 = s->pw[2 * rw], w2 = s->pw[2 * rw + 1];
                 const double hi = (w1 > 0.0 ? w1 * U1 : w1 * L1) + (w2 > 0.0 ? w2 * U2 : w2 * L2);
                 const double lo = (w1 > 0.0 ? w1 * L1 : w1 * U1) + (w2 > 0.0 ? w2 * L2 : w2 * U2);
-                if (i < 2) continue;             /* the rows that make the parallelogram */
                 s->ckeep[rw] = !(hi <= s->chi[rw] - eps && lo >= s->clo[rw] + eps);
             }
         }
@@ -790,6 +802,7 @@ int ltv_step_run(LTVStep *s, int flags) {
         memcpy(s->Ub, s->plan + (size_t)k * NU, sizeof(double) * (size_t)(N - k) * NU);
         memcpy(s->Ub + (size_t)(N - k) * NU, s->ut + (size_t)(N - k) * NU, sizeof(double) * (size_t)k * NU);
     }
+    s->mdl.frozen = (flags & LTV_MIDPOINT) != 0;
     bad = propagate(s, x0, d);
     if (bad) {
         info[0] = LTV_BAD_TRAJECTORY;

@@ -32,6 +32,7 @@ typedef struct {
 #define LTV_SENSITIVITIES 2    /* dxdd, dudd hold the feed-forward's derivatives by the disturbances */
 #define LTV_ITERATE 4          /* linearise along the current plan itself (no shift): one more SQP iteration */
 #define LTV_UPREV 8            /* u_prev holds the previous command (else the last one returned) */
+#define LTV_MIDPOINT 16        /* the sensitivities with the sample's midpoint partials (LTVModel.frozen) */
 
 /* ltv_step_run's results (info[0]) */
 #define LTV_SOLVED 0           /* a QP solved: u is its first move */
