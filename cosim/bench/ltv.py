@@ -51,26 +51,36 @@ def _windows(sc: Scenario, mpc, n: int):
         return (lambda k: sc.reference_array(np.array([k * tau]))[0]), (lambda k: None)
     t_prev = (np.arange(n)[:, None] + np.arange(1, N + 1)[None, :]) * tau
     ref_prev = sc.reference_array(t_prev.ravel()).reshape(n, N, 4)
+    if getattr(mpc, "prediction", "hover") != "ltv":     # the hover prediction takes no feed-forward
+        return (lambda k: ref_prev[k]), (lambda k: None)
     ff = MasterAlgorithm(None, mpc, sc)._feedforward(np.arange(n) * tau)
     return (lambda k: ref_prev[k]), (lambda k: ff.window(k, N))
 
 
 def replay_cpu(fmu_path: Path, sc: Scenario, kind: str, run: RunResult) -> tuple[np.ndarray, float, object]:
-    """The LTV step's CPU time (thread_time) at each step of `run`, flown again on its recorded
-    controller inputs in order (the same plans, so the same QPs); and the largest |u - run's u|."""
+    """The controller's step CPU time (thread_time) at each step of `run`, flown again on its
+    recorded controller inputs in order (the same plans, so the same QPs); and the largest |u - run's
+    u|. The master's reference window and feed-forward are made before the clock starts. The hover
+    prediction's controller keeps its own previous command (its C loop takes no u_prev), the LTV
+    MPC is given the run's."""
     setup = build_controller(sc, kind, fmu_path)
-    mpc = setup.mpc
+    ctl, mpc = setup.controller, setup.mpc
+    ltv = getattr(mpc, "prediction", "hover") == "ltv"
     n = len(run)
     ref, ff = _windows(sc, mpc, n)
     ys = run.x if run.estimate is None else run.estimate[:, :mpc.n]
-    mpc.reset()
+    ctl.reset()
     t = np.empty(n)
     du = 0.0
     for k in range(n):
-        up = run.u[k - 1] if k else None
-        r, w = ref(k), ff(k)                     # the master's reference and feed-forward: not the step's work
-        c0 = time.thread_time()
-        u = mpc.step(ys[k], r, u_prev=up, feedforward=w)
+        r = ref(k)
+        if ltv:
+            up, w = (run.u[k - 1] if k else None), ff(k)
+            c0 = time.thread_time()
+            u = mpc.step(ys[k], r, u_prev=up, feedforward=w)
+        else:
+            c0 = time.thread_time()
+            u = ctl.step(ys[k], r)
         t[k] = time.thread_time() - c0
         du = max(du, float(np.max(np.abs(u - run.u[k]))))
     return t, du, (setup, ref, ff, ys)
@@ -115,7 +125,7 @@ def ltv_rows(fmu_path: Path, paper: Scenario, quick: bool = False, log: Callable
     for base in scenarios:
         short = (quick_s[0] if base is paper else quick_s[1]) if quick else None
         for kind in kinds:
-            res = {}
+            res, cpu_rows = {}, {}
             for pred in ("hover", "ltv"):
                 log(f"prediction {pred}: {kind} MPC on {base.name} ...")
                 sc = with_prediction(base, pred, short)
@@ -123,14 +133,18 @@ def ltv_rows(fmu_path: Path, paper: Scenario, quick: bool = False, log: Callable
                 row = closed_loop_row(res[pred], f"ours: {kind} MPC, prediction {pred}, {base.name}")
                 row.update(tracking(res[pred]), prediction=pred, scenario=base.name, stop_reason=res[pred].stop_reason)
                 rows.append(row)
-            log(f"prediction ltv: {kind} MPC's step replayed for its CPU time on {base.name} ...")
-            sc = with_prediction(base, "ltv", short)
-            cpu, du, replay = replay_cpu(fmu_path, sc, kind, res["ltv"])
-            rows.append({"case": f"ours: {kind} MPC, prediction ltv, {base.name}, step CPU", "controller": kind,
-                         "solver": "daqp", "mode": f"{len(cpu)} replayed steps (thread_time)",
-                         "n_variables": rows[-1]["n_variables"], **_stats(cpu), "max_u0_diff": du})
-            ratios[f"ltv_over_hover_{kind}_{base.name} (step median)"] = (
-                rows[-2]["median_s"] / rows[-3]["median_s"])
+                log(f"prediction {pred}: {kind} MPC's step replayed for its CPU time on {base.name} ...")
+                cpu, du, replay = replay_cpu(fmu_path, sc, kind, res[pred])
+                cpu_rows[pred] = {"case": f"ours: {kind} MPC, prediction {pred}, {base.name}, step CPU",
+                                  "controller": kind, "solver": res[pred].solver, "prediction": pred,
+                                  "mode": f"{len(cpu)} replayed steps (thread_time)",
+                                  "n_variables": row["n_variables"], **_stats(cpu), "max_u0_diff": du}
+                rows.append(cpu_rows[pred])
+            hover_row, ltv_row = (next(r for r in rows if r["case"] == f"ours: {kind} MPC, prediction {p}, {base.name}")
+                                  for p in ("hover", "ltv"))
+            ratios[f"ltv_over_hover_{kind}_{base.name} (step median)"] = ltv_row["median_s"] / hover_row["median_s"]
+            ratios[f"ltv_over_hover_{kind}_{base.name} (step CPU median)"] = (
+                cpu_rows["ltv"]["median_s"] / cpu_rows["hover"]["median_s"])
             if base is scenarios[-1]:
                 idx = np.unique(np.linspace(len(cpu) // 5, len(cpu) - 1, 3 if quick else 8).astype(int))
                 log(f"one IPOPT solve of the nonlinear MPC at {len(idx)} states ({kind}, {base.name}) ...")
