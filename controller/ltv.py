@@ -18,6 +18,13 @@ Each step, from the measured (estimated) state x0:
    correction), and its constraints (eqs. 14-20: soft angle box, rotor bounds, rate limits);
 5. one QP, its first move applied, its plan kept for the next sample.
 
+solver = "native" (auto's choice for the parametrized MPC) runs all of it in C, one foreign call
+per sample (controller.ltv_step: ctrl_src/ltv_step.c, the QP by qp.c's dual active-set solver);
+solver = "daqp" is the step in Python with the model in C (the reference the C step is tested
+against, and the full MPC's: its 4 N moves go to DAQP). The C step's sensitivities take the
+sample's midpoint partials at every RK4 stage unless solver_options = {"jacobians": "exact"};
+`solve_converged` is exact either way.
+
 The state is x (12) or [x; d_hat] (18, offset-free): the disturbance accelerations enter the
 prediction as they enter the estimator's model. psi is compared to its reference the short way
 (the model itself holds at any psi: no yaw frame needed). The model is exact in the rotor speeds:

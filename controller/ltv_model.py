@@ -5,10 +5,12 @@ trajectory, the time-varying counterpart of eq. 2).
 
 The equations are eq. (1) in the Newton-Euler form the plant integrates (fmu_src/model.c: body
 rates nu = W eta_dot, I nu_dot = tau - nu x I nu - gyroscopic term, eta_dd = W^-1 (nu_dot -
-W_dot eta_dot)), written in CasADi with the parameters as an input, so that one generated C
-function serves every parameter set; tests check it against QuadrotorModel.f (the
-Euler-Lagrange form) to rounding. The IPOPT check in the tests and the real-time iteration use
-the same discrete map, so they solve the same problem."""
+W_dot eta_dot)), written in CasADi with the parameters as an input; tests check it against
+QuadrotorModel.f (the Euler-Lagrange form) to rounding. This CasADi map is the reference: the
+controller runs its C twin (ctrl_src/ltv_model.c, hand-written, the Jacobians carried through the
+RK4 stages in forward mode), held to it to rounding by the tests (4e-15 on A, B at random points).
+The IPOPT check in the tests and the real-time iteration use the same discrete map, so they solve
+the same problem."""
 from __future__ import annotations
 
 from dataclasses import fields
@@ -19,12 +21,13 @@ from controller.model import N_INPUTS, N_STATES, QuadrotorModel, QuadrotorParame
 from controller.offset_free import DISTURBANCE_STATES
 
 N_DIST = len(DISTURBANCE_STATES)
-# the generated functions' parameter vector: QuadrotorParameters' physical fields, in their order
+# the functions' parameter vector: QuadrotorParameters' physical fields, in their order (ltv_model.h's too)
 PARAMETERS = tuple(f.name for f in fields(QuadrotorParameters) if f.name != "omega_max")
 # RK4 sub-steps per sample. Measured one sample (50 ms) from perturbed states along the figure-eight
 # against 50 RK4 steps of 1 ms (the plant's): 1 sub-step is within 4e-7 m, 3e-5 m/s, 5e-6 rad,
 # 1.1e-4 rad/s; 2 within 3.5e-8 m, 7e-6 rad/s at 2.5x the cost; the explicit midpoint rule (half
-# RK4's cost) is 1.7e-2 rad/s off. One sub-step: its Jacobians cost 5,600 instructions (2.9 us in C).
+# RK4's cost) is 1.7e-2 rad/s off. One sub-step in ctrl_src/ltv_model.c: F ~0.25 us, with its
+# Jacobians (13 directions) ~1.4 us; the parametrized MPC's 9 directions ~0.9 us per point.
 DEFAULT_SUBSTEPS = 1
 
 
@@ -100,8 +103,9 @@ def rk4_functions(substeps: int = DEFAULT_SUBSTEPS):
 
 class DiscreteModel:
     """F and its Jacobians for one parameter set and tau_s, vectorised over a horizon in Python
-    (CasADi's virtual machine: the reference the compiled path, controller.ltv_native, is tested
-    against): `rollout` simulates N samples, `jacobians` gives A (N, 12, 12), B (N, 12, 4)."""
+    (CasADi's virtual machine: the reference the C path, controller.ltv_native, is tested against,
+    and the fallback without a compiler): `rollout` simulates N samples, `jacobians` gives A (N, 12,
+    12), B (N, 12, 4)."""
 
     def __init__(self, model: QuadrotorModel, tau_s: float, substeps: int = DEFAULT_SUBSTEPS):
         self.model, self.tau_s, self.substeps = model, float(tau_s), int(substeps)

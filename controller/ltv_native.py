@@ -7,19 +7,35 @@ its key, checked as a whole ELF file before it is loaded and rebuilt when it is 
 from __future__ import annotations
 
 import ctypes
+import re
 
 import numpy as np
 
 from controller.ltv_model import PARAMETERS
 
-SOURCES = ("ltv_model.c", "ltv.c", "ltv_step.c", "qp.c")
-HEADERS = ("ltv_model.h", "ltv_step.h", "qp.h")
+SOURCES = ("ltv_model.c", "ltv.c", "ltv_step.c", "ltv_qp.c", "qp.c")
+HEADERS = ("ltv_model.h", "ltv_step.h", "ltv_qp.h", "qp.h")
 USER = 'prediction = "ltv" (its compiled model and step)'
-# ltv_model.h's parameter order (enum LTV_M ...): the C side reads the vector by these positions
-C_PARAMETERS = ("m", "l", "b", "d", "Ixx", "Iyy", "Izz", "Jr", "g", "A_x", "A_y", "A_z")
-if PARAMETERS != C_PARAMETERS:   # pragma: no cover - a field added to QuadrotorParameters
-    raise ImportError(f"controller.ltv_model.PARAMETERS {PARAMETERS} differ from ctrl_src/ltv_model.h's {C_PARAMETERS}")
 _lib: ctypes.CDLL | None = None
+
+
+def c_parameter_order() -> list[str]:
+    """The parameter vector's order as ctrl_src/ltv_model.h reads it (its enum LTV_M, LTV_L, ...),
+    spelled as PARAMETERS' names are, lower case without underscores."""
+    from controller.native import source_dir
+
+    text = (source_dir() / "ltv_model.h").read_text()
+    body = re.search(r"enum\s*\{([^}]*)\}", text).group(1)
+    return [n.strip()[4:].lower() for n in body.split(",") if n.strip() and n.strip() != "LTV_NP"]
+
+
+def check_parameter_order() -> None:
+    """RuntimeError when the C header's order is not controller.ltv_model.PARAMETERS' (a field
+    added to QuadrotorParameters without the C side)."""
+    ours = [n.lower().replace("_", "") for n in PARAMETERS]
+    if c_parameter_order() != ours:
+        raise RuntimeError(f"ctrl_src/ltv_model.h reads the parameters as {c_parameter_order()}, "
+                           f"controller.ltv_model.PARAMETERS gives {ours}")
 
 
 def library_path():
@@ -35,6 +51,7 @@ def library() -> ctypes.CDLL:
     if _lib is None:
         from controller.native import open_library
 
+        check_parameter_order()
         lib = open_library("ltv", SOURCES, HEADERS, user=USER, other="")
         p, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
         for name, res, args in (

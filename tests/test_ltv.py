@@ -111,7 +111,8 @@ def test_newton_euler_prediction_model_equals_the_euler_lagrange_model(model, dr
 
 def test_discrete_jacobians_equal_finite_differences_and_the_compiled_ones(model, fmu_path):
     """A_i, B_i along a rollout: the CasADi functions against central differences of F, and the C
-    library (generated code) against the CasADi functions; F itself against the plant FMU."""
+    library (ctrl_src/ltv_model.c, hand-written) against the CasADi functions; F itself against the
+    plant FMU."""
     from controller.ltv_native import CompiledLinearisation
     from cosim.fmu import Plant
 
@@ -183,7 +184,9 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
     """On fixed states along the figure-eight (perturbed; and one with a 6 m jump of the reference
     where the angle box and the rate limits bind), the RTI repeated at the same state lands on
     the nonlinear MPC's solution by IPOPT (same cost, constraints and discrete model, multiple
-    shooting) within 1e-6 rad/s; one RTI step's first move is printed beside it."""
+    shooting) within 1e-6 rad/s; one RTI step's first move is printed beside it. The parametrized
+    MPC both ways: its Python step on DAQP and its C step (solver = "native", whose real-time step
+    takes the sample's midpoint partials; solve_converged is exact)."""
     from controller.nmpc import ipopt_plan
 
     N = 20
@@ -191,6 +194,7 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
                     parametrization=ExponentialBasis() if kind == "parametrized" else None)
     lin = model.discretize(TAU)
     mpc = LTVMPC(model, lin, cfg)
+    native = LTVMPC(model, lin, replace(cfg, solver="native")) if kind == "parametrized" else None
     for k0, pert, jump in ((10, np.r_[0.3, 0, -0.2, 0.5, 0.1, 0, 0.05, 0, -0.05, 0.2, 0.1, 0], 0.0),
                            (40, np.zeros(12), 6.0)):
         t = (k0 + np.arange(N + 1)) * TAU
@@ -209,6 +213,15 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
         print(f"{kind} terminal={terminal} k0={k0}: converged RTI ({its} QPs) - IPOPT first move {gap:.2e} rad/s; "
               f"one RTI step {np.max(np.abs(u_one - ref[0])):.3g} rad/s")
         assert gap < 1e-6
+        if native is not None:
+            native.reset()
+            u_one = native.step(x0, r, u_prev=u_prev, feedforward=w)
+            native.reset()
+            plan, its = native.solve_converged(x0, r, u_prev=u_prev, feedforward=w, tol=1e-11, max_iter=60)
+            gap = float(np.max(np.abs(plan[0] - ref[0])))
+            print(f"  native: converged ({its} QPs) - IPOPT {gap:.2e} rad/s; one RTI step (midpoint partials) "
+                  f"{np.max(np.abs(u_one - ref[0])):.3g} rad/s")
+            assert gap < 1e-6
         if jump:    # the constraints bind there: the check covers the active-set case
             assert np.max(np.abs(np.diff(np.vstack([u_prev, ref]), axis=0))) > 0.99 * min(-mpc.delta_min, mpc.delta_max)
 
@@ -218,7 +231,7 @@ def _fly(fmu_path, model, kind, jets, duration, angle=30.0, **config):
     from cosim.fmu import Plant
 
     N = 50
-    cfg = MPCConfig(angle_limit_deg=angle, solver="daqp",
+    cfg = MPCConfig(angle_limit_deg=angle,      # solver auto: the parametrized MPC's C step, the full's DAQP
                     parametrization=ExponentialBasis() if kind == "parametrized" else None, **config)
     mpc = LTVMPC(model, model.discretize(TAU), cfg)
     n = int(round(duration / TAU))
