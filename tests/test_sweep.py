@@ -181,7 +181,7 @@ def test_reused_plant_and_controller_give_the_fresh_run(fmu_path, tmp_path):
         sweepworker.run_point(t)
     again = sweepworker.run_point(tasks[3])
     sc = parse_scenario(sw.points[3].data)
-    assert sweepworker._STATE.controller(sc, sw.points[3].controller, str(fmu_path))[1]   # a cache hit
+    assert sweepworker.state().controller(sc, sw.points[3].controller, str(fmu_path))[1]   # a cache hit
     fresh = run_scenario(fmu_path, parse_scenario(sw.points[3].data), sw.points[3].controller)
     ref = sweepworker._metrics(fresh)
     assert first["status"] == again["status"] == "completed" and first["steps"] == 60
@@ -254,14 +254,14 @@ def test_dask_batches_stream_rows_and_lose_only_the_hung_and_the_killed_point(fm
     monkeypatch.setenv(sweepworker.HANG_ENV, hung)
     monkeypatch.setenv(sweepworker.KILL_ENV, victim)
     order = []
-    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=2, dask="local", timeout=2.0,
+    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=2, dask="local", timeout=4.0,
                   dask_batch=3, progress=lambda row: order.append((row["id"], row["status"])))
     assert st.counts == {"completed": 4, "timeout": 1, "crashed": 1}
     rows = raw_rows(tmp_path / "o" / "sweep.csv")
     assert sorted(r["id"] for r in rows) == sorted(p.id for p in sw.points)     # each point exactly once
     status = {r["id"]: r for r in rows}
     assert status[hung]["status"] == "timeout" and "Dask worker was ended" in status[hung]["stop_reason"]
-    assert status[victim]["status"] == "crashed" and "KilledWorker" in status[victim]["stop_reason"]
+    assert status[victim]["status"] == "crashed" and "was lost" in status[victim]["stop_reason"]
     ids = [i for i, _ in order]
     assert ids.index(sw.points[0].id) < ids.index(hung)          # streamed before its task was cut
     assert {status[p.id]["status"] for p in sw.points if p.id not in (hung, victim)} == {"completed"}

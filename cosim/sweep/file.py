@@ -24,6 +24,8 @@ from cosim.sweep.table import DEFAULT_MAPS, METRIC_NAMES
 
 CONTROLLER_KEY = "controller"   # the axis that picks the controller kind, not a scenario key
 SAMPLERS = ("uniform", "lhs")
+MAX_TIMEOUT = 1e6  # s: the longest point timeout (11.6 days; a system wait takes at most 24.8 days)
+MAX_POINTS = 20_000  # points in one sweep: each is validated (0.3-1.3 ms) before any flies
 _SWEEP_KEYS = {"name", "description", "scenario", "combine", "seed", "timeout", "controller", "maps"}
 _AXIS_KEYS = {"key", "values", "start", "stop", "num", "log", "sample", "low", "high", "integer", "group"}
 
@@ -254,6 +256,8 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         timeout = float(_number(timeout, f"{src}: sweep.timeout"))
         if timeout <= 0:
             raise SweepError(f"{src}: sweep.timeout: = {timeout!r} must be > 0 s")
+        if timeout > MAX_TIMEOUT:
+            raise SweepError(f"{src}: sweep.timeout: = {timeout!r} is out of range (0, {MAX_TIMEOUT:g}] s")
     default_kind = sw.get("controller", "parametrized")
     if default_kind not in CONTROLLERS:
         raise SweepError(f"{src}: sweep.controller: = {default_kind!r}: allowed {', '.join(CONTROLLERS)}")
@@ -320,16 +324,20 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         else:
             seen[g] = len(blocks)
             blocks.append([i])
-    block_rows = []
+    sizes = []
     for b in blocks:
         lengths = {len(axes_vals[i]) for i in b}
         if len(lengths) != 1:
             detail = ", ".join(f"{keys[i]} has {len(axes_vals[i])}" for i in b)
             raise SweepError(f"{src}: zipped axes need the same number of values ({detail})")
-        block_rows.append([{keys[i]: axes_vals[i][j] for i in b} for j in range(lengths.pop())])
+        sizes.append(lengths.pop())
+    total = math.prod(sizes)   # counted before any point is built: a 1e5 x 1e5 grid is refused at once
+    if total > MAX_POINTS:
+        shown = " x ".join(f"{n:,}" for n in sizes)
+        raise SweepError(f"{src}: {shown} = {total:,} points: at most {MAX_POINTS:,} in one sweep (every point is "
+                         "validated before any flies); split it into several sweep files, each with its own --out")
+    block_rows = [[{keys[i]: axes_vals[i][j] for i in b} for j in range(n)] for b, n in zip(blocks, sizes)]
     combos = [dict(kv for part in prod for kv in part.items()) for prod in itertools.product(*block_rows)]
-    if len(combos) > 1_000_000:
-        raise SweepError(f"{src}: {len(combos)} points: more than 1,000,000")
 
     points, ids = [], {}
     for n, settings in enumerate(combos):

@@ -11,7 +11,7 @@ from typing import Callable, Iterable
 
 from cosim.sweep.file import Point
 from cosim.sweep.table import TableWriter, finished_ids
-from cosim.sweep.tasks import SweepStats, _main_thread, _task
+from cosim.sweep.tasks import MAX_TIMEOUT, SweepStats, SweepStopped, _main_thread, _task
 
 
 class Progress:
@@ -21,6 +21,7 @@ class Progress:
         self.total, self.enabled, self.already = total, enabled, already
         self.t0 = time.perf_counter()
         self.done, self.failed = already, 0
+        self.open = False   # a bar is drawn and its line not ended
 
     def __call__(self, row: dict) -> None:
         self.done += 1
@@ -34,11 +35,23 @@ class Progress:
         sys.stderr.write(f"\rsweep [{'#' * int(30 * frac):<30}] {self.done}/{self.total} done, {self.failed} failed, "
                          f"{left} left, ETA {eta:5.0f} s{chr(10) if left == 0 else ''}")
         sys.stderr.flush()
+        self.open = left > 0
+
+    def end_line(self) -> None:
+        """End a drawn bar's line, so that what is written next starts a line of its own."""
+        if self.open:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+            self.open = False
+
+    def note(self, message: str) -> None:
+        """A message for the user (the Dask dashboard, a wait for workers) on a line of its own."""
+        self.end_line()
+        print(f"quadmpc sweep: {message}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         """End a bar left unfinished (interrupted, points lost) so the next message starts a line."""
-        if self.enabled and self.already < self.done < self.total:
-            sys.stderr.write("\n")
+        self.end_line()
 
 
 def _terminate_as_interrupt(signum, frame):
@@ -48,14 +61,21 @@ def _terminate_as_interrupt(signum, frame):
 def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axis_keys: list[str],
              workers: int = 1, dask: str | None = None, timeout: float | None = None, keep_runs: bool = False,
              progress: Callable[[dict], None] | None = None, retry: tuple[str, ...] = (),
-             dask_batch: int | None = None) -> SweepStats:
+             dask_batch: int | None = None, dask_wait: float | None = None,
+             log: Callable[[str], None] | None = None) -> SweepStats:
     """Fly every point not yet in OUT/sweep.csv and append its row there as it finishes.
     The FMU is built or located once by the caller: workers receive its path. Ctrl-C or
     SIGTERM stops the workers and returns with stats.interrupted set; the table keeps every
     finished point and a rerun of the same call resumes; `retry` names statuses to fly again
     (their new rows follow the old ones; readers keep the last row of each id); `dask_batch`
-    fixes the points per Dask task (default: falling sizes, see `batches`)."""
-    out = Path(out)
+    fixes the points per Dask task (default: falling sizes, see `batches`); `dask_wait` the
+    seconds to wait for a Dask worker when the scheduler has none (default WORKER_WAIT); `log`
+    receives messages for the user (the dashboard's address, a wait for workers). A cause that
+    stops the whole run (the scheduler lost, no worker, the table's disk full) raises
+    SweepStopped, with the run's `stats`, after every finished row is written."""
+    if timeout is not None and not 0 < timeout <= MAX_TIMEOUT:
+        raise ValueError(f"timeout = {timeout!r}: allowed (0, {MAX_TIMEOUT:g}] s")
+    out = Path(out).absolute()   # the workers' working directory is not the caller's (--keep-runs)
     points = list(points)
     table = out / "sweep.csv"
     done = finished_ids(table, retry)
@@ -66,9 +86,9 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
     keep_dir = out / "runs" if keep_runs else None
     tasks = [_task(p, Path(fmu_path).resolve(), timeout, keep_dir) for p in todo]
     if dask:
-        from cosim.sweep.cluster import DaskRunner
+        from cosim.sweep.cluster import WORKER_WAIT, DaskRunner
 
-        runner = DaskRunner(dask, workers, dask_batch)
+        runner = DaskRunner(dask, workers, dask_batch, WORKER_WAIT if dask_wait is None else dask_wait, log)
     else:
         from cosim.sweep.pool import LocalPool
 
@@ -79,7 +99,11 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
     try:
         with TableWriter(table, axis_keys) as writer:
             def on_row(row: dict) -> None:
-                writer.append(row)
+                try:
+                    writer.append(row)
+                except OSError as exc:   # the line was taken back: the table holds every row before it
+                    raise SweepStopped(f"cannot append to {table} ({exc.strerror or exc}); it holds every row "
+                                       "written before this point's, which a rerun flies again") from None
                 stats.counts[row["status"]] = stats.counts.get(row["status"], 0) + 1
                 if progress:
                     progress(row)
@@ -87,6 +111,9 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
                 runner.run(tasks, on_row, stats)
             except KeyboardInterrupt:
                 stats.interrupted = True
+            except SweepStopped as exc:
+                exc.stats = stats
+                raise
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)

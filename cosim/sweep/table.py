@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import fcntl
+import io
 import math
 import os
 from pathlib import Path
@@ -63,37 +64,56 @@ def check_table(path: Path, axis_keys: list[str]) -> None:
 
 
 class TableWriter:
-    """Appends rows to DIR/sweep.csv, one flushed line per finished point."""
+    """Appends rows to DIR/sweep.csv, one line per finished point, each written whole by
+    unbuffered writes: a write that fails (disk full) is taken back to the end of the last
+    complete line and raised as OSError, so the table is never left with half a row."""
 
     def __init__(self, path: Path, axis_keys: list[str]):
         self.path = Path(path)
         self.header = columns(axis_keys)
         self.names = [name_of(h) for h in self.header]
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "a", newline="")
+        self._f = open(self.path, "ab", buffering=0)
         try:  # one writer per table: a second sweep into the same directory would interleave rows
             fcntl.flock(self._f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            fresh = self.path.stat().st_size == 0
-            if not fresh:
-                check_table(self.path, axis_keys)
-                _drop_partial_line(self.path)
         except OSError:
             self._f.close()
             raise TableError(f"{self.path} is being written by another running sweep") from None
-        except TableError:
+        try:
+            _drop_partial_line(self.path)
+            if self.path.stat().st_size == 0:
+                self._write(self.header)
+            else:
+                check_table(self.path, axis_keys)
+        except BaseException:
             self._f.close()
             raise
-        self._w = csv.writer(self._f)
-        if fresh:
-            self._w.writerow(self.header)
-            self._f.flush()
+
+    def _write(self, cells: list[str]) -> None:
+        buf = io.StringIO()
+        csv.writer(buf).writerow(cells)
+        data = buf.getvalue().encode()
+        fd = self._f.fileno()
+        start = os.fstat(fd).st_size
+        try:
+            view = memoryview(data)
+            while view:
+                n = self._f.write(view)
+                if not n:
+                    raise OSError(28, os.strerror(28))
+                view = view[n:]
+        except OSError:
+            try:
+                os.ftruncate(fd, start)   # shrinking needs no space: the table ends with its last whole row
+            except OSError:
+                pass
+            raise
 
     def append(self, row: dict) -> None:
         from cosim.interrupts import held
 
         with held():   # Ctrl-C or SIGTERM waits for the end of the line (under the CLI's signal guard)
-            self._w.writerow([_cell(row.get(n)) for n in self.names])
-            self._f.flush()
+            self._write([_cell(row.get(n)) for n in self.names])
 
     def close(self) -> None:
         self._f.close()
@@ -121,13 +141,15 @@ def _drop_partial_line(path: Path) -> None:
 
 
 def _cell(v) -> str:
+    """A table cell; line breaks (in a stop reason) become spaces, so every row is one line and
+    a row cut short is recognised by its missing newline."""
     if v is None:
         return ""
     if isinstance(v, bool):
         return str(int(v))
     if isinstance(v, float):
         return "nan" if math.isnan(v) else repr(v)
-    return str(v)
+    return " ".join(str(v).splitlines())
 
 
 def read_rows(path: str | Path, last_only: bool = True) -> tuple[list[str], list[dict]]:
@@ -136,9 +158,14 @@ def read_rows(path: str | Path, last_only: bool = True) -> tuple[list[str], list
     path = Path(path)
     try:
         with open(path, newline="") as f:
-            lines = list(csv.reader(f))
+            text = f.read()
     except OSError as exc:
         raise TableError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise TableError(f"{path}: not a sweep table (not UTF-8 text)") from None
+    if not text.endswith("\n"):   # the last line was cut short (its writer died in it): no row
+        text = text[:text.rfind("\n") + 1]
+    lines = list(csv.reader(io.StringIO(text)))
     if not lines or "id" not in lines[0] or "status" not in [name_of(h) for h in lines[0]]:
         raise TableError(f"{path}: not a sweep table (no id and status columns)")
     names = [name_of(h) for h in lines[0]]

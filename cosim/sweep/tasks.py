@@ -8,9 +8,15 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cosim.sweep.file import Point
+from cosim.sweep.file import MAX_TIMEOUT, Point  # noqa: F401  (MAX_TIMEOUT: for the runners)
 
 GRACE = 5.0  # s beyond a point's timeout before its worker is killed (the loop cuts itself first)
+
+
+class SweepStopped(RuntimeError):
+    """The sweep could not go on for a reason outside its points (the Dask scheduler went away,
+    no worker joined, the table's disk is full): every row written is kept, the table is whole,
+    and the same call resumes once the cause is gone."""
 
 
 def hard_limit(timeout: float) -> float:

@@ -5,21 +5,25 @@ This module imports nothing numeric at the top, so a pool worker can pin the BLA
 thread pools to one thread before numpy loads (two workers on two cores must not each start
 a pool of threads).
 
+What a Dask worker runs around this (the FMU's copy, batches, events) is cosim.sweep.dask_tasks.
+
 Test-only hooks, read by the worker only and never set in normal use:
-QUADMPC_SWEEP_TEST_HANG=<point id> makes that point sleep for an hour (a hang the timeout
-must cut); QUADMPC_SWEEP_TEST_KILL=<point id> makes the worker SIGKILL itself 0.2 s into that point."""
+QUADMPC_SWEEP_TEST_HANG=<point id>[,<id>...] makes that point sleep for an hour (a hang the timeout
+must cut); QUADMPC_SWEEP_TEST_KILL=<point id>[,...] makes the worker SIGKILL itself 0.2 s into that
+point; with QUADMPC_SWEEP_TEST_ONCE=<dir> each fires only the first time (a marker file in dir)."""
 from __future__ import annotations
 
 import json
 import os
 import signal
 import sys
+import threading
 import time
 from collections import OrderedDict
 
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
-HANG_ENV, KILL_ENV = "QUADMPC_SWEEP_TEST_HANG", "QUADMPC_SWEEP_TEST_KILL"
+HANG_ENV, KILL_ENV, ONCE_ENV = "QUADMPC_SWEEP_TEST_HANG", "QUADMPC_SWEEP_TEST_KILL", "QUADMPC_SWEEP_TEST_ONCE"
 CONTROLLER_CACHE = 4   # controllers kept per worker (least recently used dropped)
 
 
@@ -32,11 +36,16 @@ class PointTimeout(Exception):
 
 
 class _Worker:
-    """Per-process state: one plant instance per FMU path and a small controller cache."""
+    """One thread's state: one plant instance per FMU path and a small controller cache. A Dask
+    worker runs a task in each of its threads at once (two by default on two cores), and an FMU
+    instance or a controller (its QP workspace, its warm start) must never serve two points in
+    flight, so every thread has its own (see `state`)."""
 
     def __init__(self):
         self.plants: dict = {}
         self.controllers: OrderedDict = OrderedDict()
+        self.busy = threading.Lock()     # held while a point flies (so a clean-up never closes a plant in use)
+        self.retired: set = set()        # FMU paths whose plants are closed once the running point ends
 
     def controller(self, scenario, kind: str, fmu_path: str):
         """The cached controller for these settings, or a new one (the QP build is the costly part)."""
@@ -56,6 +65,7 @@ class _Worker:
         """The loaded plant, reset to the point's parameters and initial state."""
         from cosim.fmu import Plant
 
+        self.retired.discard(fmu_path)
         p = self.plants.get(fmu_path)
         if p is not None:
             try:
@@ -68,8 +78,34 @@ class _Worker:
         self.plants[fmu_path] = p
         return p
 
+    def close_plants(self, paths=None) -> None:
+        """Free the plant instances (of these FMU paths, or all) and remove their extraction folders."""
+        for path in [k for k in self.plants if paths is None or k in paths]:
+            self.plants.pop(path).close()
 
-_STATE = _Worker()
+
+_STATES: dict[int, _Worker] = {}   # thread ident -> that thread's state
+_STATES_LOCK = threading.Lock()
+
+
+def state() -> _Worker:
+    """The calling thread's worker state, created on its first point; the states of threads that
+    have ended are closed then (a thread pool that shrinks leaves no FMU instance behind)."""
+    me = threading.get_ident()
+    st = _STATES.get(me)
+    if st is None:
+        with _STATES_LOCK:
+            alive = {t.ident for t in threading.enumerate()}
+            for gone in [k for k in _STATES if k not in alive]:
+                _STATES.pop(gone).close_plants()
+            st = _STATES[me] = _Worker()
+    return st
+
+
+def all_states() -> list[_Worker]:
+    with _STATES_LOCK:
+        return list(_STATES.values())
+
 
 # What the plant, the references and the run length read; everything else in a scenario
 # (controller, model, tau_s, and sections added later such as an estimator) keys the cache,
@@ -86,11 +122,23 @@ def controller_key(data: dict, kind: str, fmu_path: str) -> str:
     return json.dumps({"kind": kind, "fmu": fmu_path, "scenario": rest}, sort_keys=True)
 
 
+def _first_time(point_id: str) -> bool:
+    """With QUADMPC_SWEEP_TEST_ONCE=<dir>, a hook fires once per point id (a marker file there)."""
+    once = os.environ.get(ONCE_ENV)
+    if not once:
+        return True
+    try:
+        os.close(os.open(os.path.join(once, point_id), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
 def _test_hooks(point_id: str) -> None:
-    if os.environ.get(KILL_ENV) == point_id:
+    if point_id in os.environ.get(KILL_ENV, "").split(",") and _first_time(point_id):
         time.sleep(0.2)   # mid-point: the previous point's row has left (a Dask worker ships events every few ms)
         os.kill(os.getpid(), signal.SIGKILL)
-    if os.environ.get(HANG_ENV) == point_id:
+    if point_id in os.environ.get(HANG_ENV, "").split(",") and _first_time(point_id):
         time.sleep(3600)
 
 
@@ -137,40 +185,55 @@ def _watchdog(t0: float, timeout: float):
 
 def run_point(task: dict) -> dict:
     """Fly one point (task: id, index, controller, settings, data, fmu, timeout, keep_dir) and
-    return its row; every failure becomes a status and a reason, never an exception."""
+    return its row; every failure becomes a status and a reason, never an exception. The plant
+    and the controllers are the calling thread's own."""
     t0, c0 = time.perf_counter(), time.process_time()
     row = {"id": task["id"], "index": task["index"], "controller": task["controller"], **task["settings"],
            "worker": f"{os.uname().nodename}:{os.getpid()}"}
     try:
         _test_hooks(task["id"])
-        from cosim.master import MasterAlgorithm
         from cosim.scenario import parse_scenario
 
         sc = parse_scenario(task["data"], f"point {task['id']}")
-        setup, _ = _STATE.controller(sc, task["controller"], task["fmu"])
-        plant = _STATE.plant(sc, task["fmu"])
-        timeout = task.get("timeout")
-        progress = _watchdog(t0, timeout) if timeout else None
-        loop = getattr(setup, "controller", None) or setup.mpc   # what run_scenario flies (a wrapper, or the MPC)
-        res = MasterAlgorithm(plant, loop, sc, name=task["controller"], estimator=setup.estimator,
-                              progress=progress).run()
-        row.update(_metrics(res))
-        if res.completed:
-            row["status"], row["stop_reason"] = "completed", "completed"
-        elif res.stop_reason.startswith(PointTimeout.__name__):
-            row["status"], row["stop_reason"] = "timeout", f"timeout: {res.stop_reason.split(': ', 1)[1]}"
-        else:
-            row["status"], row["stop_reason"] = "stopped", res.stop_reason
-        if task.get("keep_dir"):
-            from pathlib import Path
-
-            from cosim.results import write_results
-
-            write_results([res], Path(task["keep_dir"]) / task["id"], Path(task["fmu"]))
+        st = state()
+        with st.busy:
+            try:
+                row.update(_fly(st, sc, task, t0))
+            finally:
+                if st.retired:   # a sweep ended meanwhile and asked for its plants to be closed
+                    st.close_plants(st.retired)
+                    st.retired.clear()
     except Exception as exc:
         row["status"], row["stop_reason"] = "error", f"{type(exc).__name__}: {exc}"
     row["point_time"] = time.perf_counter() - t0
     row["point_cpu"] = time.process_time() - c0   # all threads of the worker: below point_time when it waits for a core
+    return row
+
+
+def _fly(st: _Worker, sc, task: dict, t0: float) -> dict:
+    """The point's metrics, status and stop reason, flown with this thread's plant and controller."""
+    from cosim.master import MasterAlgorithm
+
+    setup, _ = st.controller(sc, task["controller"], task["fmu"])
+    plant = st.plant(sc, task["fmu"])
+    timeout = task.get("timeout")
+    progress = _watchdog(t0, timeout) if timeout else None
+    loop = getattr(setup, "controller", None) or setup.mpc   # what run_scenario flies (a wrapper, or the MPC)
+    res = MasterAlgorithm(plant, loop, sc, name=task["controller"], estimator=setup.estimator,
+                          progress=progress).run()
+    row = _metrics(res)
+    if res.completed:
+        row["status"], row["stop_reason"] = "completed", "completed"
+    elif res.stop_reason.startswith(PointTimeout.__name__):
+        row["status"], row["stop_reason"] = "timeout", f"timeout: {res.stop_reason.split(': ', 1)[1]}"
+    else:
+        row["status"], row["stop_reason"] = "stopped", res.stop_reason
+    if task.get("keep_dir"):
+        from pathlib import Path
+
+        from cosim.results import write_results
+
+        write_results([res], Path(task["keep_dir"]) / task["id"], Path(task["fmu"]))
     return row
 
 
@@ -190,8 +253,8 @@ def pool_main(conn) -> None:
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         pass
     finally:
-        for p in _STATE.plants.values():
-            p.close()
+        for st in all_states():
+            st.close_plants()
         sys.stdout.flush()
 
 
@@ -202,63 +265,6 @@ def warm_up() -> int:
     import cosim.results  # noqa: F401
 
     return os.getpid()
-
-
-def local_fmu(blob: bytes) -> str:
-    """The FMU sent by the client, written once per host under the temp directory (named by
-    its hash; written to a side file and renamed, so concurrent workers never read half of it)."""
-    import hashlib
-    import tempfile
-    from pathlib import Path
-
-    path = Path(tempfile.gettempdir()) / f"quadmpc-{hashlib.sha256(blob).hexdigest()[:16]}.fmu"
-    if not path.is_file():
-        part = path.with_name(f"{path.name}.{os.getpid()}.part")
-        part.write_bytes(blob)
-        part.replace(path)
-    return str(path)
-
-
-def end_soon() -> None:
-    """End this Dask worker process a moment after answering (a point in it hung): its nanny
-    starts a fresh one."""
-    import threading
-
-    threading.Timer(0.2, os._exit, (1,)).start()
-
-
-START_TOPIC = "quadmpc-sweep-start"   # Dask event: a batch's first point started on a worker (its hard timeout)
-ROW_TOPIC = "quadmpc-sweep-row"       # Dask event: a point's row, and which point of its batch starts next
-
-
-def _plain(row: dict) -> dict:
-    """The row with numpy scalars as Python numbers (Dask events travel as msgpack)."""
-    return {k: v.item() if hasattr(v, "item") else v for k, v in row.items()}
-
-
-def fmu_bytes(blob: bytes) -> bytes:
-    """The FMU's bytes as a Dask task's result (recomputed from the graph if its holders die)."""
-    return blob
-
-
-def dask_batch(tasks: list[dict], key: str, fmu_blob: bytes) -> list[dict]:
-    """A few consecutive points as one Dask task (fewer scheduler round trips than a task per
-    point); each row is sent to the client as an event the moment its point is done, so the
-    table grows point by point and a worker that dies loses only the point it was flying. The
-    worker process keeps its plant and controllers between tasks; the FMU travels with the
-    tasks, so a remote worker needs no shared file system. `key` (the task's own) tags the
-    events, so the client can tell a rerun's from the current task's."""
-    from distributed import get_worker
-
-    worker = get_worker()
-    fmu = local_fmu(fmu_blob)
-    worker.log_event(START_TOPIC, {"id": tasks[0]["id"], "worker": worker.address, "key": key})
-    rows = []
-    for i, task in enumerate(tasks):
-        rows.append(_plain(run_point({**task, "fmu": fmu})))
-        nxt = tasks[i + 1]["id"] if i + 1 < len(tasks) else None
-        worker.log_event(ROW_TOPIC, {"row": rows[-1], "next": nxt, "worker": worker.address, "key": key})
-    return rows
 
 
 if __name__ == "__main__":  # started by cosim.sweep.LocalPool with the socket's descriptor
