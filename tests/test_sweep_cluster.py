@@ -232,6 +232,15 @@ def test_a_lost_scheduler_ends_the_sweep_and_a_new_cluster_completes_it(cluster,
     assert f"waiting up to 1 s for a Dask worker to join {address}" in res.stderr
     assert "no Dask worker joined" in res.stderr and "resume with: quadmpc sweep" in res.stderr
     assert "internal error" not in res.stderr
+    fake = tmp_path / "no-quadmpc"     # a worker host without quadmpc: its `cosim` cannot be imported
+    (fake / "cosim").mkdir(parents=True)
+    (fake / "cosim" / "__init__.py").write_text("raise ImportError('no quadmpc on this host')\n")
+    broken = cluster.start_workers(1, {"PYTHONPATH": str(fake)})
+    res = run_cli(sweep_cmd(f, out, address, fmu_path), cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert "a Dask worker cannot run the sweep" in res.stderr and "no quadmpc on this host" in res.stderr
+    assert "internal error" not in res.stderr and "Traceback" not in res.stderr
+    cluster.kill(broken[0])
 
     hung = [sw.points[5].id, sw.points[6].id]   # hold the sweep there (a hang in flight, cut after 60 s)
     old = cluster.start_workers(2, {sweepworker.HANG_ENV: ",".join(hung)})
@@ -270,3 +279,16 @@ def test_a_lost_scheduler_ends_the_sweep_and_a_new_cluster_completes_it(cluster,
     res = run_cli(sweep_cmd(f, out, address, fmu_path), cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     same_as(ref, out)
+
+
+def test_an_installed_quadmpc_has_every_package_a_worker_imports():
+    """A worker host installs quadmpc (not necessarily editable): the package list of
+    pyproject.toml names every package of the source tree (before: cosim.sweep, cosim.cli and
+    three more were missing, so a worker could not unpickle a sweep's task)."""
+    import tomllib
+
+    root = Path(__file__).parent.parent
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    tree = {str(p.parent.relative_to(root)).replace(os.sep, ".") for top in ("controller", "cosim", "fmu_src", "ctrl_src")
+            for p in (root / top).rglob("__init__.py")}
+    assert tree <= listed, sorted(tree - listed)

@@ -66,9 +66,10 @@ def test_two_threads_of_one_worker_fly_as_two_processes(fmu_path, tmp_path):
 def test_a_row_cut_in_its_last_column_is_not_finished_and_is_flown_again(tmp_path):
     """A writer killed inside a row's last column leaves as many columns as a whole row: without
     its newline it is no point's row (before: counted as finished, then cut: a point lost)."""
-    t = _table(tmp_path / "sweep.csv", _rows()[:3])
+    t = _table(tmp_path / "sweep.csv", [{**r, "worker": "node:12345"} for r in _rows()[:3]])
     data = t.read_bytes()
-    t.write_bytes(data[:-6])       # the third row's last cells cut short, the newline gone
+    assert data.endswith(b",node:12345\r\n")
+    t.write_bytes(data[:-5])       # the third row cut inside its last cell ("node:12"), the newline gone
     assert len(raw_rows(t)) == 3   # as many columns as a whole row: only the newline tells
     assert finished_ids(t) == {"p0", "p1"}
     _, rows = read_rows(t)

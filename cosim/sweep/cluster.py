@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 from cosim.sweep import dask_tasks
-from cosim.sweep.tasks import SweepStats, SweepStopped, _child_env, _lost_row, hard_limit
+from cosim.sweep.tasks import MAX_TIMEOUT, SweepStats, SweepStopped, _child_env, _lost_row, hard_limit
 from cosim.sweep.worker import one_thread_env
 
 RESEND = 2  # more tries of the first point of a Dask task that failed before flying any
@@ -60,8 +60,8 @@ class DaskRunner:
                  log: Callable[[str], None] | None = None):
         if batch is not None and batch < 1:
             raise ValueError(f"batch = {batch}: need at least 1 point per Dask task")
-        if not 0 <= wait <= 1e6:
-            raise ValueError(f"wait = {wait!r}: allowed [0, 1e6] s")
+        if not 0 <= wait <= MAX_TIMEOUT:
+            raise ValueError(f"wait = {wait!r}: allowed [0, {MAX_TIMEOUT:g}] s")
         self.address, self.n, self.batch, self.wait = address, workers, batch, wait
         self.log = log or (lambda msg: None)
 
@@ -73,6 +73,7 @@ class DaskRunner:
 
         t0 = time.perf_counter()
         cluster = client = None
+        where = self.address
         import dask
 
         try:
@@ -91,7 +92,7 @@ class DaskRunner:
             self.log(f"Dask scheduler {where}, dashboard {dashboard(client)}")
             slots = self._workers(client, cluster is not None)
             stats.where = [where, *client.scheduler_info()["workers"]]
-            _warm_up(client)
+            _warm_up(client, self.log)
             sweep = _DaskSweep(client, tasks, on_row, slots, self.batch, self.wait, self.log)
             sweep.place_fmu()
             stats.startup_s = time.perf_counter() - t0
@@ -105,7 +106,7 @@ class DaskRunner:
             raise
         except Exception as exc:
             if client is not None and not connected(client):
-                raise SweepStopped(lost_scheduler(self.address, exc)) from None
+                raise SweepStopped(lost_scheduler(where, exc)) from None
             raise
         finally:
             _close(client, cluster)
@@ -167,11 +168,13 @@ def wait_for_a_worker(client, address: str, wait: float, log: Callable[[str], No
         time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
 
 
-def _warm_up(client) -> None:
+def _warm_up(client, log: Callable[[str], None]) -> None:
     """Every worker imports what a point needs before the clock starts; a worker that cannot
-    (no quadmpc installed there) is named."""
+    (no quadmpc installed there) is named, and one whose native solver does not load is told
+    (its parametrized points fly on DAQP: the same answers to the solver's tolerance, not to the
+    last digit)."""
     try:
-        client.run(dask_tasks.warm_up)
+        info = client.run(dask_tasks.warm_up)
     except (KeyboardInterrupt, SweepStopped):
         raise
     except Exception as exc:
@@ -180,6 +183,13 @@ def _warm_up(client) -> None:
         raise RuntimeError(f"a Dask worker cannot run the sweep ({type(exc).__name__}: {str(exc)[:160]}): every "
                            "worker host needs quadmpc installed (pip install \"quadmpc[dask]\" from this project), "
                            "the same version as here") from None
+    from controller import native
+
+    if native.available() is None:
+        for address, w in info.items():
+            if isinstance(w, dict) and w.get("native"):
+                log(f"Dask worker {address}: the native solver does not load there ({w['native']}); its "
+                    "solver = \"auto\" points fly on DAQP (install a C compiler on that host for the same digits)")
 
 
 def _quietly(call, *args, **kwargs) -> None:
@@ -191,8 +201,18 @@ def _quietly(call, *args, **kwargs) -> None:
 
 
 def _close(client, cluster) -> None:
+    """Close the client (and a LocalCluster) within CLOSE_S each. A client whose scheduler is
+    gone is still trying to reconnect: closing it cuts that short, which distributed logs as an
+    error with a traceback; the sweep has already said what happened, so its logs are held."""
     if client is not None:
-        _quietly(client.close, timeout=CLOSE_S)
+        lost = client.status != "running"
+        before = logging.root.manager.disable
+        if lost:
+            logging.disable(logging.ERROR)   # for the moment of the close only
+        try:
+            _quietly(client.close, timeout=CLOSE_S)
+        finally:
+            logging.disable(before)
     if cluster is not None:
         _quietly(cluster.close, timeout=CLOSE_S)
 

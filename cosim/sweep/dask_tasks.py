@@ -126,10 +126,14 @@ def end_soon() -> None:
 
 
 def warm_up() -> dict:
-    """Import what a point needs, before the clock starts (as the pool's workers do)."""
+    """Import what a point needs, before the clock starts (as the pool's workers do), and say
+    whether the controller's native solver loads here (without it, solver = "auto" flies the
+    parametrized MPC on DAQP: other digits than the client's own)."""
+    from controller import native
     from cosim.sweep.worker import warm_up as imports
 
-    return {"pid": imports(), "host": os.uname().nodename}
+    why = native.available()
+    return {"pid": imports(), "host": os.uname().nodename, "native": None if why is None else str(why).splitlines()[0]}
 
 
 def _plain(row: dict) -> dict:

@@ -1,6 +1,8 @@
 """Figures of a sweep table: each metric against each numeric axis, a 2-D map over the first
 two numeric axes, one panel (or colour) per value of the other axes such as the controller;
-points that did not complete are marked with a red x."""
+points that did not complete are marked with a red x. A mean is drawn only over every point it
+stands for (a mean of fewer is marked with its count k/n, as a missing point would otherwise make
+a false dip), and a metric no completed point has a value for gets no panel."""
 from __future__ import annotations
 
 import json

@@ -253,11 +253,13 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         raise SweepError(f"{src}: sweep.seed: must be a non-negative integer, got {seed!r}")
     timeout = sw.get("timeout")
     if timeout is not None:
-        timeout = float(_number(timeout, f"{src}: sweep.timeout"))
-        if timeout <= 0:
-            raise SweepError(f"{src}: sweep.timeout: = {timeout!r} must be > 0 s")
-        if timeout > MAX_TIMEOUT:
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)):
+            raise SweepError(f"{src}: sweep.timeout: must be a number of seconds, got {timeout!r}")
+        if timeout <= 0 and math.isfinite(timeout):
+            raise SweepError(f"{src}: sweep.timeout: = {float(timeout)!r} must be > 0 s")
+        if not 0 < timeout <= MAX_TIMEOUT:   # inf, nan, 1e308
             raise SweepError(f"{src}: sweep.timeout: = {timeout!r} is out of range (0, {MAX_TIMEOUT:g}] s")
+        timeout = float(timeout)
     default_kind = sw.get("controller", "parametrized")
     if default_kind not in CONTROLLERS:
         raise SweepError(f"{src}: sweep.controller: = {default_kind!r}: allowed {', '.join(CONTROLLERS)}")

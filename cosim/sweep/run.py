@@ -102,8 +102,8 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
                 try:
                     writer.append(row)
                 except OSError as exc:   # the line was taken back: the table holds every row before it
-                    raise SweepStopped(f"cannot append to {table} ({exc.strerror or exc}); it holds every row "
-                                       "written before this point's, which a rerun flies again") from None
+                    raise SweepStopped(f"cannot append to {table} ({exc.strerror or exc}): it ends with the last "
+                                       "whole row, and the rerun flies this point again") from None
                 stats.counts[row["status"]] = stats.counts.get(row["status"], 0) + 1
                 if progress:
                     progress(row)
