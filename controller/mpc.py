@@ -163,7 +163,8 @@ def terminal_weight(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, Q_y: np.ndarr
     n, k = A.shape[0], n_plant
     Cp = C_r[:, :k]
     Q = Cp.T @ Q_y @ Cp
-    P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
+    with np.errstate(invalid="ignore", over="ignore"):   # a model without a finite solution raises, not warns
+        P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
     P_N = np.zeros((n, n))
     P_N[:k, :k] = 0.5 * ((P - Q) + (P - Q).T)
     return P_N
@@ -264,6 +265,8 @@ class MPC:
             raise ValueError(f"MPCConfig.torque_uncertainty = {cfg.torque_uncertainty!r} is invalid: its angle "
                              f"margin {np.degrees(self.angle_margin):.3g} deg leaves no room inside angle_limit_deg "
                              f"- angle_backoff_deg = {cfg.angle_limit_deg - cfg.angle_backoff_deg:g} deg")
+        if cfg.parametrization is not None:
+            cfg.parametrization.check(N, lin.tau_s, m)   # collinear or vanishing modes: BasisError names the field
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
         P_N = x_tgt = None
@@ -426,7 +429,8 @@ class MPC:
             if up.shape != (m,):
                 raise ValueError(f"u_prev = {u_prev!r}: expected {m} finite rotor speeds [rad/s]")
             w[self._iu] = up
-        if not math.isfinite(w.dot(w)):             # NaN, inf or overflow in xi, y_ref or u_prev
+        ww = w.dot(w)
+        if not ww <= 1e12:                           # NaN, inf, overflow or an entry beyond 1e6 somewhere
             self._refuse(xi, y, u_prev)
         # F(k) (eq. 9) and B_ineq(k) (eq. 17) formed and solved by the back-end from w
         f_extra = self._Fy @ y.ravel() if preview else None
@@ -449,8 +453,9 @@ class MPC:
         return u
 
     def _refuse(self, xi, y, u_prev) -> None:
-        """The inputs hold NaN or inf, or are so large that the QP's vectors overflow: say which
-        (off the hot path)."""
+        """The inputs hold NaN or inf, an implausible state (controller.measurement: a corrupt
+        measurement), or are so large that the QP's vectors overflow: say which (off the hot path);
+        large but plausible inputs return and are solved."""
         given = {"xi": xi, "y_ref": y, "u_prev": self._u_prev if u_prev is None else u_prev}
         arrays = {k: np.asarray(v, dtype=float).ravel() for k, v in given.items()}
         for name, v in arrays.items():
@@ -462,6 +467,11 @@ class MPC:
             if name == "xi":
                 raise ValueError(f"xi[{int(bad[0])}] = {v[bad[0]]} is not finite")
             raise ValueError("y_ref contains a non-finite value")
+        from controller.measurement import check_measurement
+
+        check_measurement(arrays["xi"][:N_PLANT], "MPC.step xi")   # a corrupt state, named (its bounds)
+        if math.isfinite(sum(float(v.dot(v)) for v in arrays.values())):
+            return                                   # large but plausible: the QP takes it
         big = max(arrays, key=lambda k: float(np.max(np.abs(arrays[k]))))
         raise ValueError(f"{big} is too large (largest |entry| {np.max(np.abs(arrays[big])):.3g}): the QP's "
                          "vectors F(k) and B_ineq(k) would overflow; states and references must be physically "

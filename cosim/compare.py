@@ -172,6 +172,7 @@ def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
     zero-order hold written as two rows at every switching time (fmpy applies the value after
     such an event), so no interpolation blends neighbouring commands."""
     t = _read(run_csv, REPLAYED)
+    _check_fixed_steps(run_csv, t["time"])
     U = np.column_stack([t[f"omega{i}"] for i in range(1, 5)]).tolist()
     times = t["time"].tolist()
     with open(path, "w", newline="") as f:
@@ -183,6 +184,20 @@ def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
             w.writerow([repr(tk), *map(repr, U[k])])
     tau = float(t["time"][1] - t["time"][0]) if len(t) > 1 else 0.05
     return tau, float(t["time"][-1] + tau)
+
+
+def _check_fixed_steps(run_csv: Path, time: np.ndarray) -> None:
+    """A replay holds each command for one tau_s: the times must be finite and evenly spaced."""
+    if len(time) < 2:
+        return
+    with np.errstate(all="ignore"):
+        steps = np.diff(time)
+        tau = float(steps[0])
+        bad = np.flatnonzero(~(np.abs(steps - tau) <= 1e-6 * abs(tau)) | ~(steps > 0))
+    if bad.size or not np.all(np.isfinite(time)):
+        k = int(bad[0]) + 1 if bad.size else int(np.flatnonzero(~np.isfinite(time))[0])
+        raise CompareError(f"{run_csv}: column 'time', row {k + 1}: {time[k]:g} s after {time[k - 1]:g} s breaks the "
+                           f"fixed steps of {tau:g} s from the first rows (a replay holds each command one step)")
 
 
 def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
@@ -206,8 +221,9 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
                "--output-interval", repr(tau), "--stop-time", repr(stop), "--output-file", str(outp),
                "--start-values", *start]
         proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise CompareError(f"fmpy simulate failed: {proc.stderr.strip()[-500:]}")
+    if proc.returncode != 0:   # its last line: the exception (the traceback above it is fmpy's)
+        last = (proc.stderr.strip().splitlines() or ["no message"])[-1]
+        raise CompareError(f"fmpy simulate failed on {run_csv}: {last[:300]}")
     with open(outp) as f:
         rows = list(csv.reader(f))
     head = [h.strip('"') for h in rows[0]]
@@ -215,7 +231,10 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
     worst = 0.0
     for n in STATE_NAMES:
         col = data[:len(t), head.index(n)]
-        worst = max(worst, float(np.max(np.abs(col - t[n][:len(col)]))))
+        ref = t[n][:len(col)]
+        d = np.abs(col - ref)
+        d = np.where(np.isnan(col) & np.isnan(ref), 0.0, np.where(np.isnan(d), np.inf, d))   # NaN on one side differs
+        worst = max(worst, float(np.max(d)) if d.size else 0.0)
     return worst
 
 
@@ -232,19 +251,42 @@ class PointChange:
     metrics: list              # (name, A, B, A - B) beyond tolerance
 
 
-def is_sweep_table(p: str | Path) -> bool:
-    """A sweep table (sweep.csv, or a directory holding one) rather than a run's results."""
+class _NotSweepTable(CompareError):
+    """Not a sweep table at all (no id and status columns, or not a CSV): maybe a run's CSV."""
+
+
+def _sweep_rows(p: Path) -> tuple[list[str], list[dict]]:
+    """cosim.sweep.table.read_rows, with any file that is not a sweep table (not UTF-8, a field
+    beyond the csv module's limit, no index column) a CompareError naming it."""
     from cosim.sweep.table import TableError, read_rows
 
+    try:
+        names, rows = read_rows(p)
+    except TableError as exc:
+        raise _NotSweepTable(str(exc)) from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise _NotSweepTable(f"{p}: not a sweep table ({str(exc)[:80]})") from None
+    except KeyError as exc:   # a header with id and status but not the other columns rows are keyed by
+        raise CompareError(f"{p}: not a sweep table (no {exc.args[0]} column)") from None
+    missing = [c for c in ("index", "id", "status", "controller") if c not in names]
+    if missing:
+        raise CompareError(f"{p}: not a sweep table (no {missing[0]} column)")
+    return names, rows
+
+
+def is_sweep_table(p: str | Path) -> bool:
+    """A sweep table (sweep.csv, or a directory holding one) rather than a run's results."""
     p = Path(p)
     if p.is_dir():
         p = p / "sweep.csv"
     if not p.is_file():
         return False
     try:
-        read_rows(p)
-    except TableError:
+        _sweep_rows(p)
+    except _NotSweepTable:
         return False
+    except CompareError:   # a sweep table's header with something missing: compare_sweeps says what
+        return True
     return True
 
 
@@ -253,14 +295,11 @@ def compare_sweeps(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float
     """Points of two sweep tables matched by id (the hash of their settings): those whose
     status or any metric (timing excluded) differs beyond atol + rtol |B|, and the ids found
     on one side only. No point in common: CompareError."""
-    from cosim.sweep.table import METRIC_NAMES, TableError, as_float, read_rows
+    from cosim.sweep.table import METRIC_NAMES, as_float
 
     def load(p):
         p = Path(p)
-        try:
-            return read_rows(p / "sweep.csv" if p.is_dir() else p)
-        except TableError as exc:
-            raise CompareError(str(exc)) from None
+        return _sweep_rows(p / "sweep.csv" if p.is_dir() else p)
 
     (na, ra), (nb, rb) = load(a), load(b)
     da, db = {r["id"]: r for r in ra}, {r["id"]: r for r in rb}
