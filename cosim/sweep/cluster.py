@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -200,6 +201,14 @@ def _quietly(call, *args, **kwargs) -> None:
         pass
 
 
+def _bounded(seconds: float, call, *args, **kwargs) -> None:
+    """A clean-up call that must not hold up the sweep's end (a worker too busy to answer):
+    made from a thread of its own and waited for at most `seconds`."""
+    t = threading.Thread(target=_quietly, args=(call, *args), kwargs=kwargs, daemon=True)
+    t.start()
+    t.join(seconds)
+
+
 def _close(client, cluster) -> None:
     """Close the client (and a LocalCluster) within CLOSE_S each. A client whose scheduler is
     gone is still trying to reconnect: closing it cuts that short, which distributed logs as an
@@ -300,7 +309,7 @@ class _DaskSweep:
                     _quietly(client.unsubscribe_topic, topic)
                 _quietly(client.cancel, [f for f, _ in self.live.values()] + ([self.blob] if self.blob is not None
                                                                                else []))
-                _quietly(client.run, dask_tasks.forget_fmus)   # the FMU copies and their plants on every worker
+                _bounded(CLOSE_S, client.run, dask_tasks.forget_fmus)   # the FMU copies and their plants, every worker
 
     def wait_s(self) -> float:
         """Until the first running point passes its hard limit (at most a second)."""
@@ -368,15 +377,23 @@ class _DaskSweep:
         if fut is None:
             return   # cut for a hung point or a lost worker: recorded there
         if fut.status == "finished":
-            if any(t["id"] not in self.recorded for t in batch):
-                for row in fut.result():
+            if any(t["id"] not in self.recorded for t in batch):   # an event lost: the result has every row
+                try:
+                    rows = fut.result(timeout=CLOSE_S)
+                except Exception:  # the result went with its worker: those points fly again
+                    rows = []
+                for row in rows:
                     self.record(row)
                 self.resend(batch)
             return
         if fut.cancelled():
             raise SweepStopped(lost_scheduler(self.address) if not connected(self.client) else
                                f"the Dask scheduler {self.address} cancelled the sweep's tasks (was it restarted?)")
-        why = f"dask: {type(fut.exception()).__name__}: {fut.exception()}"
+        if fut.status == "error":
+            exc = fut.exception(timeout=CLOSE_S)
+            why = f"dask: {type(exc).__name__}: {exc}"
+        else:   # 'lost' (its result gone with its worker before it was read)
+            why = f"dask: the task ended {fut.status}"
         started = [t for t in batch if t["id"] in self.running]
         for t in started:
             self.record(_lost_row(t, "crashed", why))

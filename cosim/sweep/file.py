@@ -335,8 +335,8 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         sizes.append(lengths.pop())
     total = math.prod(sizes)   # counted before any point is built: a 1e5 x 1e5 grid is refused at once
     if total > MAX_POINTS:
-        shown = " x ".join(f"{n:,}" for n in sizes)
-        raise SweepError(f"{src}: {shown} = {total:,} points: at most {MAX_POINTS:,} in one sweep (every point is "
+        shown = " x ".join(f"{n:,}" for n in sizes) + " = " if len(sizes) > 1 else ""
+        raise SweepError(f"{src}: {shown}{total:,} points: at most {MAX_POINTS:,} in one sweep (every point is "
                          "validated before any flies); split it into several sweep files, each with its own --out")
     block_rows = [[{keys[i]: axes_vals[i][j] for i in b} for j in range(n)] for b, n in zip(blocks, sizes)]
     combos = [dict(kv for part in prod for kv in part.items()) for prod in itertools.product(*block_rows)]
