@@ -174,7 +174,12 @@ def test_second_sweep_on_the_same_out_is_refused_before_it_touches_it(fmu_path, 
         assert (out / "sweep.json").read_bytes() == plan
         stdout, stderr = first.communicate(timeout=120)
     finally:
-        first.kill()
+        if first.poll() is None:   # a failed assertion: SIGTERM first, so it ends its hung worker too
+            first.terminate()
+            try:
+                first.wait(30)
+            except subprocess.TimeoutExpired:
+                first.kill()
     assert first.returncode == 1, stderr
     assert "short: 4 of 4 points" in stdout and "figures: " in stdout
     hung = next(line for line in stdout.splitlines() if sw.points[1].id in line)
