@@ -41,6 +41,7 @@ MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
 
 DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
 KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
+DEFAULT_PREDICTION = "hover"       # [controller] prediction of new scenarios (README, "Predictions")
 _CONTROLLER = {k.name: k for k in CONTROLLER_KEYS}   # MPCConfig fields, in [controller] and its overrides
 _CONTROLLER_LOOP = {k.name: k for k in LOOP_KEYS}    # the loop around the MPC
 _OVERRIDES = ("full", "parametrized")
@@ -300,6 +301,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
     common.setdefault("terminal_cost", kalman)
+    # the prediction of new scenarios (README, "Predictions"); the paper's is the hover model
+    common.setdefault("prediction", DEFAULT_PREDICTION if kalman else "hover")
     # and the angle margin for a plant with up to 15 % less torque per input than the model
     # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
     # 0.1 gave 4.980 deg but 21 instead of 8 of 109 random flights above 5.05 deg)
@@ -311,9 +314,20 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
     overrides = {kind: _controller_fields(c, c.table(ctl.get(kind, {}), f"controller.{kind}"), f"controller.{kind}")
                  for kind in _OVERRIDES}
-    vi_common = c.get(ctl, "controller.virtual_input", default=kalman)
-    virtual = {kind: c.get(ctl.get(kind, {}), "controller.virtual_input", f"controller.{kind}.virtual_input",
-                           default=vi_common) for kind in _OVERRIDES}
+    virtual = {}
+    for kind in _OVERRIDES:    # the virtual input serves the hover prediction only
+        ltv = overrides[kind].get("prediction", common["prediction"]) == "ltv"
+        if ltv and model_source == "fmu":
+            c.fail("model.source", f'= "fmu" does not go with the {kind} controller\'s prediction = "ltv": it '
+                                   "relinearises the model's own equations every sample (compiled from CasADi), "
+                                   "not the FMU's")
+        vi_common = c.get(ctl, "controller.virtual_input", default=kalman and not ltv)
+        own = ctl.get(kind, {})
+        virtual[kind] = c.get(own, "controller.virtual_input", f"controller.{kind}.virtual_input", default=vi_common)
+        if ltv and virtual[kind]:
+            shown = f"controller.{kind}.virtual_input" if "virtual_input" in own else "controller.virtual_input"
+            c.fail(shown, f'= true does not go with the {kind} controller\'s prediction = "ltv": the virtual input '
+                          "makes the hover model exact in thrust; the ltv prediction is exact in the rotor speeds")
     basis = _basis(c, ctl)
     s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
