@@ -89,7 +89,7 @@ def _sweep(sweep: dict | None = None, axis: dict | None = None) -> dict:
 
 @pytest.mark.parametrize("path, inside, outside", [
     ("sweep.seed", [0, 7], [-1]),
-    ("sweep.timeout", [1e-3, 1e12], [0.0, -1.0]),
+    ("sweep.timeout", [1e-3, 1e6], [0.0, -1.0, 1.000001e6, 1e308]),
     ("axis.num", [1], [0, 100001]),
 ])
 def test_sweep_reference_ranges_are_the_parsers(path, inside, outside):

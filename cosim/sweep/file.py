@@ -425,7 +425,7 @@ def _sweep_schema() -> tuple:
         Key("sweep.seed", "integer", 0, "seed of the sampled axes (each group draws from seed + its index)",
             low=0.0),
         Key("sweep.timeout", "number", COMPUTED, "seconds a point may run before it is cut (--timeout overrides)",
-            "s", 0.0, low_open=True, default_doc="600 (the command line's)"),
+            "s", 0.0, MAX_TIMEOUT, low_open=True, default_doc="600 (the command line's)"),
         Key("sweep.controller", "string", "parametrized", "the controller of points that no `controller` axis "
             "sets", choices=CONTROLLERS),
         Key("sweep.maps", "array", list(DEFAULT_MAPS), "metrics of the table drawn as 2-D maps over the first two "
