@@ -5,6 +5,7 @@ documentation's scenario reference is generated from the same table, so the two 
 Ranges that the MPC library enforces itself (controller.mpc) are its constants, imported."""
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -301,8 +302,10 @@ KEYS: tuple[Key, ...] = (
 SCHEMA: dict[str, Key] = {k.path: k for k in KEYS}
 
 
+@functools.lru_cache(maxsize=None)
 def names_in(section: str) -> tuple[str, ...]:
-    """The keys allowed directly inside `section` ('' for the top level)."""
+    """The keys allowed directly inside `section` ('' for the top level); computed once per section
+    (a sweep validates thousands of scenarios)."""
     if not section:
         return tuple(SECTIONS)
     return tuple(dict.fromkeys(k.path[len(section) + 1:].split(".")[0] for k in KEYS
