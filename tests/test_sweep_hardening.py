@@ -293,8 +293,7 @@ def test_dask_log_lines_never_land_on_the_progress_bar(monkeypatch):
     lines = err.getvalue().split("\n")
     assert any(line == "Task x marked as failed because 1 workers died" for line in lines)
     assert "quadmpc sweep: dashboard http://127.0.0.1:8787/status" in lines
-    assert all(line.count("sweep [") <= 1 and ("marked as failed" not in line or "sweep [" not in line)
-               for line in lines)
+    assert all("marked as failed" not in line or "sweep:" not in line for line in lines)
 
 
 def test_keep_runs_go_under_out_whatever_the_workers_directory(fmu_path, tmp_path, monkeypatch):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 
@@ -88,29 +87,30 @@ def writable_dir(path: Path, option: str) -> Path:
 
 
 class Progress:
-    """A one-line progress bar on stderr (silent when stderr is not a terminal, unless forced)."""
+    """A run's progress bar on stderr (tqdm), drawn only when enabled (a terminal and no --quiet):
+    called as progress(k, n) by the master, about a hundred times per run."""
 
     def __init__(self, label: str, enabled: bool = True):
         self.label, self.enabled = label, enabled
-        self.t0 = time.perf_counter()
-        self.open = False  # a bar is drawn and its line not yet ended
-
-    def end_line(self) -> None:
-        """End a bar cut short (a stopped or interrupted run), so the next message starts a line."""
-        if self.open:
-            sys.stderr.write("\n")
-            self.open = False
+        self.bar = None   # the tqdm bar while one is drawn
 
     def __call__(self, k: int, n: int) -> None:
         if not self.enabled:
             return
-        frac = k / max(n, 1)
-        bar = "#" * int(30 * frac)
-        el = time.perf_counter() - self.t0
-        end = "\n" if k >= n else ""
-        self.open = not end
-        sys.stderr.write(f"\r{self.label:<14} [{bar:<30}] {100 * frac:5.1f} %  {el:6.1f} s{end}")
-        sys.stderr.flush()
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=n, desc=f"{self.label:<14}", unit="step", file=sys.stderr, leave=True,
+                            dynamic_ncols=True, mininterval=0.1)
+        self.bar.update(k - self.bar.n)
+        if k >= n:
+            self.end_line()
+
+    def end_line(self) -> None:
+        """End a bar (finished or cut short), so the next message starts a line of its own."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 def native_available() -> None:

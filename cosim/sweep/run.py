@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -15,38 +14,38 @@ from cosim.sweep.tasks import MAX_TIMEOUT, SweepStats, SweepStopped, _main_threa
 
 
 class Progress:
-    """done / failed / remaining and an ETA on one line of stderr when it is a terminal."""
+    """done / failed / remaining and an ETA on one line of stderr (tqdm) when enabled; called with
+    each finished point's row."""
 
     def __init__(self, total: int, enabled: bool, already: int = 0):
         self.total, self.enabled, self.already = total, enabled, already
-        self.t0 = time.perf_counter()
         self.done, self.failed = already, 0
-        self.open = False   # a bar is drawn and its line not ended
+        self.bar = None   # the tqdm bar while one is drawn
 
     def __call__(self, row: dict) -> None:
         self.done += 1
         self.failed += row.get("status") != "completed"
         if not self.enabled:
             return
-        el = time.perf_counter() - self.t0
-        left = self.total - self.done
-        eta = el / (self.done - self.already) * left
-        frac = self.done / max(self.total, 1)
-        sys.stderr.write(f"\rsweep [{'#' * int(30 * frac):<30}] {self.done}/{self.total} done, {self.failed} failed, "
-                         f"{left} left, ETA {eta:5.0f} s{chr(10) if left == 0 else ''}")
-        sys.stderr.flush()
-        self.open = left > 0
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, initial=self.done - 1, desc="sweep", unit="point", file=sys.stderr,
+                            dynamic_ncols=True, mininterval=0)   # a point takes about a second: draw each
+        self.bar.set_postfix_str(f"{self.failed} failed", refresh=False)
+        self.bar.update(1)
+        if self.done >= self.total:
+            self.end_line()
 
     def end_line(self) -> None:
-        """End a drawn bar's line, so that what is written next starts a line of its own."""
-        if self.open:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-            self.open = False
+        """End a drawn bar, so that what is written next starts a line of its own."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
     def note(self, message: str) -> None:
         """A message for the user (the Dask dashboard, a wait for workers) on a line of its own."""
-        self.end_line()
+        self.end_line()   # the bar is drawn again, below it, by the next point
         print(f"quadmpc sweep: {message}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
