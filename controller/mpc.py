@@ -72,9 +72,13 @@ class MPCConfig:
     solver_options: dict = field(default_factory=dict)
     soft_constraints: bool = True
     slack_weight: float = 1e7
+    slack_quadratic: float = 1e2         # the slack's quadratic weight (the paper's QP: 1e2; see `validated`)
     remove_redundant_rows: bool = True   # drop implied constant rows (same solution, faster solves)
     terminal_cost: bool = False          # beyond the paper: LQR cost-to-go on x(k+N) (`terminal_weight`)
     torque_uncertainty: float = 0.0      # beyond the paper: relative torque-per-input error (`angle_margin`)
+    Q_du: Sequence[float] = (0.0, 0.0, 0.0, 0.0)   # beyond the paper: input-rate weight (build_qp's Q_du)
+    max_speed: float | str | None = None  # beyond the paper: horizontal speed bound [m/s], "auto" (`speed_bounds`)
+    rate_reserve: float = 0.0            # beyond the paper: share of the rate limits the later planned moves leave
 
     def validated(self) -> "MPCConfig":
         """self (solver "auto" resolved for this controller), after checking every field; ValueError names
@@ -95,7 +99,7 @@ class MPCConfig:
             bad("horizon", self.horizon, f"at most {MAX_HORIZON_FULL} for the full MPC (parametrization = None): "
                 f"its dense QP has 4 N variables and the solver's setup grows as N^3 (about 5 s at N = "
                 f"{MAX_HORIZON_FULL}, minutes at N = 1000); the parametrized MPC allows up to {MAX_HORIZON}")
-        for name in ("Q_y", "Q_u"):
+        for name in ("Q_y", "Q_u", "Q_du"):
             raw = getattr(self, name)
             try:
                 q = np.asarray(raw, dtype=float)
@@ -112,7 +116,7 @@ class MPCConfig:
                 if not np.allclose(q, q.T):
                     bad(name, "matrix", "a symmetric 4x4 matrix")
                 ev = np.linalg.eigvalsh(q)
-                ok = np.all(ev > 0) if name == "Q_u" else np.all(ev >= 0)
+                ok = np.all(ev > 0) if name == "Q_u" else np.all(ev >= -1e-12 * max(1.0, float(np.abs(q).max())))
             if not ok:
                 bad(name, raw, "positive definite" if name == "Q_u" else "positive semidefinite")
         number("angle_limit_deg", self.angle_limit_deg, "in (0, 85) degrees", lambda v: 0 < v < 85)
@@ -120,6 +124,11 @@ class MPCConfig:
                lambda v: 0 <= v < self.angle_limit_deg)
         number("torque_uncertainty", self.torque_uncertainty, "a fraction in [0, 1) of the torque per unit input "
                "the plant may lack (inertia or rotor error)", lambda v: 0 <= v < 1)
+        if self.max_speed is not None and self.max_speed != "auto":
+            number("max_speed", self.max_speed, "None (no bound), \"auto\" (the braking the angle box leaves "
+                   "against the estimated disturbance) or a speed in (0, 1000] m/s", lambda v: 0 < v <= 1000)
+        number("rate_reserve", self.rate_reserve, "a fraction in [0, 1) of the rotor rate limits that the planned "
+               "moves after the first leave unused", lambda v: 0 <= v < 1)
         number("u_min", self.u_min, ">= 0 rad/s (rotors cannot reverse)", lambda v: v >= 0)
         if self.u_max is not None:
             number("u_max", self.u_max, f"a finite speed > u_min = {self.u_min} rad/s", lambda v: v > self.u_min)
@@ -139,6 +148,8 @@ class MPCConfig:
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 bad(name, getattr(self, name), "True or False")
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
+               lambda v: 0 < v <= MAX_SLACK_WEIGHT)
+        number("slack_quadratic", self.slack_quadratic, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
         if self.solver == "auto":
             solver = AUTO_SOLVER["full" if self.parametrization is None else "parametrized"]
@@ -200,6 +211,45 @@ def angle_margin(B: np.ndarray, C_c: np.ndarray, delta_min: float, delta_max: fl
     CB = C_c @ B
     reach = np.maximum(CB * delta_max, CB * delta_min).sum(axis=1)   # per constrained angle, both signs alike
     return float(uncertainty * reach.max())
+
+
+SPEED_SLACK_RATIO = 1e-2   # the speed rows' exact-penalty weight against the angles': the box wins a conflict
+
+
+SPEED_STEPS = 5   # horizon steps that bound the speed: speeds are smooth (three integrations of a torque)
+
+
+def speed_steps(N: int) -> np.ndarray:
+    """The horizon steps (bool, N; step i + 1 at index i) that bound the speed: SPEED_STEPS of them,
+    evenly spaced and ending at N. The speed a few samples ahead is set by the present tilt, not by
+    the moves: bounding it there leaves the QP infeasible whenever the speed is already too high.
+    Measured on a 20 m y step (N = 50), full MPC, overshoot with a 0.3 N tailwind / without wind:
+    every step 0.07 / 0.28 m, steps 10, 20, ..., 50 0.08 / 0.33 m, step 50 only 0.71 / 2.9 m."""
+    on = np.zeros(N, dtype=bool)
+    on[np.unique(np.ceil(N * np.arange(1, SPEED_STEPS + 1) / SPEED_STEPS).astype(int)) - 1] = True
+    return on
+
+
+def speed_bounds(lin: LinearModel, angle_limit: float, horizon_s: float, max_speed: float | str
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(C_v, v_max): constrained outputs C_v xi (2 x n) of the horizontal speeds with |C_v xi| <= v_max.
+
+    A number bounds x_dot and y_dot. "auto" bounds the speed that the angle box can brake to rest
+    within the horizon against the disturbance the model holds: per axis a = g angle_limit (the
+    hover model's x_dd = g theta, y_dd = -g phi) and the disturbance's acceleration d, braking a
+    speed v > 0 takes v / (a - d), so v + T d <= a T and -v - T d <= a T with T = horizon_s: the
+    output x_dot + T d_x bounded by a T, linear in the (augmented) state. Beyond the paper: the
+    terminal cost assumes braking the box forbids; within these bounds the horizon shows it."""
+    n = lin.A.shape[0]
+    C_v = selection((1, 3), n)                          # x_dot, y_dot
+    if max_speed != "auto":
+        return C_v, np.full(2, float(max_speed))
+    Ac = lin.Ac
+    gain = np.abs([Ac[1, 8], Ac[3, 6]])                 # speed rate per radian of tilt (x <- theta, y <- -phi)
+    if not np.all(gain > 0):
+        raise ValueError("max_speed = \"auto\": the model's speeds do not depend on the tilt")
+    C_v[:, N_PLANT:] = horizon_s * Ac[[1, 3], N_PLANT:]  # + T d: the disturbance states' acceleration
+    return C_v, gain * angle_limit * horizon_s
 
 
 def _check_hessian(H: np.ndarray, cfg: MPCConfig) -> None:
@@ -266,6 +316,17 @@ class MPC:
                              f"- angle_backoff_deg = {cfg.angle_limit_deg - cfg.angle_backoff_deg:g} deg")
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
+        C_out, y_hi = self.C_c, np.full(2, lim)
+        w_slack, q_slack = np.full(2, cfg.slack_weight), np.full(2, cfg.slack_quadratic)
+        self.speed_limit = out_steps = None
+        if cfg.max_speed is not None:                # speeds join the angles as constrained outputs (soft),
+            C_v, v_max = speed_bounds(lin, lim, N * lin.tau_s, cfg.max_speed)   # ahead of them: the angle
+            C_out, y_hi = np.vstack([C_v, C_out]), np.r_[v_max, y_hi]              # slacks stay the last two
+            w_slack = np.r_[np.full(2, SPEED_SLACK_RATIO * cfg.slack_weight), w_slack]
+            q_slack = np.r_[np.full(2, SPEED_SLACK_RATIO * cfg.slack_quadratic), q_slack]
+            self.speed_limit = v_max
+            out_steps = np.ones((N, 4), dtype=bool)
+            out_steps[:, :2] = speed_steps(N)[:, None]
         P_N = x_tgt = None
         if cfg.terminal_cost:
             k = min(N_PLANT, n)                      # the plant's states; any beyond are disturbances
@@ -273,9 +334,10 @@ class MPC:
             x_tgt = None if u_target is None else state_target(lin.A, lin.B, self.C_r, u_target, k)
         qp = build_qp(
             lin.A, lin.B, lin.x_eq, lin.u_eq, N, Q_y, Q_u,
-            self.C_r, self.C_c, np.full(2, -lim), np.full(2, lim), np.full(m, cfg.u_min), np.full(m, u_max),
-            np.full(m, self.delta_min), np.full(m, self.delta_max), P=self.P, soft=cfg.soft_constraints,
-            slack_linear=cfg.slack_weight, u_target=u_target, P_N=P_N, x_target=x_tgt)
+            self.C_r, C_out, -y_hi, y_hi, np.full(m, cfg.u_min), np.full(m, u_max),
+            *self._rate_bounds(N, m), P=self.P, soft=cfg.soft_constraints,
+            slack_linear=w_slack, slack_quadratic=q_slack, u_target=u_target, P_N=P_N, x_target=x_tgt, Q_du=_diag_or_matrix(cfg.Q_du),
+            output_steps=out_steps, soft_outputs=0 if self.speed_limit is None else 2)
         _check_hessian(qp.H, cfg)
         # offset-free parametrized: the input-bound rows (eq. 20) move with the target s = u_s -
         # u_eq = u_target @ dxi; their implied ones are dropped for s inside the rotor range less
@@ -305,6 +367,14 @@ class MPC:
             self.solver.bind_guard(room)              # outside it, the solver refuses and `step` takes the unreduced QP
         self.last = SolveInfo()
         self.reset()
+
+    def _rate_bounds(self, N: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """(delta_min, delta_max) per horizon step and rotor (N x m)."""
+        lo, hi = np.full((N, m), self.delta_min), np.full((N, m), self.delta_max)
+        keep = 1.0 - self.config.rate_reserve        # beyond the paper: the first move may use it all
+        lo[1:] *= keep
+        hi[1:] *= keep
+        return lo.ravel(), hi.ravel()
 
     def _stack_qp_maps(self) -> None:
         """Precompute the maps from w = [xi; y_ref; u_prev; 1] to the QP's vectors:
@@ -337,6 +407,9 @@ class MPC:
         W[:, :n_x] = qp.Fd[:, :n_x]
         W[:, n_x:n_x + n_y] = qp.Fd[:, n_x:].reshape(n_f, N, n_y).sum(axis=1)
         W[:, -1] = qp.f_c - qp.Fd[:, :n_x] @ x_eq
+        if qp.Fu is not None:                         # an input-rate weight: f moves with u(k-1) too
+            W[:, n_x + n_y:-1] = qp.Fu
+            W[:, -1] -= qp.Fu @ self.lin.u_eq
         # the bounds of the moving rows: hi = W_hi @ w, lo = W_lo @ w (infinite sides stay infinite)
         W_b = np.zeros((2, d, n_x + n_y + m + 1))
         W_b[:, :, :n_x] = qp.G[:d, :n_x]
@@ -344,7 +417,7 @@ class MPC:
         g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
         W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
         solver.bind(W, W_b[0], W_b[1])               # the solver writes them into its own buffers
-        solver.bind_command(qp.to_moves[:m], self.lin.u_eq, qp.n_slack)   # u(k) - u_eq: the first move
+        solver.bind_command(qp.to_moves[:m], self.lin.u_eq, min(qp.n_slack, 2))   # u(k) - u_eq; the angle slacks
 
     def _unreduced_solver(self):
         """The back-end on the QP with all its rows, for a target outside the range the row

@@ -46,6 +46,17 @@ class QPData:
     # step earlier, -1 at the first step, c itself when it has no step (a slack's bound); None when
     # the variables are not moves per step (parametrized). Shifts an active set by one step.
     earlier: np.ndarray | None = None
+    # f gains Fu @ (u(k-1) - u_eq) with an input-rate weight (build_qp's Q_du); None without one
+    Fu: np.ndarray | None = None
+    # the first kept_slacks of the n_slack slacks belong to soft-only outputs (build_qp's soft_outputs):
+    # a solver that tries the QP without slacks first ("hard first") keeps these and drops the others
+    kept_slacks: int = 0
+
+
+def _per_step(v, N: int, m: int) -> np.ndarray:
+    """A bound given per input (m) or per horizon step and input (N m), as N m entries."""
+    v = np.asarray(v, float).ravel()
+    return np.tile(v, N) if v.size == m else v
 
 
 def selection(indices, n: int) -> np.ndarray:
@@ -66,9 +77,11 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
              Q_y: np.ndarray, Q_u: np.ndarray, C_r: np.ndarray, C_c: np.ndarray,
              y_c_min: np.ndarray, y_c_max: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
              delta_min: np.ndarray, delta_max: np.ndarray, P: np.ndarray | None = None,
-             soft: bool = True, slack_linear: float = 1e5, slack_quadratic: float = 1e2,
+             soft: bool = True, slack_linear: float | np.ndarray = 1e5,
+             slack_quadratic: float | np.ndarray = 1e2,
              u_target: np.ndarray | None = None, P_N: np.ndarray | None = None,
-             x_target: np.ndarray | None = None) -> QPData:
+             x_target: np.ndarray | None = None, Q_du: np.ndarray | None = None,
+             output_steps: np.ndarray | None = None, soft_outputs: int = 0) -> QPData:
     """Assemble the constant matrices of the condensed QP (full when P is None).
 
     `u_target` (m x n), optional: the offset-free input target u_s - u_eq = u_target @ dxi of a
@@ -80,7 +93,16 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
 
     `P_N` (n x n), optional: a terminal cost (x(k+N) - x_s)' P_N (x(k+N) - x_s) on the last
     predicted state (beyond the paper, which has none), x_s - x_eq = C_r'(y_ref(k+N) - C_r x_eq)
-    + x_target @ dxi the steady state at the last reference (x_target: its disturbance part)."""
+    + x_target @ dxi the steady state at the last reference (x_target: its disturbance part).
+
+    `Q_du` (m x m), optional: an input-rate weight sum_i (v_i - v_{i-1})' Q_du (v_i - v_{i-1}),
+    v_{-1} = u(k-1) - u_eq the previous applied command (beyond the paper, which bounds the rates
+    only, eq. 16): H gains 2 D'Q_du D, f the term Fu @ (u(k-1) - u_eq) (QPData.Fu).
+
+    `output_steps` (N x n_c bool), optional: the horizon steps at which each constrained output is
+    bounded (default all); the other rows are left out. The first `soft_outputs` constrained
+    outputs are preferences rather than limits (a speed bound): their slacks stay in the QP that
+    a hard-first solver tries first (QPData.kept_slacks), which then drops the others only."""
     n, m = B.shape
     n_r, n_c = C_r.shape[0], C_c.shape[0]
     Nm = N * m
@@ -95,6 +117,18 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     steps = np.arange(N)
     H.reshape(N, m, N, m)[steps, :, steps, :] += Q_u         # block diagonal of Pi_i' Q_u Pi_i
     H *= 2.0
+    Fu = None
+    if Q_du is not None and np.any(Q_du):
+        # beyond the paper: Delta = D v - E du_prev with D block bidiagonal (I, -I), E = [I; 0; ...]
+        Q_du = np.asarray(Q_du, float)
+        DQD = np.zeros((N, m, N, m))
+        DQD[steps, :, steps, :] = 2.0 * Q_du                  # D'D: 2 on the diagonal blocks ...
+        DQD[N - 1, :, N - 1, :] = Q_du                        # ... 1 on the last
+        DQD[steps[1:], :, steps[:-1], :] = -Q_du              # -1 beside the diagonal
+        DQD[steps[:-1], :, steps[1:], :] = -Q_du
+        H += 2.0 * DQD.reshape(Nm, Nm)
+        Fu = np.zeros((Nm, m))
+        Fu[:m] = -2.0 * Q_du                                  # the first move against u(k-1)
     # eq. 11: F1 = 2 sum_i Psi_i' C_r' Q_y C_r Phi_i;  eq. 12: F2 = -2 sum_i Psi_i' C_r' Q_y Pi_i,
     # the reference entering as y_ref - C_r x_eq
     F = np.empty((Nm, n + N * n_r))
@@ -126,7 +160,7 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     # eq. 16: delta_min <= u(k+i) - u(k+i-1) <= delta_max, u(k-1) the previous applied command
     G_rate = np.zeros((Nm, n + m))
     G_rate[:m, n:] = np.eye(m)                               # G2 of eq. 16/19 (u(k-1), erratum of eq. 17)
-    lo_rate, hi_rate = np.tile(delta_min, N), np.tile(delta_max, N)
+    lo_rate, hi_rate = _per_step(delta_min, N, m), _per_step(delta_max, N, m)
     # eq. 20: u_min <= u(k+i) <= u_max
     v_lb, v_ub = np.tile(u_min - u_eq, N), np.tile(u_max - u_eq, N)
 
@@ -150,6 +184,7 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
         HP = H @ P
         Hz = P.T @ HP                                        # eq. 25: H_r = P' H P
         Fz = P.T @ F                                         # F_r = P' F
+        Fu = None if Fu is None else P.T @ Fu
         fz_c = P.T @ f_const
         A_ang_z = A_ang @ P
         D_z = P.copy()
@@ -178,9 +213,10 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
         c_hi = [hi_ang, np.full(n_ang, INF)]
         Hs = np.zeros((n_z_u + n_s, n_z_u + n_s))
         Hs[:n_z_u, :n_z_u] = Hz
-        Hs[n_z_u:, n_z_u:] = slack_quadratic * np.eye(n_s)
+        Hs[n_z_u:, n_z_u:] = np.diag(np.broadcast_to(np.asarray(slack_quadratic, float), (n_s,)))
         Hz = Hs
         Fz = np.vstack([Fz, np.zeros((n_s, Fz.shape[1]))])
+        Fu = None if Fu is None else np.vstack([Fu, np.zeros((n_s, m))])
         fz_c = np.concatenate([fz_c, np.full(n_s, slack_linear)])
         z_lb = np.concatenate([z_lb, np.zeros(n_s)])
         z_ub = np.concatenate([z_ub, np.full(n_s, INF)])
@@ -201,9 +237,29 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
         to_moves[:, :n_z_u] = P
     Hz = 0.5 * (Hz + Hz.T)
     earlier = None if P is not None else _earlier(N, m, n_c, n_s, n_ang_rows // n_ang, n_rest // Nm)
-    return QPData(H=Hz, Fd=Fz, f_c=fz_c, A=A_all, G=G_all, c_lo=c_lo, c_hi=c_hi, z_lb=z_lb, z_ub=z_ub,
-                  to_moves=to_moves, n_slack=n_s, angle_rows=slice(0, n_ang_rows), Phi=Phi, Psi=Psi,
-                  earlier=earlier)
+    qp = QPData(H=Hz, Fd=Fz, f_c=fz_c, A=A_all, G=G_all, c_lo=c_lo, c_hi=c_hi, z_lb=z_lb, z_ub=z_ub,
+                to_moves=to_moves, n_slack=n_s, angle_rows=slice(0, n_ang_rows), Phi=Phi, Psi=Psi,
+                earlier=earlier, Fu=Fu, kept_slacks=soft_outputs if soft else 0)
+    if output_steps is None or np.all(output_steps):
+        return qp
+    keep = np.ones(A_all.shape[0], dtype=bool)
+    keep[:n_ang_rows] = np.tile(np.asarray(output_steps, dtype=bool).reshape(N * n_c), n_ang_rows // n_ang)
+    return _keep_rows(qp, keep, slice(0, int(keep[:n_ang_rows].sum())))
+
+
+def _keep_rows(qp: QPData, keep: np.ndarray, angle_rows: slice) -> QPData:
+    """qp with only the rows of A where `keep` (order unchanged), its shift map on them (a
+    constraint whose one-step-earlier twin was dropped has none: -1)."""
+    earlier = qp.earlier
+    if earlier is not None:
+        n_z = qp.H.shape[0]
+        new = np.full(n_z + keep.size, -1)
+        new[:n_z] = np.arange(n_z)
+        new[n_z + np.flatnonzero(keep)] = n_z + np.arange(int(keep.sum()))
+        kept = np.concatenate([np.arange(n_z), n_z + np.flatnonzero(keep)])
+        earlier = np.where(earlier[kept] >= 0, new[np.maximum(earlier[kept], 0)], -1)
+    return dataclasses.replace(qp, A=np.ascontiguousarray(qp.A[keep]), G=np.ascontiguousarray(qp.G[keep]),
+                               c_lo=qp.c_lo[keep], c_hi=qp.c_hi[keep], angle_rows=angle_rows, earlier=earlier)
 
 
 def _earlier(N: int, m: int, n_c: int, n_s: int, ang_blocks: int, move_blocks: int) -> np.ndarray:

@@ -150,10 +150,10 @@ class DaqpSolver(QPSolver):
         sides_lo = np.concatenate([2 * np.arange(n) + 1, np.full(d1, -1), 2 * (n + d + np.arange(n_c)) + 1])
         if shift:
             self._next = ShiftedStart(qp.earlier, sides_up, sides_lo)
-        ns = qp.n_slack
+        ns = qp.n_slack - qp.kept_slacks              # the slacks of soft-only outputs (speeds) stay
         hard = self.hard_first == 1 or (self.hard_first == -1 and n > HARD_FIRST_MIN_VARIABLES)
         if hard and ns and not np.any(qp.H[:n - ns, n - ns:]) and not np.any(A[d1:, n - ns:]):
-            nh = n - ns                                # the slacks are the last ns variables
+            nh = n - ns                                # the dropped slacks are the last ns variables
             self._nh, self._ns = nh, ns
             # dropping the slack columns leaves the hard rows; an angle row's upper and (negated)
             # lower copies become one two-sided row again (fewer rows for every iteration to check)
@@ -204,20 +204,20 @@ class DaqpSolver(QPSolver):
         nh = self._nh
         depth = depths(qp.earlier)[up_h // 2]         # the horizon step of each hard constraint
         keep = np.concatenate([np.zeros(nh, bool), moving]) | (depth < steps)
-        nb = int(keep[:nh].sum())
-        if not keep[:nb].all():                        # bounds not a leading block: keep them all
-            nb = nh
-        keep[:nb] = True
+        nb = int(np.argmin(keep[:nh])) if not keep[:nh].all() else nh   # the leading block of bounds
+        extra = nb + np.flatnonzero(keep[nb:nh])       # bounds kept beyond it (kept slacks): rows of DAQP
         rows, lazy = np.flatnonzero(keep[nh:]), np.flatnonzero(~keep[nh:])
-        if lazy.size == 0 and nb == nh:
+        if lazy.size == 0 and nb + extra.size == nh:
             return
-        self._w_idx = np.concatenate([np.arange(nb), nh + rows])   # working entry -> hard entry
-        self._w_nb = nb
-        self._w_out = np.concatenate([np.arange(nb, nh), nh + lazy])   # the hard entries checked afterwards
+        self._w_idx = np.concatenate([np.arange(nb), extra, nh + rows])   # working entry -> hard entry
+        out_b = np.setdiff1d(np.arange(nb, nh), extra)
+        self._w_out = np.concatenate([out_b, nh + lazy])   # the hard entries checked afterwards
+        self._w_out_b = out_b
         self._A_lazy = np.ascontiguousarray(A_h[lazy])
         self._bu_w, self._bl_w = self._bu_h[self._w_idx], self._bl_h[self._w_idx]
         self._work = daqp.Model()
-        self._work.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh].copy(), np.ascontiguousarray(A_h[rows]),
+        A_w = np.vstack([np.eye(nh)[extra], A_h[rows]])
+        self._work.setup(np.ascontiguousarray(qp.H[:nh, :nh]), self._f[:nh].copy(), np.ascontiguousarray(A_w),
                          self._bu_w, self._bl_w, np.zeros(self._w_idx.size, dtype=np.intc))
         if self.settings:
             self._work.settings = dict(self.settings)
@@ -311,7 +311,7 @@ class DaqpSolver(QPSolver):
             return None
         if flag > 0:
             out, tol = self._w_out, self._tol
-            v = np.concatenate([x[self._w_nb:], self._A_lazy @ x])
+            v = np.concatenate([x[self._w_out_b], self._A_lazy @ x])
             over, under = v > bu_h[out] + tol, v < bl_h[out] - tol
             if not (over.any() or under.any()):
                 self._lam_h = info["lam"]

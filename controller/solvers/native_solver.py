@@ -130,39 +130,45 @@ class NativeSolver(QPSolver):
             self._step2 = lib.native_step_hard_first
 
     def _hard_qp(self, qp: QPData) -> QPData | None:
-        """The QP without its slacks (the last n_slack variables), when hard_first asks for it.
-        Without the slacks an angle's upper row and its (negated-slack) lower row are the same row:
-        they become one two-sided row (`_half` pairs), so every iteration scans fewer rows."""
-        n, ns = qp.H.shape[0], qp.n_slack
-        self._half = 0
+        """The QP without its slacks (the last n_slack - kept_slacks variables: soft-only outputs keep
+        theirs), when hard_first asks for it. Without the slacks an angle's upper row and its
+        (negated-slack) lower row are the same row: they become one two-sided row, so every
+        iteration scans fewer rows. `_src_up` / `_src_lo`: the row of qp.A behind each twin row's
+        upper / lower side."""
+        n, ns = qp.H.shape[0], qp.n_slack - qp.kept_slacks
+        self._src_up = self._src_lo = None
         if not ns or np.any(qp.H[:n - ns, n - ns:]):
             return None
         nh = n - ns
         half = qp.angle_rows.stop // 2
         A, G = qp.A[:, :nh], qp.G
-        pairs = (half > 0 and qp.angle_rows.start == 0 and np.array_equal(A[:half], A[half:2 * half])
-                 and np.array_equal(G[:half], G[half:2 * half]) and np.all(np.isinf(qp.c_lo[:half]))
-                 and np.all(np.isinf(qp.c_hi[half:2 * half])))
-        auto = n > HARD_FIRST_MIN_VARIABLES or pairs
+        pair = np.zeros(half, dtype=bool)
+        if half > 0 and qp.angle_rows.start == 0:
+            pair = (np.all(A[:half] == A[half:2 * half], axis=1) & np.all(G[:half] == G[half:2 * half], axis=1)
+                    & np.isinf(qp.c_lo[:half]) & np.isinf(qp.c_hi[half:2 * half]))
+        auto = n > HARD_FIRST_MIN_VARIABLES or bool(pair.any())
         if not (self.hard_first == 1 or (self.hard_first == -1 and auto)):
             return None
-        hard = dataclasses.replace(qp, H=np.ascontiguousarray(qp.H[:nh, :nh]), Fd=qp.Fd[:nh], f_c=qp.f_c[:nh],
-                                   A=np.ascontiguousarray(A), z_lb=qp.z_lb[:nh], z_ub=qp.z_ub[:nh],
-                                   to_moves=qp.to_moves[:, :nh], n_slack=0, earlier=None)
-        if not pairs:
-            return hard
-        self._half = half
-        keep = np.r_[0:half, 2 * half:A.shape[0]]
-        return dataclasses.replace(hard, A=np.ascontiguousarray(A[keep]), G=G[keep], angle_rows=slice(0, half),
-                                   c_lo=np.r_[qp.c_lo[half:2 * half], qp.c_lo[2 * half:]], c_hi=qp.c_hi[keep])
+        merged = np.flatnonzero(pair)
+        single = np.setdiff1d(np.arange(2 * half), np.r_[merged, merged + half])   # rows without a twin
+        rest = np.arange(2 * half, A.shape[0])
+        self._src_up = np.r_[merged, single, rest].astype(int)
+        self._src_lo = np.r_[merged + half, single, rest].astype(int)
+        return dataclasses.replace(
+            qp, H=np.ascontiguousarray(qp.H[:nh, :nh]), Fd=qp.Fd[:nh], f_c=qp.f_c[:nh],
+            A=np.ascontiguousarray(A[self._src_up]), G=G[self._src_up], c_lo=qp.c_lo[self._src_lo],
+            c_hi=qp.c_hi[self._src_up], z_lb=qp.z_lb[:nh], z_ub=qp.z_ub[:nh], to_moves=qp.to_moves[:, :nh],
+            n_slack=qp.kept_slacks, angle_rows=slice(0, merged.size + single.size), earlier=None,
+            Fu=None if qp.Fu is None else qp.Fu[:nh])
 
     def _hard_maps(self, W_hi: np.ndarray, W_lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The moving bounds' maps in the hard twin's rows (an angle pair's hi from its upper row,
         its lo from its lower row)."""
-        h = self._half
-        if not h:
-            return W_hi, W_lo
-        return np.vstack([W_hi[:h], W_hi[2 * h:]]), np.vstack([W_lo[h:2 * h], W_lo[2 * h:]])
+        d = W_hi.shape[0]                                  # the twin's moving rows are its first ones
+        up, lo = self._src_up, self._src_lo
+        moving = up[(up < d) & (lo < d)]
+        n_t = moving.size
+        return W_hi[up[:n_t]], W_lo[lo[:n_t]]
 
     def bind(self, W_f: np.ndarray, W_hi: np.ndarray, W_lo: np.ndarray) -> None:
         """f = W_f w, and each moving bound of the scaled rows (W_hi, W_lo row i is A's row i; a
@@ -285,10 +291,10 @@ class NativeSolver(QPSolver):
         -1 lower), for certificates (KKT on that set)."""
         if self._info[3] == 1.0:                          # the hard twin solved it: its rows in this QP's indices
             rows, sides = self._hard.active_set()
-            nh, h = self._hard.qp.H.shape[0], self._half
-            a = rows - nh                                 # row of the twin's A
-            a = np.where(a < h, np.where(sides > 0, a, a + h), a + h) if h else a
-            nz = self.qp.H.shape[0]                        # and the slacks held at their lower bound 0
+            nh = self._hard.qp.H.shape[0]
+            a = np.maximum(rows - nh, 0)                  # row of the twin's A, then of this QP's
+            a = np.where(sides > 0, self._src_up[a], self._src_lo[a])
+            nz = self.qp.H.shape[0]                        # and the dropped slacks at their lower bound 0
             slacks = np.arange(nh, nz)
             return (np.r_[np.where(rows < nh, rows, a + nz), slacks],
                     np.r_[sides, -np.ones(slacks.size, dtype=int)])
