@@ -84,7 +84,8 @@ class MasterAlgorithm:
         noise = sc.measurement_noise(n)              # (n, 12) or None, seeded
         timed_outside = est is not None or not isinstance(mpc, MPC)
         lc = sc.loss_of_control
-        env = np.radians(lc.attitude_deg)
+        limit = getattr(getattr(mpc, "config", None), "angle_limit_deg", None)
+        env = np.radians(lc.attitude_deg if limit is None else lc.attitude_limit_deg(limit))
         reason, completed, tb = "completed", True, ""
         rotor_limits = self._rotor_limits()
         every = max(1, n // 100)
@@ -94,7 +95,7 @@ class MasterAlgorithm:
             mpc.reset()
             for k in range(n):
                 X[k] = xk = plant.state()
-                lost = self._lost_control(xk, ref[k], env, lc.position_error_m)
+                lost = self._lost_control(xk, ref[k], env, lc.position_error_m, lc.yaw_rate)
                 if lost:
                     completed, reason = False, f"loss of control at t = {k * tau:g} s: {lost}"
                     break
@@ -157,12 +158,15 @@ class MasterAlgorithm:
             return None
 
     @staticmethod
-    def _lost_control(x: np.ndarray, r: np.ndarray, envelope: float, max_err: float) -> str:
-        """Why the vehicle counts as lost (attitude outside the envelope, position error beyond
-        its limit, a non-finite state), or '' while it is under control."""
+    def _lost_control(x: np.ndarray, r: np.ndarray, envelope: float, max_err: float,
+                      max_yaw_rate: float = math.inf) -> str:
+        """Why the vehicle counts as lost (attitude outside the envelope, a yaw rate beyond its
+        limit, position error beyond its limit, a non-finite state), or '' while it is under control."""
         if not (abs(x[6]) <= envelope and abs(x[8]) <= envelope):
             return (f"attitude |phi| = {np.degrees(abs(x[6])):.2f} deg, |theta| = {np.degrees(abs(x[8])):.2f} deg "
                     f"outside the {np.degrees(envelope):g} deg envelope")
+        if not abs(x[11]) <= max_yaw_rate:
+            return f"yaw rate |psi_dot| = {abs(x[11]):.2f} rad/s beyond {max_yaw_rate:g} rad/s (spinning)"
         e = math.sqrt((x[0] - r[0]) ** 2 + (x[2] - r[1]) ** 2 + (x[4] - r[2]) ** 2)
         if not e <= max_err:
             return f"position error {e:.2f} m beyond {max_err:g} m (diverging)"

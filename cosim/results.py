@@ -27,6 +27,8 @@ COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, *INFO_COLUM
 ESTIMATE_COLUMNS = (*(f"{n}_hat [{u}]" for n, u in zip(STATE_NAMES, STATE_UNITS)),
                     *(f"{n}_hat [{u}]" for n, u in zip(DISTURBANCE_NAMES, DISTURBANCE_UNITS)))
 SETTLE_BAND = 0.05  # m: the tolerance of "settled" for position steps
+ANGLE_TOLERANCE_DEG = 0.05   # the project's tolerance on the angle box (the nonlinear plant against the model)
+VERDICTS = ("completed", "completed with violations", "lost", "stopped")
 HOLD_MIN_S = 4.0    # s: references constant at least this long count as a hold
 HOLD_WINDOW_S = 2.0  # s: the steady-state error of a hold is taken over its last 2 s
 CHUNK = 10_000      # rows converted to text at a time: memory stays flat for long runs
@@ -190,6 +192,41 @@ def timing_stats(v: np.ndarray) -> dict:
     return {"mean": float(np.mean(v)), "median": float(med), "p99": float(p99), "max": float(top)}
 
 
+def verdict(res: RunResult) -> tuple[str, list[dict]]:
+    """What became of a run (one of VERDICTS) and its violations: "lost" when it stopped on a loss of
+    control, "stopped" when something else cut it short (an error, Ctrl-C), else "completed with
+    violations" when a peak angle went beyond the limit plus ANGLE_TOLERANCE_DEG (each violation:
+    which angle, how far beyond the limit, when its peak and its first step beyond were, for how
+    long), else "completed"."""
+    limit = float(res.config.get("angle_limit_deg", 5.0))
+    violations = []
+    if len(res):
+        ang = np.degrees(np.abs(res.x[:, [6, 8]]))
+        for j, name in enumerate(("phi", "theta")):
+            over = np.flatnonzero(ang[:, j] > limit + ANGLE_TOLERANCE_DEG)
+            if over.size:
+                k = int(np.argmax(ang[:, j]))
+                violations.append({"what": f"|{name}|", "limit_deg": limit, "tolerance_deg": ANGLE_TOLERANCE_DEG,
+                                   "peak_deg": float(ang[k, j]), "beyond_limit_deg": float(ang[k, j] - limit),
+                                   "peak_time_s": float(res.t[k]), "first_time_s": float(res.t[over[0]]),
+                                   "steps_beyond": int(over.size)})
+    if not res.completed:
+        return ("lost" if res.stop_reason.startswith("loss of control") else "stopped"), violations
+    return ("completed with violations" if violations else "completed"), violations
+
+
+def verdict_text(name: str, v: str, violations: list[dict], stop_reason: str = "") -> str:
+    """One line for the CLI: the verdict, the reason of a stop and each violation's amount and time."""
+    parts = [f"{name}: {v}"]
+    if v in ("lost", "stopped"):
+        parts[0] += f" ({stop_reason})"
+    for e in violations:
+        parts.append(f"{e['what']} peaked at {e['peak_deg']:.3f} deg, {e['beyond_limit_deg']:.3f} deg beyond the "
+                     f"{e['limit_deg']:g} deg limit at t = {e['peak_time_s']:g} s ({e['steps_beyond']} steps beyond "
+                     f"limit + {e['tolerance_deg']:g} deg from t = {e['first_time_s']:g} s)")
+    return "; ".join(parts)
+
+
 def summarize(res: RunResult, detail: bool = True) -> dict:
     """The numbers a reader of a run wants first (all SI, angles also in degrees). detail=False
     leaves out the per-hold errors, the psi step, the plant's timing, the final position and
@@ -199,6 +236,7 @@ def summarize(res: RunResult, detail: bool = True) -> dict:
     out = {"controller": res.controller, "solver": res.solver, "n_variables": res.n_variables,
            "completed": res.completed, "stop_reason": res.stop_reason, "stop_time": res.stop_time,
            "steps": len(res), "wall_time_s": res.wall_time}
+    out["verdict"], out["violations"] = verdict(res)
     if len(res) == 0:
         return out
     e = res.x[:, [0, 2, 4, 10]] - res.ref
@@ -215,7 +253,7 @@ def summarize(res: RunResult, detail: bool = True) -> dict:
     out["max_abs_theta_deg"] = float(ang[:, 1].max())
     out["angle_limit_deg"] = limit
     out["max_angle_violation_deg"] = float(max(0.0, ang.max() - limit))
-    out["constraints_held"] = bool(ang.max() <= limit + 0.05)  # the project's 0.05 deg tolerance
+    out["constraints_held"] = bool(ang.max() <= limit + ANGLE_TOLERANCE_DEG)
     out["min_rotor_speed"] = float(res.u.min())
     out["max_rotor_speed"] = float(res.u.max())
     du = np.diff(res.u, axis=0)

@@ -421,7 +421,8 @@ def test_bad_estimator_measurement_and_loss_sections(tmp_path, body, match):
 
 def test_random_flights_short(fmu_path, capsys, tmp_path):
     out = tmp_path / "rob.json"
-    rc = cli.main(["robustness", "--flights", "8", "--duration", "4", "--seed", "3", "--out", str(out), "--quiet"])
+    rc = cli.main(["robustness", "--flights", "8", "--duration", "4", "--seed", "3", "--out", str(out), "--quiet",
+                   "--no-airframes"])
     text = capsys.readouterr().out
     counts = json.loads(out.read_text())["counts"]
     print(text)

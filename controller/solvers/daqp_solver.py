@@ -40,7 +40,14 @@ def _known_settings() -> dict:
 # violated. A relaxation's solution that satisfies every row is the solution, so the answer is
 # the same; DAQP's iterations cost in proportion to its rows (paper full MPC: 304 -> 120 rows and
 # 200 -> 16 bounds; the t = 40 s jump 137 -> 113 iterations, 2.75 -> 1.87 ms CPU). 0 = off.
-OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1, "working_steps": -1}
+# relax_infeasible = 1 (default): a hard-first QP found infeasible is solved by relaxing the angle bounds
+# (`_solve_relaxed`) instead of as the soft QP; 0: the soft QP. Issue 17's lighter-airframe flight
+# (its closed-loop states replayed): worst step 3900 -> 401 iterations with slack_quadratic =
+# slack_weight, and -> ... with the relaxation.
+OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1, "working_steps": -1, "relax_infeasible": 1}
+RELAX_FIRST = 2e-4      # rad: the first relaxation tried
+RELAX_MAX = 1.0         # rad: beyond this the soft QP is solved
+RELAX_BISECTIONS = 3    # the bracket [s, 2 s] narrowed to s / 8: at most 1/8 above the least relaxation
 WORKING_STEPS = 4     # paper full MPC: rate limits were active up to step 3, rotor bounds never
 HARD_FIRST_MIN_VARIABLES = 64
 # DAQP's default primal_tol 1e-6 lets warm- and cold-started solutions of the full MPC differ by
@@ -77,6 +84,10 @@ class DaqpSolver(QPSolver):
             raise ValueError(f"MPCConfig.solver_options['working_steps'] = {steps!r}: -1 (auto), 0 (off) or a "
                              "number of horizon steps >= 1")
         self.working_steps = steps
+        relax = int(settings.get("relax_infeasible", OWN_SETTINGS["relax_infeasible"]))
+        if relax not in (0, 1):
+            raise ValueError(f"MPCConfig.solver_options['relax_infeasible'] = {relax!r}: 0 (off) or 1 (on)")
+        self.relax = bool(relax)
 
     def setup(self, qp: QPData) -> None:
         """Keep the QP; the workspace (the factorisation of H and A R^-1, the expensive part) is
@@ -91,7 +102,9 @@ class DaqpSolver(QPSolver):
         self._next = self._next_h = None                # shifted-start maps (bind)
         self._lam = self._lam_h = None                  # the last step's multipliers, per model
         self._work = None                               # the hard QP on its working rows (bind)
+        self._lam_all = None                            # the hard QP with all rows holds the active set
         self.full_row_solves = 0                        # steps whose working-row solution violated a row
+        self.relaxed_solves = 0                         # steps solved by relaxing the angle bounds
 
     def _make(self, A: np.ndarray, bu: np.ndarray, bl: np.ndarray, f: np.ndarray) -> None:
         import daqp
@@ -284,8 +297,16 @@ class DaqpSolver(QPSolver):
         if self._bl_h_stale:
             np.take(self._bl[self.n:], self._h_rest, out=bl_h[nh + self._h_neg.size:])
             self._bl_h_stale = False
+        res = self._hard_attempt(t0, lam)
+        if res is None and self.relax:
+            res = self._solve_relaxed(t0)
+        return res
+
+    def _hard_attempt(self, t0: float, lam, retry: bool = False) -> QPResult | None:
+        """The hard QP with the bounds now in bu_h, bl_h (on its working rows if it has them)."""
+        nh, bu_h, bl_h = self._nh, self._bu_h, self._bl_h
         if self._work is not None:
-            return self._solve_working(t0, lam)
+            return self._solve_working(t0, lam, retry)
         x, fval, flag, info, its = self._start_and_solve(self._hard, self._cold_h, self._next_h, lam,
                                                          f=self._f[:nh], bupper=bu_h, blower=bl_h)
         self._cold_h = False
@@ -297,10 +318,63 @@ class DaqpSolver(QPSolver):
             return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
         return None
 
-    def _solve_working(self, t0: float, lam) -> QPResult | None:
+    def _solve_relaxed(self, t0: float) -> QPResult | None:
+        """The hard QP was infeasible: the soft QP's solution by relaxation instead. With one slack
+        shared by all steps of an angle, the exact penalty's solution is the hard QP with the angle
+        bounds relaxed by the least slack that makes it feasible; that slack is bracketed by
+        doubling from RELAX_FIRST and narrowed by RELAX_BISECTIONS halvings (each a warm hard solve,
+        an infeasible one found in a few iterations), one slack for both angles, at most
+        1/8 of the bracket above the least. The soft QP itself, whose exact-penalty weights put DAQP's
+        iterates on scales 1e7 apart, then runs only when no relaxation up to RELAX_MAX helps.
+        The result's slack entries hold the relaxation (the soft QP's z)."""
+        nh, npair = self._nh, self._h_neg.size
+        if npair == 0:
+            return None
+        up = self._bu_h[nh:nh + npair].copy()
+        lo = self._bl_h[nh:nh + npair].copy()
+        its = self._hard_iterations
+
+        def attempt(s: float) -> QPResult | None:
+            nonlocal its
+            np.add(up, s, out=self._bu_h[nh:nh + npair])
+            np.subtract(lo, s, out=self._bl_h[nh:nh + npair])
+            res = self._hard_attempt(t0, None, retry=True)   # DAQP's own working set: the same step
+            its += self._hard_iterations
+            return res
+
+        s_lo, s, best = 0.0, RELAX_FIRST, None
+        while s <= RELAX_MAX:
+            best = attempt(s)
+            if best is not None:
+                break
+            s_lo, s = s, 2.0 * s
+        if best is None:
+            self._hard_iterations = its
+            return None
+        s_hi = s
+        for _ in range(RELAX_BISECTIONS):
+            mid = 0.5 * (s_lo + s_hi)
+            res = attempt(mid)
+            if res is None:
+                s_lo = mid
+            else:
+                best, s_hi = res, mid
+        best.z[nh:] = s_hi                                 # the dropped slacks: the angles' relaxation
+        best.iterations = its
+        self._hard_iterations = its
+        self.relaxed_solves += 1
+        return best
+
+    def _solve_working(self, t0: float, lam, retry: bool = False) -> QPResult | None:
         """The hard QP on its working rows; the other constraints checked at that solution, and
-        the hard QP with all rows solved from its active set (plus the violated ones) if needed."""
+        the hard QP with all rows solved from its active set (plus the violated ones) if needed.
+        While a constraint outside the working rows is active (rotors held at a bound beyond the
+        first steps), the following steps go to the hard QP with all rows straight away, started
+        from its own last active set shifted one step (`_lam_all`): a working-row start would miss
+        that constraint again every step. `retry`: another solve of the same step (a relaxation)."""
         nh, bu_h, bl_h, idx = self._nh, self._bu_h, self._bl_h, self._w_idx
+        if self._lam_all is not None:
+            return self._solve_all_rows(t0, None, 0)
         np.take(bu_h, idx, out=self._bu_w)
         np.take(bl_h, idx, out=self._bl_w)
         x, fval, flag, info, its = self._start_and_solve(self._work, self._cold_w, self._next_w, lam, f=self._f[:nh],
@@ -324,14 +398,31 @@ class DaqpSolver(QPSolver):
             seed[out[over]], seed[out[under]] = 1, 3
         else:                                          # cycling etc.: the hard QP from the empty set
             seed = np.zeros(bu_h.size, dtype=np.intc)
+        return self._solve_all_rows(t0, seed, its)
+
+    def _solve_all_rows(self, t0: float, start, its: int) -> QPResult | None:
+        """The hard QP with all its rows, from `start`: a sense array, the last multipliers of this
+        model (shifted one step), or None (DAQP's own working set)."""
+        nh, idx = self._nh, self._w_idx
         self.full_row_solves += 1
         hard = self._hard_model()
-        hard.update(f=self._f[:nh], bupper=bu_h, blower=bl_h, sense=seed)
-        x, fval, flag, info = hard.solve()
-        its += info["iterations"]
+        if start is None or start.dtype == np.intc:
+            data = {} if start is None else {"sense": start}
+            hard.update(f=self._f[:nh], bupper=self._bu_h, blower=self._bl_h, **data)
+            x, fval, flag, info = hard.solve()
+            its += info["iterations"]
+        else:
+            x, fval, flag, info, n_its = self._start_and_solve(hard, False, self._next_h, start, f=self._f[:nh],
+                                                               bupper=self._bu_h, blower=self._bl_h)
+            its += n_its
         self._hard_iterations = its
+        self._lam_all = None
         if flag > 0:
-            self._lam_h = info["lam"][idx]             # the next step starts the working rows again
+            lam = info["lam"]
+            if np.any(lam[self._w_out]):              # active outside the working rows: stay on all rows
+                self._lam_all = lam
+            else:
+                self._lam_h = lam[idx]                 # the next step starts the working rows again
             z = np.zeros(self.n)
             z[:nh] = x
             return QPResult(z, True, _STATUS[flag], its, fval, time.perf_counter() - t0)
@@ -347,7 +438,7 @@ class DaqpSolver(QPSolver):
             self._f[:] = f
             self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
             self._bl_dirty = self._bl_h_stale = True
-            self._lam = self._lam_h = None            # any QP: DAQP's own warm start, no shift
+            self._lam = self._lam_h = self._lam_all = None            # any QP: DAQP's own warm start, no shift
             return self.solve_w(None)
         if self._model is None:
             self._make(self.qp.A, np.concatenate([finite(self.qp.z_ub), self.hi]),
@@ -371,7 +462,7 @@ class DaqpSolver(QPSolver):
 
     def reset(self) -> None:
         self._cold = self._cold_h = self._cold_w = True
-        self._lam = self._lam_h = None
+        self._lam = self._lam_h = self._lam_all = None
         for start in (self._next, self._next_h, getattr(self, "_next_w", None)):
             if start is not None:
                 start.reset()

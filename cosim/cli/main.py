@@ -57,7 +57,8 @@ def _internal_error(exc: Exception) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Exit status: 0 success, 1 a failed run or check (differ, problems), 2 unusable input,
+    """Exit status: 0 success, 1 a failed run or check (differ, problems; a run lost or stopped), 2
+    unusable input, 3 `run`: every run completed but one with violations (cosim.cli.run.exit_status),
     130 / 143 interrupted by SIGINT / SIGTERM (results so far kept)."""
     from cosim.interrupts import SignalGuard
 

@@ -39,7 +39,8 @@ class Timing:
 
 
 def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> bool:
-    """Fly the controllers in turn, each result on disk (via `writer`) before the next is set up.
+    """Fly the controllers in turn, each result on disk (via `writer`) before the next is set up;
+    every controller is flown whatever became of the one before (lost, stopped, failed to build).
     Returns True if a run failed or stopped; a signal (even one the master absorbed to keep its
     partial run) is raised again as KeyboardInterrupt once the results so far are written. With
     `side` (a Sidecar) the last controller is flown by the forked child meanwhile: its result is
@@ -48,6 +49,7 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
     from cosim.build import run_scenario
     from cosim.sidecar import SidecarError, SidecarInterrupted
 
+    failed = False
     for kind in kinds:
         progress = Progress(kind, enabled=not args.quiet and sys.stderr.isatty())
         try:
@@ -69,7 +71,8 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
             what = str(exc) if forked else f"{type(exc).__name__}: {exc}"
             log = writer.add_error(kind, f"{kind}: {what}\n\n{exc.log if forked else traceback.format_exc()}")
             print(f"quadmpc: {kind} run failed before its first step: {what} (traceback in {log})", file=sys.stderr)
-            return True
+            failed = True
+            continue
         progress.end_line()
         writer.add(res)
         if interrupts.received() is not None:
@@ -78,8 +81,8 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
             print(f"quadmpc: {kind} run stopped at t = {res.stop_time:g} s: {res.stop_reason}", file=sys.stderr)
             if res.traceback:
                 print(f"quadmpc: traceback in {writer.error_log(kind)}", file=sys.stderr)
-            return True
-    return False
+            failed = True
+    return failed
 
 
 def _usable_cores() -> int:
@@ -187,15 +190,31 @@ def _cmd_run(args) -> int:
         if writer.fallback_reason:
             print(f"quadmpc: {writer.fallback_reason}; results written to {writer.out}/ instead", file=sys.stderr)
     clock.report(loops={r.controller: r.wall_time for r in results}, processes=1 if side is None else 2)
+    from cosim.results import verdict_text
+
+    verdicts = []
     for kind, s in summary.get("controllers", {}).items():
+        verdicts.append(s.get("verdict"))
+        print(verdict_text(f"{kind:>13}", s.get("verdict", "stopped"), s.get("violations", []), s.get("stop_reason", "")))
         if s.get("steps", 0) == 0:
             continue
         st = s["step_time_s"]
-        print(f"{kind:>13}: max |phi| {s['max_abs_phi_deg']:.4f} deg, max |theta| {s['max_abs_theta_deg']:.4f} deg, "
+        print(f"{'':>13}  max |phi| {s['max_abs_phi_deg']:.4f} deg, max |theta| {s['max_abs_theta_deg']:.4f} deg, "
               f"rotors {s['min_rotor_speed']:.1f}..{s['max_rotor_speed']:.1f} rad/s, step time median "
               f"{st['median'] * 1e6:.1f} us, p99 {st['p99'] * 1e6:.1f} us, max {st['max'] * 1e6:.1f} us")
     print(f"wrote {out}/ ({', '.join(sorted(p.name for p in out.iterdir() if not p.name.startswith('.')))})")
-    return 1 if failed or writer.fallback_reason else 0
+    return exit_status(failed or bool(writer.fallback_reason), verdicts)
+
+
+EXIT_VIOLATIONS = 3   # every run completed, but one went beyond its angle limit plus the tolerance
+
+
+def exit_status(failed: bool, verdicts: list[str | None]) -> int:
+    """`quadmpc run`'s exit status: 1 a run lost, stopped or failed (or the files went elsewhere), else
+    EXIT_VIOLATIONS (3) when a run completed with violations, else 0 (2: unusable input, before any run)."""
+    if failed or any(v in ("lost", "stopped") for v in verdicts):
+        return 1
+    return EXIT_VIOLATIONS if "completed with violations" in verdicts else 0
 
 
 def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
@@ -212,7 +231,11 @@ def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
 def add_parser(sub) -> None:
     r = sub.add_parser("run", help="co-simulate a scenario with the full and/or parametrized MPC",
                        description="Run a scenario (a packaged name such as 'paper', or a TOML file) on the "
-                                   "plant FMU and write <controller>.csv, summary.json and the paper's figures.")
+                                   "plant FMU and write <controller>.csv, summary.json and the paper's figures. "
+                                   "Each run's verdict: completed, completed with violations (an angle beyond its "
+                                   "limit + 0.05 deg: how far and when), lost (a loss of control) or stopped. "
+                                   "Exit status: 0 all completed within the limits, 3 all completed but with "
+                                   "violations, 1 a run lost, stopped or failed, 2 unusable input.")
     r.add_argument("scenario", help="packaged scenario name (e.g. paper) or path to a .toml file")
     r.add_argument("--controller", choices=("full", "parametrized", "both", "fmu"), default="both",
                    help="which MPC to run; fmu: the parametrized MPC exported as its own FMU, in the loop "

@@ -40,6 +40,9 @@ MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
 
 DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
 KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
+# the full MPC's defaults in new scenarios for a plant off its model by up to +-30 % (README, "A full
+# MPC that survives model error"); the parametrized MPC's exponentials are smooth without them
+FULL_KALMAN_DEFAULTS = {"Q_du": (30.0, 30.0, 30.0, 30.0), "rate_reserve": 0.5, "torque_uncertainty": 0.3}
 _CONTROLLER = {k.name: k for k in CONTROLLER_KEYS}   # MPCConfig fields, in [controller] and its overrides
 _CONTROLLER_LOOP = {k.name: k for k in LOOP_KEYS}    # the loop around the MPC
 _OVERRIDES = ("full", "parametrized")
@@ -198,11 +201,18 @@ def _controller_fields(c: _Checker, tab: dict, shown: str) -> dict:
         if k not in _CONTROLLER:
             c.fail(f"{shown}.{k}", f"unknown key (allowed: {', '.join(sorted(_CONTROLLER))})")
         key = _CONTROLLER[k]
-        if k in ("Q_y", "Q_u"):
+        if k in ("Q_y", "Q_u", "Q_du"):
             c.check(v, key, f"{shown}.{k}")
             if len(v) != 4:
                 c.fail(f"{shown}.{k}", f"needs 4 weights, got {len(v)}")
             v = c.numbers(v, key, f"{shown}.{k}")
+        elif k == "max_speed":
+            if isinstance(v, str):
+                if v not in ("auto", "none"):
+                    c.fail(f"{shown}.{k}", f"= {v!r}: allowed a speed in (0, 1000] m/s, \"auto\" or \"none\"")
+                v = None if v == "none" else v
+            else:
+                v = c.number(v, f"{shown}.{k}", key.low, key.high, key.low_open)
         else:
             v = c.check(v, key, f"{shown}.{k}")
         out[k] = v
@@ -292,7 +302,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     seed = c.get(meas, "measurement.seed")
 
     loc = c.section(data, "loss_of_control")
-    lc = LossOfControl(c.get(loc, "loss_of_control.attitude_deg"), c.get(loc, "loss_of_control.position_error_m"))
+    lc = LossOfControl(*(c.get(loc, f"loss_of_control.{k}") for k in ("attitude_deg", "position_error_m",
+                                                                        "tilt_multiple", "yaw_rate")))
 
     common = _controller_fields(c, {k: v for k, v in ctl.items()
                                     if k not in ("parametrization", *_OVERRIDES, *_CONTROLLER_LOOP)}, "controller")
@@ -308,8 +319,17 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         # (measured on 200 random flights: with 1e7 one full-MPC flight traded its angle bound for
         # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg at torque_uncertainty 0.1, 8.27 deg at 0.15)
         common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
+        # the slack's quadratic weight on the scale of its linear one: DAQP's dual iterates then stay on
+        # one scale (with 1e2 against 1e9 a soft QP cycled for 2700 iterations)
+        common.setdefault("slack_quadratic", common["slack_weight"])
+        # a speed the angle box can brake within the horizon (a 20 m step in a 0.3 N tailwind ran away)
+        common.setdefault("max_speed", "auto")
     overrides = {kind: _controller_fields(c, c.table(ctl.get(kind, {}), f"controller.{kind}"), f"controller.{kind}")
                  for kind in _OVERRIDES}
+    if kalman:
+        for k, v in FULL_KALMAN_DEFAULTS.items():
+            if k not in ctl:                           # [controller] k set by the file counts for both
+                overrides["full"].setdefault(k, v)
     vi_common = c.get(ctl, "controller.virtual_input", default=kalman)
     virtual = {kind: c.get(ctl.get(kind, {}), "controller.virtual_input", f"controller.{kind}.virtual_input",
                            default=vi_common) for kind in _OVERRIDES}

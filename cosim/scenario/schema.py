@@ -18,6 +18,7 @@ REQUIRED = object()     # a key that has no default
 COMPUTED = object()     # a default that depends on other keys (see Key.default_doc)
 
 TYPES = ("number", "integer", "boolean", "string", "array", "table", "array of tables", "number or array",
+         "number or string",
          "integer or array")
 
 
@@ -232,6 +233,18 @@ CONTROLLER_KEYS = [  # the MPCConfig fields a scenario sets, for both controller
     Key("controller.torque_uncertainty", "number", COMPUTED, "fraction of torque per unit input the plant may lack "
         "or exceed: tightens the angle bound", "", 0.0, 1.0, high_open=True,
         default_doc="0.15 with the Kalman filter, else 0"),
+    Key("controller.Q_du", "array", COMPUTED, "4 input-rate weights on u(k+i) - u(k+i-1) (rotors 1-4), the first "
+        "move against the applied u(k-1)", "", 0.0, MAX_WEIGHT,
+        default_doc="full MPC with the Kalman filter 30 each, else 0"),
+    Key("controller.rate_reserve", "number", COMPUTED, "share of the rotor rate limits (delta_min, delta_max) that "
+        "the planned moves after the first leave unused, for the next steps' corrections", "", 0.0, 1.0,
+        high_open=True, default_doc="full MPC with the Kalman filter 0.5, else 0"),
+    Key("controller.max_speed", "number or string", COMPUTED, "bound on the predicted horizontal speeds: a speed, "
+        "\"auto\" (what the angle box can brake to rest within the horizon against the estimated disturbance) or "
+        "\"none\"", "m/s", 0.0, 1000.0, low_open=True, default_doc="\"auto\" with the Kalman filter, else \"none\""),
+    Key("controller.slack_quadratic", "number", COMPUTED, "quadratic weight of the slack (its linear weight is "
+        "slack_weight)", "", 0.0, MAX_SLACK_WEIGHT, low_open=True,
+        default_doc="slack_weight with the Kalman filter, else 100"),
 ]
 LOOP_KEYS = [  # the loop around the MPC, [controller] only (virtual_input also per controller)
     Key("controller.offset_free", "boolean", COMPUTED, "predict with the estimated disturbances and pay for the "
@@ -277,6 +290,11 @@ def _loss_of_control() -> list[Key]:
             "deg", 0.0, 89.0, low_open=True),
         Key("loss_of_control.position_error_m", "number", 50.0, "... or the distance to the reference exceeds this",
             "m", 0.0, 1e6, low_open=True),
+        Key("loss_of_control.tilt_multiple", "number", 3.0, "... or |phi| or |theta| exceeds this multiple of the "
+            "controller's angle_limit_deg (the tighter of this and attitude_deg counts)", "", 1.0, 100.0,
+            low_open=True),
+        Key("loss_of_control.yaw_rate", "number", 2 * math.pi, "... or |psi_dot| exceeds this (a spinning vehicle)",
+            "rad/s", 0.0, 1e3, low_open=True),
     ]
 
 

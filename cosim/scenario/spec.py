@@ -1,6 +1,7 @@
 """The Scenario: one validated scenario file as the objects the build and the master use."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,10 +16,17 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class LossOfControl:
-    """When a run stops as lost: attitude outside +-attitude_deg or position error beyond
+    """When a run stops as lost: attitude outside +-attitude_deg or beyond tilt_multiple times the
+    controller's angle limit, a yaw rate beyond yaw_rate [rad/s], or a position error beyond
     position_error_m (a diverging flight is a result, not a success)."""
     attitude_deg: float = 60.0
     position_error_m: float = 50.0
+    tilt_multiple: float = 3.0
+    yaw_rate: float = 2 * math.pi
+
+    def attitude_limit_deg(self, angle_limit_deg: float) -> float:
+        """The tilt [deg] beyond which a controller with this angle limit has lost control."""
+        return min(self.attitude_deg, self.tilt_multiple * angle_limit_deg)
 
 
 @dataclass(frozen=True)
