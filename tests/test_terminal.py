@@ -147,7 +147,9 @@ def test_scenario_defaults_and_keys(tmp_path):
     new = load_scenario("heavy_windy")
     for kind in ("full", "parametrized"):
         assert not paper.mpc_config(kind).terminal_cost and paper.mpc_config(kind).torque_uncertainty == 0.0
-        assert new.mpc_config(kind).terminal_cost and new.mpc_config(kind).torque_uncertainty == 0.15
+        assert new.mpc_config(kind).terminal_cost
+        # the full MPC's margin covers +-30 % inertia (issue 17, tests/test_robust.py)
+        assert new.mpc_config(kind).torque_uncertainty == (0.3 if kind == "full" else 0.15)
         assert new.virtual_input[kind]                  # no per-scenario switch any more
         assert paper.mpc_config(kind).slack_weight == 1e7 and new.mpc_config(kind).slack_weight == 1e9
     f = tmp_path / "bad.toml"

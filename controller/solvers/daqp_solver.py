@@ -41,14 +41,17 @@ def _known_settings() -> dict:
 # the same; DAQP's iterations cost in proportion to its rows (paper full MPC: 304 -> 120 rows and
 # 200 -> 16 bounds; the t = 40 s jump 137 -> 113 iterations, 2.75 -> 1.87 ms CPU). 0 = off.
 # relax_infeasible = 1 (default): a hard-first QP found infeasible is solved by relaxing the angle bounds
-# (`_solve_relaxed`) instead of as the soft QP; 0: the soft QP. Issue 17's lighter-airframe flight
-# (its closed-loop states replayed): worst step 3900 -> 401 iterations with slack_quadratic =
-# slack_weight, and -> ... with the relaxation.
+# (`_solve_relaxed`) instead of as the soft QP; 0: the soft QP. Issue 17's lighter-airframe flight with
+# the loop as it was (tests/test_robust.py): the soft QP took up to 3900 iterations (DAQP cycling on
+# weights 1e9 against 1e2) and the roll oscillation grew until the run was lost; relaxing instead,
+# at most 199 iterations and the flight completes at 5.47 deg.
 OWN_SETTINGS = {"hard_first": -1, "shifted_start": -1, "working_steps": -1, "relax_infeasible": 1}
 RELAX_FIRST = 2e-4      # rad: the first relaxation tried
 RELAX_MAX = 1.0         # rad: beyond this the soft QP is solved
-RELAX_BISECTIONS = 3    # the bracket [s, 2 s] narrowed to s / 8: at most 1/8 above the least relaxation
+RELAX_BISECTIONS = 3    # the bracket [s, 2 s] narrowed to s / 8: at most 1/8 above the least relaxation,
+RELAX_TOLERANCE = 1e-4  # rad, or to this (0.006 deg), whichever is wider
 WORKING_STEPS = 4     # paper full MPC: rate limits were active up to step 3, rotor bounds never
+LAZY_GATHER_NNZ = 8   # the checked rows with at most this many nonzeros are evaluated as a gather
 HARD_FIRST_MIN_VARIABLES = 64
 # DAQP's default primal_tol 1e-6 lets warm- and cold-started solutions of the full MPC differ by
 # up to 5e-4 rad/s; at 1e-9 they agree to ~1e-11 for ~10 % more iterations on average.
@@ -225,8 +228,17 @@ class DaqpSolver(QPSolver):
         self._w_idx = np.concatenate([np.arange(nb), extra, nh + rows])   # working entry -> hard entry
         out_b = np.setdiff1d(np.arange(nb, nh), extra)
         self._w_out = np.concatenate([out_b, nh + lazy])   # the hard entries checked afterwards
-        self._w_out_b = out_b
-        self._A_lazy = np.ascontiguousarray(A_h[lazy])
+        # the checked entries as a gather: each lazy row has few nonzeros (a rate limit: 2), a bound one
+        checked = np.vstack([np.eye(nh)[out_b], A_h[lazy]])
+        k = max(1, int((checked != 0).sum(axis=1).max())) if checked.size else 1
+        if k <= LAZY_GATHER_NNZ:
+            order = np.argsort(checked == 0, axis=1, kind="stable")[:, :k]   # each row's nonzeros first
+            self._lazy_idx = np.ascontiguousarray(order.T)              # (k, rows): one gather per nonzero
+            self._lazy_coef = np.ascontiguousarray(np.take_along_axis(checked, order, axis=1).T)
+            self._A_lazy = None
+        else:
+            self._lazy_idx = self._lazy_coef = None
+            self._A_lazy = np.ascontiguousarray(checked)
         self._bu_w, self._bl_w = self._bu_h[self._w_idx], self._bl_h[self._w_idx]
         self._work = daqp.Model()
         A_w = np.vstack([np.eye(nh)[extra], A_h[rows]])
@@ -256,6 +268,7 @@ class DaqpSolver(QPSolver):
             res = self._solve_hard(t0, lam_h)
             if res is not None:
                 return res
+        self._lam_all = None                           # the soft QP: the next step starts on the working rows
         x, fval, flag, info, its = self._start_and_solve(self._model, self._cold, self._next, lam,
                                                          f=self._f, bupper=self._bu)
         self._cold = False
@@ -322,10 +335,11 @@ class DaqpSolver(QPSolver):
         """The hard QP was infeasible: the soft QP's solution by relaxation instead. With one slack
         shared by all steps of an angle, the exact penalty's solution is the hard QP with the angle
         bounds relaxed by the least slack that makes it feasible; that slack is bracketed by
-        doubling from RELAX_FIRST and narrowed by RELAX_BISECTIONS halvings (each a warm hard solve,
-        an infeasible one found in a few iterations), one slack for both angles, at most
-        1/8 of the bracket above the least. The soft QP itself, whose exact-penalty weights put DAQP's
-        iterates on scales 1e7 apart, then runs only when no relaxation up to RELAX_MAX helps.
+        doubling from RELAX_FIRST and narrowed by up to RELAX_BISECTIONS halvings to within 1/8 of
+        itself or RELAX_TOLERANCE (each a warm hard solve, an infeasible one found in a few
+        iterations), one slack for both angles. The soft QP itself, whose exact-penalty weights put
+        DAQP's iterates on scales up to 1e7 apart, then runs only when no relaxation up to RELAX_MAX
+        helps.
         The result's slack entries hold the relaxation (the soft QP's z)."""
         nh, npair = self._nh, self._h_neg.size
         if npair == 0:
@@ -353,6 +367,8 @@ class DaqpSolver(QPSolver):
             return None
         s_hi = s
         for _ in range(RELAX_BISECTIONS):
+            if s_hi - s_lo <= max(RELAX_TOLERANCE, s_hi / 8):
+                break
             mid = 0.5 * (s_lo + s_hi)
             res = attempt(mid)
             if res is None:
@@ -385,7 +401,10 @@ class DaqpSolver(QPSolver):
             return None
         if flag > 0:
             out, tol = self._w_out, self._tol
-            v = np.concatenate([x[self._w_out_b], self._A_lazy @ x])
+            if self._A_lazy is None:                   # a few products per row, not a dense matvec
+                v = (x[self._lazy_idx] * self._lazy_coef).sum(axis=0)
+            else:
+                v = self._A_lazy @ x
             over, under = v > bu_h[out] + tol, v < bl_h[out] - tol
             if not (over.any() or under.any()):
                 self._lam_h = info["lam"]
@@ -416,12 +435,12 @@ class DaqpSolver(QPSolver):
                                                                bupper=self._bu_h, blower=self._bl_h)
             its += n_its
         self._hard_iterations = its
-        self._lam_all = None
-        if flag > 0:
-            lam = info["lam"]
+        if flag > 0:                                   # (an infeasible try keeps the choice: a relaxation's next
+            lam = info["lam"]                          # try is warm from DAQP's working set on the same rows)
             if np.any(lam[self._w_out]):              # active outside the working rows: stay on all rows
                 self._lam_all = lam
             else:
+                self._lam_all = None
                 self._lam_h = lam[idx]                 # the next step starts the working rows again
             z = np.zeros(self.n)
             z[:nh] = x

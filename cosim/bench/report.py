@@ -26,6 +26,7 @@ from cosim.bench.rows import (
     run_wall_row,
     solver_limit_row,
 )
+from cosim.bench.robust_rows import independent_full_qp_row, model_error_rows, robust_lines
 from cosim.bench.sweep_rate import sweep_lines
 from cosim.build import build_controller, run_scenario
 from cosim.results import versions
@@ -81,6 +82,12 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "q
             rows.append(solver_limit_row(plain, ref_runs[kind], repeats=repeats or (1 if quick else 3),
                                          omega_h=getattr(setup.controller, "omega_h", None),
                                          case="solver limit: full MPC.step, DAQP's own warm start, all rows"))
+            log("solver limit: full MPC.step against an independent formulation of the full QP (bare DAQP) ...")
+            rows.append(independent_full_qp_row(m, ref_runs[kind], getattr(setup.controller, "omega_h", None),
+                                                repeats=repeats or (1 if quick else 3)))
+    log("full MPC on airframes off the model (today and before issue 17), replayed ...")
+    rows.extend(model_error_rows(fmu_path, repeats=repeats or (1 if quick else 3),
+                                 airframes=("issue_lighter_frame",) if quick else None))
     for kind in ("parametrized", "full"):
         log(f"estimator in the loop: {kind} MPC (daqp) + Kalman filter against a bare DAQP solve ...")
         setup = build_controller(sc, kind, fmu_path, "daqp")
@@ -128,6 +135,9 @@ def run_bench(fmu_path: Path, quick: bool = False, solvers=("daqp", "native", "q
         "parametrized_step_over_bare_daqp (median)": limits["parametrized"]["ratio_to_bare"],
         "full_step_over_bare_daqp (median)": limits["full"]["ratio_to_bare"],
     }
+    ind = next((r for r in rows if r["case"].startswith("independent full QP")), None)
+    if ind:
+        ratios["full_step_over_independent_full_qp_bare_daqp (median CPU)"] = ind["ratio_to_bare"]
     for kind in ("parametrized", "full"):
         if f"{kind}_native" in limits:
             ratios[f"{kind}_native_step_over_bare_daqp (median)"] = limits[f"{kind}_native"]["ratio_to_bare"]
@@ -206,6 +216,7 @@ def table(report: dict) -> str:
         lines.append(f"OSQP agreement, {kind} MPC: {a['qps']} QPs, max |u0_OSQP - u0_DAQP| {a['max_u0_diff']:.2g} "
                      f"rad/s, {a['failed']} failed: {'within' if a['agree'] else 'BEYOND'} 1e-3 rad/s "
                      f"({_fmt(a['wall_s'])})")
+    lines += robust_lines(report)
     lines += sweep_lines(report)
     m = report["machine"]
     lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; BLAS threads in this process "

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from cosim.cli.common import UsageError, fmu_file, writable_dir
+from cosim.results import VERDICTS
 
 DEFAULT_POINT_TIMEOUT = 600.0  # s: a sweep point that runs longer is cut (a 60 s paper run takes about 1 s)
 
@@ -81,6 +82,12 @@ def _cmd_sweep(args) -> int:
         figs = plot_sweep(out)
     print(f"{sw.name}: {len(rows)} of {stats.total} points in {table} ("
           + ", ".join(f"{v} {k}" for k, v in sorted(by.items())) + ")")
+    verdicts = {}
+    for r in rows:
+        if r.get("verdict"):
+            verdicts[r["verdict"]] = verdicts.get(r["verdict"], 0) + 1
+    if verdicts:
+        print("verdicts: " + ", ".join(f"{verdicts[v]} {v}" for v in VERDICTS if v in verdicts))
     for r in rows:
         if r["status"] != "completed":
             print(f"  point {r['index']} ({r['id']}): {r['status']}: {r['stop_reason']}")

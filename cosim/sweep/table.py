@@ -14,7 +14,7 @@ from pathlib import Path
 HEAD = ("id", "index", "controller")
 STATUS = ("completed", "stopped", "error", "timeout", "crashed")
 RETRIED = ("crashed",)   # the worker died, not the point's own result: a rerun tries it again
-TAIL = (("status", ""), ("stop_reason", ""), ("stop_time", "s"), ("steps", "-"))
+TAIL = (("status", ""), ("verdict", ""), ("stop_reason", ""), ("stop_time", "s"), ("steps", "-"))
 METRICS = (  # (name, unit): from cosim.results.summarize, plus steady-state errors
     ("max_abs_phi_deg", "deg"), ("max_abs_theta_deg", "deg"), ("max_angle_violation_deg", "deg"),
     ("constraints_held", "-"),

@@ -46,7 +46,7 @@ def _task(p: Point, fmu_path: Path, timeout: float | None, keep_dir: Path | None
 
 def _lost_row(task: dict, status: str, reason: str) -> dict:
     return {"id": task["id"], "index": task["index"], "controller": task["controller"], **task["settings"],
-            "status": status, "stop_reason": reason}
+            "status": status, "verdict": "stopped", "stop_reason": reason}
 
 
 @contextmanager

@@ -155,6 +155,9 @@ def run_point(task: dict) -> dict:
         res = MasterAlgorithm(plant, loop, sc, name=task["controller"], estimator=setup.estimator,
                               progress=progress).run()
         row.update(_metrics(res))
+        from cosim.results import verdict
+
+        row["verdict"] = verdict(res)[0]          # completed, completed with violations, lost, stopped
         if res.completed:
             row["status"], row["stop_reason"] = "completed", "completed"
         elif res.stop_reason.startswith(PointTimeout.__name__):
@@ -169,6 +172,7 @@ def run_point(task: dict) -> dict:
             write_results([res], Path(task["keep_dir"]) / task["id"], Path(task["fmu"]))
     except Exception as exc:
         row["status"], row["stop_reason"] = "error", f"{type(exc).__name__}: {exc}"
+        row["verdict"] = "stopped"
     row["point_time"] = time.perf_counter() - t0
     row["point_cpu"] = time.process_time() - c0   # all threads of the worker: below point_time when it waits for a core
     return row
