@@ -318,13 +318,14 @@ class MPC:
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
         C_out, y_hi = self.C_c, np.full(2, lim)
         w_slack, q_slack = np.full(2, cfg.slack_weight), np.full(2, cfg.slack_quadratic)
-        self.speed_limit = out_steps = None
+        self.speed_limit = out_steps = rate = None
         if cfg.max_speed is not None:                # speeds join the angles as constrained outputs (soft),
             C_v, v_max = speed_bounds(lin, lim, N * lin.tau_s, cfg.max_speed)   # ahead of them: the angle
             C_out, y_hi = np.vstack([C_v, C_out]), np.r_[v_max, y_hi]              # slacks stay the last two
             w_slack = np.r_[np.full(2, SPEED_SLACK_RATIO * cfg.slack_weight), w_slack]
             q_slack = np.r_[np.full(2, SPEED_SLACK_RATIO * cfg.slack_quadratic), q_slack]
             self.speed_limit = v_max
+            rate = v_max / lim if cfg.max_speed == "auto" else np.zeros(2)
             out_steps = np.ones((N, 4), dtype=bool)
             out_steps[:, :2] = speed_steps(N)[:, None]
         P_N = x_tgt = None
@@ -339,6 +340,9 @@ class MPC:
             slack_linear=w_slack, slack_quadratic=q_slack, u_target=u_target, P_N=P_N, x_target=x_tgt, Q_du=_diag_or_matrix(cfg.Q_du),
             output_steps=out_steps, soft_outputs=0 if self.speed_limit is None else 2)
         _check_hessian(qp.H, cfg)
+        # d(bound)/d(angle limit) of each constrained output [unit per rad]: the angles 1, the speeds
+        # of max_speed = "auto" g T (their bound is g lim T), a fixed speed 0 (exporters move the bounds)
+        self.output_limit_rate = np.ones(2) if rate is None else np.r_[rate, 1.0, 1.0]
         # offset-free parametrized: the input-bound rows (eq. 20) move with the target s = u_s -
         # u_eq = u_target @ dxi; their implied ones are dropped for s inside the rotor range less
         # REDUCTION_TARGET_MARGIN, and a step whose target leaves it solves the unreduced QP (`_guard`)
@@ -417,7 +421,7 @@ class MPC:
         g_eq = qp.G[:d, :n_x] @ x_eq + qp.G[:d, n_x:] @ self.lin.u_eq
         W_b[0, :, -1], W_b[1, :, -1] = qp.c_hi[:d] - g_eq, qp.c_lo[:d] - g_eq
         solver.bind(W, W_b[0], W_b[1])               # the solver writes them into its own buffers
-        solver.bind_command(qp.to_moves[:m], self.lin.u_eq, min(qp.n_slack, 2))   # u(k) - u_eq; the angle slacks
+        solver.bind_command(qp.to_moves[:m], self.lin.u_eq, qp.n_slack - qp.kept_slacks)   # u(k) - u_eq; angle slacks
 
     def _unreduced_solver(self):
         """The back-end on the QP with all its rows, for a target outside the range the row

@@ -51,6 +51,8 @@ class QPData:
     # the first kept_slacks of the n_slack slacks belong to soft-only outputs (build_qp's soft_outputs):
     # a solver that tries the QP without slacks first ("hard first") keeps these and drops the others
     kept_slacks: int = 0
+    # the constrained output (row of C_c) each of the angle rows bounds (upper rows, then lower rows)
+    output_of_row: np.ndarray | None = None
 
 
 def _per_step(v, N: int, m: int) -> np.ndarray:
@@ -239,7 +241,8 @@ def build_qp(A: np.ndarray, B: np.ndarray, x_eq: np.ndarray, u_eq: np.ndarray, N
     earlier = None if P is not None else _earlier(N, m, n_c, n_s, n_ang_rows // n_ang, n_rest // Nm)
     qp = QPData(H=Hz, Fd=Fz, f_c=fz_c, A=A_all, G=G_all, c_lo=c_lo, c_hi=c_hi, z_lb=z_lb, z_ub=z_ub,
                 to_moves=to_moves, n_slack=n_s, angle_rows=slice(0, n_ang_rows), Phi=Phi, Psi=Psi,
-                earlier=earlier, Fu=Fu, kept_slacks=soft_outputs if soft else 0)
+                earlier=earlier, Fu=Fu, kept_slacks=soft_outputs if soft else 0,
+                output_of_row=np.tile(np.arange(n_c), n_ang_rows // n_c))
     if output_steps is None or np.all(output_steps):
         return qp
     keep = np.ones(A_all.shape[0], dtype=bool)
@@ -258,8 +261,10 @@ def _keep_rows(qp: QPData, keep: np.ndarray, angle_rows: slice) -> QPData:
         new[n_z + np.flatnonzero(keep)] = n_z + np.arange(int(keep.sum()))
         kept = np.concatenate([np.arange(n_z), n_z + np.flatnonzero(keep)])
         earlier = np.where(earlier[kept] >= 0, new[np.maximum(earlier[kept], 0)], -1)
+    out = None if qp.output_of_row is None else qp.output_of_row[keep[:qp.output_of_row.size]]
     return dataclasses.replace(qp, A=np.ascontiguousarray(qp.A[keep]), G=np.ascontiguousarray(qp.G[keep]),
-                               c_lo=qp.c_lo[keep], c_hi=qp.c_hi[keep], angle_rows=angle_rows, earlier=earlier)
+                               c_lo=qp.c_lo[keep], c_hi=qp.c_hi[keep], angle_rows=angle_rows, earlier=earlier,
+                               output_of_row=out)
 
 
 def _earlier(N: int, m: int, n_c: int, n_s: int, ang_blocks: int, move_blocks: int) -> np.ndarray:

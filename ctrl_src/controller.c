@@ -77,12 +77,14 @@ void ctrl_step(Controller *c, const double *x, const double *ref) {
     int i, j, r, st;
     for (i = 0; i < CTRL_NX; i++) c->g[i] = x[i] - ctrl_x_eq[i];
     for (i = 0; i < CTRL_NU; i++) c->g[CTRL_NX + i] = c->u_prev[i] - ctrl_u_eq[i];
-    /* F(k) = F1 dxi + F2 y_ref + f_c (eq. 9; reduced F_r = P'F, eq. 25); the reference is
+    /* F(k) = F1 dxi + F2 y_ref + f_c (eq. 9; reduced F_r = P'F, eq. 25), + F_u (u(k-1) - u_eq) with
+       an input-rate weight (zeros without); the reference is
        held over the horizon, so F2's N blocks are summed at export */
     for (i = 0; i < CTRL_NZ; i++) {
         double s = ctrl_f_c[i];
-        const double *fx = ctrl_F_x + (size_t)i * CTRL_NX, *fr = ctrl_F_r + (size_t)i * CTRL_NREF;
+        const double *fx = ctrl_F_x + (size_t)i * (CTRL_NX + CTRL_NU), *fr = ctrl_F_r + (size_t)i * CTRL_NREF;
         for (r = 0; r < CTRL_NX; r++) s += fx[r] * c->g[r];
+        for (r = CTRL_NX; r < CTRL_NX + CTRL_NU; r++) s += fx[r] * c->g[r];   /* an input-rate weight's u(k-1) */
         if (ref) {
             for (r = 0; r < CTRL_NREF; r++) s += fr[r] * ref[r];
         } else {

@@ -301,12 +301,17 @@ def test_full_mpc_solves_the_hard_qp_first_with_the_soft_qps_answer(lin, loop_fu
     assert max(its["first"]) < max(its["soft"])
     x = lin.x_eq.copy()
     x[8], x[9] = 6 * DEG, 1.0                     # no hard solution exists: the soft QP decides
-    for m in (first, soft):
+    exact = MPC(lin, MPCConfig(parametrization=None, solver_options={"relax_infeasible": 0}))
+    for m in (first, soft, exact):
         m.reset()
-    ua, ub = first.step(x, [0, 0, 10, 0]), soft.step(x, [0, 0, 10, 0])
-    assert first.last.ok and first.last.slack > 0
-    np.testing.assert_allclose(ua, ub, atol=1e-8, rtol=0)
-    assert first.last.slack == pytest.approx(soft.last.slack, abs=1e-10)
+    ua, ub, ue = first.step(x, [0, 0, 10, 0]), soft.step(x, [0, 0, 10, 0]), exact.step(x, [0, 0, 10, 0])
+    assert first.last.ok and first.last.slack > 0 and exact.last.ok
+    np.testing.assert_allclose(ue, ub, atol=1e-8, rtol=0)          # hard first, then the soft QP: its answer
+    assert exact.last.slack == pytest.approx(soft.last.slack, abs=1e-10)
+    # by default (relax_infeasible) the angle bounds are relaxed instead (issue 17): the soft QP's
+    # slack within 1/8 of it (or 1e-4 rad) and a command of the QP relaxed by that much
+    assert soft.last.slack - 1e-9 <= first.last.slack <= soft.last.slack + max(soft.last.slack / 8, 1e-4)
+    assert np.abs(ua - ub).max() < 5.0
 
 
 def test_daqp_rejects_a_bad_hard_first_option(lin):

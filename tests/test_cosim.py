@@ -170,6 +170,7 @@ def test_plant_error_part_way_keeps_results_and_says_why(fmu_path, paper, tmp_pa
     f.write_text(BASE.replace("2.0", "6.0") + textwrap.dedent("""
         [loss_of_control]
         attitude_deg = 89.0   # let it flip into the plant's Euler singularity (the default 60 deg stops it earlier)
+        tilt_multiple = 100.0 # and 3 x the angle limit
         [[disturbance]]
         kind = "torque"
         axis = "theta"

@@ -250,7 +250,9 @@ def test_a_controller_that_cannot_solve_says_so(fmu_path, paper, tmp_path):
     from cosim.build import run_scenario
 
     sc = dataclasses.replace(paper, duration=6.0, controller={**paper.controller, "soft_constraints": False},
-                             initial_state=np.r_[paper.initial_state[:6], np.radians(20.0), paper.initial_state[7:]])
+                             initial_state=np.r_[paper.initial_state[:6], np.radians(20.0), paper.initial_state[7:]],
+                             # 20 deg is beyond the default loss of control (3 x the 5 deg limit): not here
+                             loss_of_control=dataclasses.replace(paper.loss_of_control, tilt_multiple=10.0))
     setup = build_controller(sc, "parametrized", fmu_path)
     fmu = export_controller(sc, "parametrized", fmu_path, tmp_path / "Hard.fmu", setup=setup)
     r = run_scenario_fmu(fmu_path, sc, controller_fmu=fmu)

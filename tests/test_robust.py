@@ -265,6 +265,38 @@ def test_robustness_campaign_reports_verdicts_per_controller(fmu_path):
     c = rep.counts()
     assert sum(c["verdicts"].values()) == 2 and set(c["by_controller"]) == {"parametrized", "full"}
     assert "within both" in format_counts(c)
-    names = [a[0] for a in AIRFRAMES]
-    r = {a[0]: a[1] for a in AIRFRAMES}
-    assert "issue_lighter_frame" in names and any(v[0] > 1 and max(v[1:3]) < 1 for v in r.values())
+    from cosim.bench.robustness import airframe_scenarios
+    from controller.model import QuadrotorParameters
+
+    cases = {name: r for name, _, r in airframe_scenarios(QuadrotorParameters.from_fmu(fmu_path))}
+    assert len(cases) == len(AIRFRAMES) and "issue_lighter_frame" in cases
+    assert cases["issue_lighter_frame"][0] == pytest.approx(1.24, abs=0.01)
+    assert any(r[0] > 1 and max(r[1:3]) < 1 for r in cases.values())    # lighter roll/pitch, heavier body
+
+
+def test_exported_full_mpc_carries_the_rate_weight_and_the_speed_bound(fmu_path, tmp_path):
+    """The full MPC of a new scenario (input-rate weight, rate reserve, speed rows) as a controller
+    FMU flies as the Python loop does, and its angle-limit parameter moves the speed bound with it
+    (g T per rad)."""
+    import dataclasses
+
+    from cosim.build import build_controller
+    from cosim.export import export_controller
+    from cosim.export.runtime import run_scenario_fmu
+
+    tight = {"primal_tol": 1e-12, "dual_tol": 1e-12}
+    sc = parse_scenario(_doc({"m": 0.55}, {"x": {"steps": [[0.5, 8.0]]}}, 5.0,
+                             dist=[{"kind": "force", "axis": "x", "shape": "step", "start": 0.0, "amplitude": 0.2}]),
+                        "export")
+    setup = build_controller(sc, "full", fmu_path)
+    cfg = setup.mpc.config
+    assert setup.mpc.qp.Fu is not None and cfg.max_speed == "auto" and setup.mpc.qp.kept_slacks == 2
+    ctrl = export_controller(sc, "full", fmu_path, tmp_path / "Full.fmu", setup=setup)
+    py = run_scenario(fmu_path, dataclasses.replace(sc, full_overrides={**sc.full_overrides, "solver": "daqp",
+                                                                         "solver_options": tight}), "full")
+    fr = run_scenario_fmu(fmu_path, sc, controller_fmu=ctrl, kind="full")
+    print(f"full MPC as FMU: max |du| {np.max(np.abs(fr.u - py.u)):.2e} rad/s over {len(fr)} steps")
+    assert py.completed and fr.completed and len(fr) == len(py) == 100
+    assert np.max(np.abs(fr.u - py.u)) <= 1e-6
+    lim = np.radians(cfg.angle_limit_deg - cfg.angle_backoff_deg) - setup.mpc.angle_margin
+    assert setup.mpc.output_limit_rate[:2] == pytest.approx(setup.mpc.speed_limit / lim)

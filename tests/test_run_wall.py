@@ -95,10 +95,9 @@ def test_a_cached_run_loads_neither_casadi_nor_scipy(fmu_path, tmp_path):
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="the child is forked")
-def test_a_first_run_that_stops_leaves_the_child_run_out_as_one_after_the_other(fmu_path, tmp_path, capsys,
-                                                                                 monkeypatch):
-    # one after the other, the second controller would never have flown: its result is dropped,
-    # the child (blocked on sending it) is ended, and the figures of the first run are drawn here
+def test_a_first_run_that_stops_keeps_the_child_run(fmu_path, tmp_path, capsys, monkeypatch):
+    # --controller both flies both whatever happens to the first (issue 17): the child's run (bigger
+    # than a pipe's buffer) is collected and written beside the stopped one, the figures drawn
     from controller import MPC
 
     step, calls = MPC.step, []
@@ -117,8 +116,10 @@ def test_a_first_run_that_stops_leaves_the_child_run_out_as_one_after_the_other(
     rc = cli.main(["run", str(f), "--out", str(out), "--fmu", str(fmu_path), "--quiet", "--jobs", "2"])
     err = capsys.readouterr().err
     assert rc == 1 and "full run stopped at t = 0.25 s" in err and "FloatingPointError" in (out / "full.error.log").read_text()
-    assert set(json.loads((out / "summary.json").read_text())["controllers"]) == {"full"}
-    assert not (out / "parametrized.csv").exists() and (out / "fig3_angles.png").is_file()
+    summary = json.loads((out / "summary.json").read_text())["controllers"]
+    assert set(summary) == {"full", "parametrized"}
+    assert summary["full"]["verdict"] == "stopped" and summary["parametrized"]["verdict"] == "completed"
+    assert (out / "parametrized.csv").exists() and (out / "fig3_angles.png").is_file()
 
 
 def test_the_command_line_runs_numpy_on_one_blas_thread_and_leaves_a_users_alone():

@@ -16,6 +16,7 @@ import numpy as np
 
 from controller.model import QuadrotorParameters
 from controller.offset_free import TARGET_MARGIN
+from fmu_src.variables import PARAMETERS
 from cosim.results import ANGLE_TOLERANCE_DEG, VERDICTS, verdict
 from cosim.scenario import parse_scenario
 
@@ -24,6 +25,8 @@ ANGLE_TOL_DEG = ANGLE_LIMIT_DEG + ANGLE_TOLERANCE_DEG   # the 5 deg box plus the
 FINAL_WINDOW_S = 2.0
 AIRFRAME_DURATION_S = 20.0
 KINDS = ("parametrized", "full")
+# the parameters the campaign moves off the model: the mass and the three inertias, in the FMU's order
+MOVED = tuple(p.name for p in PARAMETERS if p.name == "m" or p.name.startswith("I"))
 
 
 @dataclass
@@ -134,11 +137,12 @@ def random_scenario(rng: np.random.Generator, index: int, nominal: QuadrotorPara
     return doc, float(math.hypot(fx, fy)), m
 
 
-# (name, plant m, Ixx, Iyy, Izz as multiples of the model's, references): the airframes of issue 17
+# (name, plant m, Ixx, Iyy, Izz as multiples of the model's, or a dict of the plant's own values,
+# references): the airframes of issue 17
 _MOVE = {"x": {"steps": [[1.0, 15.0]]}, "y": {"steps": [[1.0, -10.0]]}, "psi": {"steps": [[3.0, 2.5]]}}
 AIRFRAMES = (
-    # the issue's random flight: m = 0.6024, Ixx = 2.83e-3, Iyy = 3.30e-3, Izz = 9.48e-3 kg m^2
-    ("issue_lighter_frame", (0.6024 / 0.486, 2.83e-3 / 3.8278e-3, 3.30e-3 / 3.8278e-3, 9.48e-3 / 7.6566e-3),
+    # the issue's random flight (mass +24 %, roll / pitch inertia -26 / -14 %, yaw +24 %)
+    ("issue_lighter_frame", {"m": 0.6024, "Ixx": 2.83e-3, "Iyy": 3.30e-3, "Izz": 9.48e-3},
      {"x": {"steps": [[3.9, -9.7]]}, "y": {"steps": [[3.35, -17.1]]}, "psi": {"steps": [[6.65, 0.456]]}}),
     ("y10_roll_pitch_inertia_0.75", (1.0, 0.75, 0.75, 1.0), {"y": {"steps": [[1.0, 10.0]]}}),
     ("mass_1.3_inertia_0.7", (1.3, 0.7, 0.7, 0.7), _MOVE),
@@ -152,8 +156,12 @@ def airframe_scenarios(nominal: QuadrotorParameters) -> list[tuple[str, dict, tu
     """(name, scenario document, plant ratios) of each AIRFRAMES case: no disturbance, the
     defaults of new scenarios, AIRFRAME_DURATION_S long."""
     out = []
+    names = MOVED
     for name, r, ref in AIRFRAMES:
-        plant = {"m": nominal.m * r[0], "Ixx": nominal.Ixx * r[1], "Iyy": nominal.Iyy * r[2], "Izz": nominal.Izz * r[3]}
+        if isinstance(r, dict):
+            plant, r = dict(r), tuple(r[k] / getattr(nominal, k) for k in names)
+        else:
+            plant = {k: getattr(nominal, k) * q for k, q in zip(names, r)}
         out.append((name, {"scenario": {"name": name, "duration": AIRFRAME_DURATION_S, "tau_s": 0.05},
                            "plant": plant, "reference": ref,
                            "controller": {"angle_limit_deg": ANGLE_LIMIT_DEG}}, r))
@@ -225,7 +233,7 @@ def run_flights(fmu_path: str | Path, n: int = 200, duration: float = 20.0, seed
         rotor = not hover_balance_feasible(nominal, doc["plant"]["m"], 0.0, (0.0, 0.0, 0.0))
         for kind in KINDS:
             report.flights.append(_fly(fmu_path, doc, kind, n + len(KINDS) * j + KINDS.index(kind), name, 0.0,
-                                       False, rotor, dict(zip(("m", "Ixx", "Iyy", "Izz"), r))))
+                                       False, rotor, dict(zip(MOVED, r))))
             if progress:
                 progress(len(report.flights), total)
     return report

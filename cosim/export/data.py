@@ -41,7 +41,7 @@ class ControllerData:
     has_hi: np.ndarray
     G: np.ndarray         # the distinct rows of G over the first n_dyn rows, n_gu x (nx + nu)
     G_row: np.ndarray     # which of them each of the n_dyn rows uses
-    F_x: np.ndarray
+    F_x: np.ndarray       # f's map of [dxi; u(k-1) - u_eq] (the input-rate weight's part, or zeros)
     F_r: np.ndarray       # the reference columns of Fd summed over the horizon (held reference)
     f_c: np.ndarray
     to_moves: np.ndarray
@@ -56,8 +56,13 @@ def _angle_derivative(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
     d_lo, d_hi = np.zeros(qp.A.shape[0]), np.zeros(qp.A.shape[0])
     rows = np.zeros(qp.A.shape[0], dtype=bool)
     rows[qp.angle_rows] = True
-    d_lo[rows & np.isfinite(qp.c_lo)] = -1.0
-    d_hi[rows & np.isfinite(qp.c_hi)] = 1.0
+    rate = np.zeros(qp.A.shape[0])                     # per rad of angle limit: the speed rows g T or 0
+    if qp.output_of_row is None:
+        rate[qp.angle_rows] = 1.0
+    else:
+        rate[:qp.output_of_row.size] = mpc.output_limit_rate[qp.output_of_row]
+    d_lo[rows & np.isfinite(qp.c_lo)] = -rate[rows & np.isfinite(qp.c_lo)]
+    d_hi[rows & np.isfinite(qp.c_hi)] = rate[rows & np.isfinite(qp.c_hi)]
     return d_lo, d_hi
 
 
@@ -82,11 +87,11 @@ def controller_data(mpc: MPC) -> ControllerData:
     G = G_full[keep] * scale[:, None]
     nzrow = np.flatnonzero(np.any(G != 0, axis=1))
     n_dyn = int(nzrow[-1]) + 1 if len(nzrow) else 0
-    F_x = qp.Fd[:, :nx]
+    F_x = np.hstack([qp.Fd[:, :nx], np.zeros((nz, m)) if qp.Fu is None else qp.Fu])   # f's map of [dxi; du_prev]
     F_r = qp.Fd[:, nx:].reshape(nz, N, nref).sum(axis=1)
     G_u, G_row = np.unique(G[:n_dyn], axis=0, return_inverse=True)
     return ControllerData(
-        nz=nz, nx=nx, nu=m, nref=nref, N=N, n_slack=qp.n_slack, n_dyn=n_dyn,
+        nz=nz, nx=nx, nu=m, nref=nref, N=N, n_slack=qp.n_slack - qp.kept_slacks, n_dyn=n_dyn,
         x_eq=np.concatenate([np.asarray(mpc.lin.x_eq, float), np.zeros(nx - len(mpc.lin.x_eq))]), u_eq=np.asarray(mpc.lin.u_eq, float),
         Rinv=form.Rinv, M=form.M, c_lo=form.c_lo, c_hi=form.c_hi, dc_lo=dlo_full[keep] * scale, dc_hi=dhi_full[keep] * scale,
         has_lo=form.has_lo.astype(np.uint8), has_hi=form.has_hi.astype(np.uint8), G=G_u, G_row=np.ravel(G_row), F_x=F_x, F_r=F_r,
