@@ -30,6 +30,7 @@ REDUCTION_TARGET_MARGIN = 2.5
 # Full: DAQP, whose shifted start and working rows bound the worst step (1.8 ms CPU against 7-13 ms
 # for native on the same 202-variable QPs).
 AUTO_SOLVER = {"parametrized": "native", "full": "daqp"}
+PREDICTIONS = ("hover", "ltv")  # MPCConfig.prediction: MPC (this module) or controller.ltv.LTVMPC
 
 
 def rotor_rate_limits(params: QuadrotorParameters, tau_s: float) -> tuple[float, float]:
@@ -79,6 +80,7 @@ class MPCConfig:
     Q_du: Sequence[float] = (0.0, 0.0, 0.0, 0.0)   # beyond the paper: input-rate weight (build_qp's Q_du)
     max_speed: float | str | None = None  # beyond the paper: horizontal speed bound [m/s], "auto" (`speed_bounds`)
     rate_reserve: float = 0.0            # beyond the paper: share of the rate limits the later planned moves leave
+    prediction: str = "hover"            # "hover": the paper's model (MPC); "ltv": relinearised each sample (LTVMPC)
 
     def validated(self) -> "MPCConfig":
         """self (solver "auto" resolved for this controller), after checking every field; ValueError names
@@ -147,10 +149,18 @@ class MPCConfig:
         for name in ("soft_constraints", "remove_redundant_rows", "terminal_cost"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 bad(name, getattr(self, name), "True or False")
+        if self.prediction not in PREDICTIONS:
+            bad("prediction", self.prediction, f"one of {', '.join(PREDICTIONS)} (hover: the paper's model linearised "
+                "at hover; ltv: relinearised along the plan each sample, controller.ltv.LTVMPC)")
+        if self.prediction == "ltv" and self.solver not in ("auto", "daqp"):
+            bad("solver", self.solver, 'auto or daqp with prediction = "ltv" (its QP changes every sample; '
+                "controller.ltv.LTVMPC solves it with DAQP)")
         number("slack_weight", self.slack_weight, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
         number("slack_quadratic", self.slack_quadratic, f"a finite weight in (0, {MAX_SLACK_WEIGHT:g}]",
                lambda v: 0 < v <= MAX_SLACK_WEIGHT)
+        if self.prediction == "ltv":
+            return replace(self, solver="daqp")
         if self.solver == "auto":
             solver = AUTO_SOLVER["full" if self.parametrization is None else "parametrized"]
             if solver == "native":
@@ -174,7 +184,8 @@ def terminal_weight(A: np.ndarray, B: np.ndarray, C_r: np.ndarray, Q_y: np.ndarr
     n, k = A.shape[0], n_plant
     Cp = C_r[:, :k]
     Q = Cp.T @ Q_y @ Cp
-    P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
+    with np.errstate(invalid="ignore", over="ignore"):   # a model without a finite solution raises, not warns
+        P = solve_discrete_are(A[:k, :k], B[:k], Q, Q_u)
     P_N = np.zeros((n, n))
     P_N[:k, :k] = 0.5 * ((P - Q) + (P - Q).T)
     return P_N
@@ -294,6 +305,9 @@ class MPC:
         """`lin` may be the disturbance-augmented model of controller.offset_free (then the state
         passed to `step` is [xi; d_hat]) with `u_target` its steady-state input map (input_target)."""
         self.config = cfg = (config or MPCConfig()).validated()
+        if cfg.prediction != "hover":
+            raise ValueError(f'MPCConfig.prediction = {cfg.prediction!r}: MPC predicts with the hover model; '
+                             'use controller.ltv.LTVMPC for prediction = "ltv"')
         self.lin = lin
         p = lin.params
         n, m = lin.B.shape
@@ -314,6 +328,8 @@ class MPC:
             raise ValueError(f"MPCConfig.torque_uncertainty = {cfg.torque_uncertainty!r} is invalid: its angle "
                              f"margin {np.degrees(self.angle_margin):.3g} deg leaves no room inside angle_limit_deg "
                              f"- angle_backoff_deg = {cfg.angle_limit_deg - cfg.angle_backoff_deg:g} deg")
+        if cfg.parametrization is not None:
+            cfg.parametrization.check(N, lin.tau_s, m)   # collinear or vanishing modes: BasisError names the field
         self.P = None if cfg.parametrization is None else cfg.parametrization.matrix(N, m, lin.tau_s)
         Q_y, Q_u = _diag_or_matrix(cfg.Q_y), _diag_or_matrix(cfg.Q_u)
         C_out, y_hi = self.C_c, np.full(2, lim)

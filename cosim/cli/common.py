@@ -31,15 +31,18 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
             raise Failure(f"cannot build the plant FMU: {str(exc).splitlines()[0]}") from None
     p = Path(arg)
     if not p.is_file():
-        raise UsageError(f"{option} {p}: {'is a directory, not an FMU' if p.is_dir() else 'no such file'}")
+        what = "is a directory, not an FMU" if p.is_dir() else "not a regular file" if p.exists() else "no such file"
+        raise UsageError(f"{option} {p}: {what}")
     if not zipfile.is_zipfile(p):
         raise UsageError(f"{option} {p}: not an FMU (an FMU is a zip archive)")
     try:
         from fmpy import read_model_description
 
-        causality = {v.name: v.causality for v in read_model_description(str(p)).modelVariables}
+        md = read_model_description(str(p))
+        causality = {v.name: v.causality for v in md.modelVariables}
     except Exception as exc:  # fmpy raises several kinds for a broken archive or XML
-        raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {str(exc)[:120]})") from None
+        why = " ".join(str(exc).split())   # fmpy's validation lists its problems one a line: one line here
+        raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {why[:160]})") from None
     missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in causality]
     if missing:
         raise UsageError(f"{option} {p}: not the quadrotor plant FMU (it has no variable {missing[0]!r})")
@@ -49,7 +52,21 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
     if wrong:
         raise UsageError(f"{option} {p}: not the quadrotor plant FMU ({wrong[0]!r} is an {causality[wrong[0]]}; "
                          "the plant takes omega1..4 in and gives the states out)")
+    version = int(str(md.fmiVersion).split(".")[0]) if str(md.fmiVersion)[:1].isdigit() else 0
+    if md.coSimulation is None or version not in fmu.FMI_VERSIONS:
+        raise UsageError(f"{option} {p}: not a co-simulation FMU of FMI 2.0 or 3.0 (fmiVersion {md.fmiVersion})")
+    why = fmu.binary_problem(p, version, md.coSimulation.modelIdentifier)
+    if why:
+        raise UsageError(f"{option} {p}: cannot be loaded here: {why}")
     return p
+
+
+def regular_output(path: Path, option: str) -> Path:
+    """An output file is written beside its name and renamed over it: refuse a name that is a
+    device, FIFO or socket (as root the rename would replace /dev/null itself)."""
+    if (path.exists() or path.is_symlink()) and not path.is_dir() and not path.is_file():
+        raise UsageError(f"{option} {path}: not a regular file (a device, FIFO or socket is not replaced)")
+    return path
 
 
 def writable_dir(path: Path, option: str) -> Path:

@@ -338,6 +338,13 @@ def build_controller_library(mpc: MPC, settings: ExportSettings, workdir: str | 
     return lib
 
 
+def _hover_only(setup) -> None:
+    """The controller FMU carries the hover prediction's constant QP: refuse prediction = "ltv"."""
+    if getattr(setup.mpc, "prediction", "hover") != "hover":
+        raise ExportError(f'[controller] prediction = "{setup.mpc.prediction}": the controller FMU exports the '
+                          'hover prediction only (its QP is constant); use prediction = "hover" for the export')
+
+
 def export_settings(scenario: Scenario, kind: str, plant_fmu: str | os.PathLike, setup, estimator=None,
                     **fixed) -> ExportSettings:
     """The settings of exporting `setup` (cosim.build.build_controller) of `scenario`."""
@@ -365,6 +372,7 @@ def export_controller(scenario: Scenario, kind: str, plant_fmu: str | os.PathLik
     check_fmi_version(fmi_version)
     refuse_unexportable(scenario)
     setup = setup or build_controller(scenario, kind, plant_fmu)
+    _hover_only(setup)                 # a per-controller [controller.<kind>] prediction too
     settings = export_settings(scenario, kind, plant_fmu, setup, estimator, use_reference_table=use_reference_table,
                                predict_one_sample=predict_one_sample, noise_inputs=noise_inputs,
                                fmi_version=fmi_version)
@@ -393,6 +401,7 @@ def cached_controller_fmu(scenario: Scenario, kind: str, plant_fmu: str | os.Pat
     first use, by one process at a time (cosim.fmu.locked_build), and again when the cached file
     does not read back whole."""
     refuse_unexportable(scenario)
+    _hover_only(setup)
     settings = export_settings(scenario, kind, plant_fmu, setup,   # a preview needs the embedded references
                                use_reference_table=use_reference_table or bool(scenario.preview),
                                fmi_version=check_fmi_version(fmi_version))

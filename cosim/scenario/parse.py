@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from controller.estimator import STD_SIZES
+from controller.mpc import MPCConfig
 from controller.model import STATE_NAMES, QuadrotorParameters
 from cosim.scenario.schema import (
     COMPUTED,
@@ -43,6 +45,7 @@ KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios 
 # the full MPC's defaults in new scenarios for a plant off its model by up to +-30 % (README, "A full
 # MPC that survives model error"); the parametrized MPC's exponentials are smooth without them
 FULL_KALMAN_DEFAULTS = {"Q_du": (30.0, 30.0, 30.0, 30.0), "rate_reserve": 0.5, "torque_uncertainty": 0.3}
+DEFAULT_PREDICTION = "hover"       # [controller] prediction of new scenarios (README, "Predictions")
 _CONTROLLER = {k.name: k for k in CONTROLLER_KEYS}   # MPCConfig fields, in [controller] and its overrides
 _CONTROLLER_LOOP = {k.name: k for k in LOOP_KEYS}    # the loop around the MPC
 _OVERRIDES = ("full", "parametrized")
@@ -286,7 +289,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     est_kind = c.get(est, "estimator.kind")
     kalman = est_kind == "kalman"
     est_fields = {}
-    for k, size in (("measurement_std", 12), ("process_std", 12), ("disturbance_std", 6)):
+    for k, size in STD_SIZES.items():
         if k in est:
             est_fields[k] = c.numbers(est[k], SCHEMA[f"estimator.{k}"], f"estimator.{k}", size,
                                       "standard deviations")
@@ -310,6 +313,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
     common.setdefault("terminal_cost", kalman)
+    # the prediction of new scenarios (README, "Predictions"); the paper's is the hover model
+    common.setdefault("prediction", DEFAULT_PREDICTION if kalman else "hover")
     # and the angle margin for a plant with up to 15 % less torque per input than the model
     # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
     # 0.1 gave 4.980 deg but 21 instead of 8 of 109 random flights above 5.05 deg)
@@ -326,13 +331,29 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         common.setdefault("max_speed", "auto")
     overrides = {kind: _controller_fields(c, c.table(ctl.get(kind, {}), f"controller.{kind}"), f"controller.{kind}")
                  for kind in _OVERRIDES}
+    hover = {kind: overrides[kind].get("prediction", common["prediction"]) == "hover" for kind in _OVERRIDES}
     if kalman:
         for k, v in FULL_KALMAN_DEFAULTS.items():
-            if k not in ctl:                           # [controller] k set by the file counts for both
+            if k not in ctl and hover["full"]:         # [controller] k set by the file counts for both
                 overrides["full"].setdefault(k, v)
-    vi_common = c.get(ctl, "controller.virtual_input", default=kalman)
-    virtual = {kind: c.get(ctl.get(kind, {}), "controller.virtual_input", f"controller.{kind}.virtual_input",
-                           default=vi_common) for kind in _OVERRIDES}
+        for kind in _OVERRIDES:                        # measured with the hover prediction only (issue 17)
+            for k, v in (("slack_quadratic", MPCConfig.slack_quadratic), ("max_speed", MPCConfig.max_speed)):
+                if not hover[kind] and k not in ctl:
+                    overrides[kind].setdefault(k, v)
+    virtual = {}
+    for kind in _OVERRIDES:    # the virtual input serves the hover prediction only
+        ltv = overrides[kind].get("prediction", common["prediction"]) == "ltv"
+        if ltv and model_source == "fmu":
+            c.fail("model.source", f'= "fmu" does not go with the {kind} controller\'s prediction = "ltv": it '
+                                   "relinearises the model's own equations every sample (compiled from CasADi), "
+                                   "not the FMU's")
+        vi_common = c.get(ctl, "controller.virtual_input", default=kalman and not ltv)
+        own = ctl.get(kind, {})
+        virtual[kind] = c.get(own, "controller.virtual_input", f"controller.{kind}.virtual_input", default=vi_common)
+        if ltv and virtual[kind]:
+            shown = f"controller.{kind}.virtual_input" if "virtual_input" in own else "controller.virtual_input"
+            c.fail(shown, f'= true does not go with the {kind} controller\'s prediction = "ltv": the virtual input '
+                          "makes the hover model exact in thrust; the ltv prediction is exact in the rotor speeds")
     basis = _basis(c, ctl)
     s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
                  initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
