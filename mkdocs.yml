@@ -95,6 +95,7 @@ nav:
       - Estimator and offset-free MPC: explanation/estimator.md
       - Terminal cost: explanation/terminal-cost.md
       - Angle margin for model error: explanation/margins.md
+      - A full MPC that survives model error: explanation/robustness.md
       - Solvers and "auto": explanation/solvers.md
       - The controller FMU: explanation/controller-fmu.md
       - Trajectories: explanation/trajectories.md

@@ -144,6 +144,10 @@ CONTROLLER_FIELDS = {  # summary.json, controllers.<name>
     "completed": "false if the run stopped early (loss of control, plant error, interrupt)",
     "stop_reason": "completed, or why it stopped",
     "stop_time": "s: when it stopped (null if completed)",
+    "verdict": "completed, completed with violations (an angle beyond its limit + 0.05 deg), lost (a loss of "
+               "control) or stopped (an error, Ctrl-C)",
+    "violations": "per angle beyond its limit + 0.05 deg: what (|phi| or |theta|), limit_deg, tolerance_deg, "
+                  "peak_deg, beyond_limit_deg, peak_time_s, first_time_s (s), steps_beyond",
     "steps": "controller samples flown",
     "wall_time_s": "s: wall time of the loop",
     "rms_error": "m (psi: rad): RMS of x, y, z, psi minus their references",
