@@ -112,6 +112,10 @@ class LTVMPC:
         """`lin` is the hover linearisation (12 states) at the same tau_s: its discrete model gives
         the terminal cost (rotated into the terminal yaw) and the angle margin, as for MPC."""
         self.config = cfg = replace(config or MPCConfig(), prediction="ltv").validated()
+        if np.any(cfg.Q_du) or cfg.max_speed is not None or cfg.rate_reserve or cfg.slack_quadratic != SLACK_QUADRATIC:
+            raise ValueError("MPCConfig.Q_du, max_speed, rate_reserve and slack_quadratic are options of the hover "
+                             f'prediction (controller.mpc.MPC): with prediction = "ltv" leave them at 0, None, 0 '
+                             f"and {SLACK_QUADRATIC:g}")
         self.model, self.lin = model, lin
         self.offset_free = bool(offset_free)
         p = model.params
