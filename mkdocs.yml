@@ -73,6 +73,7 @@ nav:
   - Home: index.md
   - Tutorial: tutorial.md
   - How-to guides:
+      - Run a parameter sweep: howto/sweeps.md
       - A sweep on a Dask cluster: howto/dask.md
       - The FMUs in other engines: howto/engines.md
       - Linearise and control another FMU: howto/other-fmu.md

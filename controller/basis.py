@@ -53,7 +53,7 @@ class ExponentialBasis:
     The default beta = 2 was chosen by a sweep on the paper scenario: the closed-loop tracking
     cost (Q_y-weighted ISE) rises monotonically with beta (74,742 at 2, 78,594 at 10, 79,924 at
     30; x overshoot 1.07 m to 2.22 m); below 2 the gain is under 0.5 % while the two modes turn
-    collinear and the angle peak creeps above 5 deg (README, "Choosing beta")."""
+    collinear and the angle peak creeps above 5 deg (docs/explanation/prediction.md, "Choosing beta")."""
 
     n_e: int | Sequence[int] = 2
     alpha: float | Sequence[float] = 0.1

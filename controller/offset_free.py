@@ -18,7 +18,7 @@ from controller.model import STATE_NAMES, LinearModel
 # Six, not the four translational + yaw of the prototype: on six random flights
 # (cosim.bench.robustness), a roll or pitch torque bias of 0.01 N m left the four-disturbance loop
 # with a standing tilt it read as a horizontal force; the parametrized MPC peaked at up to
-# 7.18 deg with four, 5.04 deg with six (README, "Beyond the paper's ideal conditions").
+# 7.18 deg with four, 5.04 deg with six (docs/explanation/estimator.md, "The estimator").
 DISTURBANCE_NAMES = ("d_x_dd", "d_y_dd", "d_z_dd", "d_phi_dd", "d_theta_dd", "d_psi_dd")
 DISTURBANCE_UNITS = ("m/s^2", "m/s^2", "m/s^2", "rad/s^2", "rad/s^2", "rad/s^2")
 DISTURBANCE_STATES = (1, 3, 5, 7, 9, 11)  # the state derivatives they add to: x_dot ... psi_dot

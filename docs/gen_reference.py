@@ -61,11 +61,15 @@ def _option_row(a: argparse.Action) -> str:
 def cli_reference() -> str:
     """Every command and option of `quadmpc`, from the parser itself."""
     from cosim.cli import build_parser
+    from cosim.cli.run import EXIT_VIOLATIONS
+    from cosim.results import ANGLE_TOLERANCE_DEG
 
     parser = build_parser()
     out = [GENERATED.format(source="the quadmpc parser (cosim/cli/)"), "# The `quadmpc` command\n",
            "Exit status of every command: 0 success, 1 a failed run or check, 2 unusable input (one line naming "
-           "the option or file), 130 / 143 interrupted by SIGINT / SIGTERM (results so far are kept).\n"]
+           f"the option or file), {EXIT_VIOLATIONS} (`quadmpc run` only) every run completed but one with violations "
+           f"(an angle beyond its limit + {ANGLE_TOLERANCE_DEG:g} deg: the verdict `completed with violations`), "
+           "130 / 143 interrupted by SIGINT / SIGTERM (results so far are kept).\n"]
 
     def command(name: str, p: argparse.ArgumentParser, level: int) -> None:
         out.append(f"\n{'#' * level} `quadmpc {name}`\n")

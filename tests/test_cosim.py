@@ -36,7 +36,7 @@ def test_full_and_parametrized_responses_are_close(paper_runs):
     a, b = paper_runs["full"], paper_runs["parametrized"]
     d = np.abs(a.x[:, [0, 2, 4]] - b.x[:, [0, 2, 4]]).max(axis=0)
     # measured: at most x 1.51 m, y 1.51 m, z 0.12 m, during the transients, where the full MPC
-    # overshoots more (2.2 m against 1.1 m); the RMS distance is what says "similar" (README)
+    # overshoots more (2.2 m against 1.1 m); the RMS distance is what says "similar" (docs/explanation/paper.md)
     assert np.all(d < 2.0), d
     rms = np.sqrt(np.mean((a.x[:, [0, 2, 4]] - b.x[:, [0, 2, 4]]) ** 2, axis=0))
     assert np.all(rms < 0.5), rms

@@ -251,7 +251,7 @@ def run_wall_lines(r: dict) -> list[str]:
 
 
 def markdown_table(report: dict) -> str:
-    """The table of README.md ("Computation time against the paper"), as bench.md."""
+    """The table of docs/benchmarks.md (against the paper), as bench.md, which that page includes."""
     def f(v):
         if v is None:
             return "–"

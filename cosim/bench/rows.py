@@ -344,7 +344,7 @@ def run_wall_row(fmu_path: Path, scenario: str = "paper", repeats: int = 3) -> d
 def osqp_agreement(fmu_path: Path, n: int = 200, log: Callable[[str], None] = print) -> dict:
     """All n closed-loop QPs of the paper's first steps (the x, y, z steps in 10 s), re-solved by
     OSQP and DAQP, full and parametrized: the largest |u0_OSQP - u0_DAQP| [rad/s] each (the test
-    suite samples 8 of them; the agreement the README states is for all)."""
+    suite samples 8 of them; the agreement docs/benchmarks.md states is for all)."""
     from controller import ExponentialBasis, MPCConfig, QuadrotorModel
     from cosim.fmu import Plant
 

@@ -42,10 +42,10 @@ MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
 
 DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
 KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
-# the full MPC's defaults in new scenarios for a plant off its model by up to +-30 % (README, "A full
-# MPC that survives model error"); the parametrized MPC's exponentials are smooth without them
+# the full MPC's defaults in new scenarios for a plant off its model by up to +-30 % (docs/explanation/
+# robustness.md, "A full MPC that survives model error"); the parametrized MPC's exponentials are smooth without them
 FULL_KALMAN_DEFAULTS = {"Q_du": (30.0, 30.0, 30.0, 30.0), "rate_reserve": 0.5, "torque_uncertainty": 0.3}
-DEFAULT_PREDICTION = "hover"       # [controller] prediction of new scenarios (README, "Predictions")
+DEFAULT_PREDICTION = "hover"       # [controller] prediction of new scenarios (docs/explanation/prediction.md)
 _CONTROLLER = {k.name: k for k in CONTROLLER_KEYS}   # MPCConfig fields, in [controller] and its overrides
 _CONTROLLER_LOOP = {k.name: k for k in LOOP_KEYS}    # the loop around the MPC
 _OVERRIDES = ("full", "parametrized")
@@ -313,7 +313,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
     common.setdefault("terminal_cost", kalman)
-    # the prediction of new scenarios (README, "Predictions"); the paper's is the hover model
+    # the prediction of new scenarios (docs/explanation/prediction.md, "When to use which"); the paper's is the hover model
     common.setdefault("prediction", DEFAULT_PREDICTION if kalman else "hover")
     # and the angle margin for a plant with up to 15 % less torque per input than the model
     # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
