@@ -73,6 +73,7 @@ nav:
   - Home: index.md
   - Tutorial: tutorial.md
   - How-to guides:
+      - Run a parameter sweep: howto/sweeps.md
       - A sweep on a Dask cluster: howto/dask.md
       - The FMUs in other engines: howto/engines.md
       - Linearise and control another FMU: howto/other-fmu.md
@@ -95,6 +96,7 @@ nav:
       - Estimator and offset-free MPC: explanation/estimator.md
       - Terminal cost: explanation/terminal-cost.md
       - Angle margin for model error: explanation/margins.md
+      - A full MPC that survives model error: explanation/robustness.md
       - Solvers and "auto": explanation/solvers.md
       - The controller FMU: explanation/controller-fmu.md
       - Trajectories: explanation/trajectories.md

@@ -61,11 +61,15 @@ def _option_row(a: argparse.Action) -> str:
 def cli_reference() -> str:
     """Every command and option of `quadmpc`, from the parser itself."""
     from cosim.cli import build_parser
+    from cosim.cli.run import EXIT_VIOLATIONS
+    from cosim.results import ANGLE_TOLERANCE_DEG
 
     parser = build_parser()
     out = [GENERATED.format(source="the quadmpc parser (cosim/cli/)"), "# The `quadmpc` command\n",
            "Exit status of every command: 0 success, 1 a failed run or check, 2 unusable input (one line naming "
-           "the option or file), 130 / 143 interrupted by SIGINT / SIGTERM (results so far are kept).\n"]
+           f"the option or file), {EXIT_VIOLATIONS} (`quadmpc run` only) every run completed but one with violations "
+           f"(an angle beyond its limit + {ANGLE_TOLERANCE_DEG:g} deg: the verdict `completed with violations`), "
+           "130 / 143 interrupted by SIGINT / SIGTERM (results so far are kept).\n"]
 
     def command(name: str, p: argparse.ArgumentParser, level: int) -> None:
         out.append(f"\n{'#' * level} `quadmpc {name}`\n")
@@ -144,6 +148,10 @@ CONTROLLER_FIELDS = {  # summary.json, controllers.<name>
     "completed": "false if the run stopped early (loss of control, plant error, interrupt)",
     "stop_reason": "completed, or why it stopped",
     "stop_time": "s: when it stopped (null if completed)",
+    "verdict": "completed, completed with violations (an angle beyond its limit + 0.05 deg), lost (a loss of "
+               "control) or stopped (an error, Ctrl-C)",
+    "violations": "per angle beyond its limit + 0.05 deg: what (|phi| or |theta|), limit_deg, tolerance_deg, "
+                  "peak_deg, beyond_limit_deg, peak_time_s, first_time_s (s), steps_beyond",
     "steps": "controller samples flown",
     "wall_time_s": "s: wall time of the loop",
     "rms_error": "m (psi: rad): RMS of x, y, z, psi minus their references",
