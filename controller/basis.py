@@ -1,9 +1,10 @@
 """Exponential parametrization of the command sequence (eqs. 22-24)."""
+
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -13,8 +14,8 @@ import numpy as np
 # failed solve or fallback; from 2.7e6 on at N = 50 the QP's Hessian is no longer positive
 # definite in double precision (it holds P's conditioning squared).
 MAX_CONDITION = 1e6
-ALPHA_RANGE = (1e-6, 100.0)      # s: where the allowed alpha interval is looked for
-BETA_RANGE = (1.0, 1000.0)       # beta in (1, 1000]
+ALPHA_RANGE = (1e-6, 100.0)  # s: where the allowed alpha interval is looked for
+BETA_RANGE = (1.0, 1000.0)  # beta in (1, 1000]
 
 
 class BasisError(ValueError):
@@ -31,7 +32,7 @@ def condition(n_e: int, alpha: float, beta: float, N: int, tau_s: float) -> floa
     they all equal the first move); inf when n_e > N."""
     if n_e > N:
         return np.inf
-    lam = -2.0 / (alpha * (np.arange(n_e) * beta + 1.0))            # eq. 23
+    lam = -2.0 / (alpha * (np.arange(n_e) * beta + 1.0))  # eq. 23
     E = np.exp(np.arange(N)[:, None] * tau_s * lam[None, :])
     E /= np.linalg.norm(E, axis=0)
     s = np.linalg.svd(E, compute_uv=False)
@@ -64,8 +65,15 @@ class ExponentialBasis:
             n_e = np.atleast_1d(np.asarray(self.n_e, dtype=float))
         except (TypeError, ValueError):
             n_e = None
-        if n_e is None or n_e.ndim != 1 or n_e.size == 0 or np.any(~np.isfinite(n_e)) or np.any(n_e < 1) \
-                or np.any(n_e != np.round(n_e)) or isinstance(self.n_e, bool):
+        if (
+            n_e is None
+            or n_e.ndim != 1
+            or n_e.size == 0
+            or np.any(~np.isfinite(n_e))
+            or np.any(n_e < 1)
+            or np.any(n_e != np.round(n_e))
+            or isinstance(self.n_e, bool)
+        ):
             raise ValueError(f"ExponentialBasis.n_e = {self.n_e!r}: an integer >= 1, or one per rotor")
         try:
             alpha = np.atleast_1d(np.asarray(self.alpha, dtype=float))
@@ -74,10 +82,15 @@ class ExponentialBasis:
         if alpha is None or alpha.ndim != 1 or alpha.size == 0 or np.any(~np.isfinite(alpha)) or np.any(alpha <= 0):
             raise ValueError(f"ExponentialBasis.alpha = {self.alpha!r}: settling time(s) > 0 s, one or one per rotor")
         if n_e.size > 1 and alpha.size > 1 and n_e.size != alpha.size:
-            raise ValueError(f"ExponentialBasis.alpha has {alpha.size} entries and n_e {n_e.size}: give one "
-                             "value, or one per rotor for each")
-        if isinstance(self.beta, bool) or not isinstance(self.beta, (int, float, np.integer, np.floating)) \
-                or not (np.isfinite(self.beta) and self.beta > 1):
+            raise ValueError(
+                f"ExponentialBasis.alpha has {alpha.size} entries and n_e {n_e.size}: give one "
+                "value, or one per rotor for each"
+            )
+        if (
+            isinstance(self.beta, bool)
+            or not isinstance(self.beta, (int, float, np.integer, np.floating))
+            or not (np.isfinite(self.beta) and self.beta > 1)
+        ):
             raise ValueError(f"ExponentialBasis.beta = {self.beta!r} must be a finite number > 1 (eq. 23)")
 
     def per_input(self, n_u: int) -> tuple[np.ndarray, np.ndarray]:
@@ -86,8 +99,10 @@ class ExponentialBasis:
         for name, dtype in (("n_e", int), ("alpha", float)):
             v = np.atleast_1d(np.asarray(getattr(self, name), dtype=float)).astype(dtype)
             if v.size not in (1, n_u):
-                raise ValueError(f"ExponentialBasis.{name} = {getattr(self, name)!r}: one value or one per "
-                                 f"input ({n_u} rotors), not {v.size}")
+                raise ValueError(
+                    f"ExponentialBasis.{name} = {getattr(self, name)!r}: one value or one per "
+                    f"input ({n_u} rotors), not {v.size}"
+                )
             out.append(np.broadcast_to(v, (n_u,)))
         return out[0], out[1]
 
@@ -114,7 +129,7 @@ class ExponentialBasis:
         P = np.zeros((N * n_u, self.n_p(n_u)))
         col = 0
         for j, lam in enumerate(self.rates(n_u)):
-            P[j::n_u, col:col + lam.size] = np.exp(lam[None, :] * i * tau_s)
+            P[j::n_u, col : col + lam.size] = np.exp(lam[None, :] * i * tau_s)
             col += lam.size
         return P
 
@@ -144,15 +159,19 @@ def _check_rotor(n_e: int, alpha: float, beta: float, N: int, tau_s: float) -> N
     a_iv = _interval(alphas, np.array([condition(n_e, a, beta, N, tau_s) <= MAX_CONDITION for a in alphas]))
     betas = np.logspace(np.log10(1.01), np.log10(BETA_RANGE[1]), 101)
     b_iv = _interval(betas, np.array([condition(n_e, alpha, b, N, tau_s) <= MAX_CONDITION for b in betas]))
-    others = {"n_e": f"n_e in [1, {max(n_ok)}]" if n_ok else None,
-              "alpha": f"alpha in [{a_iv[0]:.2g}, {a_iv[1]:.2g}] s" if a_iv else None,
-              "beta": f"beta in [{b_iv[0]:.3g}, {b_iv[1]:.3g}]" if b_iv else None}
-    fast = np.exp(-2.0 * tau_s / alpha)                               # the fastest mode after one step
+    others = {
+        "n_e": f"n_e in [1, {max(n_ok)}]" if n_ok else None,
+        "alpha": f"alpha in [{a_iv[0]:.2g}, {a_iv[1]:.2g}] s" if a_iv else None,
+        "beta": f"beta in [{b_iv[0]:.3g}, {b_iv[1]:.3g}]" if b_iv else None,
+    }
+    fast = np.exp(-2.0 * tau_s / alpha)  # the fastest mode after one step
     if n_e > N:
         field, why = "n_e", f"= {n_e}: more modes per rotor than the horizon has steps (linearly dependent)"
     elif n_e > 1 and fast < 1e-3 and others["alpha"]:
-        field, why = "alpha", (f"= {alpha:g} s: the fastest modes decay to {fast:.1g} within one step, so they all "
-                               f"equal the first move")
+        field, why = (
+            "alpha",
+            (f"= {alpha:g} s: the fastest modes decay to {fast:.1g} within one step, so they all equal the first move"),
+        )
     elif others["alpha"] and not (others["n_e"] and max(n_ok) == n_e):
         field, why = "alpha", f"= {alpha:g} s makes the {n_e} modes nearly collinear"
     elif others["n_e"] and max(n_ok) < n_e:
@@ -160,8 +179,13 @@ def _check_rotor(n_e: int, alpha: float, beta: float, N: int, tau_s: float) -> N
     else:
         field, why = "beta", f"= {beta:g} makes the {n_e} modes nearly collinear"
     rest = [v for k, v in others.items() if k != field and v]
-    given = ", ".join(v for k, v in (("n_e", f"n_e = {n_e}"), ("alpha", f"alpha = {alpha:g} s"),
-                                     ("beta", f"beta = {beta:g}")) if k != field)
-    raise BasisError(field, f"{why} (basis condition number {c:.2g}, at most {MAX_CONDITION:.0e}); allowed "
-                            f"{others[field] or 'no value'} {at} with {given}"
-                            + (f" (or {'; or '.join(rest)})" if rest else ""))
+    given = ", ".join(
+        v
+        for k, v in (("n_e", f"n_e = {n_e}"), ("alpha", f"alpha = {alpha:g} s"), ("beta", f"beta = {beta:g}"))
+        if k != field
+    )
+    raise BasisError(
+        field,
+        f"{why} (basis condition number {c:.2g}, at most {MAX_CONDITION:.0e}); allowed "
+        f"{others[field] or 'no value'} {at} with {given}" + (f" (or {'; or '.join(rest)})" if rest else ""),
+    )

@@ -1,13 +1,14 @@
 """Whether bytes are a whole ELF shared library for this machine, checked before the loader maps
 them: dlopen of a truncated library does not fail, it crashes the process (SIGBUS on the pages
 past the end of the file). Used on the cached native libraries and on the FMUs' binaries."""
+
 from __future__ import annotations
 
 import functools
 import struct
 
-ET_DYN = 3        # e_type of a shared object
-PT_LOAD = 1       # a program header the loader maps
+ET_DYN = 3  # e_type of a shared object
+PT_LOAD = 1  # a program header the loader maps
 
 
 @functools.lru_cache(maxsize=1)
@@ -29,7 +30,7 @@ def problem(data: bytes) -> str | None:
     wide, order = data[4] == 2, "<" if data[5] == 1 else ">"
     if len(data) < (64 if wide else 52):
         return "cut off inside its ELF header"
-    e_type, = struct.unpack_from(order + "H", data, 16)
+    (e_type,) = struct.unpack_from(order + "H", data, 16)
     if e_type != ET_DYN:
         return "not a shared library"
     here = machine()
@@ -47,12 +48,12 @@ def problem(data: bytes) -> str | None:
     for i in range(phnum):
         at = phoff + i * phentsize
         if wide:
-            p_type, = struct.unpack_from(order + "I", data, at)
-            p_offset, = struct.unpack_from(order + "Q", data, at + 8)
-            p_filesz, = struct.unpack_from(order + "Q", data, at + 32)
+            (p_type,) = struct.unpack_from(order + "I", data, at)
+            (p_offset,) = struct.unpack_from(order + "Q", data, at + 8)
+            (p_filesz,) = struct.unpack_from(order + "Q", data, at + 32)
         else:
             p_type, p_offset = struct.unpack_from(order + "II", data, at)
-            p_filesz, = struct.unpack_from(order + "I", data, at + 16)
+            (p_filesz,) = struct.unpack_from(order + "I", data, at + 16)
         if p_type == PT_LOAD and p_offset + p_filesz > size:
             return f"cut off ({size} bytes: a segment reaches byte {p_offset + p_filesz})"
     return None

@@ -11,22 +11,34 @@ with L the steady-state gain from the discrete Riccati equation. The estimate is
 the inertial frame and turned into the current yaw frame and back at each update; the state
 order is AUGMENTED_NAMES (12 plant states, then d_x_dd, d_y_dd, d_z_dd, d_phi_dd, d_theta_dd,
 d_psi_dd)."""
+
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from controller.measurement import check_measurement
 from controller.model import LinearModel
-from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment, to_virtual
+from controller.offset_free import AUGMENTED_NAMES, YAW_PAIRS, augment
 
 # per-signal standard deviations, in the order of STATE_NAMES
-DEFAULT_MEASUREMENT_STD = (0.01, 0.01, 0.01, 0.01, 0.01, 0.01,
-                           math.radians(0.1), math.radians(0.1), math.radians(0.1), math.radians(0.1),
-                           math.radians(0.1), math.radians(0.1))
+DEFAULT_MEASUREMENT_STD = (
+    0.01,
+    0.01,
+    0.01,
+    0.01,
+    0.01,
+    0.01,
+    math.radians(0.1),
+    math.radians(0.1),
+    math.radians(0.1),
+    math.radians(0.1),
+    math.radians(0.1),
+    math.radians(0.1),
+)
 
 
 # The allowed standard deviations, found by measurement (scratch/est_box.py: the corners of this
@@ -76,11 +88,11 @@ def filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -
     SciPy's solver with balancing, else without, else the doubling iteration: SciPy's Schur
     reordering fails on some well-posed cases (3 of 6,048 filters of the measured box, where
     one of the other two always worked). ValueError when none gives an accurate finite solution."""
-    from scipy.linalg import solve_discrete_are   # SciPy only where a filter is built (not to parse a scenario)
+    from scipy.linalg import solve_discrete_are  # SciPy only where a filter is built (not to parse a scenario)
 
     for balanced in (True, False):
         try:
-            with np.errstate(invalid="ignore", over="ignore"):   # failures raise; their warnings say nothing more
+            with np.errstate(invalid="ignore", over="ignore"):  # failures raise; their warnings say nothing more
                 P = solve_discrete_are(A.T, C.T, Q, R, balanced=balanced)
         except (np.linalg.LinAlgError, ValueError):
             continue
@@ -89,8 +101,10 @@ def filter_riccati(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray) -
     P = _doubling(A, C, Q, R)
     if P is not None and _residual(A, C, Q, R, P) < 1e-8:
         return P
-    raise ValueError("KalmanDisturbanceEstimator: the filter's Riccati equation has no finite solution with "
-                     "these covariances (EstimatorConfig.measurement_std, process_std, disturbance_std)")
+    raise ValueError(
+        "KalmanDisturbanceEstimator: the filter's Riccati equation has no finite solution with "
+        "these covariances (EstimatorConfig.measurement_std, process_std, disturbance_std)"
+    )
 
 
 @dataclass(frozen=True)
@@ -101,11 +115,12 @@ class EstimatorConfig:
     process_std: per plant state and step (12) for unmodelled effects;
     disturbance_std: per step random walk of the six disturbances (6) [m/s^2, rad/s^2],
     which sets how fast a new disturbance is picked up."""
+
     measurement_std: Sequence[float] = DEFAULT_MEASUREMENT_STD
     process_std: Sequence[float] = (1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3)
     disturbance_std: Sequence[float] = (0.02, 0.02, 0.02, 0.02, 0.02, 0.02)
 
-    def validated(self) -> "EstimatorConfig":
+    def validated(self) -> EstimatorConfig:
         for name, size in STD_SIZES.items():
             lo, hi = STD_RANGES[name]
             try:
@@ -113,12 +128,16 @@ class EstimatorConfig:
             except (TypeError, ValueError):
                 v = None
             if v is None or v.shape != (size,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"EstimatorConfig.{name} = {getattr(self, name)!r}: "
-                                 f"expected {size} finite standard deviations in [{lo:g}, {hi:g}]")
+                raise ValueError(
+                    f"EstimatorConfig.{name} = {getattr(self, name)!r}: "
+                    f"expected {size} finite standard deviations in [{lo:g}, {hi:g}]"
+                )
             out = np.flatnonzero((v < lo) | (v > hi))
             if out.size:
-                raise ValueError(f"EstimatorConfig.{name}[{out[0]}] = {v[out[0]]:g} is out of range [{lo:g}, {hi:g}] "
-                                 "(outside it the filter's Riccati equation fails or the filter is not stable)")
+                raise ValueError(
+                    f"EstimatorConfig.{name}[{out[0]}] = {v[out[0]]:g} is out of range [{lo:g}, {hi:g}] "
+                    "(outside it the filter's Riccati equation fails or the filter is not stable)"
+                )
         return self
 
 
@@ -142,12 +161,14 @@ class KalmanDisturbanceEstimator:
         # steady-state prediction covariance P = A P A' - A P C'(C P C' + R)^-1 C P A' + Q
         P = filter_riccati(self.A, self.C, self.Q, self.R)
         self.P = P
-        self.L = P @ self.C.T @ np.linalg.inv(self.C @ P @ self.C.T + self.R)   # filter gain
+        self.L = P @ self.C.T @ np.linalg.inv(self.C @ P @ self.C.T + self.R)  # filter gain
         ILC = np.eye(n_a) - self.L @ self.C
         self.A_L, self.B_L = ILC @ self.A, ILC @ self.B
         if np.max(np.abs(np.linalg.eigvals(self.A_L))) >= 1.0:
-            raise ValueError("KalmanDisturbanceEstimator: the filter is not stable with these covariances "
-                             "(EstimatorConfig.measurement_std, process_std, disturbance_std)")
+            raise ValueError(
+                "KalmanDisturbanceEstimator: the filter is not stable with these covariances "
+                "(EstimatorConfig.measurement_std, process_std, disturbance_std)"
+            )
         # one matvec per update: s = W @ [s; du; y - x_eq]
         self._W = np.ascontiguousarray(np.hstack([self.A_L, self.B_L, self.L]))
         self.x_eq, self.u_eq = lin_a.x_eq, lin_a.u_eq
@@ -155,14 +176,15 @@ class KalmanDisturbanceEstimator:
         self._v = np.zeros(n_a + m + n)
         self._x_eq_list = lin_a.x_eq[:n].tolist()
         self._u_eq_list = lin_a.u_eq.tolist()
-        from controller.loop_native import KalmanStep   # `update` in C (ctrl_src/loop.c)
+        from controller.loop_native import KalmanStep  # `update` in C (ctrl_src/loop.c)
         from controller.native import NativeUnavailable
 
         try:
-            self._native = KalmanStep(self._W, self.x_eq, self.u_eq, n, [q for pr in YAW_PAIRS for q in pr], 10,
-                                      self.omega_h)
-            self._s = self._native.s                 # the filter's state, shared with the C step
-        except NativeUnavailable as exc:             # no compiler or cache: the same filter in Python
+            self._native = KalmanStep(
+                self._W, self.x_eq, self.u_eq, n, [q for pr in YAW_PAIRS for q in pr], 10, self.omega_h
+            )
+            self._s = self._native.s  # the filter's state, shared with the C step
+        except NativeUnavailable as exc:  # no compiler or cache: the same filter in Python
             from controller.native import fall_back
 
             fall_back("the Kalman filter runs its Python update (slower, same results)", exc)
@@ -175,7 +197,7 @@ class KalmanDisturbanceEstimator:
         self._s[:] = 0.0
         if y0 is not None:
             check_measurement(y0, "KalmanDisturbanceEstimator.reset")
-            self._s[:self.n] = np.asarray(y0, float) - self.x_eq[:self.n]
+            self._s[: self.n] = np.asarray(y0, float) - self.x_eq[: self.n]
 
     @property
     def estimate(self) -> np.ndarray:
@@ -207,7 +229,7 @@ class KalmanDisturbanceEstimator:
         sl = self._s.tolist()
         for k, e in enumerate(self._x_eq_list):
             yl[k] -= e
-        for i, j in YAW_PAIRS:                 # into the frame turned by the measured psi
+        for i, j in YAW_PAIRS:  # into the frame turned by the measured psi
             a, b = sl[i], sl[j]
             sl[i], sl[j] = c * a + s * b, -s * a + c * b
             if j < n:
@@ -216,17 +238,17 @@ class KalmanDisturbanceEstimator:
         ul = u_prev.tolist() if isinstance(u_prev, np.ndarray) else [float(q) for q in u_prev]
         if self.omega_h is None:
             dul = [q - e for q, e in zip(ul, self._u_eq_list)]
-        else:                                  # to_virtual, minus u_eq
+        else:  # to_virtual, minus u_eq
             h = self.omega_h
             dul = [(q * q + h * h) / (2.0 * h) - e for q, e in zip(ul, self._u_eq_list)]
         v = self._v
         v[:n_a] = sl
-        v[n_a:n_a + m] = dul
-        v[n_a + m:] = yl
+        v[n_a : n_a + m] = dul
+        v[n_a + m :] = yl
         st = self._s
         np.dot(self._W, v, out=st)
         a0, b0, a1, b1, a2, b2 = st[0], st[2], st[1], st[3], st[12], st[13]
-        st[0], st[2] = c * a0 - s * b0, s * a0 + c * b0      # back to the inertial frame (YAW_PAIRS)
+        st[0], st[2] = c * a0 - s * b0, s * a0 + c * b0  # back to the inertial frame (YAW_PAIRS)
         st[1], st[3] = c * a1 - s * b1, s * a1 + c * b1
         st[12], st[13] = c * a2 - s * b2, s * a2 + c * b2
         return st + self.x_eq

@@ -14,6 +14,7 @@ and differentiated with respect to the disturbances):
 - rotor speeds through the inverse of the "+" mixer; the gyroscopic term depends on the rotor
   speeds' alternating sum, found by Newton's method on that one scalar.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,10 +23,10 @@ import numpy as np
 
 from controller.model import N_INPUTS, N_STATES, QuadrotorParameters
 
-N_JET = 5                  # derivative orders 0..4: value, velocity, acceleration, jerk, snap
-N_CHANNELS = 4             # x, y, z, psi
-N_DIST = 6                 # the offset-free disturbances (controller.offset_free.DISTURBANCE_NAMES)
-NEWTON_STEPS = 4           # on the rotors' alternating sum (quadratic: 1e-16 after 3 from the Jr = 0 guess)
+N_JET = 5  # derivative orders 0..4: value, velocity, acceleration, jerk, snap
+N_CHANNELS = 4  # x, y, z, psi
+N_DIST = 6  # the offset-free disturbances (controller.offset_free.DISTURBANCE_NAMES)
+NEWTON_STEPS = 4  # on the rotors' alternating sum (quadratic: 1e-16 after 3 from the Jr = 0 guess)
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class Feedforward:
     reference exactly, and the states' time derivative along it xdot (n, 12) (= f(x, u));
     `dx_dd`, `du_dd` (n, 12, 6), (n, 4, 6): their derivatives with respect to the offset-free
     disturbances (None when not asked for)."""
+
     x: np.ndarray
     u: np.ndarray
     w2: np.ndarray
@@ -48,9 +50,11 @@ class Feedforward:
         if bad.size:
             k = int(bad[0])
             when = f"t = {t[k]:g} s" if t is not None else f"point {k}"
-            raise ValueError(f"the reference cannot be flown at {when}: it needs rotor speeds^2 "
-                             f"{np.round(self.w2[k], 1).tolist()} (allowed 0 .. omega_max^2 = "
-                             f"{params.omega_max ** 2:g})")
+            raise ValueError(
+                f"the reference cannot be flown at {when}: it needs rotor speeds^2 "
+                f"{np.round(self.w2[k], 1).tolist()} (allowed 0 .. omega_max^2 = "
+                f"{params.omega_max**2:g})"
+            )
 
 
 def _function(p: QuadrotorParameters):
@@ -60,7 +64,7 @@ def _function(p: QuadrotorParameters):
     jet = ca.SX.sym("jet", N_CHANNELS, N_JET)
     d = ca.SX.sym("d", N_DIST)
     # X: every derivative that appears in the angles and their first derivative; Xd: its time derivative
-    X = ca.vec(jet[:, :N_JET - 1])
+    X = ca.vec(jet[:, : N_JET - 1])
     Xd = ca.vec(jet[:, 1:])
 
     def dt(e):
@@ -70,11 +74,11 @@ def _function(p: QuadrotorParameters):
     pos, vel, acc = jet[:3, 0], jet[:3, 1], jet[:3, 2]
     psi = jet[3, 0]
     drag = ca.vertcat(p.A_x, p.A_y, p.A_z)
-    t = p.m * (acc - d[:3] + ca.vertcat(0, 0, p.g)) + drag * vel     # T z_B, translation of eq. (1)
+    t = p.m * (acc - d[:3] + ca.vertcat(0, 0, p.g)) + drag * vel  # T z_B, translation of eq. (1)
     c, s = ca.cos(psi), ca.sin(psi)
-    a_ = c * t[0] + s * t[1]             # T c_phi s_theta
-    b_ = -s * t[0] + c * t[1]            # -T s_phi
-    c_ = t[2]                            # T c_phi c_theta
+    a_ = c * t[0] + s * t[1]  # T c_phi s_theta
+    b_ = -s * t[0] + c * t[1]  # -T s_phi
+    c_ = t[2]  # T c_phi c_theta
     phi = ca.atan2(-b_, ca.sqrt(a_ * a_ + c_ * c_))
     theta = ca.atan2(a_, c_)
     T = ca.sqrt(ca.sumsqr(t))
@@ -83,12 +87,12 @@ def _function(p: QuadrotorParameters):
     eta_dd = dt(eta_d)
     sph, cph, sth, cth = ca.sin(phi), ca.cos(phi), ca.sin(theta), ca.cos(theta)
     W = ca.vertcat(ca.horzcat(1, 0, -sth), ca.horzcat(0, cph, sph * cth), ca.horzcat(0, -sph, cph * cth))
-    nu = W @ eta_d                       # body rates
+    nu = W @ eta_d  # body rates
     # the model's Euler accelerations are the reference's less the disturbance: nu_dot less W d
     nu_d = dt(nu) - W @ d[3:]
     Iv = ca.vertcat(p.Ixx, p.Iyy, p.Izz)
     tau0 = Iv * nu_d + ca.cross(nu, Iv * nu)
-    gyro = p.Jr * ca.vertcat(nu[1], -nu[0], 0)   # tau = tau0 + Om gyro (the model's -Jr Om (nu x e_z))
+    gyro = p.Jr * ca.vertcat(nu[1], -nu[0], 0)  # tau = tau0 + Om gyro (the model's -Jr Om (nu x e_z))
     lb = p.l * p.b
     # [T, tau_phi, tau_theta, tau_psi] = M w2, "+" configuration (model._dynamics)
     Mmix = ca.DM([[p.b, p.b, p.b, p.b], [0, -lb, 0, lb], [-lb, 0, lb, 0], [-p.d, p.d, -p.d, p.d]])
@@ -99,17 +103,17 @@ def _function(p: QuadrotorParameters):
         return Minv @ ca.vertcat(T, tau0 + Om * gyro)
 
     Om = ca.dot(sgn, ca.sqrt(ca.fmax(w2_of(0), 0)))
-    for _ in range(NEWTON_STEPS):        # Om = sum s_i sqrt(w2_i(Om)): Newton on the scalar
+    for _ in range(NEWTON_STEPS):  # Om = sum s_i sqrt(w2_i(Om)): Newton on the scalar
         w2 = ca.fmax(w2_of(Om), 1e-300)
         r = Om - ca.dot(sgn, ca.sqrt(w2))
         dr = 1 - ca.dot(sgn, (Minv @ ca.vertcat(0, gyro)) / (2 * ca.sqrt(w2)))
         Om = Om - r / dr
     w2 = w2_of(Om)
     u = ca.sqrt(ca.fmax(w2, 0))
-    x = ca.vertcat(pos[0], vel[0], pos[1], vel[1], pos[2], vel[2],
-                   phi, eta_d[0], theta, eta_d[1], psi, eta_d[2])
-    xdot = ca.vertcat(vel[0], acc[0], vel[1], acc[1], vel[2], acc[2],
-                      eta_d[0], eta_dd[0], eta_d[1], eta_dd[1], eta_d[2], eta_dd[2])
+    x = ca.vertcat(pos[0], vel[0], pos[1], vel[1], pos[2], vel[2], phi, eta_d[0], theta, eta_d[1], psi, eta_d[2])
+    xdot = ca.vertcat(
+        vel[0], acc[0], vel[1], acc[1], vel[2], acc[2], eta_d[0], eta_dd[0], eta_d[1], eta_dd[1], eta_d[2], eta_dd[2]
+    )
     return ca.Function("flatness", [jet, d], [x, u, w2, xdot], ["jet", "d"], ["x", "u", "w2", "xdot"])
 
 
@@ -137,11 +141,13 @@ class Flatness:
         disturbance accelerations (default 0). With `sensitivities`, also d(x, u)/dd per point."""
         jets = np.asarray(jets, float)
         if jets.ndim != 3 or jets.shape[1:] != (N_CHANNELS, N_JET):
-            raise ValueError(f"jets has shape {jets.shape}: expected (n, {N_CHANNELS}, {N_JET}) "
-                             "(x, y, z, psi; derivative orders 0..4)")
+            raise ValueError(
+                f"jets has shape {jets.shape}: expected (n, {N_CHANNELS}, {N_JET}) "
+                "(x, y, z, psi; derivative orders 0..4)"
+            )
         n = jets.shape[0]
         dd = np.zeros(N_DIST) if d is None else np.asarray(d, float).reshape(N_DIST)
-        J = jets.transpose(1, 0, 2).reshape(N_CHANNELS, n * N_JET)             # points side by side
+        J = jets.transpose(1, 0, 2).reshape(N_CHANNELS, n * N_JET)  # points side by side
         D = np.tile(dd[:, None], (1, n))
         # row-major copies (CasADi's results are column-major): a horizon's window is then one block
         x, u, w2, xdot = (np.ascontiguousarray(np.asarray(v).T) for v in self._mapped(self.f, n)(J, D))

@@ -2,13 +2,14 @@
 model x_dot = f(x, u) and its exact Jacobians df/dx, df/du: the controller asks the FMU itself
 instead of knowing its equations. FMI 2.0 and 3.0, loaded with fmpy (the controller reads an
 FMU; it never runs a co-simulation)."""
+
 from __future__ import annotations
 
 import contextlib
 import ctypes
 import os
 import shutil
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -19,13 +20,13 @@ def kept_cwd():
     binaries folder to load it and, when the load fails, stays there (a folder removed next)."""
     try:
         cwd = os.getcwd()
-    except OSError:   # already in a removed folder: nothing to keep
+    except OSError:  # already in a removed folder: nothing to keep
         cwd = None
     try:
         yield
     finally:
         if cwd is not None:
-            os.chdir(cwd)   # unconditionally: the folder fmpy left may itself be gone (getcwd would raise)
+            os.chdir(cwd)  # unconditionally: the folder fmpy left may itself be gone (getcwd would raise)
 
 
 def _provides_directional_derivatives(path: str, fmi_version: int, me) -> bool:
@@ -51,8 +52,12 @@ class FMUModel:
     States are the FMU's continuous states in its ModelStructure order; inputs are `inputs`
     (default: every Real input of the FMU, in value-reference order)."""
 
-    def __init__(self, path: str | os.PathLike, parameters: Mapping[str, float] | None = None,
-                 inputs: Sequence[str] | None = None):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        parameters: Mapping[str, float] | None = None,
+        inputs: Sequence[str] | None = None,
+    ):
         from fmpy import extract, read_model_description
 
         self.path = str(path)
@@ -101,7 +106,9 @@ class FMUModel:
             missing = [k for k in self.parameters if k not in by_name]
             if missing:
                 raise FMUModelError(f"{self.path}: the FMU has no parameter {missing[0]!r}")
-            self._set([by_name[k].valueReference for k in self.parameters], [float(v) for v in self.parameters.values()])
+            self._set(
+                [by_name[k].valueReference for k in self.parameters], [float(v) for v in self.parameters.values()]
+            )
         if self.fmi_version == 2:
             self._fmu.enterInitializationMode()
             self._fmu.exitInitializationMode()
@@ -139,7 +146,7 @@ class FMUModel:
         J = np.empty((self.nx, len(knowns)))
         for j, k in enumerate(knowns):
             J[:, j] = self._fmu.getDirectionalDerivative(self.derivative_vrs, [k], [1.0])
-        return J[:, :self.nx], J[:, self.nx:]
+        return J[:, : self.nx], J[:, self.nx :]
 
     def close(self) -> None:
         if getattr(self, "_fmu", None) is not None:
@@ -150,7 +157,7 @@ class FMUModel:
                 self._fmu = None
                 shutil.rmtree(self._dir, ignore_errors=True)
 
-    def __enter__(self) -> "FMUModel":
+    def __enter__(self) -> FMUModel:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -10,6 +10,7 @@ rates' coupling) as disturbances: on the packaged step30 d_hat reached 3 m/s^2 a
 the parametrized LTV MPC, which predicts with d_hat on top of the nonlinear model, tracked the
 eight at 0.85 m RMS instead of 0.030 m. With the same model in both, d_hat holds only what the
 model misses (0 on both there)."""
+
 from __future__ import annotations
 
 import math
@@ -26,9 +27,14 @@ class NonlinearDisturbanceEstimator:
     """`update(y, u_prev)` -> [xi_hat; d_hat] (18,), absolute, inertial frame (KalmanDisturbanceEstimator's
     interface)."""
 
-    def __init__(self, model: QuadrotorModel, lin: LinearModel, config: EstimatorConfig | None = None,
-                 substeps: int = DEFAULT_SUBSTEPS):
-        self.kf = KalmanDisturbanceEstimator(lin, config, virtual_input=False)   # the gain and the names
+    def __init__(
+        self,
+        model: QuadrotorModel,
+        lin: LinearModel,
+        config: EstimatorConfig | None = None,
+        substeps: int = DEFAULT_SUBSTEPS,
+    ):
+        self.kf = KalmanDisturbanceEstimator(lin, config, virtual_input=False)  # the gain and the names
         self.names, self.config = self.kf.names, self.kf.config
         self.L = self.kf.L
         self.dm = DiscreteModel(model, lin.tau_s, substeps)
@@ -37,7 +43,7 @@ class NonlinearDisturbanceEstimator:
             from controller.ltv_native import CompiledLinearisation
 
             self._c = CompiledLinearisation(1, self.dm.p, lin.tau_s, substeps, 1)
-        except Exception:        # no compiler: CasADi's virtual machine (same model)
+        except Exception:  # no compiler: CasADi's virtual machine (same model)
             self._c = None
         self.reset()
 
@@ -66,10 +72,10 @@ class NonlinearDisturbanceEstimator:
         e[:] = np.asarray(y, float) - xp
         psi = float(y[10])
         c, s = math.cos(psi), math.sin(psi)
-        for i, j in YAW_PAIRS[:2]:                         # the innovation into the frame turned by psi
+        for i, j in YAW_PAIRS[:2]:  # the innovation into the frame turned by psi
             e[i], e[j] = c * e[i] + s * e[j], -s * e[i] + c * e[j]
         k = self.L @ e
-        for i, j in YAW_PAIRS:                             # the correction back into the inertial frame
+        for i, j in YAW_PAIRS:  # the correction back into the inertial frame
             k[i], k[j] = c * k[i] - s * k[j], s * k[i] + c * k[j]
         self._x[:12] = xp + k[:12]
         self._x[12:] = d + k[12:]

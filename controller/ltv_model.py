@@ -11,6 +11,7 @@ controller runs its C twin (ctrl_src/ltv_model.c, hand-written, the Jacobians ca
 RK4 stages in forward mode), held to it to rounding by the tests (4e-15 on A, B at random points).
 The IPOPT check in the tests and the real-time iteration use the same discrete map, so they solve
 the same problem."""
+
 from __future__ import annotations
 
 from dataclasses import fields
@@ -56,21 +57,20 @@ def dynamics(x, w, d, p):
     ax = (T * (cph * sth * cps + sph * sps) - Ax * x[1]) / m + d[0]
     ay = (T * (cph * sth * sps - sph * cps) - Ay * x[3]) / m + d[1]
     az = (T * cph * cth - Az * x[5]) / m - g + d[2]
-    nu0 = dphi - sth * dpsi                                  # body rates nu = W eta_dot
+    nu0 = dphi - sth * dpsi  # body rates nu = W eta_dot
     nu1 = cph * dth + sph * cth * dpsi
     nu2 = -sph * dth + cph * cth * dpsi
-    wd0 = -cth * dth * dpsi                                  # W_dot eta_dot
+    wd0 = -cth * dth * dpsi  # W_dot eta_dot
     wd1 = -sph * dphi * dth + (cph * cth * dphi - sph * sth * dth) * dpsi
     wd2 = -cph * dphi * dth + (-sph * cth * dphi - cph * sth * dth) * dpsi
-    r0 = tau0 - (Izz - Iyy) * nu1 * nu2 - Jr * Om * nu1      # I nu_dot = tau - nu x I nu - gyro
+    r0 = tau0 - (Izz - Iyy) * nu1 * nu2 - Jr * Om * nu1  # I nu_dot = tau - nu x I nu - gyro
     r1 = tau1 - (Ixx - Izz) * nu2 * nu0 + Jr * Om * nu0
     r2 = tau2 - (Iyy - Ixx) * nu0 * nu1
     n0, n1, n2 = r0 / Ixx - wd0, r1 / Iyy - wd1, r2 / Izz - wd2
-    ddpsi = (sph * n1 + cph * n2) / cth                      # eta_dd = W^-1 (nu_dot - W_dot eta_dot)
+    ddpsi = (sph * n1 + cph * n2) / cth  # eta_dd = W^-1 (nu_dot - W_dot eta_dot)
     ddth = cph * n1 - sph * n2
     ddphi = n0 + sth * ddpsi
-    return ca.vertcat(x[1], ax, x[3], ay, x[5], az,
-                      dphi, ddphi + d[3], dth, ddth + d[4], dpsi, ddpsi + d[5])
+    return ca.vertcat(x[1], ax, x[3], ay, x[5], az, dphi, ddphi + d[3], dth, ddth + d[4], dpsi, ddpsi + d[5])
 
 
 def rk4_functions(substeps: int = DEFAULT_SUBSTEPS):
@@ -96,8 +96,14 @@ def rk4_functions(substeps: int = DEFAULT_SUBSTEPS):
         xn = xn + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     args, names = [x, u, d, p, tau], ["x", "u", "d", "p", "tau"]
     F = ca.Function("ltv_F", args, [xn], names, ["x_next"], {"cse": True})
-    FJ = ca.Function("ltv_FJ", args, [xn, ca.densify(ca.jacobian(xn, x)), ca.densify(ca.jacobian(xn, u))], names,
-                     ["x_next", "A", "B"], {"cse": True})
+    FJ = ca.Function(
+        "ltv_FJ",
+        args,
+        [xn, ca.densify(ca.jacobian(xn, x)), ca.densify(ca.jacobian(xn, u))],
+        names,
+        ["x_next", "A", "B"],
+        {"cse": True},
+    )
     return F, FJ
 
 
@@ -129,8 +135,13 @@ class DiscreteModel:
             dd, p, tau = ca.SX.sym("d", N_DIST), ca.SX.sym("p", len(PARAMETERS)), ca.SX.sym("tau")
             one = ca.Function("one", [x, u, dd, p, tau], [self.F(x, u, dd, p, tau)])
             self._acc[N] = one.mapaccum("roll", N, [0], [0])
-        X = self._acc[N](x0, U.T, np.tile(np.asarray(d, float)[:, None], (1, N)),
-                         np.tile(self.p[:, None], (1, N)), np.full((1, N), self.tau_s))
+        X = self._acc[N](
+            x0,
+            U.T,
+            np.tile(np.asarray(d, float)[:, None], (1, N)),
+            np.tile(self.p[:, None], (1, N)),
+            np.full((1, N), self.tau_s),
+        )
         return np.asarray(X).T
 
     def jacobians(self, X: np.ndarray, U: np.ndarray, d: np.ndarray):
@@ -138,8 +149,13 @@ class DiscreteModel:
         N = U.shape[0]
         if N not in self._map:
             self._map[N] = self.FJ.map(N)
-        xn, A, B = self._map[N](X.T, U.T, np.tile(np.asarray(d, float)[:, None], (1, N)),
-                                np.tile(self.p[:, None], (1, N)), np.full((1, N), self.tau_s))
+        xn, A, B = self._map[N](
+            X.T,
+            U.T,
+            np.tile(np.asarray(d, float)[:, None], (1, N)),
+            np.tile(self.p[:, None], (1, N)),
+            np.full((1, N), self.tau_s),
+        )
         A = np.asarray(A).reshape(N_STATES, N, N_STATES).transpose(1, 0, 2)
         B = np.asarray(B).reshape(N_STATES, N, N_INPUTS).transpose(1, 0, 2)
         return np.asarray(xn).T, A, B

@@ -4,6 +4,7 @@ along a trajectory, the full MPC's sensitivities and condensed cost; ltv_step.c:
 MPC's whole real-time iteration, solved by qp.c's dual active-set QP). Built on first use into the
 cache like the other controller libraries (controller.native: keyed by the sources' hash, carrying
 its key, checked as a whole ELF file before it is loaded and rebuilt when it is not)."""
+
 from __future__ import annotations
 
 import ctypes
@@ -34,8 +35,10 @@ def check_parameter_order() -> None:
     added to QuadrotorParameters without the C side)."""
     ours = [n.lower().replace("_", "") for n in PARAMETERS]
     if c_parameter_order() != ours:
-        raise RuntimeError(f"ctrl_src/ltv_model.h reads the parameters as {c_parameter_order()}, "
-                           f"controller.ltv_model.PARAMETERS gives {ours}")
+        raise RuntimeError(
+            f"ctrl_src/ltv_model.h reads the parameters as {c_parameter_order()}, "
+            f"controller.ltv_model.PARAMETERS gives {ours}"
+        )
 
 
 def library_path():
@@ -55,15 +58,16 @@ def library() -> ctypes.CDLL:
         lib = open_library("ltv", SOURCES, HEADERS, user=USER, other="")
         p, i, dbl = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
         for name, res, args in (
-                ("ltv_linearise", i, [i, p, p, p, p, dbl, i, p, p, p]),
-                ("ltv_propagate", None, [i, i, p, p, p, p, p, p]),
-                ("ltv_propagate_full", None, [i, p, p, p, p, p, p]),
-                ("ltv_condense_full", None, [i, p, p, p, p, p, p, p, p, p]),
-                ("ltv_step_new", p, [p, p, dbl, i, p, p, p, p, p]),
-                ("ltv_step_free", None, [p]),
-                ("ltv_step_reset", None, [p]),
-                ("ltv_step_bind", None, [p] * 12),
-                ("ltv_step_run", i, [p, i])):
+            ("ltv_linearise", i, [i, p, p, p, p, dbl, i, p, p, p]),
+            ("ltv_propagate", None, [i, i, p, p, p, p, p, p]),
+            ("ltv_propagate_full", None, [i, p, p, p, p, p, p]),
+            ("ltv_condense_full", None, [i, p, p, p, p, p, p, p, p, p]),
+            ("ltv_step_new", p, [p, p, dbl, i, p, p, p, p, p]),
+            ("ltv_step_free", None, [p]),
+            ("ltv_step_reset", None, [p]),
+            ("ltv_step_bind", None, [p] * 12),
+            ("ltv_step_run", i, [p, i]),
+        ):
             fn = getattr(lib, name)
             fn.restype, fn.argtypes = res, args
         _lib = lib
@@ -96,21 +100,22 @@ class CompiledLinearisation:
         non-finite point."""
         self._X[:], self._U[:], self._d[:] = X, U, d
         X_, U_, d_, p_, F_, A_, B_ = self._addr
-        return self.lib.ltv_linearise(self.N, X_, U_, d_, p_, self.tau, self.substeps, F_,
-                                      A_ if jacobians else None, B_ if jacobians else None)
+        return self.lib.ltv_linearise(
+            self.N, X_, U_, d_, p_, self.tau, self.substeps, F_, A_ if jacobians else None, B_ if jacobians else None
+        )
 
     def propagate(self, E: np.ndarray, g0: np.ndarray, c: np.ndarray) -> np.ndarray:
         """G (N, 12, nc) for the input columns E (N, 4, nc); column 0 from g0 with the defects c."""
         self._E[:], self._g0[:], self._c[:] = E, g0, c
-        self.lib.ltv_propagate(self.N, self.nc, _a(self.A), _a(self.B), _a(self._E), _a(self._g0), _a(self._c),
-                               _a(self.G))
+        self.lib.ltv_propagate(
+            self.N, self.nc, _a(self.A), _a(self.B), _a(self._E), _a(self._g0), _a(self._c), _a(self.G)
+        )
         return self.G
 
     def propagate_full(self, du: np.ndarray, g0: np.ndarray, c: np.ndarray) -> np.ndarray:
         """G (N, 12, 1 + 4 N): column 0 the affine response (du (N, 4), g0, c), then each move's."""
         self._du[:], self._g0[:], self._c[:] = du, g0, c
-        self.lib.ltv_propagate_full(self.N, _a(self.A), _a(self.B), _a(self._du), _a(self._g0), _a(self._c),
-                                    _a(self.G))
+        self.lib.ltv_propagate_full(self.N, _a(self.A), _a(self.B), _a(self._du), _a(self._g0), _a(self._c), _a(self.G))
         return self.G
 
     def condense_full(self, W: np.ndarray, P: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -121,6 +126,16 @@ class CompiledLinearisation:
             self._H, self._f, self._work = np.zeros((n, n)), np.zeros(n), np.zeros(2 * 144 + 12)
             self._W, self._P, self._q = np.zeros((12, 12)), np.zeros((12, 12)), np.zeros((self.N, 12))
         self._W[:], self._P[:], self._q[:] = W, P, q
-        self.lib.ltv_condense_full(self.N, _a(self.A), _a(self.B), _a(self.G), _a(self._W), _a(self._P), _a(self._q),
-                                   _a(self._H), _a(self._f), _a(self._work))
+        self.lib.ltv_condense_full(
+            self.N,
+            _a(self.A),
+            _a(self.B),
+            _a(self.G),
+            _a(self._W),
+            _a(self._P),
+            _a(self._q),
+            _a(self._H),
+            _a(self._f),
+            _a(self._work),
+        )
         return self._H, self._f

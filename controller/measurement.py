@@ -2,6 +2,7 @@
 measurement (a 1e9 glitch, 1e50) is refused by name instead of entering the estimate and making
 every later QP infeasible. One table: the controller FMU's input check (ctrl_src/ctrl_block.c)
 is generated from it."""
+
 from __future__ import annotations
 
 import math
@@ -26,13 +27,15 @@ class ImplausibleMeasurement(ValueError):
 def check_measurement(y: np.ndarray, what: str = "measurement") -> None:
     """Raise ImplausibleMeasurement unless every entry of y (the 12 measured states) is finite
     and within its bound; the common case costs one squared-weighted sum."""
-    y = np.asarray(y, dtype=float)[:len(STATE_BOUNDS)]
-    s = float(np.dot(np.square(y), _INV_SQ[:len(y)]))
-    if s <= 1.0:                      # sum (y_i / b_i)^2 <= 1: every |y_i| <= b_i
+    y = np.asarray(y, dtype=float)[: len(STATE_BOUNDS)]
+    s = float(np.dot(np.square(y), _INV_SQ[: len(y)]))
+    if s <= 1.0:  # sum (y_i / b_i)^2 <= 1: every |y_i| <= b_i
         return
     for i, (v, b) in enumerate(zip(y.tolist(), STATE_BOUNDS)):
         if not math.isfinite(v):
             raise ImplausibleMeasurement(f"{what}: {STATE_NAMES[i]} = {v} is not finite")
         if abs(v) > b:
-            raise ImplausibleMeasurement(f"{what}: {STATE_NAMES[i]} = {v:g} {STATE_UNITS[i]} is implausible: a "
-                                         f"measured state must lie within +-{b:g} {STATE_UNITS[i]}")
+            raise ImplausibleMeasurement(
+                f"{what}: {STATE_NAMES[i]} = {v:g} {STATE_UNITS[i]} is implausible: a "
+                f"measured state must lie within +-{b:g} {STATE_UNITS[i]}"
+            )

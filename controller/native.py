@@ -4,6 +4,7 @@ processes are safe (a lock, a temporary file, an atomic rename). Each build carr
 the string `quadmpc_library_key`: a cached file that is not the build of the installed sources
 (truncated, another library copied over it) is rebuilt instead of loaded. Here the QP back-end
 solver = "native" (qp.c + native.c); controller.loop_native builds the estimator loop (loop.c)."""
+
 from __future__ import annotations
 
 import ctypes
@@ -33,7 +34,7 @@ def source_dir() -> Path:
 
 
 CACHE_VARIABLE = "QUADMPC_CACHE"
-STAMP = "quadmpc_library_key"   # the string in every library built here: its file name's key
+STAMP = "quadmpc_library_key"  # the string in every library built here: its file name's key
 
 
 class CacheError(RuntimeError):
@@ -49,9 +50,10 @@ def cache_dir() -> Path:
         return Path(value).expanduser().absolute()
     try:
         return Path.home() / ".cache" / "quadmpc"
-    except RuntimeError:   # no HOME and no user database entry
-        raise CacheError(f"no home directory for the default cache ~/.cache/quadmpc: set {CACHE_VARIABLE} "
-                         "to a writable directory") from None
+    except RuntimeError:  # no HOME and no user database entry
+        raise CacheError(
+            f"no home directory for the default cache ~/.cache/quadmpc: set {CACHE_VARIABLE} to a writable directory"
+        ) from None
 
 
 def cache_problem(exc: OSError) -> CacheError:
@@ -59,8 +61,11 @@ def cache_problem(exc: OSError) -> CacheError:
     d = cache_dir()
     value = os.environ.get(CACHE_VARIABLE, "")
     where = f"{CACHE_VARIABLE}={value}" if value else f"the cache {d} ({CACHE_VARIABLE} unset)"
-    what = ("is a file, not a directory" if d.is_file() else
-            f"cannot be {'written' if d.is_dir() else 'created'} ({exc.strerror or exc})")
+    what = (
+        "is a file, not a directory"
+        if d.is_file()
+        else f"cannot be {'written' if d.is_dir() else 'created'} ({exc.strerror or exc})"
+    )
     return CacheError(f"{where}: {what}; set {CACHE_VARIABLE} to a writable directory")
 
 
@@ -98,23 +103,26 @@ def library_path(name: str = "native", sources: tuple[str, ...] = SOURCES, heade
 def _build(out: Path, sources: tuple[str, ...], user: str, other: str) -> None:
     cc = compiler()
     if not cc:
-        raise NativeUnavailable(f'{user} needs a C compiler to build its library on first use: '
-                                f'install gcc (Debian/Ubuntu: apt-get install gcc) or set CC{other}')
+        raise NativeUnavailable(
+            f"{user} needs a C compiler to build its library on first use: "
+            f"install gcc (Debian/Ubuntu: apt-get install gcc) or set CC{other}"
+        )
     src = source_dir()
     fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".part", dir=out.parent)
     os.close(fd)
-    stamp = tmp[:-len(".part")] + ".key.c"
+    stamp = tmp[: -len(".part")] + ".key.c"
     try:
-        with open(stamp, "w") as f:   # the library's key, checked by every process that loads it
+        with open(stamp, "w") as f:  # the library's key, checked by every process that loads it
             f.write(f'const char {STAMP}[] = "{out.stem}";\n')
         cmd = [cc, *CFLAGS, "-I", str(src), *(str(src / f) for f in sources), stamp, "-o", tmp, "-lm"]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True)
         except OSError as exc:
-            raise NativeUnavailable(f'{user}: the C compiler {cc!r} cannot run ({exc}): install gcc or set CC '
-                                    f'to a working compiler{other}') from None
+            raise NativeUnavailable(
+                f"{user}: the C compiler {cc!r} cannot run ({exc}): install gcc or set CC to a working compiler{other}"
+            ) from None
         if proc.returncode != 0:
-            raise NativeUnavailable(f'{user}: compiling its library failed:\n{" ".join(cmd)}\n{proc.stderr}')
+            raise NativeUnavailable(f"{user}: compiling its library failed:\n{' '.join(cmd)}\n{proc.stderr}")
         os.chmod(tmp, 0o755)
         os.replace(tmp, out)
     finally:
@@ -123,8 +131,13 @@ def _build(out: Path, sources: tuple[str, ...], user: str, other: str) -> None:
                 os.unlink(f)
 
 
-def ensure_library(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS,
-                   user: str = 'solver = "native"', other: str = ', or choose solver = "daqp"') -> Path:
+def ensure_library(
+    name: str = "native",
+    sources: tuple[str, ...] = SOURCES,
+    headers: tuple[str, ...] = HEADERS,
+    user: str = 'solver = "native"',
+    other: str = ', or choose solver = "daqp"',
+) -> Path:
     """The compiled library of the installed sources, built on first use (one builder at a time);
     `user` names what needs it in the errors, `other` the way around it."""
     path = library_path(name, sources, headers)
@@ -140,7 +153,7 @@ def ensure_library(name: str = "native", sources: tuple[str, ...] = SOURCES, hea
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
     except OSError as exc:
-        raise NativeUnavailable(f'{user}: cannot write its library into the cache: {cache_problem(exc)}') from None
+        raise NativeUnavailable(f"{user}: cannot write its library into the cache: {cache_problem(exc)}") from None
     return path
 
 
@@ -166,23 +179,28 @@ def _load(path: Path) -> tuple[ctypes.CDLL | None, str]:
     except OSError as exc:
         return None, str(exc)
     want = path.stem.encode()
-    try:   # a char array (not a pointer): read as many bytes as the key has, and its terminator
+    try:  # a char array (not a pointer): read as many bytes as the key has, and its terminator
         key = (ctypes.c_char * (len(want) + 1)).in_dll(lib, STAMP).value
     except ValueError:
         key = None
     if key != want:
         import _ctypes
 
-        _ctypes.dlclose(lib._handle)   # unmapped, so that the rebuilt file is loaded, not this one again
+        _ctypes.dlclose(lib._handle)  # unmapped, so that the rebuilt file is loaded, not this one again
         return None, f"its {STAMP} is {key!r}, not {path.stem!r}"
     return lib, ""
 
 
-def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, headers: tuple[str, ...] = HEADERS,
-                 user: str = 'solver = "native"', other: str = ', or choose solver = "daqp"') -> ctypes.CDLL:
+def open_library(
+    name: str = "native",
+    sources: tuple[str, ...] = SOURCES,
+    headers: tuple[str, ...] = HEADERS,
+    user: str = 'solver = "native"',
+    other: str = ', or choose solver = "daqp"',
+) -> ctypes.CDLL:
     """`ensure_library`'s library loaded; a cached file the loader refuses (truncated or corrupt) is
     removed and built once more, so a damaged cache heals instead of failing every run."""
-    path = ensure_library(name, sources, headers, user, other).absolute()   # a bare name would be searched for
+    path = ensure_library(name, sources, headers, user, other).absolute()  # a bare name would be searched for
     lib, first = _load(path)
     if lib is not None:
         return lib
@@ -190,13 +208,15 @@ def open_library(name: str = "native", sources: tuple[str, ...] = SOURCES, heade
         with open(path.with_name(path.name + ".lock"), "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:
-                if not _intact(path):   # another process may have rebuilt it meanwhile
+                if not _intact(path):  # another process may have rebuilt it meanwhile
                     path.unlink(missing_ok=True)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
     except OSError as exc:
-        raise NativeUnavailable(f"{user}: the cached library {path} cannot be loaded ({first}) nor removed "
-                                f"({exc.strerror or exc}): delete it or set QUADMPC_CACHE to another directory") from None
+        raise NativeUnavailable(
+            f"{user}: the cached library {path} cannot be loaded ({first}) nor removed "
+            f"({exc.strerror or exc}): delete it or set QUADMPC_CACHE to another directory"
+        ) from None
     path = ensure_library(name, sources, headers, user, other).absolute()
     lib, why = _load(path)
     if lib is None:

@@ -2,17 +2,26 @@
 (multiple shooting over the same discrete model) and solved to convergence, independently of the
 condensing and the QP. The tests check that the real-time iteration repeated at one state lands on
 its solution; `quadmpc bench` puts one of its solves beside one real-time iteration."""
+
 from __future__ import annotations
 
 import numpy as np
 
-from controller.ltv import SLACK_QUADRATIC, LTVMPC, _yaw_turn
+from controller.ltv import LTVMPC, SLACK_QUADRATIC, _yaw_turn
 from controller.ltv_model import N_DIST
 
 
-def ipopt_plan(mpc: LTVMPC, x0: np.ndarray, r: np.ndarray, u_t: np.ndarray, x_t: np.ndarray,
-               u_prev: np.ndarray, d: np.ndarray | None = None, u_guess: np.ndarray | None = None,
-               tol: float = 1e-12) -> np.ndarray:
+def ipopt_plan(
+    mpc: LTVMPC,
+    x0: np.ndarray,
+    r: np.ndarray,
+    u_t: np.ndarray,
+    x_t: np.ndarray,
+    u_prev: np.ndarray,
+    d: np.ndarray | None = None,
+    u_guess: np.ndarray | None = None,
+    tol: float = 1e-12,
+) -> np.ndarray:
     """The optimal inputs (N, 4) of: min sum_{i=1..N} |C_r x_i - r_i|^2_Qy + sum_i |u_i - u_t,i|^2_Qu
     (+ |x_N - x_t|^2_PN) + slack_weight s + 50 s^2 per angle slack, s.t. x_{i+1} = F(x_i, u_i, d),
     |phi_i|, |theta_i| <= limit + s, rotor bounds, rate limits from u_prev; u_i free (full) or
@@ -58,7 +67,10 @@ def ipopt_plan(mpc: LTVMPC, x0: np.ndarray, r: np.ndarray, u_t: np.ndarray, x_t:
     for i in range(N):
         xs.append(np.asarray(mpc.dm.F(xs[-1], guess[i], d, mpc.dm.p, mpc.tau_s)).ravel())
     opti.set_initial(X, np.array(xs).T)
-    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "tol": tol, "acceptable_tol": tol,
-                                                 "max_iter": 500, "sb": "yes"})
+    opti.solver(
+        "ipopt",
+        {"print_time": False},
+        {"print_level": 0, "tol": tol, "acceptable_tol": tol, "max_iter": 500, "sb": "yes"},
+    )
     sol = opti.solve()
     return np.asarray(sol.value(U)).reshape(4, N).T

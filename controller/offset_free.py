@@ -7,6 +7,7 @@ accelerations on x_dd, y_dd, z_dd [m/s^2] (inertial frame) and phi_dd, theta_dd,
 such constants; the QP predicts with them and
 pays for the input away from the steady-state target u_s(d), not from hover, so a constant
 disturbance leaves no steady-state error in x, y, z, psi."""
+
 from __future__ import annotations
 
 import math
@@ -38,18 +39,26 @@ def augment(lin: LinearModel) -> LinearModel:
     Bdc = np.zeros((n, nd))
     Bdc[list(DISTURBANCE_STATES), np.arange(nd)] = 1.0
     M = np.zeros((n + m + nd, n + m + nd))
-    M[:n, :n], M[:n, n:n + m], M[:n, n + m:] = lin.Ac, lin.Bc, Bdc
+    M[:n, :n], M[:n, n : n + m], M[:n, n + m :] = lin.Ac, lin.Bc, Bdc
     E = expm(M * lin.tau_s)
     A = np.eye(n + nd)
-    A[:n, :n], A[:n, n:] = E[:n, :n], E[:n, n + m:]
+    A[:n, :n], A[:n, n:] = E[:n, :n], E[:n, n + m :]
     B = np.zeros((n + nd, m))
-    B[:n] = E[:n, n:n + m]
+    B[:n] = E[:n, n : n + m]
     Ac = np.zeros((n + nd, n + nd))
     Ac[:n, :n], Ac[:n, n:] = lin.Ac, Bdc
     Bc = np.zeros((n + nd, m))
     Bc[:n] = lin.Bc
-    return LinearModel(A=A, B=B, x_eq=np.concatenate([lin.x_eq, np.zeros(nd)]), u_eq=lin.u_eq.copy(),
-                       tau_s=lin.tau_s, Ac=Ac, Bc=Bc, params=lin.params)
+    return LinearModel(
+        A=A,
+        B=B,
+        x_eq=np.concatenate([lin.x_eq, np.zeros(nd)]),
+        u_eq=lin.u_eq.copy(),
+        tau_s=lin.tau_s,
+        Ac=Ac,
+        Bc=Bc,
+        params=lin.params,
+    )
 
 
 def input_target(lin_a: LinearModel) -> np.ndarray:
@@ -64,7 +73,7 @@ def input_target(lin_a: LinearModel) -> np.ndarray:
     C_r[np.arange(len(REGULATED)), list(REGULATED)] = 1.0
     K = np.block([[A - np.eye(n), B], [C_r, np.zeros((len(REGULATED), m))]])
     rhs = np.vstack([-Bd, np.zeros((len(REGULATED), Bd.shape[1]))])
-    sol = np.linalg.solve(K, rhs)                      # K is square and regular at hover
+    sol = np.linalg.solve(K, rhs)  # K is square and regular at hover
     if not np.allclose(K @ sol, rhs, atol=1e-9):
         raise ValueError("input_target: no exact steady state for the disturbance model")
     M = np.zeros((m, n_a))
@@ -119,14 +128,19 @@ def from_virtual(nu, omega_h: float):
 VIRTUAL_RATE_SCALE = 0.8
 
 
-def virtual_limits(u_min: float, u_max: float, delta_min: float, delta_max: float, omega_h: float
-                   ) -> tuple[float, float, float, float]:
+def virtual_limits(
+    u_min: float, u_max: float, delta_min: float, delta_max: float, omega_h: float
+) -> tuple[float, float, float, float]:
     """(nu_min, nu_max, delta_nu_min, delta_nu_max) of the rotor limits for the virtual input."""
-    return (float(to_virtual(u_min, omega_h)), float(to_virtual(u_max, omega_h)),
-            VIRTUAL_RATE_SCALE * delta_min, VIRTUAL_RATE_SCALE * delta_max)
+    return (
+        float(to_virtual(u_min, omega_h)),
+        float(to_virtual(u_max, omega_h)),
+        VIRTUAL_RATE_SCALE * delta_min,
+        VIRTUAL_RATE_SCALE * delta_max,
+    )
 
 
-TARGET_MARGIN = 5.0   # rad/s kept between the input target and the rotor limits
+TARGET_MARGIN = 5.0  # rad/s kept between the input target and the rotor limits
 
 
 class LoopController:
@@ -139,13 +153,12 @@ class LoopController:
     - omega_h: the MPC works on the virtual input nu (`to_virtual`); return omega (`from_virtual`).
     The state passed in is [xi; d_hat] (18) for an augmented MPC, xi (12) otherwise."""
 
-    def __init__(self, mpc, yaw: bool = True, input_offset: np.ndarray | None = None,
-                 omega_h: float | None = None):
+    def __init__(self, mpc, yaw: bool = True, input_offset: np.ndarray | None = None, omega_h: float | None = None):
         self.mpc, self.yaw, self.omega_h = mpc, yaw, omega_h
         n = mpc.lin.x_eq.shape[0]
         self._pairs = YAW_PAIRS[: 3 if n > 12 else 2]
         self.input_offset = None if input_offset is None else np.asarray(input_offset, float)
-        if self.input_offset is not None:     # only the disturbance columns are non-zero
+        if self.input_offset is not None:  # only the disturbance columns are non-zero
             self._Md = np.ascontiguousarray(self.input_offset[:, 12:])
             if np.any(self.input_offset[:, :12]):
                 raise ValueError("input_offset: the input target depends on the disturbances only")
@@ -153,26 +166,36 @@ class LoopController:
         self._r = np.empty(4)
         self._t_hi = (mpc.u_max - TARGET_MARGIN - mpc.lin.u_eq).tolist()
         self._t_lo = (mpc.u_min + TARGET_MARGIN - mpc.lin.u_eq).tolist()
-        from controller.loop_native import LoopStep   # the same steps in C (ctrl_src/loop.c)
+        from controller.loop_native import LoopStep  # the same steps in C (ctrl_src/loop.c)
         from controller.native import NativeUnavailable
 
         try:
-            self._native = LoopStep(n, mpc.m, yaw, self._pairs,
-                                    None if self.input_offset is None else self._Md, self._t_lo, self._t_hi, 14,
-                                    omega_h, mpc.u_min, mpc.u_max)
-        except NativeUnavailable as exc:     # no compiler or cache: `step` runs `step_python`
+            self._native = LoopStep(
+                n,
+                mpc.m,
+                yaw,
+                self._pairs,
+                None if self.input_offset is None else self._Md,
+                self._t_lo,
+                self._t_hi,
+                14,
+                omega_h,
+                mpc.u_min,
+                mpc.u_max,
+            )
+        except NativeUnavailable as exc:  # no compiler or cache: `step` runs `step_python`
             from controller.native import fall_back
 
             fall_back("the offset-free loop runs its Python step (slower, same results)", exc)
             self._native = None
         self.reset_command()
 
-    def __getattr__(self, name):          # config, N, n, n_variables, last, limits ...
+    def __getattr__(self, name):  # config, N, n, n_variables, last, limits ...
         return getattr(self.mpc, name)
 
     def reset_command(self) -> None:
-        self._v_prev = self.mpc.lin.u_eq.copy()      # the MPC's own input (nu or omega)
-        self._u_prev = self.mpc.lin.u_eq.copy()      # the rotor speeds returned last
+        self._v_prev = self.mpc.lin.u_eq.copy()  # the MPC's own input (nu or omega)
+        self._u_prev = self.mpc.lin.u_eq.copy()  # the rotor speeds returned last
 
     def reset(self) -> None:
         self.mpc.reset()
@@ -195,8 +218,7 @@ class LoopController:
         y = y_ref if isinstance(y_ref, np.ndarray) else np.asarray(y_ref, dtype=float)
         if y.shape == (4,):
             rx, ry, rz, rpsi = y.tolist()
-            self._r[:] = (c * rx + s * ry, -s * rx + c * ry, rz,
-                          psi + (rpsi - psi + math.pi) % (2 * math.pi) - math.pi)
+            self._r[:] = (c * rx + s * ry, -s * rx + c * ry, rz, psi + (rpsi - psi + math.pi) % (2 * math.pi) - math.pi)
             return xr, self._r
         return xr, yaw_frame(xi, y, psi)[1]
 
@@ -218,11 +240,11 @@ class LoopController:
         nat = self._native
         if nat is None or u_prev is not None or getattr(y_ref, "shape", None) != nat.r.shape:
             return self.step_python(xi, y_ref, u_prev)
-        nat.x[:] = xi                      # loop_pre: yaw frame and input target (as step_python)
+        nat.x[:] = xi  # loop_pre: yaw frame and input target (as step_python)
         nat.r[:] = y_ref
         nat.pre()
         nat.v_mpc[:] = self.mpc.step(nat.xr, nat.rr, self._v_prev)
-        nat.post(self.mpc.last.fallback)   # loop_post: v = move + target, omega = from_virtual(v)
+        nat.post(self.mpc.last.fallback)  # loop_post: v = move + target, omega = from_virtual(v)
         self._v_prev = nat.v.copy()
         self._u_prev = u = nat.w.copy()
         return u
@@ -241,18 +263,18 @@ class LoopController:
         else:
             du_s = self._Md @ xi[12:]
             k = self._target_scale(du_s)
-            if k < 1.0:                    # the target lies outside the rotor range: aim at its edge
+            if k < 1.0:  # the target lies outside the rotor range: aim at its edge
                 if xi is not self._x:
                     self._x[:] = xi
                     xi = self._x
-                xi[14:] *= k               # d_z, d_phi, d_theta, d_psi: the ones that move the rotors
+                xi[14:] *= k  # d_z, d_phi, d_theta, d_psi: the ones that move the rotors
                 du_s = self._Md @ xi[12:]
             v = self.mpc.step(xi, y_ref, vp)
-            v = v + du_s                   # a new array: never write into what MPC.step returned
-            if self.mpc.last.fallback:    # the QP's bounds hold the shifted move; a fallback may not
+            v = v + du_s  # a new array: never write into what MPC.step returned
+            if self.mpc.last.fallback:  # the QP's bounds hold the shifted move; a fallback may not
                 np.clip(v, self.mpc.u_min, self.mpc.u_max, out=v)
         self._v_prev = v
-        if self.omega_h:                   # from_virtual on 4 floats
+        if self.omega_h:  # from_virtual on 4 floats
             h = self.omega_h
             hh = h * h
             u = np.array([math.sqrt(max(2.0 * h * q - hh, 0.0)) for q in v.tolist()])

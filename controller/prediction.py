@@ -1,4 +1,5 @@
 """Condensed prediction matrices: xi(k+1..k+N) = Phi xi(k) + Psi u~ (eqs. 3-5)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,11 +19,11 @@ def prediction_matrices(A: np.ndarray, B: np.ndarray, N: int) -> tuple[np.ndarra
     AkB = np.empty((N * n, m))  # [B; AB; ...; A^(N-1) B]
     Ak, AkBi = A.copy(), B.copy()
     for i in range(N):  # constant matrices: built once, before the loop runs
-        Phi[i * n:(i + 1) * n] = Ak
-        AkB[i * n:(i + 1) * n] = AkBi
+        Phi[i * n : (i + 1) * n] = Ak
+        AkB[i * n : (i + 1) * n] = AkBi
         Ak = A @ Ak
         AkBi = A @ AkBi
     Psi = np.zeros((N * n, N * m))
     for j in range(N):  # column block j is the first column block shifted down by j blocks
-        Psi[j * n:, j * m:(j + 1) * m] = AkB[:(N - j) * n]
+        Psi[j * n :, j * m : (j + 1) * m] = AkB[: (N - j) * n]
     return Phi, Psi

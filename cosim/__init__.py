@@ -5,6 +5,7 @@ and the command line (cli/) above them.
 
 Modules that moved when the package was given its rooms still import from their old names,
 with a DeprecationWarning naming the new place (see MOVED)."""
+
 from __future__ import annotations
 
 import importlib
@@ -34,7 +35,7 @@ class _MovedLoader(importlib.abc.Loader):
         return importlib.import_module(self.new)
 
     def exec_module(self, module) -> None:
-        pass   # the new module is already executed
+        pass  # the new module is already executed
 
 
 class _MovedFinder(importlib.abc.MetaPathFinder):

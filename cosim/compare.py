@@ -1,5 +1,6 @@
 """Regression comparison of two runs, baselines, and the cross-tool replay of a run's commands
 through `fmpy simulate` (the FMU must behave the same under another master)."""
+
 from __future__ import annotations
 
 import csv
@@ -14,11 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from controller.model import STATE_NAMES
-from cosim.results import (INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, ResultFileError, Table, read_csv,
-                           read_summary)
+from cosim.results import INPUT_COLUMNS, REF_COLUMNS, STATE_COLUMNS, ResultFileError, Table, read_csv, read_summary
 from fmu_src.variables import INPUT_NAMES
 
-TIMING = ("step_time", "solve_time", "plant_time", "iterations")   # machine-dependent: not compared
+TIMING = ("step_time", "solve_time", "plant_time", "iterations")  # machine-dependent: not compared
 BASELINE_COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, "slack [rad]", "fallback [-]")
 
 
@@ -68,8 +68,9 @@ def _read(p: Path, numeric: tuple[str, ...] = ("time",)) -> Table:
         raise CompareError(str(exc)) from None
 
 
-def compare_runs(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float = 0.0,
-                 per_signal: dict | None = None) -> list[SignalDiff]:
+def compare_runs(
+    a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float = 0.0, per_signal: dict | None = None
+) -> list[SignalDiff]:
     """Per run and signal: the largest |A - B| and when it occurs, against atol + rtol |B|."""
     per_signal = per_signal or {}
     out = []
@@ -81,8 +82,10 @@ def compare_runs(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float =
             diff = sorted(set(sig_a) ^ set(sig_b))
             raise CompareError(f"{run}: the signals differ ({', '.join(diff)} on one side only)")
         if len(ta) != len(tb) or not np.allclose(ta["time"], tb["time"], rtol=0, atol=1e-9):
-            raise CompareError(f"{run}: different time bases ({len(ta)} rows from {ta['time'][0]:g} s against "
-                               f"{len(tb)} rows from {tb['time'][0]:g} s)")
+            raise CompareError(
+                f"{run}: different time bases ({len(ta)} rows from {ta['time'][0]:g} s against "
+                f"{len(tb)} rows from {tb['time'][0]:g} s)"
+            )
         for n in sig_a:
             if n == "time":
                 continue
@@ -127,8 +130,14 @@ def overlay_figure(a: Path, b: Path, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     pairs = _pairs(Path(a), Path(b))
-    sig = [("x", "x [m]", 1), ("y", "y [m]", 1), ("z", "z [m]", 1), ("phi", "phi [deg]", 180 / math.pi),
-           ("theta", "theta [deg]", 180 / math.pi), ("omega1", "omega1 [rad/s]", 1)]
+    sig = [
+        ("x", "x [m]", 1),
+        ("y", "y [m]", 1),
+        ("z", "z [m]", 1),
+        ("phi", "phi [deg]", 180 / math.pi),
+        ("theta", "theta [deg]", 180 / math.pi),
+        ("omega1", "omega1 [rad/s]", 1),
+    ]
     fig, axes = plt.subplots(len(sig), 1, figsize=(9, 1.9 * len(sig)), sharex=True)
     for run, pa, pb in pairs:
         ta, tb = _read(pa), _read(pb)
@@ -168,6 +177,7 @@ def update_baseline(run_dir: Path, baseline_dir: Path) -> list[Path]:
 
 # ---------------------------------------------------------------- cross-tool replay
 
+
 def write_replay_input(run_csv: Path, path: Path) -> tuple[float, float]:
     """The run's rotor commands as an fmpy input CSV holding each u_k over [t_k, t_k+1): a
     zero-order hold written as two rows at every switching time (fmpy applies the value after
@@ -197,8 +207,10 @@ def _check_fixed_steps(run_csv: Path, time: np.ndarray) -> None:
         bad = np.flatnonzero(~(np.abs(steps - tau) <= 1e-6 * abs(tau)) | ~(steps > 0))
     if bad.size or not np.all(np.isfinite(time)):
         k = int(bad[0]) + 1 if bad.size else int(np.flatnonzero(~np.isfinite(time))[0])
-        raise CompareError(f"{run_csv}: column 'time', row {k + 1}: {time[k]:g} s after {time[k - 1]:g} s breaks the "
-                           f"fixed steps of {tau:g} s from the first rows (a replay holds each command one step)")
+        raise CompareError(
+            f"{run_csv}: column 'time', row {k + 1}: {time[k]:g} s after {time[k - 1]:g} s breaks the "
+            f"fixed steps of {tau:g} s from the first rows (a replay holds each command one step)"
+        )
 
 
 def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
@@ -217,12 +229,27 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
         from fmpy import extract
 
         extract(str(fmu_path), unzipdir=unzipped)
-        cmd = [str(fmpy_cli) if fmpy_cli.exists() else "fmpy", "simulate", str(Path(unzipped).resolve()),
-               "--interface-type", "CoSimulation", "--input-file", str(inp), "--step-size", repr(tau),
-               "--output-interval", repr(tau), "--stop-time", repr(stop), "--output-file", str(outp),
-               "--start-values", *start]
+        cmd = [
+            str(fmpy_cli) if fmpy_cli.exists() else "fmpy",
+            "simulate",
+            str(Path(unzipped).resolve()),
+            "--interface-type",
+            "CoSimulation",
+            "--input-file",
+            str(inp),
+            "--step-size",
+            repr(tau),
+            "--output-interval",
+            repr(tau),
+            "--stop-time",
+            repr(stop),
+            "--output-file",
+            str(outp),
+            "--start-values",
+            *start,
+        ]
         proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:   # its last line: the exception (the traceback above it is fmpy's)
+    if proc.returncode != 0:  # its last line: the exception (the traceback above it is fmpy's)
         last = (proc.stderr.strip().splitlines() or ["no message"])[-1]
         raise CompareError(f"fmpy simulate failed on {run_csv}: {last[:300]}")
     with open(outp) as f:
@@ -231,25 +258,25 @@ def replay_with_fmpy(run_csv: Path, fmu_path: Path, work: Path) -> float:
     data = np.array([[float(v) for v in r] for r in rows[1:]])
     worst = 0.0
     for n in STATE_NAMES:
-        col = data[:len(t), head.index(n)]
-        ref = t[n][:len(col)]
+        col = data[: len(t), head.index(n)]
+        ref = t[n][: len(col)]
         d = np.abs(col - ref)
-        d = np.where(np.isnan(col) & np.isnan(ref), 0.0, np.where(np.isnan(d), np.inf, d))   # NaN on one side differs
+        d = np.where(np.isnan(col) & np.isnan(ref), 0.0, np.where(np.isnan(d), np.inf, d))  # NaN on one side differs
         worst = max(worst, float(np.max(d)) if d.size else 0.0)
     return worst
 
 
-
-
 # ---------------------------------------------------------------- sweep tables
+
 
 @dataclass
 class PointChange:
     """One point whose result differs between two sweep tables."""
+
     id: str
     settings: str
-    status: tuple              # (A, B)
-    metrics: list              # (name, A, B, A - B) beyond tolerance
+    status: tuple  # (A, B)
+    metrics: list  # (name, A, B, A - B) beyond tolerance
 
 
 class _NotSweepTable(CompareError):
@@ -267,7 +294,7 @@ def _sweep_rows(p: Path) -> tuple[list[str], list[dict]]:
         raise _NotSweepTable(str(exc)) from None
     except (UnicodeDecodeError, csv.Error) as exc:
         raise _NotSweepTable(f"{p}: not a sweep table ({str(exc)[:80]})") from None
-    except KeyError as exc:   # a header with id and status but not the other columns rows are keyed by
+    except KeyError as exc:  # a header with id and status but not the other columns rows are keyed by
         raise CompareError(f"{p}: not a sweep table (no {exc.args[0]} column)") from None
     missing = [c for c in ("index", "id", "status", "controller") if c not in names]
     if missing:
@@ -286,13 +313,14 @@ def is_sweep_table(p: str | Path) -> bool:
         _sweep_rows(p)
     except _NotSweepTable:
         return False
-    except CompareError:   # a sweep table's header with something missing: compare_sweeps says what
+    except CompareError:  # a sweep table's header with something missing: compare_sweeps says what
         return True
     return True
 
 
-def compare_sweeps(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float = 0.0
-                   ) -> tuple[list[PointChange], list[str], list[str]]:
+def compare_sweeps(
+    a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float = 0.0
+) -> tuple[list[PointChange], list[str], list[str]]:
     """Points of two sweep tables matched by id (the hash of their settings): those whose
     status or any metric (timing excluded) differs beyond atol + rtol |B|, and the ids found
     on one side only. No point in common: CompareError."""
@@ -307,7 +335,7 @@ def compare_sweeps(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float
     common = [i for i in da if i in db]
     if not common:
         raise CompareError(f"{a} and {b} have no point in common (different sweeps or settings)")
-    axes = na[3:na.index("status")]
+    axes = na[3 : na.index("status")]
     metrics = [m for m in ("stop_time", "steps", *METRIC_NAMES) if m in na and m in nb]
     changes = []
     for i in common:
@@ -326,6 +354,16 @@ def compare_sweeps(a: str | Path, b: str | Path, atol: float = 1e-9, rtol: float
     return changes, [i for i in da if i not in db], [i for i in db if i not in da]
 
 
-__all__ = ["CompareError", "SignalDiff", "compare_runs", "compare_summaries", "overlay_figure",
-           "replay_with_fmpy", "update_baseline", "write_replay_input", "PointChange", "compare_sweeps",
-           "is_sweep_table"]
+__all__ = [
+    "CompareError",
+    "SignalDiff",
+    "compare_runs",
+    "compare_summaries",
+    "overlay_figure",
+    "replay_with_fmpy",
+    "update_baseline",
+    "write_replay_input",
+    "PointChange",
+    "compare_sweeps",
+    "is_sweep_table",
+]

@@ -1,5 +1,6 @@
 """The paper's Figures 2-5 from result CSVs: full MPC red, parametrized blue, references dotted;
 with a moving reference also the flown path against it."""
+
 from __future__ import annotations
 
 import os
@@ -22,7 +23,7 @@ COLORS = {"full": "tab:red", "parametrized": "tab:blue"}
 LABELS = {"full": "MPC (full)", "parametrized": "Parametrized MPC"}
 
 
-PNG = {"compress_level": 1}   # zlib's fastest: 13 instead of 18.5 ms a figure to encode, files ~20 % larger
+PNG = {"compress_level": 1}  # zlib's fastest: 13 instead of 18.5 ms a figure to encode, files ~20 % larger
 PLOTTED = ("time", "x", "y", "z", "psi", "phi", "theta", "step_time", *INPUT_NAMES)
 
 
@@ -30,14 +31,23 @@ def _layout(fig, rows: int, title_on_top: bool = False) -> None:
     """Fixed margins instead of tight_layout, which measures every tick label (about 0.35 s a
     figure, more than drawing it)."""
     h = fig.get_figheight()
-    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.5 / h, top=1 - (0.55 if title_on_top else 0.4) / h,
-                        hspace=0.12 if rows > 1 else 0.2, wspace=0.22)
+    fig.subplots_adjust(
+        left=0.1,
+        right=0.98,
+        bottom=0.5 / h,
+        top=1 - (0.55 if title_on_top else 0.4) / h,
+        hspace=0.12 if rows > 1 else 0.2,
+        wspace=0.22,
+    )
 
 
 def _load(out: Path) -> dict[str, Table]:
     """The run CSVs of `out`; ResultFileError names a file that is corrupt, empty or lacks a plotted column."""
-    runs = {c: read_csv(out / f"{c}.csv", min_rows=1, numeric=PLOTTED)
-            for c in ("full", "parametrized") if (out / f"{c}.csv").is_file()}
+    runs = {
+        c: read_csv(out / f"{c}.csv", min_rows=1, numeric=PLOTTED)
+        for c in ("full", "parametrized")
+        if (out / f"{c}.csv").is_file()
+    }
     if not runs:
         raise FileNotFoundError(f"{out}: no full.csv or parametrized.csv to plot")
     return runs
@@ -66,7 +76,7 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
         ax.set_ylabel(ylab)
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title(title, y=1.0)   # a fixed position: matplotlib skips measuring the axes for it
+    axes[0].set_title(title, y=1.0)  # a fixed position: matplotlib skips measuring the axes for it
     axes[-1].set_xlabel("time [s]")
     _layout(fig, len(names))
     fig.savefig(path, dpi=110, pil_kwargs=PNG)
@@ -74,8 +84,8 @@ def _pair(runs, names, ylabels, title, path, scales=(1.0, 1.0), limits=None, ref
     return path
 
 
-OMEGA_MAX = next(p.start for p in PARAMETERS if p.name == "omega_max")   # the FMU's default, rad/s
-MOVING = 0.1   # a reference that changes at more than this fraction of the samples moves (not steps)
+OMEGA_MAX = next(p.start for p in PARAMETERS if p.name == "omega_max")  # the FMU's default, rad/s
+MOVING = 0.1  # a reference that changes at more than this fraction of the samples moves (not steps)
 
 
 def run_limits(out: Path) -> tuple[float | None, tuple[float, float] | None]:
@@ -102,8 +112,12 @@ def moving_reference(tab: Table) -> bool:
     return any(np.mean(np.diff(tab[c]) != 0) > MOVING for c in cols[:2])
 
 
-def plot_results(out: str | Path, angle_limit_deg: float | None = None,
-                 rotor_limits: tuple[float, float] | None = None, jobs: int | None = None) -> list[Path]:
+def plot_results(
+    out: str | Path,
+    angle_limit_deg: float | None = None,
+    rotor_limits: tuple[float, float] | None = None,
+    jobs: int | None = None,
+) -> list[Path]:
     """Write fig2a_xy.png, fig2b_z_psi.png, fig3_angles.png, fig4_solve_time.png, fig5_rotors.png,
     fig6_disturbances.png when the runs had an estimator and fig7_path.png when the reference moves.
     Limits not given are the runs' own (summary.json: the angle box and the rotor's [0, omega_max]
@@ -119,12 +133,25 @@ def plot_results(out: str | Path, angle_limit_deg: float | None = None,
     deg = 180 / np.pi
     tasks = [
         (out / "fig2a_xy.png", lambda p: _pair(runs, ["x", "y"], ["x [m]", "y [m]"], "Fig. 2a: positions x and y", p)),
-        (out / "fig2b_z_psi.png", lambda p: _pair(runs, ["z", "psi"], ["z [m]", "psi [deg]"],
-                                                  "Fig. 2b: altitude z and yaw psi", p, scales=(1.0, deg))),
-        (out / "fig3_angles.png", lambda p: _pair(runs, ["phi", "theta"], ["phi [deg]", "theta [deg]"],
-                                                  f"Fig. 3: roll and pitch, limits +-{angle_limit_deg:g} deg dashed", p,
-                                                  scales=(deg, deg), limits=(-angle_limit_deg, angle_limit_deg),
-                                                  ref=False)),
+        (
+            out / "fig2b_z_psi.png",
+            lambda p: _pair(
+                runs, ["z", "psi"], ["z [m]", "psi [deg]"], "Fig. 2b: altitude z and yaw psi", p, scales=(1.0, deg)
+            ),
+        ),
+        (
+            out / "fig3_angles.png",
+            lambda p: _pair(
+                runs,
+                ["phi", "theta"],
+                ["phi [deg]", "theta [deg]"],
+                f"Fig. 3: roll and pitch, limits +-{angle_limit_deg:g} deg dashed",
+                p,
+                scales=(deg, deg),
+                limits=(-angle_limit_deg, angle_limit_deg),
+                ref=False,
+            ),
+        ),
         (out / "fig4_solve_time.png", lambda p: _solve_time(runs, p)),
         (out / "fig5_rotors.png", lambda p: _rotors(runs, rotor_limits, p)),
     ]
@@ -132,14 +159,21 @@ def plot_results(out: str | Path, angle_limit_deg: float | None = None,
         tasks.append((out / "fig6_disturbances.png", lambda p: _disturbances(runs, p)))
     if any(moving_reference(tab) for tab in runs.values()):
         tasks.append((out / "fig7_path.png", lambda p: _path(runs, p)))
-    with held():   # a Ctrl-C raised inside matplotlib's weakref callbacks is only printed and lost: after them
+    with held():  # a Ctrl-C raised inside matplotlib's weakref callbacks is only printed and lost: after them
         _draw(tasks, jobs)
     return [p for p, _ in tasks]
 
 
 # axes per figure: drawing time goes with the number of axes (their ticks and labels)
-AXES = {"fig2a_xy.png": 2, "fig2b_z_psi.png": 2, "fig3_angles.png": 2, "fig4_solve_time.png": 1,
-        "fig5_rotors.png": 4, "fig6_disturbances.png": 6, "fig7_path.png": 2}
+AXES = {
+    "fig2a_xy.png": 2,
+    "fig2b_z_psi.png": 2,
+    "fig3_angles.png": 2,
+    "fig4_solve_time.png": 1,
+    "fig5_rotors.png": 4,
+    "fig6_disturbances.png": 6,
+    "fig7_path.png": 2,
+}
 
 
 def _split(tasks: list) -> tuple[list, list]:
@@ -166,7 +200,7 @@ def _draw(tasks: list, jobs: int | None) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     pid = os.fork()
-    if pid == 0:                                     # the child: draw, report by exit status only
+    if pid == 0:  # the child: draw, report by exit status only
         code = 1
         try:
             for p, draw in theirs:
@@ -180,7 +214,7 @@ def _draw(tasks: list, jobs: int | None) -> None:
     finally:
         _, status = os.waitpid(pid, 0)
     if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0):
-        for p, draw in theirs:                       # redraw here: the error, if any, is raised
+        for p, draw in theirs:  # redraw here: the error, if any, is raised
             draw(p)
 
 
@@ -188,12 +222,17 @@ def _solve_time(runs, path: Path) -> Path:
     """Fig. 4: the controller time per iteration, log scale."""
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for c, tab in runs.items():
-        ax.semilogy(tab["time"], np.maximum(tab["step_time"], 1e-7) * 1e3, color=COLORS[c], lw=0.8,
-                    label=f"{LABELS[c]} (median {np.median(tab['step_time']) * 1e3:.3g} ms)")
+        ax.semilogy(
+            tab["time"],
+            np.maximum(tab["step_time"], 1e-7) * 1e3,
+            color=COLORS[c],
+            lw=0.8,
+            label=f"{LABELS[c]} (median {np.median(tab['step_time']) * 1e3:.3g} ms)",
+        )
     ax.set_xlabel("time [s]")
     ax.set_ylabel("controller time per iteration [ms]")
     ax.set_title("Fig. 4: computation time of each MPC iteration", y=1.0)
-    ax.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())   # decades only: fewer tick artists
+    ax.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())  # decades only: fewer tick artists
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     _layout(fig, 1)
@@ -224,9 +263,14 @@ def _rotors(runs, rotor_limits: tuple[float, float], path: Path) -> Path:
 
 def _disturbances(runs, path: Path) -> Path:
     """The estimator's six constant-disturbance estimates over time (runs with an estimator)."""
-    names = [("d_x_dd_hat", "d_x_dd [m/s^2]"), ("d_phi_dd_hat", "d_phi_dd [rad/s^2]"),
-             ("d_y_dd_hat", "d_y_dd [m/s^2]"), ("d_theta_dd_hat", "d_theta_dd [rad/s^2]"),
-             ("d_z_dd_hat", "d_z_dd [m/s^2]"), ("d_psi_dd_hat", "d_psi_dd [rad/s^2]")]
+    names = [
+        ("d_x_dd_hat", "d_x_dd [m/s^2]"),
+        ("d_phi_dd_hat", "d_phi_dd [rad/s^2]"),
+        ("d_y_dd_hat", "d_y_dd [m/s^2]"),
+        ("d_theta_dd_hat", "d_theta_dd [rad/s^2]"),
+        ("d_z_dd_hat", "d_z_dd [m/s^2]"),
+        ("d_psi_dd_hat", "d_psi_dd [rad/s^2]"),
+    ]
     fig, axes = plt.subplots(3, 2, figsize=(10, 8), sharex=True)
     for ax, (col, ylab) in zip(axes.ravel(), names):
         for c, tab in runs.items():

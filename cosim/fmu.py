@@ -3,6 +3,7 @@
 The FMU (FMI 2.0 or 3.0) is compiled from ``fmu_src/`` against the FMI headers that the installed fmpy
 ships, and carries its sources so that ``fmpy compile`` can rebuild it elsewhere.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -13,9 +14,9 @@ import shutil
 import subprocess
 import tempfile
 import zipfile
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -95,8 +96,21 @@ def build_fmu(output: str | os.PathLike, cc: str | None = None, fmi_version: int
         gen = generate.write(tmp, fmi_version)
         lib = Path(tmp) / f"{MODEL_IDENTIFIER}.so"
         c_files = [gen["sources/variables.c"] if f == "variables.c" else src / f for f in generate.sources(fmi_version)]
-        cmd = [cc, *CFLAGS, "-shared", "-I", str(Path(tmp) / "sources"), "-I", str(src), "-I", str(fmi_headers_dir()),
-               *map(str, c_files), "-o", str(lib), "-lm"]
+        cmd = [
+            cc,
+            *CFLAGS,
+            "-shared",
+            "-I",
+            str(Path(tmp) / "sources"),
+            "-I",
+            str(src),
+            "-I",
+            str(fmi_headers_dir()),
+            *map(str, c_files),
+            "-o",
+            str(lib),
+            "-lm",
+        ]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise FMUBuildError(f"compiling the plant failed:\n{' '.join(cmd)}\n{proc.stderr}")
@@ -138,8 +152,24 @@ def build_c_host(fmu_path: str | os.PathLike, workdir: str | os.PathLike) -> tup
     exe = workdir / ("fmu_host" if version == 2 else "fmu_host3")
     src = Path(__file__).parent / "host" / f"{exe.name}.c"
     # value references come from the FMU's own sources/variables.h
-    cmd = [cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra", "-Werror",
-           "-I", str(fmi_headers_dir()), "-I", str(workdir / "sources"), str(src), "-o", str(exe), "-ldl", "-lm"]
+    cmd = [
+        cc,
+        "-std=c99",
+        "-D_POSIX_C_SOURCE=199309L",
+        "-O2",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        "-I",
+        str(fmi_headers_dir()),
+        "-I",
+        str(workdir / "sources"),
+        str(src),
+        "-o",
+        str(exe),
+        "-ldl",
+        "-lm",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FMUBuildError(f"compiling the C host failed:\n{' '.join(cmd)}\n{proc.stderr}")
@@ -170,11 +200,11 @@ def ensure_fmu(path: str | os.PathLike | None = None, fmi_version: int = DEFAULT
     from controller.native import cache_problem
 
     p = default_fmu_path(fmi_version)
-    try:   # a damaged cached FMU (truncated, emptied, overwritten) is built again in its place
+    try:  # a damaged cached FMU (truncated, emptied, overwritten) is built again in its place
         return locked_build(p, lambda q: build_fmu(q, fmi_version=fmi_version), lambda q: intact(q, fmi_version))
     except OSError as exc:
         if exc.filename is not None and not str(exc.filename).startswith(str(p.parent)):
-            raise   # not the cache's (e.g. CC naming no program)
+            raise  # not the cache's (e.g. CC naming no program)
         raise cache_problem(exc) from None
 
 
@@ -190,7 +220,7 @@ def binary_problem(path: str | os.PathLike, fmi_version: int, identifier: str = 
             if binary not in z.namelist():
                 return f"it has no {binary} (no binary for this platform)"
             data = z.read(binary)
-    except Exception as exc:   # whatever a damaged archive raises (BadZipFile, OSError, EOFError, zlib.error, ...)
+    except Exception as exc:  # whatever a damaged archive raises (BadZipFile, OSError, EOFError, zlib.error, ...)
         return f"its archive is damaged ({type(exc).__name__}: {str(exc)[:80]})"
     why = elf.problem(data)
     return f"its {binary} is {why}" if why else None
@@ -202,10 +232,13 @@ def intact(path: str | os.PathLike, fmi_version: int = DEFAULT_FMI_VERSION) -> b
     try:
         with zipfile.ZipFile(path) as z:
             md = z.read("modelDescription.xml")
-    except Exception:   # whatever a damaged archive raises
+    except Exception:  # whatever a damaged archive raises
         return False
-    return (f'fmiVersion="{fmi_version}.0"'.encode() in md and f'"{MODEL_IDENTIFIER}"'.encode() in md
-            and binary_problem(path, fmi_version) is None)
+    return (
+        f'fmiVersion="{fmi_version}.0"'.encode() in md
+        and f'"{MODEL_IDENTIFIER}"'.encode() in md
+        and binary_problem(path, fmi_version) is None
+    )
 
 
 def locked_build(path: Path, build, usable) -> Path:
@@ -265,9 +298,14 @@ class Plant:
     Messages the FMU logs are kept in ``log``; an error status raises ``PlantError`` with
     the FMU's last message."""
 
-    def __init__(self, path: str | os.PathLike, parameters: Mapping[str, float] | None = None,
-                 initial_state: Sequence[float] | Mapping[str, float] | None = None,
-                 start_time: float = 0.0, instance_name: str = "plant"):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        parameters: Mapping[str, float] | None = None,
+        initial_state: Sequence[float] | Mapping[str, float] | None = None,
+        start_time: float = 0.0,
+        instance_name: str = "plant",
+    ):
         from fmpy import read_model_description
 
         self.path = Path(path)
@@ -323,15 +361,22 @@ class Plant:
             else:
                 x0 = np.asarray(initial_state, dtype=float)
                 if x0.shape != (12,):
-                    raise ValueError(f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), "
-                                     f"got shape {x0.shape}")
+                    raise ValueError(
+                        f"initial_state must have 12 entries ({', '.join(STATE_NAMES)}), got shape {x0.shape}"
+                    )
                 self.set_real(dict(zip(STATE_NAMES, x0)))
         if self.fmi_version == 2:
             self._check(self._call("fmi2EnterInitializationMode"), "fmi2EnterInitializationMode")
         else:
             f = self._slave.dll["fmi3EnterInitializationMode"]
-            f.argtypes = [ctypes.c_void_p, ctypes.c_bool, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
-                          ctypes.c_double]
+            f.argtypes = [
+                ctypes.c_void_p,
+                ctypes.c_bool,
+                ctypes.c_double,
+                ctypes.c_double,
+                ctypes.c_bool,
+                ctypes.c_double,
+            ]
             f.restype = ctypes.c_int
             self._check(f(self._c, False, 0.0, start_time, False, 0.0), "fmi3EnterInitializationMode")
         exit_init = f"fmi{self.fmi_version}ExitInitializationMode"
@@ -342,9 +387,15 @@ class Plant:
         vrp, dp = ctypes.POINTER(ctypes.c_uint), ctypes.POINTER(ctypes.c_double)
         ident = self.md.coSimulation.modelIdentifier
         if self.fmi_version == 2:
-            from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-            from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
-            from fmpy.fmi2 import calloc, free
+            from fmpy.fmi2 import (
+                FMU2Slave,
+                calloc,
+                fmi2CallbackAllocateMemoryTYPE,
+                fmi2CallbackFreeMemoryTYPE,
+                fmi2CallbackFunctions,
+                fmi2CallbackLoggerTYPE,
+                free,
+            )
 
             def _logger(env, instance, status, category, message):
                 self._record(status, category, message)
@@ -353,8 +404,9 @@ class Plant:
             self._callbacks.logger = fmi2CallbackLoggerTYPE(_logger)
             self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
             self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-            self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
-                                    instanceName=instance_name)
+            self._slave = FMU2Slave(
+                guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident, instanceName=instance_name
+            )
             self._slave.instantiate(callbacks=self._callbacks)
             dll = self._slave.dll
             self._setReal, self._getReal, self._doStep = dll["fmi2SetReal"], dll["fmi2GetReal"], dll["fmi2DoStep"]
@@ -367,12 +419,16 @@ class Plant:
             def _log3(env, status, category, message):
                 self._record(status, category, message)
 
-            self._slave = FMU3Slave(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
-                                    instanceName=instance_name)
+            self._slave = FMU3Slave(
+                guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident, instanceName=instance_name
+            )
             self._slave.instantiate(logMessage=_log3)
             dll = self._slave.dll
-            self._setReal, self._getReal, self._doStep = (dll["fmi3SetFloat64"], dll["fmi3GetFloat64"],
-                                                          dll["fmi3DoStep"])
+            self._setReal, self._getReal, self._doStep = (
+                dll["fmi3SetFloat64"],
+                dll["fmi3GetFloat64"],
+                dll["fmi3DoStep"],
+            )
             self._setReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp, ctypes.c_size_t]
             self._getReal.argtypes = [ctypes.c_void_p, vrp, ctypes.c_size_t, dp, ctypes.c_size_t]
             bp = ctypes.POINTER(ctypes.c_bool)
@@ -384,8 +440,11 @@ class Plant:
         self._n_set, self._n_get, self._n_step = (f.__name__ for f in (self._setReal, self._getReal, self._doStep))
 
     def _record(self, status, category, message) -> None:
-        self.log.append(LogRecord(int(status), (category or b"").decode(errors="replace"),
-                                  (message or b"").decode(errors="replace")))
+        self.log.append(
+            LogRecord(
+                int(status), (category or b"").decode(errors="replace"), (message or b"").decode(errors="replace")
+            )
+        )
 
     def _set(self, vrs, n: int, values) -> int:
         if self.fmi_version == 2:
@@ -401,8 +460,9 @@ class Plant:
         if self.fmi_version == 2:
             return self._doStep(self._c, t, h, 1)
         e, term, early = self._flags
-        return self._doStep(self._c, t, h, True, ctypes.byref(e), ctypes.byref(term), ctypes.byref(early),
-                            ctypes.byref(self._last_time))
+        return self._doStep(
+            self._c, t, h, True, ctypes.byref(e), ctypes.byref(term), ctypes.byref(early), ctypes.byref(self._last_time)
+        )
 
     def _setup_experiment(self, start_time: float) -> int:
         f = self._slave.dll["fmi2SetupExperiment"]
@@ -469,8 +529,12 @@ class Plant:
         self._check(self._step(self.time, t_next - self.time), self._n_step)
         self.time = t_next
 
-    def reset(self, parameters: Mapping[str, float] | None = None,
-              initial_state: Sequence[float] | Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
+    def reset(
+        self,
+        parameters: Mapping[str, float] | None = None,
+        initial_state: Sequence[float] | Mapping[str, float] | None = None,
+        start_time: float = 0.0,
+    ) -> None:
         """A new experiment on the loaded instance (sweeps): fmi2Reset / fmi3Reset back to the
         start values, then the same initialisation as a new Plant (parameters, initial state)."""
         name = f"fmi{self.fmi_version}Reset"
@@ -495,7 +559,7 @@ class Plant:
                 with held():
                     shutil.rmtree(self._unzipdir, ignore_errors=True)
 
-    def __enter__(self) -> "Plant":
+    def __enter__(self) -> Plant:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -1,6 +1,7 @@
 """SIGINT and SIGTERM as one kind of interruption: the CLI turns both into KeyboardInterrupt
 (so every `finally` and the master's partial-result path run), remembers which arrived, and
 holds them off around the few steps that must not be cut in half."""
+
 from __future__ import annotations
 
 import contextlib
@@ -10,7 +11,7 @@ import threading
 HANDLED = (signal.SIGINT, signal.SIGTERM)
 EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}  # 128 + the signal number, as shells report
 
-_active: "SignalGuard | None" = None
+_active: SignalGuard | None = None
 
 
 class Terminated(KeyboardInterrupt):
@@ -41,7 +42,7 @@ class SignalGuard:
             return
         raise _interruption(signum)
 
-    def __enter__(self) -> "SignalGuard":
+    def __enter__(self) -> SignalGuard:
         global _active
         if threading.current_thread() is threading.main_thread():
             for s in HANDLED:

@@ -5,6 +5,7 @@ overrides), tau_s and the code and libraries that compute it: the key hashes all
 changed FMU, setting, model.py or CasADi/SciPy/NumPy installation computes it afresh. A hit costs one
 small .npz read instead of loading CasADi and SciPy (0.15-0.2 s of a 1.5 s `quadmpc run paper`);
 the arrays are stored bit for bit, so a cached run writes the same files as an uncached one."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,7 +33,7 @@ def _read(path: Path) -> dict[str, np.ndarray] | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: np.array(z[k]) for k in ARRAYS}
-    except Exception:   # whatever a damaged archive raises (OSError, BadZipFile, EOFError, zlib.error, ...)
+    except Exception:  # whatever a damaged archive raises (OSError, BadZipFile, EOFError, zlib.error, ...)
         return None
     for k, a in arrays.items():
         if a.shape != SHAPES[k] or a.dtype != np.float64 or not np.all(np.isfinite(a)):
@@ -59,8 +60,11 @@ def _fingerprint() -> str:
 
 def key(model: QuadrotorModel, tau_s: float) -> str:
     """A hash of everything `model.discretize(tau_s)` depends on."""
-    data = {"params": {k: repr(v) for k, v in dataclasses.asdict(model.params).items()},
-            "tau_s": repr(float(tau_s)), "code": _fingerprint()}
+    data = {
+        "params": {k: repr(v) for k, v in dataclasses.asdict(model.params).items()},
+        "tau_s": repr(float(tau_s)),
+        "code": _fingerprint(),
+    }
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:32]
 
 
@@ -82,7 +86,7 @@ def hover_linearisation(model: QuadrotorModel, tau_s: float, cache: Path | None 
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, **{k: getattr(lin, k) for k in ARRAYS})
-            os.chmod(tmp, 0o644)   # readable like the cache's FMUs and libraries (mkstemp makes 0600)
+            os.chmod(tmp, 0o644)  # readable like the cache's FMUs and libraries (mkstemp makes 0600)
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):

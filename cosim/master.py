@@ -2,15 +2,15 @@
 scenario's measurement noise, update the estimator (if any), ask the controller for rotor
 speeds, hold them over the step, doStep the FMU. Records everything into preallocated arrays; a
 failure, a loss of control or Ctrl-C part-way keeps what was recorded and says when and why."""
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -24,28 +24,29 @@ from cosim.scenario import Scenario
 class RunResult:
     """One controller's closed loop: row k holds t_k, the references, the state at t_k, the
     command applied over [t_k, t_k + tau_s) and what the controller reported."""
+
     controller: str
     scenario: Scenario
     solver: str
     t: np.ndarray
-    ref: np.ndarray          # (n, 4) x, y, z [m], psi [rad]
-    x: np.ndarray            # (n, 12)
-    u: np.ndarray            # (n, 4) [rad/s]
-    step_time: np.ndarray    # controller wall time per step [s]
-    solve_time: np.ndarray   # of which inside the QP solver [s]
-    plant_time: np.ndarray   # FMU set + doStep + get [s]
+    ref: np.ndarray  # (n, 4) x, y, z [m], psi [rad]
+    x: np.ndarray  # (n, 12)
+    u: np.ndarray  # (n, 4) [rad/s]
+    step_time: np.ndarray  # controller wall time per step [s]
+    solve_time: np.ndarray  # of which inside the QP solver [s]
+    plant_time: np.ndarray  # FMU set + doStep + get [s]
     iterations: np.ndarray
     status: list
-    slack: np.ndarray        # [rad]
-    fallback: np.ndarray     # bool
+    slack: np.ndarray  # [rad]
+    fallback: np.ndarray  # bool
     completed: bool = True
     stop_reason: str = "completed"
     stop_time: float | None = None
     wall_time: float = 0.0
     n_variables: int = 0
     config: dict = field(default_factory=dict)
-    traceback: str = ""      # of an unexpected exception that stopped the run (kept for the error log)
-    estimate: np.ndarray | None = None   # (n, 18) [xi_hat; d_hat] after the update at t_k, or None
+    traceback: str = ""  # of an unexpected exception that stopped the run (kept for the error log)
+    estimate: np.ndarray | None = None  # (n, 18) [xi_hat; d_hat] after the update at t_k, or None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -54,15 +55,19 @@ class RunResult:
 @dataclass(frozen=True)
 class FeedforwardRun:
     """The flatness feed-forward of a whole run; `window(k, N)` the horizon's slice at step k (views)."""
-    ff: object     # controller.flatness.Feedforward
+
+    ff: object  # controller.flatness.Feedforward
 
     def window(self, k: int, N: int):
         from controller.ltv import FeedforwardWindow
 
         f = self.ff
-        return FeedforwardWindow(f.x[k:k + N + 1], f.u[k:k + N],
-                                 None if f.dx_dd is None else f.dx_dd[k:k + N + 1],
-                                 None if f.du_dd is None else f.du_dd[k:k + N])
+        return FeedforwardWindow(
+            f.x[k : k + N + 1],
+            f.u[k : k + N],
+            None if f.dx_dd is None else f.dx_dd[k : k + N + 1],
+            None if f.du_dd is None else f.du_dd[k : k + N],
+        )
 
 
 class MasterAlgorithm:
@@ -70,8 +75,15 @@ class MasterAlgorithm:
     rotor speeds, hold them over the step. Only the loop: the plant (an initialised instance,
     closed by its owner), the controller and the estimator are passed in (cosim.build makes them)."""
 
-    def __init__(self, plant: Plant, controller: MPC, scenario: Scenario, name: str = "mpc",
-                 estimator=None, progress: Callable[[int, int], None] | None = None):
+    def __init__(
+        self,
+        plant: Plant,
+        controller: MPC,
+        scenario: Scenario,
+        name: str = "mpc",
+        estimator=None,
+        progress: Callable[[int, int], None] | None = None,
+    ):
         """`controller.step(x, y_ref)` gets the estimate [xi_hat; d_hat] cut to its state size
         `controller.n` when there is an estimator, else the (noisy) measurement."""
         self.plant, self.mpc, self.scenario = plant, controller, scenario
@@ -97,7 +109,7 @@ class MasterAlgorithm:
         est = self.estimator
         E = np.full((n, len(est.names)), np.nan) if est is not None else None
         n_ctl = int(mpc.n)
-        noise = sc.measurement_noise(n)              # (n, 12) or None, seeded
+        noise = sc.measurement_noise(n)  # (n, 12) or None, seeded
         timed_outside = est is not None or not isinstance(mpc, (MPC, LTVMPC))
         lc = sc.loss_of_control
         limit = getattr(getattr(mpc, "config", None), "angle_limit_deg", None)
@@ -107,7 +119,7 @@ class MasterAlgorithm:
         every = max(1, n // 100)
         wall0 = time.perf_counter()
         perf = time.perf_counter_ns
-        streak = 0                                   # consecutive samples without a solved QP
+        streak = 0  # consecutive samples without a solved QP
         try:
             mpc.reset()
             for k in range(n):
@@ -138,12 +150,17 @@ class MasterAlgorithm:
                 solve_t[k], iters[k] = info.solve_time, info.iterations
                 slack[k], fb[k], status[k] = info.slack, info.fallback, info.status
                 streak = streak + 1 if info.fallback else 0
-                if streak >= N:   # the shifted plan is used up: the command would freeze from here on
+                if streak >= N:  # the shifted plan is used up: the command would freeze from here on
                     m0 = k - streak + 1
-                    completed, reason = False, (f"controller failed at t = {k * tau:g} s: no QP solved for {streak} "
-                                                f"samples since t = {m0 * tau:g} s (last: {info.status}); the "
-                                                "previous plan is used up")
-                    U[k] = np.nan                    # not applied: the run keeps the rows before
+                    completed, reason = (
+                        False,
+                        (
+                            f"controller failed at t = {k * tau:g} s: no QP solved for {streak} "
+                            f"samples since t = {m0 * tau:g} s (last: {info.status}); the "
+                            "previous plan is used up"
+                        ),
+                    )
+                    U[k] = np.nan  # not applied: the run keeps the rows before
                     break
                 p0 = perf()
                 if dist_changes[k]:
@@ -166,16 +183,34 @@ class MasterAlgorithm:
         cfg["delta_min"], cfg["delta_max"], cfg["u_max"] = mpc.delta_min, mpc.delta_max, mpc.u_max
         cfg["estimator"] = sc.estimator_kind
         cfg["offset_free"], cfg["yaw_frame"] = sc.offset_free, sc.yaw_frame
-        cfg["virtual_input"] = getattr(mpc, "omega_h", None) is not None   # limits above are then on nu
-        cfg["rotor_limits"] = rotor_limits            # what the plant saturates the commands to
+        cfg["virtual_input"] = getattr(mpc, "omega_h", None) is not None  # limits above are then on nu
+        cfg["rotor_limits"] = rotor_limits  # what the plant saturates the commands to
         cfg["loss_of_control"] = dataclasses.asdict(lc)
         cfg["measurement_std"] = list(sc.measurement_std) if sc.measurement_std is not None else None
-        return RunResult(controller=self.name, scenario=sc, solver=mpc.config.solver, t=t[:m], ref=ref[:m],
-                         x=X[:m], u=U[:m], step_time=step_t[:m], solve_time=solve_t[:m], plant_time=plant_t[:m],
-                         iterations=iters[:m], status=status[:m], slack=slack[:m], fallback=fb[:m],
-                         completed=completed, stop_reason=reason, stop_time=None if completed else float(m * tau),
-                         wall_time=wall, n_variables=mpc.n_variables, config=cfg, traceback=tb,
-                         estimate=None if E is None else E[:m])
+        return RunResult(
+            controller=self.name,
+            scenario=sc,
+            solver=mpc.config.solver,
+            t=t[:m],
+            ref=ref[:m],
+            x=X[:m],
+            u=U[:m],
+            step_time=step_t[:m],
+            solve_time=solve_t[:m],
+            plant_time=plant_t[:m],
+            iterations=iters[:m],
+            status=status[:m],
+            slack=slack[:m],
+            fallback=fb[:m],
+            completed=completed,
+            stop_reason=reason,
+            stop_time=None if completed else float(m * tau),
+            wall_time=wall,
+            n_variables=mpc.n_variables,
+            config=cfg,
+            traceback=tb,
+            estimate=None if E is None else E[:m],
+        )
 
     def _feedforward(self, t: np.ndarray):
         """The reference's flatness feed-forward at t_0 .. t_{n-1+N} (controller.flatness), for a
@@ -187,8 +222,11 @@ class MasterAlgorithm:
         tt = (np.arange(len(t) + N + 1)) * sc.tau_s
         derivs = getattr(sc, "reference_derivatives", None)
         jets = derivs(tt) if derivs is not None else hover_jets(sc.reference_array(tt))
-        return FeedforwardRun(Flatness(self.mpc.model.params)(np.asarray(jets, float),
-                                                              sensitivities=getattr(self.mpc, "offset_free", False)))
+        return FeedforwardRun(
+            Flatness(self.mpc.model.params)(
+                np.asarray(jets, float), sensitivities=getattr(self.mpc, "offset_free", False)
+            )
+        )
 
     def _rotor_limits(self) -> list[float] | None:
         """[0, omega_max] of the plant FMU (its own parameter, [plant] overrides included), or None
@@ -199,13 +237,16 @@ class MasterAlgorithm:
             return None
 
     @staticmethod
-    def _lost_control(x: np.ndarray, r: np.ndarray, envelope: float, max_err: float,
-                      max_yaw_rate: float = math.inf) -> str:
+    def _lost_control(
+        x: np.ndarray, r: np.ndarray, envelope: float, max_err: float, max_yaw_rate: float = math.inf
+    ) -> str:
         """Why the vehicle counts as lost (attitude outside the envelope, a yaw rate beyond its
         limit, position error beyond its limit, a non-finite state), or '' while it is under control."""
         if not (abs(x[6]) <= envelope and abs(x[8]) <= envelope):
-            return (f"attitude |phi| = {np.degrees(abs(x[6])):.2f} deg, |theta| = {np.degrees(abs(x[8])):.2f} deg "
-                    f"outside the {np.degrees(envelope):g} deg envelope")
+            return (
+                f"attitude |phi| = {np.degrees(abs(x[6])):.2f} deg, |theta| = {np.degrees(abs(x[8])):.2f} deg "
+                f"outside the {np.degrees(envelope):g} deg envelope"
+            )
         if not abs(x[11]) <= max_yaw_rate:
             return f"yaw rate |psi_dot| = {abs(x[11]):.2f} rad/s beyond {max_yaw_rate:g} rad/s (spinning)"
         e = math.sqrt((x[0] - r[0]) ** 2 + (x[2] - r[1]) ** 2 + (x[4] - r[2]) ** 2)

@@ -1,4 +1,5 @@
 """Result files: one CSV per controller (header names units) and summary.json; reading back."""
+
 from __future__ import annotations
 
 import contextlib
@@ -14,24 +15,33 @@ from pathlib import Path
 import numpy as np
 
 from controller.offset_free import DISTURBANCE_NAMES, DISTURBANCE_UNITS, wrap_angle
-from fmu_src.variables import STATE_NAMES, STATE_UNITS
 from cosim.master import RunResult
+from fmu_src.variables import STATE_NAMES, STATE_UNITS
 
 REF_COLUMNS = ("x_ref [m]", "y_ref [m]", "z_ref [m]", "psi_ref [rad]")
 STATE_COLUMNS = tuple(f"{n} [{u}]" for n, u in zip(STATE_NAMES, STATE_UNITS))
 INPUT_COLUMNS = tuple(f"omega{i} [rad/s]" for i in range(1, 5))
-INFO_COLUMNS = ("step_time [s]", "solve_time [s]", "plant_time [s]", "iterations [-]", "status [-]",
-                "slack [rad]", "fallback [-]")
+INFO_COLUMNS = (
+    "step_time [s]",
+    "solve_time [s]",
+    "plant_time [s]",
+    "iterations [-]",
+    "status [-]",
+    "slack [rad]",
+    "fallback [-]",
+)
 COLUMNS = ("time [s]", *REF_COLUMNS, *STATE_COLUMNS, *INPUT_COLUMNS, *INFO_COLUMNS)
 # with an estimator: its estimate after the update at t_k, then the estimated disturbances
-ESTIMATE_COLUMNS = (*(f"{n}_hat [{u}]" for n, u in zip(STATE_NAMES, STATE_UNITS)),
-                    *(f"{n}_hat [{u}]" for n, u in zip(DISTURBANCE_NAMES, DISTURBANCE_UNITS)))
+ESTIMATE_COLUMNS = (
+    *(f"{n}_hat [{u}]" for n, u in zip(STATE_NAMES, STATE_UNITS)),
+    *(f"{n}_hat [{u}]" for n, u in zip(DISTURBANCE_NAMES, DISTURBANCE_UNITS)),
+)
 SETTLE_BAND = 0.05  # m: the tolerance of "settled" for position steps
-ANGLE_TOLERANCE_DEG = 0.05   # the project's tolerance on the angle box (the nonlinear plant against the model)
+ANGLE_TOLERANCE_DEG = 0.05  # the project's tolerance on the angle box (the nonlinear plant against the model)
 VERDICTS = ("completed", "completed with violations", "lost", "stopped")
-HOLD_MIN_S = 4.0    # s: references constant at least this long count as a hold
+HOLD_MIN_S = 4.0  # s: references constant at least this long count as a hold
 HOLD_WINDOW_S = 2.0  # s: the steady-state error of a hold is taken over its last 2 s
-CHUNK = 10_000      # rows converted to text at a time: memory stays flat for long runs
+CHUNK = 10_000  # rows converted to text at a time: memory stays flat for long runs
 
 
 class ResultFileError(ValueError):
@@ -57,10 +67,10 @@ def write_csv(res: RunResult, path: Path) -> Path:
         w = csv.writer(f)
         w.writerow(COLUMNS + (ESTIMATE_COLUMNS if res.estimate is not None else ()))
         for a in range(0, len(res), CHUNK):
-            numeric = np.column_stack([c[a:a + CHUNK] for c in cols]).tolist()
-            iters, slack = res.iterations[a:a + CHUNK].tolist(), res.slack[a:a + CHUNK].tolist()
-            fb = res.fallback[a:a + CHUNK].astype(int).tolist()
-            est = res.estimate[a:a + CHUNK].tolist() if res.estimate is not None else None
+            numeric = np.column_stack([c[a : a + CHUNK] for c in cols]).tolist()
+            iters, slack = res.iterations[a : a + CHUNK].tolist(), res.slack[a : a + CHUNK].tolist()
+            fb = res.fallback[a : a + CHUNK].astype(int).tolist()
+            est = res.estimate[a : a + CHUNK].tolist() if res.estimate is not None else None
             for k, row in enumerate(numeric):  # Python floats: repr is the shortest exact round trip
                 extra = list(map(repr, est[k])) if est is not None else []
                 w.writerow([*map(repr, row), iters[k], res.status[a + k], repr(slack[k]), fb[k], *extra])
@@ -70,6 +80,7 @@ def write_csv(res: RunResult, path: Path) -> Path:
 @dataclass
 class Table:
     """A result CSV read back: columns by their name without the unit."""
+
     columns: dict
     units: dict
 
@@ -156,8 +167,16 @@ def _step_metrics(t, y, events, end_time):
         else:
             settle = float(tt[np.flatnonzero(outside)[-1] + 1] - ts)
         overshoot = float(max(0.0, np.max((yy - b) * np.sign(d))))
-        out.append({"time": ts, "from": a, "to": b, "rise_time": float(t90 - t10), "settling_time": settle,
-                    "overshoot": overshoot})
+        out.append(
+            {
+                "time": ts,
+                "from": a,
+                "to": b,
+                "rise_time": float(t90 - t10),
+                "settling_time": settle,
+                "overshoot": overshoot,
+            }
+        )
     return out
 
 
@@ -175,12 +194,18 @@ def holds(t: np.ndarray, ref: np.ndarray, y: np.ndarray, end_time: float, tau_s:
         if t1 - t0 < HOLD_MIN_S - 1e-9:
             continue
         sel = slice(a, b)
-        win = (t[sel] >= t1 - HOLD_WINDOW_S - 1e-9)
+        win = t[sel] >= t1 - HOLD_WINDOW_S - 1e-9
         e = np.abs(y[sel][win] - ref[sel][win])
         e[:, 3] = np.abs(wrap_angle(y[sel][win][:, 3] - ref[sel][win][:, 3]))
-        out.append({"start": t0, "end": t1, "reference": {c: float(ref[a, j]) for j, c in enumerate(("x", "y", "z", "psi"))},
-                    "window_s": HOLD_WINDOW_S,
-                    "max_abs_error": {c: float(e[:, j].max()) for j, c in enumerate(("x", "y", "z", "psi"))}})
+        out.append(
+            {
+                "start": t0,
+                "end": t1,
+                "reference": {c: float(ref[a, j]) for j, c in enumerate(("x", "y", "z", "psi"))},
+                "window_s": HOLD_WINDOW_S,
+                "max_abs_error": {c: float(e[:, j].max()) for j, c in enumerate(("x", "y", "z", "psi"))},
+            }
+        )
     return out
 
 
@@ -188,7 +213,7 @@ def timing_stats(v: np.ndarray) -> dict:
     """mean, median, p99 and max of per-iteration times (None for an empty run)."""
     if len(v) == 0:
         return {"mean": None, "median": None, "p99": None, "max": None}
-    med, p99, top = np.percentile(v, (50, 99, 100))   # one partial sort for all three
+    med, p99, top = np.percentile(v, (50, 99, 100))  # one partial sort for all three
     return {"mean": float(np.mean(v)), "median": float(med), "p99": float(p99), "max": float(top)}
 
 
@@ -206,10 +231,18 @@ def verdict(res: RunResult) -> tuple[str, list[dict]]:
             over = np.flatnonzero(ang[:, j] > limit + ANGLE_TOLERANCE_DEG)
             if over.size:
                 k = int(np.argmax(ang[:, j]))
-                violations.append({"what": f"|{name}|", "limit_deg": limit, "tolerance_deg": ANGLE_TOLERANCE_DEG,
-                                   "peak_deg": float(ang[k, j]), "beyond_limit_deg": float(ang[k, j] - limit),
-                                   "peak_time_s": float(res.t[k]), "first_time_s": float(res.t[over[0]]),
-                                   "steps_beyond": int(over.size)})
+                violations.append(
+                    {
+                        "what": f"|{name}|",
+                        "limit_deg": limit,
+                        "tolerance_deg": ANGLE_TOLERANCE_DEG,
+                        "peak_deg": float(ang[k, j]),
+                        "beyond_limit_deg": float(ang[k, j] - limit),
+                        "peak_time_s": float(res.t[k]),
+                        "first_time_s": float(res.t[over[0]]),
+                        "steps_beyond": int(over.size),
+                    }
+                )
     if not res.completed:
         return ("lost" if res.stop_reason.startswith("loss of control") else "stopped"), violations
     return ("completed with violations" if violations else "completed"), violations
@@ -221,9 +254,11 @@ def verdict_text(name: str, v: str, violations: list[dict], stop_reason: str = "
     if v in ("lost", "stopped"):
         parts[0] += f" ({stop_reason})"
     for e in violations:
-        parts.append(f"{e['what']} peaked at {e['peak_deg']:.3f} deg, {e['beyond_limit_deg']:.3f} deg beyond the "
-                     f"{e['limit_deg']:g} deg limit at t = {e['peak_time_s']:g} s ({e['steps_beyond']} steps beyond "
-                     f"limit + {e['tolerance_deg']:g} deg from t = {e['first_time_s']:g} s)")
+        parts.append(
+            f"{e['what']} peaked at {e['peak_deg']:.3f} deg, {e['beyond_limit_deg']:.3f} deg beyond the "
+            f"{e['limit_deg']:g} deg limit at t = {e['peak_time_s']:g} s ({e['steps_beyond']} steps beyond "
+            f"limit + {e['tolerance_deg']:g} deg from t = {e['first_time_s']:g} s)"
+        )
     return "; ".join(parts)
 
 
@@ -233,17 +268,25 @@ def summarize(res: RunResult, detail: bool = True) -> dict:
     estimate and the configuration (what a sweep's row does not hold: its cost per point)."""
     sc = res.scenario
     limit = float(res.config.get("angle_limit_deg", 5.0))
-    out = {"controller": res.controller, "solver": res.solver, "n_variables": res.n_variables,
-           "completed": res.completed, "stop_reason": res.stop_reason, "stop_time": res.stop_time,
-           "steps": len(res), "wall_time_s": res.wall_time}
+    out = {
+        "controller": res.controller,
+        "solver": res.solver,
+        "n_variables": res.n_variables,
+        "completed": res.completed,
+        "stop_reason": res.stop_reason,
+        "stop_time": res.stop_time,
+        "steps": len(res),
+        "wall_time_s": res.wall_time,
+    }
     out["verdict"], out["violations"] = verdict(res)
     if len(res) == 0:
         return out
     e = res.x[:, [0, 2, 4, 10]] - res.ref
     out["rms_error"] = {c: float(np.sqrt(np.mean(e[:, i] ** 2))) for i, c in enumerate(("x", "y", "z", "psi"))}
-    out["steps_response"] = {c: _step_metrics(res.t, res.x[:, [0, 2, 4, 10][i]], sc.references[c].step_events(),
-                                              sc.duration)
-                             for i, c in enumerate(("x", "y", "z", "psi")[:4 if detail else 3])}
+    out["steps_response"] = {
+        c: _step_metrics(res.t, res.x[:, [0, 2, 4, 10][i]], sc.references[c].step_events(), sc.duration)
+        for i, c in enumerate(("x", "y", "z", "psi")[: 4 if detail else 3])
+    }
     if detail:
         out["holds"] = holds(res.t, res.ref, res.x[:, [0, 2, 4, 10]], sc.duration, sc.tau_s)
     if res.estimate is not None and detail:
@@ -291,10 +334,19 @@ def versions(solver: str) -> dict:
         except metadata.PackageNotFoundError:
             return None
 
-    pkg = {"daqp": "daqp", "osqp": "osqp", "native": "quadmpc"}.get(solver, "casadi")   # native: ctrl_src/qp.c
-    return {"quadmpc": ver("quadmpc"), "fmpy": ver("fmpy"), "casadi": ver("casadi"), "numpy": ver("numpy"),
-            "solver": solver, "solver_package": pkg, "solver_version": ver(pkg), "python": platform.python_version(),
-            "machine": platform.machine(), "processor": platform.processor() or None}
+    pkg = {"daqp": "daqp", "osqp": "osqp", "native": "quadmpc"}.get(solver, "casadi")  # native: ctrl_src/qp.c
+    return {
+        "quadmpc": ver("quadmpc"),
+        "fmpy": ver("fmpy"),
+        "casadi": ver("casadi"),
+        "numpy": ver("numpy"),
+        "solver": solver,
+        "solver_package": pkg,
+        "solver_version": ver(pkg),
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or None,
+    }
 
 
 def write_results(results: list[RunResult], out: Path, fmu_path: Path | None = None) -> dict:
@@ -307,11 +359,13 @@ def write_results(results: list[RunResult], out: Path, fmu_path: Path | None = N
 
 def write_summary(results: list[RunResult], out: Path, fmu_path: Path | None = None) -> dict:
     """summary.json for the runs so far (rewritten as each controller finishes)."""
-    summary = {"scenario": results[0].scenario.name if results else None,
-               "scenario_source": results[0].scenario.source if results else None,
-               "fmu": str(fmu_path) if fmu_path else None,
-               "versions": versions(results[0].solver if results else "daqp"),
-               "controllers": {}}
+    summary = {
+        "scenario": results[0].scenario.name if results else None,
+        "scenario_source": results[0].scenario.source if results else None,
+        "fmu": str(fmu_path) if fmu_path else None,
+        "versions": versions(results[0].solver if results else "daqp"),
+        "controllers": {},
+    }
     for r in results:
         summary["controllers"][r.controller] = _jsonable(summarize(r))
     if len(results) == 2 and all(len(r) for r in results):
@@ -321,7 +375,8 @@ def write_summary(results: list[RunResult], out: Path, fmu_path: Path | None = N
         summary["full_vs_parametrized"] = {
             "max_abs_difference": {c: float(d[:, i].max()) for i, c in enumerate(("x", "y", "z", "psi"))},
             "mean_step_time_ratio": float(np.mean(a.step_time[:m]) / np.mean(b.step_time[:m]))
-            if a.controller == "full" else float(np.mean(b.step_time[:m]) / np.mean(a.step_time[:m])),
+            if a.controller == "full"
+            else float(np.mean(b.step_time[:m]) / np.mean(a.step_time[:m])),
         }
     with _atomic(out / "summary.json") as f:
         json.dump(summary, f, indent=2, allow_nan=False)
@@ -351,7 +406,7 @@ class ResultWriter:
     def __init__(self, out: Path, fmu_path: Path | None = None, fallback_parent: Path | None = None):
         self.out, self.fmu_path, self.fallback_parent = Path(out), fmu_path, fallback_parent
         self.results: list[RunResult] = []
-        self.logs: dict[str, str] = {}       # controller -> error text
+        self.logs: dict[str, str] = {}  # controller -> error text
         self.summary: dict = {}
         self.fallback_reason: str | None = None
         self._written: set[str] = set()
@@ -393,7 +448,7 @@ class ResultWriter:
             if r.controller not in self._written:
                 write_csv(r, self.out / f"{r.controller}.csv")
                 self._written.add(r.controller)
-                if r.controller not in self.logs:   # an earlier run's log would be taken for this one's
+                if r.controller not in self.logs:  # an earlier run's log would be taken for this one's
                     self.error_log(r.controller).unlink(missing_ok=True)
         for c, text in self.logs.items():
             if f"{c}.error.log" not in self._written:

@@ -2,6 +2,7 @@
 other, then loads matplotlib and waits to draw the figures, so on 2 cores the plotting library's
 import and the shorter run hide behind the longer run. Results come back pickled over a pipe; the
 parent writes every file, so the outputs are those of a run one after the other."""
+
 from __future__ import annotations
 
 import os
@@ -9,7 +10,7 @@ import pickle
 import signal
 import sys
 import traceback
-from typing import Callable
+from collections.abc import Callable
 
 # what the child sends back about its run: ("ok", RunResult), ("interrupted", RunResult | None) or
 # ("error", one-line description, traceback text)
@@ -39,7 +40,7 @@ def _read_all(fd: int) -> bytes:
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
-        view = view[os.write(fd, view):]
+        view = view[os.write(fd, view) :]
 
 
 class Sidecar:
@@ -47,20 +48,24 @@ class Sidecar:
     `prepare()` (e.g. importing matplotlib) and waits for `draw(job)`'s job: `drawer(**job)`.
     With fly = None the child only prepares and draws (one controller: matplotlib loads meanwhile)."""
 
-    def __init__(self, fly: Callable[[], object] | None, prepare: Callable[[], None] | None = None,
-                 drawer: Callable[..., object] | None = None):
-        res_r, res_w = os.pipe()     # child -> parent: the pickled outcome of the run
-        job_r, job_w = os.pipe()     # parent -> child: the pickled figure job, or EOF for none
+    def __init__(
+        self,
+        fly: Callable[[], object] | None,
+        prepare: Callable[[], None] | None = None,
+        drawer: Callable[..., object] | None = None,
+    ):
+        res_r, res_w = os.pipe()  # child -> parent: the pickled outcome of the run
+        job_r, job_w = os.pipe()  # parent -> child: the pickled figure job, or EOF for none
         sys.stdout.flush()
         sys.stderr.flush()
         pid = os.fork()
         if pid == 0:
             os.close(res_r)
             os.close(job_w)
-            self._child(fly, prepare, drawer, res_w, job_r)   # never returns
+            self._child(fly, prepare, drawer, res_w, job_r)  # never returns
         os.close(res_w)
         os.close(job_r)
-        if fly is None:                # nothing will come back but the exit status
+        if fly is None:  # nothing will come back but the exit status
             os.close(res_r)
             res_r = -1
         self.pid, self._res, self._job = pid, res_r, job_w
@@ -77,7 +82,7 @@ class Sidecar:
             if fly is None:
                 os.close(res_w)
                 if prepare is not None:
-                    with interrupts.held():    # a signal during the import: at its end, not inside it
+                    with interrupts.held():  # a signal during the import: at its end, not inside it
                         prepare()
                 job = _read_all(job_r)
                 if job and drawer is not None:
@@ -93,7 +98,7 @@ class Sidecar:
                 outcome = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
             data = pickle.dumps(outcome, protocol=pickle.HIGHEST_PROTOCOL)
             if outcome[0] == "ok" and prepare is not None:
-                with interrupts.held():        # before sending: the parent is still flying
+                with interrupts.held():  # before sending: the parent is still flying
                     prepare()
             _write_all(res_w, data)
             os.close(res_w)
@@ -101,7 +106,7 @@ class Sidecar:
             if job and drawer is not None:
                 drawer(**pickle.loads(job))
             code = 0
-        except BaseException:                  # a broken pipe (the parent gave up) or a failed figure
+        except BaseException:  # a broken pipe (the parent gave up) or a failed figure
             code = 1
         finally:
             os._exit(code)
@@ -125,7 +130,7 @@ class Sidecar:
     def draw(self, **job) -> bool:
         """Ask the child to draw; True if it did (exit status 0). If its result was never
         collected (the first run failed), the child is ended instead and this is False."""
-        if self._res >= 0:          # a child blocked on sending a result nobody reads: let it go
+        if self._res >= 0:  # a child blocked on sending a result nobody reads: let it go
             self.close()
             return False
         try:

@@ -3,6 +3,7 @@ schema (cosim.scenario.schema), the command-line parser (cosim.cli), the sweep f
 (cosim.sweep.file), the result files' column constants (cosim.results, cosim.sweep.table), the
 plant's variable table (fmu_src.variables) and the test files' docstrings (tests/). The pages are written into
 docs/reference/ by the docs build (docs/hooks.py) and never edited by hand."""
+
 from __future__ import annotations
 
 import argparse
@@ -19,12 +20,15 @@ def scenario_reference() -> str:
     """Every scenario key: type, default, range, unit and what it does, section by section."""
     from cosim.scenario.schema import KEYS, SECTIONS
 
-    out = [GENERATED.format(source="cosim/scenario/schema.py"), "# Scenario files\n",
-           "A scenario is a TOML file (or a packaged name such as `paper`): the tables below list every key the "
-           "parser accepts, with its type, default, allowed range and unit. Anything else is refused with the "
-           "file, the key and the allowed values named, before anything runs. `[controller.full]` and "
-           "`[controller.parametrized]` take any key of `[controller]` for one controller only, and "
-           "`virtual_input`.\n"]
+    out = [
+        GENERATED.format(source="cosim/scenario/schema.py"),
+        "# Scenario files\n",
+        "A scenario is a TOML file (or a packaged name such as `paper`): the tables below list every key the "
+        "parser accepts, with its type, default, allowed range and unit. Anything else is refused with the "
+        "file, the key and the allowed values named, before anything runs. `[controller.full]` and "
+        "`[controller.parametrized]` take any key of `[controller]` for one controller only, and "
+        "`virtual_input`.\n",
+    ]
     for section, what in SECTIONS.items():
         keys = [k for k in KEYS if k.path.split(".")[0] == section]
         title = f"[[{section}]]" if section == "disturbance" else f"[{section}]"
@@ -32,8 +36,10 @@ def scenario_reference() -> str:
         out.append("| key | type | default | range | unit | meaning |\n|---|---|---|---|---|---|")
         for k in keys:
             shown = k.path.replace("disturbance.", "disturbance[i].")
-            out.append(f"| `{shown}` | {k.type} | {_cell(k.default_text())} | {_cell(k.range_text())} | "
-                       f"{_cell(k.unit)} | {_cell(k.doc)} |")
+            out.append(
+                f"| `{shown}` | {k.type} | {_cell(k.default_text())} | {_cell(k.range_text())} | "
+                f"{_cell(k.unit)} | {_cell(k.doc)} |"
+            )
     return "\n".join(out) + "\n"
 
 
@@ -65,11 +71,14 @@ def cli_reference() -> str:
     from cosim.results import ANGLE_TOLERANCE_DEG
 
     parser = build_parser()
-    out = [GENERATED.format(source="the quadmpc parser (cosim/cli/)"), "# The `quadmpc` command\n",
-           "Exit status of every command: 0 success, 1 a failed run or check, 2 unusable input (one line naming "
-           f"the option or file), {EXIT_VIOLATIONS} (`quadmpc run` only) every run completed but one with violations "
-           f"(an angle beyond its limit + {ANGLE_TOLERANCE_DEG:g} deg: the verdict `completed with violations`), "
-           "130 / 143 interrupted by SIGINT / SIGTERM (results so far are kept).\n"]
+    out = [
+        GENERATED.format(source="the quadmpc parser (cosim/cli/)"),
+        "# The `quadmpc` command\n",
+        "Exit status of every command: 0 success, 1 a failed run or check, 2 unusable input (one line naming "
+        f"the option or file), {EXIT_VIOLATIONS} (`quadmpc run` only) every run completed but one with violations "
+        f"(an angle beyond its limit + {ANGLE_TOLERANCE_DEG:g} deg: the verdict `completed with violations`), "
+        "130 / 143 interrupted by SIGINT / SIGTERM (results so far are kept).\n",
+    ]
 
     def command(name: str, p: argparse.ArgumentParser, level: int) -> None:
         out.append(f"\n{'#' * level} `quadmpc {name}`\n")
@@ -92,26 +101,33 @@ def fmu_reference() -> str:
     from fmu_src import generate
     from fmu_src.variables import VARIABLES, VR
 
-    out = [GENERATED.format(source="fmu_src/variables.py"), "# The plant FMU's variables\n",
-           "The quadrotor FMU (`quadmpc fmu build`, FMI 2.0 or 3.0, co-simulation and model exchange) declares these "
-           "variables, in value-reference order. `time` is declared in FMI 3.0 only.\n",
-           "| vr | name | causality | variability | unit | start | range | description |",
-           "|---|---|---|---|---|---|---|---|"]
+    out = [
+        GENERATED.format(source="fmu_src/variables.py"),
+        "# The plant FMU's variables\n",
+        "The quadrotor FMU (`quadmpc fmu build`, FMI 2.0 or 3.0, co-simulation and model exchange) declares these "
+        "variables, in value-reference order. `time` is declared in FMI 3.0 only.\n",
+        "| vr | name | causality | variability | unit | start | range | description |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for v in VARIABLES:
         attrs = generate._fmi_attributes(v)
         causality, variability = attrs["causality"], attrs["variability"]
         low = "" if v.low is None else f"{'>' if v.strict else '≥'} {v.low:g}"
         start = "" if v.start is None else f"{v.start:.6g}"
-        out.append(f"| {VR[v.name]} | `{v.name}` | {causality} | {variability} | {_cell(v.unit)} | {start} | {low} | "
-                   f"{_cell(v.description)} |")
+        out.append(
+            f"| {VR[v.name]} | `{v.name}` | {causality} | {variability} | {_cell(v.unit)} | {start} | {low} | "
+            f"{_cell(v.description)} |"
+        )
     return "\n".join(out) + "\n"
 
 
 def _key_table(keys, strip: str = "") -> list[str]:
     rows = ["| key | type | default | range | unit | meaning |", "|---|---|---|---|---|---|"]
     for k in keys:
-        rows.append(f"| `{k.path.removeprefix(strip)}` | {k.type} | {_cell(k.default_text())} | "
-                    f"{_cell(k.range_text())} | {_cell(k.unit)} | {_cell(k.doc)} |")
+        rows.append(
+            f"| `{k.path.removeprefix(strip)}` | {k.type} | {_cell(k.default_text())} | "
+            f"{_cell(k.range_text())} | {_cell(k.unit)} | {_cell(k.doc)} |"
+        )
     return rows
 
 
@@ -119,16 +135,20 @@ def sweep_reference() -> str:
     """Every key of a sweep file, from the table beside its parser (cosim.sweep.file.SWEEP_SCHEMA)."""
     from cosim.sweep.file import SWEEP_SCHEMA
 
-    out = [GENERATED.format(source="cosim/sweep/file.py (SWEEP_SCHEMA)"), "# Sweep files\n",
-           "A sweep file (`quadmpc sweep FILE`, or a packaged name such as `mass_wind`) names a base scenario and "
-           "one or more axes over its keys; every point is edited into a copy of the scenario and checked by the "
-           "scenario validator before anything flies. It has three tables: `[sweep]`, an optional `[base]` (any "
-           "scenario tables, merged onto the base scenario before the axes: e.g. `[[base.disturbance]]`) and one "
-           "`[[axis]]` per swept key. Anything else is refused with the file, the axis and the key named.\n",
-           "\n## `[sweep]`\n", *_key_table([k for k in SWEEP_SCHEMA if k.section == "sweep"]),
-           "\n## `[[axis]]`\n",
-           "Each axis gives exactly one of `values = [...]`, `start`/`stop`/`num` or `sample`/`low`/`high`/`num`.\n",
-           *_key_table([k for k in SWEEP_SCHEMA if k.section == "axis"], strip="")]
+    out = [
+        GENERATED.format(source="cosim/sweep/file.py (SWEEP_SCHEMA)"),
+        "# Sweep files\n",
+        "A sweep file (`quadmpc sweep FILE`, or a packaged name such as `mass_wind`) names a base scenario and "
+        "one or more axes over its keys; every point is edited into a copy of the scenario and checked by the "
+        "scenario validator before anything flies. It has three tables: `[sweep]`, an optional `[base]` (any "
+        "scenario tables, merged onto the base scenario before the axes: e.g. `[[base.disturbance]]`) and one "
+        "`[[axis]]` per swept key. Anything else is refused with the file, the axis and the key named.\n",
+        "\n## `[sweep]`\n",
+        *_key_table([k for k in SWEEP_SCHEMA if k.section == "sweep"]),
+        "\n## `[[axis]]`\n",
+        "Each axis gives exactly one of `values = [...]`, `start`/`stop`/`num` or `sample`/`low`/`high`/`num`.\n",
+        *_key_table([k for k in SWEEP_SCHEMA if k.section == "axis"], strip=""),
+    ]
     return "\n".join(out) + "\n"
 
 
@@ -139,7 +159,7 @@ SUMMARY_FIELDS = {  # summary.json: what each field holds (the names are checked
     "versions": "quadmpc, fmpy, casadi, numpy, the solver and its package's version, Python, machine, processor",
     "controllers": "one entry per controller flown (full, parametrized or fmu), fields below",
     "full_vs_parametrized": "with both controllers: max_abs_difference of x, y, z, psi between the two runs and "
-                            "mean_step_time_ratio (full / parametrized)",
+    "mean_step_time_ratio (full / parametrized)",
 }
 CONTROLLER_FIELDS = {  # summary.json, controllers.<name>
     "controller": "full, parametrized or fmu",
@@ -149,18 +169,17 @@ CONTROLLER_FIELDS = {  # summary.json, controllers.<name>
     "stop_reason": "completed, or why it stopped",
     "stop_time": "s: when it stopped (null if completed)",
     "verdict": "completed, completed with violations (an angle beyond its limit + 0.05 deg), lost (a loss of "
-               "control) or stopped (an error, Ctrl-C)",
+    "control) or stopped (an error, Ctrl-C)",
     "violations": "per angle beyond its limit + 0.05 deg: what (|phi| or |theta|), limit_deg, tolerance_deg, "
-                  "peak_deg, beyond_limit_deg, peak_time_s, first_time_s (s), steps_beyond",
+    "peak_deg, beyond_limit_deg, peak_time_s, first_time_s (s), steps_beyond",
     "steps": "controller samples flown",
     "wall_time_s": "s: wall time of the loop",
     "rms_error": "m (psi: rad): RMS of x, y, z, psi minus their references",
     "steps_response": "per channel, per reference step: time, from, to, rise_time (10-90 %), settling_time "
-                      "(within SETTLE_BAND of the new value until the next step; null: never), overshoot",
+    "(within SETTLE_BAND of the new value until the next step; null: never), overshoot",
     "holds": "per stretch of at least HOLD_MIN_S with constant references: start, end, reference, window_s and "
-             "max_abs_error per channel over its last HOLD_WINDOW_S",
-    "final_disturbance_estimate": "with an estimator: the six estimated disturbances at the end "
-                                  "(m/s^2, rad/s^2)",
+    "max_abs_error per channel over its last HOLD_WINDOW_S",
+    "final_disturbance_estimate": "with an estimator: the six estimated disturbances at the end (m/s^2, rad/s^2)",
     "max_abs_phi_deg": "deg: largest |phi|",
     "max_abs_theta_deg": "deg: largest |theta|",
     "angle_limit_deg": "deg: the angle bound flown",
@@ -189,37 +208,46 @@ def results_reference() -> str:
     def columns(cols) -> str:
         return ", ".join(f"`{c}`" for c in cols)
 
-    out = [GENERATED.format(source="cosim/results.py and cosim/sweep/table.py"), "# Result files\n",
-           "## `<controller>.csv` (`quadmpc run`)\n",
-           "One file per controller flown (`full.csv`, `parametrized.csv`, `fmu.csv`), one row per sample "
-           "(t = k tau_s), numbers written in full precision (`repr`), the unit in each header's brackets:\n",
-           "| group | columns |", "|---|---|",
-           f"| time | {columns(results.COLUMNS[:1])} |",
-           f"| references | {columns(results.REF_COLUMNS)} |",
-           f"| plant state (at t) | {columns(results.STATE_COLUMNS)} |",
-           f"| commands (applied over [t, t + tau_s)) | {columns(results.INPUT_COLUMNS)} |",
-           f"| controller step | {columns(results.INFO_COLUMNS)} |",
-           f"| with an estimator: its estimate after the update at t, then the disturbances | "
-           f"{columns(results.ESTIMATE_COLUMNS)} |",
-           "\n`status` is the solver's status word (`optimal` when solved), `fallback` 1 where the shifted previous "
-           "plan was applied, `slack` the angle constraint's slack. `cosim.results.read_csv(path)` reads a file "
-           "back into columns by name without the unit.\n",
-           "## `summary.json` (`quadmpc run`)\n", "| field | holds |", "|---|---|",
-           *(f"| `{k}` | {_cell(v)} |" for k, v in SUMMARY_FIELDS.items()),
-           "\nEach `controllers.<name>` entry:\n", "| field | holds |", "|---|---|",
-           *(f"| `{k}` | {_cell(v)} |" for k, v in CONTROLLER_FIELDS.items()),
-           f"\nSETTLE_BAND = {results.SETTLE_BAND:g} m, HOLD_MIN_S = {results.HOLD_MIN_S:g} s, HOLD_WINDOW_S = "
-           f"{results.HOLD_WINDOW_S:g} s (`cosim/results.py`).\n",
-           "## `sweep.csv` (`quadmpc sweep`)\n",
-           "One row per finished point, appended as it finishes (a rerun with `--retry` appends again; readers keep "
-           "the last row of each id). Columns in order:\n", "| group | columns |", "|---|---|",
-           f"| the point | {columns(table.HEAD)}, then one column per axis (its dotted key; not `controller`) |",
-           f"| outcome | {columns(table._label(n, u) for n, u in table.TAIL)}; status one of "
-           f"{', '.join(table.STATUS)} |",
-           f"| metrics (compared by `quadmpc compare`) | {columns(table._label(n, u) for n, u in table.METRICS)} |",
-           f"| timing (machine-dependent, never compared) | {columns(table._label(n, u) for n, u in table.TIMING)} |",
-           f"\nsteady_error_* is the mean of y - y_ref over the last {table.STEADY_WINDOW:g} s of the run. "
-           "`OUT/sweep.json` lists the points and their settings.\n"]
+    out = [
+        GENERATED.format(source="cosim/results.py and cosim/sweep/table.py"),
+        "# Result files\n",
+        "## `<controller>.csv` (`quadmpc run`)\n",
+        "One file per controller flown (`full.csv`, `parametrized.csv`, `fmu.csv`), one row per sample "
+        "(t = k tau_s), numbers written in full precision (`repr`), the unit in each header's brackets:\n",
+        "| group | columns |",
+        "|---|---|",
+        f"| time | {columns(results.COLUMNS[:1])} |",
+        f"| references | {columns(results.REF_COLUMNS)} |",
+        f"| plant state (at t) | {columns(results.STATE_COLUMNS)} |",
+        f"| commands (applied over [t, t + tau_s)) | {columns(results.INPUT_COLUMNS)} |",
+        f"| controller step | {columns(results.INFO_COLUMNS)} |",
+        f"| with an estimator: its estimate after the update at t, then the disturbances | "
+        f"{columns(results.ESTIMATE_COLUMNS)} |",
+        "\n`status` is the solver's status word (`optimal` when solved), `fallback` 1 where the shifted previous "
+        "plan was applied, `slack` the angle constraint's slack. `cosim.results.read_csv(path)` reads a file "
+        "back into columns by name without the unit.\n",
+        "## `summary.json` (`quadmpc run`)\n",
+        "| field | holds |",
+        "|---|---|",
+        *(f"| `{k}` | {_cell(v)} |" for k, v in SUMMARY_FIELDS.items()),
+        "\nEach `controllers.<name>` entry:\n",
+        "| field | holds |",
+        "|---|---|",
+        *(f"| `{k}` | {_cell(v)} |" for k, v in CONTROLLER_FIELDS.items()),
+        f"\nSETTLE_BAND = {results.SETTLE_BAND:g} m, HOLD_MIN_S = {results.HOLD_MIN_S:g} s, HOLD_WINDOW_S = "
+        f"{results.HOLD_WINDOW_S:g} s (`cosim/results.py`).\n",
+        "## `sweep.csv` (`quadmpc sweep`)\n",
+        "One row per finished point, appended as it finishes (a rerun with `--retry` appends again; readers keep "
+        "the last row of each id). Columns in order:\n",
+        "| group | columns |",
+        "|---|---|",
+        f"| the point | {columns(table.HEAD)}, then one column per axis (its dotted key; not `controller`) |",
+        f"| outcome | {columns(table._label(n, u) for n, u in table.TAIL)}; status one of {', '.join(table.STATUS)} |",
+        f"| metrics (compared by `quadmpc compare`) | {columns(table._label(n, u) for n, u in table.METRICS)} |",
+        f"| timing (machine-dependent, never compared) | {columns(table._label(n, u) for n, u in table.TIMING)} |",
+        f"\nsteady_error_* is the mean of y - y_ref over the last {table.STEADY_WINDOW:g} s of the run. "
+        "`OUT/sweep.json` lists the points and their settings.\n",
+    ]
     return "\n".join(out) + "\n"
 
 
@@ -228,13 +256,19 @@ def tests_reference() -> str:
     import ast
 
     root = Path(__file__).resolve().parent.parent / "tests"
-    out = [GENERATED.format(source="the docstrings of tests/test_*.py"), "# The test suite\n",
-           "`pytest` (what `.ci/run` runs) runs every file below; each file's docstring says what it shows and its "
-           "tests' names say how. Numbers quoted on these pages name the test that asserts them.\n"]
+    out = [
+        GENERATED.format(source="the docstrings of tests/test_*.py"),
+        "# The test suite\n",
+        "`pytest` (what `.ci/run` runs) runs every file below; each file's docstring says what it shows and its "
+        "tests' names say how. Numbers quoted on these pages name the test that asserts them.\n",
+    ]
     for path in sorted(root.glob("test_*.py")):
         tree = ast.parse(path.read_text(encoding="utf-8"))
-        names = [n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
-                 and n.name.startswith("test_")]
+        names = [
+            n.name
+            for n in tree.body
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.name.startswith("test_")
+        ]
         doc = " ".join((ast.get_docstring(tree) or "").split())
         out.append(f"\n## `tests/{path.name}`\n\n{doc}\n")
         out.append(f'??? note "its {len(names)} tests"\n')
@@ -246,12 +280,18 @@ def write_all(docs_dir: str | Path) -> list[Path]:
     """Write every generated reference page under docs_dir/reference/; returns their paths."""
     ref = Path(docs_dir) / "reference"
     ref.mkdir(parents=True, exist_ok=True)
-    pages = {"scenario.md": scenario_reference(), "sweep.md": sweep_reference(), "cli.md": cli_reference(),
-             "fmu.md": fmu_reference(), "results.md": results_reference(), "tests.md": tests_reference()}
+    pages = {
+        "scenario.md": scenario_reference(),
+        "sweep.md": sweep_reference(),
+        "cli.md": cli_reference(),
+        "fmu.md": fmu_reference(),
+        "results.md": results_reference(),
+        "tests.md": tests_reference(),
+    }
     written = []
     for name, text in pages.items():
         p = ref / name
-        if not p.exists() or p.read_text() != text:   # unchanged pages keep their mtime (mkdocs serve)
+        if not p.exists() or p.read_text() != text:  # unchanged pages keep their mtime (mkdocs serve)
             p.write_text(text)
         written.append(p)
     return written

@@ -22,6 +22,7 @@ blocks wrote (e.g. out/step/fig2a_xy.png) into the site as SITE_PATH (relative t
 generated/tutorial/step_xy.png), so the page's figures are the output of its own commands. Other
 ```toml blocks must be valid TOML. QUADMPC_DOCS_EXECUTE=0 skips running (for `mkdocs serve`
 previews); QUADMPC_DOCS_JOBS (default 2) pages run side by side."""
+
 from __future__ import annotations
 
 import hashlib
@@ -33,10 +34,11 @@ import subprocess
 import sys
 import tempfile
 import time
-import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import tomllib
 
 DOCS = Path(__file__).resolve().parent
 ROOT = DOCS.parent
@@ -45,15 +47,17 @@ MARKERS = ("not run", "needs", "file", "test", "timeout")
 DEFAULT_TIMEOUT = 180.0
 OUTPUT_MARKER = "<!-- output -->"
 MAX_OUTPUT_LINES = 60
-COPIED = ("tests/baselines", "tests/fmus")   # repository files the pages' commands use, copied into their working dirs
+COPIED = ("tests/baselines", "tests/fmus")  # repository files the pages' commands use, copied into their working dirs
 
 log = logging.getLogger("mkdocs.hooks.quadmpc")
 _FENCE = re.compile(r"^(?P<indent>[ ]*)(?P<fence>`{3,}|~{3,})\s*(?P<lang>[A-Za-z0-9_+-]*)[^`]*$")
 _COMMENT = re.compile(r"^\s*<!--\s*(?P<body>.*?)\s*-->\s*$")
 _PUBLISH = re.compile(r"^\s*<!--\s*publish:\s*(?P<src>\S+)\s+as\s+(?P<dest>\S+)\s*-->\s*$", re.M)
 # a valid 1x1 PNG: what a published figure is when the blocks are not run (QUADMPC_DOCS_EXECUTE=0)
-PLACEHOLDER_PNG = bytes.fromhex("89504e470d0a1a0a0000000d49484452000000010000000108060000001f15c489000000"
-                                "0b49444154789c6360000200000500017a5eab3f0000000049454e44ae426082")
+PLACEHOLDER_PNG = bytes.fromhex(
+    "89504e470d0a1a0a0000000d49484452000000010000000108060000001f15c489000000"
+    "0b49444154789c6360000200000500017a5eab3f0000000049454e44ae426082"
+)
 
 
 class BlockError(ValueError):
@@ -63,18 +67,19 @@ class BlockError(ValueError):
 @dataclass
 class Block:
     """One fenced code block of a page and what its markers say."""
+
     page: str
-    line: int               # 1-based line of the opening fence
+    line: int  # 1-based line of the opening fence
     lang: str
     code: str
-    skip: str | None = None          # why it is not run by the build (None: it is run)
-    needs: tuple[str, ...] = ()      # programs outside the project it needs
+    skip: str | None = None  # why it is not run by the build (None: it is run)
+    needs: tuple[str, ...] = ()  # programs outside the project it needs
     file: str | None = None
     name: str | None = None
     timeout: float | None = None
-    output: bool = False             # `<!-- output -->` follows it
-    end_line: int = 0                # 1-based line of the closing fence
-    index: int = 0                   # its position among the page's blocks (0-based)
+    output: bool = False  # `<!-- output -->` follows it
+    end_line: int = 0  # 1-based line of the closing fence
+    index: int = 0  # its position among the page's blocks (0-based)
 
     @property
     def runs(self) -> bool:
@@ -122,7 +127,7 @@ def extract_blocks(text: str, page: str) -> list[Block]:
             j += 1
         if j == len(lines):
             raise BlockError(f"{page}:{i + 1}: code block not closed")
-        code = "\n".join(ln[indent:] if ln[:indent].strip() == "" else ln for ln in lines[i + 1:j]) + "\n"
+        code = "\n".join(ln[indent:] if ln[:indent].strip() == "" else ln for ln in lines[i + 1 : j]) + "\n"
         mk = _markers(lines, i, page)
         b = Block(page=page, line=i + 1, lang=lang, code=code, end_line=j + 1, index=len(blocks))
         if "not run" in mk:
@@ -164,7 +169,7 @@ def block_env(extra_path: tuple[str, ...] = ()) -> dict[str, str]:
     env = dict(os.environ)
     env["PATH"] = os.pathsep.join((*extra_path, str(Path(sys.executable).parent), env.get("PATH", "")))
     env.setdefault("MPLBACKEND", "Agg")
-    env.setdefault("OPENBLAS_NUM_THREADS", "1")   # the CLI does the same; python blocks share 2 cores
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")  # the CLI does the same; python blocks share 2 cores
     env["PYTHONDONTWRITEBYTECODE"] = "1"
     env.pop("QUADMPC_DOCS_EXECUTE", None)
     return env
@@ -180,7 +185,7 @@ def prepare_workdir(work: Path, text: str) -> None:
 @dataclass
 class BlockResult:
     block: Block
-    returncode: int | None   # None: timed out
+    returncode: int | None  # None: timed out
     output: str
     seconds: float
 
@@ -202,8 +207,17 @@ def run_block(b: Block, work: Path, env: dict[str, str], timeout: float | None =
         cmd = [sys.executable, "-c", b.code]
     limit = b.timeout or timeout or float(os.environ.get("QUADMPC_DOCS_TIMEOUT", DEFAULT_TIMEOUT))
     try:
-        p = subprocess.run(cmd, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                           stdin=subprocess.DEVNULL, timeout=limit, text=True, errors="replace")
+        p = subprocess.run(
+            cmd,
+            cwd=work,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            timeout=limit,
+            text=True,
+            errors="replace",
+        )
         return BlockResult(b, p.returncode, p.stdout, time.perf_counter() - t0)
     except subprocess.TimeoutExpired as exc:
         out = exc.stdout.decode(errors="replace") if isinstance(exc.stdout, bytes) else (exc.stdout or "")
@@ -216,7 +230,7 @@ class PageRun:
     results: list[BlockResult] = field(default_factory=list)
     failure: str | None = None
     seconds: float = 0.0
-    published: dict[str, bytes] = field(default_factory=dict)   # site path -> content
+    published: dict[str, bytes] = field(default_factory=dict)  # site path -> content
 
 
 def published(text: str, page: str) -> list[tuple[str, str]]:
@@ -248,8 +262,10 @@ def run_page(page: str, text: str, base: Path) -> PageRun:
             status = "timed out" if r.returncode is None else f"exit status {r.returncode}"
             tail = "\n".join(r.output.rstrip().splitlines()[-40:])
             first = b.code.strip().splitlines()[0] if b.code.strip() else ""
-            run.failure = (f"docs block failed: {b.where()}, {status} after {r.seconds:.1f} s\n"
-                           f"  block starts: {first}\n  output:\n" + "\n".join("    " + ln for ln in tail.splitlines()))
+            run.failure = (
+                f"docs block failed: {b.where()}, {status} after {r.seconds:.1f} s\n"
+                f"  block starts: {first}\n  output:\n" + "\n".join("    " + ln for ln in tail.splitlines())
+            )
             break
     else:
         for src, dest in published(text, page):
@@ -263,8 +279,8 @@ def run_page(page: str, text: str, base: Path) -> PageRun:
 
 # ----------------------------------------------------------------------------- MkDocs events
 _outputs: dict[tuple[str, int], str] = {}
-_published: dict[str, bytes] = {}   # site path -> content, from the pages' publish lines
-_done: dict[str, str] = {}   # page -> digest of the text last run successfully (mkdocs serve)
+_published: dict[str, bytes] = {}  # site path -> content, from the pages' publish lines
+_done: dict[str, str] = {}  # page -> digest of the text last run successfully (mkdocs serve)
 _tmp: tempfile.TemporaryDirectory | None = None
 
 
@@ -343,7 +359,7 @@ def _add(files, config, dest: str, content: bytes) -> None:
 def _shown(output: str) -> str:
     lines = output.rstrip().splitlines()
     if len(lines) > MAX_OUTPUT_LINES:
-        lines = lines[:MAX_OUTPUT_LINES // 2] + ["..."] + lines[-MAX_OUTPUT_LINES // 2:]
+        lines = lines[: MAX_OUTPUT_LINES // 2] + ["..."] + lines[-MAX_OUTPUT_LINES // 2 :]
     return "\n".join(lines)
 
 
@@ -358,8 +374,12 @@ def on_page_markdown(markdown: str, page, config, files, **kwargs) -> str:
         indent = " " * (len(lines[b.line - 1]) - len(lines[b.line - 1].lstrip()))
         out = _outputs.get((page.file.src_uri, b.index))
         body = _shown(out) if out is not None else "(not run in this build: QUADMPC_DOCS_EXECUTE=0)"
-        shown = [f"{indent}Output (this build):", "", f"{indent}```text",
-                 *(indent + ln for ln in body.splitlines()), f"{indent}```"]
-        lines[b.end_line:b.end_line + 1] = shown
+        shown = [
+            f"{indent}Output (this build):",
+            "",
+            f"{indent}```text",
+            *(indent + ln for ln in body.splitlines()),
+            f"{indent}```",
+        ]
+        lines[b.end_line : b.end_line + 1] = shown
     return "\n".join(lines) + "\n"
-

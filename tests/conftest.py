@@ -1,4 +1,5 @@
 """Shared fixtures: one FMU built from the sources per test session."""
+
 from __future__ import annotations
 
 import pytest

@@ -1,4 +1,5 @@
 """Optimality certificates for tests: the exact KKT point of a QP on a given active set."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,5 +16,5 @@ def kkt_certificate(qp, f, LO, HI, rows, sides):
     KL, rL = K.astype(np.longdouble), rhs.astype(np.longdouble)
     for _ in range(4):
         x = x + np.linalg.solve(K, (rL - KL @ x.astype(np.longdouble)).astype(float))
-    z, lam = x[:qp.H.shape[0]], x[qp.H.shape[0]:]
+    z, lam = x[: qp.H.shape[0]], x[qp.H.shape[0] :]
     return z, float(np.max(np.maximum(LO - A @ z, A @ z - HI))), bool(np.all(lam * sides >= 0))

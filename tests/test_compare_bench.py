@@ -1,4 +1,5 @@
 """quadmpc compare (exit codes, baselines), the fmpy replay cross-check, quadmpc bench --quick."""
+
 from __future__ import annotations
 
 import json
@@ -31,8 +32,9 @@ def test_paper_scenario_reproduces_the_stored_baseline(paper_dir):
     Refresh on purpose: quadmpc run paper --out out/paper &&
     quadmpc compare out/paper tests/baselines/paper --update-baseline"""
     diffs = compare_runs(paper_dir, BASELINE, atol=1e-6)
-    moved = [f"{d.run}: {d.signal} moved by {d.max_abs:.3g} {d.unit} at t = {d.at_time:.2f} s"
-             for d in diffs if not d.ok]
+    moved = [
+        f"{d.run}: {d.signal} moved by {d.max_abs:.3g} {d.unit} at t = {d.at_time:.2f} s" for d in diffs if not d.ok
+    ]
     assert not moved, "closed loop differs from tests/baselines/paper:\n" + "\n".join(moved)
     assert len(diffs) >= 2 * 20
 
@@ -94,34 +96,59 @@ def test_compare_unusable_input_exit_2(paper_dir, tmp_path, damage, capsys):
 def test_replay_through_fmpy_simulate_reproduces_the_run(paper_dir, fmu_path, tmp_path, capsys):
     worst = replay_with_fmpy(paper_dir / "parametrized.csv", fmu_path, tmp_path / "replay")
     assert worst < 1e-12, worst  # measured: exactly 0 (same step sizes, same held commands)
-    assert cli.main(["fmu", "replay", str(paper_dir / "full.csv"), "--fmu", str(fmu_path),
-                     "--work", str(tmp_path / "r2")]) == 0
+    assert (
+        cli.main(["fmu", "replay", str(paper_dir / "full.csv"), "--fmu", str(fmu_path), "--work", str(tmp_path / "r2")])
+        == 0
+    )
     assert "within 1e-09" in capsys.readouterr().out
 
 
 def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     out = tmp_path / "bench"
-    assert cli.main(["bench", "--quick", "--solvers", "daqp,qpoases", "--out", str(out), "--fmu", str(fmu_path),
-                     "--quiet", "--no-sweep", "--no-ltv"]) == 0   # the sweep section: tests/test_sweep.py; LTV: test_ltv.py
+    assert (
+        cli.main(
+            [
+                "bench",
+                "--quick",
+                "--solvers",
+                "daqp,qpoases",
+                "--out",
+                str(out),
+                "--fmu",
+                str(fmu_path),
+                "--quiet",
+                "--no-sweep",
+                "--no-ltv",
+            ]
+        )
+        == 0
+    )  # the sweep section: tests/test_sweep.py; LTV: test_ltv.py
     report = json.loads((out / "bench.json").read_text())
     cases = {r["case"] for r in report["rows"]}
     assert {"ours: parametrized MPC, daqp", "ours: full MPC, daqp", "ours: parametrized MPC, qpoases"} <= cases
     for r in report["rows"]:
         if "median_s" in r:
             assert 0 < r["median_s"] <= r["p99_s"] <= r["max_s"]
-    mean = {r["case"]: r["mean_s"] for r in report["rows"] if "mean_s" in r}   # the ratio is of the rows' means
+    mean = {r["case"]: r["mean_s"] for r in report["rows"] if "mean_s" in r}  # the ratio is of the rows' means
     assert report["ratios"]["full_over_parametrized (daqp, mean)"] == pytest.approx(
-        mean["ours: full MPC, daqp"] / mean["ours: parametrized MPC, daqp"], rel=1e-12)   # (no timing threshold)
-    for kind in ("parametrized", "full"):     # MPC.step replayed on its own closed loop (the full one on nu)
-        lim = next(r for r in report["rows"] if r["case"] == f"solver limit: {kind} MPC.step (daqp) vs bare DAQP (unreduced QP)")
+        mean["ours: full MPC, daqp"] / mean["ours: parametrized MPC, daqp"], rel=1e-12
+    )  # (no timing threshold)
+    for kind in ("parametrized", "full"):  # MPC.step replayed on its own closed loop (the full one on nu)
+        lim = next(
+            r
+            for r in report["rows"]
+            if r["case"] == f"solver limit: {kind} MPC.step (daqp) vs bare DAQP (unreduced QP)"
+        )
         assert lim["max_u0_diff"] <= 1e-6
         # --quick replays once: each step's least CPU time over the repeats is its only one
         assert (lim["cpu_least_median_s"], lim["cpu_least_max_s"]) == (lim["cpu_median_s"], lim["cpu_max_s"])
-    for kind in ("parametrized", "full"):     # the loop with the Kalman filter, and its replay against bare DAQP
-        loop = next(r for r in report["rows"] if r["case"] == f"ours: {kind} MPC + Kalman estimator (paper+kalman), daqp")
+    for kind in ("parametrized", "full"):  # the loop with the Kalman filter, and its replay against bare DAQP
+        loop = next(
+            r for r in report["rows"] if r["case"] == f"ours: {kind} MPC + Kalman estimator (paper+kalman), daqp"
+        )
         assert loop["completed"] and loop["fallbacks"] == 0
         lim = next(r for r in report["rows"] if r["case"].startswith(f"solver limit: {kind} estimator"))
-        assert lim["max_u0_diff"] <= 1e-9 and lim["ratio_to_bare"] > 0   # the replay flies the same commands
+        assert lim["max_u0_diff"] <= 1e-9 and lim["ratio_to_bare"] > 0  # the replay flies the same commands
         assert report["ratios"][f"{kind}_estimator_step_over_bare_daqp (median)"] == lim["ratio_to_bare"]
     assert report["paper"][0]["mean_s"] == 1.3 and report["paper"][1]["mean_s"] == 3.7e-3
     pc = report["plant_cost"]
@@ -129,14 +156,16 @@ def test_bench_quick_writes_valid_json_and_csv(fmu_path, tmp_path, capsys):
     assert read_csv(out / "bench.csv")["median_s"].shape[0] == len(report["rows"]) + 2
     md = (out / "bench.md").read_text()
     assert md.startswith("| case | QP variables |") and "parametrized MPC, daqp" in md
-    wall = next(r for r in report["rows"] if r["mode"] == "wall")   # `quadmpc run paper` as a subprocess
+    wall = next(r for r in report["rows"] if r["mode"] == "wall")  # `quadmpc run paper` as a subprocess
     for j in (1, 2):
-        assert {"imports", "flights + files", "figures", "full loop", "parametrized loop"} <= set(wall[f"breakdown_jobs{j}"])
-    assert wall["run_wall_s"] > wall["breakdown_jobs2"]["total"]   # from outside: the interpreter's start too
+        assert {"imports", "flights + files", "figures", "full loop", "parametrized loop"} <= set(
+            wall[f"breakdown_jobs{j}"]
+        )
+    assert wall["run_wall_s"] > wall["breakdown_jobs2"]["total"]  # from outside: the interpreter's start too
     assert wall["jobs2_over_jobs1"] == pytest.approx(wall["run_wall_s"] / wall["run_wall_jobs1_s"], rel=1e-12)
     text = capsys.readouterr().out
     assert "paper: full MPC" in text and "ratio full_over_parametrized" in text and "--jobs 2 breakdown" in text
-    blas = report["machine"]["blas_threads"]   # this test process loaded numpy before the CLI ran: its own count
+    blas = report["machine"]["blas_threads"]  # this test process loaded numpy before the CLI ran: its own count
     assert f"BLAS threads in this process {blas or '?'} " in text and (blas is None or blas >= 1)
 
 
@@ -173,7 +202,7 @@ def test_figures_drawn_by_a_forked_child_equal_the_serial_ones(paper_dir, tmp_pa
         in_parent.append(args[-1])
         return real(*args)
 
-    monkeypatch.setattr(figures, "_solve_time", child_fails)   # fig4: the child's (tasks 1, 3, ...)
+    monkeypatch.setattr(figures, "_solve_time", child_fails)  # fig4: the child's (tasks 1, 3, ...)
     files3 = figures.plot_results(forked, jobs=2)
     assert all(p.is_file() for p in files3) and in_parent == [forked / "fig4_solve_time.png"]
     assert (forked / "fig4_solve_time.png").read_bytes() == (serial / "fig4_solve_time.png").read_bytes()
@@ -191,7 +220,7 @@ def test_a_signal_while_drawing_is_raised_once_the_figures_are_written(paper_dir
     shutil.copytree(paper_dir, out)
     real = figures._solve_time
 
-    def interrupted(*args):              # fig4, not the last figure
+    def interrupted(*args):  # fig4, not the last figure
         os.kill(os.getpid(), signal.SIGINT)
         return real(*args)
 
@@ -199,5 +228,10 @@ def test_a_signal_while_drawing_is_raised_once_the_figures_are_written(paper_dir
     with SignalGuard() as guard, pytest.raises(KeyboardInterrupt):
         figures.plot_results(out, jobs=1)
     assert guard.received == signal.SIGINT
-    assert sorted(p.name for p in out.glob("*.png")) == ["fig2a_xy.png", "fig2b_z_psi.png", "fig3_angles.png",
-                                                         "fig4_solve_time.png", "fig5_rotors.png"]
+    assert sorted(p.name for p in out.glob("*.png")) == [
+        "fig2a_xy.png",
+        "fig2b_z_psi.png",
+        "fig3_angles.png",
+        "fig4_solve_time.png",
+        "fig5_rotors.png",
+    ]

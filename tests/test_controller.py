@@ -1,4 +1,5 @@
 """The MPC library: model against the FMU, prediction, QP, parametrization, solvers, errors."""
+
 from __future__ import annotations
 
 import ctypes
@@ -22,6 +23,7 @@ def lin(model):
 
 
 # ---------------------------------------------------------------- model against the FMU
+
 
 def test_casadi_dynamics_equal_fmu_model_exchange_derivatives(fmu_path, model):
     md = read_model_description(str(fmu_path))
@@ -68,12 +70,13 @@ def test_hover_is_an_equilibrium_and_linearisation_has_the_papers_chains(model):
     Ac, Bc = model.linearize()
     g = model.params.g
     assert Ac[1, 8] == pytest.approx(g) and Ac[3, 6] == pytest.approx(-g)  # x <- theta, y <- -phi
-    assert np.all(Bc[5] > 0)                                               # z <- thrust
-    assert Bc[7, 3] > 0 > Bc[7, 1] and Bc[9, 2] > 0 > Bc[9, 0]             # roll, pitch torques
+    assert np.all(Bc[5] > 0)  # z <- thrust
+    assert Bc[7, 3] > 0 > Bc[7, 1] and Bc[9, 2] > 0 > Bc[9, 0]  # roll, pitch torques
 
 
 def test_discrete_model_matches_finite_differences_of_fmu_do_step(fmu_path, model, lin):
     """Central differences of one 50 ms doStep of the nonlinear FMU about hover."""
+
     def step(x0, u):
         with Plant(fmu_path, initial_state=x0) as p:
             p.step(u, 0.05)
@@ -105,6 +108,7 @@ def test_discretize_refuses_a_non_equilibrium(model):
 
 
 # ---------------------------------------------------------------- prediction and QP
+
 
 def test_prediction_equals_step_by_step_simulation(lin):
     N = 50
@@ -153,9 +157,9 @@ def test_basis_matrix_follows_eq_22():
     assert lam == pytest.approx([-20.0, -2 / (0.1 * 6)])
     P = b.matrix(50, 4, 0.05)
     assert P.shape == (200, 8)
-    assert P[0:4].sum(axis=1) == pytest.approx(np.full(4, 2.0))          # i = 0: u(k) = sum p
-    assert P[4 * 3 + 2, 4] == pytest.approx(np.exp(-20 * 3 * 0.05))        # rotor 3, mode 1, i = 3
-    assert np.count_nonzero(P[:, :2][1::4]) == 0                           # rotor 1's columns only on rotor 1
+    assert P[0:4].sum(axis=1) == pytest.approx(np.full(4, 2.0))  # i = 0: u(k) = sum p
+    assert P[4 * 3 + 2, 4] == pytest.approx(np.exp(-20 * 3 * 0.05))  # rotor 3, mode 1, i = 3
+    assert np.count_nonzero(P[:, :2][1::4]) == 0  # rotor 1's columns only on rotor 1
     with pytest.raises(ValueError, match="beta"):
         ExponentialBasis(beta=1.0)
     with pytest.raises(ValueError, match="alpha"):
@@ -267,7 +271,7 @@ def test_soft_constraints_are_exact_where_the_hard_qp_is_feasible(lin, loop_full
             uh, us = hard.step(x, r, u_prev=up), soft.step(x, r, u_prev=up)
             if hard.last.ok:
                 compared += 1
-                assert np.max(np.abs(uh - us)) < 1e-3   # within solver tolerance: up to 3.1e-4 rad/s seen
+                assert np.max(np.abs(uh - us)) < 1e-3  # within solver tolerance: up to 3.1e-4 rad/s seen
                 assert soft.last.slack < 1e-9
         assert compared > 150
 
@@ -290,7 +294,7 @@ def test_full_mpc_solves_the_hard_qp_first_with_the_soft_qps_answer(lin, loop_fu
     active-set iterations in the worst step, and the soft answer outside the box."""
     first = MPC(lin, MPCConfig(parametrization=None))
     soft = MPC(lin, MPCConfig(parametrization=None, solver_options={"hard_first": 0}))
-    assert first.solver._hard_on and not soft.solver._hard_on      # (the all-rows hard model is set up on first need)
+    assert first.solver._hard_on and not soft.solver._hard_on  # (the all-rows hard model is set up on first need)
     its = {"first": [], "soft": []}
     for x, r, up in zip(*loop_full):
         ua, ub = first.step(x, r, u_prev=up), soft.step(x, r, u_prev=up)
@@ -300,13 +304,13 @@ def test_full_mpc_solves_the_hard_qp_first_with_the_soft_qps_answer(lin, loop_fu
         its["soft"].append(soft.last.iterations)
     assert max(its["first"]) < max(its["soft"])
     x = lin.x_eq.copy()
-    x[8], x[9] = 6 * DEG, 1.0                     # no hard solution exists: the soft QP decides
+    x[8], x[9] = 6 * DEG, 1.0  # no hard solution exists: the soft QP decides
     exact = MPC(lin, MPCConfig(parametrization=None, solver_options={"relax_infeasible": 0}))
     for m in (first, soft, exact):
         m.reset()
     ua, ub, ue = first.step(x, [0, 0, 10, 0]), soft.step(x, [0, 0, 10, 0]), exact.step(x, [0, 0, 10, 0])
     assert first.last.ok and first.last.slack > 0 and exact.last.ok
-    np.testing.assert_allclose(ue, ub, atol=1e-8, rtol=0)          # hard first, then the soft QP: its answer
+    np.testing.assert_allclose(ue, ub, atol=1e-8, rtol=0)  # hard first, then the soft QP: its answer
     assert exact.last.slack == pytest.approx(soft.last.slack, abs=1e-10)
     # by default (relax_infeasible) the angle bounds are relaxed instead (issue 17): the soft QP's
     # slack within 1/8 of it (or 1e-4 rad) and a command of the QP relaxed by that much
@@ -346,20 +350,32 @@ def test_preview_reference(lin):
 def test_rate_limits_from_rotor_physics(model):
     lo, hi = rotor_rate_limits(model.params, 0.05)
     p = model.params
-    assert hi == pytest.approx(p.d * (250 ** 2 - p.omega_hover ** 2) / p.Jr * 0.05)
-    assert lo == pytest.approx(-p.d * p.omega_hover ** 2 / p.Jr * 0.05)
+    assert hi == pytest.approx(p.d * (250**2 - p.omega_hover**2) / p.Jr * 0.05)
+    assert lo == pytest.approx(-p.d * p.omega_hover**2 / p.Jr * 0.05)
     assert -23 < lo < -22 and 12 < hi < 13.5
 
 
 # ---------------------------------------------------------------- invalid configuration
 
-@pytest.mark.parametrize("field,value,match", [
-    ("horizon", 0, "horizon"), ("horizon", 2.5, "horizon"), ("Q_y", (1, 2, 3), "Q_y"),
-    ("Q_u", (1, 1, 0, 1), "Q_u"), ("Q_u", np.diag([1, 1, 1, -1.0]), "Q_u"), ("Q_y", (1, -1, 1, 1), "Q_y"),
-    ("u_max", -1.0, "u_max"), ("u_min", -5.0, "u_min"), ("angle_limit_deg", 0, "angle_limit_deg"),
-    ("delta_max", 0.0, "delta_max"), ("delta_min", 1.0, "delta_min"), ("solver", "gurobi", "solver"),
-    ("parametrization", "exp", "parametrization"),
-])
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("horizon", 0, "horizon"),
+        ("horizon", 2.5, "horizon"),
+        ("Q_y", (1, 2, 3), "Q_y"),
+        ("Q_u", (1, 1, 0, 1), "Q_u"),
+        ("Q_u", np.diag([1, 1, 1, -1.0]), "Q_u"),
+        ("Q_y", (1, -1, 1, 1), "Q_y"),
+        ("u_max", -1.0, "u_max"),
+        ("u_min", -5.0, "u_min"),
+        ("angle_limit_deg", 0, "angle_limit_deg"),
+        ("delta_max", 0.0, "delta_max"),
+        ("delta_min", 1.0, "delta_min"),
+        ("solver", "gurobi", "solver"),
+        ("parametrization", "exp", "parametrization"),
+    ],
+)
 def test_invalid_configuration_names_the_field(lin, field, value, match):
     with pytest.raises(ValueError, match=match):
         MPC(lin, MPCConfig(**{field: value}))
@@ -393,31 +409,52 @@ def test_selection_matrices_are_the_corrected_C_r_and_C_c():
 
 # ---------------------------------------------------------------- hardening (issue 9, items 1-3)
 
-@pytest.mark.parametrize("changes,match", [
-    ({"slack_weight": float("inf")}, "slack_weight"), ({"slack_weight": float("nan")}, "slack_weight"),
-    ({"slack_weight": 0.0}, "slack_weight"), ({"Q_u": (1e300,) * 4}, "Q_u"), ({"Q_y": ("a", "b", "c", "d")}, "Q_y"),
-    ({"Q_y": (50, 50, np.inf, 100)}, "Q_y"), ({"Q_u": [[1, 2], [3, 4]]}, "Q_u"), ({"horizon": 1001}, "horizon"),
-    ({"horizon": True}, "horizon"), ({"angle_limit_deg": "5"}, "angle_limit_deg"),
-    ({"angle_limit_deg": np.nan}, "angle_limit_deg"), ({"u_min": np.nan}, "u_min"), ({"u_max": np.inf}, "u_max"),
-    ({"delta_max": np.inf}, "delta_max"), ({"delta_min": -np.inf}, "delta_min"),
-    ({"angle_backoff_deg": 5.0}, "angle_backoff_deg"), ({"soft_constraints": "yes"}, "soft_constraints"),
-    ({"solver_options": ["iter_limit"]}, "solver_options"),
-    ({"solver": "daqp", "solver_options": {"foo": 1}}, "unknown DAQP setting.*'foo'"),
-    ({"solver": "daqp", "solver_options": {"iter_limit": "many"}}, r"solver_options\['iter_limit'\]"),
-    ({"solver_options": {"foo": 1}}, "unknown native setting.*'foo'"),     # auto: native for the parametrized MPC
-    ({"solver": "fastest"}, "solver.*one of auto, daqp, native"),
-    ({"solver": "osqp", "solver_options": {"foo": 1}}, "solver_options.*OSQP.*foo"),
-    ({"solver": "qpoases", "solver_options": {"foo": 1}}, "solver_options.*qpoases.*foo"),
-])
+
+@pytest.mark.parametrize(
+    "changes,match",
+    [
+        ({"slack_weight": float("inf")}, "slack_weight"),
+        ({"slack_weight": float("nan")}, "slack_weight"),
+        ({"slack_weight": 0.0}, "slack_weight"),
+        ({"Q_u": (1e300,) * 4}, "Q_u"),
+        ({"Q_y": ("a", "b", "c", "d")}, "Q_y"),
+        ({"Q_y": (50, 50, np.inf, 100)}, "Q_y"),
+        ({"Q_u": [[1, 2], [3, 4]]}, "Q_u"),
+        ({"horizon": 1001}, "horizon"),
+        ({"horizon": True}, "horizon"),
+        ({"angle_limit_deg": "5"}, "angle_limit_deg"),
+        ({"angle_limit_deg": np.nan}, "angle_limit_deg"),
+        ({"u_min": np.nan}, "u_min"),
+        ({"u_max": np.inf}, "u_max"),
+        ({"delta_max": np.inf}, "delta_max"),
+        ({"delta_min": -np.inf}, "delta_min"),
+        ({"angle_backoff_deg": 5.0}, "angle_backoff_deg"),
+        ({"soft_constraints": "yes"}, "soft_constraints"),
+        ({"solver_options": ["iter_limit"]}, "solver_options"),
+        ({"solver": "daqp", "solver_options": {"foo": 1}}, "unknown DAQP setting.*'foo'"),
+        ({"solver": "daqp", "solver_options": {"iter_limit": "many"}}, r"solver_options\['iter_limit'\]"),
+        ({"solver_options": {"foo": 1}}, "unknown native setting.*'foo'"),  # auto: native for the parametrized MPC
+        ({"solver": "fastest"}, "solver.*one of auto, daqp, native"),
+        ({"solver": "osqp", "solver_options": {"foo": 1}}, "solver_options.*OSQP.*foo"),
+        ({"solver": "qpoases", "solver_options": {"foo": 1}}, "solver_options.*qpoases.*foo"),
+    ],
+)
 def test_every_config_field_is_validated(lin, changes, match):
     with pytest.raises(ValueError, match=match):
         MPC(lin, MPCConfig(**changes))
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    ({"n_e": [1, 2, 3]}, "n_e"), ({"alpha": [0.1, 0.2]}, "alpha"), ({"n_e": "two"}, "n_e"),
-    ({"n_e": 1.5}, "n_e"), ({"alpha": np.inf}, "alpha"), ({"beta": np.nan}, "beta"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"n_e": [1, 2, 3]}, "n_e"),
+        ({"alpha": [0.1, 0.2]}, "alpha"),
+        ({"n_e": "two"}, "n_e"),
+        ({"n_e": 1.5}, "n_e"),
+        ({"alpha": np.inf}, "alpha"),
+        ({"beta": np.nan}, "beta"),
+    ],
+)
 def test_basis_errors_name_the_field(lin, kwargs, match):
     with pytest.raises(ValueError, match=match):
         MPC(lin, MPCConfig(parametrization=ExponentialBasis(**kwargs)))
@@ -447,7 +484,7 @@ def test_a_non_finite_solution_never_leaves_step(lin):
     replaced by the shifted previous plan and reported as a fallback."""
     from controller.solvers.base import QPResult
 
-    mpc = MPC(lin, MPCConfig(solver="daqp"))    # (native checks its solution in C, tests/test_native.py)
+    mpc = MPC(lin, MPCConfig(solver="daqp"))  # (native checks its solution in C, tests/test_native.py)
     mpc.step(lin.x_eq, [1, 0, 10, 0])
     plan = mpc.plan.copy()
     nan = QPResult(np.full(mpc.n_variables, np.nan), True, "optimal", 1, 0.0, 0.0)
@@ -476,7 +513,7 @@ def test_long_horizons_build_or_are_refused_with_the_reason(lin):
         mpc = MPC(lin, MPCConfig(horizon=N, parametrization=par))
         assert mpc.qp.Psi.shape == (12 * N, 4 * N)
         u = mpc.step(lin.x_eq, [1, 0, 10, 0])
-        assert mpc.last.ok and np.all(np.isfinite(u)) and abs(u[2] - u[0]) > 0.1   # pitches towards x = 1
+        assert mpc.last.ok and np.all(np.isfinite(u)) and abs(u[2] - u[0]) > 0.1  # pitches towards x = 1
     with pytest.raises(ValueError, match=r"horizon.*\[1, 1000\].*N\^2"):
         MPCConfig(horizon=MAX_HORIZON + 1).validated()
     with pytest.raises(ValueError, match=r"horizon.*at most 400 for the full MPC.*N\^3"):
@@ -484,6 +521,7 @@ def test_long_horizons_build_or_are_refused_with_the_reason(lin):
 
 
 # ---------------------------------------------------------------- row reduction (issue 13)
+
 
 def test_row_reduction_removes_only_implied_rows_and_keeps_every_command(lin, loop_full):
     """reduce_rows: 600 -> 224 rows for the paper's parametrized QP; every dropped side is implied
@@ -496,16 +534,16 @@ def test_row_reduction_removes_only_implied_rows_and_keeps_every_command(lin, lo
     red = MPC(lin, MPCConfig(parametrization=par))
     full = MPC(lin, MPCConfig(parametrization=par, remove_redundant_rows=False))
     assert full.qp.A.shape[0] == 600 and red.qp.A.shape[0] == 224 and red.qp.rows_removed == 376
-    assert reduce_rows(red.qp).A.shape[0] == 224                      # a fixed point
+    assert reduce_rows(red.qp).A.shape[0] == 224  # a fixed point
     # the kept constant rows of the reduced QP, as A_ub z <= b_ub in the 8 parameters
     const = ~np.any(red.qp.G != 0, axis=1)
     const[red.qp.angle_rows] = False
     Ak, lo, hi = red.qp.A[const][:, :8], red.qp.c_lo[const], red.qp.c_hi[const]
     A_ub = np.vstack([Ak[np.isfinite(hi)], -Ak[np.isfinite(lo)]])
     b_ub = np.r_[hi[np.isfinite(hi)], -lo[np.isfinite(lo)]]
-    rows = full.qp.A[400:][::9, :8]                                   # a sample of the input-bound rows
+    rows = full.qp.A[400:][::9, :8]  # a sample of the input-bound rows
     for a, b in zip(rows, full.qp.c_hi[400:][::9]):
-        s = np.linalg.norm(a)                     # late rows are tiny (e^(-20 t)): scale for the LP
+        s = np.linalg.norm(a)  # late rows are tiny (e^(-20 t)): scale for the LP
         res = linprog(-a / s, A_ub=A_ub, b_ub=b_ub, bounds=(None, None))
         assert res.status == 0 and -res.fun * s <= b + 1e-7
     u_red = _u0_sequence(lin, MPCConfig(parametrization=par), loop_full)
@@ -529,7 +567,7 @@ def test_daqp_layout_solves_the_unreduced_qp(lin, loop_full):
             dx = x - lin.x_eq
             f = qp.Fd @ np.r_[dx, np.tile(r, 50)] + qp.f_c
             g = qp.G @ np.r_[dx, up - lin.u_eq]
-            one = daqp.Model()                    # a one-shot solve at the MPC's primal_tol
+            one = daqp.Model()  # a one-shot solve at the MPC's primal_tol
             one.setup(H, f, A, np.r_[finite(qp.z_ub), finite(qp.c_hi + g)], np.r_[finite(qp.z_lb), finite(qp.c_lo + g)])
             one.settings = {"primal_tol": 1e-9}
             z = one.solve()[0]
@@ -556,16 +594,24 @@ def test_command_line_runs_with_one_blas_thread_unless_the_user_chose(tmp_path):
     import subprocess
     import sys
 
-    code = ("import os, sys; from cosim import cli; cli.one_blas_thread(); import numpy; "
-            "print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('OMP_NUM_THREADS'))")
+    code = (
+        "import os, sys; from cosim import cli; cli.one_blas_thread(); import numpy; "
+        "print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('OMP_NUM_THREADS'))"
+    )
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["1", "1"]
-    out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**env, "OPENBLAS_NUM_THREADS": "2"},
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.split() == ["2", "1"]
-    late = ("import os, numpy; from cosim import cli; cli.one_blas_thread(); "
-            "print(os.environ.get('OPENBLAS_NUM_THREADS'))")
+    late = (
+        "import os, numpy; from cosim import cli; cli.one_blas_thread(); print(os.environ.get('OPENBLAS_NUM_THREADS'))"
+    )
     out = subprocess.run([sys.executable, "-c", late], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["None"]
 
@@ -583,7 +629,7 @@ def test_generic_solve_after_bind_matches_the_hot_path(lin):
     mpc.solver.reset()
     res = mpc.solver.solve(f, qp.c_lo + g, qp.c_hi + g)
     np.testing.assert_allclose(lin.u_eq + mpc.first_move @ res.z, u, atol=1e-9)
-    np.testing.assert_allclose(mpc.step(x, r, u_prev=lin.u_eq), u, atol=1e-9)   # and back on the hot path
+    np.testing.assert_allclose(mpc.step(x, r, u_prev=lin.u_eq), u, atol=1e-9)  # and back on the hot path
 
 
 def test_offset_free_input_bound_rows_reduced_for_a_moving_target(lin):
@@ -599,7 +645,7 @@ def test_offset_free_input_bound_rows_reduced_for_a_moving_target(lin):
     assert red.qp.A.shape[0] < 0.6 * full.qp.A.shape[0] and red._guard is not None
     rng = np.random.default_rng(3)
     x = lin_a.x_eq.copy()
-    for k in range(60):                       # a wandering state and disturbance, warm-started
+    for k in range(60):  # a wandering state and disturbance, warm-started
         x[:12] = lin.x_eq + rng.normal(0, 0.02, 12) * (1 + k % 7)
         x[12:] = rng.normal(0, 0.3, 6)
         r = [rng.uniform(-5, 5), rng.uniform(-5, 5), 10 + rng.uniform(-5, 5), 0.0]
@@ -608,7 +654,7 @@ def test_offset_free_input_bound_rows_reduced_for_a_moving_target(lin):
         np.testing.assert_allclose(ua, ub, atol=1e-7, rtol=0)
     assert red._solver_all is None
     x[12:] = 0.0
-    x[14] = -6.0                              # d_z_dd = -6 m/s^2: a target beyond the reduced range
+    x[14] = -6.0  # d_z_dd = -6 m/s^2: a target beyond the reduced range
     du_s = M @ (x - lin_a.x_eq)
     assert np.any(du_s > red.u_max - lin.u_eq - 2.5)
     ua, ub = red.step(x, [0, 0, 10, 0], u_prev=lin.u_eq), full.step(x, [0, 0, 10, 0], u_prev=lin.u_eq)

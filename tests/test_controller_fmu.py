@@ -1,6 +1,7 @@
 """The parametrized MPC as its own FMU (issue 12): its QP solver against DAQP, its commands
 against the Python controller over the paper run, the two-FMU loop, the SSP system in libcosim,
 its FMI error handling, and the C host under valgrind."""
+
 from __future__ import annotations
 
 import ctypes
@@ -12,17 +13,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kkt import kkt_certificate
 
 from controller import MPC
 from controller.solvers.base import BIG
 from cosim.build import build_controller
-from cosim.export.runtime import run_scenario_fmu, run_system
-from cosim.export.runtime import ControllerFMU, ControllerFMUError
-from cosim.export import (ExportSettings, build_controller_host, build_controller_library, export_controller,
-                          export_system)
+from cosim.export import (
+    ExportSettings,
+    build_controller_host,
+    build_controller_library,
+    export_controller,
+    export_system,
+)
+from cosim.export.runtime import ControllerFMU, ControllerFMUError, run_scenario_fmu, run_system
 from cosim.fmu import Plant
 from cosim.master import MasterAlgorithm
-from kkt import kkt_certificate
 
 # DAQP stops once no row is violated by more than primal_tol (default 1e-6): at the angle
 # bounds that moves p by up to 1e-3. The reference here is DAQP solving to 1e-12.
@@ -36,8 +41,9 @@ def setup(fmu_path, paper):
 
 @pytest.fixture(scope="module")
 def ctrl_fmu(setup, paper, fmu_path, tmp_path_factory):
-    return export_controller(paper, "parametrized", fmu_path, tmp_path_factory.mktemp("ctrl") / "QuadMPC.fmu",
-                             setup=setup)
+    return export_controller(
+        paper, "parametrized", fmu_path, tmp_path_factory.mktemp("ctrl") / "QuadMPC.fmu", setup=setup
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,15 +80,20 @@ def test_two_fmu_loop_equals_python_master_run(python_run, ctrl_fmu, fmu_path, p
     assert fmu_run.completed and len(fmu_run) == len(res)
     assert np.max(np.abs(fmu_run.x - res.x)) <= 1e-6
     assert np.max(np.abs(fmu_run.u - res.u)) <= 1e-6
-    assert np.degrees(np.max(np.abs(fmu_run.x[:, [6, 8]]))) <= 5.001   # the angle limit holds (5.0000 deg)
+    assert np.degrees(np.max(np.abs(fmu_run.x[:, [6, 8]]))) <= 5.001  # the angle limit holds (5.0000 deg)
 
 
 def _daqp(qp, f, lo, hi):
     import daqp
 
     m = daqp.Model()
-    m.setup(np.ascontiguousarray(qp.H), f, np.ascontiguousarray(qp.A),
-            np.concatenate([np.clip(qp.z_ub, -BIG, BIG), hi]), np.concatenate([np.clip(qp.z_lb, -BIG, BIG), lo]))
+    m.setup(
+        np.ascontiguousarray(qp.H),
+        f,
+        np.ascontiguousarray(qp.A),
+        np.concatenate([np.clip(qp.z_ub, -BIG, BIG), hi]),
+        np.concatenate([np.clip(qp.z_lb, -BIG, BIG), lo]),
+    )
     m.settings = dict(TIGHT)
     z, _, flag, _ = m.solve()
     return np.array(z), flag
@@ -104,8 +115,14 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
     def solve(f, lo, hi):
         LO = np.clip(np.concatenate([qp.z_lb, lo]), -BIG, BIG)
         HI = np.clip(np.concatenate([qp.z_ub, hi]), -BIG, BIG)
-        st = lib.ctrl_solve_qp(work, f.ctypes.data_as(dp), LO.ctypes.data_as(dp), HI.ctypes.data_as(dp),
-                               z.ctypes.data_as(dp), ctypes.byref(it))
+        st = lib.ctrl_solve_qp(
+            work,
+            f.ctypes.data_as(dp),
+            LO.ctypes.data_as(dp),
+            HI.ctypes.data_as(dp),
+            z.ctypes.data_as(dp),
+            ctypes.byref(it),
+        )
         return st, z.copy(), LO, HI
 
     A = np.vstack([np.eye(qp.H.shape[0]), qp.A])
@@ -120,7 +137,7 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
         n = lib.ctrl_active_set(work, rows, sides)
         zx, viol, signs = kkt_certificate(qp, f, LO, HI, np.array(rows[:n]), np.array(sides[:n], float))
         assert viol <= 1e-12 and signs and np.max(np.abs(zc - zx)) <= 1e-10
-        assert np.max(np.maximum(LO - A @ zd, A @ zd - HI)) > 1e-12   # DAQP's point is the infeasible one
+        assert np.max(np.maximum(LO - A @ zd, A @ zd - HI)) > 1e-12  # DAQP's point is the infeasible one
         assert np.max(np.abs(zc - zd)) <= 1e-7
         certified += 1
     assert agree >= 1150 and agree + certified == len(qps)
@@ -135,7 +152,7 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
     f, lo, hi = _qp_of(mpc, xi, [1.0, 0.0, 10.0, 0.0], mpc.lin.u_eq)
     st, zc, _, _ = solve(f, lo, hi)
     zd, flag = _daqp(qp, f, lo, hi)
-    assert st == 1 and zc[-qp.n_slack:].max() > 1e-3
+    assert st == 1 and zc[-qp.n_slack :].max() > 1e-3
     assert np.max(np.abs(zc - zd)) <= 1e-8
     # infeasible: the previous command 400 rad/s cannot come down to u_max = 250 within one rate step
     mpc.step(mpc.lin.x_eq, [0.0, 0.0, 10.0, 0.0], u_prev=np.full(4, 400.0))
@@ -144,15 +161,16 @@ def test_qp_solutions_agree_with_daqp(python_run, setup, paper, tmp_path):
     st, _, _, _ = solve(f, lo, hi)
     _, flag = _daqp(qp, f, lo, hi)
     assert st == -1 and flag == -1
-    st, zc, _, _ = solve(f0, lo0, hi0)   # and it recovers on the next feasible QP
+    st, zc, _, _ = solve(f0, lo0, hi0)  # and it recovers on the next feasible QP
     assert st == 1 and np.max(np.abs(zc - _daqp(qp, f0, lo0, hi0)[0])) <= 1e-8
 
 
 def test_angle_limit_parameter_without_reexport(ctrl_fmu, setup, python_run, paper):
     _, res, _ = python_run
-    mpc4 = MPC(setup.lin, dataclasses.replace(setup.mpc.config, angle_limit_deg=4.0, solver="daqp",
-                                              solver_options=TIGHT))
-    idx = range(190, 330)   # the x step at 10 s drives the pitch to its limit
+    mpc4 = MPC(
+        setup.lin, dataclasses.replace(setup.mpc.config, angle_limit_deg=4.0, solver="daqp", solver_options=TIGHT)
+    )
+    idx = range(190, 330)  # the x step at 10 s drives the pitch to its limit
     with ControllerFMU(ctrl_fmu, setup.mpc, paper.tau_s) as c:
         c.set_angle_limit(4.0)
         u_prev, u4, diffs = mpc4.lin.u_eq, [], []
@@ -165,7 +183,7 @@ def test_angle_limit_parameter_without_reexport(ctrl_fmu, setup, python_run, pap
         with pytest.raises(ControllerFMUError, match="angle_limit_deg = 90 is invalid"):
             c.set_angle_limit(90.0)
     assert max(diffs) <= 1e-6
-    assert np.max(np.abs(np.array(u4) - res.u[list(idx)])) > 0.1    # the limit does change the commands
+    assert np.max(np.abs(np.array(u4) - res.u[list(idx)])) > 0.1  # the limit does change the commands
 
 
 def test_fmi_errors_nan_call_order_absurd_references(ctrl_fmu, setup, paper):
@@ -195,7 +213,7 @@ def test_fmi_errors_nan_call_order_absurd_references(ctrl_fmu, setup, paper):
         s = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier)
         s.instantiate()
         with pytest.raises(Exception, match="fmi2DoStep"):
-            s.doStep(0.0, 0.05)          # before initialisation
+            s.doStep(0.0, 0.05)  # before initialisation
         s.freeInstance()
     finally:
         shutil.rmtree(d, ignore_errors=True)
@@ -208,12 +226,16 @@ def test_ssp_system_in_libcosim_matches_our_master(fmu_path, paper, tmp_path, py
 
     from controller.model import STATE_NAMES
 
-    ssp = export_system(paper, fmu_path, tmp_path / "System.ssp", steps_per_sample=1)   # plans one sample ahead
+    ssp = export_system(paper, fmu_path, tmp_path / "System.ssp", steps_per_sample=1)  # plans one sample ahead
     with zipfile.ZipFile(ssp) as z:
         names = z.namelist()
         z.extractall(tmp_path / "sys")
-    assert {"SystemStructure.ssd", "resources/Quadrotor.fmu", "resources/QuadMPC.fmu",
-            "resources/QuadSignals.fmu"} <= set(names)
+    assert {
+        "SystemStructure.ssd",
+        "resources/Quadrotor.fmu",
+        "resources/QuadMPC.fmu",
+        "resources/QuadSignals.fmu",
+    } <= set(names)
     log_output_level(CosimLogLevel.ERROR)
     ex = CosimExecution.from_ssp_file(str(tmp_path / "sys"), step_size=int(round(paper.tau_s * 1e9)))
     obs = CosimObserver.create_last_value()
@@ -239,9 +261,22 @@ def test_c_host_under_valgrind(ctrl_fmu, python_run, tmp_path):
     _, res, _ = python_run
     exe, so, guid = build_controller_host(ctrl_fmu, tmp_path)
     np.hstack([res.x, res.ref])[:200].tofile(tmp_path / "in.bin")
-    proc = subprocess.run(["valgrind", "--leak-check=full", "--errors-for-leak-kinds=all", "--error-exitcode=3",
-                           str(exe), str(so), guid, str(tmp_path / "in.bin"), "16", str(tmp_path / "out.bin")],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            "valgrind",
+            "--leak-check=full",
+            "--errors-for-leak-kinds=all",
+            "--error-exitcode=3",
+            str(exe),
+            str(so),
+            guid,
+            str(tmp_path / "in.bin"),
+            "16",
+            str(tmp_path / "out.bin"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "ERROR SUMMARY: 0 errors" in proc.stderr
     assert "All heap blocks were freed" in proc.stderr
@@ -265,8 +300,23 @@ def test_cli_export_and_bad_input(tmp_path, capsys, monkeypatch, fmu_path):
     assert "preview" in err and "Traceback" not in err
     assert main(["run", "paper", "--controller", "full", "--controller-fmu", "x.fmu"]) == 2
     capsys.readouterr()
-    assert main(["run", "paper", "--controller", "fmu", "--controller-fmu", str(fmu_path), "--out",
-                 str(tmp_path / "r"), "--fmu", str(fmu_path)]) == 2      # the plant FMU is no controller
+    assert (
+        main(
+            [
+                "run",
+                "paper",
+                "--controller",
+                "fmu",
+                "--controller-fmu",
+                str(fmu_path),
+                "--out",
+                str(tmp_path / "r"),
+                "--fmu",
+                str(fmu_path),
+            ]
+        )
+        == 2
+    )  # the plant FMU is no controller
     err = capsys.readouterr().err
     assert "is not a controller FMU exported by quadmpc" in err and "Traceback" not in err
 
@@ -286,14 +336,14 @@ def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, p
     P = solve_discrete_are(lin.A.T, C.T, Q, R)
     L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
     wh = float(lin.u_eq[0])
-    est = EstimatorData(A=lin.A, B=lin.B, C=C, L=L, y_eq=np.asarray(lin.x_eq), yaw_pairs=((0, 2), (1, 3)),
-                        yaw_index=10, omega_h=wh)
-    fmu_e = export_controller(paper, "parametrized", fmu_path, tmp_path / "QuadMPC_kf.fmu", setup=setup,
-                              estimator=est)
+    est = EstimatorData(
+        A=lin.A, B=lin.B, C=C, L=L, y_eq=np.asarray(lin.x_eq), yaw_pairs=((0, 2), (1, 3)), yaw_index=10, omega_h=wh
+    )
+    fmu_e = export_controller(paper, "parametrized", fmu_path, tmp_path / "QuadMPC_kf.fmu", setup=setup, estimator=est)
     rng = np.random.default_rng(7)
     idx = range(180, 360)
     Y = res.x[list(idx)] + rng.normal(0.0, 1e-3, (len(idx), n))
-    Y[:, 10] += 0.3                                    # a yaw angle, so that the frame turns
+    Y[:, 10] += 0.3  # a yaw angle, so that the frame turns
     mpc = MPC(lin, dataclasses.replace(setup.mpc.config, solver="daqp", solver_options=TIGHT))
     s, u_prev, u_py = np.zeros(n), lin.u_eq.copy(), []
 
@@ -307,11 +357,11 @@ def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, p
         c, sn = np.cos(Y[j, 10]), np.sin(Y[j, 10])
         pairs = ((0, 2), (1, 3))
         e = turn(Y[j] - lin.x_eq, c, sn, pairs)
-        if j == 0:                                          # starts from the first measurement
+        if j == 0:  # starts from the first measurement
             s = Y[0] - lin.x_eq
         else:
-            xm = lin.A @ turn(s, c, sn, pairs) + lin.B @ ((u_prev ** 2 + wh ** 2) / (2 * wh) - lin.u_eq)
-            s = turn(xm + L @ (e - C @ xm), c, -sn, pairs)     # back to the inertial frame
+            xm = lin.A @ turn(s, c, sn, pairs) + lin.B @ ((u_prev**2 + wh**2) / (2 * wh) - lin.u_eq)
+            s = turn(xm + L @ (e - C @ xm), c, -sn, pairs)  # back to the inertial frame
         u_prev = mpc.step(lin.x_eq + s, res.ref[k], u_prev=u_prev)
         u_py.append(u_prev)
     with ControllerFMU(fmu_e, setup.mpc, paper.tau_s) as c:
@@ -325,7 +375,7 @@ def test_linear_estimator_with_yaw_rotation_runs_in_the_fmu(setup, python_run, p
     assert duck.yaw_pairs == ((1, 3),) and np.array_equal(duck.L, L) and duck.omega_h is None
     md = zipfile.ZipFile(fmu_e).read("modelDescription.xml").decode()
     assert '"estimator": "kalman"' in md
-    with ControllerFMU(ctrl_fmu, setup.mpc, paper.tau_s) as c:    # without it, the noise reaches the commands
+    with ControllerFMU(ctrl_fmu, setup.mpc, paper.tau_s) as c:  # without it, the noise reaches the commands
         u_raw = np.array([c.step(Y[j], res.ref[k]) for j, k in enumerate(idx)])
     assert np.max(np.abs(u_raw - u_fmu)) > 1e-3
 
@@ -351,8 +401,9 @@ def test_kalman_offset_free_loop_in_the_fmu_equals_the_python_loop(fmu_path, tmp
     assert '"estimator": "kalman"' in md and '"input_target": true' in md
 
 
-def test_controller_fmu_whose_library_cannot_load_keeps_the_working_directory(ctrl_fmu, setup, paper, tmp_path,
-                                                                                monkeypatch):
+def test_controller_fmu_whose_library_cannot_load_keeps_the_working_directory(
+    ctrl_fmu, setup, paper, tmp_path, monkeypatch
+):
     """fmpy changes into the FMU's binaries folder to load it and stays there when loading fails
     (a folder removed next): the caller's working directory must survive (issue 18, item 15)."""
     broken = tmp_path / "broken.fmu"

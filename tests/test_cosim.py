@@ -1,5 +1,6 @@
 """Co-simulation: the paper scenario end to end on the FMU, mismatch and wind, bad scenario
 files, interrupted runs, the CLI."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -25,10 +26,10 @@ def test_paper_scenario_meets_the_constraints_and_tracks(paper_runs, kind):
     assert ang.max() <= LIMIT, ang.max()
     assert r.u.min() >= 0 and r.u.max() <= 250
     before_40 = (r.t >= 39.0) & (r.t < 40.0)
-    assert np.all(np.abs(r.x[before_40][:, [0, 2]] - 10) < 0.05)   # x, y settled at 10 m
+    assert np.all(np.abs(r.x[before_40][:, [0, 2]] - 10) < 0.05)  # x, y settled at 10 m
     end = r.t >= 59.0
-    assert np.all(np.abs(r.x[end][:, [0, 2, 4]]) < 0.05)           # x, y, z settled at 0
-    assert np.abs(r.x[:, 10]).max() < np.radians(1)                # psi stays near 0
+    assert np.all(np.abs(r.x[end][:, [0, 2, 4]]) < 0.05)  # x, y, z settled at 0
+    assert np.abs(r.x[:, 10]).max() < np.radians(1)  # psi stays near 0
     assert not r.fallback.any()
 
 
@@ -62,9 +63,15 @@ def _variant(sc, **changes):
 
 
 def test_heavier_plant_and_wind_step_keep_the_constraints(fmu_path, paper, tmp_path):
-    sc = _variant(paper, duration=30.0, plant={"m": 0.486 * 1.2},
-                  disturbances=(Disturbance("force", "x", "step", 15.0, float("inf"), 0.3),
-                                Disturbance("force", "y", "gust", 22.0, 2.0, -0.5)))
+    sc = _variant(
+        paper,
+        duration=30.0,
+        plant={"m": 0.486 * 1.2},
+        disturbances=(
+            Disturbance("force", "x", "step", 15.0, float("inf"), 0.3),
+            Disturbance("force", "y", "gust", 22.0, 2.0, -0.5),
+        ),
+    )
     runs = [run_scenario(fmu_path, sc, k) for k in ("full", "parametrized")]
     summary = write_results(runs, tmp_path)
     for r in runs:
@@ -91,29 +98,35 @@ tau_s = 0.05
 """
 
 
-@pytest.mark.parametrize("body,match", [
-    ("[scenario]\nduration = 2.0\ncolour = 'red'\n", r"scenario\.colour: unknown key"),
-    ("[scenario]\nduration = 'long'\n", r"scenario\.duration: must be a number"),
-    ("[scenario]\nduration = -1.0\n", r"scenario\.duration: = -1.0 is out of range"),
-    ("[scenario]\nduration = 2.0\ntau_s = 0.0\n", r"scenario\.tau_s: = 0.0 is out of range \[0.0001, 1\]"),
-    ("[scenario]\nduration = 2.03\n", r"scenario\.duration: .* whole number of tau_s"),
-    (BASE + "[reference.x]\nsteps = [[1.0]]\n", r"reference\.x\.steps\[0\]: must be \[t, value\]"),
-    (BASE + "[reference.x]\nsteps = [[5.0, 1.0]]\n", r"reference\.x\.steps\[0\] time: = 5.0 is out of range"),
-    (BASE + "[reference.q]\ninitial = 1.0\n", r"reference\.q: unknown key"),
-    (BASE + "[reference.x]\ntype = 'spline'\n", r"reference\.x\.type: = 'spline'"),
-    (BASE + "[controller]\nhorizon = 0\n", r"controller\.horizon: = 0 is out of range"),
-    (BASE + "[controller]\nhorizon = 2.5\n", r"controller\.horizon: must be an integer"),
-    (BASE + "[controller]\nQ_y = [1.0, 2.0]\n", r"controller\.Q_y: needs 4 weights"),
-    (BASE + "[controller]\nsolver = 'cplex'\n", r"\[controller\] MPCConfig\.solver = 'cplex'"),
-    (BASE + "[controller.parametrization]\nbeta = 0.5\n", r"controller\.parametrization\.beta: = 0.5"),
-    (BASE + "[plant]\nm = 0.0\n", r"plant\.m: = 0.0 is out of range \(0, 1e\+06\]"),
-    (BASE + "[plant]\nmass = 1.0\n", r"plant\.mass: unknown key"),
-    (BASE + "[initial_state]\ntheta = 2.0\n", r"initial_state\.theta: = 2.0 is out of range"),
-    (BASE + "[[disturbance]]\nkind = 'wind'\n", r"disturbance\[0\]\.kind: = 'wind'"),
-    (BASE + "[[disturbance]]\nkind = 'force'\naxis = 'phi'\n", r"disturbance\[0\]\.axis: = 'phi'"),
-    (BASE + "[[disturbance]]\nkind = 'force'\naxis = 'x'\nshape = 'gust'\n", r"disturbance\[0\]\.duration: is required"),
-    ("[scenario\nduration = 1\n", r"not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "body,match",
+    [
+        ("[scenario]\nduration = 2.0\ncolour = 'red'\n", r"scenario\.colour: unknown key"),
+        ("[scenario]\nduration = 'long'\n", r"scenario\.duration: must be a number"),
+        ("[scenario]\nduration = -1.0\n", r"scenario\.duration: = -1.0 is out of range"),
+        ("[scenario]\nduration = 2.0\ntau_s = 0.0\n", r"scenario\.tau_s: = 0.0 is out of range \[0.0001, 1\]"),
+        ("[scenario]\nduration = 2.03\n", r"scenario\.duration: .* whole number of tau_s"),
+        (BASE + "[reference.x]\nsteps = [[1.0]]\n", r"reference\.x\.steps\[0\]: must be \[t, value\]"),
+        (BASE + "[reference.x]\nsteps = [[5.0, 1.0]]\n", r"reference\.x\.steps\[0\] time: = 5.0 is out of range"),
+        (BASE + "[reference.q]\ninitial = 1.0\n", r"reference\.q: unknown key"),
+        (BASE + "[reference.x]\ntype = 'spline'\n", r"reference\.x\.type: = 'spline'"),
+        (BASE + "[controller]\nhorizon = 0\n", r"controller\.horizon: = 0 is out of range"),
+        (BASE + "[controller]\nhorizon = 2.5\n", r"controller\.horizon: must be an integer"),
+        (BASE + "[controller]\nQ_y = [1.0, 2.0]\n", r"controller\.Q_y: needs 4 weights"),
+        (BASE + "[controller]\nsolver = 'cplex'\n", r"\[controller\] MPCConfig\.solver = 'cplex'"),
+        (BASE + "[controller.parametrization]\nbeta = 0.5\n", r"controller\.parametrization\.beta: = 0.5"),
+        (BASE + "[plant]\nm = 0.0\n", r"plant\.m: = 0.0 is out of range \(0, 1e\+06\]"),
+        (BASE + "[plant]\nmass = 1.0\n", r"plant\.mass: unknown key"),
+        (BASE + "[initial_state]\ntheta = 2.0\n", r"initial_state\.theta: = 2.0 is out of range"),
+        (BASE + "[[disturbance]]\nkind = 'wind'\n", r"disturbance\[0\]\.kind: = 'wind'"),
+        (BASE + "[[disturbance]]\nkind = 'force'\naxis = 'phi'\n", r"disturbance\[0\]\.axis: = 'phi'"),
+        (
+            BASE + "[[disturbance]]\nkind = 'force'\naxis = 'x'\nshape = 'gust'\n",
+            r"disturbance\[0\]\.duration: is required",
+        ),
+        ("[scenario\nduration = 1\n", r"not valid TOML"),
+    ],
+)
 def test_bad_scenario_is_rejected_with_file_and_key(tmp_path, body, match, capsys):
     f = tmp_path / "bad.toml"
     f.write_text(body)
@@ -133,14 +146,17 @@ def test_unknown_scenario_name():
 
 def test_ramps_and_waypoints(tmp_path):
     f = tmp_path / "r.toml"
-    f.write_text(BASE + textwrap.dedent("""
+    f.write_text(
+        BASE
+        + textwrap.dedent("""
         [reference.x]
         type = "ramps"
         ramps = [[0.5, 1.5, 2.0]]
         [reference.y]
         type = "waypoints"
         waypoints = [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]]
-    """))
+    """)
+    )
     sc = load_scenario(f)
     R = sc.reference_array(np.array([0.0, 0.5, 1.0, 1.5, 1.9]))
     np.testing.assert_allclose(R[:, 0], [0, 0, 1, 2, 2])
@@ -149,6 +165,7 @@ def test_ramps_and_waypoints(tmp_path):
 
 
 # ---------------------------------------------------------------- runs that stop part-way
+
 
 def test_interrupted_run_leaves_readable_partial_results(fmu_path, paper, tmp_path):
     def interrupt(k, n):
@@ -167,7 +184,9 @@ def test_interrupted_run_leaves_readable_partial_results(fmu_path, paper, tmp_pa
 
 def test_plant_error_part_way_keeps_results_and_says_why(fmu_path, paper, tmp_path, capsys):
     f = tmp_path / "flip.toml"
-    f.write_text(BASE.replace("2.0", "6.0") + textwrap.dedent("""
+    f.write_text(
+        BASE.replace("2.0", "6.0")
+        + textwrap.dedent("""
         [loss_of_control]
         attitude_deg = 89.0   # let it flip into the plant's Euler singularity (the default 60 deg stops it earlier)
         tilt_multiple = 100.0 # and 3 x the angle limit
@@ -177,7 +196,8 @@ def test_plant_error_part_way_keeps_results_and_says_why(fmu_path, paper, tmp_pa
         shape = "step"
         start = 1.0
         amplitude = 0.9
-    """))
+    """)
+    )
     out = tmp_path / "out"
     assert cli.main(["run", str(f), "--controller", "parametrized", "--out", str(out), "--quiet"]) == 1
     err = capsys.readouterr().err
@@ -190,14 +210,24 @@ def test_plant_error_part_way_keeps_results_and_says_why(fmu_path, paper, tmp_pa
 
 # ---------------------------------------------------------------- the command line
 
+
 def test_cli_run_writes_csv_summary_and_five_figures(fmu_path, tmp_path, capsys):
     f = tmp_path / "short.toml"
     f.write_text(BASE.replace("2.0", "3.0") + "[reference.x]\nsteps = [[0.5, 1.0]]\n")
     out = tmp_path / "out"
     assert cli.main(["run", str(f), "--out", str(out), "--fmu", str(fmu_path), "--quiet"]) == 0
     names = {p.name for p in out.iterdir()}
-    assert {"full.csv", "parametrized.csv", "summary.json", "fig2a_xy.png", "fig2b_z_psi.png", "fig3_angles.png",
-            "fig4_solve_time.png", "fig5_rotors.png", "fig6_disturbances.png"} <= names
+    assert {
+        "full.csv",
+        "parametrized.csv",
+        "summary.json",
+        "fig2a_xy.png",
+        "fig2b_z_psi.png",
+        "fig3_angles.png",
+        "fig4_solve_time.png",
+        "fig5_rotors.png",
+        "fig6_disturbances.png",
+    } <= names
     header = (out / "full.csv").read_text().splitlines()[0]
     assert header.startswith("time [s],x_ref [m],y_ref [m],z_ref [m],psi_ref [rad],x [m],x_dot [m/s]")
     summary = json.loads((out / "summary.json").read_text())
@@ -206,12 +236,19 @@ def test_cli_run_writes_csv_summary_and_five_figures(fmu_path, tmp_path, capsys)
     for p in out.glob("*.png"):
         p.unlink()
     assert cli.main(["plot", str(out)]) == 0
-    assert len(list(out.glob("fig*.png"))) == 6   # a new scenario has the Kalman filter: fig6_disturbances too
+    assert len(list(out.glob("fig*.png"))) == 6  # a new scenario has the Kalman filter: fig6_disturbances too
 
 
 def test_cli_help_for_every_subcommand(capsys):
-    for args in (["--help"], ["run", "--help"], ["plot", "--help"], ["fmu", "build", "--help"],
-                 ["fmu", "validate", "--help"], ["compare", "--help"], ["bench", "--help"]):
+    for args in (
+        ["--help"],
+        ["run", "--help"],
+        ["plot", "--help"],
+        ["fmu", "build", "--help"],
+        ["fmu", "validate", "--help"],
+        ["compare", "--help"],
+        ["bench", "--help"],
+    ):
         with pytest.raises(SystemExit) as exc:
             cli.main(args)
         assert exc.value.code == 0

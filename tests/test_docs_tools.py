@@ -4,6 +4,7 @@ page's blocks run here in order, in one directory, with the programs found on PA
 directories of $QUADMPC_TOOLS (a path list) and the needed files (names ending in .fmu) copied
 from there; a page whose needs are not all found is skipped, naming them. And the Dask how-to's
 scheduler, worker and sweep commands, which start servers, on 127.0.0.1."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -21,7 +22,7 @@ DOCS = ROOT / "docs"
 def _hooks():
     spec = importlib.util.spec_from_file_location("quadmpc_docs_hooks", DOCS / "hooks.py")
     mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod          # dataclasses look their module up while it loads
+    sys.modules[spec.name] = mod  # dataclasses look their module up while it loads
     spec.loader.exec_module(mod)
     return mod
 
@@ -108,11 +109,27 @@ def test_dask_howto_runs_on_a_real_scheduler_and_workers(tmp_path):
                 cmd += " --host 127.0.0.1 --no-dashboard"
             else:
                 cmd += " --no-dashboard"
-            procs.append(subprocess.Popen(["bash", "-c", f"exec {cmd}"], cwd=tmp_path, env=env,
-                                          stdout=subprocess.DEVNULL, stderr=open(tmp_path / f"{name}.log", "w")))
+            procs.append(
+                subprocess.Popen(
+                    ["bash", "-c", f"exec {cmd}"],
+                    cwd=tmp_path,
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=open(tmp_path / f"{name}.log", "w"),
+                )
+            )
             time.sleep(2.0 if name == "dask-scheduler" else 0.0)
-        r = hooks.run_block(hooks.Block(page="howto/dask.md", line=blocks["dask-sweep"].line, lang="sh",
-                                        code=local(blocks["dask-sweep"].code) + "\n"), tmp_path, env, timeout=300)
+        r = hooks.run_block(
+            hooks.Block(
+                page="howto/dask.md",
+                line=blocks["dask-sweep"].line,
+                lang="sh",
+                code=local(blocks["dask-sweep"].code) + "\n",
+            ),
+            tmp_path,
+            env,
+            timeout=300,
+        )
         logs = "".join((tmp_path / f"{n}.log").read_text()[-1500:] for n in ("dask-scheduler", "dask-worker"))
         assert r.returncode == 0, r.output[-3000:] + logs
         rows = list(csv.DictReader(open(tmp_path / "out/sweeps/mass_wind/sweep.csv")))

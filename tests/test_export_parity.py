@@ -4,6 +4,7 @@ libcosim and ecos against `quadmpc run --controller fmu`, the FMI 3.0 controller
 FMI 2.0 pair, the sampling instants whatever the step, declared dependencies, implausible
 measurements, failing QPs, foreign controller FMUs, FMU-state calls, the cache, and
 LinearModel.from_fmu on an FMU that is not the quadrotor."""
+
 from __future__ import annotations
 
 import ctypes
@@ -38,8 +39,9 @@ def paper_setup(fmu_path, paper):
 
 @pytest.fixture(scope="module")
 def ctrl2(paper, fmu_path, paper_setup, tmp_path_factory):
-    return export_controller(paper, "parametrized", fmu_path, tmp_path_factory.mktemp("c2") / "QuadMPC.fmu",
-                             setup=paper_setup)
+    return export_controller(
+        paper, "parametrized", fmu_path, tmp_path_factory.mktemp("c2") / "QuadMPC.fmu", setup=paper_setup
+    )
 
 
 def _outputs_declare_dependencies(md_xml: bytes) -> bool:
@@ -49,6 +51,7 @@ def _outputs_declare_dependencies(md_xml: bytes) -> bool:
 
 
 # ---------------------------------------------------------------- the system in other engines
+
 
 def test_heavy_windy_system_in_libcosim_and_ecos_matches_the_fmu_loop(fmu_path, tmp_path):
     """Estimator, offset-free loop, wind and gust: the SSP's source FMU carries references and
@@ -65,7 +68,7 @@ def test_heavy_windy_system_in_libcosim_and_ecos_matches_the_fmu_loop(fmu_path, 
         ssd = z.read("SystemStructure.ssd").decode()
     res = tmp_path / "sys" / "resources"
     assert {p.name for p in res.iterdir()} == {"Quadrotor.fmu", "QuadMPC.fmu", "QuadSignals.fmu"}
-    for fmu in res.iterdir():                         # every FMU declares its outputs' dependencies
+    for fmu in res.iterdir():  # every FMU declares its outputs' dependencies
         assert _outputs_declare_dependencies(zipfile.ZipFile(fmu).read("modelDescription.xml")), fmu.name
     assert '<oms:FixedStepMaster description="oms-ma" stepSize="0.005"' in ssd
     assert 'startElement="signals" startConnector="F_ext_x" endElement="plant"' in ssd
@@ -93,15 +96,15 @@ def test_heavy_windy_system_in_libcosim_and_ecos_matches_the_fmu_loop(fmu_path, 
     d_ang = float(np.degrees(np.max(np.abs(ours.x[:, [6, 8, 10]] - fmu_run.x[:, [6, 8, 10]]))))
     print(f"system vs --controller fmu: {d_pos:.4f} m, {d_ang:.4f} deg")
     assert d_pos <= 0.03 and d_ang <= 0.5
-    assert np.max(np.abs(fmu_run.x[:, 0] - 5.0)[-100:]) < 0.05    # it is the flight: x holds its 5 m
+    assert np.max(np.abs(fmu_run.x[:, 0] - 5.0)[-100:]) < 0.05  # it is the flight: x holds its 5 m
 
     try:
-        import ecospy   # its wheel's engine needs the TBB runtime (Debian: libtbb12; .ci/run installs it)
+        import ecospy  # its wheel's engine needs the TBB runtime (Debian: libtbb12; .ci/run installs it)
     except (ImportError, OSError) as exc:
         pytest.skip(f"ecos is not usable here: {exc}")
     ecospy.EcosLib.set_log_level("warn")
     sim = ecospy.EcosSimulation(ssp_path=str(ssp), step_size=sc.tau_s / M)
-    sim.init(parameter_set="scenario")               # ecos applies a named parameter set only
+    sim.init(parameter_set="scenario")  # ecos applies a named parameter set only
     E = []
     for _ in range(sc.n_steps - 1):
         sim.step(M)
@@ -114,13 +117,12 @@ def test_heavy_windy_system_in_libcosim_and_ecos_matches_the_fmu_loop(fmu_path, 
 
 def test_every_packaged_scenario_exports_and_preview_flies_from_the_table(fmu_path, tmp_path, paper):
     from cosim.build import run_scenario
-    from cosim.scenario.files import packaged_scenarios as packaged_names
-
     from cosim.export import ExportError
+    from cosim.scenario.files import packaged_scenarios as packaged_names
 
     for name in packaged_names():
         sc = load_scenario(name)
-        if sc.prediction == "ltv":              # circle, eight, step30: no C side for it, said in one line
+        if sc.prediction == "ltv":  # circle, eight, step30: no C side for it, said in one line
             with pytest.raises(ExportError, match="prediction = 'ltv': the controller FMU predicts with the hover"):
                 export_system(sc, fmu_path, tmp_path / f"{name}.ssp")
             continue
@@ -128,16 +130,18 @@ def test_every_packaged_scenario_exports_and_preview_flies_from_the_table(fmu_pa
         assert zipfile.is_zipfile(ssp)
     # preview: the controller FMU previews its embedded references as the Python MPC does
     sc = dataclasses.replace(paper, duration=14.0, preview=True)
-    tight = dataclasses.replace(sc, controller={**sc.controller, "solver": "daqp",
-                                                "solver_options": {"primal_tol": 1e-12, "dual_tol": 1e-12}})
+    tight = dataclasses.replace(
+        sc, controller={**sc.controller, "solver": "daqp", "solver_options": {"primal_tol": 1e-12, "dual_tol": 1e-12}}
+    )
     py, fr = run_scenario(fmu_path, tight, "parametrized"), run_scenario_fmu(fmu_path, sc)
     assert py.completed and fr.completed
     assert np.max(np.abs(fr.u - py.u)) <= 1e-6
     held = run_scenario(fmu_path, dataclasses.replace(tight, preview=False), "parametrized")
-    assert np.max(np.abs(held.u - py.u)) > 1e-2                     # the preview does change the commands
+    assert np.max(np.abs(held.u - py.u)) > 1e-2  # the preview does change the commands
 
 
 # ---------------------------------------------------------------- FMI 3.0
+
 
 def test_fmi3_controller_validates_and_flies_like_the_fmi2_pair(fmu_path, paper_short, tmp_path):
     from fmpy.validation import validate_fmu
@@ -159,6 +163,7 @@ def test_fmi3_controller_validates_and_flies_like_the_fmi2_pair(fmu_path, paper_
 
 
 # ---------------------------------------------------------------- sampling semantics
+
 
 def _slave(fmu):
     from fmpy import extract, read_model_description
@@ -191,7 +196,7 @@ def test_samples_fall_at_k_tau_whatever_the_step(ctrl2, paper_setup, h):
             u_in = np.r_[x_eq + rng.normal(0, 0.05, 12), 1.0, 0.5, 10.0, 0.0]
             s.setReal(ins, list(u_in))
             t_next = round((j + 1) * h, 12)
-            while k * tau < t_next - 1e-9 * tau:          # the samples this step holds its inputs over
+            while k * tau < t_next - 1e-9 * tau:  # the samples this step holds its inputs over
                 r.setReal(ins, list(u_in))
                 r.doStep(k * tau, tau)
                 ref_u = r.getReal(outs)
@@ -199,7 +204,7 @@ def test_samples_fall_at_k_tau_whatever_the_step(ctrl2, paper_setup, h):
                 k += 1
             s.doStep(t, t_next - t)
             t = t_next
-            assert s.getReal(outs) == ref_u               # bit for bit: the same samples on the same inputs
+            assert s.getReal(outs) == ref_u  # bit for bit: the same samples on the same inputs
         assert seen == [round(i * tau, 9) for i in range(k)] and k == int(np.ceil(12 * h / tau - 1e-9))
     finally:
         for slave, dd in ((s, d), (r, d2)):
@@ -212,7 +217,8 @@ def test_samples_fall_at_k_tau_whatever_the_step(ctrl2, paper_setup, h):
 
 def test_fmu_compliance_checker_default_run(ctrl2, fmu_path):
     exe = shutil.which("fmuCheck.linux64") or (lambda p: p if Path(p).is_file() else None)(
-        "/work/tools/bin/fmuCheck.linux64")
+        "/work/tools/bin/fmuCheck.linux64"
+    )
     if not exe:
         pytest.skip("the FMI Compliance Checker (fmuCheck.linux64) is not installed")
     for fmu in (ctrl2, fmu_path):
@@ -222,6 +228,7 @@ def test_fmu_compliance_checker_default_run(ctrl2, fmu_path):
 
 
 # ---------------------------------------------------------------- hardening of the controller FMU
+
 
 def test_implausible_measurements_are_refused_by_name(ctrl2, paper_setup, paper, fmu_path):
     from controller.measurement import ImplausibleMeasurement
@@ -256,10 +263,14 @@ def test_a_controller_that_cannot_solve_says_so(fmu_path, paper, tmp_path):
     stop there and say why."""
     from cosim.build import run_scenario
 
-    sc = dataclasses.replace(paper, duration=6.0, controller={**paper.controller, "soft_constraints": False},
-                             initial_state=np.r_[paper.initial_state[:6], np.radians(20.0), paper.initial_state[7:]],
-                             # 20 deg is beyond the default loss of control (3 x the 5 deg limit): not here
-                             loss_of_control=dataclasses.replace(paper.loss_of_control, tilt_multiple=10.0))
+    sc = dataclasses.replace(
+        paper,
+        duration=6.0,
+        controller={**paper.controller, "soft_constraints": False},
+        initial_state=np.r_[paper.initial_state[:6], np.radians(20.0), paper.initial_state[7:]],
+        # 20 deg is beyond the default loss of control (3 x the 5 deg limit): not here
+        loss_of_control=dataclasses.replace(paper.loss_of_control, tilt_multiple=10.0),
+    )
     setup = build_controller(sc, "parametrized", fmu_path)
     fmu = export_controller(sc, "parametrized", fmu_path, tmp_path / "Hard.fmu", setup=setup)
     r = run_scenario_fmu(fmu_path, sc, controller_fmu=fmu)
@@ -282,9 +293,9 @@ def test_fmu_state_calls_are_refused_and_the_instance_goes_on(ctrl2, paper_setup
         state = fmi2FMUstate()
         f = s.dll["fmi2GetFMUstate"]
         f.argtypes, f.restype = [ctypes.c_void_p, ctypes.POINTER(fmi2FMUstate)], ctypes.c_int
-        assert f(s.component, ctypes.byref(state)) == 3               # fmi2Error
+        assert f(s.component, ctypes.byref(state)) == 3  # fmi2Error
         s.setReal([vr[n] for n in STATE_NAMES], list(paper_setup.lin.x_eq))
-        s.doStep(0.0, 0.05)                                            # still usable: no Error state
+        s.doStep(0.0, 0.05)  # still usable: no Error state
         assert s.getInteger([vr["status"]]) == [1]
     finally:
         s.terminate()
@@ -300,8 +311,25 @@ def test_a_controller_fmu_from_another_scenario_is_refused(ctrl2, fmu_path, caps
 
     with pytest.raises(ExportError, match="exported from scenario 'paper' with another control law"):
         run_scenario_fmu(fmu_path, yaw, controller_fmu=ctrl2)
-    assert main(["run", "yaw", "--controller", "fmu", "--controller-fmu", str(ctrl2), "--fmu", str(fmu_path),
-                 "--out", str(tmp_path / "r"), "--no-figures", "-q"]) == 2
+    assert (
+        main(
+            [
+                "run",
+                "yaw",
+                "--controller",
+                "fmu",
+                "--controller-fmu",
+                str(ctrl2),
+                "--fmu",
+                str(fmu_path),
+                "--out",
+                str(tmp_path / "r"),
+                "--no-figures",
+                "-q",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "exported from scenario 'paper'" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
@@ -323,14 +351,15 @@ def _export_into_cache(cache: str, q) -> None:
         q.put(f"{type(exc).__name__}: {exc}")
 
 
-def test_controller_fmu_cache_rebuilds_a_broken_entry_and_builds_once_under_concurrency(fmu_path, tmp_path,
-                                                                                     monkeypatch):
+def test_controller_fmu_cache_rebuilds_a_broken_entry_and_builds_once_under_concurrency(
+    fmu_path, tmp_path, monkeypatch
+):
     from cosim.export import cached_controller_fmu
 
     cache = tmp_path / "cache"
     shutil.copy(fmu_path, tmp_path / "plant.fmu")
     ctx = multiprocessing.get_context("spawn")
-    for _ in range(2):                                   # two processes export the same entry at once
+    for _ in range(2):  # two processes export the same entry at once
         q = ctx.Queue()
         procs = [ctx.Process(target=_export_into_cache, args=(str(cache), q)) for _ in range(2)]
         for p in procs:
@@ -358,6 +387,7 @@ def test_controller_fmu_cache_rebuilds_a_broken_entry_and_builds_once_under_conc
 
 # ---------------------------------------------------------------- LinearModel.from_fmu on another FMU
 
+
 def _oscillator(tmp_path: Path, wrong: bool = False) -> Path:
     from cosim.fmu import fmi_headers_dir
 
@@ -367,9 +397,22 @@ def _oscillator(tmp_path: Path, wrong: bool = False) -> Path:
     cc = shutil.which("cc") or shutil.which("gcc")
     if not cc:
         pytest.skip("no C compiler")
-    subprocess.run([cc, "-std=c99", "-shared", "-fPIC", "-O1", f"-DWRONG_JACOBIAN={int(wrong)}", "-I",
-                    str(fmi_headers_dir()), str(src / "oscillator.c"), "-o", str(d / "binaries" / "linux64" /
-                                                                                 "Oscillator.so")], check=True)
+    subprocess.run(
+        [
+            cc,
+            "-std=c99",
+            "-shared",
+            "-fPIC",
+            "-O1",
+            f"-DWRONG_JACOBIAN={int(wrong)}",
+            "-I",
+            str(fmi_headers_dir()),
+            str(src / "oscillator.c"),
+            "-o",
+            str(d / "binaries" / "linux64" / "Oscillator.so"),
+        ],
+        check=True,
+    )
     fmu = tmp_path / f"Oscillator{'_wrong' if wrong else ''}.fmu"
     with zipfile.ZipFile(fmu, "w") as z:
         z.write(src / "oscillator.xml", "modelDescription.xml")
@@ -382,12 +425,12 @@ def test_from_fmu_defaults_come_from_the_fmu_and_its_derivatives_are_checked(tmp
 
     osc = _oscillator(tmp_path)
     with warnings.catch_warnings():
-        warnings.simplefilter("error")                   # a right Jacobian passes without a warning
+        warnings.simplefilter("error")  # a right Jacobian passes without a warning
         lin = LinearModel.from_fmu(osc, 0.1)
         quad = LinearModel.from_fmu(fmu_path, 0.05)
-    assert np.allclose(lin.x_eq, [1.0, 0.0]) and np.allclose(lin.u_eq, [2.0])   # F = k p at rest
+    assert np.allclose(lin.x_eq, [1.0, 0.0]) and np.allclose(lin.u_eq, [2.0])  # F = k p at rest
     assert np.allclose(lin.Ac, [[0.0, 1.0], [-2.0, -0.5]]) and np.allclose(lin.Bc, [[0.0], [1.0]])
-    assert lin.params is None and quad.B.shape == (12, 4)           # the quadrotor: its four rotors
+    assert lin.params is None and quad.B.shape == (12, 4)  # the quadrotor: its four rotors
     wrong = _oscillator(tmp_path, wrong=True)
     with pytest.warns(RuntimeWarning, match=r"differ from central finite differences .* by up to 0\.0(8|9|1)"):
         LinearModel.from_fmu(wrong, 0.1)
@@ -406,8 +449,10 @@ def test_export_cli_options_are_checked(tmp_path, capsys, fmu_path):
             main(["export-system", "paper", "--steps-per-sample", bad, "-o", str(tmp_path / "S.ssp")])
         assert exc.value.code == 2
         assert "--steps-per-sample" in capsys.readouterr().err
-    assert main(["export-system", "paper", "--fmi-version", "3", "--fmu", str(fmu_path),
-                 "-o", str(tmp_path / "S.ssp")]) == 2
+    assert (
+        main(["export-system", "paper", "--fmi-version", "3", "--fmu", str(fmu_path), "-o", str(tmp_path / "S.ssp")])
+        == 2
+    )
     err = capsys.readouterr().err
     assert "is an FMI 2.0 FMU" in err and "Traceback" not in err
     assert main(["export-controller", "paper", "--fmi-version", "3", "-o", str(tmp_path / "Q3.fmu")]) == 0
@@ -420,23 +465,33 @@ def test_omsimulator_runs_the_system_like_our_replay(fmu_path, paper, tmp_path):
     import csv
     import os
 
-    exe = shutil.which("OMSimulator") or next((p for p in ("/work/tools/opt/omsimulator/bin/OMSimulator",)
-                                               if Path(p).is_file()), None)
+    exe = shutil.which("OMSimulator") or next(
+        (p for p in ("/work/tools/opt/omsimulator/bin/OMSimulator",) if Path(p).is_file()), None
+    )
     if not exe:
         pytest.skip("OMSimulator is not installed")
     sc = dataclasses.replace(load_scenario("heavy_windy"), duration=8.0)
     ssp = export_system(sc, fmu_path, tmp_path / "hw.ssp")
     env = {**os.environ, "LD_LIBRARY_PATH": str(Path(exe).parent.parent / "lib")}
-    proc = subprocess.run([exe, str(ssp), f"--stopTime={sc.duration}", "--resultFile=hw.csv"], cwd=tmp_path,
-                          capture_output=True, text=True, env=env, timeout=300)
+    proc = subprocess.run(
+        [exe, str(ssp), f"--stopTime={sc.duration}", "--resultFile=hw.csv"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0 and "warning:" not in out and "error:" not in out, out[-1500:]
     with open(tmp_path / "hw.csv") as f:
         rows = list(csv.reader(f))
     head, data = rows[0], np.array(rows[1:], dtype=float)
     cols = [head.index(f"{sc.name}.closed_loop.plant.{n}") for n in STATE_NAMES]
-    last = {int(round(t / sc.tau_s)): r for t, r in zip(data[:, 0], data[:, cols])
-            if abs(t / sc.tau_s - round(t / sc.tau_s)) < 1e-6 and round(t / sc.tau_s) < sc.n_steps}
+    last = {
+        int(round(t / sc.tau_s)): r
+        for t, r in zip(data[:, 0], data[:, cols])
+        if abs(t / sc.tau_s - round(t / sc.tau_s)) < 1e-6 and round(t / sc.tau_s) < sc.n_steps
+    }
     with zipfile.ZipFile(ssp) as z:
         z.extract("resources/QuadMPC.fmu", tmp_path)
     ours = run_system(fmu_path, tmp_path / "resources" / "QuadMPC.fmu", sc)

@@ -1,5 +1,6 @@
 """The FMI 3.0 plant: validation, the full API, the same states as the FMI 2.0 build, the C host
 under valgrind, Plant behind one interface, and `quadmpc run --fmi-version 3`."""
+
 from __future__ import annotations
 
 import csv
@@ -26,7 +27,11 @@ WARNING = 1
 def _aggressive_inputs(hover, n=100):
     t = (np.arange(n) + 0.5) * 0.05
     base = hover + 10 * np.sin(2 * np.pi * 0.4 * t)
-    roll, pitch, yaw = 1.5 * np.cos(2 * np.pi * 0.5 * t), 1.5 * np.cos(2 * np.pi * 0.8 * t), 3 * np.cos(2 * np.pi * 0.3 * t)
+    roll, pitch, yaw = (
+        1.5 * np.cos(2 * np.pi * 0.5 * t),
+        1.5 * np.cos(2 * np.pi * 0.8 * t),
+        3 * np.cos(2 * np.pi * 0.3 * t),
+    )
     return np.stack([base - pitch - yaw, base - roll + yaw, base + pitch - yaw, base + roll + yaw], axis=1)
 
 
@@ -73,9 +78,19 @@ def test_same_inputs_give_the_same_states_as_fmi2(fmu_path, fmu3_path):
 
 def test_model_exchange_fmi3_matches_fmi2(fmu_path, fmu3_path):
     start = {"omega1": 199.0, "omega2": 199.6, "omega3": 200.9, "omega4": 200.3, "psi_dot": 0.2}
-    res = [simulate_fmu(str(p), fmi_type="ModelExchange", solver="CVode", stop_time=2.0, output_interval=0.05,
-                        relative_tolerance=1e-10, start_values=start, output=list(STATE_NAMES))
-           for p in (fmu_path, fmu3_path)]
+    res = [
+        simulate_fmu(
+            str(p),
+            fmi_type="ModelExchange",
+            solver="CVode",
+            stop_time=2.0,
+            output_interval=0.05,
+            relative_tolerance=1e-10,
+            start_values=start,
+            output=list(STATE_NAMES),
+        )
+        for p in (fmu_path, fmu3_path)
+    ]
     x2, x3 = (np.stack([r[n] for n in STATE_NAMES], axis=1) for r in res)
     assert np.max(np.abs(x2[:, 8])) > 0.05
     assert np.max(np.abs(x3 - x2)) <= 1e-12
@@ -94,9 +109,22 @@ def test_plant_fmi3_refuses_bad_input_and_warns_on_saturation(fmu3_path):
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind is not installed")
 def test_c_host_runs_fmi3_with_misuse_under_valgrind(fmu3_path, tmp_path):
     exe, so, token = fmu_mod.build_c_host(fmu3_path, tmp_path)
-    out = subprocess.run(["valgrind", "--leak-check=full", "--show-leak-kinds=all", "--errors-for-leak-kinds=all",
-                          "--error-exitcode=9", str(exe), str(so), token, "2"], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run(
+        [
+            "valgrind",
+            "--leak-check=full",
+            "--show-leak-kinds=all",
+            "--errors-for-leak-kinds=all",
+            "--error-exitcode=9",
+            str(exe),
+            str(so),
+            token,
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "fmi3 host: 2 repeats, 0 failed" in out.stdout
     assert "ERROR SUMMARY: 0 errors" in out.stderr and "All heap blocks were freed" in out.stderr
@@ -114,11 +142,28 @@ def test_cli_run_with_fmi3_gives_the_fmi2_results(fmu_path, fmu3_path, tmp_path,
         fmu_mod.default_fmu_path(v).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(built, fmu_mod.default_fmu_path(v))
     short = tmp_path / "short.toml"  # the paper's controllers, a step in x and y within 4 s
-    short.write_text('[scenario]\nname = "short"\nduration = 4.0\ntau_s = 0.05\n'
-                     '[reference.x]\nsteps = [[0.5, 2.0]]\n[reference.y]\nsteps = [[1.0, -1.0]]\n')
+    short.write_text(
+        '[scenario]\nname = "short"\nduration = 4.0\ntau_s = 0.05\n'
+        "[reference.x]\nsteps = [[0.5, 2.0]]\n[reference.y]\nsteps = [[1.0, -1.0]]\n"
+    )
     for v in (2, 3):
-        assert cli.main(["run", str(short), "--fmi-version", str(v), "--out", str(tmp_path / f"v{v}"), "--quiet",
-                         "--no-figures", "--controller", "parametrized"]) == 0
+        assert (
+            cli.main(
+                [
+                    "run",
+                    str(short),
+                    "--fmi-version",
+                    str(v),
+                    "--out",
+                    str(tmp_path / f"v{v}"),
+                    "--quiet",
+                    "--no-figures",
+                    "--controller",
+                    "parametrized",
+                ]
+            )
+            == 0
+        )
     assert cli.main(["run", str(short), "--fmi-version", "3", "--fmu", "x.fmu", "--quiet"]) == 2
     for kind in ("parametrized",):
         a, b = _columns(tmp_path / "v2" / f"{kind}.csv"), _columns(tmp_path / "v3" / f"{kind}.csv")
@@ -136,8 +181,10 @@ def test_variable_dependencies_from_the_api_are_those_of_the_model_structure(fmu
 
     with zipfile.ZipFile(fmu3_path) as z:
         root = ET.fromstring(z.read("modelDescription.xml"))
-    declared = {int(el.get("valueReference")): [int(d) for d in el.get("dependencies").split()]
-                for el in root.findall("ModelStructure/ContinuousStateDerivative")}
+    declared = {
+        int(el.get("valueReference")): [int(d) for d in el.get("dependencies").split()]
+        for el in root.findall("ModelStructure/ContinuousStateDerivative")
+    }
     md = read_model_description(str(fmu3_path))
     d = extract(str(fmu3_path))
     m = FMU3Model(guid=md.guid, unzipDirectory=d, modelIdentifier="Quadrotor")

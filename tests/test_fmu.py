@@ -1,4 +1,5 @@
 """The plant FMU: validation, physics, accuracy, FMI semantics, a C host, bad input."""
+
 from __future__ import annotations
 
 import ctypes
@@ -26,13 +27,16 @@ OK, WARNING, DISCARD, ERROR = 0, 1, 2, 3
 class RawFMU:
     """The FMI 2.0 C API through ctypes, returning raw status codes (for call-order tests)."""
 
-    LOGGER = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
-                              ctypes.c_char_p)
+    LOGGER = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_char_p)
 
     class Callbacks(ctypes.Structure):
-        _fields_ = [("logger", ctypes.c_void_p), ("allocateMemory", ctypes.c_void_p),
-                    ("freeMemory", ctypes.c_void_p), ("stepFinished", ctypes.c_void_p),
-                    ("componentEnvironment", ctypes.c_void_p)]
+        _fields_ = [
+            ("logger", ctypes.c_void_p),
+            ("allocateMemory", ctypes.c_void_p),
+            ("freeMemory", ctypes.c_void_p),
+            ("stepFinished", ctypes.c_void_p),
+            ("componentEnvironment", ctypes.c_void_p),
+        ]
 
     def __init__(self, path, kind=1):
         self.md = read_model_description(str(path))
@@ -42,13 +46,24 @@ class RawFMU:
         self.messages: list[tuple[int, str]] = []
         self._log = self.LOGGER(lambda env, name, status, cat, msg: self.messages.append((status, msg.decode())))
         libc = ctypes.CDLL(None)
-        self.cb = self.Callbacks(ctypes.cast(self._log, ctypes.c_void_p).value,
-                                 ctypes.cast(libc.calloc, ctypes.c_void_p).value,
-                                 ctypes.cast(libc.free, ctypes.c_void_p).value, None, None)
+        self.cb = self.Callbacks(
+            ctypes.cast(self._log, ctypes.c_void_p).value,
+            ctypes.cast(libc.calloc, ctypes.c_void_p).value,
+            ctypes.cast(libc.free, ctypes.c_void_p).value,
+            None,
+            None,
+        )
         f = self.lib.fmi2Instantiate
         f.restype = ctypes.c_void_p
-        f.argtypes = [ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_char_p, ctypes.c_void_p,
-                      ctypes.c_int, ctypes.c_int]
+        f.argtypes = [
+            ctypes.c_char_p,
+            ctypes.c_int,
+            ctypes.c_char_p,
+            ctypes.c_char_p,
+            ctypes.c_void_p,
+            ctypes.c_int,
+            ctypes.c_int,
+        ]
         self.c = f(b"raw", kind, self.md.guid.encode(), b"", ctypes.byref(self.cb), 0, 0)
         assert self.c
 
@@ -87,6 +102,7 @@ class RawFMU:
 
 # ---------------------------------------------------------------- structure and validation
 
+
 def test_fmpy_validation_finds_no_problem(fmu_path):
     assert validate_fmu(str(fmu_path)) == []
     fmpy_cli = Path(sys.executable).with_name("fmpy")
@@ -95,13 +111,25 @@ def test_fmpy_validation_finds_no_problem(fmu_path):
 
 def test_fmu_carries_its_sources_and_rebuilds_with_fmpy_compile(fmu_path, tmp_path):
     names = zipfile.ZipFile(fmu_path).namelist()
-    for f in ("sources/model.c", "sources/instance.c", "sources/model.h", "sources/fmi2Functions.c", "sources/variables.h",
-              "sources/variables.c", "modelDescription.xml", f"binaries/{fmu_mod.platform_dir()}/Quadrotor.so"):
+    for f in (
+        "sources/model.c",
+        "sources/instance.c",
+        "sources/model.h",
+        "sources/fmi2Functions.c",
+        "sources/variables.h",
+        "sources/variables.c",
+        "modelDescription.xml",
+        f"binaries/{fmu_mod.platform_dir()}/Quadrotor.so",
+    ):
         assert f in names
     md = read_model_description(str(fmu_path))
     assert md.coSimulation.canGetAndSetFMUstate and md.coSimulation.canSerializeFMUstate
-    assert md.buildConfigurations[0].sourceFileSets[0].sourceFiles == ["model.c", "instance.c", "variables.c",
-                                                                        "fmi2Functions.c"]
+    assert md.buildConfigurations[0].sourceFileSets[0].sourceFiles == [
+        "model.c",
+        "instance.c",
+        "variables.c",
+        "fmi2Functions.c",
+    ]
     # strip the binary, rebuild from sources with fmpy's CMake project, and fly it
     src_only = tmp_path / "src_only.fmu"
     with zipfile.ZipFile(fmu_path) as zin, zipfile.ZipFile(src_only, "w") as zout:
@@ -133,8 +161,9 @@ def test_only_fmi2_symbols_are_exported(fmu_path, tmp_path):
 def test_model_description_matches_c_sources(fmu_path):
     """Names, value references and start values of the XML are those the compiled C reports."""
     with zipfile.ZipFile(fmu_path) as z:
-        table = re.search(r"variable_names\[N_VARIABLES\] = \{(.*?)\};", z.read("sources/variables.c").decode(),
-                          re.S).group(1)
+        table = re.search(
+            r"variable_names\[N_VARIABLES\] = \{(.*?)\};", z.read("sources/variables.c").decode(), re.S
+        ).group(1)
     c_names = re.findall(r'"(\w+)"', table)
     md = read_model_description(str(fmu_path))
     assert c_names[0] == "time"  # declared in FMI 3.0 only
@@ -153,6 +182,7 @@ def test_model_description_matches_c_sources(fmu_path):
 
 
 # ---------------------------------------------------------------- physics
+
 
 def test_hover_holds_equilibrium_for_10_s(fmu_path):
     with Plant(fmu_path) as p:
@@ -190,18 +220,18 @@ def _torque_response(fmu_path, d2, Jr=0.0):
 
 def test_pure_roll_pitch_yaw_torques_excite_their_own_axes(fmu_path):
     k = 400.0  # rad^2/s^2
-    roll = _torque_response(fmu_path, [0, -k, 0, k])       # tau_phi = 2 l b k > 0
+    roll = _torque_response(fmu_path, [0, -k, 0, k])  # tau_phi = 2 l b k > 0
     assert roll[6] > 0 and roll[7] > 0
     assert np.all(np.abs(roll[[8, 9, 10, 11]]) < 1e-12)
-    assert roll[2] < 0 and abs(roll[0]) < 1e-12           # y <- -phi
-    pitch = _torque_response(fmu_path, [-k, 0, k, 0])      # tau_theta = 2 l b k > 0
+    assert roll[2] < 0 and abs(roll[0]) < 1e-12  # y <- -phi
+    pitch = _torque_response(fmu_path, [-k, 0, k, 0])  # tau_theta = 2 l b k > 0
     assert pitch[8] > 0 and pitch[9] > 0
     assert np.all(np.abs(pitch[[6, 7, 10, 11]]) < 1e-12)
-    assert pitch[0] > 0 and abs(pitch[2]) < 1e-12         # x <- theta
-    yaw = _torque_response(fmu_path, [-k, k, -k, k])       # tau_psi = 4 d k > 0
+    assert pitch[0] > 0 and abs(pitch[2]) < 1e-12  # x <- theta
+    yaw = _torque_response(fmu_path, [-k, k, -k, k])  # tau_psi = 4 d k > 0
     assert yaw[10] > 0 and yaw[11] > 0
     assert np.all(np.abs(yaw[[0, 2, 6, 7, 8, 9]]) < 1e-12)
-    assert abs(yaw[4] - 10) < 1e-9                        # thrust unchanged
+    assert abs(yaw[4] - 10) < 1e-9  # thrust unchanged
     # gyroscopic term: rolling with Om = w1 - w2 + w3 - w4 > 0 gives tau_theta = +Jr Om p > 0
     gyro = _torque_response(fmu_path, [0, -k, 0, k], Jr=2.8385e-5)
     assert gyro[9] > 0 and abs(gyro[9]) < 1e-3 * abs(gyro[7])
@@ -225,8 +255,9 @@ def test_rk4_matches_dop853_of_the_same_equations(fmu_path, model):
     worst, max_angle = 0.0, 0.0
     with Plant(fmu_path) as p:
         for u in U:
-            sol = solve_ivp(lambda t, s: model.derivatives(s, u), (0, 0.05), x, method="DOP853",
-                            rtol=1e-11, atol=1e-12)
+            sol = solve_ivp(
+                lambda t, s, u=u: model.derivatives(s, u), (0, 0.05), x, method="DOP853", rtol=1e-11, atol=1e-12
+            )
             x = sol.y[:, -1]
             p.step(u, 0.05)
             worst = max(worst, float(np.max(np.abs(p.state() - x))))
@@ -238,9 +269,16 @@ def test_rk4_matches_dop853_of_the_same_equations(fmu_path, model):
 
 def test_co_simulation_and_model_exchange_agree(fmu_path):
     start = {"omega1": 199.0, "omega2": 199.6, "omega3": 200.9, "omega4": 200.3, "psi_dot": 0.2}
-    me = simulate_fmu(str(fmu_path), fmi_type="ModelExchange", solver="CVode", stop_time=2.0,
-                      output_interval=0.05, relative_tolerance=1e-12, start_values=start,
-                      output=list(fmu_mod.STATE_NAMES))
+    me = simulate_fmu(
+        str(fmu_path),
+        fmi_type="ModelExchange",
+        solver="CVode",
+        stop_time=2.0,
+        output_interval=0.05,
+        relative_tolerance=1e-12,
+        start_values=start,
+        output=list(fmu_mod.STATE_NAMES),
+    )
     with Plant(fmu_path, initial_state={"psi_dot": 0.2}) as p:
         u = np.array([start[f"omega{i}"] for i in range(1, 5)])
         cs = [p.state().copy()]
@@ -270,6 +308,7 @@ def test_rotor_lag_and_saturation(fmu_path):
 
 
 # ---------------------------------------------------------------- FMU state and instances
+
 
 def test_get_set_and_serialized_state_roll_back_exactly(fmu_path):
     from fmpy.fmi2 import FMU2Slave
@@ -325,6 +364,7 @@ def test_two_instances_are_independent(fmu_path):
 
 # ---------------------------------------------------------------- outside Python
 
+
 @pytest.fixture(scope="module")
 def c_host(fmu_path, tmp_path_factory):
     return fmu_mod.build_c_host(fmu_path, tmp_path_factory.mktemp("host"))
@@ -343,14 +383,27 @@ def test_c_host_200_runs_under_valgrind_no_leak_no_invalid_access(c_host):
     """200 instantiate/fly/free cycles, each with a refused call: one leaked byte per cycle
     would show as 200 lost (the misuse cases run under valgrind in test_fmu_hardening.py)."""
     exe, so, guid = c_host
-    out = subprocess.run(["valgrind", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect,possible",
-                          "--error-exitcode=9", "-q", str(exe), str(so), guid, "200"],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [
+            "valgrind",
+            "--leak-check=full",
+            "--errors-for-leak-kinds=definite,indirect,possible",
+            "--error-exitcode=9",
+            "-q",
+            str(exe),
+            str(so),
+            guid,
+            "200",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "ok: 200 repeats" in out.stdout
 
 
 # ---------------------------------------------------------------- bad input: an error, never a crash
+
 
 @pytest.fixture
 def raw(fmu_path):
@@ -367,9 +420,22 @@ def test_non_finite_input_is_refused(raw, name, value):
     assert name in raw.last_error() and "not finite" in raw.last_error()
 
 
-@pytest.mark.parametrize("name,value", [("m", 0.0), ("m", -1.0), ("l", 0.0), ("b", -1e-5), ("Ixx", 0.0),
-                                        ("Iyy", -1.0), ("Izz", 0.0), ("max_step", 0.0), ("omega_max", 0.0),
-                                        ("Jr", -1.0), ("tau_rotor", -0.1)])
+@pytest.mark.parametrize(
+    "name,value",
+    [
+        ("m", 0.0),
+        ("m", -1.0),
+        ("l", 0.0),
+        ("b", -1e-5),
+        ("Ixx", 0.0),
+        ("Iyy", -1.0),
+        ("Izz", 0.0),
+        ("max_step", 0.0),
+        ("omega_max", 0.0),
+        ("Jr", -1.0),
+        ("tau_rotor", -0.1),
+    ],
+)
 def test_invalid_parameter_is_refused_at_exit_of_initialisation(raw, name, value):
     assert raw.set(name, value) == OK
     assert raw.init() == ERROR

@@ -1,4 +1,5 @@
 """Building the plant FMU: the cache is safe when several processes build at once."""
+
 from __future__ import annotations
 
 import os
@@ -17,11 +18,23 @@ BUILD = "import sys; from cosim.fmu import build_fmu; build_fmu(sys.argv[1])"
 
 def test_concurrent_builds_into_one_cache_all_end_with_a_valid_fmu(tmp_path):
     env = dict(os.environ, QUADMPC_CACHE=str(tmp_path / "cache"))
-    procs = [subprocess.Popen([sys.executable, "-c", ENSURE], env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", ENSURE], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(4)
+    ]
     expected = tmp_path / "cache" / fmu_mod.default_fmu_path().name
-    procs += [subprocess.Popen([sys.executable, "-c", BUILD, str(expected)], env=env, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    procs += [
+        subprocess.Popen(
+            [sys.executable, "-c", BUILD, str(expected)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
     outs = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
     paths = {o[0].strip() for o in outs[:4]}

@@ -1,6 +1,7 @@
 """Directional derivatives of the plant (FMI 2.0 and 3.0) and the controller's linear model
 built from them alone: exact against central differences, the declared dependencies, the
 CasADi A and B, and the paper scenario flown with it."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -66,11 +67,15 @@ def test_declared_dependencies_are_the_jacobian_pattern(any_fmu):
         if f.fmi_version == 2:
             listed = [v for v in V.VARIABLES if v.group != "time"]
             by_index = {i: V.VR[v.name] for i, v in enumerate(listed, 1)}
-            declared = [{by_index[int(i)] for i in el.get("dependencies").split()}
-                        for el in root.find("ModelStructure/Derivatives")]
+            declared = [
+                {by_index[int(i)] for i in el.get("dependencies").split()}
+                for el in root.find("ModelStructure/Derivatives")
+            ]
         else:
-            declared = [{int(i) for i in el.get("dependencies").split()}
-                        for el in root.findall("ModelStructure/ContinuousStateDerivative")]
+            declared = [
+                {int(i) for i in el.get("dependencies").split()}
+                for el in root.findall("ModelStructure/ContinuousStateDerivative")
+            ]
     J = np.hstack([A, B])
     for i, deps in enumerate(declared):
         actual = {knowns[j] for j in np.flatnonzero(J[i])}
@@ -133,8 +138,10 @@ def test_the_controller_reads_the_fmu_without_cosim():
     """controller/ never imports cosim/: LinearModel.from_fmu loads the FMU with fmpy itself."""
     import subprocess
 
-    code = ("import sys, controller, controller.model, controller.fmu_model; "
-            "bad = [m for m in sys.modules if m == 'cosim' or m.startswith('cosim.')]; print(bad); assert not bad")
+    code = (
+        "import sys, controller, controller.model, controller.fmu_model; "
+        "bad = [m for m in sys.modules if m == 'cosim' or m.startswith('cosim.')]; print(bad); assert not bad"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 

@@ -1,6 +1,7 @@
 """The command line under bad input, misuse and signals (issue 9, items 10-14): every case ends
 with its documented exit status and one clear line naming the file, key or option, never a
 traceback; runs that stop keep what they computed, and no temporary folder is left behind."""
+
 from __future__ import annotations
 
 import csv
@@ -43,8 +44,23 @@ def short_run(fmu_path, tmp_path_factory):
     d = tmp_path_factory.mktemp("short")
     (d / "s.toml").write_text(SHORT)
     out = d / "out"
-    assert cli.main(["run", str(d / "s.toml"), "--controller", "parametrized", "--out", str(out),
-                     "--fmu", str(fmu_path), "--quiet", "--no-figures"]) == 0
+    assert (
+        cli.main(
+            [
+                "run",
+                str(d / "s.toml"),
+                "--controller",
+                "parametrized",
+                "--out",
+                str(out),
+                "--fmu",
+                str(fmu_path),
+                "--quiet",
+                "--no-figures",
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -110,8 +126,11 @@ MALFORMED = [  # (id, file content, what the message must name)
     ("reference-not-table", B + "[reference]\nx = 3\n", "reference.x: must be a table"),
     ("ramp-backwards", B + "[reference.y]\ntype = 'ramps'\nramps = [[1.5, 1.0, 2.0]]\n", "reference.y.ramps[0]"),
     ("disturbance-table", B + "[disturbance]\nkind = 'force'\n", "disturbance: must be an array"),
-    ("disturbance-amplitude", B + "[[disturbance]]\nkind = 'force'\naxis = 'x'\namplitude = 1e3\n",
-     "disturbance[0].amplitude"),
+    (
+        "disturbance-amplitude",
+        B + "[[disturbance]]\nkind = 'force'\naxis = 'x'\namplitude = 1e3\n",
+        "disturbance[0].amplitude",
+    ),
     ("disturbance-kind", B + "[[disturbance]]\naxis = 'x'\n", "disturbance[0].kind"),
     ("horizon-zero", B + "[controller]\nhorizon = 0\n", "controller.horizon"),
     ("horizon-huge", B + "[controller]\nhorizon = 1" + "0" * 30 + "\n", "controller.horizon"),
@@ -145,6 +164,7 @@ def test_malformed_scenario_exits_2_naming_file_and_key(fmu_path, tmp_path, caps
 
 # ---------------------------------------------------------------- --out, --fmu and result files
 
+
 def test_out_that_cannot_hold_results_is_refused_before_running(fmu_path, tmp_path, capsys, monkeypatch):
     import cosim.build as build
 
@@ -153,16 +173,18 @@ def test_out_that_cannot_hold_results_is_refused_before_running(fmu_path, tmp_pa
     f.write_text(SHORT)
     a_file = tmp_path / "taken"
     a_file.write_text("not a directory")
-    for out, says in ((a_file, "is a file, not a directory"), (a_file / "sub" / "dir", f"{a_file} is a file"),
-                      *((d, "cannot write there") for d in _unwritable_dirs(tmp_path))):
+    for out, says in (
+        (a_file, "is a file, not a directory"),
+        (a_file / "sub" / "dir", f"{a_file} is a file"),
+        *((d, "cannot write there") for d in _unwritable_dirs(tmp_path)),
+    ):
         rc, err = _run_cli(["run", f, "--out", out, "--fmu", fmu_path, "--quiet"], capsys)
         line = _one_error_line(err)
         assert rc == 2 and f"--out {out}" in line and says in line, line
     assert a_file.read_text() == "not a directory"
 
 
-def test_results_go_to_a_fallback_directory_when_writing_fails_after_the_run(
-        fmu_path, tmp_path, capsys, monkeypatch):
+def test_results_go_to_a_fallback_directory_when_writing_fails_after_the_run(fmu_path, tmp_path, capsys, monkeypatch):
     from cosim import results
 
     f = tmp_path / "s.toml"
@@ -177,8 +199,9 @@ def test_results_go_to_a_fallback_directory_when_writing_fails_after_the_run(
 
     monkeypatch.setattr(results, "write_csv", disk_full_in_out)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    rc, err = _run_cli(["run", f, "--controller", "parametrized", "--out", out, "--fmu", fmu_path, "--quiet",
-                        "--no-figures"], capsys)
+    rc, err = _run_cli(
+        ["run", f, "--controller", "parametrized", "--out", out, "--fmu", fmu_path, "--quiet", "--no-figures"], capsys
+    )
     assert rc == 1 and f"cannot write to {out}: No space left on device" in err
     fallback = Path(err.split("results written to ")[1].split("/ instead")[0])
     assert fallback.parent == tmp_path and fallback.name.startswith("quadmpc-results-")
@@ -193,19 +216,25 @@ def _not_an_fmu(tmp_path: Path) -> dict[str, Path]:
     empty_zip = tmp_path / "empty.fmu"
     with zipfile.ZipFile(empty_zip, "w") as z:
         z.writestr("readme.txt", "no model description")
-    return {"no such file": tmp_path / "missing.fmu", "is a directory": tmp_path,
-            "an FMU is a zip archive": text, "not a usable FMU": empty_zip}
+    return {
+        "no such file": tmp_path / "missing.fmu",
+        "is a directory": tmp_path,
+        "an FMU is a zip archive": text,
+        "not a usable FMU": empty_zip,
+    }
 
 
 def test_fmu_that_is_missing_or_not_an_fmu(tmp_path, capsys):
     f = tmp_path / "s.toml"
     f.write_text(SHORT)
     for says, bad in _not_an_fmu(tmp_path).items():
-        for args, option in ((["run", f, "--out", tmp_path / "o", "--fmu", bad], "--fmu"),
-                             (["fmu", "validate", bad], "validate"),
-                             (["fmu", "replay", f, "--fmu", bad, "--work", tmp_path / "w"], "--fmu"),
-                             (["export-controller", f, "--fmu", bad, "-o", tmp_path / "c.fmu"], "--fmu"),
-                             (["export-system", f, "--fmu", bad, "-o", tmp_path / "s.ssp"], "--fmu")):
+        for args, option in (
+            (["run", f, "--out", tmp_path / "o", "--fmu", bad], "--fmu"),
+            (["fmu", "validate", bad], "validate"),
+            (["fmu", "replay", f, "--fmu", bad, "--work", tmp_path / "w"], "--fmu"),
+            (["export-controller", f, "--fmu", bad, "-o", tmp_path / "c.fmu"], "--fmu"),
+            (["export-system", f, "--fmu", bad, "-o", tmp_path / "s.ssp"], "--fmu"),
+        ):
             rc, err = _run_cli(args, capsys)
             line = _one_error_line(err)
             assert rc == 2 and f"{option} {bad}" in line and says in line, line
@@ -218,8 +247,10 @@ def test_export_refuses_the_controller_fmu_as_plant_and_a_directory_as_output(fm
     f.write_text(SHORT)
     ctrl = tmp_path / "c.fmu"
     assert _run_cli(["export-controller", f, "--fmu", fmu_path, "-o", ctrl], capsys)[0] == 0
-    for args in (["export-system", f, "--fmu", ctrl, "-o", tmp_path / "s.ssp"],
-                 ["run", f, "--fmu", ctrl, "--out", tmp_path / "o"]):
+    for args in (
+        ["export-system", f, "--fmu", ctrl, "-o", tmp_path / "s.ssp"],
+        ["run", f, "--fmu", ctrl, "--out", tmp_path / "o"],
+    ):
         rc, err = _run_cli(args, capsys)
         line = _one_error_line(err)
         assert rc == 2 and f"--fmu {ctrl}: not the quadrotor plant FMU ('x' is an input" in line, line
@@ -257,8 +288,11 @@ def test_compare_refuses_bad_time_column_corrupt_summary_and_unwritable_figure(s
     rc, err = _run_cli(["compare", a, b], capsys)
     assert rc == 2 and f"{b / 'summary.json'}: not valid JSON" in _one_error_line(err)
     shutil.copy(a / "summary.json", b / "summary.json")
-    for fig, says in ((tmp_path / "nowhere" / "f.png", "is not a directory"), (tmp_path, "is a directory"),
-                      (tmp_path / "f.xyz", "unknown image format")):
+    for fig, says in (
+        (tmp_path / "nowhere" / "f.png", "is not a directory"),
+        (tmp_path, "is a directory"),
+        (tmp_path / "f.xyz", "unknown image format"),
+    ):
         rc, err = _run_cli(["compare", a, b, "--figure", fig], capsys)
         assert rc == 2 and f"--figure {fig}" in _one_error_line(err) and says in err, err
     rc, err = _run_cli(["compare", a, b, "--atol", "nan"], capsys)
@@ -283,6 +317,7 @@ def test_plot_of_corrupt_or_header_only_csv(short_run, tmp_path, capsys):
 
 # ---------------------------------------------------------------- failures keep their cause
 
+
 def test_a_bug_in_the_loop_is_logged_with_its_traceback(fmu_path, tmp_path, capsys, monkeypatch):
     from controller import MPC
 
@@ -298,8 +333,9 @@ def test_a_bug_in_the_loop_is_logged_with_its_traceback(fmu_path, tmp_path, caps
     f = tmp_path / "s.toml"
     f.write_text(SHORT)
     out = tmp_path / "out"
-    rc, err = _run_cli(["run", f, "--controller", "parametrized", "--out", out, "--fmu", fmu_path, "--quiet",
-                        "--no-figures"], capsys)
+    rc, err = _run_cli(
+        ["run", f, "--controller", "parametrized", "--out", out, "--fmu", fmu_path, "--quiet", "--no-figures"], capsys
+    )
     log = out / "parametrized.error.log"
     assert rc == 1 and f"traceback in {log}" in err and "KeyError" in err
     text = log.read_text()
@@ -307,8 +343,9 @@ def test_a_bug_in_the_loop_is_logged_with_its_traceback(fmu_path, tmp_path, caps
     assert len(list(csv.reader((out / "parametrized.csv").open()))) == 1 + 5  # the 5 good steps kept
 
 
-@pytest.mark.parametrize("jobs", ["1", pytest.param("2", marks=pytest.mark.skipif(not hasattr(os, "fork"),
-                                                                                   reason="the child is forked"))])
+@pytest.mark.parametrize(
+    "jobs", ["1", pytest.param("2", marks=pytest.mark.skipif(not hasattr(os, "fork"), reason="the child is forked"))]
+)
 def test_a_failure_while_building_the_controller_keeps_the_first_run(fmu_path, tmp_path, capsys, monkeypatch, jobs):
     """Also with --jobs 2, where the parametrized run is the forked child's: reported alike."""
     import cosim.build as build
@@ -332,6 +369,7 @@ def test_a_failure_while_building_the_controller_keeps_the_first_run(fmu_path, t
 
 
 # ---------------------------------------------------------------- interruptions
+
 
 def test_interrupt_while_the_second_controller_is_set_up_keeps_the_first(fmu_path, tmp_path, capsys, monkeypatch):
     import cosim.build as build
@@ -380,14 +418,31 @@ def _steps(path: Path) -> int:
 def test_signal_during_the_second_controller_keeps_the_first_and_cleans_up(fmu_path, tmp_path, sig, status):
     # a real process and a real signal, sent once the first controller's CSV is on disk
     f = tmp_path / "long.toml"
-    f.write_text("[scenario]\nduration = 300.0\n[reference.x]\nsteps = [[1.0, 1.0]]\n"
-                 "[controller.full]\nhorizon = 20\n")  # a long run that stays cheap per step
+    f.write_text(
+        "[scenario]\nduration = 300.0\n[reference.x]\nsteps = [[1.0, 1.0]]\n[controller.full]\nhorizon = 20\n"
+    )  # a long run that stays cheap per step
     out, tmp = tmp_path / "out", tmp_path / "tmp"
     tmp.mkdir()
     env = dict(os.environ, TMPDIR=str(tmp))
-    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(f), "--out", str(out), "--fmu",
-                             str(fmu_path), "--quiet", "--no-figures"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cosim.cli",
+            "run",
+            str(f),
+            "--out",
+            str(out),
+            "--fmu",
+            str(fmu_path),
+            "--quiet",
+            "--no-figures",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while not (out / "full.csv").exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -447,11 +502,13 @@ def test_other_output_options_are_checked_before_the_work(fmu_path, tmp_path, ca
     monkeypatch.setattr(fmu, "build_fmu", lambda *a, **k: pytest.fail("built despite an unusable --output"))
     a_file = tmp_path / "taken"
     a_file.write_text("x")
-    for args, option in ((["bench", "--quick", "--fmu", fmu_path, "--out", a_file], f"--out {a_file}"),
-                         (["fmu", "build", "--output", a_file / "Q.fmu"], f"--output {a_file}"),
-                         (["fmu", "replay", a_file, "--fmu", fmu_path, "--work", a_file], f"--work {a_file}"),
-                         (["compare", tmp_path, a_file, "--update-baseline"], f"--update-baseline {a_file}: is a file"),
-                         (["compare", a_file, a_file, "--tol", "x=-1"], "--tol x = -1.0 is out of range")):
+    for args, option in (
+        (["bench", "--quick", "--fmu", fmu_path, "--out", a_file], f"--out {a_file}"),
+        (["fmu", "build", "--output", a_file / "Q.fmu"], f"--output {a_file}"),
+        (["fmu", "replay", a_file, "--fmu", fmu_path, "--work", a_file], f"--work {a_file}"),
+        (["compare", tmp_path, a_file, "--update-baseline"], f"--update-baseline {a_file}: is a file"),
+        (["compare", a_file, a_file, "--tol", "x=-1"], "--tol x = -1.0 is out of range"),
+    ):
         rc, err = _run_cli(args, capsys)
         assert rc == 2 and option in _one_error_line(err), err
 
@@ -513,8 +570,16 @@ def test_replay_of_a_csv_without_the_commands(short_run, fmu_path, tmp_path, cap
     assert rc == 2 and "cut.csv: no 'omega3' column" in _one_error_line(err)
 
 
-@pytest.mark.parametrize("argv", [["fmu", "build", "--fmi-version", "7"], ["run", "paper", "--controller", "fmux"],
-                                  ["robustness", "--seed", "abc"], ["run"], []])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["fmu", "build", "--fmi-version", "7"],
+        ["run", "paper", "--controller", "fmux"],
+        ["robustness", "--seed", "abc"],
+        ["run"],
+        [],
+    ],
+)
 def test_argument_errors_are_one_line(argv, capsys):
     """argparse's own refusals (bad choice, bad type, missing argument) follow the one-line rule too."""
     with pytest.raises(SystemExit) as exc:

@@ -1,6 +1,7 @@
 """A second real engine: the Open Simulation Platform's libcosim (libcosimpy, the `test` extra)
 loads the FMI 2.0 plant, steps it with fixed inputs and agrees with our Plant; its FMI Library
 reports no error or warning on load (no explicit `time` variable, a default tolerance)."""
+
 from __future__ import annotations
 
 import json

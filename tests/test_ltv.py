@@ -1,5 +1,6 @@
 """prediction = "ltv": the flatness feed-forward, the relinearised discrete model, the real-time
 iteration against an independent IPOPT solution, and short flights on the plant FMU."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -22,9 +23,9 @@ def circle_jets(t, R=5.0, period=7.0, z0=10.0, psi_amp=0.0):
     t = np.asarray(t, float)
     J = np.zeros((t.size, 4, 5))
     for k in range(5):
-        J[:, 0, k] = R * w ** k * np.cos(w * t + k * np.pi / 2)
-        J[:, 1, k] = R * w ** k * np.sin(w * t + k * np.pi / 2)
-        J[:, 3, k] = psi_amp * 0.5 ** k * np.sin(0.5 * t + k * np.pi / 2)
+        J[:, 0, k] = R * w**k * np.cos(w * t + k * np.pi / 2)
+        J[:, 1, k] = R * w**k * np.sin(w * t + k * np.pi / 2)
+        J[:, 3, k] = psi_amp * 0.5**k * np.sin(0.5 * t + k * np.pi / 2)
     J[:, 0, 0] -= R
     J[:, 2, 0] = z0
     return J
@@ -36,9 +37,9 @@ def eight_jets(t, ax=5.0, ay=2.5, az=2.0, period=10.0, z0=10.0):
     t = np.asarray(t, float)
     J = np.zeros((t.size, 4, 5))
     for k in range(5):
-        J[:, 0, k] = ax * w ** k * np.sin(w * t + k * np.pi / 2)
+        J[:, 0, k] = ax * w**k * np.sin(w * t + k * np.pi / 2)
         J[:, 1, k] = ay * (2 * w) ** k * np.sin(2 * w * t + k * np.pi / 2)
-        J[:, 2, k] = az * w ** k * np.sin(w * t + k * np.pi / 2)
+        J[:, 2, k] = az * w**k * np.sin(w * t + k * np.pi / 2)
     J[:, 2, 0] += z0
     return J
 
@@ -64,7 +65,7 @@ def test_flatness_feedforward_flies_the_reference_exactly(model, drag_model, jet
         if dist is not None:
             f[:, list(DISTURBANCE_STATES)] += dist
         assert np.max(np.abs(f - ff.xdot)) < 1e-9
-        assert np.degrees(np.max(np.abs(ff.x[:, [6, 8]]))) > (20 if jets is eight_jets else 5)   # not a hover
+        assert np.degrees(np.max(np.abs(ff.x[:, [6, 8]]))) > (20 if jets is eight_jets else 5)  # not a hover
     h = 1e-5
     tp = J if jets is eight_jets else None
     a = fl(jets(t + h) if tp is not None else jets(t + h, psi_amp=0.6))
@@ -87,7 +88,7 @@ def test_flatness_disturbance_sensitivities_match_finite_differences(model):
 
 def test_flatness_refuses_a_reference_beyond_the_rotors(model):
     fl = Flatness(model.params)
-    J = circle_jets(np.linspace(0, 1, 5), R=5.0, period=1.0)     # 197 m/s^2: far beyond the thrust
+    J = circle_jets(np.linspace(0, 1, 5), R=5.0, period=1.0)  # 197 m/s^2: far beyond the thrust
     with pytest.raises(ValueError, match="cannot be flown at t = 0 s"):
         fl(J).check(model.params, np.linspace(0, 1, 5))
 
@@ -156,7 +157,7 @@ def test_discrete_jacobians_equal_finite_differences_and_the_compiled_ones(model
     Psi = np.zeros((N, 12, 4 * N))
     for i in range(N):
         Psi[i] = (A[i] @ Psi[i - 1] if i else 0) + np.eye(12)[:, :12] @ np.zeros((12, 4 * N))
-        Psi[i][:, 4 * i:4 * i + 4] = B[i]
+        Psi[i][:, 4 * i : 4 * i + 4] = B[i]
     assert np.allclose(G[:, :, 1:], Psi, atol=1e-12)
     W = np.diag(rng.uniform(0, 2, 12))
     P = rng.normal(size=(12, 12))
@@ -190,13 +191,20 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
     from controller.nmpc import ipopt_plan
 
     N = 20
-    cfg = MPCConfig(horizon=N, angle_limit_deg=30.0, solver="daqp", terminal_cost=terminal,
-                    parametrization=ExponentialBasis() if kind == "parametrized" else None)
+    cfg = MPCConfig(
+        horizon=N,
+        angle_limit_deg=30.0,
+        solver="daqp",
+        terminal_cost=terminal,
+        parametrization=ExponentialBasis() if kind == "parametrized" else None,
+    )
     lin = model.discretize(TAU)
     mpc = LTVMPC(model, lin, cfg)
     native = LTVMPC(model, lin, replace(cfg, solver="native")) if kind == "parametrized" else None
-    for k0, pert, jump in ((10, np.r_[0.3, 0, -0.2, 0.5, 0.1, 0, 0.05, 0, -0.05, 0.2, 0.1, 0], 0.0),
-                           (40, np.zeros(12), 6.0)):
+    for k0, pert, jump in (
+        (10, np.r_[0.3, 0, -0.2, 0.5, 0.1, 0, 0.05, 0, -0.05, 0.2, 0.1, 0], 0.0),
+        (40, np.zeros(12), 6.0),
+    ):
         t = (k0 + np.arange(N + 1)) * TAU
         J = eight_jets(t)
         ff = eight_ff(J)
@@ -210,8 +218,10 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
         u_t, x_t = mpc.targets(w, np.zeros(6))
         ref = ipopt_plan(mpc, x0, r, u_t, x_t, u_prev)
         gap = float(np.max(np.abs(plan[0] - ref[0])))
-        print(f"{kind} terminal={terminal} k0={k0}: converged RTI ({its} QPs) - IPOPT first move {gap:.2e} rad/s; "
-              f"one RTI step {np.max(np.abs(u_one - ref[0])):.3g} rad/s")
+        print(
+            f"{kind} terminal={terminal} k0={k0}: converged RTI ({its} QPs) - IPOPT first move {gap:.2e} rad/s; "
+            f"one RTI step {np.max(np.abs(u_one - ref[0])):.3g} rad/s"
+        )
         assert gap < 1e-6
         if native is not None:
             native.reset()
@@ -219,10 +229,12 @@ def test_real_time_iteration_converges_to_the_ipopt_solution(model, eight_ff, ki
             native.reset()
             plan, its = native.solve_converged(x0, r, u_prev=u_prev, feedforward=w, tol=1e-11, max_iter=60)
             gap = float(np.max(np.abs(plan[0] - ref[0])))
-            print(f"  native: converged ({its} QPs) - IPOPT {gap:.2e} rad/s; one RTI step (midpoint partials) "
-                  f"{np.max(np.abs(u_one - ref[0])):.3g} rad/s")
+            print(
+                f"  native: converged ({its} QPs) - IPOPT {gap:.2e} rad/s; one RTI step (midpoint partials) "
+                f"{np.max(np.abs(u_one - ref[0])):.3g} rad/s"
+            )
             assert gap < 1e-6
-        if jump:    # the constraints bind there: the check covers the active-set case
+        if jump:  # the constraints bind there: the check covers the active-set case
             assert np.max(np.abs(np.diff(np.vstack([u_prev, ref]), axis=0))) > 0.99 * min(-mpc.delta_min, mpc.delta_max)
 
 
@@ -231,8 +243,11 @@ def _fly(fmu_path, model, kind, jets, duration, angle=30.0, **config):
     from cosim.fmu import Plant
 
     N = 50
-    cfg = MPCConfig(angle_limit_deg=angle,      # solver auto: the parametrized MPC's C step, the full's DAQP
-                    parametrization=ExponentialBasis() if kind == "parametrized" else None, **config)
+    cfg = MPCConfig(
+        angle_limit_deg=angle,  # solver auto: the parametrized MPC's C step, the full's DAQP
+        parametrization=ExponentialBasis() if kind == "parametrized" else None,
+        **config,
+    )
     mpc = LTVMPC(model, model.discretize(TAU), cfg)
     n = int(round(duration / TAU))
     J = jets(np.arange(n + N + 1) * TAU)
@@ -241,8 +256,8 @@ def _fly(fmu_path, model, kind, jets, duration, angle=30.0, **config):
     with Plant(fmu_path, initial_state=ff.x[0]) as plant:
         for k in range(n):
             X[k] = plant.state()
-            w = FeedforwardWindow(ff.x[k:k + N + 1], ff.u[k:k + N])
-            u = mpc.step(X[k], J[k + 1:k + 1 + N, :, 0], feedforward=w)
+            w = FeedforwardWindow(ff.x[k : k + N + 1], ff.u[k : k + N])
+            u = mpc.step(X[k], J[k + 1 : k + 1 + N, :, 0], feedforward=w)
             assert mpc.last.ok
             plant.step_to(u, (k + 1) * TAU)
     return np.arange(n) * TAU, X, J[:n, :, 0]
@@ -264,16 +279,18 @@ def test_ltv_parametrized_step_at_30_degrees(fmu_path, model):
     of the target at the end of the hold. Q_u = 0.1 (measured on the 20 m steps: with the paper's
     Q_u = 1 the rotor effort that holds psi at 30 deg of roll costs more than the yaw error, and the
     full MPC yaws by 0.6-1.1 rad; at 0.1 both stay within 8.5 deg)."""
+
     def steps(t):
         J = np.zeros((t.size, 4, 5))
         on = t >= 1.0
         J[:, 0, 0], J[:, 1, 0], J[:, 2, 0] = 20.0 * on, 20.0 * on, 10.0 + 5.0 * on
         return J
+
     t, X, ref = _fly(fmu_path, model, "parametrized", steps, 9.0, Q_u=(0.1,) * 4)
     assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) <= 30.1
     assert np.max(np.abs(X[:, 10])) <= 0.2
     assert np.max(np.linalg.norm(X[t >= 7.0][:, [0, 2, 4]] - ref[t >= 7.0][:, :3], axis=1)) <= 0.05
-    assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) > 20     # it did use the larger box
+    assert np.degrees(np.max(np.abs(X[:, [6, 8]]))) > 20  # it did use the larger box
 
 
 def test_prediction_is_validated_and_the_hover_mpc_refuses_ltv(model):
@@ -300,18 +317,32 @@ def _scenario(text: str):
     return parse_scenario(tomllib.loads(text), "t.toml")
 
 
-@pytest.mark.parametrize("text, match", [
-    ('[scenario]\nduration = 1.0\n[controller]\nprediction = "lpv"\n',
-     r"t.toml: controller.prediction: = 'lpv': allowed hover, ltv"),
-    ('[scenario]\nduration = 1.0\n[controller.full]\nprediction = 1\n',
-     r"controller.full.prediction: must be a string"),
-    ('[scenario]\nduration = 1.0\n[controller]\nprediction = "ltv"\nvirtual_input = true\n',
-     r"controller.virtual_input: = true does not go with the full controller's prediction = \"ltv\""),
-    ('[scenario]\nduration = 1.0\n[controller]\n[controller.parametrized]\nprediction = "ltv"\nvirtual_input = true\n',
-     r"controller.parametrized.virtual_input: = true does not go with the parametrized"),
-    ('[scenario]\nduration = 1.0\n[model]\nsource = "fmu"\n[controller]\nprediction = "ltv"\n',
-     r"model.source: = \"fmu\" does not go with the full controller's prediction = \"ltv\""),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (
+            '[scenario]\nduration = 1.0\n[controller]\nprediction = "lpv"\n',
+            r"t.toml: controller.prediction: = 'lpv': allowed hover, ltv",
+        ),
+        (
+            "[scenario]\nduration = 1.0\n[controller.full]\nprediction = 1\n",
+            r"controller.full.prediction: must be a string",
+        ),
+        (
+            '[scenario]\nduration = 1.0\n[controller]\nprediction = "ltv"\nvirtual_input = true\n',
+            r"controller.virtual_input: = true does not go with the full controller's prediction = \"ltv\"",
+        ),
+        (
+            "[scenario]\nduration = 1.0\n[controller]\n[controller.parametrized]\n"
+            'prediction = "ltv"\nvirtual_input = true\n',
+            r"controller.parametrized.virtual_input: = true does not go with the parametrized",
+        ),
+        (
+            '[scenario]\nduration = 1.0\n[model]\nsource = "fmu"\n[controller]\nprediction = "ltv"\n',
+            r"model.source: = \"fmu\" does not go with the full controller's prediction = \"ltv\"",
+        ),
+    ],
+)
 def test_prediction_key_errors_name_the_key(text, match):
     from cosim.scenario import ScenarioError
 
@@ -326,7 +357,7 @@ def test_prediction_defaults_keep_the_paper_on_hover():
     assert {paper.mpc_config(k).prediction for k in ("full", "parametrized")} == {"hover"}
     sc = _scenario('[scenario]\nduration = 1.0\n[controller.parametrized]\nprediction = "ltv"\n')
     assert sc.mpc_config("parametrized").prediction == "ltv" and sc.mpc_config("full").prediction == "hover"
-    assert sc.virtual_input == {"full": True, "parametrized": False}   # the Kalman default, off with ltv
+    assert sc.virtual_input == {"full": True, "parametrized": False}  # the Kalman default, off with ltv
 
 
 def test_ltv_scenario_flies_through_the_master_with_the_kalman_filter(fmu_path):
@@ -360,7 +391,7 @@ Q_u = [0.1, 0.1, 0.1, 0.1]
     assert res.config["prediction"] == "ltv" and res.config["virtual_input"] is False
     assert 20 < np.degrees(np.max(np.abs(res.x[:, [6, 8]]))) <= 30.1
     assert np.max(np.abs(res.x[:, 10])) <= 0.2
-    assert np.max(np.abs(res.estimate[-20:, 12:])) < 0.05      # d_hat holds what the model misses: nothing
+    assert np.max(np.abs(res.estimate[-20:, 12:])) < 0.05  # d_hat holds what the model misses: nothing
 
 
 def test_bench_rows_put_ltv_beside_hover_and_one_ipopt_solve_beside_one_rti(fmu_path):
@@ -369,18 +400,25 @@ def test_bench_rows_put_ltv_beside_hover_and_one_ipopt_solve_beside_one_rti(fmu_
     from cosim.bench.ltv import ltv_rows
     from cosim.scenario import load_scenario
 
-    rows, ratios = ltv_rows(fmu_path, load_scenario("paper"), quick=True, log=lambda m: None,
-                            kinds=("parametrized",), quick_s=(11.0, 6.0), others=())
+    rows, ratios = ltv_rows(
+        fmu_path,
+        load_scenario("paper"),
+        quick=True,
+        log=lambda m: None,
+        kinds=("parametrized",),
+        quick_s=(11.0, 6.0),
+        others=(),
+    )
     by = {r["case"]: r for r in rows if "paper" in r["case"]}
     hover = by["ours: parametrized MPC, prediction hover, paper"]
     ltv = by["ours: parametrized MPC, prediction ltv, paper"]
     assert hover["completed"] and ltv["completed"] and ltv["fallbacks"] == 0
     assert ltv["max_tilt_deg"] <= 5.05
     cpu = by["ours: parametrized MPC, prediction ltv, paper, step CPU"]
-    assert cpu["max_u0_diff"] <= 1e-9 and cpu["n"] == 220       # the replay flies the same commands
+    assert cpu["max_u0_diff"] <= 1e-9 and cpu["n"] == 220  # the replay flies the same commands
     ip = next(r for r in rows if r["solver"] == "ipopt")
     assert ip["n"] == 3 and ip["median_s"] > 0 and ip["rti_cpu_median_s"] > 0
-    assert ip["max_u0_diff"] < 1.0                               # one RTI step is near the converged NMPC
+    assert ip["max_u0_diff"] < 1.0  # one RTI step is near the converged NMPC
     ratio = ratios["ltv_over_hover_parametrized_paper (step median)"]
     assert ratio == pytest.approx(ltv["median_s"] / hover["median_s"])
 
@@ -421,4 +459,4 @@ prediction = "ltv"
     assert res.completed
     err = np.linalg.norm(res.x[-20:, [0, 2, 4]] - res.ref[-20:, :3], axis=1)
     assert err.max() < 0.02, err.max()
-    assert res.estimate[-1, 14] == pytest.approx(-9.81 * (0.6024 / 0.486 - 1), abs=0.05)   # d_z_dd: T/m_p - T/m
+    assert res.estimate[-1, 14] == pytest.approx(-9.81 * (0.6024 / 0.486 - 1), abs=0.05)  # d_z_dd: T/m_p - T/m

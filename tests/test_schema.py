@@ -1,5 +1,6 @@
 """The scenario schema is what the parser enforces: documented defaults are the applied ones,
 documented ranges are the accepted ones, and the MPC library agrees with them."""
+
 from __future__ import annotations
 
 import math
@@ -48,15 +49,36 @@ def _with(path: str, value=OMIT) -> dict:
 
 def _fingerprint(sc) -> tuple:
     t = np.linspace(0.0, sc.duration, 41)
-    return (sc.name, sc.duration, sc.tau_s, sc.preview, tuple(sc.initial_state), sc.reference_array(t).tobytes(),
-            sc.disturbance_array(t).tobytes(), repr(sc.mpc_config("full")), repr(sc.mpc_config("parametrized")),
-            sc.estimator_kind, sc.offset_free, sc.yaw_frame, repr(sc.virtual_input), sc.measurement_std,
-            sc.measurement_seed, sc.loss_of_control, sc.model_source)
+    return (
+        sc.name,
+        sc.duration,
+        sc.tau_s,
+        sc.preview,
+        tuple(sc.initial_state),
+        sc.reference_array(t).tobytes(),
+        sc.disturbance_array(t).tobytes(),
+        repr(sc.mpc_config("full")),
+        repr(sc.mpc_config("parametrized")),
+        sc.estimator_kind,
+        sc.offset_free,
+        sc.yaw_frame,
+        repr(sc.virtual_input),
+        sc.measurement_std,
+        sc.measurement_seed,
+        sc.loss_of_control,
+        sc.model_source,
+    )
 
 
 # [measurement] noise keys are left out: any of them switches the noise on (the others then default to 0)
-SIMPLE_DEFAULTS = [k for k in KEYS if k.default not in (REQUIRED, COMPUTED) and k.type != "table"
-                   and not k.path.startswith(("disturbance.", "reference.")) and not k.path.endswith("_std")]
+SIMPLE_DEFAULTS = [
+    k
+    for k in KEYS
+    if k.default not in (REQUIRED, COMPUTED)
+    and k.type != "table"
+    and not k.path.startswith(("disturbance.", "reference."))
+    and not k.path.endswith("_std")
+]
 
 
 @pytest.mark.parametrize("key", SIMPLE_DEFAULTS, ids=[k.path for k in SIMPLE_DEFAULTS])
@@ -66,8 +88,14 @@ def test_documented_default_is_the_applied_default(key):
     assert _fingerprint(given) == _fingerprint(parse_scenario(_with(key.path), "s.toml"))
 
 
-NUMERIC = [k for k in KEYS if k.type in ("number", "integer") and math.isfinite(k.high)
-           and not k.path.startswith("disturbance.") and k.path != "scenario.duration"]
+NUMERIC = [
+    k
+    for k in KEYS
+    if k.type in ("number", "integer")
+    and math.isfinite(k.high)
+    and not k.path.startswith("disturbance.")
+    and k.path != "scenario.duration"
+]
 
 
 @pytest.mark.parametrize("key", NUMERIC, ids=[k.path for k in NUMERIC])
@@ -84,13 +112,16 @@ def test_documented_bounds_are_the_enforced_ones(key):
 
 def test_mpc_library_accepts_the_whole_documented_controller_ranges():
     """Values at the edges of the schema's controller ranges pass MPCConfig's own validation."""
-    inside = {"controller.angle_limit_deg": [1e-3, 84.999], "controller.torque_uncertainty": [0.0, 0.999],
-              "controller.slack_weight": [1e-6, SCHEMA["controller.slack_weight"].high],
-              "controller.horizon": [1, 60]}
+    inside = {
+        "controller.angle_limit_deg": [1e-3, 84.999],
+        "controller.torque_uncertainty": [0.0, 0.999],
+        "controller.slack_weight": [1e-6, SCHEMA["controller.slack_weight"].high],
+        "controller.horizon": [1, 60],
+    }
     for path, values in inside.items():
         for v in values:
             doc = _with(path, v)
-            if path == "controller.horizon" and v < 2:   # the default basis has 2 modes: n_e <= horizon
+            if path == "controller.horizon" and v < 2:  # the default basis has 2 modes: n_e <= horizon
                 doc["controller"]["parametrization"] = {"n_e": 1}
             parse_scenario(doc, "s.toml").mpc_config("full" if path != "controller.horizon" else "parametrized")
 

@@ -1,5 +1,6 @@
 """Parameter sweeps: sweep files, workers that reuse plant and controller, the local pool and
 Dask giving the same table, nothing lost when a worker dies, hangs or the sweep is interrupted."""
+
 from __future__ import annotations
 
 import csv
@@ -14,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.sweep import worker as sweepworker
 from cosim.compare import compare_sweeps
 from cosim.sweep import check_same_plant, run_many
+from cosim.sweep import worker as sweepworker
 from cosim.sweep.file import SweepError, load_sweep, parse_sweep
 from cosim.sweep.table import TableWriter, read_rows
 
@@ -61,26 +62,37 @@ def raw_rows(table: Path) -> list[dict]:
 
 # ---------------------------------------------------------------- sweep files
 
-@pytest.mark.parametrize("axes, expected", [
-    ('[[axis]]\nkey = "plant.mass"\nvalues = [0.5]\n', "plant.mass: unknown key"),
-    ('[[axis]]\nkey = "plant.m"\nvalues = [0.5, -1.0]\n', "axis plant.m = -1.0: plant.m: = -1.0 is out of range"),
-    ('[[axis]]\nkey = "disturbance.3.amplitude"\nvalues = [0.1]\n', "axis disturbance.3.amplitude = 0.1: "
-                                                                      "disturbance has 1 element(s): no index 3"),
-    ('[[axis]]\nkey = "disturbance.0.amplitude"\nvalues = [0.1, 99.0]\n',
-     "axis disturbance.0.amplitude = 99.0: disturbance[0].amplitude: = 99.0 is out of range [-20, 20]"),
-    ('[[axis]]\nkey = "controller.horizon"\nvalues = [20, 2.5]\n', "axis controller.horizon = 2.5"),
-    ('[[axis]]\nkey = "controller"\nvalues = ["full", "fast"]\n', "value 'fast': allowed full, parametrized"),
-    ('[[axis]]\nkey = "plant.m"\nvalues = [0.5]\nstart = 0.4\n', "give exactly one of values"),
-    ('[[axis]]\nkey = "plant.m"\nstart = 0.4\nstop = 0.5\nnum = 0\n', "axis[0] (plant.m).num: must be an integer"),
-    ('[[axis]]\nkey = "plant.m"\nsample = "lhs"\nlow = 0.5\nhigh = 0.4\nnum = 3\n', "low = 0.5 must be below high"),
-    ('[[axis]]\nkey = "plant.m"\nvalues = [0.4, 0.5]\ngroup = "g"\n[[axis]]\nkey = "plant.Ixx"\n'
-     'values = [0.004]\ngroup = "g"\n', "zipped axes need the same number of values (plant.m has 2, plant.Ixx has 1)"),
-    ('[[axis]]\nkey = "plant.m"\nvalues = [0.5, 0.5]\n', "repeats point 0"),
-    ('[[axis]]\nkey = "scenario.duration.x"\nvalues = [1.0]\n', "scenario.duration = 3.0 is a value"),
-    ('[[axis]]\nkey = "plant.m"\nvalue = [0.5]\n', "axis[0].value: unknown key"),
-    ("", "give at least one [[axis]]"),
-    ("[[axis]\n", "not valid TOML"),
-])
+
+@pytest.mark.parametrize(
+    "axes, expected",
+    [
+        ('[[axis]]\nkey = "plant.mass"\nvalues = [0.5]\n', "plant.mass: unknown key"),
+        ('[[axis]]\nkey = "plant.m"\nvalues = [0.5, -1.0]\n', "axis plant.m = -1.0: plant.m: = -1.0 is out of range"),
+        (
+            '[[axis]]\nkey = "disturbance.3.amplitude"\nvalues = [0.1]\n',
+            "axis disturbance.3.amplitude = 0.1: disturbance has 1 element(s): no index 3",
+        ),
+        (
+            '[[axis]]\nkey = "disturbance.0.amplitude"\nvalues = [0.1, 99.0]\n',
+            "axis disturbance.0.amplitude = 99.0: disturbance[0].amplitude: = 99.0 is out of range [-20, 20]",
+        ),
+        ('[[axis]]\nkey = "controller.horizon"\nvalues = [20, 2.5]\n', "axis controller.horizon = 2.5"),
+        ('[[axis]]\nkey = "controller"\nvalues = ["full", "fast"]\n', "value 'fast': allowed full, parametrized"),
+        ('[[axis]]\nkey = "plant.m"\nvalues = [0.5]\nstart = 0.4\n', "give exactly one of values"),
+        ('[[axis]]\nkey = "plant.m"\nstart = 0.4\nstop = 0.5\nnum = 0\n', "axis[0] (plant.m).num: must be an integer"),
+        ('[[axis]]\nkey = "plant.m"\nsample = "lhs"\nlow = 0.5\nhigh = 0.4\nnum = 3\n', "low = 0.5 must be below high"),
+        (
+            '[[axis]]\nkey = "plant.m"\nvalues = [0.4, 0.5]\ngroup = "g"\n[[axis]]\nkey = "plant.Ixx"\n'
+            'values = [0.004]\ngroup = "g"\n',
+            "zipped axes need the same number of values (plant.m has 2, plant.Ixx has 1)",
+        ),
+        ('[[axis]]\nkey = "plant.m"\nvalues = [0.5, 0.5]\n', "repeats point 0"),
+        ('[[axis]]\nkey = "scenario.duration.x"\nvalues = [1.0]\n', "scenario.duration = 3.0 is a value"),
+        ('[[axis]]\nkey = "plant.m"\nvalue = [0.5]\n', "axis[0].value: unknown key"),
+        ("", "give at least one [[axis]]"),
+        ("[[axis]\n", "not valid TOML"),
+    ],
+)
 def test_bad_sweep_files_name_the_axis_and_value(tmp_path, axes, expected):
     with pytest.raises(SweepError) as err:
         load_sweep(sweep_file(tmp_path, axes))
@@ -95,40 +107,48 @@ def test_bad_sweep_file_on_the_command_line_is_one_line_and_exit_2(tmp_path, cap
     assert main(["sweep", str(f), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "axis plant.m = 0.0" in err and "Traceback" not in err
-    assert not (tmp_path / "o").exists()   # nothing ran, nothing written
+    assert not (tmp_path / "o").exists()  # nothing ran, nothing written
     assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
-    assert main(["sweep", str(tmp_path)]) == 2                       # a directory
+    assert main(["sweep", str(tmp_path)]) == 2  # a directory
     (tmp_path / "bin.toml").write_bytes(b"[sweep]\n\xff\xfe")
-    assert main(["sweep", str(tmp_path / "bin.toml")]) == 2          # not UTF-8 text
+    assert main(["sweep", str(tmp_path / "bin.toml")]) == 2  # not UTF-8 text
     err = capsys.readouterr().err
     assert "is a directory, not a sweep file" in err and "is not UTF-8" in err and "Traceback" not in err
     assert main(["sweep", str(f), "--workers", "0"]) == 2
 
 
 def test_axes_expand_as_grid_zip_ranges_and_latin_hypercube():
-    doc = {"sweep": {"name": "x", "seed": 7},
-           "base": {"scenario": {"duration": 1.0}, "disturbance": [{"kind": "force", "axis": "y", "amplitude": 0.0}]},
-           "axis": [{"key": "plant.m", "values": [0.45, 0.5, 0.55]},
-                    {"key": "controller.horizon", "start": 10, "stop": 30, "num": 3},
-                    {"key": "controller", "values": ["full", "parametrized"]}]}
+    doc = {
+        "sweep": {"name": "x", "seed": 7},
+        "base": {"scenario": {"duration": 1.0}, "disturbance": [{"kind": "force", "axis": "y", "amplitude": 0.0}]},
+        "axis": [
+            {"key": "plant.m", "values": [0.45, 0.5, 0.55]},
+            {"key": "controller.horizon", "start": 10, "stop": 30, "num": 3},
+            {"key": "controller", "values": ["full", "parametrized"]},
+        ],
+    }
     sw = parse_sweep(doc)
     assert len(sw.points) == 18
-    assert {p.settings["controller.horizon"] for p in sw.points} == {10, 20, 30}   # integers stay integers
+    assert {p.settings["controller.horizon"] for p in sw.points} == {10, 20, 30}  # integers stay integers
     p = next(p for p in sw.points if p.settings == {"plant.m": 0.55, "controller.horizon": 30, "controller": "full"})
     assert p.data["plant"]["m"] == 0.55 and p.data["controller"]["horizon"] == 30 and p.controller == "full"
     assert len({q.id for q in sw.points}) == 18
-    assert [q.id for q in parse_sweep(doc).points] == [q.id for q in sw.points]   # stable ids
+    assert [q.id for q in parse_sweep(doc).points] == [q.id for q in sw.points]  # stable ids
     # zipped: side by side
     doc["sweep"]["combine"] = "zip"
     doc["axis"] = [{"key": "plant.m", "values": [0.45, 0.5]}, {"key": "disturbance.0.amplitude", "values": [0.1, 0.2]}]
     sw = parse_sweep(doc)
-    assert [(q.settings["plant.m"], q.data["disturbance"][0]["amplitude"]) for q in sw.points] == [(0.45, 0.1),
-                                                                                                   (0.5, 0.2)]
+    assert [(q.settings["plant.m"], q.data["disturbance"][0]["amplitude"]) for q in sw.points] == [
+        (0.45, 0.1),
+        (0.5, 0.2),
+    ]
     # Latin hypercube: each axis's range cut into num strata, one sample in each; reproducible by seed
     del doc["sweep"]["combine"]
-    doc["axis"] = [{"key": "plant.m", "sample": "lhs", "low": 0.4, "high": 0.6, "num": 8},
-                   {"key": "controller.parametrization.beta", "sample": "lhs", "low": 2.0, "high": 10.0, "num": 8},
-                   {"key": "controller", "values": ["full", "parametrized"]}]
+    doc["axis"] = [
+        {"key": "plant.m", "sample": "lhs", "low": 0.4, "high": 0.6, "num": 8},
+        {"key": "controller.parametrization.beta", "sample": "lhs", "low": 2.0, "high": 10.0, "num": 8},
+        {"key": "controller", "values": ["full", "parametrized"]},
+    ]
     sw = parse_sweep(doc)
     assert len(sw.points) == 16
     m = np.array([q.settings["plant.m"] for q in sw.points if q.controller == "full"])
@@ -143,13 +163,15 @@ def test_axes_expand_as_grid_zip_ranges_and_latin_hypercube():
 
 def test_sweep_table_errors_name_the_key():
     base = {"scenario": {"duration": 1.0}}
-    for sweep, expected in [({"maps": ["speed"]}, "sweep.maps: = ['speed']: a list of metrics from"),
-                            ({"combine": "cross"}, "sweep.combine: = 'cross': allowed grid"),
-                            ({"seed": -1}, "sweep.seed: must be a non-negative integer"),
-                            ({"timeout": 0}, "sweep.timeout: = 0.0 must be > 0 s"),
-                            ({"name": "a b"}, "sweep.name: = 'a b'"),
-                            ({"scenario": "nope"}, "no packaged scenario 'nope'"),
-                            ({"colour": 1}, "sweep.colour: unknown key")]:
+    for sweep, expected in [
+        ({"maps": ["speed"]}, "sweep.maps: = ['speed']: a list of metrics from"),
+        ({"combine": "cross"}, "sweep.combine: = 'cross': allowed grid"),
+        ({"seed": -1}, "sweep.seed: must be a non-negative integer"),
+        ({"timeout": 0}, "sweep.timeout: = 0.0 must be > 0 s"),
+        ({"name": "a b"}, "sweep.name: = 'a b'"),
+        ({"scenario": "nope"}, "no packaged scenario 'nope'"),
+        ({"colour": 1}, "sweep.colour: unknown key"),
+    ]:
         with pytest.raises(SweepError, match=expected.replace("[", r"\[").replace("(", r"\(")):
             parse_sweep({"sweep": sweep, "base": base, "axis": [{"key": "plant.m", "values": [0.5]}]})
 
@@ -167,6 +189,7 @@ def test_shipped_examples():
 
 # ---------------------------------------------------------------- workers
 
+
 def test_reused_plant_and_controller_give_the_fresh_run(fmu_path, tmp_path):
     """A worker's second visit of a point, after another mass and controller ran on the same
     plant instance and cached controllers, reproduces a fresh run_scenario exactly."""
@@ -174,14 +197,25 @@ def test_reused_plant_and_controller_give_the_fresh_run(fmu_path, tmp_path):
     from cosim.scenario import parse_scenario
 
     sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
-    tasks = [{"id": p.id, "index": p.index, "controller": p.controller, "settings": p.settings, "data": p.data,
-              "fmu": str(fmu_path), "timeout": None, "keep_dir": None} for p in sw.points]
+    tasks = [
+        {
+            "id": p.id,
+            "index": p.index,
+            "controller": p.controller,
+            "settings": p.settings,
+            "data": p.data,
+            "fmu": str(fmu_path),
+            "timeout": None,
+            "keep_dir": None,
+        }
+        for p in sw.points
+    ]
     first = sweepworker.run_point(tasks[3])
     for t in tasks[:3]:
         sweepworker.run_point(t)
     again = sweepworker.run_point(tasks[3])
     sc = parse_scenario(sw.points[3].data)
-    assert sweepworker.state().controller(sc, sw.points[3].controller, str(fmu_path))[1]   # a cache hit
+    assert sweepworker.state().controller(sc, sw.points[3].controller, str(fmu_path))[1]  # a cache hit
     fresh = run_scenario(fmu_path, parse_scenario(sw.points[3].data), sw.points[3].controller)
     ref = sweepworker._metrics(fresh)
     assert first["status"] == again["status"] == "completed" and first["steps"] == 60
@@ -208,10 +242,10 @@ def test_plant_reset_starts_a_new_experiment(request, fixture):
         assert p.time == 0.0 and np.array_equal(p.state(), x0)
         assert p.parameters()["m"] == 0.45 and p.get_real(["F_ext_x"])[0] == 0.0
         h = p.get_real(["omega_hover"])[0]
-        assert abs(h - np.sqrt(0.45 * 9.81 / (4 * p.parameters()["b"]))) < 1e-9   # sqrt(m g / 4 b)
+        assert abs(h - np.sqrt(0.45 * 9.81 / (4 * p.parameters()["b"]))) < 1e-9  # sqrt(m g / 4 b)
         for k in range(20):
             p.step_to(np.full(4, h), (k + 1) * 0.05)
-        assert np.max(np.abs(p.state() - x0)) < 1e-9    # hovers: the new mass is the one flown
+        assert np.max(np.abs(p.state() - x0)) < 1e-9  # hovers: the new mass is the one flown
 
 
 def test_dask_gives_the_pool_table_and_both_cut_a_hanging_point(fmu_path, tmp_path, monkeypatch):
@@ -227,16 +261,16 @@ def test_dask_gives_the_pool_table_and_both_cut_a_hanging_point(fmu_path, tmp_pa
     _, rows = read_rows(tmp_path / "pool" / "sweep.csv")
     bad = [r for r in rows if r["status"] != "completed"]
     assert [r["id"] for r in bad] == [hung] and "worker killed" in bad[0]["stop_reason"]
-    for p in sw.points:   # --keep-runs: each finished point's CSV and summary
+    for p in sw.points:  # --keep-runs: each finished point's CSV and summary
         assert (tmp_path / "pool" / "runs" / p.id / f"{p.controller}.csv").is_file() == (p.id != hung)
-    assert run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys).skipped == 6   # a result: not rerun
+    assert run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys).skipped == 6  # a result: not rerun
     assert len(dask.where) == 3 and all(a.startswith("tcp://127.0.0.1:") for a in dask.where)  # loopback only
     changes, only_a, only_b = compare_sweeps(tmp_path / "pool", tmp_path / "dask", atol=0.0)
     assert changes == [] and only_a == only_b == []
     _, rows = read_rows(tmp_path / "dask" / "sweep.csv")
     assert sorted(int(r["index"]) for r in rows) == [0, 1, 2, 3, 4, 5]
     assert "Dask worker was ended" in next(r["stop_reason"] for r in rows if r["status"] == "timeout")
-    monkeypatch.delenv(sweepworker.HANG_ENV)                 # retried on request: its new row is the one read
+    monkeypatch.delenv(sweepworker.HANG_ENV)  # retried on request: its new row is the one read
     st = run_many(sw.points, fmu_path, tmp_path / "pool", sw.axis_keys, retry=("timeout",))
     assert st.skipped == 5 and st.counts == {"completed": 1}
     _, rows = read_rows(tmp_path / "pool" / "sweep.csv")
@@ -254,16 +288,25 @@ def test_dask_batches_stream_rows_and_lose_only_the_hung_and_the_killed_point(fm
     monkeypatch.setenv(sweepworker.HANG_ENV, hung)
     monkeypatch.setenv(sweepworker.KILL_ENV, victim)
     order = []
-    st = run_many(sw.points, fmu_path, tmp_path / "o", sw.axis_keys, workers=2, dask="local", timeout=4.0,
-                  dask_batch=3, progress=lambda row: order.append((row["id"], row["status"])))
+    st = run_many(
+        sw.points,
+        fmu_path,
+        tmp_path / "o",
+        sw.axis_keys,
+        workers=2,
+        dask="local",
+        timeout=4.0,
+        dask_batch=3,
+        progress=lambda row: order.append((row["id"], row["status"])),
+    )
     assert st.counts == {"completed": 4, "timeout": 1, "crashed": 1}
     rows = raw_rows(tmp_path / "o" / "sweep.csv")
-    assert sorted(r["id"] for r in rows) == sorted(p.id for p in sw.points)     # each point exactly once
+    assert sorted(r["id"] for r in rows) == sorted(p.id for p in sw.points)  # each point exactly once
     status = {r["id"]: r for r in rows}
     assert status[hung]["status"] == "timeout" and "Dask worker was ended" in status[hung]["stop_reason"]
     assert status[victim]["status"] == "crashed" and "was lost" in status[victim]["stop_reason"]
     ids = [i for i, _ in order]
-    assert ids.index(sw.points[0].id) < ids.index(hung)          # streamed before its task was cut
+    assert ids.index(sw.points[0].id) < ids.index(hung)  # streamed before its task was cut
     assert {status[p.id]["status"] for p in sw.points if p.id not in (hung, victim)} == {"completed"}
 
 
@@ -272,7 +315,7 @@ def test_dask_batches_fall_to_single_points():
 
     tasks = list(range(240))
     sizes = [len(b) for b in batches(tasks, 2)]
-    assert [x for b in batches(tasks, 2) for x in b] == tasks       # consecutive, none lost or repeated
+    assert [x for b in batches(tasks, 2) for x in b] == tasks  # consecutive, none lost or repeated
     assert max(sizes) == BATCH and sizes == sorted(sizes, reverse=True) and sizes[-2:] == [1, 1]
     assert [len(b) for b in batches(tasks[:7], 2, size=3)] == [3, 3, 1]
 
@@ -292,7 +335,7 @@ def test_killed_worker_loses_only_its_point_and_a_rerun_completes(fmu_path, tmp_
     assert st.skipped == 5 and st.counts == {"completed": 1}
     rows = raw_rows(tmp_path / "o" / "sweep.csv")
     completed = [r["id"] for r in rows if r["status"] == "completed"]
-    assert sorted(completed) == sorted(p.id for p in sw.points)   # every point once, none run twice
+    assert sorted(completed) == sorted(p.id for p in sw.points)  # every point once, none run twice
     _, last = read_rows(tmp_path / "o" / "sweep.csv")
     assert len(last) == 6 and {r["status"] for r in last} == {"completed"}
 
@@ -303,8 +346,20 @@ def test_ctrl_c_keeps_the_table_and_the_rerun_resumes(fmu_path, tmp_path):
     sw = load_sweep(f)
     out = tmp_path / "o"
     table = out / "sweep.csv"
-    cmd = [sys.executable, "-m", "cosim.cli", "sweep", str(f), "--out", str(out), "--workers", "1", "--fmu",
-           str(fmu_path), "--no-figures"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cosim.cli",
+        "sweep",
+        str(f),
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--fmu",
+        str(fmu_path),
+        "--no-figures",
+    ]
     env = {**os.environ, sweepworker.HANG_ENV: sw.points[2].id}  # holds the sweep at its third point
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -323,17 +378,18 @@ def test_ctrl_c_keeps_the_table_and_the_rerun_resumes(fmu_path, tmp_path):
     assert res.returncode == 0, res.stderr
     assert "skipped 2 of 6 points" in res.stdout
     ids = [r["id"] for r in raw_rows(table)]
-    assert sorted(ids) == sorted(p.id for p in sw.points)      # each point exactly once
-    for name, change in (("same.fmu", b""), ("other.fmu", b"/* changed */\n")):   # rezipped, one source edited
+    assert sorted(ids) == sorted(p.id for p in sw.points)  # each point exactly once
+    for name, change in (("same.fmu", b""), ("other.fmu", b"/* changed */\n")):  # rezipped, one source edited
         with zipfile.ZipFile(fmu_path) as src, zipfile.ZipFile(tmp_path / name, "w") as dst:
             for n in src.namelist():
                 dst.writestr(n, src.read(n) + (change if n.endswith(".c") else b""))
-    check_same_plant(out, tmp_path / "same.fmu")               # new zip timestamps, same plant: accepted
+    check_same_plant(out, tmp_path / "same.fmu")  # new zip timestamps, same plant: accepted
     with pytest.raises(ValueError, match="rows flown on another FMU"):
         check_same_plant(out, tmp_path / "other.fmu")
 
 
 # ---------------------------------------------------------------- tables, compare, figures
+
 
 def _table(path: Path, rows: list[dict]) -> Path:
     with TableWriter(path, ["plant.m", "disturbance.0.amplitude", "controller"]) as w:
@@ -347,10 +403,22 @@ def _rows(shift=0.0, fail=None):
     grid = [(m, d, c) for m in (0.45, 0.5) for d in (0.0, 0.1) for c in ("full", "parametrized")]
     for i, (m, d, c) in enumerate(grid):
         ok = i != fail
-        out.append({"id": f"p{i}", "index": i, "controller": c, "plant.m": m, "disturbance.0.amplitude": d,
-                    "status": "completed" if ok else "stopped", "stop_reason": "completed" if ok else "plant error",
-                    "steps": 60, "steady_error_x": (d * 1.5 + (shift if i == 3 else 0.0)) if ok else None,
-                    "steady_error_z": 10 * (0.486 - m), "max_abs_theta_deg": 4.9 + d, "wall_time": 0.1 * i})
+        out.append(
+            {
+                "id": f"p{i}",
+                "index": i,
+                "controller": c,
+                "plant.m": m,
+                "disturbance.0.amplitude": d,
+                "status": "completed" if ok else "stopped",
+                "stop_reason": "completed" if ok else "plant error",
+                "steps": 60,
+                "steady_error_x": (d * 1.5 + (shift if i == 3 else 0.0)) if ok else None,
+                "steady_error_z": 10 * (0.486 - m),
+                "max_abs_theta_deg": 4.9 + d,
+                "wall_time": 0.1 * i,
+            }
+        )
     return out
 
 
@@ -377,7 +445,7 @@ def test_compare_two_sweep_tables(tmp_path):
 def test_table_survives_a_half_written_line(tmp_path):
     t = _table(tmp_path / "sweep.csv", _rows()[:2])
     with open(t, "a") as f:
-        f.write("p9,9,full,0.5")          # a writer killed mid-line
+        f.write("p9,9,full,0.5")  # a writer killed mid-line
     _table(t, _rows()[2:4])
     _, rows = read_rows(t)
     assert [r["id"] for r in rows] == ["p0", "p1", "p2", "p3"]
@@ -388,17 +456,29 @@ def test_figures_mark_the_failed_points(tmp_path):
 
     _table(tmp_path / "sweep.csv", _rows(fail=2))
     files = plot_sweep(tmp_path)
-    assert [f.name for f in files] == ["metrics_vs_axes.png", "map_steady_error_x.png", "map_steady_error_z.png",
-                                       "map_max_abs_theta_deg.png"]
+    assert [f.name for f in files] == [
+        "metrics_vs_axes.png",
+        "map_steady_error_x.png",
+        "map_steady_error_z.png",
+        "map_max_abs_theta_deg.png",
+    ]
     assert all(f.stat().st_size > 10000 for f in files)
 
 
 def test_failures_become_rows_with_their_reason(fmu_path, tmp_path):
     sw = load_sweep(sweep_file(tmp_path, MASS_CTL))
     p = sw.points[1]
-    task = {"id": p.id, "index": p.index, "controller": p.controller, "settings": p.settings, "data": p.data,
-            "fmu": str(fmu_path), "timeout": 1e-9, "keep_dir": None}
-    row = sweepworker.run_point(task)      # the loop cuts itself at its first check
+    task = {
+        "id": p.id,
+        "index": p.index,
+        "controller": p.controller,
+        "settings": p.settings,
+        "data": p.data,
+        "fmu": str(fmu_path),
+        "timeout": 1e-9,
+        "keep_dir": None,
+    }
+    row = sweepworker.run_point(task)  # the loop cuts itself at its first check
     assert row["status"] == "timeout" and row["stop_reason"].startswith("timeout: still running after")
     row = sweepworker.run_point({**task, "timeout": None, "fmu": str(tmp_path / "no.fmu")})
     assert row["status"] == "error" and "no.fmu" in row["stop_reason"]
@@ -407,11 +487,19 @@ def test_failures_become_rows_with_their_reason(fmu_path, tmp_path):
 def test_controller_cache_key_ignores_only_plant_side_settings():
     base = {"scenario": {"duration": 3.0, "tau_s": 0.05}, "plant": {"m": 0.5}, "controller": {"horizon": 20}}
     key = sweepworker.controller_key
-    same = [{**base, "plant": {"m": 0.6}}, {**base, "disturbance": [{"kind": "force"}]},
-            {**base, "scenario": {"duration": 9.0, "tau_s": 0.05}}, {**base, "initial_state": {"z": 3.0}}]
+    same = [
+        {**base, "plant": {"m": 0.6}},
+        {**base, "disturbance": [{"kind": "force"}]},
+        {**base, "scenario": {"duration": 9.0, "tau_s": 0.05}},
+        {**base, "initial_state": {"z": 3.0}},
+    ]
     assert all(key(d, "full", "f.fmu") == key(base, "full", "f.fmu") for d in same)
-    other = [{**base, "controller": {"horizon": 30}}, {**base, "model": {"m": 0.6}},
-             {**base, "scenario": {"duration": 3.0, "tau_s": 0.1}}, {**base, "estimator": {"kind": "kalman"}}]
+    other = [
+        {**base, "controller": {"horizon": 30}},
+        {**base, "model": {"m": 0.6}},
+        {**base, "scenario": {"duration": 3.0, "tau_s": 0.1}},
+        {**base, "estimator": {"kind": "kalman"}},
+    ]
     assert len({key(d, "full", "f.fmu") for d in [base, *other]}) == 5
     assert key(base, "full", "f.fmu") != key(base, "parametrized", "f.fmu")
 
@@ -449,9 +537,9 @@ def test_progress_bar_counts_done_failed_left_and_is_silent_when_disabled(capsys
     bar({"status": "completed"})
     bar({"status": "timeout"})
     err = capsys.readouterr().err
-    assert "4/5" in err and "1 failed" in err and "\n" not in err      # one line, redrawn
+    assert "4/5" in err and "1 failed" in err and "\n" not in err  # one line, redrawn
     bar.close()
-    assert capsys.readouterr().err.endswith("\n")      # an unfinished bar ends its line
+    assert capsys.readouterr().err.endswith("\n")  # an unfinished bar ends its line
     quiet = Progress(5, enabled=False)
     quiet({"status": "completed"})
     quiet.close()

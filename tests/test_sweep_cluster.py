@@ -2,6 +2,7 @@
 worker` processes (each with its default threads) on 127.0.0.1, random free ports, every wait
 bounded. The table equals the local pool's; a worker or the scheduler SIGKILLed mid-sweep loses
 no finished point and records nothing false, and the rerun completes the table."""
+
 from __future__ import annotations
 
 import os
@@ -27,9 +28,9 @@ DASK = Path(sys.executable).parent / "dask"
 if not DASK.is_file():
     pytest.skip("no `dask` command beside this Python", allow_module_level=True)
 
-START_S = 120.0    # for a scheduler or a worker to come up on a loaded 2-core machine
-RUN_S = 240.0      # for one sweep command (a few points of 3 s flight time)
-AXES = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.48, 0.50, 0.52]")   # 8 points
+START_S = 120.0  # for a scheduler or a worker to come up on a loaded 2-core machine
+RUN_S = 240.0  # for one sweep command (a few points of 3 s flight time)
+AXES = MASS_CTL.replace("[0.46, 0.52]", "[0.46, 0.48, 0.50, 0.52]")  # 8 points
 
 
 def free_port() -> int:
@@ -51,8 +52,14 @@ class Cluster:
 
     def _start(self, args: list[str], log: Path, env: dict | None = None, cwd: Path | None = None):
         f = open(log, "w")
-        proc = subprocess.Popen([str(DASK), *args], stdout=f, stderr=subprocess.STDOUT, env=env or os.environ.copy(),
-                                cwd=cwd or self.tmp, start_new_session=True)
+        proc = subprocess.Popen(
+            [str(DASK), *args],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=env or os.environ.copy(),
+            cwd=cwd or self.tmp,
+            start_new_session=True,
+        )
         f.close()
         self.procs.append(proc)
         self.logs.append(log)
@@ -69,8 +76,9 @@ class Cluster:
         port, dash = free_port(), free_port()
         self.address = f"tcp://127.0.0.1:{port}"
         log = self.tmp / f"scheduler-{port}.log"
-        self.scheduler = self._start(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--dashboard-address",
-                                      f"127.0.0.1:{dash}"], log)
+        self.scheduler = self._start(
+            ["scheduler", "--host", "127.0.0.1", "--port", str(port), "--dashboard-address", f"127.0.0.1:{dash}"], log
+        )
         self._wait_for(log, "Scheduler at:", self.scheduler)
         return self.address
 
@@ -78,11 +86,12 @@ class Cluster:
         """n `dask worker` processes with the default threads (and a nanny each), working
         directory and temp directory of their own (to see what they leave there)."""
         started = []
-        for i in range(n):
+        for _ in range(n):
             env = {**os.environ, "TMPDIR": str(self.tmp_dir()), **(env_extra or {})}
             log = self.tmp / f"worker-{len(self.logs)}.log"
-            proc = self._start(["worker", self.address, "--host", "127.0.0.1", "--death-timeout", "60"], log, env,
-                               self.work_dir())
+            proc = self._start(
+                ["worker", self.address, "--host", "127.0.0.1", "--death-timeout", "60"], log, env, self.work_dir()
+            )
             started.append((proc, log))
         for proc, log in started:
             self._wait_for(log, "Registered to:", proc)
@@ -131,8 +140,21 @@ def reference(fmu_path, tmp_path_factory):
 
 
 def sweep_cmd(f: Path, out: str | Path, address: str, fmu_path: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "cosim.cli", "sweep", str(f), "--out", str(out), "--dask", address, "--fmu",
-            str(fmu_path), "--no-figures", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "cosim.cli",
+        "sweep",
+        str(f),
+        "--out",
+        str(out),
+        "--dask",
+        address,
+        "--fmu",
+        str(fmu_path),
+        "--no-figures",
+        *extra,
+    ]
 
 
 def run_cli(cmd: list[str], cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -182,12 +204,12 @@ def test_two_default_workers_give_the_pool_table(cluster, reference, fmu_path, t
     out = tmp_path / "rel" / "out"
     same_as(ref, out)
     workers = {r["worker"] for r in raw_rows(out / "sweep.csv")}
-    assert len({w.rsplit(":", 1)[1] for w in workers}) == 2          # both worker processes flew points
+    assert len({w.rsplit(":", 1)[1] for w in workers}) == 2  # both worker processes flew points
     for p in sw.points:
         assert (out / "runs" / p.id / f"{p.controller}.csv").is_file()
     assert not (cluster.work_dir() / "rel").exists()
     left = [p.name for p in cluster.tmp_dir().iterdir() if p.name.startswith("quadmpc-") or p.suffix == ".fmu"]
-    assert left == []      # no FMU copy, no plant's extraction folder: the workers are still running
+    assert left == []  # no FMU copy, no plant's extraction folder: the workers are still running
 
 
 def test_a_killed_worker_costs_only_its_points_and_the_rerun_completes(cluster, reference, fmu_path, tmp_path):
@@ -206,11 +228,11 @@ def test_a_killed_worker_costs_only_its_points_and_the_rerun_completes(cluster, 
     assert res.returncode == 1, res.stderr
     assert "internal error" not in res.stderr and "Traceback" not in res.stderr
     rows = raw_rows(tmp_path / "o" / "sweep.csv")
-    assert sorted(r["id"] for r in rows) == sorted(p.id for p in sw.points)     # each point once
+    assert sorted(r["id"] for r in rows) == sorted(p.id for p in sw.points)  # each point once
     status = {r["id"]: r for r in rows}
     assert status[victim]["status"] == "crashed" and "was lost" in status[victim]["stop_reason"]
     crashed = [r for r in rows if r["status"] != "completed"]
-    assert {r["status"] for r in crashed} == {"crashed"} and len(crashed) <= 2   # at most the victim's two threads
+    assert {r["status"] for r in crashed} == {"crashed"} and len(crashed) <= 2  # at most the victim's two threads
     res = run_cli(cmd, cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert f"skipped {8 - len(crashed)} of 8 points" in res.stdout
@@ -232,7 +254,7 @@ def test_a_lost_scheduler_ends_the_sweep_and_a_new_cluster_completes_it(cluster,
     assert f"waiting up to 1 s for a Dask worker to join {address}" in res.stderr
     assert "no Dask worker joined" in res.stderr and "resume with: quadmpc sweep" in res.stderr
     assert "internal error" not in res.stderr
-    fake = tmp_path / "no-quadmpc"     # a worker host without quadmpc: its `cosim` cannot be imported
+    fake = tmp_path / "no-quadmpc"  # a worker host without quadmpc: its `cosim` cannot be imported
     (fake / "cosim").mkdir(parents=True)
     (fake / "cosim" / "__init__.py").write_text("raise ImportError('no quadmpc on this host')\n")
     broken = cluster.start_workers(1, {"PYTHONPATH": str(fake)})
@@ -242,7 +264,7 @@ def test_a_lost_scheduler_ends_the_sweep_and_a_new_cluster_completes_it(cluster,
     assert "internal error" not in res.stderr and "Traceback" not in res.stderr
     cluster.kill(broken[0])
 
-    hung = [sw.points[5].id, sw.points[6].id]   # hold the sweep there (a hang in flight, cut after 60 s)
+    hung = [sw.points[5].id, sw.points[6].id]  # hold the sweep there (a hang in flight, cut after 60 s)
     old = cluster.start_workers(2, {sweepworker.HANG_ENV: ",".join(hung)})
     cmd = sweep_cmd(f, out, address, fmu_path, "--timeout", "60")
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -289,6 +311,9 @@ def test_an_installed_quadmpc_has_every_package_a_worker_imports():
 
     root = Path(__file__).parent.parent
     listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
-    tree = {str(p.parent.relative_to(root)).replace(os.sep, ".") for top in ("controller", "cosim", "fmu_src", "ctrl_src")
-            for p in (root / top).rglob("__init__.py")}
+    tree = {
+        str(p.parent.relative_to(root)).replace(os.sep, ".")
+        for top in ("controller", "cosim", "fmu_src", "ctrl_src")
+        for p in (root / top).rglob("__init__.py")
+    }
     assert tree <= listed, sorted(tree - listed)

@@ -1,11 +1,11 @@
 """Sweeps under the faults of the second hardening round (issue 18): threads sharing a worker,
 a row cut in its last column, two sweeps on one --out, limits refused by arithmetic, a disk that
 fills mid-sweep, figures of tables with holes, Dask's log lines beside the progress bar."""
+
 from __future__ import annotations
 
 import errno
 import io
-import json
 import logging
 import os
 import subprocess
@@ -26,12 +26,33 @@ from test_sweep import MASS_CTL, SHORT, _rows, _table, raw_rows, sweep_file  # n
 
 
 def _tasks(sw, fmu_path, timeout=None) -> list[dict]:
-    return [{"id": p.id, "index": p.index, "controller": p.controller, "settings": p.settings, "data": p.data,
-             "fmu": str(fmu_path), "timeout": timeout, "keep_dir": None} for p in sw.points]
+    return [
+        {
+            "id": p.id,
+            "index": p.index,
+            "controller": p.controller,
+            "settings": p.settings,
+            "data": p.data,
+            "fmu": str(fmu_path),
+            "timeout": timeout,
+            "keep_dir": None,
+        }
+        for p in sw.points
+    ]
 
 
-COMPARED = ("status", "steps", "rms_error_x", "rms_error_z", "max_abs_theta_deg", "steady_error_x", "steady_error_z",
-            "max_rotor_speed", "min_rotor_speed", "max_rate_per_step")
+COMPARED = (
+    "status",
+    "steps",
+    "rms_error_x",
+    "rms_error_z",
+    "max_abs_theta_deg",
+    "steady_error_x",
+    "steady_error_z",
+    "max_rotor_speed",
+    "min_rotor_speed",
+    "max_rate_per_step",
+)
 
 
 def test_two_threads_of_one_worker_fly_as_two_processes(fmu_path, tmp_path):
@@ -60,7 +81,7 @@ def test_two_threads_of_one_worker_fly_as_two_processes(fmu_path, tmp_path):
         for k in COMPARED:
             assert row[k] == alone[pid][k], (pid, k)
     mine = [st for st in sweepworker.all_states() if str(fmu_path) in st.plants]
-    assert len({id(st.plants[str(fmu_path)]) for st in mine}) >= 3   # main thread + the two: an instance each
+    assert len({id(st.plants[str(fmu_path)]) for st in mine}) >= 3  # main thread + the two: an instance each
 
 
 def test_a_row_cut_in_its_last_column_is_not_finished_and_is_flown_again(tmp_path):
@@ -69,16 +90,16 @@ def test_a_row_cut_in_its_last_column_is_not_finished_and_is_flown_again(tmp_pat
     t = _table(tmp_path / "sweep.csv", [{**r, "worker": "node:12345"} for r in _rows()[:3]])
     data = t.read_bytes()
     assert data.endswith(b",node:12345\r\n")
-    t.write_bytes(data[:-5])       # the third row cut inside its last cell ("node:12"), the newline gone
-    assert len(raw_rows(t)) == 3   # as many columns as a whole row: only the newline tells
+    t.write_bytes(data[:-5])  # the third row cut inside its last cell ("node:12"), the newline gone
+    assert len(raw_rows(t)) == 3  # as many columns as a whole row: only the newline tells
     assert finished_ids(t) == {"p0", "p1"}
     _, rows = read_rows(t)
     assert [r["id"] for r in rows] == ["p0", "p1"]
-    _table(t, [_rows()[2]])        # the rerun flies p2 again; the partial line is gone
+    _table(t, [_rows()[2]])  # the rerun flies p2 again; the partial line is gone
     _, rows = read_rows(t)
     assert [r["id"] for r in rows] == ["p0", "p1", "p2"] and t.read_bytes().endswith(b"\r\n")
     with TableWriter(t, ["plant.m", "disturbance.0.amplitude", "controller"]) as w:
-        w.append({**_rows()[3], "stop_reason": "line one\nline two\r\nthree"})   # a reason with line breaks
+        w.append({**_rows()[3], "stop_reason": "line one\nline two\r\nthree"})  # a reason with line breaks
     _, rows = read_rows(t)
     assert rows[-1]["stop_reason"] == "line one line two three" and t.read_bytes().count(b"\n") == 5
 
@@ -94,7 +115,7 @@ class _FullDisk:
         if len(data) <= self.room:
             self.room -= len(data)
             return self._f.write(data)
-        self._f.write(data[:self.room])
+        self._f.write(data[: self.room])
         self._f.flush()
         self.room = 0
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -126,7 +147,7 @@ def test_disk_full_mid_sweep_keeps_a_whole_table_and_says_how_to_resume(fmu_path
     def filling_open(path, mode="r", *args, **kwargs):
         fobj = real_open(path, mode, *args, **kwargs)
         if Path(path).name == "sweep.csv" and ("a" in mode or "w" in mode):
-            return _FullDisk(fobj, 1900)   # the header (650 bytes) and two rows (~470 bytes each) fit
+            return _FullDisk(fobj, 1900)  # the header (650 bytes) and two rows (~470 bytes each) fit
         return fobj
 
     monkeypatch.setattr(table_mod, "open", filling_open, raising=False)
@@ -142,8 +163,8 @@ def test_disk_full_mid_sweep_keeps_a_whole_table_and_says_how_to_resume(fmu_path
     monkeypatch.undo()
     assert main(cmd) == 0
     rows = raw_rows(out / "sweep.csv")
-    assert sorted(r["id"] for r in rows) == sorted(p.id for p in load_sweep(f).points)   # each once
-    assert all(r == kept[r["id"]] for r in rows if r["id"] in kept)                    # none rewritten
+    assert sorted(r["id"] for r in rows) == sorted(p.id for p in load_sweep(f).points)  # each once
+    assert all(r == kept[r["id"]] for r in rows if r["id"] in kept)  # none rewritten
 
 
 def test_second_sweep_on_the_same_out_is_refused_before_it_touches_it(fmu_path, tmp_path, capsys):
@@ -157,9 +178,27 @@ def test_second_sweep_on_the_same_out_is_refused_before_it_touches_it(fmu_path, 
     sw = load_sweep(f1)
     out = tmp_path / "o"
     env = {**os.environ, sweepworker.HANG_ENV: sw.points[1].id}
-    first = subprocess.Popen([sys.executable, "-m", "cosim.cli", "sweep", str(f1), "--out", str(out), "--workers",
-                              "1", "--fmu", str(fmu_path), "--timeout", "3"], env=env, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cosim.cli",
+            "sweep",
+            str(f1),
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--fmu",
+            str(fmu_path),
+            "--timeout",
+            "3",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         for _ in range(600):
             if (out / "sweep.csv").is_file() and len(raw_rows(out / "sweep.csv")) >= 1:
@@ -174,7 +213,7 @@ def test_second_sweep_on_the_same_out_is_refused_before_it_touches_it(fmu_path, 
         assert (out / "sweep.json").read_bytes() == plan
         stdout, stderr = first.communicate(timeout=120)
     finally:
-        if first.poll() is None:   # a failed assertion: SIGTERM first, so it ends its hung worker too
+        if first.poll() is None:  # a failed assertion: SIGTERM first, so it ends its hung worker too
             first.terminate()
             try:
                 first.wait(30)
@@ -183,7 +222,7 @@ def test_second_sweep_on_the_same_out_is_refused_before_it_touches_it(fmu_path, 
     assert first.returncode == 1, stderr
     assert "short: 4 of 4 points" in stdout and "figures: " in stdout
     hung = next(line for line in stdout.splitlines() if sw.points[1].id in line)
-    assert ": timeout: no result" in hung and "timeout: timeout:" not in stdout     # said once
+    assert ": timeout: no result" in hung and "timeout: timeout:" not in stdout  # said once
 
 
 @pytest.mark.parametrize("value", ["inf", "1e308", "nan", "0", "-1", "1e6000"])
@@ -202,15 +241,27 @@ def test_limits_are_checked_by_arithmetic_before_anything_is_built(tmp_path):
     refused from their sizes alone, before a point is built or validated (before: MemoryError,
     or minutes of validation)."""
     with pytest.raises(SweepError, match=r"sweep.timeout: = 1e\+308 is out of range \(0, 1e\+06\] s"):
-        load_sweep(sweep_file(tmp_path, '[[axis]]\nkey = "plant.m"\nvalues = [0.5]\n',
-                              head=SHORT.replace("timeout = 120.0", "timeout = 1e308")))
-    grid = {"sweep": {"name": "g"}, "base": {"scenario": {"duration": 1.0}},
-            "axis": [{"key": "plant.m", "start": 0.4, "stop": 0.6, "num": 300},
-                     {"key": "controller.horizon", "values": list(range(10, 310))}]}
+        load_sweep(
+            sweep_file(
+                tmp_path,
+                '[[axis]]\nkey = "plant.m"\nvalues = [0.5]\n',
+                head=SHORT.replace("timeout = 120.0", "timeout = 1e308"),
+            )
+        )
+    grid = {
+        "sweep": {"name": "g"},
+        "base": {"scenario": {"duration": 1.0}},
+        "axis": [
+            {"key": "plant.m", "start": 0.4, "stop": 0.6, "num": 300},
+            {"key": "controller.horizon", "values": list(range(10, 310))},
+        ],
+    }
     with pytest.raises(SweepError, match=r"300 x 300 = 90,000 points: at most 20,000 in one sweep"):
         parse_sweep(grid)
-    grid["axis"] = [{"key": "plant.m", "start": 0.4, "stop": 0.6, "num": 100000},
-                    {"key": "plant.Ixx", "start": 0.004, "stop": 0.006, "num": 100000}]
+    grid["axis"] = [
+        {"key": "plant.m", "start": 0.4, "stop": 0.6, "num": 100000},
+        {"key": "plant.Ixx", "start": 0.004, "stop": 0.006, "num": 100000},
+    ]
     with pytest.raises(SweepError, match=r"100,000 x 100,000 = 10,000,000,000 points: at most 20,000"):
         parse_sweep(grid)
     grid["axis"] = [{"key": "plant.m", "sample": "lhs", "low": 0.4, "high": 0.6, "num": 90000}]
@@ -239,11 +290,11 @@ def test_figure_means_are_not_skewed_by_missing_points(tmp_path, monkeypatch):
     from cosim.sweep.figures import axis_means, plot_sweep
 
     rows = _rows(fail=None)
-    for r in rows:   # steady_error_x = 1.5 d, and a metric that is NaN at every point
+    for r in rows:  # steady_error_x = 1.5 d, and a metric that is NaN at every point
         r["settling_time_x"] = None
         r["controller"] = "full"
         r["steady_error_x"] = 1.5 * r["disturbance.0.amplitude"] + 0.1
-    rows = [r for r in rows if r["index"] % 2 == 0]            # one controller: 2 masses x 2 winds
+    rows = [r for r in rows if r["index"] % 2 == 0]  # one controller: 2 masses x 2 winds
     rows[3] = {**rows[3], "status": "stopped", "stop_reason": "plant error", "steady_error_x": None}
     _table(tmp_path / "sweep.csv", rows)
     figs = _captured_figures(monkeypatch)
@@ -253,15 +304,15 @@ def test_figure_means_are_not_skewed_by_missing_points(tmp_path, monkeypatch):
     _, table = read_rows(tmp_path / "sweep.csv")
     xs, means, held, of = axis_means(table, "plant.m", "steady_error_x")
     assert list(xs) == [0.45, 0.5] and list(held) == [2, 1] and list(of) == [2, 2]
-    assert means[0] == pytest.approx(0.175) and means[1] == pytest.approx(0.1)   # the partial mean: a false dip
+    assert means[0] == pytest.approx(0.175) and means[1] == pytest.approx(0.1)  # the partial mean: a false dip
     fig = dict(figs)["metrics_vs_axes.png"]
     labels = [ax.get_ylabel() for ax in fig.axes if ax.get_ylabel()]
-    assert not any("settling_time_x" in lbl for lbl in labels)      # NaN everywhere: no panel
-    ax = next(a for a in fig.axes if a.get_ylabel().startswith("steady_error_x"))   # its column: plant.m
+    assert not any("settling_time_x" in lbl for lbl in labels)  # NaN everywhere: no panel
+    ax = next(a for a in fig.axes if a.get_ylabel().startswith("steady_error_x"))  # its column: plant.m
     solid = [ln for ln in ax.get_lines() if ln.get_linestyle() == "-"]
     assert len(solid) == 1
     y = np.asarray(solid[0].get_ydata(), float)
-    assert y[0] == pytest.approx(0.175) and np.isnan(y[1])          # not joined to the mean of 1 of 2 points
+    assert y[0] == pytest.approx(0.175) and np.isnan(y[1])  # not joined to the mean of 1 of 2 points
     assert any(t.get_text() == "1/2" for t in ax.texts)
     rows2 = [{**r, "max_abs_theta_deg": None} for r in rows]
     _table(tmp_path / "b" / "sweep.csv", rows2)

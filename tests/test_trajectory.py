@@ -1,5 +1,6 @@
 """controller.trajectory: analytic derivatives against finite differences, continuity at the joins,
 the geometry of each shape and the optimality of the minimum-jerk and minimum-snap splines."""
+
 from __future__ import annotations
 
 import math
@@ -9,7 +10,7 @@ import pytest
 
 from controller.trajectory import PhaseProfile, Spline, circle, lemniscate
 
-WAYPOINT_TIMES = [0.5, 2.0, 5.0, 5.8, 9.0]     # uneven intervals on purpose
+WAYPOINT_TIMES = [0.5, 2.0, 5.0, 5.8, 9.0]  # uneven intervals on purpose
 WAYPOINTS = [[0.0, 0.0, 10.0], [3.0, 1.0, 10.0], [1.0, 4.0, 12.0], [-2.0, 3.0, 11.0], [0.0, 0.0, 10.0]]
 
 SHAPES = {
@@ -39,10 +40,10 @@ def test_derivatives_match_finite_differences(name):
     h = 1e-4
     D, Dp, Dm = (shape.derivatives(t + dt) for dt in (0.0, h, -h))
     fd = (Dp[..., :4] - Dm[..., :4]) / (2 * h)
-    scale = np.abs(D).max(axis=(0, 1))                       # per order
+    scale = np.abs(D).max(axis=(0, 1))  # per order
     err = np.abs(fd - D[..., 1:]).max(axis=(0, 1))
     assert np.all(err <= 1e-6 * (1.0 + scale[1:])), (err, scale)
-    assert np.all(scale[1:] > 0)     # a test that could not fail if a shape did not move
+    assert np.all(scale[1:] > 0)  # a test that could not fail if a shape did not move
 
 
 @pytest.mark.parametrize("name", SHAPES)
@@ -54,14 +55,14 @@ def test_continuity_at_joins(name):
     j = j[np.isfinite(j)]
     before, at = shape.derivatives(j - 1e-9), shape.derivatives(j)
     scale = np.abs(shape.derivatives(np.linspace(0, j[-1] + 1, 2001))).max(axis=(0, 1))
-    jump = np.abs(at - before).max(axis=1) / (1.0 + scale)   # (joins, orders)
+    jump = np.abs(at - before).max(axis=1) / (1.0 + scale)  # (joins, orders)
     if isinstance(shape, Spline):
         interior, ends = jump[1:-1], jump[[0, -1]]
-        assert np.all(interior <= 1e-6), interior             # orders 0..4 all continuous inside
-        kept = {3: 3, 4: 4}[shape.order]                      # orders continuous at the ends
+        assert np.all(interior <= 1e-6), interior  # orders 0..4 all continuous inside
+        kept = {3: 3, 4: 4}[shape.order]  # orders continuous at the ends
         assert np.all(ends[:, :kept] <= 1e-6), ends
-        assert np.all(np.abs(at[[0, -1], :, 1:shape.order]) <= 1e-9)   # from rest, to rest
-        assert np.any(ends[:, kept:] > 1e-3)                   # the next order does jump: the ends are checked
+        assert np.all(np.abs(at[[0, -1], :, 1 : shape.order]) <= 1e-9)  # from rest, to rest
+        assert np.any(ends[:, kept:] > 1e-3)  # the next order does jump: the ends are checked
     else:
         assert np.all(jump <= 1e-6), jump
 
@@ -91,14 +92,14 @@ def test_spline_is_the_minimiser(kind, r):
     P = np.polynomial.Polynomial
     for i in range(1, len(T) - 1):
         a, ti, c = T[i - 1], T[i], T[i + 1]
-        delta = P([-ti, 1.0]) * (P([-a, 1.0]) * P([c, -1.0])) ** r       # (t - ti) ((t - a)(c - t))^r
+        delta = P([-ti, 1.0]) * (P([-a, 1.0]) * P([c, -1.0])) ** r  # (t - ti) ((t - a)(c - t))^r
         dr = delta.deriv(r)
         inner, nd, nx = np.zeros(3), 0.0, np.zeros(3)
         for lo, hi in ((a, ti), (ti, c)):
             tq, wq = _gauss(lo, hi)
-            xr = s.derivatives(tq)[:, :, r]                                  # (n, 3)
+            xr = s.derivatives(tq)[:, :, r]  # (n, 3)
             inner += wq @ (xr * dr(tq)[:, None])
-            nd, nx = nd + wq @ dr(tq) ** 2, nx + wq @ xr ** 2
+            nd, nx = nd + wq @ dr(tq) ** 2, nx + wq @ xr**2
         assert np.all(np.abs(inner) <= 1e-9 * np.sqrt(nd * nx)), (i, inner, np.sqrt(nd * nx))
     # a perturbation that breaks rest at the start raises the cost of a rest-to-rest curve: not admissible,
     # so the minimiser is not orthogonal to it (the test above can tell a wrong spline)
@@ -116,14 +117,14 @@ def test_circle_geometry_and_start():
     assert np.allclose(rad, 5.5) and np.allclose(D[:, 2, 0], 10.0) and np.all(D[:, 2, 1:] == 0)
     W = 2 * math.pi / 7.0
     cruise = (t > 1.0 + 7.0 + 0.1) & (t < c.end - 7.0 - 0.1)
-    assert np.allclose(np.linalg.norm(D[cruise, :, 2], axis=1), 5.5 * W ** 2)   # centripetal R Omega^2
+    assert np.allclose(np.linalg.norm(D[cruise, :, 2], axis=1), 5.5 * W**2)  # centripetal R Omega^2
     assert np.allclose(np.linalg.norm(D[cruise, :, 1], axis=1), 5.5 * W)
     rest = (t <= 1.0) | (t >= c.end)
     assert np.allclose(D[rest, :, 0], [6.5, -2.0, 10.0]) and np.all(np.abs(D[rest, :, 1:]) < 1e-12)
     assert c.end == pytest.approx(1.0 + 3 * 7.0 + 7.0)
     # the ramp keeps the acceleration demand within the cruise's centripetal one (bounded start)
-    assert np.linalg.norm(D[:, :, 2], axis=1).max() <= 5.5 * W ** 2 * (1 + 1e-9)
-    cw = SHAPES["circle_yz_cw"].derivatives(np.linspace(0.5, 9.0, 50))   # cw in y-z: turns from z to y
+    assert np.linalg.norm(D[:, :, 2], axis=1).max() <= 5.5 * W**2 * (1 + 1e-9)
+    cw = SHAPES["circle_yz_cw"].derivatives(np.linspace(0.5, 9.0, 50))  # cw in y-z: turns from z to y
     spin = cw[:, 1, 0] * cw[:, 2, 1] - (cw[:, 2, 0] - 10.0) * cw[:, 1, 1]
     assert np.all(cw[:, 0] == 0) and np.all(spin < 0)
     start = SHAPES["circle_yz_cw"].derivatives(np.zeros(1))[0, :, 0]
@@ -134,9 +135,9 @@ def test_eight_amplitudes():
     e = lemniscate([0.0, 0.0, 10.0], [5.0, 2.5, 2.0], 10.0, ramp=4.0)
     D = e.derivatives(np.linspace(0.0, 60.0, 60001))
     assert np.allclose(np.abs(D[:, :, 0] - [0.0, 0.0, 10.0]).max(axis=0), [5.0, 2.5, 2.0], atol=1e-4)
-    assert np.allclose(D[0, :, 0], [0.0, 0.0, 10.0])                # starts from rest at its centre crossing
+    assert np.allclose(D[0, :, 0], [0.0, 0.0, 10.0])  # starts from rest at its centre crossing
     tilt = np.degrees(np.arctan2(np.hypot(D[:, 0, 2], D[:, 1, 2]), 9.81 + D[:, 2, 2]))
-    assert 24.0 < tilt.max() < 25.0                                   # the demand the 30 deg scenarios fly
+    assert 24.0 < tilt.max() < 25.0  # the demand the 30 deg scenarios fly
 
 
 def test_phase_profile_rejects():

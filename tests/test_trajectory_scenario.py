@@ -1,18 +1,19 @@
 """[trajectory] in scenario files: parsing and its errors, Scenario.reference_derivatives for every
 reference kind, the packaged scenarios' references unchanged, the figures' psi and rotor limits,
 and a short closed-loop flight of the circle on the FMU."""
+
 from __future__ import annotations
 
 import copy
 import hashlib
 import json
 import math
-import tomllib
 from importlib import resources
 
 import matplotlib.axes
 import numpy as np
 import pytest
+import tomllib
 
 from controller.trajectory import Spline, circle, lemniscate
 from cosim import cli
@@ -20,8 +21,10 @@ from cosim.scenario import ScenarioError, load_scenario, packaged_scenarios, par
 
 CIRCLE = {"type": "circle", "centre": [-2.0, 0.0, 10.0], "radius": 2.0, "period": 4.0, "start": 0.5, "loops": 2}
 EIGHT = {"type": "lemniscate", "centre": [0.0, 0.0, 10.0], "amplitude": [5.0, 2.5, 2.0], "period": 10.0}
-SNAP = {"type": "minimum_snap", "waypoints": [[0.0, 0.0, 0.0, 10.0, 0.0], [2.0, 3.0, 1.0, 11.0, 0.5],
-                                              [5.0, 0.0, 0.0, 10.0, 0.0]]}
+SNAP = {
+    "type": "minimum_snap",
+    "waypoints": [[0.0, 0.0, 0.0, 10.0, 0.0], [2.0, 3.0, 1.0, 11.0, 0.5], [5.0, 0.0, 0.0, 10.0, 0.0]],
+}
 
 
 def doc(trajectory: dict | None = None, duration: float = 6.0, **sections) -> dict:
@@ -33,7 +36,7 @@ def doc(trajectory: dict | None = None, duration: float = 6.0, **sections) -> di
 
 def test_trajectories_parse_into_the_controller_shapes():
     sc = parse_scenario(doc(CIRCLE, reference={"psi": {"steps": [[1.0, 0.3]]}}), "c.toml")
-    assert sc.preview is True                                          # the default with a trajectory
+    assert sc.preview is True  # the default with a trajectory
     t = np.linspace(0.0, 6.0, 121)
     D = sc.reference_derivatives(t)
     assert D.shape == (121, 4, 5)
@@ -48,33 +51,44 @@ def test_trajectories_parse_into_the_controller_shapes():
     assert np.array_equal(e[:, :3], lemniscate([0.0, 0.0, 10.0], [5.0, 2.5, 2.0], 10.0).derivatives(t))
     s = parse_scenario(doc(SNAP), "s.toml")
     w = np.array(SNAP["waypoints"])
-    assert np.array_equal(s.reference_derivatives(t), Spline.through(w[:, 0], w[:, 1:], "minimum_snap",
-                                                                     ("x", "y", "z", "psi")).derivatives(t))
+    assert np.array_equal(
+        s.reference_derivatives(t),
+        Spline.through(w[:, 0], w[:, 1:], "minimum_snap", ("x", "y", "z", "psi")).derivatives(t),
+    )
     assert parse_scenario(doc(dict(SNAP, type="minimum_jerk")), "j.toml").trajectory.shape.order == 3
 
 
 def test_per_channel_kinds_have_their_derivatives():
     """Steps: none; ramps and waypoints: the slope between their points, nothing above it."""
-    sc = parse_scenario(doc(reference={"x": {"steps": [[1.0, 2.0]]},
-                                       "y": {"type": "ramps", "ramps": [[1.0, 3.0, 4.0], [4.0, 5.0, -1.0]]},
-                                       "z": {"type": "waypoints", "waypoints": [[1.0, 10.0], [2.0, 12.0], [4.0, 11.0]]},
-                                       "psi": {"type": "waypoints",
-                                               "waypoints": [[0.0, 0.5], [2.0, 0.5], [2.0, 1.0]]}}),
-                        "p.toml")
+    sc = parse_scenario(
+        doc(
+            reference={
+                "x": {"steps": [[1.0, 2.0]]},
+                "y": {"type": "ramps", "ramps": [[1.0, 3.0, 4.0], [4.0, 5.0, -1.0]]},
+                "z": {"type": "waypoints", "waypoints": [[1.0, 10.0], [2.0, 12.0], [4.0, 11.0]]},
+                "psi": {"type": "waypoints", "waypoints": [[0.0, 0.5], [2.0, 0.5], [2.0, 1.0]]},
+            }
+        ),
+        "p.toml",
+    )
     t = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.5, 5.5])
     D = sc.reference_derivatives(t)
     assert np.array_equal(D[:, :, 0], sc.reference_array(t))
     assert np.all(D[:, 0, 1:] == 0)
     assert np.allclose(D[:, 1, 1], [0, 0, 2, 2, 2, 2, 0, 0, -5, 0])
     assert np.allclose(D[:, 2, 1], [0, 0, 2, 2, -0.5, -0.5, -0.5, -0.5, 0, 0])
-    assert np.all(D[:, 3, 1] == 0)                                      # a jump, not a slope
+    assert np.all(D[:, 3, 1] == 0)  # a jump, not a slope
     assert np.all(D[:, :, 2:] == 0)
 
 
 # the sha256 of reference_array at 4001 times from -1 s to duration + 1 s and the sample times,
 # computed by the code before [trajectory] existed: adding trajectories changes none of them
-REFERENCE_DIGESTS = {"heavy_windy": "d15f686d5f806851", "heavy_windy_noisy": "d15f686d5f806851",
-                     "paper": "7e9ff5504179ca6e", "yaw": "2e8d559766074d17"}
+REFERENCE_DIGESTS = {
+    "heavy_windy": "d15f686d5f806851",
+    "heavy_windy_noisy": "d15f686d5f806851",
+    "paper": "7e9ff5504179ca6e",
+    "yaw": "2e8d559766074d17",
+}
 
 
 @pytest.mark.parametrize("name", sorted(REFERENCE_DIGESTS))
@@ -97,15 +111,14 @@ def test_packaged_trajectories():
     c, e = load_scenario("circle"), load_scenario("eight")
     for sc, period in ((c, 7.0), (e, 10.0)):
         p = sc.trajectory.shape.phase
-        assert sc.preview and p.period == period and (p.end - p.start - p.ramp) / period >= 3   # 3+ turns
+        assert sc.preview and p.period == period and (p.end - p.start - p.ramp) / period >= 3  # 3+ turns
         assert sc.trajectory.end <= sc.duration
         t = sc.times()
         D = sc.reference_derivatives(t)
-        assert np.allclose(D[0, :3, 0], [0.0, 0.0, 10.0])               # from the hover point
+        assert np.allclose(D[0, :3, 0], [0.0, 0.0, 10.0])  # from the hover point
         tilt = np.degrees(np.arctan2(np.hypot(D[:, 0, 2], D[:, 1, 2]), 9.81 + D[:, 2, 2]))
-        assert 23.5 < tilt.max() < 25.0                                  # similar demand, inside 30 deg
-    assert np.allclose(np.abs(e.reference_array(e.times())[:, :3] - [0, 0, 10]).max(axis=0), [5.0, 2.5, 2.0],
-                       atol=1e-3)
+        assert 23.5 < tilt.max() < 25.0  # similar demand, inside 30 deg
+    assert np.allclose(np.abs(e.reference_array(e.times())[:, :3] - [0, 0, 10]).max(axis=0), [5.0, 2.5, 2.0], atol=1e-3)
 
 
 BAD = [  # (trajectory table or whole document, what the message must name)
@@ -132,8 +145,10 @@ BAD = [  # (trajectory table or whole document, what the message must name)
     (dict(EIGHT, harmonics=[1, 0, 1]), r"trajectory.harmonics\[1\]"),
     (dict(SNAP, waypoints=[[0.0, 0.0, 0.0, 10.0]]), "trajectory.waypoints: has 1 rows"),
     (dict(SNAP, waypoints=[[0.0, 0.0, 10.0], [1.0, 1.0, 10.0]]), r"trajectory.waypoints\[0\]: must be \[t, x, y, z\]"),
-    (dict(SNAP, waypoints=[[0.0, 0, 0, 10, 0], [1.0, 1, 0, 10]]),
-     r"trajectory.waypoints\[1\]: must be \[t, x, y, z, psi\]"),
+    (
+        dict(SNAP, waypoints=[[0.0, 0, 0, 10, 0], [1.0, 1, 0, 10]]),
+        r"trajectory.waypoints\[1\]: must be \[t, x, y, z, psi\]",
+    ),
     (dict(SNAP, waypoints=[[1.0, 0, 0, 10], [1.0, 1, 0, 10]]), r"trajectory.waypoints\[1\]: times must increase"),
     (dict(SNAP, waypoints=[[0.0, 0, 0, 10], [9.0, 1, 0, 10]]), r"trajectory.waypoints\[1\] time"),
     (dict(SNAP, waypoints=[[0.0, 0, 0, 10, 0], [1.0, 1, 0, 10, 7.0]]), r"trajectory.waypoints\[1\] psi"),
@@ -152,14 +167,23 @@ def test_bad_trajectory_keys_are_refused_naming_the_key(bad, names):
         parse_scenario(data, "t.toml")
 
 
-@pytest.mark.parametrize("body, names", [
-    ("[trajectory]\ntype = 'circle'\ncentre = [0.0, 0.0, 10.0]\nperiod = 4.0\n",
-     "t.toml: trajectory.radius: is required"),
-    ("[trajectory]\ntype = 'lemniscate'\ncentre = [0.0, 0.0, 10.0]\namplitude = [1.0, 1.0]\nperiod = 4.0\n",
-     "t.toml: trajectory.amplitude: must be an array of 3"),
-    ("[trajectory]\ntype = 'minimum_jerk'\nwaypoints = [[0.0, 0.0, 0.0, 10.0], [0.5, 'a', 0.0, 10.0]]\n",
-     r"t.toml: trajectory.waypoints\[1\] x: must be a number"),
-])
+@pytest.mark.parametrize(
+    "body, names",
+    [
+        (
+            "[trajectory]\ntype = 'circle'\ncentre = [0.0, 0.0, 10.0]\nperiod = 4.0\n",
+            "t.toml: trajectory.radius: is required",
+        ),
+        (
+            "[trajectory]\ntype = 'lemniscate'\ncentre = [0.0, 0.0, 10.0]\namplitude = [1.0, 1.0]\nperiod = 4.0\n",
+            "t.toml: trajectory.amplitude: must be an array of 3",
+        ),
+        (
+            "[trajectory]\ntype = 'minimum_jerk'\nwaypoints = [[0.0, 0.0, 0.0, 10.0], [0.5, 'a', 0.0, 10.0]]\n",
+            r"t.toml: trajectory.waypoints\[1\] x: must be a number",
+        ),
+    ],
+)
 def test_cli_exits_2_with_one_line(fmu_path, tmp_path, capsys, body, names):
     f = tmp_path / "t.toml"
     f.write_text("[scenario]\nduration = 2.0\n" + body)
@@ -183,18 +207,19 @@ def test_short_circle_flight_completes(fmu_path):
     assert res.completed, res.stop_reason
     assert len(res) == 60 and np.array_equal(res.ref, sc.reference_array(sc.times()))
     moved = res.ref[-1, :2] - res.ref[0, :2]
-    assert np.linalg.norm(moved) > 0.1                               # the reference left its start point ...
-    assert np.dot(res.x[-1, [0, 2]] - res.x[0, [0, 2]], moved) > 0   # ... and the vehicle followed it
+    assert np.linalg.norm(moved) > 0.1  # the reference left its start point ...
+    assert np.dot(res.x[-1, [0, 2]] - res.x[0, [0, 2]], moved) > 0  # ... and the vehicle followed it
     assert np.degrees(np.abs(res.x[:, [6, 8]])).max() <= 30.05
 
 
 # ---------------------------------------------------------------- figures (issue 17, item 8)
 
+
 @pytest.fixture
 def drawn(monkeypatch):
     """What the figures draw, all in this process: (axes, label, y data) of each line and the y of
     each horizontal line."""
-    monkeypatch.setattr("os.cpu_count", lambda: 1)          # no forked child draws half of them
+    monkeypatch.setattr("os.cpu_count", lambda: 1)  # no forked child draws half of them
     lines, hlines = [], []
     plot, axhline = matplotlib.axes.Axes.plot, matplotlib.axes.Axes.axhline
 
@@ -228,8 +253,14 @@ def test_figures_draw_psi_on_its_references_branch_and_the_rotors_own_limits(tmp
     row["psi"] = np.full(n, math.radians(183.0)) + np.linspace(0, 0.01, n)
     for i in range(1, 5):
         row[f"omega{i}"] = np.full(n, 200.0)
-    text = ",".join(COLUMNS) + "\n" + "\n".join(",".join(repr(float(row[c.partition(" [")[0]][k])) if "status" not in c
-                                                         else "ok" for c in COLUMNS) for k in range(n))
+    text = (
+        ",".join(COLUMNS)
+        + "\n"
+        + "\n".join(
+            ",".join(repr(float(row[c.partition(" [")[0]][k])) if "status" not in c else "ok" for c in COLUMNS)
+            for k in range(n)
+        )
+    )
     (tmp_path / "parametrized.csv").write_text(text + "\n")
     config = {"angle_limit_deg": 30.0, "u_max": 244.8, "virtual_input": True, "rotor_limits": [0.0, 240.0]}
     (tmp_path / "summary.json").write_text(json.dumps({"controllers": {"parametrized": {"config": config}}}))
@@ -237,8 +268,8 @@ def test_figures_draw_psi_on_its_references_branch_and_the_rotors_own_limits(tmp
     lines, hlines = drawn
     psi = {label: y for ax, label, y in lines if ax.get_ylabel().startswith("psi")}
     assert np.allclose(psi["reference"], -178.0) and np.allclose(psi["Parametrized MPC"], -177.0, atol=0.6)
-    assert hlines[:4] == [-30.0, 30.0, -30.0, 30.0]          # fig3, both axes
-    assert sorted(set(hlines[4:])) == [0.0, 240.0] and len(hlines) == 12   # fig5: 2 on each of 4 axes
+    assert hlines[:4] == [-30.0, 30.0, -30.0, 30.0]  # fig3, both axes
+    assert sorted(set(hlines[4:])) == [0.0, 240.0] and len(hlines) == 12  # fig5: 2 on each of 4 axes
 
 
 def test_run_gives_the_figures_the_rotors_own_limits(fmu_path, tmp_path, monkeypatch):
@@ -251,8 +282,24 @@ def test_run_gives_the_figures_the_rotors_own_limits(fmu_path, tmp_path, monkeyp
     f = tmp_path / "v.toml"
     f.write_text("[scenario]\nduration = 0.5\n[plant]\nomega_max = 240.0\n[controller]\nhorizon = 10\n")
     out = tmp_path / "out"
-    assert cli.main(["run", str(f), "--controller", "parametrized", "--jobs", "1", "--out", str(out),
-                     "--fmu", str(fmu_path), "--quiet"]) == 0
+    assert (
+        cli.main(
+            [
+                "run",
+                str(f),
+                "--controller",
+                "parametrized",
+                "--jobs",
+                "1",
+                "--out",
+                str(out),
+                "--fmu",
+                str(fmu_path),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     config = json.loads((out / "summary.json").read_text())["controllers"]["parametrized"]["config"]
     assert config["virtual_input"] and config["u_max"] > 244.0 and config["rotor_limits"] == [0.0, 240.0]
     assert len(jobs) == 1 and list(jobs[0]["rotor_limits"]) == [0.0, 240.0]

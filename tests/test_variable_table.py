@@ -1,5 +1,6 @@
 """One variable table (fmu_src/variables.py): every generated file is what a fresh generation
 gives, and no fact of the table is copied by hand into the sources again."""
+
 from __future__ import annotations
 
 import re
@@ -17,8 +18,7 @@ TABLE = {ROOT / "fmu_src" / "variables.py", ROOT / "fmu_src" / "generate.py"}
 
 
 def _hand_written_sources():
-    for d, pattern in (("fmu_src", "*.[ch]"), ("controller", "**/*.py"), ("cosim", "**/*.py"),
-                       ("cosim", "**/*.c")):
+    for d, pattern in (("fmu_src", "*.[ch]"), ("controller", "**/*.py"), ("cosim", "**/*.py"), ("cosim", "**/*.c")):
         for p in sorted((ROOT / d).glob(pattern)):
             if p not in TABLE:
                 yield p

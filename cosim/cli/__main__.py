@@ -1,4 +1,5 @@
 """`python -m cosim.cli`: the quadmpc command."""
+
 from cosim.cli.main import command
 
 command()

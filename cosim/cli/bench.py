@@ -1,4 +1,5 @@
 """`quadmpc bench`: the benchmarks (cosim.bench) from the command line."""
+
 from __future__ import annotations
 
 import sys
@@ -7,7 +8,7 @@ from pathlib import Path
 from cosim.cli.common import UsageError, fmu_file, native_available, writable_dir
 
 DEFAULT_BENCH_SOLVERS = "daqp,native,qpoases,osqp"
-MAX_REPEATS = 1000   # a repeat is seconds per solver: more is hours, not a benchmark
+MAX_REPEATS = 1000  # a repeat is seconds per solver: more is hours, not a benchmark
 
 
 def _cmd_bench(args) -> int:
@@ -22,9 +23,11 @@ def _cmd_bench(args) -> int:
     if "daqp" not in solvers:
         raise UsageError("--solvers must include daqp: it is the reference the ratios are taken against")
     if args.repeats is not None and not 1 <= args.repeats <= MAX_REPEATS:
-        raise UsageError(f"--repeats {args.repeats}: must be in [1, {MAX_REPEATS}] (each repeat replays the "
-                         "paper scenario's steps for every solver)")
-    if "native" in solvers and args.solvers is None:   # by default: left out, with a warning, where it cannot build
+        raise UsageError(
+            f"--repeats {args.repeats}: must be in [1, {MAX_REPEATS}] (each repeat replays the "
+            "paper scenario's steps for every solver)"
+        )
+    if "native" in solvers and args.solvers is None:  # by default: left out, with a warning, where it cannot build
         from controller import native
 
         why = native.available()
@@ -76,8 +79,15 @@ def _cmd_bench(args) -> int:
         (out / "wall.json").write_text(json.dumps({"rows": [build, wall], "machine": machine()}, indent=2))
         print(f"wrote {out / 'wall.json'}")
         return 0
-    report = run_bench(fmu_path, quick=args.quick, solvers=solvers, repeats=args.repeats,
-                       agreement=args.agreement, log=log, ltv=not args.no_ltv)
+    report = run_bench(
+        fmu_path,
+        quick=args.quick,
+        solvers=solvers,
+        repeats=args.repeats,
+        agreement=args.agreement,
+        log=log,
+        ltv=not args.no_ltv,
+    )
     if not args.no_sweep:
         from cosim.bench import sweep_throughput
 
@@ -92,29 +102,53 @@ def _cmd_bench(args) -> int:
 
 
 def add_parser(sub) -> None:
-    be = sub.add_parser("bench", help="benchmark full vs parametrized MPC x back-ends against the paper",
-                        description="Closed-loop per-iteration controller time (median, p99, max, mean, first) on "
-                                    "the paper scenario for full and parametrized MPC with each back-end, qpOASES "
-                                    "cold-started, CVXPY (optional extra 'bench'), the paper's figures and ratios.")
+    be = sub.add_parser(
+        "bench",
+        help="benchmark full vs parametrized MPC x back-ends against the paper",
+        description="Closed-loop per-iteration controller time (median, p99, max, mean, first) on "
+        "the paper scenario for full and parametrized MPC with each back-end, qpOASES "
+        "cold-started, CVXPY (optional extra 'bench'), the paper's figures and ratios.",
+    )
     be.add_argument("--quick", action="store_true", help="a short run (first 14 s of the scenario, few replays)")
-    be.add_argument("--solvers", help=f"back-ends to run (default: {DEFAULT_BENCH_SOLVERS}; native left out "
-                    "with a warning where it cannot be built)")
+    be.add_argument(
+        "--solvers",
+        help=f"back-ends to run (default: {DEFAULT_BENCH_SOLVERS}; native left out "
+        "with a warning where it cannot be built)",
+    )
     be.add_argument("--out", default="out/bench", help="where bench.json and bench.csv go (default: %(default)s)")
     be.add_argument("--fmu", help="the FMU (default: the cached build of fmu_src/)")
-    be.add_argument("--repeats", type=int, help="repeats of the step-vs-bare-solver replay, 1 to 1000 (default: 3, quick 1)")
-    be.add_argument("--agreement", action="store_true",
-                    help="also re-solve all 200 closed-loop QPs with OSQP and DAQP (full and parametrized, "
-                         "a few minutes) and check they agree within 1e-3 rad/s (exit 1 if not)")
+    be.add_argument(
+        "--repeats", type=int, help="repeats of the step-vs-bare-solver replay, 1 to 1000 (default: 3, quick 1)"
+    )
+    be.add_argument(
+        "--agreement",
+        action="store_true",
+        help="also re-solve all 200 closed-loop QPs with OSQP and DAQP (full and parametrized, "
+        "a few minutes) and check they agree within 1e-3 rad/s (exit 1 if not)",
+    )
     be.add_argument("--quiet", "-q", action="store_true", help="no progress messages")
-    be.add_argument("--no-sweep", action="store_true", help="leave out the sweep throughput (points per minute with "
-                    "1 and 2 local workers and a 2-worker Dask LocalCluster)")
-    be.add_argument("--wall-only", action="store_true", help="only the full MPC's build at N = 200 and the wall "
-                    "time of `quadmpc run paper` (subprocesses, --jobs 2 and 1 interleaved, --repeats each; "
-                    "writes OUT/wall.json)")
-    be.add_argument("--sweep-only", action="store_true", help="only the sweep throughput (writes "
-                    "OUT/sweep_throughput.json)")
-    be.add_argument("--no-ltv", action="store_true", help="leave out the rows of prediction = \"ltv\"")
-    be.add_argument("--ltv-only", action="store_true", help="only the rows of prediction = \"ltv\" beside \"hover\" "
-                    "(paper scenario and the figure-eight, both controllers; the LTV step's CPU time; one IPOPT "
-                    "solve beside one real-time iteration; writes OUT/ltv.json)")
+    be.add_argument(
+        "--no-sweep",
+        action="store_true",
+        help="leave out the sweep throughput (points per minute with "
+        "1 and 2 local workers and a 2-worker Dask LocalCluster)",
+    )
+    be.add_argument(
+        "--wall-only",
+        action="store_true",
+        help="only the full MPC's build at N = 200 and the wall "
+        "time of `quadmpc run paper` (subprocesses, --jobs 2 and 1 interleaved, --repeats each; "
+        "writes OUT/wall.json)",
+    )
+    be.add_argument(
+        "--sweep-only", action="store_true", help="only the sweep throughput (writes OUT/sweep_throughput.json)"
+    )
+    be.add_argument("--no-ltv", action="store_true", help='leave out the rows of prediction = "ltv"')
+    be.add_argument(
+        "--ltv-only",
+        action="store_true",
+        help='only the rows of prediction = "ltv" beside "hover" '
+        "(paper scenario and the figure-eight, both controllers; the LTV step's CPU time; one IPOPT "
+        "solve beside one real-time iteration; writes OUT/ltv.json)",
+    )
     be.set_defaults(func=_cmd_bench)

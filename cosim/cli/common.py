@@ -1,5 +1,6 @@
 """What every command shares: its two error kinds (bad input, exit 2; a failure outside the
 user's input, exit 1), the checks of the files and folders it is given, and the progress bar."""
+
 from __future__ import annotations
 
 import sys
@@ -40,17 +41,22 @@ def fmu_file(arg: str | None, option: str = "--fmu", fmi_version: int | None = N
         md = read_model_description(str(p))
         causality = {v.name: v.causality for v in md.modelVariables}
     except Exception as exc:  # fmpy raises several kinds for a broken archive or XML
-        why = " ".join(str(exc).split())   # fmpy's validation lists its problems one a line: one line here
+        why = " ".join(str(exc).split())  # fmpy's validation lists its problems one a line: one line here
         raise UsageError(f"{option} {p}: not a usable FMU ({type(exc).__name__}: {why[:160]})") from None
     missing = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES) if n not in causality]
     if missing:
         raise UsageError(f"{option} {p}: not the quadrotor plant FMU (it has no variable {missing[0]!r})")
     # the controller FMU has the same names the other way round: states in, rotor speeds out
-    wrong = [n for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES)
-             if causality[n] != ("input" if n in fmu.INPUT_NAMES else "output")]
+    wrong = [
+        n
+        for n in (*fmu.STATE_NAMES, *fmu.INPUT_NAMES)
+        if causality[n] != ("input" if n in fmu.INPUT_NAMES else "output")
+    ]
     if wrong:
-        raise UsageError(f"{option} {p}: not the quadrotor plant FMU ({wrong[0]!r} is an {causality[wrong[0]]}; "
-                         "the plant takes omega1..4 in and gives the states out)")
+        raise UsageError(
+            f"{option} {p}: not the quadrotor plant FMU ({wrong[0]!r} is an {causality[wrong[0]]}; "
+            "the plant takes omega1..4 in and gives the states out)"
+        )
     version = int(str(md.fmiVersion).split(".")[0]) if str(md.fmiVersion)[:1].isdigit() else 0
     if md.coSimulation is None or version not in fmu.FMI_VERSIONS:
         raise UsageError(f"{option} {p}: not a co-simulation FMU of FMI 2.0 or 3.0 (fmiVersion {md.fmiVersion})")
@@ -92,7 +98,7 @@ class Progress:
 
     def __init__(self, label: str, enabled: bool = True):
         self.label, self.enabled = label, enabled
-        self.bar = None   # the tqdm bar while one is drawn
+        self.bar = None  # the tqdm bar while one is drawn
 
     def __call__(self, k: int, n: int) -> None:
         if not self.enabled:
@@ -100,8 +106,15 @@ class Progress:
         if self.bar is None:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=n, desc=f"{self.label:<14}", unit="step", file=sys.stderr, leave=True,
-                            dynamic_ncols=True, mininterval=0.1)
+            self.bar = tqdm(
+                total=n,
+                desc=f"{self.label:<14}",
+                unit="step",
+                file=sys.stderr,
+                leave=True,
+                dynamic_ncols=True,
+                mininterval=0.1,
+            )
         self.bar.update(k - self.bar.n)
         if k >= n:
             self.end_line()

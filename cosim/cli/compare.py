@@ -1,4 +1,5 @@
 """`quadmpc compare`: two runs, CSVs or sweep tables, signal by signal or point by point."""
+
 from __future__ import annotations
 
 import os
@@ -73,15 +74,18 @@ def _cmd_compare(args) -> int:
         print(f"quadmpc compare: unusable input: {exc}", file=sys.stderr)
         return 2
     unknown = sorted(set(per) - {d.signal for d in diffs})
-    if unknown:   # a misspelt signal would silently keep the default tolerance
-        raise UsageError(f"--tol {unknown[0]}: no such signal in A and B (signals: "
-                         f"{', '.join(sorted({d.signal for d in diffs}))})")
+    if unknown:  # a misspelt signal would silently keep the default tolerance
+        raise UsageError(
+            f"--tol {unknown[0]}: no such signal in A and B (signals: {', '.join(sorted({d.signal for d in diffs}))})"
+        )
     bad = [d for d in diffs if not d.ok]
     shown = diffs if args.verbose else (bad or sorted(diffs, key=lambda d: -d.max_abs)[:8])
     print(f"{'run':<13} {'signal':<12} {'max |A-B|':>12} {'at t [s]':>9} {'tolerance':>10}")
     for d in shown:
-        print(f"{d.run:<13} {d.signal:<12} {d.max_abs:>12.3g} {d.at_time:>9.2f} {d.tolerance:>10.3g}"
-              f"{'  DIFFERS' if not d.ok else ''}")
+        print(
+            f"{d.run:<13} {d.signal:<12} {d.max_abs:>12.3g} {d.at_time:>9.2f} {d.tolerance:>10.3g}"
+            f"{'  DIFFERS' if not d.ok else ''}"
+        )
     changed = {k: v for k, v in metrics.items() if abs(v[2]) > 0 and "time" not in k and "versions" not in k}
     if changed:
         print(f"summary metrics that differ ({len(changed)}):")
@@ -93,9 +97,12 @@ def _cmd_compare(args) -> int:
         except OSError as exc:
             print(f"quadmpc compare: cannot write --figure {figure}: {exc.strerror or exc}", file=sys.stderr)
             return 2
-    print("A and B agree within tolerance" if not bad else
-          f"A and B differ: {len(bad)} signal(s) beyond tolerance, first {bad[0].signal} in {bad[0].run} "
-          f"by {bad[0].max_abs:.3g} at t = {bad[0].at_time:.2f} s")
+    print(
+        "A and B agree within tolerance"
+        if not bad
+        else f"A and B differ: {len(bad)} signal(s) beyond tolerance, first {bad[0].signal} in {bad[0].run} "
+        f"by {bad[0].max_abs:.3g} at t = {bad[0].at_time:.2f} s"
+    )
     return 1 if bad else 0
 
 
@@ -126,21 +133,30 @@ def _compare_sweep_tables(a: Path, b: Path, args) -> int:
 
 
 def add_parser(sub) -> None:
-    c = sub.add_parser("compare", help="compare two result directories, CSVs or sweep tables "
-                       "(exit 0 agree, 1 differ, 2 unusable)",
-                       description="Per signal the largest |A - B| and when it occurs, the differences of the "
-                                   "summary metrics, optionally a figure overlaying both. Two sweep tables "
-                                   "(sweep.csv or their directories) are matched point by point by id: changed "
-                                   "status or metrics. Timing columns are not compared. Exit status: 0 within "
-                                   "tolerance, 1 differ, 2 unusable input.")
+    c = sub.add_parser(
+        "compare",
+        help="compare two result directories, CSVs or sweep tables (exit 0 agree, 1 differ, 2 unusable)",
+        description="Per signal the largest |A - B| and when it occurs, the differences of the "
+        "summary metrics, optionally a figure overlaying both. Two sweep tables "
+        "(sweep.csv or their directories) are matched point by point by id: changed "
+        "status or metrics. Timing columns are not compared. Exit status: 0 within "
+        "tolerance, 1 differ, 2 unusable input.",
+    )
     c.add_argument("a", help="result directory or CSV (A)")
     c.add_argument("b", help="result directory or CSV (B); with --update-baseline, the baseline directory")
     c.add_argument("--atol", type=float, default=1e-9, help="absolute tolerance (default: %(default)g)")
     c.add_argument("--rtol", type=float, default=0.0, help="relative tolerance, times max |B| (default: %(default)g)")
-    c.add_argument("--tol", action="append", metavar="SIGNAL=VALUE", help="absolute tolerance for one signal "
-                   "(repeatable), e.g. --tol omega1=1e-6")
+    c.add_argument(
+        "--tol",
+        action="append",
+        metavar="SIGNAL=VALUE",
+        help="absolute tolerance for one signal (repeatable), e.g. --tol omega1=1e-6",
+    )
     c.add_argument("--figure", help="write a PNG overlaying A and B")
     c.add_argument("--verbose", "-v", action="store_true", help="list every signal and metric")
-    c.add_argument("--update-baseline", action="store_true",
-                   help="store run A's physical signals as the baseline B (e.g. tests/baselines/paper)")
+    c.add_argument(
+        "--update-baseline",
+        action="store_true",
+        help="store run A's physical signals as the baseline B (e.g. tests/baselines/paper)",
+    )
     c.set_defaults(func=_cmd_compare)

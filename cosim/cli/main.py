@@ -1,4 +1,5 @@
 """quadmpc: build and validate the plant FMU, run scenarios, plot, compare and benchmark."""
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,17 @@ def one_blas_thread() -> None:
         os.environ.setdefault(var, "1")
 
 
-COMMANDS = ("fmu", "run", "export", "plot", "compare", "sweep", "bench", "robustness")  # modules of cosim.cli, in --help order
-CACHE_COMMANDS = ("run", "export", "sweep", "bench", "robustness")   # they build into QUADMPC_CACHE on first use
+COMMANDS = (
+    "fmu",
+    "run",
+    "export",
+    "plot",
+    "compare",
+    "sweep",
+    "bench",
+    "robustness",
+)  # modules of cosim.cli, in --help order
+CACHE_COMMANDS = ("run", "export", "sweep", "bench", "robustness")  # they build into QUADMPC_CACHE on first use
 
 
 class _Parser(argparse.ArgumentParser):
@@ -38,7 +48,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="quadmpc", description=__doc__)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:   # each command's module adds its own parser and handler
+    for name in COMMANDS:  # each command's module adds its own parser and handler
         importlib.import_module(f"cosim.cli.{name}").add_parser(sub)
     return p
 
@@ -52,8 +62,9 @@ def _internal_error(exc: Exception) -> int:
         where = f"traceback in {log}"
     except OSError:
         where = "no traceback written"
-    print(f"quadmpc: internal error: {type(exc).__name__}: {str(exc)[:200]} ({where}; please report it)",
-          file=sys.stderr)
+    print(
+        f"quadmpc: internal error: {type(exc).__name__}: {str(exc)[:200]} ({where}; please report it)", file=sys.stderr
+    )
     return 1
 
 
@@ -81,14 +92,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except BrokenPipeError:   # `quadmpc --help | head`
+    except BrokenPipeError:  # `quadmpc --help | head`
         return _quiet_broken_pipe()
     from controller.native import CacheError, usable_cache
 
     with SignalGuard() as guard:
         try:
             if args.command in CACHE_COMMANDS:
-                usable_cache()   # an unusable QUADMPC_CACHE is said before any work, naming it
+                usable_cache()  # an unusable QUADMPC_CACHE is said before any work, naming it
             return int(args.func(args) or 0)
         except UsageError as exc:
             print(f"quadmpc: error: {exc}", file=sys.stderr)
@@ -96,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         except CacheError as exc:
             print(f"quadmpc: error: {exc}", file=sys.stderr)
             return 2
-        except BrokenPipeError:   # the reader of our output went away (`quadmpc ... | head`)
+        except BrokenPipeError:  # the reader of our output went away (`quadmpc ... | head`)
             return _quiet_broken_pipe()
         except Failure as exc:
             print(f"quadmpc: {exc}", file=sys.stderr)
@@ -105,8 +116,10 @@ def main(argv: list[str] | None = None) -> int:
             if exc.filename is None:
                 return _internal_error(exc)
             name = str(exc.filename)
-            print(f"quadmpc: error: {name if len(name) <= 80 else name[:60] + '...'}: {exc.strerror or exc}",
-                  file=sys.stderr)
+            print(
+                f"quadmpc: error: {name if len(name) <= 80 else name[:60] + '...'}: {exc.strerror or exc}",
+                file=sys.stderr,
+            )
             return 2
         except KeyboardInterrupt:
             print(f"quadmpc: interrupted{' (SIGTERM)' if guard.exit_status == 143 else ''}", file=sys.stderr)
@@ -120,7 +133,7 @@ def command() -> None:
     over every object loaded (30-110 ms of a 1.5 s run; what needs cleaning is closed by then)."""
     status = main()
     try:
-        sys.stdout.flush()   # inside the guard: a reader gone at the last buffered line is EPIPE here
+        sys.stdout.flush()  # inside the guard: a reader gone at the last buffered line is EPIPE here
     except BrokenPipeError:
         status = _quiet_broken_pipe()
     import gc

@@ -1,4 +1,5 @@
 """`quadmpc plot`: redraw the figures of a result directory."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,8 +25,11 @@ def _cmd_plot(args) -> int:
 
 
 def add_parser(sub) -> None:
-    pl = sub.add_parser("plot", help="redraw the figures of a result directory",
-                        description="Redraw Figs. 2a, 2b, 3, 4 and 5 from the CSV files in DIR; exit 2 if DIR "
-                                    "holds no readable result CSV or cannot take the figures.")
+    pl = sub.add_parser(
+        "plot",
+        help="redraw the figures of a result directory",
+        description="Redraw Figs. 2a, 2b, 3, 4 and 5 from the CSV files in DIR; exit 2 if DIR "
+        "holds no readable result CSV or cannot take the figures.",
+    )
     pl.add_argument("dir", help="a directory written by quadmpc run")
     pl.set_defaults(func=_cmd_plot)

@@ -1,5 +1,6 @@
 """`quadmpc run`: fly a scenario with the full and/or parametrized MPC (or the controller FMU),
 write the CSVs, summary.json and the figures."""
+
 from __future__ import annotations
 
 import os
@@ -34,8 +35,11 @@ class Timing:
         if not self.enabled:
             return
         parts = [*self.parts, *((f"{k} loop", v) for k, v in loops.items()), ("total", time.perf_counter() - self.t0)]
-        print(f"timing [s, {processes} process{'es' if processes > 1 else ''}]: "
-              + ", ".join(f"{k} {v:.3f}" for k, v in parts), file=sys.stderr)
+        print(
+            f"timing [s, {processes} process{'es' if processes > 1 else ''}]: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in parts),
+            file=sys.stderr,
+        )
 
 
 def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> bool:
@@ -62,7 +66,7 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
                 res = _run_controller_fmu(fmu_path, sc, args.controller_fmu, progress)
             else:
                 res = run_scenario(fmu_path, sc, kind, solver=args.solver, progress=progress)
-        except SidecarInterrupted as exc:   # a signal reached the child too: keep its partial run
+        except SidecarInterrupted as exc:  # a signal reached the child too: keep its partial run
             if exc.args and exc.args[0] is not None:
                 writer.add(exc.args[0])
             raise KeyboardInterrupt from None
@@ -70,14 +74,17 @@ def _fly_each(sc, fmu_path: Path, kinds: list[str], args, writer, side=None) -> 
             progress.end_line()
             raise
         except Exception as exc:  # outside the loop (building the controller): keep the cause
-            forked = isinstance(exc, SidecarError)          # the child's text already names the type
-            if not forked and (isinstance(exc, ScenarioError) or
-                               (sc.model and isinstance(exc, (np.linalg.LinAlgError, ValueError)))):
-                progress.end_line()   # the scenario's own values, not a failure of the program: exit 2
+            forked = isinstance(exc, SidecarError)  # the child's text already names the type
+            if not forked and (
+                isinstance(exc, ScenarioError) or (sc.model and isinstance(exc, (np.linalg.LinAlgError, ValueError)))
+            ):
+                progress.end_line()  # the scenario's own values, not a failure of the program: exit 2
                 if isinstance(exc, ScenarioError):
                     raise UsageError(str(exc)) from None
-                raise UsageError(f"{sc.source}: {', '.join(f'model.{k}' for k in sc.model)}: the {kind} controller "
-                                 f"cannot be built on this model ({type(exc).__name__}: {exc})") from None
+                raise UsageError(
+                    f"{sc.source}: {', '.join(f'model.{k}' for k in sc.model)}: the {kind} controller "
+                    f"cannot be built on this model ({type(exc).__name__}: {exc})"
+                ) from None
             what = str(exc) if forked else f"{type(exc).__name__}: {exc}"
             log = writer.add_error(kind, f"{kind}: {what}\n\n{exc.log if forked else traceback.format_exc()}")
             print(f"quadmpc: {kind} run failed before its first step: {what} (traceback in {log})", file=sys.stderr)
@@ -116,8 +123,7 @@ def _start_sidecar(sc, fmu_path: Path, kinds: list[str], args, figures: bool):
     the figures; None: everything one after the other in this process. On a busy host the two
     processes only share the cores the others leave (paper, load 2.5-3 on 2 cores: 3.8 s against
     2.8 s one after the other), hence the load average in the default."""
-    jobs = args.jobs if args.jobs is not None else (2 if figures and _usable_cores() >= 2 and _idle_cores() >= 1
-                                                    else 1)
+    jobs = args.jobs if args.jobs is not None else (2 if figures and _usable_cores() >= 2 and _idle_cores() >= 1 else 1)
     if jobs < 2 or "fmu" in kinds or not hasattr(os, "fork") or (len(kinds) == 1 and not figures):
         return None
     from cosim.build import run_scenario
@@ -146,7 +152,7 @@ def _cmd_run(args) -> int:
         if args.solver:
             from controller.solvers import SOLVERS
 
-            if args.solver not in (*SOLVERS, "auto"):   # auto: MPCConfig's default (controller.mpc.AUTO_SOLVER)
+            if args.solver not in (*SOLVERS, "auto"):  # auto: MPCConfig's default (controller.mpc.AUTO_SOLVER)
                 raise UsageError(f"--solver {args.solver!r} is not known (choose one of: auto, {', '.join(SOLVERS)})")
         if args.fmu and args.fmi_version is not None:
             raise UsageError("--fmi-version chooses the cached build; with --fmu the FMU's own version is used")
@@ -157,7 +163,7 @@ def _cmd_run(args) -> int:
     out = writable_dir(Path(args.out) if args.out else Path("out") / sc.name, "--out")
     kinds = ["full", "parametrized"] if args.controller == "both" else [args.controller]
     try:
-        native = "native" in {sc.mpc_config(k, args.solver).solver for k in kinds if k != "fmu"}   # auto resolved
+        native = "native" in {sc.mpc_config(k, args.solver).solver for k in kinds if k != "fmu"}  # auto resolved
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
     if native:
@@ -176,8 +182,11 @@ def _cmd_run(args) -> int:
         clock.mark("flights + files")
         out, summary, results = writer.out, writer.summary, writer.results
         if not args.no_figures and any(len(r) and r.controller in ("full", "parametrized") for r in results):
-            job = dict(out=out, angle_limit_deg=results[0].config["angle_limit_deg"],
-                       rotor_limits=results[0].config.get("rotor_limits"))
+            job = dict(
+                out=out,
+                angle_limit_deg=results[0].config["angle_limit_deg"],
+                rotor_limits=results[0].config.get("rotor_limits"),
+            )
             if side is None or not side.draw(**job):  # drawn here if the child could not: its error shows
                 from cosim.figures import (
                     plot_results,  # matplotlib only when figures are drawn
@@ -205,18 +214,22 @@ def _cmd_run(args) -> int:
     verdicts = []
     for kind, s in summary.get("controllers", {}).items():
         verdicts.append(s.get("verdict"))
-        print(verdict_text(f"{kind:>13}", s.get("verdict", "stopped"), s.get("violations", []), s.get("stop_reason", "")))
+        print(
+            verdict_text(f"{kind:>13}", s.get("verdict", "stopped"), s.get("violations", []), s.get("stop_reason", ""))
+        )
         if s.get("steps", 0) == 0:
             continue
         st = s["step_time_s"]
-        print(f"{'':>13}  max |phi| {s['max_abs_phi_deg']:.4f} deg, max |theta| {s['max_abs_theta_deg']:.4f} deg, "
-              f"rotors {s['min_rotor_speed']:.1f}..{s['max_rotor_speed']:.1f} rad/s, step time median "
-              f"{st['median'] * 1e6:.1f} us, p99 {st['p99'] * 1e6:.1f} us, max {st['max'] * 1e6:.1f} us")
+        print(
+            f"{'':>13}  max |phi| {s['max_abs_phi_deg']:.4f} deg, max |theta| {s['max_abs_theta_deg']:.4f} deg, "
+            f"rotors {s['min_rotor_speed']:.1f}..{s['max_rotor_speed']:.1f} rad/s, step time median "
+            f"{st['median'] * 1e6:.1f} us, p99 {st['p99'] * 1e6:.1f} us, max {st['max'] * 1e6:.1f} us"
+        )
     print(f"wrote {out}/ ({', '.join(sorted(p.name for p in out.iterdir() if not p.name.startswith('.')))})")
     return exit_status(failed or bool(writer.fallback_reason), verdicts)
 
 
-EXIT_VIOLATIONS = 3   # every run completed, but one went beyond its angle limit plus the tolerance
+EXIT_VIOLATIONS = 3  # every run completed, but one went beyond its angle limit plus the tolerance
 
 
 def exit_status(failed: bool, verdicts: list[str | None]) -> int:
@@ -239,31 +252,56 @@ def _run_controller_fmu(fmu_path, sc, controller_fmu, bar):
 
 
 def add_parser(sub) -> None:
-    r = sub.add_parser("run", help="co-simulate a scenario with the full and/or parametrized MPC",
-                       description="Run a scenario (a packaged name such as 'paper', or a TOML file) on the "
-                                   "plant FMU and write <controller>.csv, summary.json and the paper's figures. "
-                                   "Each run's verdict: completed, completed with violations (an angle beyond its "
-                                   "limit + 0.05 deg: how far and when), lost (a loss of control) or stopped. "
-                                   "Exit status: 0 all completed within the limits, 3 all completed but with "
-                                   "violations, 1 a run lost, stopped or failed, 2 unusable input.")
+    r = sub.add_parser(
+        "run",
+        help="co-simulate a scenario with the full and/or parametrized MPC",
+        description="Run a scenario (a packaged name such as 'paper', or a TOML file) on the "
+        "plant FMU and write <controller>.csv, summary.json and the paper's figures. "
+        "Each run's verdict: completed, completed with violations (an angle beyond its "
+        "limit + 0.05 deg: how far and when), lost (a loss of control) or stopped. "
+        "Exit status: 0 all completed within the limits, 3 all completed but with "
+        "violations, 1 a run lost, stopped or failed, 2 unusable input.",
+    )
     r.add_argument("scenario", help="packaged scenario name (e.g. paper) or path to a .toml file")
-    r.add_argument("--controller", choices=("full", "parametrized", "both", "fmu"), default="both",
-                   help="which MPC to run; fmu: the parametrized MPC exported as its own FMU, in the loop "
-                        "with the plant FMU (default: %(default)s)")
-    r.add_argument("--controller-fmu", help="with --controller fmu: this exported controller FMU "
-                   "(default: export the scenario's into the cache)")
-    r.add_argument("--solver", help="QP back-end, overriding the scenario: auto (native for the parametrized MPC, "
-                   "daqp for the full), daqp, native, osqp, qpoases, qpoases_cold")
+    r.add_argument(
+        "--controller",
+        choices=("full", "parametrized", "both", "fmu"),
+        default="both",
+        help="which MPC to run; fmu: the parametrized MPC exported as its own FMU, in the loop "
+        "with the plant FMU (default: %(default)s)",
+    )
+    r.add_argument(
+        "--controller-fmu",
+        help="with --controller fmu: this exported controller FMU (default: export the scenario's into the cache)",
+    )
+    r.add_argument(
+        "--solver",
+        help="QP back-end, overriding the scenario: auto (native for the parametrized MPC, "
+        "daqp for the full), daqp, native, osqp, qpoases, qpoases_cold",
+    )
     r.add_argument("--out", help="result directory (default: out/<scenario name>)")
     r.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
-    r.add_argument("--fmi-version", type=int, choices=(2, 3), default=None,
-                   help="FMI version of the cached plant build (default: 2)")
+    r.add_argument(
+        "--fmi-version",
+        type=int,
+        choices=(2, 3),
+        default=None,
+        help="FMI version of the cached plant build (default: 2)",
+    )
     r.add_argument("--no-figures", action="store_true", help="write the CSV and JSON files only")
     r.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    r.add_argument("--jobs", "-j", type=int, help="2: a forked process flies the second controller meanwhile "
-                   "(with one controller: loads matplotlib meanwhile) and then draws the figures; 1: all one "
-                   "after the other, so no run's step times share the machine (default: 2 when figures are "
-                   "drawn and, by the load average, a second core is idle; else 1)")
-    r.add_argument("--timing", action="store_true", help="print where the wall time went (imports, setup, "
-                   "flights and files, figures, each loop) on stderr")
+    r.add_argument(
+        "--jobs",
+        "-j",
+        type=int,
+        help="2: a forked process flies the second controller meanwhile "
+        "(with one controller: loads matplotlib meanwhile) and then draws the figures; 1: all one "
+        "after the other, so no run's step times share the machine (default: 2 when figures are "
+        "drawn and, by the load average, a second core is idle; else 1)",
+    )
+    r.add_argument(
+        "--timing",
+        action="store_true",
+        help="print where the wall time went (imports, setup, flights and files, figures, each loop) on stderr",
+    )
     r.set_defaults(func=_cmd_run)

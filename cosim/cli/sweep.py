@@ -1,4 +1,5 @@
 """`quadmpc sweep`: every point of a sweep file on a local pool or a Dask cluster, into one table."""
+
 from __future__ import annotations
 
 import os
@@ -36,10 +37,10 @@ def _cmd_sweep(args) -> int:
         sw = load_sweep(args.file)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
-    fmu_path = fmu_file(args.fmu)   # built or checked once, here: workers get its path
+    fmu_path = fmu_file(args.fmu)  # built or checked once, here: workers get its path
     out = writable_dir(Path(args.out) if args.out else Path("out") / "sweeps" / sw.name, "--out")
     try:
-        lock = OutLock(out).__enter__()   # before anything in OUT is read or written
+        lock = OutLock(out).__enter__()  # before anything in OUT is read or written
     except OutBusy as exc:
         raise UsageError(f"--out {exc}") from None
     except OSError as exc:
@@ -55,8 +56,14 @@ def _resume_command(args, out: Path) -> str:
     import shlex
 
     again = ["quadmpc", "sweep", args.file, "--out", str(out)]
-    for flag, val in (("--workers", args.workers), ("--dask", args.dask), ("--timeout", args.timeout),
-                      ("--dask-wait", args.dask_wait), ("--fmu", args.fmu), ("--retry", args.retry)):
+    for flag, val in (
+        ("--workers", args.workers),
+        ("--dask", args.dask),
+        ("--timeout", args.timeout),
+        ("--dask-wait", args.dask_wait),
+        ("--fmu", args.fmu),
+        ("--retry", args.retry),
+    ):
         again += [flag, f"{val:g}" if isinstance(val, float) else str(val)] if val is not None else []
     return shlex.join(again + (["--keep-runs"] if args.keep_runs else []))
 
@@ -91,15 +98,29 @@ def _sweep(args, sw, fmu_path: Path, out: Path, retry: tuple[str, ...]) -> int:
 
     try:
         with _logs_off_the_bar(bar, bool(args.dask)):
-            stats = run_many(sw.points, fmu_path, out, sw.axis_keys, workers=workers, dask=args.dask, timeout=timeout,
-                             keep_runs=args.keep_runs, progress=bar, retry=retry, dask_wait=args.dask_wait,
-                             log=None if args.quiet else bar.note)
+            stats = run_many(
+                sw.points,
+                fmu_path,
+                out,
+                sw.axis_keys,
+                workers=workers,
+                dask=args.dask,
+                timeout=timeout,
+                keep_runs=args.keep_runs,
+                progress=bar,
+                retry=retry,
+                dask_wait=args.dask_wait,
+                log=None if args.quiet else bar.note,
+            )
     except TableError as exc:
         raise UsageError(str(exc)) from None
     except SweepStopped as exc:
         bar.close()
-        print(f"quadmpc sweep: {exc}; {len(in_table())} of {len(sw.points)} points are in {table}; "
-              f"resume with: {_resume_command(args, out)}", file=sys.stderr)
+        print(
+            f"quadmpc sweep: {exc}; {len(in_table())} of {len(sw.points)} points are in {table}; "
+            f"resume with: {_resume_command(args, out)}",
+            file=sys.stderr,
+        )
         return 1
     except RuntimeError as exc:
         bar.close()
@@ -114,16 +135,22 @@ def _sweep(args, sw, fmu_path: Path, out: Path, retry: tuple[str, ...]) -> int:
     for r in rows:
         by[r["status"]] = by.get(r["status"], 0) + 1
     if stats.interrupted:
-        print(f"quadmpc sweep: interrupted: {len(rows)} of {stats.total} points are in {table}; "
-              f"resume with: {_resume_command(args, out)}", file=sys.stderr)
+        print(
+            f"quadmpc sweep: interrupted: {len(rows)} of {stats.total} points are in {table}; "
+            f"resume with: {_resume_command(args, out)}",
+            file=sys.stderr,
+        )
         return EXIT_STATUS.get(received(), 130)
     figs = []
     if not args.no_figures and rows:
         from cosim.sweep.figures import plot_sweep
 
         figs = plot_sweep(out)
-    print(f"{sw.name}: {len(rows)} of {stats.total} points in {table} ("
-          + ", ".join(f"{v} {k}" for k, v in sorted(by.items())) + ")")
+    print(
+        f"{sw.name}: {len(rows)} of {stats.total} points in {table} ("
+        + ", ".join(f"{v} {k}" for k, v in sorted(by.items()))
+        + ")"
+    )
     verdicts = {}
     for r in rows:
         if r.get("verdict"):
@@ -132,7 +159,7 @@ def _sweep(args, sw, fmu_path: Path, out: Path, retry: tuple[str, ...]) -> int:
         print("verdicts: " + ", ".join(f"{verdicts[v]} {v}" for v in VERDICTS if v in verdicts))
     for r in rows:
         if r["status"] != "completed":
-            reason = r["stop_reason"].removeprefix(f"{r['status']}: ")   # "timeout: still running ..." once
+            reason = r["stop_reason"].removeprefix(f"{r['status']}: ")  # "timeout: still running ..." once
             print(f"  point {r['index']} ({r['id']}): {r['status']}: {reason}")
     if figs:
         print("figures: " + ", ".join(str(f) for f in figs))
@@ -175,29 +202,52 @@ def _logs_off_the_bar(bar, dask: bool):
 
 
 def add_parser(sub) -> None:
-    sw = sub.add_parser("sweep", help="run a parameter study: many scenario variants in parallel",
-                        description="Run every point of a sweep file (a base scenario and axes over any scenario "
-                                    "key) on a local process pool or a Dask cluster. Each finished point is appended "
-                                    "to OUT/sweep.csv at once; rerunning the same command skips finished points. "
-                                    "Exit status: 0 all points completed, 1 some did not (or the sweep "
-                                    "stopped: the Dask scheduler lost, no worker, the disk full; the resume command "
-                                    "is printed), 2 bad input, 130 / 143 interrupted (the table keeps every "
-                                    "finished point).")
+    sw = sub.add_parser(
+        "sweep",
+        help="run a parameter study: many scenario variants in parallel",
+        description="Run every point of a sweep file (a base scenario and axes over any scenario "
+        "key) on a local process pool or a Dask cluster. Each finished point is appended "
+        "to OUT/sweep.csv at once; rerunning the same command skips finished points. "
+        "Exit status: 0 all points completed, 1 some did not (or the sweep "
+        "stopped: the Dask scheduler lost, no worker, the disk full; the resume command "
+        "is printed), 2 bad input, 130 / 143 interrupted (the table keeps every "
+        "finished point).",
+    )
     sw.add_argument("file", help="sweep file (.toml) or a packaged example name (e.g. mass_wind)")
-    sw.add_argument("--workers", "-j", type=int, help="worker processes (default: the number of cores; "
-                    "with --dask local: 2)")
-    sw.add_argument("--dask", metavar="ADDRESS|local", help="run on a Dask cluster: 'local' starts a LocalCluster "
-                    "on 127.0.0.1, an address (tcp://host:8786) joins a running scheduler (extra 'dask')")
+    sw.add_argument(
+        "--workers", "-j", type=int, help="worker processes (default: the number of cores; with --dask local: 2)"
+    )
+    sw.add_argument(
+        "--dask",
+        metavar="ADDRESS|local",
+        help="run on a Dask cluster: 'local' starts a LocalCluster "
+        "on 127.0.0.1, an address (tcp://host:8786) joins a running scheduler (extra 'dask')",
+    )
     sw.add_argument("--out", help="result directory (default: out/sweeps/<sweep name>)")
-    sw.add_argument("--keep-runs", action="store_true", help="also write each point's CSV and summary.json "
-                    "under OUT/runs/<id>/")
-    sw.add_argument("--timeout", type=float, metavar="S", help="seconds per point before it is cut, at most 1e6 "
-                    f"(default: the sweep file's sweep.timeout, else {DEFAULT_POINT_TIMEOUT:g})")
-    sw.add_argument("--dask-wait", type=float, metavar="S", help="with --dask: seconds to wait for a Dask worker "
-                    "when the scheduler has none, at the start or after all left, before the sweep ends with the "
-                    "command that resumes it (default 60)")
-    sw.add_argument("--retry", metavar="STATUS,...", help="fly again the points whose last row has one of these "
-                    "statuses (timeout, error, stopped; crashed points are always tried again)")
+    sw.add_argument(
+        "--keep-runs", action="store_true", help="also write each point's CSV and summary.json under OUT/runs/<id>/"
+    )
+    sw.add_argument(
+        "--timeout",
+        type=float,
+        metavar="S",
+        help="seconds per point before it is cut, at most 1e6 "
+        f"(default: the sweep file's sweep.timeout, else {DEFAULT_POINT_TIMEOUT:g})",
+    )
+    sw.add_argument(
+        "--dask-wait",
+        type=float,
+        metavar="S",
+        help="with --dask: seconds to wait for a Dask worker "
+        "when the scheduler has none, at the start or after all left, before the sweep ends with the "
+        "command that resumes it (default 60)",
+    )
+    sw.add_argument(
+        "--retry",
+        metavar="STATUS,...",
+        help="fly again the points whose last row has one of these "
+        "statuses (timeout, error, stopped; crashed points are always tried again)",
+    )
     sw.add_argument("--fmu", help="plant FMU to use (default: the cached build of fmu_src/)")
     sw.add_argument("--no-figures", action="store_true", help="write the table only")
     sw.add_argument("--quiet", "-q", action="store_true", help="no progress bar")

@@ -24,8 +24,22 @@ def build_controller_host(controller_fmu: str | os.PathLike, workdir: str | os.P
         z.extractall(workdir)
     exe = workdir / "ctrl_host"
     src = Path(__file__).parent.parent / "host" / "ctrl_host.c"
-    cmd = [cc, "-std=c99", "-D_POSIX_C_SOURCE=199309L", "-O2", "-Wall", "-Wextra", "-Werror",
-           "-I", str(fmi_headers_dir()), str(src), "-o", str(exe), "-ldl", "-lm"]
+    cmd = [
+        cc,
+        "-std=c99",
+        "-D_POSIX_C_SOURCE=199309L",
+        "-O2",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        "-I",
+        str(fmi_headers_dir()),
+        str(src),
+        "-o",
+        str(exe),
+        "-ldl",
+        "-lm",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FMUBuildError(f"compiling the controller host failed:\n{' '.join(cmd)}\n{proc.stderr}")

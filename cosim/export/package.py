@@ -2,6 +2,7 @@
 and from it the modelDescription.xml of FMI 2.0 or 3.0 (co-simulation, with the outputs'
 dependencies), the C enum of value references (block_config.h), the compiled library and the
 archive with its sources, written atomically."""
+
 from __future__ import annotations
 
 import json
@@ -21,9 +22,11 @@ CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-fPIC")
 COMMON_SOURCES = ("instance.c",)
 COMMON_HEADERS = ("block.h", "instance.h")
 LAYER = {2: "fmi2Functions.c", 3: "fmi3Functions.c"}
-LOG_CATEGORIES = (("logStatusWarning", "samples whose QP was not solved (the shifted plan applied)"),
-                  ("logStatusError", "refused calls and invalid or implausible inputs"),
-                  ("logCalls", "function calls"))
+LOG_CATEGORIES = (
+    ("logStatusWarning", "samples whose QP was not solved (the shifted plan applied)"),
+    ("logStatusError", "refused calls and invalid or implausible inputs"),
+    ("logCalls", "function calls"),
+)
 TYPE_ORDER = {"Real": 0, "Integer": 1, "Boolean": 2}
 FMI3_TYPE = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean"}
 
@@ -33,9 +36,10 @@ class Variable:
     """One scalar variable of an FMU built from ctrl_src/. Value references are unique across
     types (FMI 3.0 requires it). `dependencies`: for an output, the inputs it depends on directly
     at a communication point (none for these sampled blocks: their outputs change in doStep only)."""
+
     name: str
     vr: int
-    type: str            # Real, Integer, Boolean
+    type: str  # Real, Integer, Boolean
     causality: str
     variability: str
     description: str
@@ -63,8 +67,9 @@ def time_vr(vars_: list[Variable]) -> int:
     return max(v.vr for v in vars_) + 1
 
 
-def block_config(vars_: list[Variable], model_identifier: str, guid: str, tau_s: float, sample_at_end: bool,
-                 fmi_version: int) -> str:
+def block_config(
+    vars_: list[Variable], model_identifier: str, guid: str, tau_s: float, sample_at_end: bool, fmi_version: int
+) -> str:
     """block_config.h: what instance.c needs of this FMU (block.h)."""
     enum = ",\n    ".join(f"vr_{v.name} = {v.vr}" for v in vars_)
     time = f"#define BLOCK_VR_TIME {time_vr(vars_)}u\n" if fmi_version == 3 else ""
@@ -105,34 +110,59 @@ def _log_categories() -> str:
     return f"  <LogCategories>\n{rows}\n  </LogCategories>\n"
 
 
-def model_description(vars_: list[Variable], fmi_version: int, model_identifier: str, guid: str, description: str,
-                      generation_tool: str, sources: tuple[str, ...], stop_time: float, step_size: float,
-                      record: dict | None = None) -> str:
+def model_description(
+    vars_: list[Variable],
+    fmi_version: int,
+    model_identifier: str,
+    guid: str,
+    description: str,
+    generation_tool: str,
+    sources: tuple[str, ...],
+    stop_time: float,
+    step_size: float,
+    record: dict | None = None,
+) -> str:
     """modelDescription.xml of a co-simulation FMU built from ctrl_src/, FMI 2.0 or 3.0."""
     order = sorted(vars_, key=lambda v: (TYPE_ORDER[v.type], v.vr))
-    experiment = f'  <DefaultExperiment startTime="0" stopTime="{float(stop_time)!r}" stepSize="{float(step_size)!r}"/>\n'
+    experiment = (
+        f'  <DefaultExperiment startTime="0" stopTime="{float(stop_time)!r}" stepSize="{float(step_size)!r}"/>\n'
+    )
     annotation = "" if record is None else escape(json.dumps(record, sort_keys=True))
-    head = (f'modelName="{model_identifier}" description={quoteattr(description)} generationTool='
-            f'{quoteattr(generation_tool)} variableNamingConvention="flat"')
-    flags = ('canHandleVariableCommunicationStepSize="true" canGetAndSetFMUstate="false" '
-             'canSerializeFMUstate="false" providesDirectionalDerivative="false"')
+    head = (
+        f'modelName="{model_identifier}" description={quoteattr(description)} generationTool='
+        f'{quoteattr(generation_tool)} variableNamingConvention="flat"'
+    )
+    flags = (
+        'canHandleVariableCommunicationStepSize="true" canGetAndSetFMUstate="false" '
+        'canSerializeFMUstate="false" providesDirectionalDerivative="false"'
+    )
     if fmi_version == 2:
         index = {v.name: i for i, v in enumerate(order, 1)}
         rows = []
         for v in order:
-            a = f'name={quoteattr(v.name)} valueReference="{v.vr}" causality="{v.causality}" variability="{v.variability}"'
+            a = (
+                f'name={quoteattr(v.name)} valueReference="{v.vr}" causality="{v.causality}" '
+                f'variability="{v.variability}"'
+            )
             if v.initial:
                 a += f' initial="{v.initial}"'
             unit = f' unit="{v.unit}"' if v.unit and v.type == "Real" else ""
-            rows.append(f"    <ScalarVariable {a} description={quoteattr(v.description)}>\n"
-                        f"      <{v.type}{_start(v)}{unit}/>\n    </ScalarVariable>")
-        outs = "\n".join(f'      <Unknown index="{index[v.name]}" dependencies="'
-                         f'{" ".join(str(index[d]) for d in v.dependencies)}"/>'
-                         for v in order if v.causality == "output")
+            rows.append(
+                f"    <ScalarVariable {a} description={quoteattr(v.description)}>\n"
+                f"      <{v.type}{_start(v)}{unit}/>\n    </ScalarVariable>"
+            )
+        outs = "\n".join(
+            f'      <Unknown index="{index[v.name]}" dependencies="{" ".join(str(index[d]) for d in v.dependencies)}"/>'
+            for v in order
+            if v.causality == "output"
+        )
         files = "\n".join(f'      <File name="{f}"/>' for f in sources)
-        vendor = ("" if record is None else
-                  f'  <VendorAnnotations>\n    <Tool name="quadmpc">\n      <Export>{annotation}</Export>\n'
-                  f"    </Tool>\n  </VendorAnnotations>\n")
+        vendor = (
+            ""
+            if record is None
+            else f'  <VendorAnnotations>\n    <Tool name="quadmpc">\n      <Export>{annotation}</Export>\n'
+            f"    </Tool>\n  </VendorAnnotations>\n"
+        )
         return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" {head} guid="{guid}" numberOfEventIndicators="0">
   <CoSimulation modelIdentifier="{model_identifier}" {flags} canInterpolateInputs="false"
@@ -151,8 +181,10 @@ def model_description(vars_: list[Variable], fmi_version: int, model_identifier:
   </ModelStructure>
 </fmiModelDescription>
 """
-    rows = [f'    <Float64 name="time" valueReference="{time_vr(vars_)}" causality="independent" '
-            f'variability="continuous" description="Simulation time" unit="s"/>']
+    rows = [
+        f'    <Float64 name="time" valueReference="{time_vr(vars_)}" causality="independent" '
+        f'variability="continuous" description="Simulation time" unit="s"/>'
+    ]
     for v in order:
         a = f'name={quoteattr(v.name)} valueReference="{v.vr}" causality="{v.causality}" variability="{v.variability}"'
         if v.initial:
@@ -160,13 +192,20 @@ def model_description(vars_: list[Variable], fmi_version: int, model_identifier:
         unit = f' unit="{v.unit}"' if v.unit and v.type == "Real" else ""
         rows.append(f"    <{FMI3_TYPE[v.type]} {a} description={quoteattr(v.description)}{_start(v)}{unit}/>")
     by_name = {v.name: v for v in vars_}
-    outs = "\n".join(f'    <Output valueReference="{v.vr}" dependencies="'
-                     f'{" ".join(str(by_name[d].vr) for d in v.dependencies)}"/>'
-                     for v in order if v.causality == "output")
-    vendor = ("" if record is None else
-              f'  <Annotations>\n    <Annotation type="quadmpc">{annotation}</Annotation>\n  </Annotations>\n')
+    outs = "\n".join(
+        f'    <Output valueReference="{v.vr}" dependencies="{" ".join(str(by_name[d].vr) for d in v.dependencies)}"/>'
+        for v in order
+        if v.causality == "output"
+    )
+    vendor = (
+        ""
+        if record is None
+        else f'  <Annotations>\n    <Annotation type="quadmpc">{annotation}</Annotation>\n  </Annotations>\n'
+    )
     units = sorted({v.unit for v in vars_ if v.unit} | {"s"})
-    unit_defs = "  <UnitDefinitions>\n" + "\n".join(f'    <Unit name="{u}"/>' for u in units) + "\n  </UnitDefinitions>\n"
+    unit_defs = (
+        "  <UnitDefinitions>\n" + "\n".join(f'    <Unit name="{u}"/>' for u in units) + "\n  </UnitDefinitions>\n"
+    )
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="3.0" {head} instantiationToken="{guid}">
   <CoSimulation modelIdentifier="{model_identifier}" canHandleVariableCommunicationStepSize="true"
@@ -223,15 +262,33 @@ def compiler() -> str:
 
 def compile_library(src: Path, c_files: tuple[str, ...], out: Path, extra: tuple[str, ...] = ()) -> None:
     """Compile c_files (in src) into the shared library out."""
-    cmd = [compiler(), *CFLAGS, *extra, "-shared", "-I", str(src), "-I", str(fmi_headers_dir()),
-           *(str(src / f) for f in c_files), "-o", str(out), "-lm"]
+    cmd = [
+        compiler(),
+        *CFLAGS,
+        *extra,
+        "-shared",
+        "-I",
+        str(src),
+        "-I",
+        str(fmi_headers_dir()),
+        *(str(src / f) for f in c_files),
+        "-o",
+        str(out),
+        "-lm",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FMUBuildError(f"compiling {out.name} failed:\n{' '.join(cmd)}\n{proc.stderr}")
 
 
-def build_fmu(output: str | os.PathLike, model_identifier: str, fmi_version: int, c_files: tuple[str, ...],
-              headers: tuple[str, ...], generated: dict[str, str]) -> Path:
+def build_fmu(
+    output: str | os.PathLike,
+    model_identifier: str,
+    fmi_version: int,
+    c_files: tuple[str, ...],
+    headers: tuple[str, ...],
+    generated: dict[str, str],
+) -> Path:
     """Copy the ctrl_src files, write the generated ones (modelDescription.xml among them), compile
     and write the FMU with its sources: to a name no other process uses, then an atomic rename."""
     output = Path(output)

@@ -1,16 +1,17 @@
 """The controller FMU behind the MPC's step interface, so that MasterAlgorithm runs
 plant FMU <-> controller FMU unchanged: each step sets the 12 states and the reference, lets the
 FMU take one sample (doStep over tau_s) and reads the four commands it holds over that step."""
+
 from __future__ import annotations
 
 import ctypes
 import dataclasses
 import os
-from dataclasses import dataclass
 import shutil
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -42,17 +43,31 @@ class ControllerFMU:
         except Exception as exc:
             raise ControllerFMUError(f"{self.path}: not a readable FMU ({exc})") from None
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
-        missing = [n for n in (*STATE_NAMES, *REFERENCE_NAMES, *COMMAND_NAMES, "status", "iterations", "slack",
-                               "tau_s", "angle_limit_deg") if n not in self.vr]
+        missing = [
+            n
+            for n in (
+                *STATE_NAMES,
+                *REFERENCE_NAMES,
+                *COMMAND_NAMES,
+                "status",
+                "iterations",
+                "slack",
+                "tau_s",
+                "angle_limit_deg",
+            )
+            if n not in self.vr
+        ]
         if missing or self.md.coSimulation is None:
-            raise ControllerFMUError(f"{self.path} is not a controller FMU exported by quadmpc "
-                                     f"(no variable {missing[0] if missing else 'for co-simulation'})")
+            raise ControllerFMUError(
+                f"{self.path} is not a controller FMU exported by quadmpc "
+                f"(no variable {missing[0] if missing else 'for co-simulation'})"
+            )
         self.fmi_version = int(self.md.fmiVersion.split(".")[0])
         start = {v.name: v.start for v in self.md.modelVariables}
         if abs(float(start["tau_s"]) - tau_s) > 1e-12 * tau_s:
             raise ControllerFMUError(f"{self.path} samples at tau_s = {start['tau_s']} s, the scenario at {tau_s} s")
         self.config = dataclasses.replace(mpc.config, solver="fmu (ctrl_src dual active set)")
-        self.N, self.m, self.n = mpc.N, mpc.m, len(STATE_NAMES)   # it takes the 12 measured states
+        self.N, self.m, self.n = mpc.N, mpc.m, len(STATE_NAMES)  # it takes the 12 measured states
         self.delta_min, self.delta_max, self.u_min, self.u_max = mpc.delta_min, mpc.delta_max, mpc.u_min, mpc.u_max
         self.n_variables = mpc.n_variables
         self.tau_s = tau_s
@@ -60,7 +75,7 @@ class ControllerFMU:
         self._dir = extract(str(self.path))
         self._closed = False
         try:
-            with kept_cwd():          # fmpy changes into the binaries folder and stays there if loading fails
+            with kept_cwd():  # fmpy changes into the binaries folder and stays there if loading fails
                 self._instantiate(instance_name)
         except Exception as exc:
             shutil.rmtree(self._dir, ignore_errors=True)
@@ -92,8 +107,10 @@ class ControllerFMU:
         names = {v.name for v in md.modelVariables}
         missing = [n for n in (*STATE_NAMES, *REFERENCE_NAMES, *COMMAND_NAMES, "status", "tau_s") if n not in names]
         if missing or md.coSimulation is None:
-            raise ControllerFMUError(f"{path} is not a controller FMU exported by quadmpc "
-                                     f"(no variable {missing[0] if missing else 'for co-simulation'})")
+            raise ControllerFMUError(
+                f"{path} is not a controller FMU exported by quadmpc "
+                f"(no variable {missing[0] if missing else 'for co-simulation'})"
+            )
 
     def _instantiate(self, instance_name: str) -> None:
         """Load and instantiate (FMI 2.0 or 3.0), and bind the per-sample calls with ctypes."""
@@ -104,11 +121,19 @@ class ControllerFMU:
             self.log.append((int(status), (message or b"").decode(errors="replace")))
 
         if self.fmi_version == 2:
-            from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                                   fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, free)
+            from fmpy.fmi2 import (
+                FMU2Slave,
+                calloc,
+                fmi2CallbackAllocateMemoryTYPE,
+                fmi2CallbackFreeMemoryTYPE,
+                fmi2CallbackFunctions,
+                fmi2CallbackLoggerTYPE,
+                free,
+            )
 
-            self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=self._dir, modelIdentifier=ident,
-                                    instanceName=instance_name)
+            self._slave = FMU2Slave(
+                guid=self.md.guid, unzipDirectory=self._dir, modelIdentifier=ident, instanceName=instance_name
+            )
             self._callbacks = fmi2CallbackFunctions()
             self._callbacks.logger = fmi2CallbackLoggerTYPE(lambda env, inst, st, cat, msg: record(st, msg))
             self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
@@ -130,8 +155,9 @@ class ControllerFMU:
         else:
             from fmpy.fmi3 import FMU3Slave
 
-            self._slave = FMU3Slave(guid=self.md.guid, unzipDirectory=self._dir, modelIdentifier=ident,
-                                    instanceName=instance_name)
+            self._slave = FMU3Slave(
+                guid=self.md.guid, unzipDirectory=self._dir, modelIdentifier=ident, instanceName=instance_name
+            )
             try:
                 self._slave.instantiate(logMessage=lambda env, st, cat, msg: record(st, msg))
             except Exception:
@@ -172,8 +198,9 @@ class ControllerFMU:
     def set_angle_limit(self, deg: float) -> None:
         """The one parameter that changes without re-export (it scales the angle rows' bounds)."""
         vr = (ctypes.c_uint * 1)(self.vr["angle_limit_deg"])
-        self._check(self._set(self._c, vr, 1, (ctypes.c_double * 1)(deg)),
-                    f"fmi{self.fmi_version}SetReal(angle_limit_deg)")
+        self._check(
+            self._set(self._c, vr, 1, (ctypes.c_double * 1)(deg)), f"fmi{self.fmi_version}SetReal(angle_limit_deg)"
+        )
 
     def reset(self) -> None:
         """Back to hover, cold solver: fmi2Reset and a new initialisation."""
@@ -183,7 +210,7 @@ class ControllerFMU:
 
     @property
     def previous_command(self) -> np.ndarray:
-        return self._out[:self.m].copy()
+        return self._out[: self.m].copy()
 
     def step(self, xi, y_ref, u_prev=None) -> np.ndarray:
         """One controller sample: state xi (12,), reference y_ref (4,); returns u(k) [rad/s]."""
@@ -195,9 +222,9 @@ class ControllerFMU:
         """Set the inputs, doStep from the FMU's time to t_end (the samples in between taken at their
         own instants on these inputs) and return the command it then outputs [rad/s]."""
         t0 = time.perf_counter()
-        self._in[:self._n_x] = xi
+        self._in[: self._n_x] = xi
         r = np.asarray(y_ref, dtype=float)
-        self._in[self._n_x:] = r[0] if r.ndim == 2 else r   # a preview: the FMU reads its embedded table
+        self._in[self._n_x :] = r[0] if r.ndim == 2 else r  # a preview: the FMU reads its embedded table
         v = self.fmi_version
         self._check(self._set(self._c, self._vr_in, self._n_in, self._in_p), f"fmi{v}SetReal")
         self._check(self._do(self._c, self.time, t_end - self.time), f"fmi{v}DoStep")
@@ -206,11 +233,16 @@ class ControllerFMU:
         self.time, self._stepped = t_end, True
         self._k = int(round(t_end / self.tau_s))
         st = int(self._int[0])
-        self.last = SolveInfo(status=STATUS.get(st, f"status {st}"), ok=st == 1, iterations=int(self._int[1]),
-                              step_time=time.perf_counter() - t0, slack=float(self._out[self.m]),
-                              fallback=st != 1)
+        self.last = SolveInfo(
+            status=STATUS.get(st, f"status {st}"),
+            ok=st == 1,
+            iterations=int(self._int[1]),
+            step_time=time.perf_counter() - t0,
+            slack=float(self._out[self.m]),
+            fallback=st != 1,
+        )
         self.last.solve_time = self.last.step_time
-        return self._out[:self.m].copy()
+        return self._out[: self.m].copy()
 
     def close(self) -> None:
         if self._closed:
@@ -222,7 +254,7 @@ class ControllerFMU:
             self._slave.freeLibrary()
             shutil.rmtree(self._dir, ignore_errors=True)
 
-    def __enter__(self) -> "ControllerFMU":
+    def __enter__(self) -> ControllerFMU:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -231,9 +263,15 @@ class ControllerFMU:
 
 # ---------------------------------------------------------------- the two-FMU loop
 
-def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: str | Path | None = None,
-                     kind: str = "parametrized", progress: Callable[[int, int], None] | None = None,
-                     fmi_version: int | None = None):
+
+def run_scenario_fmu(
+    fmu_path: str | Path,
+    scenario: Scenario,
+    controller_fmu: str | Path | None = None,
+    kind: str = "parametrized",
+    progress: Callable[[int, int], None] | None = None,
+    fmi_version: int | None = None,
+):
     """Fly `scenario` with the controller FMU in the loop (plant FMU <-> controller FMU): the
     given FMU (checked to compute this scenario's control law), or the `kind` MPC of the scenario
     exported into the cache on first use (of the plant's FMI version unless fmi_version is given)."""
@@ -253,8 +291,10 @@ def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: s
 
             fmi_version = int(read_model_description(str(fmu_path)).fmiVersion.split(".")[0])
         path = cached_controller_fmu(scenario, kind, fmu_path, setup, fmi_version=fmi_version)
-    with ControllerFMU(path, setup.mpc, scenario.tau_s) as ctrl, \
-            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+    with (
+        ControllerFMU(path, setup.mpc, scenario.tau_s) as ctrl,
+        Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant,
+    ):
         return MasterAlgorithm(plant, ctrl, scenario, name="fmu", progress=progress).run()
 
 
@@ -262,6 +302,7 @@ def run_scenario_fmu(fmu_path: str | Path, scenario: Scenario, controller_fmu: s
 class SystemRun:
     """The exported system's loop as a Jacobi engine runs it: the plant's state at each sample
     time t_k (n, 12) and the command the controller output after its sample k (n, 4)."""
+
     t: np.ndarray
     x: np.ndarray
     u: np.ndarray
@@ -269,8 +310,13 @@ class SystemRun:
     stop_reason: str = "completed"
 
 
-def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scenario, kind: str = "parametrized",
-               steps_per_sample: int = 10) -> SystemRun:
+def run_system(
+    fmu_path: str | Path,
+    controller_fmu: str | Path,
+    scenario: Scenario,
+    kind: str = "parametrized",
+    steps_per_sample: int = 10,
+) -> SystemRun:
     """The exported SSP system's coupling replayed by us (cosim.export.ssp): plant and controller
     stepped in parallel at tau_s / steps_per_sample and their values exchanged after each step,
     the scenario's signals held at each sample (the source FMU's table): the run libcosim's, ecos'
@@ -285,8 +331,10 @@ def run_system(fmu_path: str | Path, controller_fmu: str | Path, scenario: Scena
     noise = scenario.measurement_noise(n)
     X, U = np.full((n, 12), np.nan), np.full((n, 4), np.nan)
     completed, reason = True, "completed"
-    with ControllerFMU(controller_fmu, setup.mpc, tau) as ctrl, \
-            Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant:
+    with (
+        ControllerFMU(controller_fmu, setup.mpc, tau) as ctrl,
+        Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state) as plant,
+    ):
         u_applied = _initial_command(ctrl)
         try:
             for j in range(n * M):

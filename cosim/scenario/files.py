@@ -1,5 +1,6 @@
 """Scenario files on disk and the packaged ones: read as UTF-8 TOML, refusing binary and
 oversized files, then parsed."""
+
 from __future__ import annotations
 
 from importlib import resources
@@ -10,7 +11,7 @@ import tomllib
 from cosim.scenario.parse import parse_scenario
 from cosim.scenario.spec import Scenario, ScenarioError
 
-MAX_FILE_BYTES = 1 << 20    # a scenario file is a page of TOML, never megabytes
+MAX_FILE_BYTES = 1 << 20  # a scenario file is a page of TOML, never megabytes
 PACKAGED = "cosim.scenario.packaged"
 
 
@@ -24,13 +25,19 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if p.suffix != ".toml" and not p.exists():
         res = resources.files(PACKAGED) / f"{name_or_path}.toml"
         if not res.is_file():
-            raise ScenarioError(f"no scenario {str(name_or_path)!r}: give a .toml file or one of "
-                                f"{', '.join(packaged_scenarios())}")
+            raise ScenarioError(
+                f"no scenario {str(name_or_path)!r}: give a .toml file or one of {', '.join(packaged_scenarios())}"
+            )
         text, source = res.read_text(), f"{name_or_path}.toml"
     else:
         if not p.is_file():
-            what = ("is a directory, not a scenario file" if p.is_dir() else
-                    "not a regular file (a scenario is a .toml file)" if p.exists() else "no such scenario file")
+            what = (
+                "is a directory, not a scenario file"
+                if p.is_dir()
+                else "not a regular file (a scenario is a .toml file)"
+                if p.exists()
+                else "no such scenario file"
+            )
             raise ScenarioError(f"{p}: {what}")
         text, source = _read_text(p), str(p)
     try:

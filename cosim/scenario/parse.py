@@ -1,5 +1,6 @@
 """Scenario files (TOML) to Scenario: every key checked before anything runs; a problem raises
 ScenarioError naming the file, the key and the allowed range."""
+
 from __future__ import annotations
 
 import math
@@ -9,8 +10,8 @@ from typing import Any
 import numpy as np
 
 from controller.estimator import STD_SIZES
-from controller.mpc import MPCConfig
 from controller.model import STATE_NAMES, QuadrotorParameters
+from controller.mpc import MPCConfig
 from cosim.scenario.schema import (
     COMPUTED,
     CONTROLLER_KEYS,
@@ -37,17 +38,17 @@ PARAMETER_NAMES = tuple(QuadrotorParameters.__dataclass_fields__)
 MODEL_SOURCES = ("casadi", "fmu")  # where the controller's linear model comes from
 PLANT_ONLY = tuple(n for n in FMU_PARAMETERS if n not in PARAMETER_NAMES)  # the controller's model has not these
 STRICTLY_POSITIVE = POSITIVE_PARAMETERS  # from the FMU's variable table (g included: the FMU refuses g <= 0)
-MEMORY_LIMIT = 2 << 30      # bytes: the most one run's recorded arrays may need
+MEMORY_LIMIT = 2 << 30  # bytes: the most one run's recorded arrays may need
 
 
 DEFAULT_TORQUE_UNCERTAINTY = 0.15  # [controller] torque_uncertainty of new scenarios (see parse_scenario)
-KALMAN_SLACK_WEIGHT = 1e9          # [controller] slack_weight of new scenarios (with the terminal cost)
+KALMAN_SLACK_WEIGHT = 1e9  # [controller] slack_weight of new scenarios (with the terminal cost)
 # the full MPC's defaults in new scenarios for a plant off its model by up to +-30 % (docs/explanation/
 # robustness.md, "A full MPC that survives model error"); the parametrized MPC's exponentials are smooth without them
 FULL_KALMAN_DEFAULTS = {"Q_du": (30.0, 30.0, 30.0, 30.0), "rate_reserve": 0.5, "torque_uncertainty": 0.3}
-DEFAULT_PREDICTION = "hover"       # [controller] prediction of new scenarios (docs/explanation/prediction.md)
-_CONTROLLER = {k.name: k for k in CONTROLLER_KEYS}   # MPCConfig fields, in [controller] and its overrides
-_CONTROLLER_LOOP = {k.name: k for k in LOOP_KEYS}    # the loop around the MPC
+DEFAULT_PREDICTION = "hover"  # [controller] prediction of new scenarios (docs/explanation/prediction.md)
+_CONTROLLER = {k.name: k for k in CONTROLLER_KEYS}  # MPCConfig fields, in [controller] and its overrides
+_CONTROLLER_LOOP = {k.name: k for k in LOOP_KEYS}  # the loop around the MPC
 _OVERRIDES = ("full", "parametrized")
 
 
@@ -77,8 +78,7 @@ class _Checker:
             if k not in allowed:
                 self.fail(f"{key}.{k}" if key else k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
-    def number(self, value, key: str, lo=-math.inf, hi=math.inf, lo_open=False, integer=False,
-               hi_open=False) -> float:
+    def number(self, value, key: str, lo=-math.inf, hi=math.inf, lo_open=False, integer=False, hi_open=False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
             self.fail(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
         try:
@@ -117,7 +117,7 @@ class _Checker:
             return value
         if key.type == "array":
             return self.typed(value, list, shown)
-        return value   # "number or array" and the like: checked element by element by the caller
+        return value  # "number or array" and the like: checked element by element by the caller
 
     def get(self, tab: dict, path: str, shown: str | None = None, default=None):
         """tab's value of the schema key `path` (or its default; `default` for a COMPUTED one), checked."""
@@ -134,8 +134,12 @@ class _Checker:
         """An array of numbers in key's range (of `size` entries when given), as a tuple."""
         if not isinstance(values, list) or (size is not None and len(values) != size):
             self.fail(shown, f"must be an array of {size} {what}")
-        return tuple(self.number(q, f"{shown}[{j}]", key.low, key.high, key.low_open, key.type.startswith("integer"),
-                                 key.high_open) for j, q in enumerate(values))
+        return tuple(
+            self.number(
+                q, f"{shown}[{j}]", key.low, key.high, key.low_open, key.type.startswith("integer"), key.high_open
+            )
+            for j, q in enumerate(values)
+        )
 
 
 def _reference(c: _Checker, refs: dict, ch: str, duration: float) -> Reference:
@@ -212,7 +216,7 @@ def _controller_fields(c: _Checker, tab: dict, shown: str) -> dict:
         elif k == "max_speed":
             if isinstance(v, str):
                 if v not in ("auto", "none"):
-                    c.fail(f"{shown}.{k}", f"= {v!r}: allowed a speed in (0, 1000] m/s, \"auto\" or \"none\"")
+                    c.fail(f"{shown}.{k}", f'= {v!r}: allowed a speed in (0, 1000] m/s, "auto" or "none"')
                 v = None if v == "none" else v
             else:
                 v = c.number(v, f"{shown}.{k}", key.low, key.high, key.low_open)
@@ -249,9 +253,11 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if abs(duration / tau_s - round(duration / tau_s)) > 1e-9 * duration / tau_s:
         c.fail("scenario.duration", f"= {duration} is not a whole number of tau_s = {tau_s} steps")
     name = c.get(sc, "scenario.name", default=Path(source).stem)
-    if not name or name in (".", "..") or len(name) > 100 or any(ch in name for ch in '/\\\0'):
-        c.fail("scenario.name", f"= {name[:40]!r}: it names the default result folder out/<name>, so 1-100 "
-                                "characters without / or \\")
+    if not name or name in (".", "..") or len(name) > 100 or any(ch in name for ch in "/\\\0"):
+        c.fail(
+            "scenario.name",
+            f"= {name[:40]!r}: it names the default result folder out/<name>, so 1-100 characters without / or \\",
+        )
     desc = c.get(sc, "scenario.description")
     # a trajectory is flown with preview unless the file says otherwise: a moving reference held
     # constant over the horizon is always behind
@@ -275,8 +281,10 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if traj is not None:
         for ch in traj.channels:
             if ch in refs_tab:
-                c.fail(f"reference.{ch}", f"{ch} follows [trajectory] (type = {traj.kind!r}): leave it out or drop "
-                                          "the trajectory")
+                c.fail(
+                    f"reference.{ch}",
+                    f"{ch} follows [trajectory] (type = {traj.kind!r}): leave it out or drop the trajectory",
+                )
             refs[ch] = TrajectoryChannel(traj, ch)
 
     raw_d = data.get("disturbance", [])
@@ -291,11 +299,10 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     est_fields = {}
     for k, size in STD_SIZES.items():
         if k in est:
-            est_fields[k] = c.numbers(est[k], SCHEMA[f"estimator.{k}"], f"estimator.{k}", size,
-                                      "standard deviations")
+            est_fields[k] = c.numbers(est[k], SCHEMA[f"estimator.{k}"], f"estimator.{k}", size, "standard deviations")
     offset_free = c.get(ctl, "controller.offset_free", default=kalman)
     if offset_free and not kalman:
-        c.fail("controller.offset_free", "= true needs the disturbance estimate: [estimator] kind = \"kalman\"")
+        c.fail("controller.offset_free", '= true needs the disturbance estimate: [estimator] kind = "kalman"')
     yaw = c.get(ctl, "controller.yaw_frame", default=kalman)
 
     meas = c.section(data, "measurement")
@@ -305,15 +312,18 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     seed = c.get(meas, "measurement.seed")
 
     loc = c.section(data, "loss_of_control")
-    lc = LossOfControl(*(c.get(loc, f"loss_of_control.{k}") for k in ("attitude_deg", "position_error_m",
-                                                                        "tilt_multiple", "yaw_rate")))
+    lc = LossOfControl(
+        *(c.get(loc, f"loss_of_control.{k}") for k in ("attitude_deg", "position_error_m", "tilt_multiple", "yaw_rate"))
+    )
 
-    common = _controller_fields(c, {k: v for k, v in ctl.items()
-                                    if k not in ("parametrization", *_OVERRIDES, *_CONTROLLER_LOOP)}, "controller")
+    common = _controller_fields(
+        c, {k: v for k, v in ctl.items() if k not in ("parametrization", *_OVERRIDES, *_CONTROLLER_LOOP)}, "controller"
+    )
     # beyond the paper: new scenarios (those with the Kalman filter) get the terminal cost that
     # keeps short horizons stable (MPCConfig.terminal_cost); the paper's MPC has none
     common.setdefault("terminal_cost", kalman)
-    # the prediction of new scenarios (docs/explanation/prediction.md, "When to use which"); the paper's is the hover model
+    # the prediction of new scenarios (docs/explanation/prediction.md, "When to use which");
+    # the paper's is the hover model
     common.setdefault("prediction", DEFAULT_PREDICTION if kalman else "hover")
     # and the angle margin for a plant with up to 15 % less torque per input than the model
     # (MPCConfig.torque_uncertainty; measured: heavy_windy's full MPC on nu 5.145 -> 4.898 deg;
@@ -322,58 +332,93 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if kalman:
         # the terminal cost's multipliers are larger: the exact angle penalty needs a larger weight
         # (measured on 200 random flights: with 1e7 one full-MPC flight traded its angle bound for
-        # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg at torque_uncertainty 0.1, 8.27 deg at 0.15)
+        # the cost-to-go of a 13 m error and tilted to 20.9 deg; with 1e9 the worst is 6.27 deg at
+        # torque_uncertainty 0.1, 8.27 deg at 0.15)
         common.setdefault("slack_weight", KALMAN_SLACK_WEIGHT)
         # the slack's quadratic weight on the scale of its linear one: DAQP's dual iterates then stay on
         # one scale (with 1e2 against 1e9 a soft QP cycled for 2700 iterations)
         common.setdefault("slack_quadratic", common["slack_weight"])
         # a speed the angle box can brake within the horizon (a 20 m step in a 0.3 N tailwind ran away)
         common.setdefault("max_speed", "auto")
-    overrides = {kind: _controller_fields(c, c.table(ctl.get(kind, {}), f"controller.{kind}"), f"controller.{kind}")
-                 for kind in _OVERRIDES}
+    overrides = {
+        kind: _controller_fields(c, c.table(ctl.get(kind, {}), f"controller.{kind}"), f"controller.{kind}")
+        for kind in _OVERRIDES
+    }
     hover = {kind: overrides[kind].get("prediction", common["prediction"]) == "hover" for kind in _OVERRIDES}
     if kalman:
         for k, v in FULL_KALMAN_DEFAULTS.items():
-            if k not in ctl and hover["full"]:         # [controller] k set by the file counts for both
+            if k not in ctl and hover["full"]:  # [controller] k set by the file counts for both
                 overrides["full"].setdefault(k, v)
-        for kind in _OVERRIDES:                        # measured with the hover prediction only (issue 17)
+        for kind in _OVERRIDES:  # measured with the hover prediction only (issue 17)
             for k, v in (("slack_quadratic", MPCConfig.slack_quadratic), ("max_speed", MPCConfig.max_speed)):
                 if not hover[kind] and k not in ctl:
                     overrides[kind].setdefault(k, v)
     virtual = {}
-    for kind in _OVERRIDES:    # the virtual input serves the hover prediction only
+    for kind in _OVERRIDES:  # the virtual input serves the hover prediction only
         ltv = overrides[kind].get("prediction", common["prediction"]) == "ltv"
         if ltv and model_source == "fmu":
-            c.fail("model.source", f'= "fmu" does not go with the {kind} controller\'s prediction = "ltv": it '
-                                   "relinearises the model's own equations every sample (compiled from CasADi), "
-                                   "not the FMU's")
+            c.fail(
+                "model.source",
+                f'= "fmu" does not go with the {kind} controller\'s prediction = "ltv": it '
+                "relinearises the model's own equations every sample (compiled from CasADi), "
+                "not the FMU's",
+            )
         vi_common = c.get(ctl, "controller.virtual_input", default=kalman and not ltv)
         own = ctl.get(kind, {})
         virtual[kind] = c.get(own, "controller.virtual_input", f"controller.{kind}.virtual_input", default=vi_common)
         if ltv and virtual[kind]:
             shown = f"controller.{kind}.virtual_input" if "virtual_input" in own else "controller.virtual_input"
-            c.fail(shown, f'= true does not go with the {kind} controller\'s prediction = "ltv": the virtual input '
-                          "makes the hover model exact in thrust; the ltv prediction is exact in the rotor speeds")
+            c.fail(
+                shown,
+                f'= true does not go with the {kind} controller\'s prediction = "ltv": the virtual input '
+                "makes the hover model exact in thrust; the ltv prediction is exact in the rotor speeds",
+            )
     basis = _basis(c, ctl)
-    s = Scenario(name=name, description=desc, duration=duration, tau_s=tau_s, references=refs,
-                 initial_state=x0, plant=plant, model=model, disturbances=tuple(dists), controller=common,
-                 parametrization=basis, full_overrides=overrides["full"], parametrized_overrides=overrides["parametrized"],
-                 preview=preview, source=source, model_source=model_source, raw=data, estimator_kind=est_kind,
-                 estimator=est_fields, offset_free=offset_free, yaw_frame=yaw, virtual_input=virtual,
-                 measurement_std=m_std, measurement_seed=seed, loss_of_control=lc, trajectory=traj)
+    s = Scenario(
+        name=name,
+        description=desc,
+        duration=duration,
+        tau_s=tau_s,
+        references=refs,
+        initial_state=x0,
+        plant=plant,
+        model=model,
+        disturbances=tuple(dists),
+        controller=common,
+        parametrization=basis,
+        full_overrides=overrides["full"],
+        parametrized_overrides=overrides["parametrized"],
+        preview=preview,
+        source=source,
+        model_source=model_source,
+        raw=data,
+        estimator_kind=est_kind,
+        estimator=est_fields,
+        offset_free=offset_free,
+        yaw_frame=yaw,
+        virtual_input=virtual,
+        measurement_std=m_std,
+        measurement_seed=seed,
+        loss_of_control=lc,
+        trajectory=traj,
+    )
     horizon = max(s.mpc_config(kind).horizon for kind in _OVERRIDES)  # all fields checked
     if kalman:
         s.estimator_config()
     need = run_memory_bytes(s.n_steps, horizon, preview)
     if need > MEMORY_LIMIT:
-        c.fail("scenario.duration", f"= {duration:g} s at tau_s = {tau_s:g} s is {s.n_steps} steps, which would "
-                                    f"need about {need / 2**30:.3g} GiB of arrays (limit {MEMORY_LIMIT / 2**30:g} GiB"
-                                    f"{'; scenario.preview multiplies it by the horizon' if preview else ''}): "
-                                    f"shorten the duration or lengthen tau_s")
+        c.fail(
+            "scenario.duration",
+            f"= {duration:g} s at tau_s = {tau_s:g} s is {s.n_steps} steps, which would "
+            f"need about {need / 2**30:.3g} GiB of arrays (limit {MEMORY_LIMIT / 2**30:g} GiB"
+            f"{'; scenario.preview multiplies it by the horizon' if preview else ''}): "
+            f"shorten the duration or lengthen tau_s",
+        )
     return s
 
 
 def run_memory_bytes(n_steps: int, horizon: int, preview: bool) -> int:
-    """Rough peak size of one run's arrays: ~60 doubles recorded per step (states, commands, timing, estimates), and with preview the
+    """Rough peak size of one run's arrays: ~60 doubles recorded per step (states, commands, timing,
+    estimates), and with preview the
     reference over the horizon (N x 4 doubles a step, about 3 copies while it is built)."""
     return int(n_steps) * 8 * (60 + (12 * horizon if preview else 0))

@@ -1,6 +1,7 @@
 """The scenario's signals over time: each regulated output's reference (per channel, or a
 [trajectory] moving several at once) with its time derivatives, and the external disturbances
 the plant receives."""
+
 from __future__ import annotations
 
 import math
@@ -19,6 +20,7 @@ TORQUE_AXES = ("phi", "theta", "psi")
 @dataclass(frozen=True)
 class Reference:
     """One regulated output's reference: steps, ramps or waypoints (all piecewise linear in t)."""
+
     kind: str
     initial: float
     points: tuple  # steps: ((t, value), ...); ramps: ((t0, t1, value), ...); waypoints: ((t, value), ...)
@@ -57,7 +59,7 @@ class Reference:
             ts = np.array([p[0] for p in self.points])
             vs = np.array([p[1] for p in self.points])
             dt = np.diff(ts)
-            slope = np.divide(np.diff(vs), dt, out=np.zeros_like(dt), where=dt > 0)   # equal times: a jump
+            slope = np.divide(np.diff(vs), dt, out=np.zeros_like(dt), where=dt > 0)  # equal times: a jump
             seg = np.searchsorted(ts, t, side="right") - 1
             inside = (seg >= 0) & (seg < len(dt))
             out[inside, 1] = slope[seg[inside]]
@@ -78,8 +80,9 @@ class Reference:
 @dataclass(frozen=True)
 class TrajectoryReference:
     """The [trajectory]: a controller.trajectory shape and the channels (x, y, z[, psi]) it drives."""
+
     kind: str
-    shape: object             # controller.trajectory.PeriodicCurve | Spline
+    shape: object  # controller.trajectory.PeriodicCurve | Spline
     channels: tuple
 
     def derivatives(self, t: np.ndarray) -> np.ndarray:
@@ -95,6 +98,7 @@ class TrajectoryReference:
 @dataclass(frozen=True)
 class TrajectoryChannel:
     """One channel of a trajectory, where a per-channel Reference would stand (no steps)."""
+
     trajectory: TrajectoryReference
     channel: str
     kind: str = "trajectory"
@@ -112,9 +116,9 @@ class TrajectoryChannel:
 
 @dataclass(frozen=True)
 class Disturbance:
-    kind: str      # force | torque
+    kind: str  # force | torque
     axis: str
-    shape: str     # step | gust (1 - cos)
+    shape: str  # step | gust (1 - cos)
     start: float
     duration: float
     amplitude: float
@@ -122,7 +126,7 @@ class Disturbance:
     @property
     def index(self) -> int:
         """Position in the FMU's disturbance vector (F_ext_x..z, tau_ext_phi..psi)."""
-        return (FORCE_AXES.index(self.axis) if self.kind == "force" else 3 + TORQUE_AXES.index(self.axis))
+        return FORCE_AXES.index(self.axis) if self.kind == "force" else 3 + TORQUE_AXES.index(self.axis)
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         s = (t - self.start) / self.duration if math.isfinite(self.duration) else np.zeros_like(t)

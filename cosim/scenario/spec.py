@@ -1,4 +1,5 @@
 """The Scenario: one validated scenario file as the objects the build and the master use."""
+
 from __future__ import annotations
 
 import math
@@ -20,6 +21,7 @@ class LossOfControl:
     """When a run stops as lost: attitude outside +-attitude_deg or beyond tilt_multiple times the
     controller's angle limit, a yaw rate beyond yaw_rate [rad/s], or a position error beyond
     position_error_m (a diverging flight is a result, not a success)."""
+
     attitude_deg: float = 60.0
     position_error_m: float = 50.0
     tilt_multiple: float = 3.0
@@ -41,23 +43,23 @@ class Scenario:
     plant: dict
     model: dict
     disturbances: tuple
-    controller: dict          # MPCConfig fields common to both controllers
-    parametrization: dict     # ExponentialBasis fields
+    controller: dict  # MPCConfig fields common to both controllers
+    parametrization: dict  # ExponentialBasis fields
     full_overrides: dict
     parametrized_overrides: dict
     preview: bool = False
     source: str = ""
     model_source: str = "casadi"  # [model] source: the controller's model from "casadi" or the "fmu" itself
     raw: dict = field(default_factory=dict, repr=False)
-    estimator_kind: str = "none"          # "kalman" | "none"
-    estimator: dict = field(default_factory=dict)   # EstimatorConfig fields
+    estimator_kind: str = "none"  # "kalman" | "none"
+    estimator: dict = field(default_factory=dict)  # EstimatorConfig fields
     offset_free: bool = False
     yaw_frame: bool = False
     virtual_input: dict = field(default_factory=lambda: {"full": False, "parametrized": False})
     measurement_std: tuple | None = None  # 12 standard deviations (SI), None: exact measurement
     measurement_seed: int = 0
     loss_of_control: LossOfControl = field(default_factory=LossOfControl)
-    trajectory: TrajectoryReference | None = None   # [trajectory]; its channels' references are its TrajectoryChannels
+    trajectory: TrajectoryReference | None = None  # [trajectory]; its channels' references are its TrajectoryChannels
 
     def measurement_noise(self, n: int) -> np.ndarray | None:
         """(n, 12) seeded Gaussian noise added to what the plant reports, or None."""
@@ -73,8 +75,7 @@ class Scenario:
 
         fields_ = dict(self.estimator)
         if "measurement_std" not in fields_ and self.measurement_std is not None:
-            fields_["measurement_std"] = tuple(max(a, b) for a, b in zip(DEFAULT_MEASUREMENT_STD,
-                                                                        self.measurement_std))
+            fields_["measurement_std"] = tuple(max(a, b) for a, b in zip(DEFAULT_MEASUREMENT_STD, self.measurement_std))
         try:
             return EstimatorConfig(**fields_).validated()
         except ValueError as exc:
@@ -136,6 +137,6 @@ class Scenario:
         if par is not None:
             try:
                 par.check(cfg.horizon, self.tau_s)
-            except BasisError as exc:   # collinear or vanishing modes at this horizon and tau_s
+            except BasisError as exc:  # collinear or vanishing modes at this horizon and tau_s
                 raise ScenarioError(f"{self.source}: controller.parametrization.{exc.field} {exc.detail}") from None
         return cfg

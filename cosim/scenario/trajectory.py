@@ -1,5 +1,6 @@
 """The [trajectory] table checked key by key (type, range, unit, which keys go with which type)
 and built by controller.trajectory."""
+
 from __future__ import annotations
 
 import warnings
@@ -7,14 +8,16 @@ import warnings
 import numpy as np
 
 from controller import trajectory as tr
-from cosim.scenario.schema import (ANGLE_RANGE, MAX_WAYPOINTS, MIN_PERIOD_STEPS, POSITION_LIMIT, SCHEMA,
-                                   TRAJECTORY_TYPES)
+from cosim.scenario.schema import ANGLE_RANGE, MAX_WAYPOINTS, MIN_PERIOD_STEPS, POSITION_LIMIT, SCHEMA
 from cosim.scenario.signals import TrajectoryReference
 
 _PERIODIC = {"type", "centre", "period", "start", "loops", "ramp", "direction"}
-KEYS_OF_TYPE = {"circle": _PERIODIC | {"radius", "plane", "phase_deg"},
-                "lemniscate": _PERIODIC | {"amplitude", "harmonics"},
-                "minimum_jerk": {"type", "waypoints"}, "minimum_snap": {"type", "waypoints"}}
+KEYS_OF_TYPE = {
+    "circle": _PERIODIC | {"radius", "plane", "phase_deg"},
+    "lemniscate": _PERIODIC | {"amplitude", "harmonics"},
+    "minimum_jerk": {"type", "waypoints"},
+    "minimum_snap": {"type", "waypoints"},
+}
 
 
 def parse_trajectory(c, tab, duration: float, tau_s: float) -> TrajectoryReference:
@@ -44,12 +47,24 @@ def parse_trajectory(c, tab, duration: float, tau_s: float) -> TrajectoryReferen
     longest = period if loops is None else min(period, loops * period)
     ramp = c.get(tab, "trajectory.ramp", default=longest)
     if loops is not None and ramp > loops * period:
-        c.fail("trajectory.ramp", f"= {ramp:g} s is longer than loops x period = {loops * period:g} s (the ramps "
-                                  "in and out each take half a ramp's turning)")
+        c.fail(
+            "trajectory.ramp",
+            f"= {ramp:g} s is longer than loops x period = {loops * period:g} s (the ramps "
+            "in and out each take half a ramp's turning)",
+        )
     direction = c.get(tab, "trajectory.direction")
     if kind == "circle":
-        shape = tr.circle(centre, c.get(tab, "trajectory.radius"), period, c.get(tab, "trajectory.plane"), start,
-                          loops, direction, ramp, c.get(tab, "trajectory.phase_deg"))
+        shape = tr.circle(
+            centre,
+            c.get(tab, "trajectory.radius"),
+            period,
+            c.get(tab, "trajectory.plane"),
+            start,
+            loops,
+            direction,
+            ramp,
+            c.get(tab, "trajectory.phase_deg"),
+        )
     else:
         amplitude = vector("amplitude")
         if not any(amplitude):
@@ -69,7 +84,7 @@ def _spline(c, tab: dict, kind: str, duration: float) -> TrajectoryReference:
     width = len(raw[0]) if isinstance(raw[0], list) else 0
     if width not in (4, 5):
         c.fail(f"{key}[0]", f"must be [t, x, y, z] or [t, x, y, z, psi], got {raw[0]!r}"[:160])
-    names = ("x", "y", "z", "psi")[:width - 1]
+    names = ("x", "y", "z", "psi")[: width - 1]
     times, values = [], []
     for i, p in enumerate(raw):
         k = f"{key}[{i}]"
@@ -79,13 +94,17 @@ def _spline(c, tab: dict, kind: str, duration: float) -> TrajectoryReference:
         if times and t <= times[-1]:
             c.fail(k, f"times must increase (previous {times[-1]:g} s)")
         times.append(t)
-        values.append([c.number(q, f"{k} {n}", -lim, lim)
-                       for q, n, lim in zip(p[1:], names, (POSITION_LIMIT,) * 3 + (ANGLE_RANGE,))])
+        values.append(
+            [
+                c.number(q, f"{k} {n}", -lim, lim)
+                for q, n, lim in zip(p[1:], names, (POSITION_LIMIT,) * 3 + (ANGLE_RANGE,))
+            ]
+        )
     try:
-        with warnings.catch_warnings(), np.errstate(all="ignore"):   # a failure raises; its warnings add nothing
+        with warnings.catch_warnings(), np.errstate(all="ignore"):  # a failure raises; its warnings add nothing
             warnings.simplefilter("ignore")
             spline = tr.Spline.through(times, values, kind, names)
-    except ValueError as exc:   # e.g. a singular system: rows closer in time than it can resolve
+    except ValueError as exc:  # e.g. a singular system: rows closer in time than it can resolve
         gap = min(b - a for a, b in zip(times, times[1:]))
         c.fail(key, f"{exc} (the closest rows are {gap:.3g} s apart)")
     return TrajectoryReference(kind, spline, names)

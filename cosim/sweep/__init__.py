@@ -7,15 +7,32 @@ OUT/sweep.csv; figures.py its figures; packaged/*.toml the shipped examples.
 
 Names are imported on first use: a pool worker (`python -m cosim.sweep.worker`) pins its BLAS
 threads before numpy loads, so this package imports nothing numeric itself."""
+
 from __future__ import annotations
 
 import importlib
 
-_NAMES = {"run_many": "run", "Progress": "run", "SweepStats": "tasks", "hard_limit": "tasks",
-          "check_same_plant": "plan", "write_plan": "plan", "fmu_digest": "plan",
-          "LocalPool": "pool", "DaskRunner": "cluster", "batches": "cluster", "BATCH": "cluster",
-          "Sweep": "file", "Point": "file", "SweepError": "file", "load_sweep": "file", "parse_sweep": "file",
-          "TableWriter": "table", "read_rows": "table", "finished_ids": "table"}
+_NAMES = {
+    "run_many": "run",
+    "Progress": "run",
+    "SweepStats": "tasks",
+    "hard_limit": "tasks",
+    "check_same_plant": "plan",
+    "write_plan": "plan",
+    "fmu_digest": "plan",
+    "LocalPool": "pool",
+    "DaskRunner": "cluster",
+    "batches": "cluster",
+    "BATCH": "cluster",
+    "Sweep": "file",
+    "Point": "file",
+    "SweepError": "file",
+    "load_sweep": "file",
+    "parse_sweep": "file",
+    "TableWriter": "table",
+    "read_rows": "table",
+    "finished_ids": "table",
+}
 
 __all__ = sorted(_NAMES)
 

@@ -1,4 +1,5 @@
 """The same tasks on a Dask distributed cluster: a LocalCluster or a running scheduler's workers."""
+
 from __future__ import annotations
 
 import logging
@@ -7,26 +8,31 @@ import queue
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from cosim.sweep import dask_tasks
 from cosim.sweep.tasks import MAX_TIMEOUT, SweepStats, SweepStopped, _child_env, _lost_row, hard_limit
 from cosim.sweep.worker import one_thread_env
 
 RESEND = 2  # more tries of the first point of a Dask task that failed before flying any
-BATCH = 8  # points per Dask task at most (a worker that dies mid-batch: Dask may fly its finished points again; their rows are dropped)
+# points per Dask task at most (a worker that dies mid-batch: Dask may fly its finished points
+# again; their rows are dropped)
+BATCH = 8
 WORKER_WAIT = 60.0  # s a sweep waits for a Dask worker when the scheduler has none, at the start or later (--dask-wait)
-CONNECT_S = 10.0    # s to reach the scheduler at the start
-CLOSE_S = 5.0       # s at most to close the client and a LocalCluster (the scheduler may be gone)
+CONNECT_S = 10.0  # s to reach the scheduler at the start
+CLOSE_S = 5.0  # s at most to close the client and a LocalCluster (the scheduler may be gone)
 LOCAL_START_S = 300.0  # s for a LocalCluster's worker processes to start
-ALL_TOPIC = "all"   # the scheduler's own events: among them, a worker added or removed
+ALL_TOPIC = "all"  # the scheduler's own events: among them, a worker added or removed
 
 # callbacks need the GIL the co-simulation holds: the statistical profiler (every 10 ms) is
 # switched off, the event-loop tick (20 ms) and the memory and system monitors slowed.
-QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s",
-                 "distributed.worker.memory.monitor-interval": "1s",
-                 "distributed.admin.system-monitor.interval": "2s"}
+QUIET_WORKERS = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+}
 # The LocalCluster's scheduler fails a task at once when its worker dies (as the local pool
 # records the point as crashed), rather than flying the same batch on up to three more workers:
 # the runner sends the batch's unflown points again itself.
@@ -40,7 +46,7 @@ def batches(tasks: list[dict], workers: int, size: int | None = None) -> list[li
     out, i = [], 0
     while i < len(tasks):
         n = size or max(1, min(BATCH, math.ceil((len(tasks) - i) / (2 * workers))))
-        out.append(tasks[i:i + n])
+        out.append(tasks[i : i + n])
         i += n
     return out
 
@@ -57,8 +63,14 @@ class DaskRunner:
     scheduler that goes away, or a cluster left without workers for `wait` seconds, ends the
     run with SweepStopped (every row written is kept; the same call resumes)."""
 
-    def __init__(self, address: str, workers: int, batch: int | None = None, wait: float = WORKER_WAIT,
-                 log: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        address: str,
+        workers: int,
+        batch: int | None = None,
+        wait: float = WORKER_WAIT,
+        log: Callable[[str], None] | None = None,
+    ):
         if batch is not None and batch < 1:
             raise ValueError(f"batch = {batch}: need at least 1 point per Dask task")
         if not 0 <= wait <= MAX_TIMEOUT:
@@ -70,7 +82,7 @@ class DaskRunner:
         try:
             from distributed import Client, LocalCluster
         except ImportError:
-            raise RuntimeError("--dask needs the optional extra: pip install -e \".[dask]\"") from None
+            raise RuntimeError('--dask needs the optional extra: pip install -e ".[dask]"') from None
 
         t0 = time.perf_counter()
         cluster = client = None
@@ -80,9 +92,15 @@ class DaskRunner:
         try:
             with _child_env(one_thread_env()), dask.config.set({**QUIET_WORKERS, **LOCAL_SCHEDULER}):
                 if self.address == "local":
-                    cluster = LocalCluster(n_workers=self.n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                           dashboard_address="127.0.0.1:0", env=one_thread_env(),
-                                           silence_logs=logging.ERROR)
+                    cluster = LocalCluster(
+                        n_workers=self.n,
+                        threads_per_worker=1,
+                        processes=True,
+                        host="127.0.0.1",
+                        dashboard_address="127.0.0.1:0",
+                        env=one_thread_env(),
+                        silence_logs=logging.ERROR,
+                    )
                     client = Client(cluster)
                 else:
                     try:
@@ -102,7 +120,7 @@ class DaskRunner:
                 sweep.run()
             finally:
                 stats.run_s = time.perf_counter() - t1
-                stats.run_cpu_s = time.process_time() - c1   # the client and, for 'local', the scheduler
+                stats.run_cpu_s = time.process_time() - c1  # the client and, for 'local', the scheduler
         except (SweepStopped, KeyboardInterrupt):
             raise
         except Exception as exc:
@@ -119,8 +137,9 @@ class DaskRunner:
             try:
                 client.wait_for_workers(self.n, timeout=LOCAL_START_S)
             except TimeoutError:
-                raise RuntimeError(f"the LocalCluster's {self.n} workers did not start within {LOCAL_START_S:g} s") \
-                    from None
+                raise RuntimeError(
+                    f"the LocalCluster's {self.n} workers did not start within {LOCAL_START_S:g} s"
+                ) from None
         else:
             wait_for_a_worker(client, self.address, self.wait, self.log)
         return max(1, sum(client.nthreads().values()))
@@ -157,15 +176,19 @@ def wait_for_a_worker(client, address: str, wait: float, log: Callable[[str], No
     """Return once the scheduler has a worker; say that it waits; SweepStopped after `wait` s."""
     if client.nthreads():
         return
-    log(f"waiting up to {wait:g} s for a Dask worker to join {address} (start one with: dask worker {address}; "
-        "--dask-wait S changes the wait)")
+    log(
+        f"waiting up to {wait:g} s for a Dask worker to join {address} (start one with: dask worker {address}; "
+        "--dask-wait S changes the wait)"
+    )
     deadline = time.monotonic() + wait
     while not client.nthreads():
         if client.status != "running":
             raise SweepStopped(lost_scheduler(address))
         if time.monotonic() >= deadline:
-            raise SweepStopped(f"no Dask worker joined the scheduler {address} within {wait:g} s (--dask-wait): "
-                               f"start workers with: dask worker {address}")
+            raise SweepStopped(
+                f"no Dask worker joined the scheduler {address} within {wait:g} s (--dask-wait): "
+                f"start workers with: dask worker {address}"
+            )
         time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
 
 
@@ -181,16 +204,20 @@ def _warm_up(client, log: Callable[[str], None]) -> None:
     except Exception as exc:
         if not connected(client):
             raise
-        raise RuntimeError(f"a Dask worker cannot run the sweep ({type(exc).__name__}: {str(exc)[:160]}): every "
-                           "worker host needs quadmpc installed (pip install \"quadmpc[dask]\" from this project), "
-                           "the same version as here") from None
+        raise RuntimeError(
+            f"a Dask worker cannot run the sweep ({type(exc).__name__}: {str(exc)[:160]}): every "
+            'worker host needs quadmpc installed (pip install "quadmpc[dask]" from this project), '
+            "the same version as here"
+        ) from None
     from controller import native
 
     if native.available() is None:
         for address, w in info.items():
             if isinstance(w, dict) and w.get("native"):
-                log(f"Dask worker {address}: the native solver does not load there ({w['native']}); its "
-                    "solver = \"auto\" points fly on DAQP (install a C compiler on that host for the same digits)")
+                log(
+                    f"Dask worker {address}: the native solver does not load there ({w['native']}); its "
+                    'solver = "auto" points fly on DAQP (install a C compiler on that host for the same digits)'
+                )
 
 
 def _quietly(call, *args, **kwargs) -> None:
@@ -217,7 +244,7 @@ def _close(client, cluster) -> None:
         lost = client.status != "running"
         before = logging.root.manager.disable
         if lost:
-            logging.disable(logging.ERROR)   # for the moment of the close only
+            logging.disable(logging.ERROR)  # for the moment of the close only
         try:
             _quietly(client.close, timeout=CLOSE_S)
         finally:
@@ -232,19 +259,27 @@ class _DaskSweep:
     through one queue, which the caller's thread waits on until the next hard deadline: no
     polling, and on_row is only ever called from that thread."""
 
-    def __init__(self, client, tasks: list[dict], on_row: Callable[[dict], None], slots: int, batch: int | None,
-                 wait: float = WORKER_WAIT, log: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        client,
+        tasks: list[dict],
+        on_row: Callable[[dict], None],
+        slots: int,
+        batch: int | None,
+        wait: float = WORKER_WAIT,
+        log: Callable[[str], None] | None = None,
+    ):
         self.client, self.tasks, self.on_row, self.slots, self.size = client, tasks, on_row, slots, batch
         self.wait, self.log = wait, log or (lambda msg: None)
         self.events: queue.Queue = queue.Queue()
-        self.recorded: set = set()       # point ids with a row in the table (a rerun batch's repeats are dropped)
-        self.running: dict = {}          # point id -> (time it started, worker address)
-        self.batch_of: dict = {}         # point id -> key of the Dask task that holds it
-        self.live: dict = {}             # task key -> (future, its points)
+        self.recorded: set = set()  # point ids with a row in the table (a rerun batch's repeats are dropped)
+        self.running: dict = {}  # point id -> (time it started, worker address)
+        self.batch_of: dict = {}  # point id -> key of the Dask task that holds it
+        self.live: dict = {}  # task key -> (future, its points)
         self.by_id = {t["id"]: t for t in tasks}
-        self.tries: dict = {}            # point id -> times its batch failed before flying any point
+        self.tries: dict = {}  # point id -> times its batch failed before flying any point
         self.blob = None
-        self.workers: set = set(client.nthreads())   # the scheduler's workers, kept up to date by its events
+        self.workers: set = set(client.nthreads())  # the scheduler's workers, kept up to date by its events
         self.empty_since = None if self.workers else time.monotonic()
         self.address = client.scheduler.address
 
@@ -307,15 +342,19 @@ class _DaskSweep:
             if client.status == "running":
                 for topic in topics:
                     _quietly(client.unsubscribe_topic, topic)
-                _quietly(client.cancel, [f for f, _ in self.live.values()] + ([self.blob] if self.blob is not None
-                                                                               else []))
-                _bounded(CLOSE_S, client.run, dask_tasks.forget_fmus)   # the FMU copies and their plants, every worker
+                _quietly(
+                    client.cancel, [f for f, _ in self.live.values()] + ([self.blob] if self.blob is not None else [])
+                )
+                _bounded(CLOSE_S, client.run, dask_tasks.forget_fmus)  # the FMU copies and their plants, every worker
 
     def wait_s(self) -> float:
         """Until the first running point passes its hard limit (at most a second)."""
         now, by_id = time.perf_counter(), self.by_id
-        ends = [t0 + hard_limit(by_id[pid]["timeout"]) - now for pid, (t0, _) in self.running.items()
-                if by_id[pid]["timeout"]]
+        ends = [
+            t0 + hard_limit(by_id[pid]["timeout"]) - now
+            for pid, (t0, _) in self.running.items()
+            if by_id[pid]["timeout"]
+        ]
         return max(0.0, min([1.0, *ends]))
 
     def check_cluster(self) -> None:
@@ -323,8 +362,10 @@ class _DaskSweep:
         if self.client.status != "running":
             raise SweepStopped(lost_scheduler(self.address))
         if self.empty_since is not None and time.monotonic() - self.empty_since > self.wait:
-            raise SweepStopped(f"the Dask scheduler {self.address} has had no worker for {self.wait:g} s "
-                               f"(--dask-wait): start workers with: dask worker {self.address}")
+            raise SweepStopped(
+                f"the Dask scheduler {self.address} has had no worker for {self.wait:g} s "
+                f"(--dask-wait): start workers with: dask worker {self.address}"
+            )
 
     def cluster_event(self, msg) -> None:
         """A worker joined or left the scheduler (its 'all' topic)."""
@@ -337,8 +378,10 @@ class _DaskSweep:
             self.workers.discard(msg["worker"])
             if not self.workers:
                 self.empty_since = time.monotonic()
-                self.log(f"the Dask scheduler {self.address} has no worker left; waiting up to {self.wait:g} s "
-                         "for one to join (--dask-wait)")
+                self.log(
+                    f"the Dask scheduler {self.address} has no worker left; waiting up to {self.wait:g} s "
+                    "for one to join (--dask-wait)"
+                )
             self.lost_worker(msg["worker"], bool(msg.get("expected")))
 
     def lost_worker(self, address: str, expected: bool) -> None:
@@ -375,9 +418,9 @@ class _DaskSweep:
         ends, recording nothing for them."""
         fut, batch = self.live.pop(key, (None, None))
         if fut is None:
-            return   # cut for a hung point or a lost worker: recorded there
+            return  # cut for a hung point or a lost worker: recorded there
         if fut.status == "finished":
-            if any(t["id"] not in self.recorded for t in batch):   # an event lost: the result has every row
+            if any(t["id"] not in self.recorded for t in batch):  # an event lost: the result has every row
                 try:
                     rows = fut.result(timeout=CLOSE_S)
                 except Exception:  # the result went with its worker: those points fly again
@@ -387,18 +430,21 @@ class _DaskSweep:
                 self.resend(batch)
             return
         if fut.cancelled():
-            raise SweepStopped(lost_scheduler(self.address) if not connected(self.client) else
-                               f"the Dask scheduler {self.address} cancelled the sweep's tasks (was it restarted?)")
+            raise SweepStopped(
+                lost_scheduler(self.address)
+                if not connected(self.client)
+                else f"the Dask scheduler {self.address} cancelled the sweep's tasks (was it restarted?)"
+            )
         if fut.status == "error":
             exc = fut.exception(timeout=CLOSE_S)
             why = f"dask: {type(exc).__name__}: {exc}"
-        else:   # 'lost' (its result gone with its worker before it was read)
+        else:  # 'lost' (its result gone with its worker before it was read)
             why = f"dask: the task ended {fut.status}"
         started = [t for t in batch if t["id"] in self.running]
         for t in started:
             self.record(_lost_row(t, "crashed", why))
         rest = [t for t in batch if t["id"] not in self.recorded]
-        if rest and not started:   # queued on a worker that died, or failing before its first point
+        if rest and not started:  # queued on a worker that died, or failing before its first point
             first = rest[0]["id"]
             self.tries[first] = self.tries.get(first, 0) + 1
             if self.tries[first] > RESEND:
@@ -418,8 +464,14 @@ class _DaskSweep:
             fut, batch = self.live.pop(self.batch_of[pid], (None, []))
             if fut is not None:
                 _quietly(self.client.cancel, [fut])
-            if worker in self.workers:   # (a worker already gone cannot answer: no call to wait for)
+            if worker in self.workers:  # (a worker already gone cannot answer: no call to wait for)
                 _quietly(self.client.run, dask_tasks.end_soon, workers=[worker])
-            self.record(_lost_row(task, "timeout", f"timeout: no result {now - t0:.0f} s after the start "
-                                                   f"(limit {task['timeout']:g} s); its Dask worker was ended"))
+            self.record(
+                _lost_row(
+                    task,
+                    "timeout",
+                    f"timeout: no result {now - t0:.0f} s after the start "
+                    f"(limit {task['timeout']:g} s); its Dask worker was ended",
+                )
+            )
             self.resend(batch)

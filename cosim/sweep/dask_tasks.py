@@ -6,6 +6,7 @@ to this process's own folder under the temp directory, quadmpc-worker-<pid>-XXXX
 removed at the end of every sweep (with the plant instances made from it: their extraction
 folders too), when the process exits, and, should the process have been killed, by the next
 sweep worker on the host that finds the folder of a process that no longer exists."""
+
 from __future__ import annotations
 
 import atexit
@@ -18,8 +19,8 @@ from pathlib import Path
 
 from cosim.sweep.worker import all_states, run_point
 
-START_TOPIC = "quadmpc-sweep-start"   # Dask event: a batch's first point started on a worker (its hard timeout)
-ROW_TOPIC = "quadmpc-sweep-row"       # Dask event: a point's row, and which point of its batch starts next
+START_TOPIC = "quadmpc-sweep-start"  # Dask event: a batch's first point started on a worker (its hard timeout)
+ROW_TOPIC = "quadmpc-sweep-row"  # Dask event: a point's row, and which point of its batch starts next
 DIR_PREFIX = "quadmpc-worker-"
 
 _dir: Path | None = None
@@ -32,7 +33,7 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:   # another user's process
+    except PermissionError:  # another user's process
         return True
     return True
 
@@ -40,7 +41,7 @@ def _alive(pid: int) -> bool:
 def _remove_stale(tmp: Path) -> None:
     """Folders of sweep worker processes that no longer exist (killed: no exit hook ran)."""
     for d in tmp.glob(f"{DIR_PREFIX}*"):
-        head = d.name[len(DIR_PREFIX):].split("-", 1)[0]
+        head = d.name[len(DIR_PREFIX) :].split("-", 1)[0]
         if head.isdigit() and int(head) != os.getpid() and not _alive(int(head)):
             shutil.rmtree(d, ignore_errors=True)
 
@@ -118,6 +119,7 @@ def _at_exit() -> None:
 def end_soon() -> None:
     """End this Dask worker process a moment after answering (a point in it hung): its files
     removed first; its nanny starts a fresh process."""
+
     def end() -> None:
         _remove_files()
         os._exit(1)
@@ -150,7 +152,7 @@ def _cancelled(worker, key: str) -> bool:
     """Has the client cancelled this task while it runs (its worker went on with it otherwise)?"""
     try:
         ts = worker.state.tasks.get(key)
-    except AttributeError:   # another distributed layout: fly the batch to its end
+    except AttributeError:  # another distributed layout: fly the batch to its end
         return False
     return ts is not None and ts.state in ("cancelled", "released", "forgotten")
 

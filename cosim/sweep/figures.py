@@ -3,6 +3,7 @@ two numeric axes, one panel (or colour) per value of the other axes such as the 
 points that did not complete are marked with a red x. A mean is drawn only over every point it
 stands for (a mean of fewer is marked with its count k/n, as a missing point would otherwise make
 a false dip), and a metric no completed point has a value for gets no panel."""
+
 from __future__ import annotations
 
 import json
@@ -13,14 +14,20 @@ import numpy as np
 
 from cosim.sweep.table import DEFAULT_MAPS, METRICS, TIMING_NAMES, as_float, read_rows
 
-LINE_METRICS = ("max_abs_phi_deg", "max_abs_theta_deg", "steady_error_x", "steady_error_z", "rms_error_z",
-                "settling_time_x")
+LINE_METRICS = (
+    "max_abs_phi_deg",
+    "max_abs_theta_deg",
+    "steady_error_x",
+    "steady_error_z",
+    "rms_error_z",
+    "settling_time_x",
+)
 UNITS = dict(METRICS)
 
 
 def _axes_of(names: list[str]) -> list[str]:
     """The axis columns of a table: between the fixed head (id, index, controller) and status."""
-    return names[3:names.index("status")]
+    return names[3 : names.index("status")]
 
 
 def _numeric(rows: list[dict], key: str) -> bool:
@@ -92,8 +99,9 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
     metrics = [m for m in line_metrics if m in names and m not in TIMING_NAMES and _has_values(rows, m)]
     partial_seen = False
     if num and metrics:
-        fig, grid = plt.subplots(len(metrics), len(num), figsize=(max(6.5, 4.2 * len(num)), 2.3 * len(metrics)),
-                                 squeeze=False, sharex="col")
+        fig, grid = plt.subplots(
+            len(metrics), len(num), figsize=(max(6.5, 4.2 * len(num)), 2.3 * len(metrics)), squeeze=False, sharex="col"
+        )
         for j, a in enumerate(num):
             for i, m in enumerate(metrics):
                 ax = grid[i][j]
@@ -108,17 +116,30 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
                         full = held == of
                         ax.plot(xs, np.where(full, means, np.nan), "-", lw=1, color=col)
                         part = ~full & (held > 0)
-                        if part.any():   # a mean of fewer points than the others: shown as such, not joined
+                        if part.any():  # a mean of fewer points than the others: shown as such, not joined
                             partial_seen = True
                             ax.plot(xs[part], means[part], "o", ms=6, mfc="none", color=col)
                             for xv, yv, k, n in zip(xs[part], means[part], held[part], of[part]):
-                                ax.annotate(f"{k}/{n}", (xv, yv), textcoords="offset points", xytext=(4, 4),
-                                            fontsize=6, color=col)
+                                ax.annotate(
+                                    f"{k}/{n}",
+                                    (xv, yv),
+                                    textcoords="offset points",
+                                    xytext=(4, 4),
+                                    fontsize=6,
+                                    color=col,
+                                )
                     bad = [as_float(r[a]) for r in rs if r["status"] != "completed"]
                     if bad:
-                        ax.plot(bad, [0.03] * len(bad), "x", color="red", ms=7, mew=2,
-                                transform=ax.get_xaxis_transform(),
-                                label="not completed" if (i == 0 and j == 0 and c == 0) else None)
+                        ax.plot(
+                            bad,
+                            [0.03] * len(bad),
+                            "x",
+                            color="red",
+                            ms=7,
+                            mew=2,
+                            transform=ax.get_xaxis_transform(),
+                            label="not completed" if (i == 0 and j == 0 and c == 0) else None,
+                        )
                 ax.grid(True, alpha=0.3)
                 if j == 0:
                     ax.set_ylabel(_label(m), fontsize=8)
@@ -137,8 +158,9 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
         av = sorted({as_float(r[a]) for r in rows})
         bv = sorted({as_float(r[b]) for r in rows})
         for m in (m for m in map_metrics if m in names and _has_values(rows, m)):
-            fig, panels = plt.subplots(1, len(series), figsize=(max(6.0, 4.4 * len(series) + 0.8), 4.0),
-                                       squeeze=False, layout="constrained")
+            fig, panels = plt.subplots(
+                1, len(series), figsize=(max(6.0, 4.4 * len(series) + 0.8), 4.0), squeeze=False, layout="constrained"
+            )
             vals = [as_float(r[m]) for r in rows if r["status"] == "completed"]
             finite = [v for v in vals if not math.isnan(v)]
             lim = (min(finite), max(finite)) if finite else (0.0, 1.0)
@@ -153,7 +175,7 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
                         cell = [r for r in rs if as_float(r[a]) == x and as_float(r[b]) == y]
                         good = [as_float(r[m]) for r in cell if r["status"] == "completed"]
                         good = [v for v in good if not math.isnan(v)]
-                        if cell and len(good) == len(cell):   # a mean over every point of the cell, or none
+                        if cell and len(good) == len(cell):  # a mean over every point of the cell, or none
                             z[ib, ia] = float(np.mean(good))
                         elif cell:
                             counts[ib, ia] = (len(good), len(cell))
@@ -169,8 +191,15 @@ def plot_sweep(out: str | Path, line_metrics=LINE_METRICS, map_metrics=None) -> 
                             ax.text(ia, ib - 0.3, f"{k}/{n}", ha="center", va="center", fontsize=6, color="k")
                         elif not np.isnan(z[ib, ia]) and len(av) * len(bv) <= 64:
                             bright = (z[ib, ia] - lim[0]) > 0.6 * (lim[1] - lim[0])
-                            ax.text(ia, ib, f"{z[ib, ia]:.3g}", ha="center", va="center", fontsize=7,
-                                    color="k" if bright else "w")
+                            ax.text(
+                                ia,
+                                ib,
+                                f"{z[ib, ia]:.3g}",
+                                ha="center",
+                                va="center",
+                                fontsize=7,
+                                color="k" if bright else "w",
+                            )
                 ax.set_xticks(range(len(av)), [f"{v:g}" for v in av], fontsize=7)
                 ax.set_yticks(range(len(bv)), [f"{v:g}" for v in bv], fontsize=7)
                 ax.set_xlabel(a)

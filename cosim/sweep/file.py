@@ -4,6 +4,7 @@ Axes address scenario keys by dotted path (``plant.m``, ``controller.parametriza
 ``disturbance.0.amplitude``, ``initial_state.z``); each point edits a copy of the scenario's
 TOML data and re-runs the scenario validator, so new scenario sections need no sweep changes.
 The key ``controller`` alone selects the controller kind (full or parametrized)."""
+
 from __future__ import annotations
 
 import copy
@@ -12,17 +13,18 @@ import itertools
 import json
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import tomllib
+
 from cosim.build import CONTROLLERS
 from cosim.scenario import ScenarioError, _read_text, parse_scenario
 from cosim.sweep.table import DEFAULT_MAPS, METRIC_NAMES
 
-CONTROLLER_KEY = "controller"   # the axis that picks the controller kind, not a scenario key
+CONTROLLER_KEY = "controller"  # the axis that picks the controller kind, not a scenario key
 SAMPLERS = ("uniform", "lhs")
 MAX_TIMEOUT = 1e6  # s: the longest point timeout (11.6 days; a system wait takes at most 24.8 days)
 MAX_POINTS = 20_000  # points in one sweep: each is validated (0.3-1.3 ms) before any flies
@@ -37,15 +39,17 @@ class SweepError(ValueError):
 @dataclass(frozen=True)
 class Axis:
     """One swept key and the values it takes (already expanded: lists, ranges and samples)."""
+
     key: str
     values: tuple
-    group: str | None = None   # axes of one group are zipped; groups are combined as a grid
+    group: str | None = None  # axes of one group are zipped; groups are combined as a grid
 
 
 @dataclass(frozen=True)
 class Point:
     """One co-simulation of a sweep: its settings (axis key -> value), the controller kind,
     the resolved scenario TOML data, and a stable id hashed from the last two."""
+
     index: int
     id: str
     controller: str
@@ -62,7 +66,7 @@ class Sweep:
     axes: tuple
     points: tuple
     timeout: float | None = None
-    maps: tuple = DEFAULT_MAPS   # metrics drawn as 2-D maps over the first two numeric axes
+    maps: tuple = DEFAULT_MAPS  # metrics drawn as 2-D maps over the first two numeric axes
 
     @property
     def axis_keys(self) -> list[str]:
@@ -72,8 +76,9 @@ class Sweep:
 def point_id(data: dict, controller: str) -> str:
     """12 hex digits of the SHA-256 of the resolved settings (canonical JSON): the same
     settings give the same id across runs and versions, any change gives another."""
-    blob = json.dumps({"controller": controller, "scenario": data}, sort_keys=True, separators=(",", ":"),
-                      allow_nan=True)
+    blob = json.dumps(
+        {"controller": controller, "scenario": data}, sort_keys=True, separators=(",", ":"), allow_nan=True
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -125,8 +130,9 @@ def _base_data(sw: dict, base_over: dict, src: str, here: Path) -> tuple[dict, s
     name = sw.get("scenario")
     if name is None:
         if not base_over:
-            raise SweepError(f"{src}: sweep.scenario: give a scenario (packaged name or .toml path) "
-                             "or an inline [base]")
+            raise SweepError(
+                f"{src}: sweep.scenario: give a scenario (packaged name or .toml path) or an inline [base]"
+            )
         return copy.deepcopy(base_over), f"{src} [base]"
     if not isinstance(name, str):
         raise SweepError(f"{src}: sweep.scenario: must be a string, got {name!r}")
@@ -153,8 +159,10 @@ def _expand_values(ax: dict, where: str) -> tuple[list, bool]:
     """The values of one axis; True if they are to be drawn (sampled axes fill in later)."""
     forms = [f for f in ("values", "start", "sample") if f in ax]
     if len(forms) != 1:
-        raise SweepError(f"{where}: give exactly one of values = [...], start/stop/num, or sample = "
-                         f"{' | '.join(SAMPLERS)} with low/high/num")
+        raise SweepError(
+            f"{where}: give exactly one of values = [...], start/stop/num, or sample = "
+            f"{' | '.join(SAMPLERS)} with low/high/num"
+        )
     integer = ax.get("integer", False)
     if not isinstance(integer, bool):
         raise SweepError(f"{where}.integer: must be true or false, got {integer!r}")
@@ -257,7 +265,7 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
             raise SweepError(f"{src}: sweep.timeout: must be a number of seconds, got {timeout!r}")
         if timeout <= 0 and math.isfinite(timeout):
             raise SweepError(f"{src}: sweep.timeout: = {float(timeout)!r} must be > 0 s")
-        if not 0 < timeout <= MAX_TIMEOUT:   # inf, nan, 1e308
+        if not 0 < timeout <= MAX_TIMEOUT:  # inf, nan, 1e308
             raise SweepError(f"{src}: sweep.timeout: = {timeout!r} is out of range (0, {MAX_TIMEOUT:g}] s")
         timeout = float(timeout)
     default_kind = sw.get("controller", "parametrized")
@@ -272,7 +280,7 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
 
     raw_axes = doc.get("axis", [])
     if not isinstance(raw_axes, list) or not raw_axes:
-        raise SweepError(f"{src}: axis: give at least one [[axis]] with key = \"plant.m\" (for example)")
+        raise SweepError(f'{src}: axis: give at least one [[axis]] with key = "plant.m" (for example)')
     axes_vals, sampled, groups, keys = [], [], [], []
     for i, ax in enumerate(raw_axes):
         where = f"{src}: axis[{i}]"
@@ -283,7 +291,7 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
                 raise SweepError(f"{where}.{k}: unknown key (allowed: {', '.join(sorted(_AXIS_KEYS))})")
         key = ax.get("key")
         if not isinstance(key, str) or not key:
-            raise SweepError(f"{where}.key: must be a dotted scenario key such as \"plant.m\", got {key!r}")
+            raise SweepError(f'{where}.key: must be a dotted scenario key such as "plant.m", got {key!r}')
         if key in keys:
             raise SweepError(f"{where}.key: {key!r} is swept twice")
         keys.append(key)
@@ -298,7 +306,7 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         if g is not None and not isinstance(g, str):
             raise SweepError(f"{where}.group: must be a string, got {g!r}")
         if g is None and drawn:
-            g = "<samples>"            # sampled axes are drawn jointly (one Latin hypercube)
+            g = "<samples>"  # sampled axes are drawn jointly (one Latin hypercube)
         if g is None and combine == "zip":
             g = "<zip>"
         axes_vals.append(vals)
@@ -309,8 +317,9 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
     for gi, g in enumerate(dict.fromkeys(groups[i] for i in sampled)):
         members = [(i, axes_vals[i]) for i in sampled if groups[i] == g]
         if len({len(v) for _, v in members}) != 1:
-            raise SweepError(f"{src}: axes {', '.join(keys[i] for i, _ in members)}: sampled together, so they "
-                             f"need the same num")
+            raise SweepError(
+                f"{src}: axes {', '.join(keys[i] for i, _ in members)}: sampled together, so they need the same num"
+            )
         for i, vals in _draw(members, seed + gi).items():
             axes_vals[i] = vals
     axes = tuple(Axis(k, tuple(v), g) for k, v, g in zip(keys, axes_vals, groups))
@@ -333,11 +342,13 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
             detail = ", ".join(f"{keys[i]} has {len(axes_vals[i])}" for i in b)
             raise SweepError(f"{src}: zipped axes need the same number of values ({detail})")
         sizes.append(lengths.pop())
-    total = math.prod(sizes)   # counted before any point is built: a 1e5 x 1e5 grid is refused at once
+    total = math.prod(sizes)  # counted before any point is built: a 1e5 x 1e5 grid is refused at once
     if total > MAX_POINTS:
         shown = " x ".join(f"{n:,}" for n in sizes) + " = " if len(sizes) > 1 else ""
-        raise SweepError(f"{src}: {shown}{total:,} points: at most {MAX_POINTS:,} in one sweep (every point is "
-                         "validated before any flies); split it into several sweep files, each with its own --out")
+        raise SweepError(
+            f"{src}: {shown}{total:,} points: at most {MAX_POINTS:,} in one sweep (every point is "
+            "validated before any flies); split it into several sweep files, each with its own --out"
+        )
     block_rows = [[{keys[i]: axes_vals[i][j] for i in b} for j in range(n)] for b, n in zip(blocks, sizes)]
     combos = [dict(kv for part in prod for kv in part.items()) for prod in itertools.product(*block_rows)]
 
@@ -368,8 +379,16 @@ def parse_sweep(doc: dict, source: str = "<sweep>", here: Path | None = None) ->
         ids[pid] = n
         points.append(Point(index=n, id=pid, controller=kind, settings=settings, data=data))
     desc = sw.get("description", "")
-    return Sweep(name=name, description=desc if isinstance(desc, str) else "", source=source, base=base,
-                 axes=axes, points=tuple(points), timeout=timeout, maps=tuple(maps))
+    return Sweep(
+        name=name,
+        description=desc if isinstance(desc, str) else "",
+        source=source,
+        base=base,
+        axes=axes,
+        points=tuple(points),
+        timeout=timeout,
+        maps=tuple(maps),
+    )
 
 
 def _loads(text: str, source: str) -> dict:
@@ -415,40 +434,111 @@ def _sweep_schema() -> tuple:
     from cosim.scenario.schema import COMPUTED, REQUIRED, Key
 
     return (
-        Key("sweep.name", "string", COMPUTED, "names the default output folder out/sweeps/<name>: letters, digits, "
-            "'_', '-', '.'", default_doc="the file's name without .toml"),
+        Key(
+            "sweep.name",
+            "string",
+            COMPUTED,
+            "names the default output folder out/sweeps/<name>: letters, digits, '_', '-', '.'",
+            default_doc="the file's name without .toml",
+        ),
         Key("sweep.description", "string", "", "free text"),
-        Key("sweep.scenario", "string", COMPUTED, "the base scenario: a packaged name (paper) or a .toml path "
-            "relative to the sweep file", default_doc="required unless [base] is a whole scenario"),
-        Key("sweep.combine", "string", "grid", "how axes without a group combine: grid (every combination) or zip "
-            "(side by side, same lengths)", choices=("grid", "zip")),
-        Key("sweep.seed", "integer", 0, "seed of the sampled axes (each group draws from seed + its index)",
-            low=0.0),
-        Key("sweep.timeout", "number", COMPUTED, "seconds a point may run before it is cut (--timeout overrides)",
-            "s", 0.0, MAX_TIMEOUT, low_open=True, default_doc="600 (the command line's)"),
-        Key("sweep.controller", "string", "parametrized", "the controller of points that no `controller` axis "
-            "sets", choices=CONTROLLERS),
-        Key("sweep.maps", "array", list(DEFAULT_MAPS), "metrics of the table drawn as 2-D maps over the first two "
-            "numeric axes", choices=METRIC_NAMES),
-        Key("axis.key", "string", REQUIRED, "the swept scenario key as a dotted path into the scenario's TOML "
-            "(plant.m, disturbance.0.amplitude), or `controller` for the controller kind"),
-        Key("axis.values", "array", COMPUTED, "the values, as given (one of values, start/stop/num, sample)",
-            default_doc="one of values, start, sample"),
-        Key("axis.start", "number", COMPUTED, "first value of an evenly spaced range (with stop, num)",
-            default_doc="one of values, start, sample"),
+        Key(
+            "sweep.scenario",
+            "string",
+            COMPUTED,
+            "the base scenario: a packaged name (paper) or a .toml path relative to the sweep file",
+            default_doc="required unless [base] is a whole scenario",
+        ),
+        Key(
+            "sweep.combine",
+            "string",
+            "grid",
+            "how axes without a group combine: grid (every combination) or zip (side by side, same lengths)",
+            choices=("grid", "zip"),
+        ),
+        Key("sweep.seed", "integer", 0, "seed of the sampled axes (each group draws from seed + its index)", low=0.0),
+        Key(
+            "sweep.timeout",
+            "number",
+            COMPUTED,
+            "seconds a point may run before it is cut (--timeout overrides)",
+            "s",
+            0.0,
+            MAX_TIMEOUT,
+            low_open=True,
+            default_doc="600 (the command line's)",
+        ),
+        Key(
+            "sweep.controller",
+            "string",
+            "parametrized",
+            "the controller of points that no `controller` axis sets",
+            choices=CONTROLLERS,
+        ),
+        Key(
+            "sweep.maps",
+            "array",
+            list(DEFAULT_MAPS),
+            "metrics of the table drawn as 2-D maps over the first two numeric axes",
+            choices=METRIC_NAMES,
+        ),
+        Key(
+            "axis.key",
+            "string",
+            REQUIRED,
+            "the swept scenario key as a dotted path into the scenario's TOML "
+            "(plant.m, disturbance.0.amplitude), or `controller` for the controller kind",
+        ),
+        Key(
+            "axis.values",
+            "array",
+            COMPUTED,
+            "the values, as given (one of values, start/stop/num, sample)",
+            default_doc="one of values, start, sample",
+        ),
+        Key(
+            "axis.start",
+            "number",
+            COMPUTED,
+            "first value of an evenly spaced range (with stop, num)",
+            default_doc="one of values, start, sample",
+        ),
         Key("axis.stop", "number", COMPUTED, "last value of the range", default_doc="required with start"),
-        Key("axis.num", "integer", COMPUTED, "number of values of a range or of samples", "", 1.0, 100000.0,
-            default_doc="required with start or sample"),
-        Key("axis.log", "boolean", False, "geometric spacing (range) or log-uniform draws (sample); needs "
-            "values > 0"),
-        Key("axis.sample", "string", COMPUTED, "draw num values in [low, high]: lhs (one Latin hypercube over all "
-            "sampled axes of a group) or uniform", choices=SAMPLERS, default_doc="one of values, start, sample"),
+        Key(
+            "axis.num",
+            "integer",
+            COMPUTED,
+            "number of values of a range or of samples",
+            "",
+            1.0,
+            100000.0,
+            default_doc="required with start or sample",
+        ),
+        Key("axis.log", "boolean", False, "geometric spacing (range) or log-uniform draws (sample); needs values > 0"),
+        Key(
+            "axis.sample",
+            "string",
+            COMPUTED,
+            "draw num values in [low, high]: lhs (one Latin hypercube over all sampled axes of a group) or uniform",
+            choices=SAMPLERS,
+            default_doc="one of values, start, sample",
+        ),
         Key("axis.low", "number", COMPUTED, "lower end of the sampled interval", default_doc="required with sample"),
-        Key("axis.high", "number", COMPUTED, "upper end of the sampled interval (above low)",
-            default_doc="required with sample"),
+        Key(
+            "axis.high",
+            "number",
+            COMPUTED,
+            "upper end of the sampled interval (above low)",
+            default_doc="required with sample",
+        ),
         Key("axis.integer", "boolean", False, "round the range's or the samples' values to integers"),
-        Key("axis.group", "string", COMPUTED, "axes with the same group are zipped; groups combine as a grid",
-            default_doc="none (zip with combine = \"zip\")"),
+        Key(
+            "axis.group",
+            "string",
+            COMPUTED,
+            "axes with the same group are zipped; groups combine as a grid",
+            default_doc='none (zip with combine = "zip")',
+        ),
     )
 
 

@@ -1,6 +1,7 @@
 """One sweep at a time per result directory: an exclusive lock on OUT/.sweep.lock, taken before
 anything in OUT is read or written (its plan, its table) and held until the figures are drawn, so
 a second sweep started on the same OUT is refused before it changes a byte of the first's."""
+
 from __future__ import annotations
 
 import fcntl
@@ -24,7 +25,7 @@ class OutLock:
         self.path = self.out / LOCK_NAME
         self._f = None
 
-    def __enter__(self) -> "OutLock":
+    def __enter__(self) -> OutLock:
         f = open(self.path, "a+")
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -33,8 +34,9 @@ class OutLock:
             holder = f.read().strip()
             f.close()
             pid = f" (pid {holder})" if holder.isdigit() else ""
-            raise OutBusy(f"{self.out}: another quadmpc sweep{pid} is writing there: wait for it to end, or "
-                          "choose another --out") from None
+            raise OutBusy(
+                f"{self.out}: another quadmpc sweep{pid} is writing there: wait for it to end, or choose another --out"
+            ) from None
         f.seek(0)
         f.truncate()
         f.write(str(os.getpid()))
@@ -49,5 +51,5 @@ class OutLock:
                 self._f.truncate()
             except OSError:
                 pass
-            self._f.close()   # closing releases the lock
+            self._f.close()  # closing releases the lock
             self._f = None

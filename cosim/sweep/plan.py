@@ -1,5 +1,6 @@
 """The sweep's plan beside its table: OUT/sweep.json (the points, the FMU and its hash), and the
 check that every row of one table comes from one plant."""
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,10 @@ def check_same_plant(out: Path, fmu_path: Path) -> None:
     except (OSError, ValueError):
         return
     if before and before != fmu_digest(fmu_path):
-        raise ValueError(f"{table} holds rows flown on another FMU (sha256 {before[:12]}, now "
-                         f"{fmu_digest(fmu_path)[:12]} from {fmu_path}): choose another --out to fly this one")
+        raise ValueError(
+            f"{table} holds rows flown on another FMU (sha256 {before[:12]}, now "
+            f"{fmu_digest(fmu_path)[:12]} from {fmu_path}): choose another --out to fly this one"
+        )
 
 
 def write_plan(sweep: Sweep, out: Path, fmu_path: Path) -> Path:
@@ -45,11 +48,19 @@ def write_plan(sweep: Sweep, out: Path, fmu_path: Path) -> Path:
     from cosim.results import versions
 
     out.mkdir(parents=True, exist_ok=True)
-    plan = {"name": sweep.name, "description": sweep.description, "source": sweep.source, "fmu": str(fmu_path),
-            "fmu_sha256": fmu_digest(fmu_path), "versions": versions("daqp"), "maps": list(sweep.maps),
-            "axes": [{"key": a.key, "values": list(a.values), "group": a.group} for a in sweep.axes],
-            "points": [{"index": p.index, "id": p.id, "controller": p.controller, "settings": p.settings}
-                       for p in sweep.points]}
+    plan = {
+        "name": sweep.name,
+        "description": sweep.description,
+        "source": sweep.source,
+        "fmu": str(fmu_path),
+        "fmu_sha256": fmu_digest(fmu_path),
+        "versions": versions("daqp"),
+        "maps": list(sweep.maps),
+        "axes": [{"key": a.key, "values": list(a.values), "group": a.group} for a in sweep.axes],
+        "points": [
+            {"index": p.index, "id": p.id, "controller": p.controller, "settings": p.settings} for p in sweep.points
+        ],
+    }
     path = out / "sweep.json"
     path.write_text(json.dumps(plan, indent=1))
     return path

@@ -5,6 +5,7 @@ It is managed here rather than by concurrent.futures: the parent knows which poi
 runs, so a worker that dies loses only its point (recorded as crashed and tried again by a
 rerun), and a point that hangs past its timeout is cut by killing its worker (a hang inside the
 FMU's C code cannot be interrupted any other way)."""
+
 from __future__ import annotations
 
 import os
@@ -13,8 +14,8 @@ import subprocess
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from multiprocessing.connection import Connection, wait
-from typing import Callable
 
 from cosim.sweep.tasks import SweepStats, _lost_row, hard_limit
 from cosim.sweep.worker import one_thread_env
@@ -38,13 +39,24 @@ class LocalPool:
 
     def _start(self) -> dict:
         ours, theirs = socket.socketpair()
-        env = {**os.environ, **one_thread_env()}   # before numpy loads in the worker
+        env = {**os.environ, **one_thread_env()}  # before numpy loads in the worker
         group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
-        proc = subprocess.Popen([sys.executable, "-m", "cosim.sweep.worker", str(theirs.fileno())],
-                                pass_fds=(theirs.fileno(),), env=env, **group)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "cosim.sweep.worker", str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),),
+            env=env,
+            **group,
+        )
         theirs.close()
-        return {"proc": proc, "conn": Connection(ours.detach()), "sent": deque(), "running": False, "started": 0.0,
-                "ready": False, "spawned": time.perf_counter()}
+        return {
+            "proc": proc,
+            "conn": Connection(ours.detach()),
+            "sent": deque(),
+            "running": False,
+            "started": 0.0,
+            "ready": False,
+            "spawned": time.perf_counter(),
+        }
 
     def _stop(self, slot: dict, kill: bool = False) -> None:
         proc = slot["proc"]
@@ -77,8 +89,11 @@ class LocalPool:
                         s["sent"].append(pending.popleft())
                         s["conn"].send(s["sent"][-1])
                 now = time.perf_counter()
-                deadlines = [s["started"] + hard_limit(s["sent"][0]["timeout"]) - now
-                             for s in self.slots if s["running"] and s["sent"][0]["timeout"]]
+                deadlines = [
+                    s["started"] + hard_limit(s["sent"][0]["timeout"]) - now
+                    for s in self.slots
+                    if s["running"] and s["sent"][0]["timeout"]
+                ]
                 deadlines += [s["spawned"] + STARTUP_LIMIT - now for s in self.slots if not s["ready"]]
                 ready = wait([s["conn"] for s in self.slots], timeout=max(0.0, min(deadlines)) if deadlines else None)
                 for i, s in enumerate(self.slots):
@@ -110,12 +125,16 @@ class LocalPool:
                             code = s["proc"].wait()
                         if s["running"]:
                             why = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
-                            on_row(_lost_row(s["sent"].popleft(), "crashed",
-                                             f"worker process died ({why}) while running this point; "
-                                             "a rerun tries it again"))
+                            on_row(
+                                _lost_row(
+                                    s["sent"].popleft(),
+                                    "crashed",
+                                    f"worker process died ({why}) while running this point; a rerun tries it again",
+                                )
+                            )
                         elif not s["ready"]:
                             raise RuntimeError(f"a sweep worker failed to start (exit status {code})")
-                        pending.extendleft(reversed(s["sent"]))   # queued there, never started
+                        pending.extendleft(reversed(s["sent"]))  # queued there, never started
                         s["conn"].close()
                         self.slots[i] = self._start()
                         continue
@@ -126,12 +145,18 @@ class LocalPool:
                         if over > hard_limit(s["sent"][0]["timeout"]):
                             task = s["sent"].popleft()
                             self._stop(s, kill=True)
-                            on_row(_lost_row(task, "timeout", f"timeout: no result {over:.0f} s after the start "
-                                                              f"(limit {task['timeout']:g} s); worker killed"))
+                            on_row(
+                                _lost_row(
+                                    task,
+                                    "timeout",
+                                    f"timeout: no result {over:.0f} s after the start "
+                                    f"(limit {task['timeout']:g} s); worker killed",
+                                )
+                            )
                             pending.extendleft(reversed(s["sent"]))
                             self.slots[i] = self._start()
         finally:
-            stats.run_s = time.perf_counter() - (ready_at or t0)   # to the last row, not the workers' exit
+            stats.run_s = time.perf_counter() - (ready_at or t0)  # to the last row, not the workers' exit
             stats.run_cpu_s = time.process_time() - c0
             for s in self.slots:
                 self._stop(s, kill=bool(s["sent"]))

@@ -1,12 +1,13 @@
 """Run the points of a sweep: `run_many` on a local process pool (default, cosim.sweep.pool) or a
 Dask cluster (cosim.sweep.cluster), each finished point appended to DIR/sweep.csv at once; a
 rerun skips finished points."""
+
 from __future__ import annotations
 
 import signal
 import sys
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 from cosim.sweep.file import Point
 from cosim.sweep.table import TableWriter, finished_ids
@@ -20,7 +21,7 @@ class Progress:
     def __init__(self, total: int, enabled: bool, already: int = 0):
         self.total, self.enabled, self.already = total, enabled, already
         self.done, self.failed = already, 0
-        self.bar = None   # the tqdm bar while one is drawn
+        self.bar = None  # the tqdm bar while one is drawn
 
     def __call__(self, row: dict) -> None:
         self.done += 1
@@ -30,8 +31,15 @@ class Progress:
         if self.bar is None:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=self.total, initial=self.done - 1, desc="sweep", unit="point", file=sys.stderr,
-                            dynamic_ncols=True, mininterval=0)   # a point takes about a second: draw each
+            self.bar = tqdm(
+                total=self.total,
+                initial=self.done - 1,
+                desc="sweep",
+                unit="point",
+                file=sys.stderr,
+                dynamic_ncols=True,
+                mininterval=0,
+            )  # a point takes about a second: draw each
         self.bar.set_postfix_str(f"{self.failed} failed", refresh=False)
         self.bar.update(1)
         if self.done >= self.total:
@@ -45,7 +53,7 @@ class Progress:
 
     def note(self, message: str) -> None:
         """A message for the user (the Dask dashboard, a wait for workers) on a line of its own."""
-        self.end_line()   # the bar is drawn again, below it, by the next point
+        self.end_line()  # the bar is drawn again, below it, by the next point
         print(f"quadmpc sweep: {message}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
@@ -57,11 +65,21 @@ def _terminate_as_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axis_keys: list[str],
-             workers: int = 1, dask: str | None = None, timeout: float | None = None, keep_runs: bool = False,
-             progress: Callable[[dict], None] | None = None, retry: tuple[str, ...] = (),
-             dask_batch: int | None = None, dask_wait: float | None = None,
-             log: Callable[[str], None] | None = None) -> SweepStats:
+def run_many(
+    points: Iterable[Point],
+    fmu_path: str | Path,
+    out: str | Path,
+    axis_keys: list[str],
+    workers: int = 1,
+    dask: str | None = None,
+    timeout: float | None = None,
+    keep_runs: bool = False,
+    progress: Callable[[dict], None] | None = None,
+    retry: tuple[str, ...] = (),
+    dask_batch: int | None = None,
+    dask_wait: float | None = None,
+    log: Callable[[str], None] | None = None,
+) -> SweepStats:
     """Fly every point not yet in OUT/sweep.csv and append its row there as it finishes.
     The FMU is built or located once by the caller: workers receive its path. Ctrl-C or
     SIGTERM stops the workers and returns with stats.interrupted set; the table keeps every
@@ -74,7 +92,7 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
     SweepStopped, with the run's `stats`, after every finished row is written."""
     if timeout is not None and not 0 < timeout <= MAX_TIMEOUT:
         raise ValueError(f"timeout = {timeout!r}: allowed (0, {MAX_TIMEOUT:g}] s")
-    out = Path(out).absolute()   # the workers' working directory is not the caller's (--keep-runs)
+    out = Path(out).absolute()  # the workers' working directory is not the caller's (--keep-runs)
     points = list(points)
     table = out / "sweep.csv"
     done = finished_ids(table, retry)
@@ -97,15 +115,19 @@ def run_many(points: Iterable[Point], fmu_path: str | Path, out: str | Path, axi
     old_term = signal.signal(signal.SIGTERM, _terminate_as_interrupt) if default else None
     try:
         with TableWriter(table, axis_keys) as writer:
+
             def on_row(row: dict) -> None:
                 try:
                     writer.append(row)
-                except OSError as exc:   # the line was taken back: the table holds every row before it
-                    raise SweepStopped(f"cannot append to {table} ({exc.strerror or exc}): it ends with the last "
-                                       "whole row, and the rerun flies this point again") from None
+                except OSError as exc:  # the line was taken back: the table holds every row before it
+                    raise SweepStopped(
+                        f"cannot append to {table} ({exc.strerror or exc}): it ends with the last "
+                        "whole row, and the rerun flies this point again"
+                    ) from None
                 stats.counts[row["status"]] = stats.counts.get(row["status"], 0) + 1
                 if progress:
                     progress(row)
+
             try:
                 runner.run(tasks, on_row, stats)
             except KeyboardInterrupt:

@@ -3,6 +3,7 @@ appended and flushed as each point finishes, never rewritten; read back keeping 
 of each id. CSV rather than Parquet: rows are appended one at a time (a Parquet file cannot
 be appended to row by row), pandas and spreadsheets open it as is, and pyarrow would add a
 large dependency for tables of at most a few thousand rows."""
+
 from __future__ import annotations
 
 import csv
@@ -14,21 +15,41 @@ from pathlib import Path
 
 HEAD = ("id", "index", "controller")
 STATUS = ("completed", "stopped", "error", "timeout", "crashed")
-RETRIED = ("crashed",)   # the worker died, not the point's own result: a rerun tries it again
+RETRIED = ("crashed",)  # the worker died, not the point's own result: a rerun tries it again
 TAIL = (("status", ""), ("verdict", ""), ("stop_reason", ""), ("stop_time", "s"), ("steps", "-"))
 METRICS = (  # (name, unit): from cosim.results.summarize, plus steady-state errors
-    ("max_abs_phi_deg", "deg"), ("max_abs_theta_deg", "deg"), ("max_angle_violation_deg", "deg"),
+    ("max_abs_phi_deg", "deg"),
+    ("max_abs_theta_deg", "deg"),
+    ("max_angle_violation_deg", "deg"),
     ("constraints_held", "-"),
-    ("rms_error_x", "m"), ("rms_error_y", "m"), ("rms_error_z", "m"), ("rms_error_psi", "rad"),
-    ("steady_error_x", "m"), ("steady_error_y", "m"), ("steady_error_z", "m"),
-    ("settling_time_x", "s"), ("settling_time_y", "s"), ("settling_time_z", "s"),
-    ("overshoot_x", "m"), ("overshoot_y", "m"), ("overshoot_z", "m"),
-    ("min_rotor_speed", "rad/s"), ("max_rotor_speed", "rad/s"), ("max_rate_per_step", "rad/s"),
-    ("soft_constraint_steps", "-"), ("fallback_steps", "-"),
+    ("rms_error_x", "m"),
+    ("rms_error_y", "m"),
+    ("rms_error_z", "m"),
+    ("rms_error_psi", "rad"),
+    ("steady_error_x", "m"),
+    ("steady_error_y", "m"),
+    ("steady_error_z", "m"),
+    ("settling_time_x", "s"),
+    ("settling_time_y", "s"),
+    ("settling_time_z", "s"),
+    ("overshoot_x", "m"),
+    ("overshoot_y", "m"),
+    ("overshoot_z", "m"),
+    ("min_rotor_speed", "rad/s"),
+    ("max_rotor_speed", "rad/s"),
+    ("max_rate_per_step", "rad/s"),
+    ("soft_constraint_steps", "-"),
+    ("fallback_steps", "-"),
 )
 TIMING = (  # machine-dependent: recorded, never compared
-    ("step_time_median", "s"), ("step_time_p99", "s"), ("step_time_max", "s"), ("solve_time_median", "s"),
-    ("wall_time", "s"), ("point_time", "s"), ("point_cpu", "s"), ("worker", ""),
+    ("step_time_median", "s"),
+    ("step_time_p99", "s"),
+    ("step_time_max", "s"),
+    ("solve_time_median", "s"),
+    ("wall_time", "s"),
+    ("point_time", "s"),
+    ("point_cpu", "s"),
+    ("worker", ""),
 )
 TIMING_NAMES = tuple(n for n, _ in TIMING)
 METRIC_NAMES = tuple(n for n, _ in METRICS)
@@ -104,7 +125,7 @@ class TableWriter:
                 view = view[n:]
         except OSError:
             try:
-                os.ftruncate(fd, start)   # shrinking needs no space: the table ends with its last whole row
+                os.ftruncate(fd, start)  # shrinking needs no space: the table ends with its last whole row
             except OSError:
                 pass
             raise
@@ -112,7 +133,7 @@ class TableWriter:
     def append(self, row: dict) -> None:
         from cosim.interrupts import held
 
-        with held():   # Ctrl-C or SIGTERM waits for the end of the line (under the CLI's signal guard)
+        with held():  # Ctrl-C or SIGTERM waits for the end of the line (under the CLI's signal guard)
             self._write([_cell(row.get(n)) for n in self.names])
 
     def close(self) -> None:
@@ -163,8 +184,8 @@ def read_rows(path: str | Path, last_only: bool = True) -> tuple[list[str], list
         raise TableError(f"{path}: cannot read ({exc.strerror})") from None
     except UnicodeDecodeError:
         raise TableError(f"{path}: not a sweep table (not UTF-8 text)") from None
-    if not text.endswith("\n"):   # the last line was cut short (its writer died in it): no row
-        text = text[:text.rfind("\n") + 1]
+    if not text.endswith("\n"):  # the last line was cut short (its writer died in it): no row
+        text = text[: text.rfind("\n") + 1]
     lines = list(csv.reader(io.StringIO(text)))
     if not lines or "id" not in lines[0] or "status" not in [name_of(h) for h in lines[0]]:
         raise TableError(f"{path}: not a sweep table (no id and status columns)")

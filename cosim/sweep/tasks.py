@@ -1,5 +1,6 @@
 """What the sweep's runners share: a point as a task for a worker, the row of a point that was lost,
 the statistics of a run, the hard time limit of a point, and the environment of started workers."""
+
 from __future__ import annotations
 
 import os
@@ -27,14 +28,15 @@ def hard_limit(timeout: float) -> float:
 @dataclass
 class SweepStats:
     """What a run_many call did: counts by status, the points it skipped, and its timing."""
+
     total: int = 0
     skipped: int = 0
     counts: dict = field(default_factory=dict)
-    startup_s: float = 0.0      # until every worker was ready
-    run_s: float = 0.0          # from then to the last row written
-    run_cpu_s: float = 0.0      # CPU time of this (the coordinating) process over run_s, all its threads
+    startup_s: float = 0.0  # until every worker was ready
+    run_s: float = 0.0  # from then to the last row written
+    run_cpu_s: float = 0.0  # CPU time of this (the coordinating) process over run_s, all its threads
     interrupted: bool = False
-    where: list = field(default_factory=list)   # Dask: the scheduler's and the workers' addresses
+    where: list = field(default_factory=list)  # Dask: the scheduler's and the workers' addresses
 
     @property
     def done(self) -> int:
@@ -46,13 +48,28 @@ class SweepStats:
 
 
 def _task(p: Point, fmu_path: Path, timeout: float | None, keep_dir: Path | None) -> dict:
-    return {"id": p.id, "index": p.index, "controller": p.controller, "settings": dict(p.settings), "data": p.data,
-            "fmu": str(fmu_path), "timeout": timeout, "keep_dir": str(keep_dir) if keep_dir else None}
+    return {
+        "id": p.id,
+        "index": p.index,
+        "controller": p.controller,
+        "settings": dict(p.settings),
+        "data": p.data,
+        "fmu": str(fmu_path),
+        "timeout": timeout,
+        "keep_dir": str(keep_dir) if keep_dir else None,
+    }
 
 
 def _lost_row(task: dict, status: str, reason: str) -> dict:
-    return {"id": task["id"], "index": task["index"], "controller": task["controller"], **task["settings"],
-            "status": status, "verdict": "stopped", "stop_reason": reason}
+    return {
+        "id": task["id"],
+        "index": task["index"],
+        "controller": task["controller"],
+        **task["settings"],
+        "status": status,
+        "verdict": "stopped",
+        "stop_reason": reason,
+    }
 
 
 @contextmanager
