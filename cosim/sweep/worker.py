@@ -11,6 +11,7 @@ Test-only hooks, read by the worker only and never set in normal use:
 QUADMPC_SWEEP_TEST_HANG=<point id>[,<id>...] makes that point sleep for an hour (a hang the timeout
 must cut); QUADMPC_SWEEP_TEST_KILL=<point id>[,...] makes the worker SIGKILL itself 0.2 s into that
 point; with QUADMPC_SWEEP_TEST_ONCE=<dir> each fires only the first time (a marker file in dir)."""
+
 from __future__ import annotations
 
 import json
@@ -21,10 +22,16 @@ import threading
 import time
 from collections import OrderedDict
 
-THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
-              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+THREAD_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "BLIS_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
 HANG_ENV, KILL_ENV, ONCE_ENV = "QUADMPC_SWEEP_TEST_HANG", "QUADMPC_SWEEP_TEST_KILL", "QUADMPC_SWEEP_TEST_ONCE"
-CONTROLLER_CACHE = 4   # controllers kept per worker (least recently used dropped)
+CONTROLLER_CACHE = 4  # controllers kept per worker (least recently used dropped)
 
 
 def one_thread_env() -> dict[str, str]:
@@ -44,8 +51,8 @@ class _Worker:
     def __init__(self):
         self.plants: dict = {}
         self.controllers: OrderedDict = OrderedDict()
-        self.busy = threading.Lock()     # held while a point flies (so a clean-up never closes a plant in use)
-        self.retired: set = set()        # FMU paths whose plants are closed once the running point ends
+        self.busy = threading.Lock()  # held while a point flies (so a clean-up never closes a plant in use)
+        self.retired: set = set()  # FMU paths whose plants are closed once the running point ends
 
     def controller(self, scenario, kind: str, fmu_path: str):
         """The cached controller for these settings, or a new one (the QP build is the costly part)."""
@@ -55,7 +62,8 @@ class _Worker:
         if key in self.controllers:
             self.controllers.move_to_end(key)
             return self.controllers[key], True
-        setup = build_controller(scenario, kind, fmu_path)
+        with _BUILD_LOCK:
+            setup = build_controller(scenario, kind, fmu_path)
         self.controllers[key] = setup
         while len(self.controllers) > CONTROLLER_CACHE:
             self.controllers.popitem(last=False)
@@ -74,7 +82,8 @@ class _Worker:
             except Exception:  # an instance that cannot be reset is replaced
                 p.close()
                 del self.plants[fmu_path]
-        p = Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state)
+        with _BUILD_LOCK:
+            p = Plant(fmu_path, parameters=scenario.plant, initial_state=scenario.initial_state)
         self.plants[fmu_path] = p
         return p
 
@@ -84,8 +93,13 @@ class _Worker:
             self.plants.pop(path).close()
 
 
-_STATES: dict[int, _Worker] = {}   # thread ident -> that thread's state
+_STATES: dict[int, _Worker] = {}  # thread ident -> that thread's state
 _STATES_LOCK = threading.Lock()
+# Threads of one worker take turns to build a controller or load a plant: CasADi (the
+# linearisation) is not safe to drive from two threads at once, and fmpy changes the process's
+# working directory while it loads an FMU's library. Both take milliseconds; the flights that
+# follow run side by side.
+_BUILD_LOCK = threading.Lock()
 
 
 def state() -> _Worker:
@@ -136,7 +150,7 @@ def _first_time(point_id: str) -> bool:
 
 def _test_hooks(point_id: str) -> None:
     if point_id in os.environ.get(KILL_ENV, "").split(",") and _first_time(point_id):
-        time.sleep(0.2)   # mid-point: the previous point's row has left (a Dask worker ships events every few ms)
+        time.sleep(0.2)  # mid-point: the previous point's row has left (a Dask worker ships events every few ms)
         os.kill(os.getpid(), signal.SIGKILL)
     if point_id in os.environ.get(HANG_ENV, "").split(",") and _first_time(point_id):
         time.sleep(3600)
@@ -153,8 +167,17 @@ def _metrics(res) -> dict:
     row = {"steps": s["steps"], "stop_time": s["stop_time"], "wall_time": s["wall_time_s"]}
     if not len(res):
         return row
-    for k in ("max_abs_phi_deg", "max_abs_theta_deg", "max_angle_violation_deg", "constraints_held",
-              "min_rotor_speed", "max_rotor_speed", "max_rate_per_step", "soft_constraint_steps", "fallback_steps"):
+    for k in (
+        "max_abs_phi_deg",
+        "max_abs_theta_deg",
+        "max_angle_violation_deg",
+        "constraints_held",
+        "min_rotor_speed",
+        "max_rotor_speed",
+        "max_rate_per_step",
+        "soft_constraint_steps",
+        "fallback_steps",
+    ):
         row[k] = s[k]
     for c, v in s["rms_error"].items():
         row[f"rms_error_{c}"] = v
@@ -180,6 +203,7 @@ def _watchdog(t0: float, timeout: float):
     def check(k: int, n: int) -> None:
         if time.perf_counter() > deadline:
             raise PointTimeout(f"still running after {timeout:g} s (at step {k} of {n})")
+
     return check
 
 
@@ -188,8 +212,13 @@ def run_point(task: dict) -> dict:
     return its row; every failure becomes a status and a reason, never an exception. The plant
     and the controllers are the calling thread's own."""
     t0, c0 = time.perf_counter(), time.process_time()
-    row = {"id": task["id"], "index": task["index"], "controller": task["controller"], **task["settings"],
-           "worker": f"{os.uname().nodename}:{os.getpid()}"}
+    row = {
+        "id": task["id"],
+        "index": task["index"],
+        "controller": task["controller"],
+        **task["settings"],
+        "worker": f"{os.uname().nodename}:{os.getpid()}",
+    }
     try:
         _test_hooks(task["id"])
         from cosim.scenario import parse_scenario
@@ -200,14 +229,14 @@ def run_point(task: dict) -> dict:
             try:
                 row.update(_fly(st, sc, task, t0))
             finally:
-                if st.retired:   # a sweep ended meanwhile and asked for its plants to be closed
+                if st.retired:  # a sweep ended meanwhile and asked for its plants to be closed
                     st.close_plants(st.retired)
                     st.retired.clear()
     except Exception as exc:
         row["status"], row["stop_reason"] = "error", f"{type(exc).__name__}: {exc}"
         row["verdict"] = "stopped"
     row["point_time"] = time.perf_counter() - t0
-    row["point_cpu"] = time.process_time() - c0   # all threads of the worker: below point_time when it waits for a core
+    row["point_cpu"] = time.process_time() - c0  # all threads of the worker: below point_time when it waits for a core
     return row
 
 
@@ -219,13 +248,12 @@ def _fly(st: _Worker, sc, task: dict, t0: float) -> dict:
     plant = st.plant(sc, task["fmu"])
     timeout = task.get("timeout")
     progress = _watchdog(t0, timeout) if timeout else None
-    loop = getattr(setup, "controller", None) or setup.mpc   # what run_scenario flies (a wrapper, or the MPC)
-    res = MasterAlgorithm(plant, loop, sc, name=task["controller"], estimator=setup.estimator,
-                          progress=progress).run()
+    loop = getattr(setup, "controller", None) or setup.mpc  # what run_scenario flies (a wrapper, or the MPC)
+    res = MasterAlgorithm(plant, loop, sc, name=task["controller"], estimator=setup.estimator, progress=progress).run()
     row = _metrics(res)
     from cosim.results import verdict
 
-    row["verdict"] = verdict(res)[0]          # completed, completed with violations, lost, stopped
+    row["verdict"] = verdict(res)[0]  # completed, completed with violations, lost, stopped
     if res.completed:
         row["status"], row["stop_reason"] = "completed", "completed"
     elif res.stop_reason.startswith(PointTimeout.__name__):
